@@ -1,0 +1,30 @@
+# Two entry points (see README): `make demo` runs the main job, `make test` the tests.
+# Both create .venv and install everything on a fresh clone.
+VENV ?= .venv
+PY := $(VENV)/bin/python
+export MUJOCO_GL ?= egl
+export PYOPENGL_PLATFORM ?= egl
+
+.PHONY: install demo test ui bench clean-data
+
+$(VENV)/.installed: pyproject.toml
+	python3 -m venv $(VENV)
+	$(VENV)/bin/pip install -q --upgrade pip
+	$(VENV)/bin/pip install -q torch==2.13.0
+	$(VENV)/bin/pip install -q -e '.[dev]'
+	touch $@
+
+install: $(VENV)/.installed
+
+demo: install
+	$(VENV)/bin/xdiff demo --out data
+
+test: install
+	$(PY) -m pytest -q -x tests
+
+ui: install
+	mkdir -p data/dagster_home
+	DAGSTER_HOME=$(abspath data/dagster_home) $(VENV)/bin/dagster dev -w workspace.yaml
+
+clean-data:
+	rm -rf data/raw data/truth data/outputs

@@ -1,0 +1,1 @@
+"""Raw data format (docs/data-format.md): safe names, atomic writes, readers and writers."""
