@@ -1,0 +1,108 @@
+"""The raw-data sensor and the retraining schedule."""
+
+from __future__ import annotations
+
+import json
+from typing import Iterable, Sequence
+
+import dagster as dg
+from dagster._core.storage.event_log.base import AssetRecordsFilter
+
+from assets_defs.executors import per_demo_execution
+from assets_defs.raw import RAW_KINDS, RawFolder, observation, scan_raw
+from assets_defs.storage import RawData
+from pipeline.errors import DataError
+from pipeline.io import layout
+
+SENSOR_INTERVAL_S = 30
+SETTLE_SECONDS = 5.0  # a folder must be unchanged this long before it is picked up
+RETRAIN_CRON = "0 */6 * * *"
+
+
+def _calibration_ready(instance: dg.DagsterInstance, raw_root, demo_id: str) -> bool:
+    """A human demo waits until the camera rig of its calibration session exists."""
+    try:
+        session = layout.read_meta(raw_root, "human", demo_id).calibration
+    except DataError:
+        return True  # let the run fail on its own partition with the real message
+    return instance.get_latest_materialization_event(
+        dg.AssetKey("camera_rig"), partition=session) is not None
+
+
+def evaluate_raw_sensor(instance: dg.DagsterInstance, raw_root, cursor: str | None,
+                        job_names: Iterable[str], settle_seconds: float) -> dg.SensorResult:
+    """Add partitions, record content hashes and request runs for new or changed raw folders.
+
+    The cursor remembers [stat fingerprint, content hash] per folder, so a tick re-hashes only
+    folders whose files changed; the run_key "<kind>:<id>:<hash>" makes requests idempotent even
+    if the cursor is lost.
+    """
+    known: dict[str, list[str]] = json.loads(cursor) if cursor else {}
+    jobs = set(job_names)
+    folders = scan_raw(raw_root, known, settle_seconds=settle_seconds)
+    state = dict(known)
+    partition_requests, events, runs = [], [], []
+    for kind in RAW_KINDS:
+        existing = set(instance.get_dynamic_partitions(kind.partitions_def.name))
+        mine: list[RawFolder] = [f for f in folders if f.kind is kind]
+        new_keys = sorted({f.key for f in mine} - existing)
+        if new_keys:
+            partition_requests.append(kind.partitions_def.build_add_request(new_keys))
+        for folder in mine:
+            if known.get(folder.cursor_key, [None, None])[1] == folder.content_hash:
+                state[folder.cursor_key] = [folder.fingerprint, folder.content_hash]
+                continue
+            if kind.name == "human" and kind.job_name in jobs and \
+                    not _calibration_ready(instance, raw_root, folder.key):
+                continue  # not recorded in the cursor: retried on the next tick
+            events.append(observation(folder))
+            state[folder.cursor_key] = [folder.fingerprint, folder.content_hash]
+            if kind.job_name in jobs:
+                runs.append(dg.RunRequest(job_name=kind.job_name, partition_key=folder.key,
+                                          run_key=folder.run_key, run_config=per_demo_execution(),
+                                          tags={"xdiff/raw_hash": folder.content_hash}))
+    return dg.SensorResult(run_requests=runs, dynamic_partitions_requests=partition_requests,
+                           asset_events=events, cursor=json.dumps(state, sort_keys=True))
+
+
+def build_raw_sensor(jobs: Sequence[dg.UnresolvedAssetJobDefinition]) -> dg.SensorDefinition:
+    job_names = [j.name for j in jobs]
+
+    @dg.sensor(name="raw_data_sensor", jobs=list(jobs), minimum_interval_seconds=SENSOR_INTERVAL_S,
+               description="Watches data/raw/ for new or changed demo folders.")
+    def raw_data_sensor(context: dg.SensorEvaluationContext, raw: RawData) -> dg.SensorResult:
+        return evaluate_raw_sensor(context.instance, raw.path(), context.cursor, job_names, SETTLE_SECONDS)
+
+    return raw_data_sensor
+
+
+def per_demo_updates_since(instance: dg.DagsterInstance, leaf_keys: Sequence[dg.AssetKey],
+                           fan_in_key: dg.AssetKey) -> tuple[int, int]:
+    """(number of per-demo leaf materializations after the last fan-in materialization, newest storage id)."""
+    last = instance.fetch_materializations(AssetRecordsFilter(asset_key=fan_in_key), limit=1).records
+    after = last[0].storage_id if last else None
+    count, newest = 0, after or 0
+    for key in leaf_keys:
+        cursor = None
+        while True:
+            page = instance.fetch_materializations(
+                AssetRecordsFilter(asset_key=key, after_storage_id=after), limit=1000, cursor=cursor)
+            count += len(page.records)
+            newest = max([newest, *(r.storage_id for r in page.records)])
+            if not page.has_more:
+                break
+            cursor = page.cursor
+    return count, newest
+
+
+def build_retrain_schedule(training_job: dg.UnresolvedAssetJobDefinition, leaf_keys: Sequence[dg.AssetKey],
+                           fan_in_key: dg.AssetKey) -> dg.ScheduleDefinition:
+    @dg.schedule(name="retrain_schedule", job=training_job, cron_schedule=RETRAIN_CRON,
+                 description="Retrains the fan-in assets when new demos arrived since the last training.")
+    def retrain_schedule(context: dg.ScheduleEvaluationContext):
+        count, newest = per_demo_updates_since(context.instance, leaf_keys, fan_in_key)
+        if count == 0:
+            return dg.SkipReason("no per-demo materializations since the last training run")
+        return dg.RunRequest(run_key=f"retrain-after-{newest}", tags={"xdiff/new_demo_outputs": str(count)})
+
+    return retrain_schedule

@@ -1,0 +1,209 @@
+"""Materialize the whole graph into a persistent instance: the main job's entry point.
+
+    from assets_defs.run import materialize_all
+    summary = materialize_all("data/raw", "data/outputs", "data/dagster_home")
+
+Like "Materialize unsynced" in the UI, only partitions that are missing or stale (changed raw
+content hash, new code version, or an updated input) are run, plus everything downstream of
+them; so a second call with unchanged inputs runs nothing.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable
+
+import dagster as dg
+from dagster._core.asset_graph_view.asset_graph_view import AssetGraphView, TemporalContext
+from dagster._core.definitions.data_version import CachingStaleStatusResolver, StaleStatus
+from dagster._core.events import DagsterEventType
+from dagster._time import get_current_datetime
+
+from assets_defs.executors import CPU_COUNT, per_demo_execution
+from assets_defs.paths import run_config_for
+from assets_defs.raw import KIND_BY_NAME, register_raw, scan_raw
+
+
+def _job(name: str) -> dg.JobDefinition:
+    from assets_defs.definitions import defs
+
+    return defs.resolve_job_def(name)
+
+
+# Module-level builders so dagster.reconstructable can rebuild each job in step processes.
+def calibration_job() -> dg.JobDefinition:
+    return _job("calibration_job")
+
+
+def human_demo_job() -> dg.JobDefinition:
+    return _job("human_demo_job")
+
+
+def robot_demo_job() -> dg.JobDefinition:
+    return _job("robot_demo_job")
+
+
+def training_job() -> dg.JobDefinition:
+    return _job("training_job")
+
+
+_BUILDERS = {f.__name__: f for f in (calibration_job, human_demo_job, robot_demo_job, training_job)}
+_JOB_KIND = {"calibration_job": "calibration", "human_demo_job": "human", "robot_demo_job": "robot"}
+# Calibration first (human demos need the rig), then every demo, then the fan-in training chain.
+PHASES = (("calibration", ("calibration_job",)), ("demos", ("robot_demo_job", "human_demo_job")),
+          ("training", ("training_job",)))
+
+
+@dataclass
+class RunOutcome:
+    job: str
+    partition: str | None
+    assets: list[str]
+    run_id: str
+    success: bool
+    step_seconds: dict[str, float] = field(default_factory=dict)
+    errors: list[str] = field(default_factory=list)
+
+
+@dataclass
+class Summary:
+    runs: list[RunOutcome] = field(default_factory=list)
+    phase_seconds: dict[str, float] = field(default_factory=dict)
+    total_seconds: float = 0.0
+    missing_stages: dict[str, str] = field(default_factory=dict)
+
+    def stage_seconds(self) -> dict[str, tuple[int, float]]:
+        """asset -> (partitions materialized, summed step wall time)."""
+        out: dict[str, list] = defaultdict(lambda: [0, 0.0])
+        for run in self.runs:
+            for step, seconds in run.step_seconds.items():
+                out[step][0] += 1
+                out[step][1] += seconds
+        return {k: (v[0], v[1]) for k, v in out.items()}
+
+    @property
+    def failures(self) -> list[RunOutcome]:
+        return [r for r in self.runs if not r.success]
+
+    def table(self) -> str:
+        lines = [f"{'stage':<28}{'partitions':>11}{'step time (s)':>15}"]
+        for name, (count, seconds) in sorted(self.stage_seconds().items()):
+            lines.append(f"{name:<28}{count:>11}{seconds:>15.1f}")
+        lines.append("phases (wall s): " + ", ".join(f"{k}={v:.1f}" for k, v in self.phase_seconds.items()))
+        lines.append(f"total wall time: {self.total_seconds:.1f} s, runs: {len(self.runs)}, "
+                     f"failed: {len(self.failures)}")
+        for run in self.failures:
+            lines.append(f"  FAILED {run.job}[{run.partition}]: " + " | ".join(run.errors)[:500])
+        return "\n".join(lines)
+
+
+def stale_resolver(instance: dg.DagsterInstance, asset_graph) -> CachingStaleStatusResolver:
+    view = AssetGraphView(temporal_context=TemporalContext(effective_dt=get_current_datetime(), last_event_id=None),
+                          instance=instance, asset_graph=asset_graph)
+    return CachingStaleStatusResolver(instance=instance, asset_graph=asset_graph, loading_context=view)
+
+
+def unsynced_plan(instance: dg.DagsterInstance, asset_graph, job_keys: Iterable[dg.AssetKey],
+                  partitions: Iterable[str | None]) -> dict[str | None, list[dg.AssetKey]]:
+    """Partition -> assets of the job to run there: missing or stale ones and their downstream in the job."""
+    resolver = stale_resolver(instance, asset_graph)
+    job_keys = set(job_keys)
+    plan = {}
+    for partition in partitions:
+        todo = [k for k in job_keys if resolver.get_status(k, partition) != StaleStatus.FRESH]
+        selected = set()
+        while todo:
+            key = todo.pop()
+            if key in selected:
+                continue
+            selected.add(key)
+            todo.extend(c for c in asset_graph.get(key).child_keys if c in job_keys)
+        if selected:
+            plan[partition] = sorted(selected, key=lambda k: k.to_user_string())
+    return plan
+
+
+def _outcome(instance: dg.DagsterInstance, job: str, partition: str | None, assets: list[dg.AssetKey],
+             result) -> RunOutcome:
+    starts: dict[str, float] = {}
+    outcome = RunOutcome(job, partition, [a.to_user_string() for a in assets], result.run_id, result.success)
+    for record in instance.all_logs(result.run_id):
+        event = record.dagster_event
+        if event is None or event.step_key is None:
+            continue
+        if event.event_type == DagsterEventType.STEP_START:
+            starts[event.step_key] = record.timestamp
+        elif event.event_type == DagsterEventType.STEP_SUCCESS and event.step_key in starts:
+            outcome.step_seconds[event.step_key] = record.timestamp - starts[event.step_key]
+        elif event.event_type == DagsterEventType.STEP_FAILURE:
+            error = event.step_failure_data.error
+            outcome.errors.append(f"{event.step_key}: {error.message.strip() if error else 'failed'}")
+    return outcome
+
+
+def _execute(instance: dg.DagsterInstance, job: str, partition: str | None, assets: list[dg.AssetKey],
+             run_config: dict) -> RunOutcome:
+    tags = {"xdiff/entry": "materialize_all"}
+    if partition is not None:
+        tags["dagster/partition"] = partition
+    with dg.execute_job(dg.reconstructable(_BUILDERS[job]), instance=instance, run_config=run_config,
+                        tags=tags, asset_selection=assets, raise_on_error=False) as result:
+        return _outcome(instance, job, partition, assets, result)
+
+
+def materialize_all(raw_root: str | Path, outputs_root: str | Path, dagster_home: str | Path | None = None, *,
+                    instance: dg.DagsterInstance | None = None, in_process: bool = False,
+                    parallel_runs: int | None = None, log: Callable[[str], None] = print) -> Summary:
+    """Register raw folders, then run every unsynced partition and the fan-in chain.
+
+    `dagster_home` is the persistent instance (the one `make ui` shows); or pass `instance`.
+    `in_process` runs per-demo steps in this process (tests); otherwise each per-demo run uses the
+    multiprocess executor, and up to `parallel_runs` (default: CPU count) demo runs go at once.
+    Returns a Summary with per-run outcomes and per-stage wall times; failures do not raise.
+    """
+    from assets_defs.definitions import defs, graph
+
+    started = time.perf_counter()
+    raw_root, outputs_root = Path(raw_root).resolve(), Path(outputs_root).resolve()
+    if instance is None:
+        if dagster_home is None:
+            raise ValueError("pass dagster_home or instance")
+        Path(dagster_home).mkdir(parents=True, exist_ok=True)
+        instance = dg.DagsterInstance.from_config(str(Path(dagster_home).resolve()))
+    summary = Summary(missing_stages=dict(graph.missing))
+    changed = register_raw(instance, scan_raw(raw_root))
+    log(f"raw folders new or changed since last registration: {len(changed)}")
+    asset_graph = defs.resolve_asset_graph()
+    base_config = run_config_for(raw_root, outputs_root)
+    workers = max(1, parallel_runs or CPU_COUNT)
+    for phase, job_names in PHASES:
+        phase_start = time.perf_counter()
+        work = []
+        for job_name in job_names:
+            if job_name not in graph.jobs:
+                continue
+            job_keys = graph.jobs[job_name].selection.resolve(asset_graph)
+            kind = _JOB_KIND.get(job_name)
+            partitions = instance.get_dynamic_partitions(KIND_BY_NAME[kind].partitions_def.name) \
+                if kind else [None]
+            config = {**base_config, **(per_demo_execution(in_process) if kind else {})}
+            for partition, assets in unsynced_plan(instance, asset_graph, job_keys, partitions).items():
+                work.append((job_name, partition, assets, config))
+        if not work:
+            summary.phase_seconds[phase] = 0.0
+            continue
+        log(f"phase {phase}: {len(work)} run(s)")
+        pool_size = 1 if in_process or phase == "training" else workers
+        with ThreadPoolExecutor(max_workers=pool_size) as pool:
+            outcomes = list(pool.map(lambda w: _execute(instance, *w), work))
+        summary.runs.extend(outcomes)
+        summary.phase_seconds[phase] = time.perf_counter() - phase_start
+        for o in outcomes:
+            if not o.success:
+                log(f"  failed: {o.job}[{o.partition}]: {' | '.join(o.errors)[:300]}")
+    summary.total_seconds = time.perf_counter() - started
+    return summary

@@ -1,0 +1,332 @@
+"""Camera calibration from checkerboard captures: intrinsics, base-frame extrinsics, joint refinement.
+
+Steps (per session, see docs/geometry.md):
+1. detect the board in every `<camera>/board_*.png` (findChessboardCorners + cornerSubPix) and fix
+   the 180-degree corner-order ambiguity with `board.origin_square`;
+2. `cv2.calibrateCamera` per camera (views with outlying error dropped once);
+3. `cv2.solvePnP` on `<camera>/anchor.png` -> T_cam_from_base via `anchor.T_base_from_board`;
+4. joint refinement with `cv2.stereoCalibrate` of every camera against the reference camera on the
+   views both saw at the same time (same file name, anchor included), accepted only when the shared
+   views really were simultaneous (stereo RMS under a threshold); then the reference camera's base
+   pose is re-solved from all cameras' anchor corners at once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+from tqdm import tqdm
+
+from pipeline.errors import DataError
+from pipeline.geometry.rig import CameraModel, Rig, make_T, write_rig
+from pipeline.geometry.synthetic import BoardSpec
+from pipeline.io.layout import calibration_dir, read_json
+from pipeline.io.names import check_name, child
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    min_boards: int = 6  # fewer detected free-hand views than this is an error
+    fix_k3: bool = True  # k3 is poorly constrained at low resolution; k1, k2, p1, p2 are fitted
+    outlier_factor: float = 3.0  # drop views whose RMS exceeds this multiple of the median ...
+    outlier_floor_px: float = 0.5  # ... and this absolute level, then refit
+    refine_jointly: bool = True
+    max_joint_rms_px: float = 1.0  # stereo refinement is kept only below this RMS (simultaneous views)
+    min_shared_views: int = 3
+    show_progress: bool = False
+
+
+@dataclass(frozen=True)
+class SessionSpec:
+    session: str
+    path: Path
+    cameras: dict[str, tuple[int, int]]  # name -> (width, height)
+    board: BoardSpec
+    anchor_image: str
+    T_base_from_board: np.ndarray
+
+
+@dataclass(frozen=True)
+class CameraCalibration:
+    camera: CameraModel
+    board_views: list[str]
+    rejected_views: list[str]
+    undetected_views: list[str]
+    anchor_rms_px: float
+
+
+@dataclass(frozen=True)
+class CalibrationResult:
+    rig: Rig
+    per_camera: dict[str, CameraCalibration]
+    joint_refinement: dict[str, float | None] = field(default_factory=dict)  # camera -> stereo RMS, None if not used
+
+
+def read_session(raw_root: str | Path, session: str) -> SessionSpec:
+    folder = calibration_dir(raw_root, session)
+    path = folder / "session.json"
+    obj = read_json(path)
+    if obj.get("session") != session:
+        raise DataError(f"session {obj.get('session')!r} does not match its folder", path=path, field="session")
+    cams = obj.get("cameras")
+    if not isinstance(cams, dict) or not cams:
+        raise DataError("cameras must be a non-empty object", path=path, field="cameras")
+    cameras = {}
+    for name, size in cams.items():
+        check_name(name, field="cameras", path=path)
+        try:
+            cameras[name] = (int(size["width"]), int(size["height"]))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DataError(f"bad camera size: {exc}", path=path, field=f"cameras.{name}") from exc
+    board = obj.get("board") or {}
+    if board.get("type") != "checkerboard":
+        raise DataError(f"unsupported board type {board.get('type')!r}", path=path, field="board.type")
+    try:
+        cols, rows = (int(x) for x in board["inner_corners"])
+        square = float(board["square_size_m"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise DataError(f"bad board description: {exc}", path=path, field="board") from exc
+    if cols < 3 or rows < 3 or not square > 0:
+        raise DataError("board too small or square size not positive", path=path, field="board.inner_corners")
+    origin = board.get("origin_square", "black")
+    if origin not in ("black", "white"):
+        raise DataError(f"origin_square must be black or white, got {origin!r}", path=path,
+                        field="board.origin_square")
+    anchor = obj.get("anchor") or {}
+    anchor_image = check_name(anchor.get("image", "anchor.png"), field="anchor.image", path=path)
+    T = np.asarray(anchor.get("T_base_from_board"), dtype=float)
+    if T.shape != (4, 4) or not np.isfinite(T).all() or not np.allclose(T[3], [0, 0, 0, 1]):
+        raise DataError("T_base_from_board must be a finite 4x4 rigid transform", path=path,
+                        field="anchor.T_base_from_board")
+    return SessionSpec(session=session, path=folder, cameras=cameras,
+                       board=BoardSpec(cols, rows, square, origin == "black"),
+                       anchor_image=anchor_image, T_base_from_board=T)
+
+
+# --- Detection ---------------------------------------------------------------------------------
+
+def _sample(gray: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    maps = uv.astype(np.float32).reshape(-1, 1, 2)
+    return cv2.remap(gray.astype(np.float32), maps, None, cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE).ravel()
+
+
+def board_is_symmetric(board: BoardSpec) -> bool:
+    """True when a 180-degree turn maps the board onto itself (even x even squares): colour can't tell."""
+    return (board.cols + board.rows) % 2 == 0
+
+
+def orient_corners(gray: np.ndarray, corners: np.ndarray, board: BoardSpec) -> np.ndarray:
+    """Reverse the corner order when the square outside corner (0,0) has the wrong colour."""
+    s = board.square_m
+    H, _ = cv2.findHomography(board.object_points()[:, :2], corners, 0)
+    offsets = np.array([[dx, dy] for dx in (-0.2, 0.0, 0.2) for dy in (-0.2, 0.0, 0.2)]) * s
+
+    def mean_at(center):
+        pts = cv2.perspectiveTransform((center + offsets).reshape(-1, 1, 2), H).reshape(-1, 2)
+        return _sample(gray, pts).mean()
+
+    origin = mean_at(np.array([-s / 2, -s / 2]))
+    neighbours = (mean_at(np.array([s / 2, -s / 2])) + mean_at(np.array([-s / 2, s / 2]))) / 2
+    origin_is_black = origin < neighbours
+    return corners if origin_is_black == board.origin_black else corners[::-1].copy()
+
+
+def detect_board(gray: np.ndarray, board: BoardSpec) -> np.ndarray | None:
+    """(cols*rows, 2) sub-pixel corners in the board's object-point order, or None."""
+    pattern = (board.cols, board.rows)
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+    found, corners = cv2.findChessboardCorners(gray, pattern, flags=flags)
+    if not found:  # small boards at low resolution: retry on a 2x upscaled image
+        big = cv2.resize(gray, None, fx=2, fy=2, interpolation=cv2.INTER_CUBIC)
+        found, corners = cv2.findChessboardCorners(big, pattern, flags=flags)
+        if found:
+            corners = (corners + 0.5) / 2 - 0.5
+        else:  # last resort: the sector-based detector (then refined like the others)
+            found, corners = cv2.findChessboardCornersSB(gray, pattern, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
+            if not found:
+                return None
+    corners = corners.reshape(-1, 2).astype(np.float32)
+    grid = corners.reshape(board.rows, board.cols, 2)
+    spacing = min(np.linalg.norm(np.diff(grid, axis=0), axis=-1).min(),
+                  np.linalg.norm(np.diff(grid, axis=1), axis=-1).min())
+    half = int(np.clip(spacing * 0.4, 2, 11))
+    criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
+    corners = cv2.cornerSubPix(gray, corners.reshape(-1, 1, 2), (half, half), (-1, -1), criteria).reshape(-1, 2)
+    return orient_corners(gray, corners.astype(np.float64), board)
+
+
+def _read_gray(path: Path, size: tuple[int, int], session: str, camera: str) -> np.ndarray:
+    if not path.is_file():
+        raise DataError(f"image is missing (session {session}, camera {camera})", path=path,
+                        field=f"cameras.{camera}")
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise DataError(f"unreadable image (session {session}, camera {camera})", path=path,
+                        field=f"cameras.{camera}")
+    if (img.shape[1], img.shape[0]) != size:
+        raise DataError(f"image is {img.shape[1]}x{img.shape[0]}, session says {size[0]}x{size[1]}",
+                        path=path, field=f"cameras.{camera}.width")
+    return img
+
+
+def detect_camera_views(spec: SessionSpec, camera: str, *, show_progress: bool = False
+                        ) -> tuple[dict[str, np.ndarray], list[str], np.ndarray]:
+    """Detected free-hand views {file name: corners}, undetected names, and the anchor corners."""
+    folder = child(spec.path, camera, field="cameras")
+    if not folder.is_dir():
+        raise DataError(f"camera folder is missing (session {spec.session}, camera {camera})", path=folder,
+                        field=f"cameras.{camera}")
+    size = spec.cameras[camera]
+    names = sorted(p.name for p in folder.glob("board_*.png"))
+    detected, undetected = {}, []
+    for name in tqdm(names, desc=f"{spec.session}/{camera} boards", disable=not show_progress):
+        corners = detect_board(_read_gray(folder / name, size, spec.session, camera), spec.board)
+        if corners is None:
+            undetected.append(name)
+        else:
+            detected[name] = corners
+    anchor_path = child(folder, spec.anchor_image, field="anchor.image")
+    anchor = detect_board(_read_gray(anchor_path, size, spec.session, camera), spec.board)
+    if anchor is None:
+        raise DataError(f"board not found in the anchor image (session {spec.session}, camera {camera})",
+                        path=anchor_path, field=f"cameras.{camera}")
+    return detected, undetected, anchor
+
+
+# --- Calibration -------------------------------------------------------------------------------
+
+def _calibrate(obj: np.ndarray, views: dict[str, np.ndarray], size: tuple[int, int], flags: int):
+    names = list(views)
+    rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(
+        [obj.astype(np.float32)] * len(names), [views[n].astype(np.float32) for n in names], size, None, None,
+        flags=flags, criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12))
+    errors = {}
+    for n, r, t in zip(names, rvecs, tvecs):
+        proj, _ = cv2.projectPoints(obj, r, t, K, dist)
+        errors[n] = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - views[n]) ** 2, axis=1))))
+    return float(rms), K, dist.ravel()[:5], errors
+
+
+def _rms_with(K, dist, obj, views: dict[str, np.ndarray]) -> float:
+    """Reprojection RMS of all views with fixed intrinsics and per-view PnP poses."""
+    sq, count = 0.0, 0
+    for corners in views.values():
+        ok, r, t = cv2.solvePnP(obj, corners, K, dist, flags=cv2.SOLVEPNP_ITERATIVE)
+        proj, _ = cv2.projectPoints(obj, r, t, K, dist)
+        sq += float(np.sum((proj.reshape(-1, 2) - corners) ** 2))
+        count += len(corners)
+    return float(np.sqrt(sq / max(count, 1)))
+
+
+def _anchor_pose(obj, corners, K, dist, T_base_from_board) -> tuple[np.ndarray, float]:
+    ok, r, t = cv2.solvePnP(obj, corners, K, dist, flags=cv2.SOLVEPNP_IPPE)
+    r, t = cv2.solvePnPRefineLM(obj, corners, K, dist, r, t)
+    proj, _ = cv2.projectPoints(obj, r, t, K, dist)
+    rms = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - corners) ** 2, axis=1))))
+    T_cam_from_board = make_T(cv2.Rodrigues(r)[0], t)
+    return T_cam_from_board @ np.linalg.inv(T_base_from_board), rms
+
+
+def calibrate_session(raw_root: str | Path, session: str, config: CalibrationConfig = CalibrationConfig()
+                      ) -> CalibrationResult:
+    """Calibrate every camera of `data/raw/calibration/<session>/` into a base-frame rig."""
+    spec = read_session(raw_root, session)
+    obj = spec.board.object_points()
+    flags = cv2.CALIB_FIX_K3 if config.fix_k3 else 0
+    per_camera: dict[str, CameraCalibration] = {}
+    detections: dict[str, dict[str, np.ndarray]] = {}
+    anchors: dict[str, np.ndarray] = {}
+    for cam in spec.cameras:
+        views, undetected, anchor = detect_camera_views(spec, cam, show_progress=config.show_progress)
+        if len(views) < config.min_boards:
+            raise DataError(f"too few board detections in session {spec.session}, camera {cam}: "
+                            f"{len(views)} of {len(views) + len(undetected)} images (need {config.min_boards})",
+                            path=child(spec.path, cam, field="cameras"), field=f"cameras.{cam}")
+        size = spec.cameras[cam]
+        _, K, dist, errors = _calibrate(obj, views, size, flags)
+        median = float(np.median(list(errors.values())))
+        rejected = [n for n, e in errors.items() if e > max(config.outlier_factor * median, config.outlier_floor_px)]
+        if rejected and len(views) - len(rejected) >= config.min_boards:
+            views = {n: c for n, c in views.items() if n not in rejected}
+            _, K, dist, errors = _calibrate(obj, views, size, flags)
+        else:
+            rejected = []
+        T, anchor_rms = _anchor_pose(obj, anchor, K, dist, spec.T_base_from_board)
+        model = CameraModel(cam, size[0], size[1], K, dist, T, rms_px=_rms_with(K, dist, obj, views),
+                            num_boards=len(views))
+        per_camera[cam] = CameraCalibration(model, sorted(views), rejected, undetected, anchor_rms)
+        detections[cam], anchors[cam] = views, anchor
+    joint: dict[str, float | None] = {cam: None for cam in spec.cameras}
+    if config.refine_jointly and len(spec.cameras) > 1:
+        per_camera, joint = _refine_jointly(spec, per_camera, detections, anchors, config)
+    rig = Rig(session=spec.session, cameras={c: per_camera[c].camera for c in spec.cameras})
+    return CalibrationResult(rig=rig, per_camera=per_camera, joint_refinement=joint)
+
+
+def _refine_jointly(spec, per_camera, detections, anchors, config):
+    obj = spec.board.object_points().astype(np.float32)
+    cams = list(spec.cameras)
+    ref = cams[0]
+    ref_model = per_camera[ref].camera
+    joint: dict[str, float | None] = {c: None for c in cams}
+    relative = {ref: np.eye(4)}  # T_cam_from_ref
+    models = {c: per_camera[c].camera for c in cams}
+    stereo_flags = cv2.CALIB_USE_INTRINSIC_GUESS | (cv2.CALIB_FIX_K3 if config.fix_k3 else 0)
+    for cam in cams[1:]:
+        shared = sorted(set(detections[ref]) & set(detections[cam]))
+        if len(shared) < config.min_shared_views:
+            continue
+        pts_ref = [detections[ref][n].astype(np.float32) for n in shared] + [anchors[ref].astype(np.float32)]
+        pts_cam = [detections[cam][n].astype(np.float32) for n in shared] + [anchors[cam].astype(np.float32)]
+        m = models[cam]
+        rms, K1, d1, K2, d2, R, t, _, _ = cv2.stereoCalibrate(
+            [obj] * len(pts_ref), pts_ref, pts_cam, ref_model.K.copy(), ref_model.dist.copy(), m.K.copy(),
+            m.dist.copy(), (m.width, m.height), flags=stereo_flags,
+            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12))
+        if rms > config.max_joint_rms_px:  # the shared file names were not simultaneous captures
+            continue
+        joint[cam] = float(rms)
+        relative[cam] = make_T(R, t)
+        models[cam] = replace(m, K=K2, dist=d2.ravel()[:5])
+        if joint.get(ref) is None:  # the reference intrinsics from its first accepted pair
+            models[ref] = replace(models[ref], K=K1, dist=d1.ravel()[:5])
+            joint[ref] = float(rms)
+    linked = [c for c in cams if c in relative]
+    if len(linked) < 2:
+        return per_camera, joint
+    # Base pose of the reference camera from every linked camera's anchor corners at once.
+    start = models[ref].T_cam_from_base
+
+    def residuals(x):
+        T_ref = make_T(cv2.Rodrigues(x[:3])[0], x[3:])
+        out = []
+        for c in linked:
+            T = relative[c] @ T_ref @ spec.T_base_from_board
+            proj, _ = cv2.projectPoints(obj.astype(np.float64), cv2.Rodrigues(T[:3, :3])[0], T[:3, 3],
+                                        models[c].K, models[c].dist)
+            out.append((proj.reshape(-1, 2) - anchors[c]).ravel())
+        return np.concatenate(out)
+
+    x0 = np.concatenate([cv2.Rodrigues(start[:3, :3])[0].ravel(), start[:3, 3]])
+    sol = least_squares(residuals, x0, method="lm", xtol=1e-12, ftol=1e-12)
+    T_ref = make_T(cv2.Rodrigues(sol.x[:3])[0], sol.x[3:])
+    out = dict(per_camera)
+    for c in linked:
+        m = models[c]
+        m = replace(m, T_cam_from_base=relative[c] @ T_ref,
+                    rms_px=_rms_with(m.K, m.dist, spec.board.object_points(), detections[c]))
+        out[c] = replace(per_camera[c], camera=m)
+    return out, joint
+
+
+def calibrate_and_write(raw_root: str | Path, session: str, out_path: str | Path,
+                        config: CalibrationConfig = CalibrationConfig()) -> CalibrationResult:
+    """Calibrate and atomically write the rig JSON."""
+    result = calibrate_session(raw_root, session, config)
+    write_rig(out_path, result.rig)
+    return result

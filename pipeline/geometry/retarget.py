@@ -1,0 +1,228 @@
+"""Retargeting to the unified trajectory (pipeline.schema.UNIFIED_TRAJECTORY_COLUMNS).
+
+Human: triangulated 3D hand keypoints -> TCP pose + gripper.
+  - grasp point G = mean(thumb tip 4, index tip 8)
+  - hand frame L (the simulator's definition, pipeline/sim/hand.py): z_L wrist -> middle MCP (9);
+    y_L pinky MCP (17) -> index MCP (5), made orthogonal to z_L; x_L = y_L x z_L (palm normal)
+  - TCP rotation R_E = R_L @ hand_to_ee_rotation (one fixed, configurable offset; default
+    pipeline.sim.hand.HAND_TO_EE_ROTATION: z_E = x_L, y_E = y_L, x_E = -z_L)
+  - gripper width = thumb-index distance (clipped to the Panda's 0..0.08 m), binary state with
+    hysteresis (closes below `close_below_m`, opens above `open_above_m`; demos start open).
+Robot: Pinocchio FK of `panda_hand_tcp` on the example-robot-data URDF, or the logged ee_* columns.
+"""
+
+from __future__ import annotations
+
+import functools
+import sysconfig
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from scipy.spatial.transform import Rotation
+
+from pipeline.errors import DataError
+from pipeline.io.layout import ROBOT_EE_COLUMNS, ROBOT_JOINT_COLUMNS, DemoMeta
+from pipeline.schema import (EE_POS, EE_QUAT, EE_ROT6D, EE_ROTVEC, GRIPPER, GRIPPER_WIDTH, INDEX_MCP, INDEX_TIP,
+                             MIDDLE_MCP, PINKY_MCP, Q_COLUMNS, THUMB_TIP, UNIFIED_TRAJECTORY_COLUMNS, WRIST)
+
+try:  # the simulator documents the hand frame and owns the fixed offset it was generated with
+    from pipeline.sim.hand import HAND_TO_EE_ROTATION as _SIM_HAND_TO_EE
+except ImportError:  # pragma: no cover - same values, kept for installs without the simulator
+    _SIM_HAND_TO_EE = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+
+PANDA_MAX_WIDTH = 0.08
+EE_FRAME = "panda_hand_tcp"
+
+
+def _default_offset() -> tuple[tuple[float, ...], ...]:
+    return tuple(tuple(float(x) for x in row) for row in np.asarray(_SIM_HAND_TO_EE))
+
+
+@dataclass(frozen=True)
+class RetargetConfig:
+    hand_to_ee_rotation: tuple[tuple[float, ...], ...] = field(default_factory=_default_offset)
+    grasp_offset_ee_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # TCP = G + R_E @ offset
+    close_below_m: float = 0.05  # thumb-index distance that closes the gripper
+    open_above_m: float = 0.06  # ... and that opens it again (hysteresis band in between)
+    max_width_m: float = PANDA_MAX_WIDTH
+
+
+# --- Rotation forms ----------------------------------------------------------------------------
+
+def rot6d_from_matrix(R: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) -> (..., 6): first two columns of R, column-major (schema.EE_ROT6D)."""
+    return np.concatenate([R[..., :, 0], R[..., :, 1]], axis=-1)
+
+
+def matrix_from_rot6d(r6: np.ndarray) -> np.ndarray:
+    a, b = r6[..., :3], r6[..., 3:]
+    x = a / np.linalg.norm(a, axis=-1, keepdims=True)
+    b = b - np.sum(x * b, axis=-1, keepdims=True) * x
+    y = b / np.linalg.norm(b, axis=-1, keepdims=True)
+    return np.stack([x, y, np.cross(x, y)], axis=-1)
+
+
+def continuous_quat_wxyz(R: np.ndarray) -> np.ndarray:
+    """(F, 3, 3) -> (F, 4) (w, x, y, z), sign chosen for continuity (NaN rows pass through)."""
+    out = np.full((len(R), 4), np.nan)
+    ok = np.isfinite(R).all(axis=(1, 2))
+    if ok.any():
+        xyzw = Rotation.from_matrix(R[ok]).as_quat()
+        q = np.concatenate([xyzw[:, 3:], xyzw[:, :3]], axis=1)
+        if q[0, 0] < 0:
+            q[0] = -q[0]
+        flips = np.cumsum(np.concatenate([[0], (np.sum(q[1:] * q[:-1], axis=1) < 0).astype(int)])) % 2
+        q[flips == 1] *= -1
+        out[ok] = q
+    return out
+
+
+def _rotvec(R: np.ndarray) -> np.ndarray:
+    out = np.full((len(R), 3), np.nan)
+    ok = np.isfinite(R).all(axis=(1, 2))
+    if ok.any():
+        out[ok] = Rotation.from_matrix(R[ok]).as_rotvec()
+    return out
+
+
+def unified_table(demo: str, embodiment: str, task: str, frames: np.ndarray, timestamps: np.ndarray,
+                  positions: np.ndarray, rotations: np.ndarray, gripper: np.ndarray, width: np.ndarray
+                  ) -> pd.DataFrame:
+    """Assemble UNIFIED_TRAJECTORY_COLUMNS from per-frame poses (NaN rows allowed for long gaps)."""
+    table = pd.DataFrame({"demo": demo, "embodiment": embodiment, "task": task,
+                          "frame": np.asarray(frames, dtype=np.int32),
+                          "timestamp": np.asarray(timestamps, dtype=np.float64)})
+    for cols, values in ((EE_POS, positions), (EE_ROTVEC, _rotvec(rotations)),
+                         (EE_ROT6D, rot6d_from_matrix(rotations)), (EE_QUAT, continuous_quat_wxyz(rotations))):
+        for k, col in enumerate(cols):
+            table[col] = values[:, k]
+    table[GRIPPER] = np.asarray(gripper, dtype=np.float64)
+    table[GRIPPER_WIDTH] = np.asarray(width, dtype=np.float64)
+    return table[UNIFIED_TRAJECTORY_COLUMNS]
+
+
+def q_and_actions(trajectory: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """q_t (T, 7) and a_t = q_{t+1} (T-1, 7) from a unified trajectory."""
+    q = trajectory[Q_COLUMNS].to_numpy(np.float64)
+    return q, q[1:]
+
+
+# --- Human -------------------------------------------------------------------------------------
+
+def hand_frames(keypoints: np.ndarray) -> np.ndarray:
+    """(F, 21, 3) base-frame keypoints -> (F, 3, 3) R_base_from_L (NaN where a joint is missing)."""
+    wrist, mid, index, pinky = (keypoints[:, j] for j in (WRIST, MIDDLE_MCP, INDEX_MCP, PINKY_MCP))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        z = mid - wrist
+        z = z / np.linalg.norm(z, axis=-1, keepdims=True)
+        y = index - pinky
+        y = y - np.sum(y * z, axis=-1, keepdims=True) * z
+        y = y / np.linalg.norm(y, axis=-1, keepdims=True)
+        x = np.cross(y, z)
+    return np.stack([x, y, z], axis=-1)
+
+
+def gripper_hysteresis(width: np.ndarray, close_below: float, open_above: float, start_closed: bool = False
+                       ) -> np.ndarray:
+    """Binary closed state (1.0 closed) with hysteresis; NaN widths keep the previous state."""
+    state = start_closed
+    out = np.empty(len(width))
+    for i, w in enumerate(width):  # sequential by nature; one scalar per frame
+        if np.isfinite(w):
+            if state and w > open_above:
+                state = False
+            elif not state and w < close_below:
+                state = True
+        out[i] = float(state)
+    return out
+
+
+def retarget_hand(points: pd.DataFrame, *, demo: str, task: str, config: RetargetConfig = RetargetConfig()
+                  ) -> pd.DataFrame:
+    """Triangulated POINT_COLUMNS table (pipeline.geometry.triangulation) -> unified trajectory."""
+    from pipeline.geometry.triangulation import points_array
+
+    kp = points_array(points)
+    F = len(kp)
+    frame_ts = points.groupby("frame")["timestamp"].first().reindex(np.arange(F)).to_numpy(float)
+    R_L = hand_frames(kp)
+    R_E = R_L @ np.asarray(config.hand_to_ee_rotation, dtype=float)
+    grasp = (kp[:, THUMB_TIP] + kp[:, INDEX_TIP]) / 2
+    pos = grasp + np.einsum("fij,j->fi", R_E, np.asarray(config.grasp_offset_ee_m, dtype=float))
+    distance = np.linalg.norm(kp[:, THUMB_TIP] - kp[:, INDEX_TIP], axis=-1)
+    width = np.clip(distance, 0.0, config.max_width_m)
+    closed = gripper_hysteresis(distance, config.close_below_m, config.open_above_m)
+    return unified_table(demo, "human", task, np.arange(F), frame_ts, pos, R_E, closed, width)
+
+
+# --- Robot -------------------------------------------------------------------------------------
+
+def panda_urdf_path() -> Path:
+    """example-robot-data's Panda URDF as installed by pip (cmeel prefix) or its Python package."""
+    candidates = [Path(sysconfig.get_paths()["purelib"]) / "cmeel.prefix/share/example-robot-data"]
+    try:
+        import example_robot_data  # type: ignore
+
+        candidates.insert(0, Path(example_robot_data.getModelPath("panda_description/urdf/panda.urdf")))
+    except Exception:
+        pass
+    for root in candidates:
+        path = root / "robots/panda_description/urdf/panda.urdf"
+        if path.is_file():
+            return path
+    raise FileNotFoundError("example-robot-data's Panda URDF not found")
+
+
+@functools.lru_cache(maxsize=4)
+def _panda_model(ee_frame: str):
+    import pinocchio as pin
+
+    model = pin.buildModelFromUrdf(str(panda_urdf_path()))
+    if not model.existFrame(ee_frame):
+        raise DataError(f"frame {ee_frame!r} not in the Panda URDF", field="robot.ee_frame")
+    return model, model.getFrameId(ee_frame)
+
+
+def panda_fk(joint_pos: np.ndarray, ee_frame: str = EE_FRAME) -> np.ndarray:
+    """(T, 7) arm joint positions -> (T, 4, 4) TCP poses in the base frame (fingers at 0)."""
+    import pinocchio as pin
+
+    model, fid = _panda_model(ee_frame)
+    data = model.createData()
+    q = pin.neutral(model)
+    out = np.empty((len(joint_pos), 4, 4))
+    for i, arm in enumerate(np.asarray(joint_pos, dtype=float)):  # Pinocchio FK is per configuration
+        q[:7] = arm
+        pin.framesForwardKinematics(model, data, q)
+        out[i] = data.oMf[fid].homogeneous
+    return out
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    use_logged_ee: bool = True  # use ee_* columns when present; otherwise (or False) Pinocchio FK
+
+
+def robot_trajectory(episode: pd.DataFrame, meta: DemoMeta, config: RobotConfig = RobotConfig()) -> pd.DataFrame:
+    """Robot episode (pipeline.io.layout.read_robot_episode) -> unified trajectory."""
+    robot = meta.raw.get("robot") or {}
+    ee_frame = robot.get("ee_frame", EE_FRAME)
+    if not isinstance(ee_frame, str):
+        raise DataError("ee_frame must be a string", demo=meta.demo_id, field="robot.ee_frame")
+    has_ee = all(c in episode.columns for c in ROBOT_EE_COLUMNS) and episode[ROBOT_EE_COLUMNS].notna().all().all()
+    if config.use_logged_ee and has_ee:
+        pos = episode[EE_POS].to_numpy(float)
+        wxyz = episode[EE_QUAT].to_numpy(float)
+        norms = np.linalg.norm(wxyz, axis=1)
+        if not np.all(np.abs(norms - 1) < 1e-3):
+            raise DataError("logged ee quaternion is not unit length", demo=meta.demo_id, field="ee_quat_w")
+        R = Rotation.from_quat(np.concatenate([wxyz[:, 1:], wxyz[:, :1]], axis=1)).as_matrix()
+    else:
+        T = panda_fk(episode[ROBOT_JOINT_COLUMNS].to_numpy(float), ee_frame)
+        pos, R = T[:, :3, 3], T[:, :3, :3]
+    width = episode["gripper_width"].to_numpy(float)
+    closed = (episode["gripper_command"].to_numpy() == 1).astype(float)
+    return unified_table(meta.demo_id, "robot", meta.task, episode["frame"].to_numpy(),
+                         episode["timestamp"].to_numpy(float), pos, R, closed, width)

@@ -1,0 +1,197 @@
+"""Confidence-weighted multi-view triangulation of hand keypoints, gap filling and smoothing.
+
+Linear (DLT) triangulation in undistorted normalized coordinates over any number of views, solved
+for all frames x joints at once with a batched SVD. Each view contributes two rows
+(x P3 - P1, y P3 - P2) scaled by its confidence; views under `min_confidence` get weight 0. A second
+pass divides each view's rows by its depth (P3 . X) so the algebraic error approximates the image
+error (the standard iteratively reweighted DLT).
+
+Temporal step: interior gaps of at most `max_fill_gap` frames are filled by cubic interpolation
+(PCHIP), longer gaps stay NaN with status "gap". Then a Savitzky-Golay filter runs over each
+contiguous run. Savitzky-Golay because the whole demo is available offline: it is zero-phase (no lag
+in the grasp timing, unlike the causal one-euro filter, which is built for interactive latency), and
+its local polynomial keeps velocity peaks while averaging white detection noise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+from scipy.interpolate import PchipInterpolator
+from scipy.signal import savgol_filter
+
+from pipeline.errors import DataError
+from pipeline.geometry.rig import CameraModel, Rig
+from pipeline.schema import NUM_HAND_JOINTS
+
+POINT_COLUMNS = ["demo", "frame", "timestamp", "joint", "x", "y", "z", "reproj_err_px", "num_views", "status"]
+STATUS_MEASURED, STATUS_FILLED, STATUS_GAP = "measured", "filled", "gap"
+
+
+@dataclass(frozen=True)
+class TriangulationConfig:
+    min_confidence: float = 0.3  # views below this are skipped
+    max_reproj_px: float = 8.0  # a triangulated point worse than this is treated as missing
+    reweight_by_depth: bool = True
+    max_fill_gap: int = 3  # frames; longer gaps are flagged, not filled
+    smooth_window: int = 7  # Savitzky-Golay window (frames, odd); 0 or 1 disables smoothing
+    smooth_order: int = 2
+
+
+def triangulate_dlt(P: np.ndarray, xy: np.ndarray, weights: np.ndarray, *, reweight_by_depth: bool = True
+                    ) -> np.ndarray:
+    """Batched weighted DLT.
+
+    P: (C, 3, 4) normalized projection matrices [R|t]; xy: (C, N, 2) undistorted normalized
+    coordinates; weights: (C, N) >= 0. Returns (N, 3); NaN where fewer than two views have weight.
+    """
+    P = np.asarray(P, dtype=np.float64)
+    xy = np.asarray(xy, dtype=np.float64)
+    w = np.where(np.isfinite(xy).all(axis=-1), np.asarray(weights, dtype=np.float64), 0.0)
+    xy = np.nan_to_num(xy)
+    C, N = w.shape
+    # rows[c, n, k, :] for k in (x, y): coord * P[c, 2] - P[c, k]
+    rows = xy[..., :, None] * P[:, None, 2:3, :] - P[:, None, :2, :]  # (C, N, 2, 4)
+
+    def solve(weight):
+        A = (rows * weight[..., None, None]).transpose(1, 0, 2, 3).reshape(N, 2 * C, 4)
+        _, _, vt = np.linalg.svd(A, full_matrices=False)
+        X = vt[:, -1, :]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return X[:, :3] / X[:, 3:4]
+
+    X = solve(w)
+    if reweight_by_depth:
+        depth = np.einsum("ck,nk->cn", P[:, 2, :3], X) + P[:, 2, 3][:, None]
+        ok = np.isfinite(depth) & (depth > 1e-6)
+        X2 = solve(np.where(ok, w / np.where(ok, depth, 1.0), 0.0))
+        X = np.where(np.isfinite(X2), X2, X)
+    X[(w > 0).sum(axis=0) < 2] = np.nan
+    return X
+
+
+def triangulate_views(cameras: list[CameraModel], uv: np.ndarray, confidence: np.ndarray,
+                      config: TriangulationConfig = TriangulationConfig()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(C, N, 2) distorted pixels + (C, N) confidences -> points (N, 3), reprojection RMS px (N,), views (N,)."""
+    C, N = confidence.shape
+    xy = np.stack([cam.undistort_normalized(uv[c]) for c, cam in enumerate(cameras)])
+    P = np.stack([cam.T_cam_from_base[:3, :] for cam in cameras])
+    weights = np.where(np.isfinite(confidence) & (confidence >= config.min_confidence), confidence, 0.0)
+    X = triangulate_dlt(P, xy, weights, reweight_by_depth=config.reweight_by_depth)
+    rms, d2 = _reprojection(cameras, X, uv, weights > 0)
+    # With three or more views, a point that reprojects badly drops its worst view once.
+    retry = (rms > config.max_reproj_px) & ((weights > 0).sum(axis=0) >= 3)
+    if retry.any():
+        worst = np.argmax(np.where(weights[:, retry] > 0, d2[:, retry], -1.0), axis=0)
+        w2 = weights[:, retry].copy()
+        w2[worst, np.arange(retry.sum())] = 0.0
+        X[retry] = triangulate_dlt(P, xy[:, retry], w2, reweight_by_depth=config.reweight_by_depth)
+        weights = weights.copy()
+        weights[:, retry] = w2
+        rms, _ = _reprojection(cameras, X, uv, weights > 0)
+    return X, rms, (weights > 0).sum(axis=0)
+
+
+def _reprojection(cameras: list[CameraModel], X: np.ndarray, uv: np.ndarray, used: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """RMS pixel error over used views (N,) and squared error per view (C, N)."""
+    N = len(X)
+    finite = np.isfinite(X).all(axis=1)
+    d2 = np.full((len(cameras), N), np.nan)
+    for c, cam in enumerate(cameras):  # one vectorized projection per camera
+        if finite.any():
+            d2[c, finite] = np.sum((cam.project(X[finite]) - uv[c, finite]) ** 2, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rms = np.sqrt(np.where(used, np.nan_to_num(d2), 0.0).sum(axis=0) / used.sum(axis=0))
+    rms[~finite] = np.nan
+    return rms, d2
+
+
+def _fill_and_smooth(series: np.ndarray, valid: np.ndarray, config: TriangulationConfig
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """series (F, 3) with NaN where invalid -> (filled+smoothed (F, 3), status (F,) str)."""
+    F = len(series)
+    status = np.where(valid, STATUS_MEASURED, STATUS_GAP).astype(object)
+    out = np.where(valid[:, None], series, np.nan)
+    idx = np.flatnonzero(valid)
+    if len(idx) >= 2:
+        # Interior gaps no longer than max_fill_gap get interpolated.
+        gap_len = np.diff(idx) - 1
+        fill_mask = np.zeros(F, dtype=bool)
+        for start, length in zip(idx[:-1][(gap_len > 0) & (gap_len <= config.max_fill_gap)],
+                                 gap_len[(gap_len > 0) & (gap_len <= config.max_fill_gap)]):
+            fill_mask[start + 1:start + 1 + length] = True
+        if fill_mask.any():
+            interp = PchipInterpolator(idx, series[idx], axis=0)
+            out[fill_mask] = interp(np.flatnonzero(fill_mask))
+            status[fill_mask] = STATUS_FILLED
+    window = config.smooth_window
+    if window and window > 1:
+        have = np.isfinite(out).all(axis=1)
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], have.astype(int), [0]])))
+        for a, b in zip(edges[::2], edges[1::2]):
+            n = b - a
+            win = min(window, n if n % 2 else n - 1)
+            if win > config.smooth_order + 1:
+                out[a:b] = savgol_filter(out[a:b], win, config.smooth_order, axis=0, mode="interp")
+    return out, status
+
+
+def triangulate_demo(keypoints: pd.DataFrame, rig: Rig, config: TriangulationConfig = TriangulationConfig(),
+                     *, num_frames: int | None = None, timestamps: np.ndarray | None = None) -> pd.DataFrame:
+    """KEYPOINT_COLUMNS table of one demo -> POINT_COLUMNS table (one row per frame x joint, base frame).
+
+    Frames are the synchronized reference frames; every frame 0..num_frames-1 gets rows (NaN + "gap"
+    where nothing could be measured or filled).
+    """
+    if keypoints.empty:
+        raise DataError("no keypoints to triangulate", field="keypoints")
+    demo = str(keypoints["demo"].iloc[0])
+    cams = sorted(keypoints["camera"].unique(), key=lambda c: list(rig.cameras).index(c) if c in rig.cameras else 1e9)
+    missing = [c for c in cams if c not in rig.cameras]
+    if missing:
+        raise DataError(f"cameras {missing} are not in rig {rig.session}", demo=demo, field="camera")
+    if len(cams) < 2:
+        raise DataError("need keypoints from at least two cameras", demo=demo, field="camera")
+    F = int(num_frames if num_frames is not None else keypoints["frame"].max() + 1)
+    C, J = len(cams), NUM_HAND_JOINTS
+    uv = np.full((C, F, J, 2), np.nan)
+    conf = np.zeros((C, F, J))
+    cam_index = keypoints["camera"].map({c: i for i, c in enumerate(cams)}).to_numpy()
+    fr = keypoints["frame"].to_numpy(dtype=np.int64)
+    jt = keypoints["joint"].to_numpy(dtype=np.int64)
+    inside = (fr >= 0) & (fr < F)
+    uv[cam_index[inside], fr[inside], jt[inside]] = keypoints[["u", "v"]].to_numpy(np.float64)[inside]
+    conf[cam_index[inside], fr[inside], jt[inside]] = keypoints["confidence"].to_numpy(np.float64)[inside]
+    models = [rig.cameras[c] for c in cams]
+    X, rms, views = triangulate_views(models, uv.reshape(C, F * J, 2), conf.reshape(C, F * J), config)
+    X, rms, views = X.reshape(F, J, 3), rms.reshape(F, J), views.reshape(F, J)
+    valid = np.isfinite(X).all(axis=-1) & (rms <= config.max_reproj_px)
+    smoothed = np.empty_like(X)
+    status = np.empty((F, J), dtype=object)
+    for j in range(J):  # one time series per joint
+        smoothed[:, j], status[:, j] = _fill_and_smooth(X[:, j], valid[:, j], config)
+    if timestamps is None:
+        ref_ts = keypoints[keypoints["camera"] == cams[0]].groupby("frame")["timestamp"].first()
+        timestamps = np.array(ref_ts.reindex(np.arange(F)).to_numpy(dtype=float))
+        known = np.isfinite(timestamps)
+        if (~known).any() and known.sum() >= 2:  # frames without detections: the clock's linear fit
+            slope, offset = np.polyfit(np.flatnonzero(known), timestamps[known], 1)
+            timestamps[~known] = slope * np.flatnonzero(~known) + offset
+    return pd.DataFrame({
+        "demo": demo, "frame": np.repeat(np.arange(F, dtype=np.int32), J),
+        "timestamp": np.repeat(np.asarray(timestamps, dtype=float), J),
+        "joint": np.tile(np.arange(J, dtype=np.int8), F),
+        "x": smoothed[..., 0].ravel(), "y": smoothed[..., 1].ravel(), "z": smoothed[..., 2].ravel(),
+        "reproj_err_px": np.where(valid, rms, np.nan).ravel(), "num_views": views.ravel().astype(np.int8),
+        "status": status.ravel().astype(str)})[POINT_COLUMNS]
+
+
+def points_array(points: pd.DataFrame) -> np.ndarray:
+    """POINT_COLUMNS table -> (F, 21, 3) array (NaN in gaps)."""
+    F = int(points["frame"].max()) + 1
+    out = np.full((F, NUM_HAND_JOINTS, 3), np.nan)
+    out[points["frame"].to_numpy(), points["joint"].to_numpy()] = points[["x", "y", "z"]].to_numpy(float)
+    return out

@@ -1,0 +1,180 @@
+"""Embodiment classifier c(k, A^k, s) -> logit of "robot", its training and per-k accuracy.
+
+Variants (ClassifierConfig.variant):
+  action_only          c(k, A^k): never sees the state.
+  state_conditioned    c(k, A^k, s): the paper's classifier.
+  state_prior_removed  c(k, A^k, s) with the state prior p(robot | s) taken out: the decision
+                       logit is z(k, A^k, s) - z_ref(s), where z_ref is the classifier's own logit
+                       on pure noise at k = K-1 ("pure_noise") or a jointly trained state-only
+                       classifier ("state_only"). Thresholding sigmoid(difference) at 0.5 asks
+                       "does the noised chunk look more robot-like than the state alone suggests?".
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+from tqdm.auto import tqdm
+
+from pipeline.errors import DataError
+from pipeline.learning.config import ClassifierConfig, DiffusionConfig
+from pipeline.learning.data import ChunkSet
+from pipeline.learning.encoders import build_encoder
+from pipeline.learning.noise import make_train_scheduler, noise_chunks
+from pipeline.learning.normalizer import ChunkNormalizer
+from pipeline.learning.unet import SinusoidalStepEmbedding
+
+PRIOR_DRAWS = 16  # pure-noise draws averaged for the "pure_noise" state-prior reference
+
+
+def _mlp(dims: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for a, b in zip(dims[:-1], dims[1:]):
+        layers += [nn.Linear(a, b), nn.SiLU()]
+    return nn.Sequential(*layers[:-1])
+
+
+class EmbodimentClassifier(nn.Module):
+    """Logit of "robot" for normalized noised chunks. An MLP over [A^k, emb(k), enc(s)].
+
+    The first layer is split by input block so that state and step terms can be computed once per
+    chunk / per k and broadcast (see `grid_logits`), which makes k* annotation cheap.
+    """
+
+    def __init__(self, horizon: int, action_dim: int, obs_shape: tuple[int, ...], n_obs_steps: int,
+                 cfg: ClassifierConfig, num_train_timesteps: int) -> None:
+        super().__init__()
+        cfg.validate()
+        self.variant, self.prior_reference, self.K = cfg.variant, cfg.prior_reference, num_train_timesteps
+        hidden = list(cfg.hidden_dims)
+        self.k_embed = SinusoidalStepEmbedding(cfg.k_embed_dim)
+        self.in_action = nn.Linear(horizon * action_dim, hidden[0])
+        self.in_k = nn.Linear(cfg.k_embed_dim, hidden[0], bias=False)
+        self.uses_state = cfg.variant != "action_only"
+        if self.uses_state:
+            self.encoder = build_encoder(tuple(obs_shape), n_obs_steps, cfg.encoder)
+            self.in_state = nn.Linear(self.encoder.output_dim, hidden[0], bias=False)
+        self.trunk = nn.Sequential(nn.SiLU(), _mlp([*hidden, 1]))
+        self.prior_net = None
+        if cfg.variant == "state_prior_removed" and cfg.prior_reference == "state_only":
+            self.prior_encoder = build_encoder(tuple(obs_shape), n_obs_steps, cfg.encoder)
+            self.prior_net = _mlp([self.prior_encoder.output_dim, *hidden, 1])
+
+    def state_term(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.in_state(self.encoder(obs)) if self.uses_state else torch.zeros(())
+
+    def k_term(self, k: torch.Tensor) -> torch.Tensor:
+        return self.in_k(self.k_embed(k))
+
+    def forward(self, k: torch.Tensor, noisy: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        h = self.in_action(noisy.flatten(1)) + self.k_term(k)
+        if self.uses_state:
+            h = h + self.state_term(obs)
+        return self.trunk(h).squeeze(-1)
+
+    def state_only_logit(self, obs: torch.Tensor) -> torch.Tensor:
+        if self.prior_net is None:
+            raise RuntimeError("this classifier has no state-only head")
+        return self.prior_net(self.prior_encoder(obs)).squeeze(-1)
+
+    def grid_logits(self, noisy: torch.Tensor, k_values: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        """Logits for a (chunks, ks, draws) grid without repeating per-chunk/per-k work.
+
+        noisy: (C, nK, D, H, A) noised chunks; k_values: (nK,); obs: (C, n_obs, ...). -> (C, nK, D)
+        """
+        h = self.in_action(noisy.flatten(3))  # (C, nK, D, hidden)
+        h = h + self.k_term(k_values)[None, :, None, :]
+        if self.uses_state:
+            h = h + self.state_term(obs)[:, None, None, :]
+        return self.trunk(h).squeeze(-1)
+
+
+@dataclass
+class ClassifierResult:
+    model: EmbodimentClassifier
+    normalizer: ChunkNormalizer
+    config: ClassifierConfig
+    diffusion: DiffusionConfig
+    train_demos: list[str]
+    val_demos: list[str]
+    losses: list[float] = field(default_factory=list)
+    val_accuracy: Optional[dict[str, np.ndarray]] = None  # from per_k_accuracy on the held-out demos
+
+
+def split_demos(chunks: ChunkSet, val_fraction: float, seed: int) -> tuple[list[str], list[str]]:
+    """Hold out whole demos: round(val_fraction * n) per embodiment, at least one when n >= 2."""
+    rng = np.random.default_rng(seed)
+    train, val = [], []
+    for kind in ("robot", "human"):
+        demos = chunks.demos(kind)
+        if not demos:
+            raise DataError(f"no {kind} demos to train the classifier on", field="embodiment")
+        n_val = int(round(val_fraction * len(demos)))
+        if val_fraction > 0 and len(demos) >= 2:
+            n_val = min(max(n_val, 1), len(demos) - 1)
+        order = rng.permutation(len(demos))
+        val += [demos[i] for i in order[:n_val]]
+        train += [demos[i] for i in order[n_val:]]
+    return sorted(train), sorted(val)
+
+
+def train_classifier(chunks: ChunkSet, cfg: Optional[ClassifierConfig] = None,
+                     diffusion: Optional[DiffusionConfig] = None, *, normalizer: Optional[ChunkNormalizer] = None,
+                     evaluate: bool = True, eval_draws: int = 2) -> ClassifierResult:
+    """Train c(k, A^k, s) with BCE on batches drawn half from robot, half from human chunks.
+
+    normalizer: the action/obs normalizer whose space A^k lives in. Pass the xdiffusion policy's
+        (fitted on its training mix); by default it is fitted on all of `chunks`, which is the
+        xdiffusion mix, so k* and the policy see the same noise scale.
+    evaluate: compute held-out per-k accuracy (ClassifierResult.val_accuracy).
+    """
+    cfg = cfg or ClassifierConfig()
+    diffusion = diffusion or DiffusionConfig()
+    cfg.validate()
+    train_demos, val_demos = split_demos(chunks, cfg.val_fraction, cfg.seed)
+    train = chunks.select_demos(train_demos)
+    if normalizer is None:
+        normalizer = ChunkNormalizer.fit(chunks.obs, chunks.actions, lowdim_obs=len(chunks.obs_shape) == 1)
+    robot, human = train.robot(), train.human()
+    r_obs, r_act = normalizer.normalize_obs(robot.obs), normalizer.action.normalize(robot.actions)
+    h_obs, h_act = normalizer.normalize_obs(human.obs), normalizer.action.normalize(human.actions)
+
+    torch.manual_seed(cfg.seed)
+    generator = torch.Generator().manual_seed(cfg.seed)
+    K = diffusion.num_train_timesteps
+    model = EmbodimentClassifier(chunks.horizon, chunks.action_dim, chunks.obs_shape, chunks.obs.shape[1], cfg, K)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.num_steps, 1))
+    scheduler = make_train_scheduler(diffusion)
+    half = max(cfg.batch_size // 2, 1)
+    labels = torch.cat([torch.ones(half), torch.zeros(half)])
+    losses: list[float] = []
+    model.train()
+    for _ in tqdm(range(cfg.num_steps), disable=not cfg.progress, desc=f"classifier {cfg.variant}"):
+        ri = torch.randint(len(robot), (half,), generator=generator)
+        hi = torch.randint(len(human), (half,), generator=generator)
+        clean = torch.cat([r_act[ri], h_act[hi]])
+        obs = torch.cat([r_obs[ri], h_obs[hi]])
+        k = torch.randint(K, (2 * half,), generator=generator)
+        noisy = noise_chunks(scheduler, clean, k, torch.randn(clean.shape, generator=generator))
+        loss = F.binary_cross_entropy_with_logits(model(k, noisy, obs), labels)
+        if model.prior_net is not None:
+            loss = loss + F.binary_cross_entropy_with_logits(model.state_only_logit(obs), labels)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        losses.append(float(loss.detach()))
+    model.eval().requires_grad_(False)
+    result = ClassifierResult(model, normalizer, cfg, diffusion, train_demos, val_demos, losses)
+    if evaluate and val_demos:
+        from pipeline.learning.kstar import per_k_accuracy
+
+        result.val_accuracy = per_k_accuracy(result, chunks.select_demos(val_demos), num_draws=eval_draws,
+                                             seed=cfg.seed + 1)
+    return result

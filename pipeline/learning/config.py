@@ -1,0 +1,170 @@
+"""Configs for the learning core, as plain dataclasses that round-trip through JSON."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+METHODS = ("robot_only", "naive", "filtered", "xdiffusion", "demodiffusion", "pointpolicy", "motiontracks")
+CLASSIFIER_VARIANTS = ("action_only", "state_conditioned", "state_prior_removed")
+
+
+@dataclass
+class ChunkConfig:
+    """How trajectories are cut into (obs, action-chunk) samples, as in Diffusion Policy."""
+    horizon: int = 16  # H: length of the predicted action chunk
+    n_obs_steps: int = 2  # states given to the policy
+    n_action_steps: int = 8  # actions executed per chunk
+    # None: q_t (Q_COLUMNS) plus every obj_<name>_<x|y|z> column, sorted. Otherwise an explicit list.
+    state_columns: Optional[list[str]] = None
+    action_columns: Optional[list[str]] = None  # None: Q_COLUMNS (a_t = q_{t+1})
+    # "lowdim": state columns as above; "keypoints": end-effector points + object points (pointpolicy).
+    state_kind: str = "lowdim"
+
+    def validate(self) -> None:
+        if self.horizon < 1 or self.n_obs_steps < 1 or self.n_action_steps < 1:
+            raise ValueError("horizon, n_obs_steps and n_action_steps must be >= 1")
+        if self.n_obs_steps - 1 + self.n_action_steps > self.horizon:
+            raise ValueError("n_obs_steps - 1 + n_action_steps must be <= horizon")
+        if self.state_kind not in ("lowdim", "keypoints", "image"):
+            raise ValueError(f"unknown state_kind {self.state_kind!r}")
+
+
+@dataclass
+class DiffusionConfig:
+    num_train_timesteps: int = 100  # K
+    beta_schedule: str = "squaredcos_cap_v2"
+    prediction_type: str = "epsilon"
+    clip_sample: bool = True
+    num_inference_steps: int = 10  # DDIM steps
+
+
+@dataclass
+class UNetConfig:
+    down_dims: list[int] = field(default_factory=lambda: [64, 128, 256])
+    kernel_size: int = 5
+    n_groups: int = 8
+    diffusion_step_embed_dim: int = 128
+
+
+@dataclass
+class EncoderConfig:
+    """Observation encoder. `name` picks a registered encoder (see encoders.register_encoder)."""
+    name: str = "lowdim_identity"  # "lowdim_identity", "lowdim_mlp", or a registered image encoder
+    hidden_dims: list[int] = field(default_factory=lambda: [256])
+    output_dim: int = 64  # only for encoders that choose their width (mlp, image)
+    kwargs: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class OptimConfig:
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    betas: tuple[float, float] = (0.95, 0.999)
+    warmup_steps: int = 500
+    grad_clip_norm: float = 1.0
+    ema_power: float = 0.75  # Diffusion Policy's EMA warm-up schedule
+    ema_max_decay: float = 0.9999
+
+
+@dataclass
+class TrainConfig:
+    method: str = "robot_only"
+    num_steps: int = 20000
+    batch_size: int = 256
+    seed: int = 0
+    log_every: int = 50
+    checkpoint_every: int = 0  # 0: only at the end (when a checkpoint path is given)
+    progress: bool = True
+    num_threads: Optional[int] = None  # torch threads; None leaves torch's setting alone
+    demodiffusion_human_fraction: float = 0.6  # share of reverse steps run by the human-data policy
+    chunk: ChunkConfig = field(default_factory=ChunkConfig)
+    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    unet: UNetConfig = field(default_factory=UNetConfig)
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+
+    def validate(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; expected one of {METHODS}")
+        if not 0.0 <= self.demodiffusion_human_fraction <= 1.0:
+            raise ValueError("demodiffusion_human_fraction must be in [0, 1]")
+        self.chunk.validate()
+
+
+@dataclass
+class ClassifierConfig:
+    # Default chosen by the synthetic state-prior experiment in docs/learning.md.
+    variant: str = "state_prior_removed"
+    # For state_prior_removed: "pure_noise" (own logit at k=K-1 on pure noise) or "state_only".
+    prior_reference: str = "pure_noise"
+    hidden_dims: list[int] = field(default_factory=lambda: [256, 256, 256])
+    k_embed_dim: int = 32
+    num_steps: int = 3000
+    batch_size: int = 256
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    val_fraction: float = 0.2  # share of demos (per embodiment) held out
+    seed: int = 0
+    progress: bool = True
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+
+    def validate(self) -> None:
+        if self.variant not in CLASSIFIER_VARIANTS:
+            raise ValueError(f"unknown classifier variant {self.variant!r}; expected {CLASSIFIER_VARIANTS}")
+        if self.prior_reference not in ("pure_noise", "state_only"):
+            raise ValueError(f"unknown prior_reference {self.prior_reference!r}")
+
+
+@dataclass
+class KStarConfig:
+    num_draws: int = 4  # independent noise draws averaged per (chunk, k)
+    threshold: float = 0.5
+    rule: str = "paper"  # "paper": min{k: p >= thr}; "monotone": first k after which p stays >= thr - eps
+    monotone_eps: float = 0.05
+    ema_alpha: float = 0.0  # 0: no smoothing; else p_s[k] = a*p_s[k-1] + (1-a)*p[k]
+    chunks_per_batch: int = 32  # chunks evaluated together (x K x draws rows per forward)
+    seed: int = 0
+
+    def validate(self) -> None:
+        if self.rule not in ("paper", "monotone"):
+            raise ValueError(f"unknown k* rule {self.rule!r}")
+        if self.num_draws < 1 or self.chunks_per_batch < 1:
+            raise ValueError("num_draws and chunks_per_batch must be >= 1")
+        if not 0.0 <= self.ema_alpha < 1.0:
+            raise ValueError("ema_alpha must be in [0, 1)")
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    return dataclasses.asdict(cfg)
+
+
+def to_json(cfg: Any) -> str:
+    return json.dumps(to_dict(cfg), sort_keys=True)
+
+
+def _build(cls: type, data: dict[str, Any]) -> Any:
+    kwargs = {}
+    hints = {f.name: f for f in dataclasses.fields(cls)}
+    for name, value in data.items():
+        if name not in hints:
+            raise ValueError(f"{cls.__name__} has no field {name!r}")
+        default = hints[name].default_factory() if hints[name].default_factory is not dataclasses.MISSING \
+            else hints[name].default
+        if dataclasses.is_dataclass(default) and isinstance(value, dict):
+            value = _build(type(default), value)
+        elif isinstance(default, tuple) and isinstance(value, list):
+            value = tuple(value)
+        kwargs[name] = value
+    return cls(**kwargs)
+
+
+def from_dict(cls: type, data: dict[str, Any]) -> Any:
+    """Inverse of to_dict for the config dataclasses above (nested configs included)."""
+    return _build(cls, data)
+
+
+def from_json(cls: type, text: str) -> Any:
+    return from_dict(cls, json.loads(text))

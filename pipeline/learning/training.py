@@ -1,0 +1,281 @@
+"""One training entry point for every method, plus checkpoints (save, load, resume).
+
+Methods (TrainConfig.method):
+  robot_only     robot chunks only (Diffusion Policy).
+  naive          robot + all human chunks, every k.
+  filtered       robot + human chunks of `feasible_demos`, every k.
+  xdiffusion     robot + all human chunks; a human sample counts only where k >= k*(chunk).
+  demodiffusion  two denoisers with one shared normalizer: "human" (human chunks) and "robot"
+                 (robot chunks); the policy runs "human" for the first 60% of reverse steps.
+  pointpolicy    naive on a keypoint state (chunks built with ChunkConfig(state_kind="keypoints")).
+  motiontracks   naive on an image state; needs a registered image encoder (segmentation stage).
+
+Masked loss (xdiffusion): per-sample MSE l_i over (H, D); weight w_i = 1 for robot samples and
+for human samples with k_i >= k*_i, else 0; loss = sum(w_i l_i) / max(sum(w_i), 1), the mean over
+counted samples (see docs/learning.md for why).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Optional
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from pipeline.errors import DataError
+from pipeline.io import atomic
+from pipeline.learning.config import TrainConfig, from_json, to_dict, to_json
+from pipeline.learning.data import ChunkSet
+from pipeline.learning.ema import EMA
+from pipeline.learning.encoders import IMAGE_ENCODERS
+from pipeline.learning.noise import make_train_scheduler, noise_chunks
+from pipeline.learning.normalizer import ChunkNormalizer
+from pipeline.learning.policy import DenoiserNet, DiffusionPolicy
+
+CHECKPOINT_FORMAT = "xdiff-policy-1"
+
+
+@dataclass
+class _Stage:
+    """One denoiser being trained: its samples (normalized) and optional per-sample k*."""
+    name: str
+    obs: torch.Tensor
+    actions: torch.Tensor
+    kstar: Optional[torch.Tensor]  # (N,) long; None: every sample counts at every k
+    net: DenoiserNet
+    ema: EMA
+    optimizer: torch.optim.Optimizer
+
+
+@dataclass
+class TrainResult:
+    policy: DiffusionPolicy
+    losses: dict[str, list[float]]  # per stage, one value per step
+    steps: int
+    checkpoint: Optional[Path] = None
+    counted_fraction: dict[str, float] = field(default_factory=dict)  # xdiffusion: share of samples counted
+
+
+def lr_at(step: int, cfg: TrainConfig) -> float:
+    """Linear warm-up, then cosine decay to 0 at num_steps."""
+    warm = cfg.optim.warmup_steps
+    if step < warm:
+        return cfg.optim.lr * (step + 1) / warm
+    span = max(cfg.num_steps - warm, 1)
+    return cfg.optim.lr * 0.5 * (1.0 + math.cos(math.pi * min(step - warm, span) / span))
+
+
+def masked_denoising_loss(pred: torch.Tensor, target: torch.Tensor, k: torch.Tensor,
+                          kstar: Optional[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean over counted samples of the per-sample MSE. Returns (loss, counted mask)."""
+    per_sample = (pred - target).square().mean(dim=(1, 2))
+    if kstar is None:
+        return per_sample.mean(), torch.ones_like(per_sample, dtype=torch.bool)
+    counted = k >= kstar
+    weights = counted.to(per_sample.dtype)
+    return (per_sample * weights).sum() / weights.sum().clamp_min(1.0), counted
+
+
+def _select_training_chunks(chunks: ChunkSet, cfg: TrainConfig, kstar, feasible_demos
+                            ) -> tuple[dict[str, tuple[ChunkSet, Optional[torch.Tensor]]], ChunkSet]:
+    """Method -> {stage name: (chunks, k* or None)} and the mix the normalizer is fitted on."""
+    method, K = cfg.method, cfg.diffusion.num_train_timesteps
+    robot, human = chunks.robot(), chunks.human()
+    if len(robot) == 0:
+        raise DataError("no robot chunks in the training data", field="embodiment")
+    if method == "robot_only":
+        return {"policy": (robot, None)}, robot
+    if method in ("naive", "pointpolicy", "motiontracks", "xdiffusion", "demodiffusion") and len(human) == 0:
+        raise DataError(f"method {method} needs human chunks", field="embodiment")
+    if method == "pointpolicy" and not any(c.startswith("kp_") for c in chunks.state_columns):
+        raise DataError("pointpolicy needs a keypoint state: build chunks with ChunkConfig(state_kind='keypoints')",
+                        field="state_kind")
+    if method == "motiontracks":
+        if cfg.encoder.name not in IMAGE_ENCODERS:
+            raise ValueError(f"motiontracks needs an image encoder registered with register_encoder(..., image=True);"
+                             f" got {cfg.encoder.name!r}. It arrives with the segmentation issue.")
+        if len(chunks.obs_shape) != 3:
+            raise DataError(f"motiontracks needs image observations (C, H, W); got {chunks.obs_shape}", field="obs")
+    if method in ("naive", "pointpolicy", "motiontracks"):
+        return {"policy": (chunks, None)}, chunks
+    if method == "filtered":
+        if feasible_demos is None:
+            raise ValueError("filtered needs feasible_demos (the human demo ids the feasibility replay kept)")
+        feasible = set(map(str, feasible_demos))
+        unknown = sorted(feasible - set(human.demos()))
+        if unknown:
+            raise DataError("feasible demo is not a human demo of the training data", demo=unknown[0],
+                            field="feasible_demos")
+        keep = chunks.is_robot.numpy() | np.isin(chunks.demo, np.asarray(sorted(feasible), dtype=object))
+        mix = chunks.subset(keep)
+        return {"policy": (mix, None)}, mix
+    if method == "xdiffusion":
+        if kstar is None:
+            raise ValueError("xdiffusion needs kstar: one value per chunk (robot chunks are ignored)")
+        ks = torch.as_tensor(np.asarray(kstar), dtype=torch.long).flatten()
+        if ks.numel() != len(chunks):
+            raise DataError(f"kstar has {ks.numel()} values for {len(chunks)} chunks", field="kstar")
+        if (ks < 0).any() or (ks > K).any():
+            raise DataError(f"kstar must lie in [0, {K}]", field="kstar")
+        ks = torch.where(chunks.is_robot, torch.zeros_like(ks), ks)  # robot samples always count
+        return {"policy": (chunks, ks)}, chunks
+    if method == "demodiffusion":
+        return {"human": (human, None), "robot": (robot, None)}, chunks
+    raise ValueError(f"unknown method {method!r}")
+
+
+def _checkpoint_payload(cfg: TrainConfig, stages: list[_Stage], normalizer: ChunkNormalizer, chunks: ChunkSet,
+                        step: int, generator: torch.Generator, losses: dict[str, list[float]]) -> dict:
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "config_json": to_json(cfg),
+        "obs_shape": torch.tensor(chunks.obs_shape, dtype=torch.long),
+        "action_dim": chunks.action_dim,
+        "state_columns": list(chunks.state_columns),
+        "action_columns": list(chunks.action_columns),
+        "normalizer": normalizer.state_dict(),
+        "models": {s.name: s.net.state_dict() for s in stages},
+        "ema": {s.name: s.ema.state_dict() for s in stages},
+        "optimizers": {s.name: s.optimizer.state_dict() for s in stages},
+        "step": step,
+        "rng": generator.get_state(),
+        "losses": {name: torch.tensor(v, dtype=torch.float32) for name, v in losses.items()},
+    }
+
+
+def save_checkpoint(path, payload: dict) -> Path:
+    """torch.save of plain tensors/dicts (atomic), plus a readable <path>.json with the config."""
+    path = Path(path)
+    with atomic.atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+    atomic.write_json(path.with_suffix(path.suffix + ".json"),
+                      {"format": payload["format"], "step": payload["step"],
+                       "config": to_dict(from_json(TrainConfig, payload["config_json"]))})
+    return path
+
+
+def load_checkpoint(path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise DataError("checkpoint is missing", path=path)
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise DataError(f"cannot load checkpoint: {exc}", path=path) from exc
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise DataError(f"not a {CHECKPOINT_FORMAT} checkpoint", path=path, field="format")
+    return payload
+
+
+def load_policy(path, *, use_ema: bool = True) -> DiffusionPolicy:
+    """Inference policy from a checkpoint (EMA weights by default)."""
+    payload = load_checkpoint(path)
+    cfg = from_json(TrainConfig, payload["config_json"])
+    obs_shape = tuple(int(v) for v in payload["obs_shape"].tolist())
+    nets = {}
+    for name, state in payload["models"].items():
+        net = DenoiserNet(obs_shape, int(payload["action_dim"]), cfg)
+        net.load_state_dict(payload["ema"][name]["model"] if use_ema else state)
+        nets[name] = net
+    return DiffusionPolicy(nets, ChunkNormalizer.from_state_dict(payload["normalizer"]), cfg, obs_shape,
+                           state_columns=payload["state_columns"], action_columns=payload["action_columns"])
+
+
+def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_demos: Optional[Iterable[str]] = None,
+                 checkpoint_path=None, resume_from=None) -> TrainResult:
+    """Train `cfg.method` on `chunks` (robot and human chunks together).
+
+    kstar: xdiffusion only, one k* per chunk of `chunks` (e.g. KStarResult.kstar_for(chunks)).
+    feasible_demos: filtered only, the human demo ids the feasibility replay marked feasible.
+    checkpoint_path: where to save (at the end and every cfg.checkpoint_every steps).
+    resume_from: a checkpoint of the same method/config; training continues to cfg.num_steps with
+        the saved weights, optimizer, EMA, step and random state, so the result equals an
+        uninterrupted run.
+    """
+    cfg.validate()
+    if cfg.num_threads:
+        torch.set_num_threads(int(cfg.num_threads))
+    stage_data, mix = _select_training_chunks(chunks, cfg, kstar, feasible_demos)
+    lowdim = len(chunks.obs_shape) == 1
+    normalizer = ChunkNormalizer.fit(mix.obs, mix.actions, lowdim_obs=lowdim)
+
+    torch.manual_seed(cfg.seed)
+    generator = torch.Generator().manual_seed(cfg.seed)
+    stages: list[_Stage] = []
+    for name, (part, ks) in stage_data.items():
+        net = DenoiserNet(chunks.obs_shape, chunks.action_dim, cfg)
+        opt = torch.optim.AdamW(net.parameters(), lr=cfg.optim.lr, betas=tuple(cfg.optim.betas),
+                                weight_decay=cfg.optim.weight_decay)
+        stages.append(_Stage(name, normalizer.normalize_obs(part.obs), normalizer.action.normalize(part.actions),
+                             ks, net, EMA(net, power=cfg.optim.ema_power, max_decay=cfg.optim.ema_max_decay), opt))
+    losses: dict[str, list[float]] = {s.name: [] for s in stages}
+    start = 0
+    if resume_from is not None:
+        start = _restore(resume_from, cfg, stages, generator, losses)
+
+    scheduler = make_train_scheduler(cfg.diffusion)
+    K = cfg.diffusion.num_train_timesteps
+    counted_total = {s.name: 0 for s in stages}
+    seen_total = {s.name: 0 for s in stages}
+    bar = tqdm(range(start, cfg.num_steps), disable=not cfg.progress, desc=f"train {cfg.method}",
+               initial=start, total=cfg.num_steps)
+    for step in bar:
+        lr = lr_at(step, cfg)
+        for s in stages:
+            idx = torch.randint(s.actions.shape[0], (cfg.batch_size,), generator=generator)
+            clean = s.actions[idx]
+            k = torch.randint(K, (cfg.batch_size,), generator=generator)
+            eps = torch.randn(clean.shape, generator=generator)
+            pred = s.net(noise_chunks(scheduler, clean, k, eps), k, s.obs[idx])
+            loss, counted = masked_denoising_loss(pred, eps, k, None if s.kstar is None else s.kstar[idx])
+            for group in s.optimizer.param_groups:
+                group["lr"] = lr
+            s.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(s.net.parameters(), cfg.optim.grad_clip_norm)
+            s.optimizer.step()
+            s.ema.update(s.net)
+            losses[s.name].append(float(loss.detach()))
+            counted_total[s.name] += int(counted.sum())
+            seen_total[s.name] += cfg.batch_size
+        if cfg.progress and (step % max(cfg.log_every, 1) == 0):
+            bar.set_postfix(loss=f"{np.mean([v[-1] for v in losses.values()]):.4f}", lr=f"{lr:.2e}")
+        if checkpoint_path is not None and cfg.checkpoint_every and (step + 1) % cfg.checkpoint_every == 0 \
+                and step + 1 < cfg.num_steps:
+            save_checkpoint(checkpoint_path,
+                            _checkpoint_payload(cfg, stages, normalizer, chunks, step + 1, generator, losses))
+    bar.close()
+    saved = None
+    if checkpoint_path is not None:
+        saved = save_checkpoint(checkpoint_path, _checkpoint_payload(cfg, stages, normalizer, chunks,
+                                                                       cfg.num_steps, generator, losses))
+    policy = DiffusionPolicy({s.name: s.ema.model for s in stages}, normalizer, cfg, chunks.obs_shape,
+                             state_columns=chunks.state_columns, action_columns=chunks.action_columns)
+    return TrainResult(policy, losses, cfg.num_steps, saved,
+                       {n: counted_total[n] / max(seen_total[n], 1) for n in counted_total})
+
+
+def _restore(path, cfg: TrainConfig, stages: list[_Stage], generator: torch.Generator,
+             losses: dict[str, list[float]]) -> int:
+    payload = load_checkpoint(path)
+    saved = to_dict(from_json(TrainConfig, payload["config_json"]))
+    current = to_dict(cfg)
+    for key in ("num_steps", "progress", "log_every", "checkpoint_every", "num_threads"):
+        saved.pop(key), current.pop(key)
+    if saved != current:
+        diff = sorted(k for k in current if current[k] != saved.get(k))
+        raise DataError(f"checkpoint config differs from the run's config in {diff}", path=path, field=diff[0])
+    step = int(payload["step"])
+    if step > cfg.num_steps:
+        raise DataError(f"checkpoint is at step {step}, past num_steps={cfg.num_steps}", path=path, field="step")
+    for s in stages:
+        s.net.load_state_dict(payload["models"][s.name])
+        s.ema.load_state_dict(payload["ema"][s.name])
+        s.optimizer.load_state_dict(payload["optimizers"][s.name])
+        losses[s.name] = payload["losses"][s.name].tolist()
+    generator.set_state(payload["rng"])
+    return step

@@ -1,0 +1,84 @@
+"""Conditional 1D temporal U-Net with FiLM, following Diffusion Policy's ConditionalUnet1D."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+
+class SinusoidalStepEmbedding(nn.Module):
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        half = dim // 2
+        freqs = torch.exp(torch.arange(half, dtype=torch.float32) * -(math.log(10000.0) / max(half - 1, 1)))
+        self.register_buffer("freqs", freqs, persistent=False)
+
+    def forward(self, k: torch.Tensor) -> torch.Tensor:
+        angles = k.float()[:, None] * self.freqs[None]
+        return torch.cat([angles.sin(), angles.cos()], dim=-1)
+
+
+class Conv1dBlock(nn.Sequential):
+    def __init__(self, c_in: int, c_out: int, kernel: int, groups: int) -> None:
+        super().__init__(nn.Conv1d(c_in, c_out, kernel, padding=kernel // 2), nn.GroupNorm(groups, c_out), nn.Mish())
+
+
+class FiLMResidualBlock1D(nn.Module):
+    """conv -> FiLM(scale, bias from the condition) -> conv, plus a residual 1x1 conv."""
+
+    def __init__(self, c_in: int, c_out: int, cond_dim: int, kernel: int, groups: int) -> None:
+        super().__init__()
+        self.block1 = Conv1dBlock(c_in, c_out, kernel, groups)
+        self.block2 = Conv1dBlock(c_out, c_out, kernel, groups)
+        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
+        self.residual = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+        self.c_out = c_out
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        scale, bias = self.film(cond).unsqueeze(-1).chunk(2, dim=1)
+        h = self.block1(x) * scale + bias
+        return self.block2(h) + self.residual(x)
+
+
+class ConditionalUnet1D(nn.Module):
+    """eps_theta(A^k, k, obs_feature). Input/output (B, H, action_dim); condition (B, global_cond_dim)."""
+
+    def __init__(self, action_dim: int, global_cond_dim: int, down_dims: list[int], kernel_size: int = 5,
+                 n_groups: int = 8, step_embed_dim: int = 128) -> None:
+        super().__init__()
+        self.step_encoder = nn.Sequential(SinusoidalStepEmbedding(step_embed_dim),
+                                          nn.Linear(step_embed_dim, 4 * step_embed_dim), nn.Mish(),
+                                          nn.Linear(4 * step_embed_dim, step_embed_dim))
+        cond_dim = step_embed_dim + global_cond_dim
+        dims = [action_dim, *down_dims]
+        pairs = list(zip(dims[:-1], dims[1:]))
+        block = lambda a, b: FiLMResidualBlock1D(a, b, cond_dim, kernel_size, n_groups)  # noqa: E731
+        self.down = nn.ModuleList()
+        for i, (a, b) in enumerate(pairs):
+            last = i == len(pairs) - 1
+            self.down.append(nn.ModuleList([block(a, b), block(b, b),
+                                            nn.Conv1d(b, b, 3, 2, 1) if not last else nn.Identity()]))
+        mid = down_dims[-1]
+        self.mid = nn.ModuleList([block(mid, mid), block(mid, mid)])
+        self.up = nn.ModuleList()
+        for i, (a, b) in enumerate(reversed(pairs[1:])):
+            self.up.append(nn.ModuleList([block(2 * b, a), block(a, a), nn.ConvTranspose1d(a, a, 4, 2, 1)]))
+        self.final = nn.Sequential(Conv1dBlock(down_dims[0], down_dims[0], kernel_size, n_groups),
+                                   nn.Conv1d(down_dims[0], action_dim, 1))
+
+    def forward(self, sample: torch.Tensor, k: torch.Tensor, global_cond: torch.Tensor) -> torch.Tensor:
+        cond = torch.cat([self.step_encoder(k), global_cond], dim=-1)
+        x = sample.transpose(1, 2)
+        skips = []
+        for res1, res2, down in self.down:
+            x = res2(res1(x, cond), cond)
+            skips.append(x)
+            x = down(x)
+        for res in self.mid:
+            x = res(x, cond)
+        for res1, res2, up in self.up:
+            x = torch.cat([x, skips.pop()], dim=1)
+            x = up(res2(res1(x, cond), cond))
+        return self.final(x).transpose(1, 2)
