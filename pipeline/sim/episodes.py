@@ -58,7 +58,7 @@ def _track_path(world: SimWorld, state: dict, path: TimedPath, on_frame) -> Epis
         if step % STEPS_PER_FRAME == 0:
             _log_robot_frame(world, log, step * CONTROL_DT, bool(path.gripper_closed[i]))
             if on_frame:
-                on_frame(world, log.num_frames - 1)
+                on_frame(world, log)
         controller.step(path.poses[i], bool(path.gripper_closed[i]))
     log.success = task.success(world, state)
     log.tracking = controller.stats
@@ -130,7 +130,7 @@ def run_human(world: SimWorld, state: dict, path: TimedPath, on_frame=None, *, h
             log.gripper_width.append(float(aperture))
             log.object_poses.append(task.object_poses(world))
             if on_frame:
-                on_frame(world, log.num_frames - 1)
+                on_frame(world, log)
         world.step_control(None, None)
     for obj in task.graspable_objects:
         world.hand_grip(obj, False)

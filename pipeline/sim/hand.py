@@ -27,14 +27,13 @@ _MCP_Y = {"index": 0.036, "middle": 0.0, "ring": -0.02, "pinky": -0.038}
 
 def keypoints_local(aperture: float | np.ndarray) -> np.ndarray:
     """(..., 21, 3) keypoints in L for thumb-index aperture(s) in metres."""
-    a = np.clip(np.asarray(aperture, dtype=float), MIN_APERTURE, MAX_APERTURE)[..., None]
+    a = np.clip(np.asarray(aperture, dtype=float), MIN_APERTURE, MAX_APERTURE)
     g = GRASP_POINT_LOCAL
-    zeros = np.zeros_like(a)
 
     def pt(x, y, z):
-        return np.concatenate([np.broadcast_to(np.asarray(c, dtype=float), a.shape) for c in (x, y, z)], axis=-1)
+        return np.stack([np.broadcast_to(np.asarray(c, dtype=float), a.shape) for c in (x, y, z)], axis=-1)
 
-    half = a[..., 0] / 2
+    half = a / 2
     points = [pt(0.0, 0.0, 0.0)]  # 0 wrist
     # Thumb 1-4: CMC, MCP, IP, tip (tip at G - half*y).
     thumb_tip = (g[0], -half, g[2])
@@ -47,9 +46,7 @@ def keypoints_local(aperture: float | np.ndarray) -> np.ndarray:
     for name in ("middle", "ring", "pinky"):
         y = _MCP_Y[name]
         points += [pt(0.0, y, 0.09), pt(0.025, y, 0.11), pt(0.045, y, 0.1), pt(0.05, y, 0.08)]
-    out = np.stack(points, axis=-2)
-    del zeros
-    return out
+    return np.stack(points, axis=-2)
 
 
 def keypoints_world(hand_pose: np.ndarray, aperture: float | np.ndarray) -> np.ndarray:

@@ -40,7 +40,7 @@ SKIN_COLOR = (0.93, 0.78, 0.68, 1.0)
 
 @dataclass
 class BoardSpec:
-    inner_corners: tuple[int, int] = (7, 5)
+    inner_corners: tuple[int, int] = (8, 5)  # 9x6 squares: not symmetric under a 180 deg turn
     square: float = 0.04
     border: float = 0.02
 
@@ -114,8 +114,8 @@ def _add_board(spec: mujoco.MjSpec, board: BoardSpec) -> None:
     for i in range(n_x):
         for j in range(n_y):
             if (i + j) % 2 == 0:  # origin square (-s/2, -s/2) is black
-                body.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, pos=[x0 + (i + 0.5) * s, y0 + (j + 0.5) * s, -0.0002],
-                              size=[s / 2, s / 2, 0.0002], rgba=[0.03, 0.03, 0.03, 1], contype=0, conaffinity=0)
+                body.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, pos=[x0 + (i + 0.5) * s, y0 + (j + 0.5) * s, -0.0001],
+                              size=[s / 2, s / 2, 0.0001], rgba=[0.03, 0.03, 0.03, 1], contype=0, conaffinity=0)
 
 
 def build_spec(task: "Task | None", cameras: tuple[CameraSpec, ...] = DEFAULT_CAMERAS,
@@ -139,7 +139,7 @@ def build_spec(task: "Task | None", cameras: tuple[CameraSpec, ...] = DEFAULT_CA
                             size=[0.7, 0.8, 0.02], rgba=TABLE_COLOR, contype=GROUP_WORLD,
                             conaffinity=GROUP_WORLD | GROUP_ROBOT | GROUP_HAND, friction=[0.5, 0.01, 0.001])
     spec.worldbody.add_light(name="key", pos=[0.6, -0.4, 1.8], dir=[0, 0.2, -1], diffuse=[0.6, 0.6, 0.6],
-                             castshadow=True)
+                             castshadow=False)  # shadow maps cost ~20x the render time on a CPU
     spec.worldbody.add_light(name="fill", pos=[0.9, 0.8, 1.5], dir=[-0.3, -0.5, -1], diffuse=[0.25, 0.25, 0.25],
                              castshadow=False)
     for cam in cameras:

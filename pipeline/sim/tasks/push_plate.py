@@ -12,6 +12,7 @@ TARGET = np.array([0.5, 0.2])
 PLATE_RADIUS, PLATE_HALF_HEIGHT = 0.08, 0.018
 SUCCESS_RADIUS = 0.04
 PUSH_HEIGHT = 0.022  # TCP height while pushing: fingertips ~1 cm above the table
+STAGING_DISTANCE = 0.11  # the final push starts this far in front of the slot
 
 
 def _push_direction(state: dict) -> np.ndarray:
@@ -20,23 +21,34 @@ def _push_direction(state: dict) -> np.ndarray:
     return d / np.linalg.norm(d)
 
 
-def _push_waypoints(state: dict, rng: np.random.Generator, *, speed: float = 1.0, lateral: float = 0.0,
-                    rotation=None, height: float = PUSH_HEIGHT) -> list[Waypoint]:
-    start = np.asarray(state["plate_xy"])
-    d = _push_direction(state)
-    # x_E = -d: the hand's fingers (-x_E) point along the push, the wrist stays behind.
-    yaw = float(np.arctan2(d[1], d[0])) + np.pi
-    rot = top_down(yaw) if rotation is None else rotation
+def _push_segment(start: np.ndarray, goal: np.ndarray, rot_for, *, speed: float, lateral: float,
+                  height: float, first: bool) -> list[Waypoint]:
+    """Waypoints that push a plate centred at `start` in a straight line until it is centred at `goal`."""
+    d = (goal - start) / max(np.linalg.norm(goal - start), 1e-9)
     perp = np.array([-d[1], d[0]])
+    # x_E = -d: the hand's fingers (-x_E) point along the push, the wrist stays behind.
+    rot = rot_for(float(np.arctan2(d[1], d[0])) + np.pi)
     behind = start - d * (PLATE_RADIUS + 0.03) + perp * lateral
-    contact_end = TARGET - d * (PLATE_RADIUS + 0.008) + perp * lateral
+    contact_end = goal - d * (PLATE_RADIUS + 0.008) + perp * lateral
     dist = float(np.linalg.norm(contact_end - behind))
     return [
-        Waypoint(pose([*behind, 0.12], rot), 1.8 / speed, True),
+        Waypoint(pose([*behind, 0.12], rot), (1.8 if first else 1.0) / speed, True),
         Waypoint(pose([*behind, height], rot), 0.8 / speed, True, hold=0.1),
-        Waypoint(pose([*contact_end, height], rot), max(0.8, dist / 0.12) / speed, True, hold=0.2),
-        Waypoint(pose([*(contact_end - d * 0.04), 0.12], rot), 0.8 / speed, True),
+        Waypoint(pose([*contact_end, height], rot), max(0.6, dist / 0.12) / speed, True, hold=0.2),
+        Waypoint(pose([*(contact_end - d * 0.04), 0.12], rot), 0.7 / speed, True),
     ]
+
+
+def _push_waypoints(state: dict, rng: np.random.Generator, *, speed: float = 1.0, lateral: float = 0.0,
+                    rot_for=top_down, height: float = PUSH_HEIGHT) -> list[Waypoint]:
+    """Two straight pushes: first to a staging point in front of the slot, then straight into it."""
+    start = np.asarray(state["plate_xy"])
+    staging = np.array([TARGET[0], TARGET[1] - STAGING_DISTANCE])
+    out: list[Waypoint] = []
+    if np.linalg.norm(staging - start) > 0.02:
+        out += _push_segment(start, staging, rot_for, speed=speed, lateral=lateral, height=height, first=True)
+    out += _push_segment(staging, TARGET, rot_for, speed=speed, lateral=lateral, height=height, first=not out)
+    return out
 
 
 def _fingertip_push(task: "PushPlate", state: dict, rng: np.random.Generator) -> list[Waypoint]:
