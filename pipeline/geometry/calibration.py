@@ -37,6 +37,9 @@ class CalibrationConfig:
     refine_jointly: bool = True
     max_joint_rms_px: float = 1.0  # stereo refinement is kept only below this RMS (simultaneous views)
     min_shared_views: int = 3
+    # Even x even boards only (origin colour can't fix the 180-degree order): when uprightness ties,
+    # keep the camera on the +x (front) side of the robot base.
+    symmetric_board_front_prior: bool = True
     show_progress: bool = False
 
 
@@ -57,6 +60,7 @@ class CameraCalibration:
     rejected_views: list[str]
     undetected_views: list[str]
     anchor_rms_px: float
+    anchor_ambiguous: bool = False  # 180-degree symmetric board seen so that uprightness can't decide
 
 
 @dataclass(frozen=True)
@@ -154,7 +158,7 @@ def detect_board(gray: np.ndarray, board: BoardSpec) -> np.ndarray | None:
     grid = corners.reshape(board.rows, board.cols, 2)
     spacing = min(np.linalg.norm(np.diff(grid, axis=0), axis=-1).min(),
                   np.linalg.norm(np.diff(grid, axis=1), axis=-1).min())
-    half = int(np.clip(spacing * 0.4, 2, 11))
+    half = int(np.clip(round(spacing * 0.5), 2, 11))
     criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
     corners = cv2.cornerSubPix(gray, corners.reshape(-1, 1, 2), (half, half), (-1, -1), criteria).reshape(-1, 2)
     return orient_corners(gray, corners.astype(np.float64), board)
@@ -257,9 +261,24 @@ def calibrate_session(raw_root: str | Path, session: str, config: CalibrationCon
         else:
             rejected = []
         T, anchor_rms = _anchor_pose(obj, anchor, K, dist, spec.T_base_from_board)
+        ambiguous = False
+        if board_is_symmetric(spec.board):
+            # Colour cannot tell a 180-degree turn of an even x even board: keep the upright camera
+            # (image "down" closest to the base frame's -z); flagged when both are equally upright.
+            T2, rms2 = _anchor_pose(obj, anchor[::-1].copy(), K, dist, spec.T_base_from_board)
+            down = lambda T_: float(T_[:3, :3].T[:, 1] @ np.array([0.0, 0.0, -1.0]))
+            ambiguous = abs(down(T) - down(T2)) < 0.2
+            if ambiguous and config.symmetric_board_front_prior:
+                # Tie (board flat on the table): the robot faces +x, cameras watch it from the front.
+                centre_x = lambda T_: float((-T_[:3, :3].T @ T_[:3, 3])[0])
+                take_second = centre_x(T2) > centre_x(T)
+            else:
+                take_second = down(T2) > down(T)
+            if take_second:
+                T, anchor_rms, anchor = T2, rms2, anchor[::-1].copy()
         model = CameraModel(cam, size[0], size[1], K, dist, T, rms_px=_rms_with(K, dist, obj, views),
                             num_boards=len(views))
-        per_camera[cam] = CameraCalibration(model, sorted(views), rejected, undetected, anchor_rms)
+        per_camera[cam] = CameraCalibration(model, sorted(views), rejected, undetected, anchor_rms, ambiguous)
         detections[cam], anchors[cam] = views, anchor
     joint: dict[str, float | None] = {cam: None for cam in spec.cameras}
     if config.refine_jointly and len(spec.cameras) > 1:

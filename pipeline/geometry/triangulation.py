@@ -1,7 +1,8 @@
 """Confidence-weighted multi-view triangulation of hand keypoints, gap filling and smoothing.
 
 Linear (DLT) triangulation in undistorted normalized coordinates over any number of views, solved
-for all frames x joints at once with a batched SVD. Each view contributes two rows
+for all frames x joints at once (batched 3x3 normal equations of the inhomogeneous DLT; hand points
+are never at infinity). Each view contributes two rows
 (x P3 - P1, y P3 - P2) scaled by its confidence; views under `min_confidence` get weight 0. A second
 pass divides each view's rows by its depth (P3 . X) so the algebraic error approximates the image
 error (the standard iteratively reweighted DLT).
@@ -52,15 +53,26 @@ def triangulate_dlt(P: np.ndarray, xy: np.ndarray, weights: np.ndarray, *, rewei
     w = np.where(np.isfinite(xy).all(axis=-1), np.asarray(weights, dtype=np.float64), 0.0)
     xy = np.nan_to_num(xy)
     C, N = w.shape
-    # rows[c, n, k, :] for k in (x, y): coord * P[c, 2] - P[c, k]
-    rows = xy[..., :, None] * P[:, None, 2:3, :] - P[:, None, :2, :]  # (C, N, 2, 4)
+    # Each view adds rows r_x = x p3 - p1 and r_y = y p3 - p2 (p_k: rows of P). Their normal matrix
+    # r_x^T r_x + r_y^T r_y = (x^2+y^2) p3p3' - x (p3p1'+p1p3') - y (p3p2'+p2p3') + p1p1' + p2p2'
+    # is a per-point combination of four constant 4x4 matrices per camera: one GEMM for all points.
+    p1, p2, p3 = P[:, 0], P[:, 1], P[:, 2]
+    outer = lambda a, b: np.einsum("ci,cj->cij", a, b)
+    basis = np.stack([outer(p3, p3), outer(p3, p1) + outer(p1, p3), outer(p3, p2) + outer(p2, p3),
+                      outer(p1, p1) + outer(p2, p2)], axis=1).reshape(C * 4, 16)  # (4C, 16)
+    x, y = xy[..., 0], xy[..., 1]
 
     def solve(weight):
-        A = (rows * weight[..., None, None]).transpose(1, 0, 2, 3).reshape(N, 2 * C, 4)
-        _, _, vt = np.linalg.svd(A, full_matrices=False)
-        X = vt[:, -1, :]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return X[:, :3] / X[:, 3:4]
+        w2 = weight ** 2
+        coeffs = np.stack([w2 * (x * x + y * y), -w2 * x, -w2 * y, w2], axis=-1)  # (C, N, 4)
+        M = (coeffs.transpose(1, 0, 2).reshape(N, 4 * C) @ basis).reshape(N, 4, 4)
+        A, b = M[:, :3, :3], -M[:, :3, 3]
+        few = (weight > 0).sum(axis=0) < 2  # singular systems: solved as identity, then discarded
+        if few.any():
+            A[few] = np.eye(3)
+        X = np.linalg.solve(A, b[..., None])[..., 0]
+        X[few] = np.nan
+        return X
 
     X = solve(w)
     if reweight_by_depth:
