@@ -295,7 +295,8 @@ def _refine_jointly(spec, per_camera, detections, anchors, config):
     joint: dict[str, float | None] = {c: None for c in cams}
     relative = {ref: np.eye(4)}  # T_cam_from_ref
     models = {c: per_camera[c].camera for c in cams}
-    stereo_flags = cv2.CALIB_USE_INTRINSIC_GUESS | (cv2.CALIB_FIX_K3 if config.fix_k3 else 0)
+    # Intrinsics come from the many single-camera views; the stereo step estimates only R, t.
+    stereo_flags = cv2.CALIB_FIX_INTRINSIC
     for cam in cams[1:]:
         shared = sorted(set(detections[ref]) & set(detections[cam]))
         if len(shared) < config.min_shared_views:

@@ -77,12 +77,13 @@ def generate_calibration(raw: Path, truth: Path, seed: int, views: int, session:
     cols, rows = board.inner_corners
     center = np.array([(cols - 1) * board.square / 2, (rows - 1) * board.square / 2, 0.0])
     root = raw / "calibration" / session
-    for cam in world.cameras:
+    # Views held in front of one camera get names unique to that camera (1000 * camera index + k).
+    for ci, cam in enumerate(world.cameras):
         for k, pose in enumerate(board_view_poses(cam, center, views, rng)):
             world.set_board(pose)
-            _write_png(root / cam.name / f"board_{k:04d}.png", renderer.rgb(cam.name))
+            _write_png(root / cam.name / f"board_{1000 * (ci + 1) + k:04d}.png", renderer.rgb(cam.name))
     # Simultaneous views: the same file name in every camera folder.
-    for k, pose in enumerate(shared_board_poses(world.cameras, center, views // 2, rng), start=views):
+    for k, pose in enumerate(shared_board_poses(world.cameras, center, views // 2, rng)):
         world.set_board(pose)
         for cam in world.cameras:
             _write_png(root / cam.name / f"board_{k:04d}.png", renderer.rgb(cam.name))
@@ -235,8 +236,10 @@ def generate_human_demo(world: SimWorld, raw: Path, truth: Path, task_name: str,
     demo_id = f"{task_name}-human-{index:04d}"
     rng = _rng(seed, task_name, "human", index)
     weights = np.array([s.weight for s in task.strategies])
+    # The strategy is drawn once; only the scene and the execution are redrawn if the human fails,
+    # so retries do not bias the strategy mix.
+    strategy = task.strategies[rng.choice(len(weights), p=weights / weights.sum())]
     for attempt in range(MAX_ATTEMPTS):
-        strategy = task.strategies[rng.choice(len(weights), p=weights / weights.sum())]
         state = task.sample_state(rng, "wide")
         path = human_path(world, state, strategy.name, rng)
         trial = run_human(world, state, path, hand_contacts=strategy.hand_contacts)

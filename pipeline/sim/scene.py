@@ -213,7 +213,7 @@ class SimWorld:
         return self.data.qpos[self.arm_qpos_adr].copy()
 
     def gripper_width(self) -> float:
-        return float(self.data.qpos[self.finger_qpos_adr].sum())
+        return float(np.clip(self.data.qpos[self.finger_qpos_adr].sum(), 0.0, 0.08))
 
     def tcp_pose(self) -> np.ndarray:
         out = np.eye(4)
