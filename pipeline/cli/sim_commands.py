@@ -61,6 +61,23 @@ def print_summary(summary) -> None:
             click.echo("failure reasons: " + ", ".join(f"{k}={v}" for k, v in reasons.items()))
 
 
+@sim.command("sample")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("data"), show_default=True)
+@click.option("--workers", type=int, default=0, help="Worker processes (0 = CPU count).")
+def sample_command(out: Path, workers: int) -> None:
+    """Generate the built-in sample data set (fixed seed and size) unless it is already there."""
+    from pipeline.sim.sample import SAMPLE_HUMAN_DEMOS, SAMPLE_ROBOT_DEMOS, SAMPLE_SEED, SAMPLE_TASKS, generate_sample
+
+    click.echo(f"sample data: tasks={','.join(SAMPLE_TASKS)} robot_demos={SAMPLE_ROBOT_DEMOS} "
+               f"human_demos={SAMPLE_HUMAN_DEMOS} seed={SAMPLE_SEED} -> {out}")
+    summary = generate_sample(out, workers=workers)
+    if summary.empty:
+        click.echo("sample data already complete")
+    for task, part in (summary.groupby("task") if not summary.empty else []):
+        click.echo(f"--- {task}")
+        print_summary(part)
+
+
 @sim.command("expert-check")
 @click.option("--task", required=True)
 @click.option("--episodes", type=int, default=50, show_default=True)

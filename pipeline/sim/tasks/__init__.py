@@ -2,28 +2,32 @@
 
 from __future__ import annotations
 
+import importlib
+
 from pipeline.sim.tasks.base import DISTRIBUTIONS, HumanStrategy, Task
 
 TASK_NAMES = ("close_drawer", "pan_on_plate", "push_plate", "mug_on_rack", "bottle_upright")
 
 
+_MODULES = {
+    "push_plate": ("pipeline.sim.tasks.push_plate", "PushPlate"),
+    "pan_on_plate": ("pipeline.sim.tasks.pan_on_plate", "PanOnPlate"),
+    "close_drawer": ("pipeline.sim.tasks.close_drawer", "CloseDrawer"),
+    "mug_on_rack": ("pipeline.sim.tasks.mug_on_rack", "MugOnRack"),
+    "bottle_upright": ("pipeline.sim.tasks.bottle_upright", "BottleUpright"),
+}
+
+
 def _load(name: str) -> type[Task] | None:
-    if name == "push_plate":
-        from pipeline.sim.tasks.push_plate import PushPlate
-        return PushPlate
-    if name == "pan_on_plate":
-        try:
-            from pipeline.sim.tasks.pan_on_plate import PanOnPlate
-        except ModuleNotFoundError:
-            return None
-        return PanOnPlate
-    if name == "close_drawer":
-        try:
-            from pipeline.sim.tasks.close_drawer import CloseDrawer
-        except ModuleNotFoundError:
-            return None
-        return CloseDrawer
-    return None
+    """The task's class, or None while its module is not written yet."""
+    module_name, class_name = _MODULES[name]
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name != module_name:
+            raise
+        return None
+    return getattr(module, class_name)
 
 
 def implemented_tasks() -> list[str]:

@@ -1,0 +1,33 @@
+"""The built-in sample data set: fixed seed, fixed size, three tasks. Regenerated only if missing."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pandas as pd
+
+from pipeline.io.layout import list_demos
+from pipeline.sim.generate import GenerateConfig, generate
+
+SAMPLE_SEED = 0
+SAMPLE_TASKS = ("push_plate", "pan_on_plate", "close_drawer")
+SAMPLE_ROBOT_DEMOS = 5
+SAMPLE_HUMAN_DEMOS = 12
+
+
+def sample_counts(raw: Path, task: str) -> tuple[int, int]:
+    return tuple(sum(d.startswith(f"{task}-") for d in list_demos(raw, kind)) for kind in ("robot", "human"))
+
+
+def generate_sample(out: str | Path, *, seed: int = SAMPLE_SEED, tasks=SAMPLE_TASKS, robot_demos: int = SAMPLE_ROBOT_DEMOS,
+                    human_demos: int = SAMPLE_HUMAN_DEMOS, workers: int = 0, progress: bool = True) -> pd.DataFrame:
+    """Generate each task's sample demos into out/raw and out/truth unless they are already complete."""
+    out = Path(out)
+    summaries = []
+    for task in tasks:
+        if sample_counts(out / "raw", task) == (robot_demos, human_demos):
+            continue
+        summary = generate(GenerateConfig(task=task, robot_demos=robot_demos, human_demos=human_demos, seed=seed,
+                                          out=out, overwrite=True, workers=workers), progress=progress)
+        summaries.append(summary.assign(task=task))
+    return pd.concat(summaries, ignore_index=True) if summaries else pd.DataFrame()
