@@ -56,17 +56,22 @@ class EmbodimentClassifier(nn.Module):
         self.in_action = nn.Linear(horizon * action_dim, hidden[0])
         self.in_k = nn.Linear(cfg.k_embed_dim, hidden[0], bias=False)
         self.uses_state = cfg.variant != "action_only"
+        self.state_steps = min(int(cfg.state_steps), n_obs_steps)
         if self.uses_state:
-            self.encoder = build_encoder(tuple(obs_shape), n_obs_steps, cfg.encoder)
+            self.encoder = build_encoder(tuple(obs_shape), self.state_steps, cfg.encoder)
             self.in_state = nn.Linear(self.encoder.output_dim, hidden[0], bias=False)
         self.trunk = nn.Sequential(nn.SiLU(), _mlp([*hidden, 1]))
         self.prior_net = None
         if cfg.variant == "state_prior_removed" and cfg.prior_reference == "state_only":
-            self.prior_encoder = build_encoder(tuple(obs_shape), n_obs_steps, cfg.encoder)
+            self.prior_encoder = build_encoder(tuple(obs_shape), self.state_steps, cfg.encoder)
             self.prior_net = _mlp([self.prior_encoder.output_dim, *hidden, 1])
 
+    def current_state(self, obs: torch.Tensor) -> torch.Tensor:
+        """The last `state_steps` observation steps of (B, n_obs_steps, ...) histories."""
+        return obs[:, -self.state_steps:]
+
     def state_term(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.in_state(self.encoder(obs)) if self.uses_state else torch.zeros(())
+        return self.in_state(self.encoder(self.current_state(obs))) if self.uses_state else torch.zeros(())
 
     def k_term(self, k: torch.Tensor) -> torch.Tensor:
         return self.in_k(self.k_embed(k))
@@ -80,7 +85,7 @@ class EmbodimentClassifier(nn.Module):
     def state_only_logit(self, obs: torch.Tensor) -> torch.Tensor:
         if self.prior_net is None:
             raise RuntimeError("this classifier has no state-only head")
-        return self.prior_net(self.prior_encoder(obs)).squeeze(-1)
+        return self.prior_net(self.prior_encoder(self.current_state(obs))).squeeze(-1)
 
     def grid_logits(self, noisy: torch.Tensor, k_values: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
         """Logits for a (chunks, ks, draws) grid without repeating per-chunk/per-k work.

@@ -79,6 +79,8 @@ class TrainConfig:
     checkpoint_every: int = 0  # 0: only at the end (when a checkpoint path is given)
     progress: bool = True
     num_threads: Optional[int] = None  # torch threads; None leaves torch's setting alone
+    # "fp32", or "bf16": CPU autocast of the denoiser forward (weights, optimizer, EMA stay fp32).
+    precision: str = "fp32"
     demodiffusion_human_fraction: float = 0.6  # share of reverse steps run by the human-data policy
     chunk: ChunkConfig = field(default_factory=ChunkConfig)
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
@@ -89,6 +91,8 @@ class TrainConfig:
     def validate(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"unknown method {self.method!r}; expected one of {METHODS}")
+        if self.precision not in ("fp32", "bf16"):
+            raise ValueError(f"unknown precision {self.precision!r}")
         if not 0.0 <= self.demodiffusion_human_fraction <= 1.0:
             raise ValueError("demodiffusion_human_fraction must be in [0, 1]")
         self.chunk.validate()
@@ -97,10 +101,11 @@ class TrainConfig:
 @dataclass
 class ClassifierConfig:
     # Default chosen by the synthetic state-prior experiment in docs/learning.md.
-    variant: str = "state_prior_removed"
+    variant: str = "action_only"
     # For state_prior_removed: "pure_noise" (own logit at k=K-1 on pure noise) or "state_only".
     prior_reference: str = "pure_noise"
     hidden_dims: list[int] = field(default_factory=lambda: [256, 256, 256])
+    state_steps: int = 1  # the classifier sees s_t only (the paper's c(k, A^k, s_t)), not the whole history
     k_embed_dim: int = 32
     num_steps: int = 3000
     batch_size: int = 256

@@ -106,7 +106,7 @@ def resolve_state_columns(columns: Iterable[str], cfg: ChunkConfig) -> list[str]
     return [*Q_COLUMNS, *object_columns(columns)]
 
 
-def keypoint_state(frame: pd.DataFrame, *, demo: Optional[str] = None) -> tuple[np.ndarray, list[str]]:
+def keypoint_state(frame: pd.DataFrame) -> tuple[np.ndarray, list[str]]:
     """Point-Policy-style state: three end-effector points, gripper, then object points.
 
     Points (base frame): the two fingertips at +-width/2 along the gripper's y axis and a wrist
@@ -178,7 +178,7 @@ def build_chunks(frame: pd.DataFrame, cfg: Optional[ChunkConfig] = None, *,
         if cfg.state_kind == "lowdim":
             states, names = episode[state_cols].to_numpy(np.float64), state_cols
         else:
-            states, names = keypoint_state(episode, demo=demo_id)
+            states, names = keypoint_state(episode)
         q = episode[action_cols].to_numpy(np.float64)
         for values, cols in ((states, names), (q, action_cols)):
             bad = ~np.isfinite(values)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from typing import Optional, Union
 
 import numpy as np
@@ -13,6 +14,7 @@ from pipeline.learning.config import TrainConfig
 from pipeline.learning.encoders import build_encoder
 from pipeline.learning.noise import make_inference_scheduler
 from pipeline.learning.normalizer import ChunkNormalizer
+from pipeline.learning import unet as unet_module
 from pipeline.learning.unet import ConditionalUnet1D
 
 
@@ -51,6 +53,9 @@ class DiffusionPolicy:
         self.state_columns, self.action_columns = list(state_columns or []), list(action_columns or [])
         self.scheduler = make_inference_scheduler(cfg.diffusion)
         self._action_dim = int(normalizer.action.scale.numel())
+        self._coefficients = None
+        self.trace = True  # TorchScript-trace + freeze each U-Net per batch size on first use (small batches)
+        self._traced: dict[tuple[str, int], torch.jit.ScriptModule] = {}
 
     @property
     def n_obs_steps(self) -> int:
@@ -58,12 +63,39 @@ class DiffusionPolicy:
 
     def set_inference_steps(self, steps: int) -> None:
         self.scheduler.set_timesteps(int(steps))
+        self._coefficients = None
 
-    def _stage_for_step(self, index: int, total: int) -> DenoiserNet:
+    def _ddim_coefficients(self) -> list[tuple[int, float, float, float, float]]:
+        """(t, sqrt(abar_t), sqrt(1-abar_t), sqrt(abar_prev), sqrt(1-abar_prev)) per DDIM step (eta = 0).
+
+        Taken from the DDIMScheduler's own timesteps and alphas_cumprod, so `_ddim_update` equals
+        DDIMScheduler.step (tested) without its per-call tensor overhead.
+        """
+        if getattr(self, "_coefficients", None) is None:
+            sched = self.scheduler
+            ratio = sched.config.num_train_timesteps // sched.num_inference_steps
+            out = []
+            for t in sched.timesteps.tolist():
+                a_t = float(sched.alphas_cumprod[t])
+                prev = t - ratio
+                a_prev = float(sched.alphas_cumprod[prev]) if prev >= 0 else float(sched.final_alpha_cumprod)
+                out.append((int(t), a_t ** 0.5, (1 - a_t) ** 0.5, a_prev ** 0.5, (1 - a_prev) ** 0.5))
+            self._coefficients = out
+        return self._coefficients
+
+    def _ddim_update(self, eps: torch.Tensor, x: torch.Tensor, coef: tuple) -> torch.Tensor:
+        _, s_t, s1_t, s_prev, s1_prev = coef
+        x0 = (x - s1_t * eps) / s_t
+        if self.scheduler.config.clip_sample:
+            x0 = x0.clamp(-self.scheduler.config.clip_sample_range, self.scheduler.config.clip_sample_range)
+        return s_prev * x0 + s1_prev * eps
+
+    def _stage_for_step(self, index: int, total: int) -> str:
+        """Which net runs reverse step `index` of `total` (DemoDiffusion: human first, then robot)."""
         if "policy" in self.nets:
-            return self.nets["policy"]
+            return "policy"
         n_human = int(round(self.cfg.demodiffusion_human_fraction * total))
-        return self.nets["human"] if index < n_human else self.nets["robot"]
+        return "human" if index < n_human else "robot"
 
     def _prepare_obs(self, obs: ObsLike) -> torch.Tensor:
         x = torch.as_tensor(np.asarray(obs) if not isinstance(obs, torch.Tensor) else obs, dtype=torch.float32)
@@ -80,11 +112,13 @@ class DiffusionPolicy:
 
     @torch.inference_mode()
     def predict_chunk(self, obs: ObsLike, *, seed: Optional[int] = None,
-                      generator: Optional[torch.Generator] = None) -> np.ndarray:
+                      generator: Optional[torch.Generator] = None, use_scheduler_step: bool = False) -> np.ndarray:
         """Full predicted chunk (B, H, action_dim), or (H, action_dim) for a single history.
 
         obs: (T, obs_dim) or (B, T, obs_dim) most recent states (raw units); the last n_obs_steps
         are used, and shorter histories are front-padded with their first state.
+        seed / generator: the initial noise (seed 0 when neither is given, so calls are repeatable).
+        use_scheduler_step: run diffusers' DDIMScheduler.step instead of the equal, faster update.
         """
         single = (obs.dim() if isinstance(obs, torch.Tensor) else np.asarray(obs).ndim) == 1 + len(self.obs_shape)
         obs_n = self._prepare_obs(obs)
@@ -93,14 +127,29 @@ class DiffusionPolicy:
         batch = obs_n.shape[0]
         x = torch.randn((batch, self.cfg.chunk.horizon, self._action_dim), generator=generator)
         features = {name: net.encoder(obs_n) for name, net in self.nets.items()}
-        timesteps = self.scheduler.timesteps
-        for i, t in enumerate(timesteps):
-            net = self._stage_for_step(i, len(timesteps))
-            name = next(n for n, v in self.nets.items() if v is net)
-            eps = net.unet(x, t.expand(batch), features[name])
-            x = self.scheduler.step(eps, t, x).prev_sample
+        coefficients = self._ddim_coefficients()
+        fast = self.scheduler.config.prediction_type == "epsilon" and not use_scheduler_step
+        for i, coef in enumerate(coefficients):
+            name = self._stage_for_step(i, len(coefficients))
+            t = torch.full((batch,), coef[0], dtype=torch.long)
+            eps = self._unet(name, batch, x, t, features[name])
+            x = self._ddim_update(eps, x, coef) if fast else self.scheduler.step(eps, coef[0], x).prev_sample
         actions = self.normalizer.action.unnormalize(x).numpy()
         return actions[0] if single else actions
+
+    def _unet(self, name: str, batch: int, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """The U-Net call; traced and frozen per (net, batch) for small batches, where Python
+        overhead dominates (about 30% of a batch-1 chunk, see docs/learning.md)."""
+        net = self.nets[name].unet
+        if not self.trace or batch > unet_module.SMALL_BATCH_GEMM:
+            return net(x, t, cond)
+        key = (name, batch)
+        if key not in self._traced:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", torch.jit.TracerWarning)
+                warnings.simplefilter("ignore", DeprecationWarning)  # torch.compile: 90 s compile here, slower
+                self._traced[key] = torch.jit.freeze(torch.jit.trace(net, (x, t, cond), check_trace=False).eval())
+        return self._traced[key](x, t, cond)
 
     def predict_action(self, obs: ObsLike, **kwargs) -> np.ndarray:
         """The n_action_steps actions to execute now: chunk[n_obs_steps-1 : n_obs_steps-1+n_action_steps]."""

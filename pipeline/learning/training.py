@@ -18,6 +18,7 @@ counted samples (see docs/learning.md for why).
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Optional
@@ -58,6 +59,7 @@ class TrainResult:
     steps: int
     checkpoint: Optional[Path] = None
     counted_fraction: dict[str, float] = field(default_factory=dict)  # xdiffusion: share of samples counted
+    step_seconds: list[float] = field(default_factory=list)  # wall time of each step of this run
 
 
 def lr_at(step: int, cfg: TrainConfig) -> float:
@@ -209,7 +211,7 @@ def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_dem
     for name, (part, ks) in stage_data.items():
         net = DenoiserNet(chunks.obs_shape, chunks.action_dim, cfg)
         opt = torch.optim.AdamW(net.parameters(), lr=cfg.optim.lr, betas=tuple(cfg.optim.betas),
-                                weight_decay=cfg.optim.weight_decay)
+                                weight_decay=cfg.optim.weight_decay, fused=True)
         stages.append(_Stage(name, normalizer.normalize_obs(part.obs), normalizer.action.normalize(part.actions),
                              ks, net, EMA(net, power=cfg.optim.ema_power, max_decay=cfg.optim.ema_max_decay), opt))
     losses: dict[str, list[float]] = {s.name: [] for s in stages}
@@ -223,14 +225,18 @@ def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_dem
     seen_total = {s.name: 0 for s in stages}
     bar = tqdm(range(start, cfg.num_steps), disable=not cfg.progress, desc=f"train {cfg.method}",
                initial=start, total=cfg.num_steps)
+    step_seconds: list[float] = []
     for step in bar:
+        tic = time.perf_counter()
         lr = lr_at(step, cfg)
         for s in stages:
             idx = torch.randint(s.actions.shape[0], (cfg.batch_size,), generator=generator)
             clean = s.actions[idx]
             k = torch.randint(K, (cfg.batch_size,), generator=generator)
             eps = torch.randn(clean.shape, generator=generator)
-            pred = s.net(noise_chunks(scheduler, clean, k, eps), k, s.obs[idx])
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
+                pred = s.net(noise_chunks(scheduler, clean, k, eps), k, s.obs[idx])
+            pred = pred.float()
             loss, counted = masked_denoising_loss(pred, eps, k, None if s.kstar is None else s.kstar[idx])
             for group in s.optimizer.param_groups:
                 group["lr"] = lr
@@ -242,6 +248,7 @@ def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_dem
             losses[s.name].append(float(loss.detach()))
             counted_total[s.name] += int(counted.sum())
             seen_total[s.name] += cfg.batch_size
+        step_seconds.append(time.perf_counter() - tic)
         if cfg.progress and (step % max(cfg.log_every, 1) == 0):
             bar.set_postfix(loss=f"{np.mean([v[-1] for v in losses.values()]):.4f}", lr=f"{lr:.2e}")
         if checkpoint_path is not None and cfg.checkpoint_every and (step + 1) % cfg.checkpoint_every == 0 \
@@ -256,7 +263,7 @@ def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_dem
     policy = DiffusionPolicy({s.name: s.ema.model for s in stages}, normalizer, cfg, chunks.obs_shape,
                              state_columns=chunks.state_columns, action_columns=chunks.action_columns)
     return TrainResult(policy, losses, cfg.num_steps, saved,
-                       {n: counted_total[n] / max(seen_total[n], 1) for n in counted_total})
+                       {n: counted_total[n] / max(seen_total[n], 1) for n in counted_total}, step_seconds)
 
 
 def _restore(path, cfg: TrainConfig, stages: list[_Stage], generator: torch.Generator,
@@ -264,7 +271,7 @@ def _restore(path, cfg: TrainConfig, stages: list[_Stage], generator: torch.Gene
     payload = load_checkpoint(path)
     saved = to_dict(from_json(TrainConfig, payload["config_json"]))
     current = to_dict(cfg)
-    for key in ("num_steps", "progress", "log_every", "checkpoint_every", "num_threads"):
+    for key in ("num_steps", "progress", "log_every", "checkpoint_every", "num_threads", "precision"):
         saved.pop(key), current.pop(key)
     if saved != current:
         diff = sorted(k for k in current if current[k] != saved.get(k))

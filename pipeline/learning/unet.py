@@ -5,7 +5,48 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
+
+# At or below this batch size, inference convolutions run as one GEMM over unfolded windows: for
+# T <= 16 that is several times faster than oneDNN/THNN's small-batch paths (see docs/learning.md).
+SMALL_BATCH_GEMM = 8
+
+
+class Conv1d(nn.Conv1d):
+    """nn.Conv1d (same parameters and state dict) with a GEMM path for small no-grad batches."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if torch.is_grad_enabled() or x.shape[0] > SMALL_BATCH_GEMM or self.groups != 1 \
+                or self.dilation[0] != 1 or self.padding_mode != "zeros":
+            return super().forward(x)
+        k, pad, stride = self.kernel_size[0], self.padding[0], self.stride[0]
+        weight = self.weight.reshape(self.out_channels, -1)
+        if k == 1 and stride == 1:
+            out = torch.matmul(weight, x)
+        else:
+            cols = F.pad(x, (pad, pad)).unfold(2, k, stride)  # (B, C, T_out, k)
+            cols = cols.permute(0, 2, 1, 3).flatten(2)  # (B, T_out, C*k), matches weight's (C, k) order
+            out = torch.matmul(cols, weight.t()).transpose(1, 2)
+        return out if self.bias is None else out + self.bias[:, None]
+
+
+class ConvTranspose1d(nn.ConvTranspose1d):
+    """nn.ConvTranspose1d with the same GEMM path for small no-grad batches."""
+
+    def forward(self, x: torch.Tensor, output_size=None) -> torch.Tensor:
+        if torch.is_grad_enabled() or x.shape[0] > SMALL_BATCH_GEMM or self.groups != 1 or output_size is not None \
+                or self.dilation[0] != 1 or self.output_padding[0] != 0:
+            return super().forward(x, output_size)
+        k, stride, pad = self.kernel_size[0], self.stride[0], self.padding[0]
+        b, _, t = x.shape
+        # y[b, t, o, j]: input step t's contribution to output position t*stride + j (before cropping)
+        y = torch.matmul(x.transpose(1, 2), self.weight.reshape(self.in_channels, -1)).view(b, t, -1, k)
+        full = x.new_zeros((b, self.out_channels, (t - 1) * stride + k))
+        for j in range(k):
+            full[:, :, j:j + (t - 1) * stride + 1:stride] += y[..., j].transpose(1, 2)
+        out = full[:, :, pad:full.shape[-1] - pad]
+        return out if self.bias is None else out + self.bias[:, None]
 
 
 class SinusoidalStepEmbedding(nn.Module):
@@ -22,7 +63,7 @@ class SinusoidalStepEmbedding(nn.Module):
 
 class Conv1dBlock(nn.Sequential):
     def __init__(self, c_in: int, c_out: int, kernel: int, groups: int) -> None:
-        super().__init__(nn.Conv1d(c_in, c_out, kernel, padding=kernel // 2), nn.GroupNorm(groups, c_out), nn.Mish())
+        super().__init__(Conv1d(c_in, c_out, kernel, padding=kernel // 2), nn.GroupNorm(groups, c_out), nn.Mish())
 
 
 class FiLMResidualBlock1D(nn.Module):
@@ -33,7 +74,7 @@ class FiLMResidualBlock1D(nn.Module):
         self.block1 = Conv1dBlock(c_in, c_out, kernel, groups)
         self.block2 = Conv1dBlock(c_out, c_out, kernel, groups)
         self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
-        self.residual = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+        self.residual = Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
         self.c_out = c_out
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
@@ -59,14 +100,14 @@ class ConditionalUnet1D(nn.Module):
         for i, (a, b) in enumerate(pairs):
             last = i == len(pairs) - 1
             self.down.append(nn.ModuleList([block(a, b), block(b, b),
-                                            nn.Conv1d(b, b, 3, 2, 1) if not last else nn.Identity()]))
+                                            Conv1d(b, b, 3, 2, 1) if not last else nn.Identity()]))
         mid = down_dims[-1]
         self.mid = nn.ModuleList([block(mid, mid), block(mid, mid)])
         self.up = nn.ModuleList()
         for i, (a, b) in enumerate(reversed(pairs[1:])):
-            self.up.append(nn.ModuleList([block(2 * b, a), block(a, a), nn.ConvTranspose1d(a, a, 4, 2, 1)]))
+            self.up.append(nn.ModuleList([block(2 * b, a), block(a, a), ConvTranspose1d(a, a, 4, 2, 1)]))
         self.final = nn.Sequential(Conv1dBlock(down_dims[0], down_dims[0], kernel_size, n_groups),
-                                   nn.Conv1d(down_dims[0], action_dim, 1))
+                                   Conv1d(down_dims[0], action_dim, 1))
 
     def forward(self, sample: torch.Tensor, k: torch.Tensor, global_cond: torch.Tensor) -> torch.Tensor:
         cond = torch.cat([self.step_encoder(k), global_cond], dim=-1)

@@ -1,0 +1,137 @@
+"""Embodiment classifier, k* annotation and the X-Diffusion objective on a two-strategy set.
+
+Robot chunks follow strategy A; human chunks are half A-like (jitter, speed changes, wider starts)
+and half strategy B (descend first, roll the wrist). B must get clearly higher k* than A-like
+chunks, and the xdiffusion mask must keep sampled actions closer to A than naive co-training.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from pipeline.errors import DataError
+from pipeline.learning import (ChunkConfig, ChunkSet, ClassifierConfig, KStarConfig, TrainConfig, UNetConfig,
+                               annotate_kstar, ema_along_k, kstar_from_curves, plot_accuracy_per_k, plot_loss_curves,
+                               plot_usable_fraction, probability_curves, split_demos, train_classifier,
+                               usable_fraction)
+from pipeline.learning.experiments import kstar_summary, make_study_data, objective_study
+from pipeline.learning.kstar import _grid_logits
+from pipeline.learning.noise import make_train_scheduler, noise_chunks
+from pipeline.learning.synthetic import SyntheticSpec
+
+torch.set_num_threads(1)
+SPEC = SyntheticSpec(n_robot=6, n_human=24, frames=32)
+CHUNK = ChunkConfig(horizon=16, n_obs_steps=2, n_action_steps=8)
+
+
+@pytest.fixture(scope="module")
+def study():
+    chunks, strategy_of = make_study_data(SPEC, seed=0, chunk_cfg=CHUNK)
+    clf = train_classifier(chunks, ClassifierConfig(num_steps=600, hidden_dims=[128, 128], progress=False, seed=0))
+    ks = annotate_kstar(clf, chunks, KStarConfig(num_draws=2))
+    return chunks, strategy_of, clf, ks
+
+
+def test_b_chunks_get_clearly_higher_kstar_than_a_like(study):
+    chunks, strategy_of, clf, ks = study
+    assert clf.config.variant == "action_only"  # the evidence-based default (docs/learning.md)
+    summary = kstar_summary(ks, strategy_of)
+    assert summary["auroc"] >= 0.9, summary
+    assert summary["median_kstar_b"] > summary["median_kstar_a_like"] + 30
+
+
+def test_classifier_split_is_by_demo_and_accuracy_falls_toward_chance(study):
+    chunks, _, clf, _ = study
+    assert not set(clf.train_demos) & set(clf.val_demos)
+    assert {d.split("-")[0] for d in clf.val_demos} == {"robot", "human"}
+    acc = clf.val_accuracy["balanced"]
+    assert acc.shape == (100,)
+    assert abs(acc[-5:].mean() - 0.5) < 0.1  # pure noise: nothing to tell apart
+    assert acc[20:60].mean() > acc[-5:].mean() + 0.15  # B is recognisable at moderate noise
+    train, val = split_demos(chunks, 0.2, seed=1)
+    assert sorted(train + val) == chunks.demos()
+
+
+def test_kstar_result_covers_every_human_chunk_with_full_curves(study, tmp_path):
+    chunks, _, _, ks = study
+    human = chunks.human()
+    assert ks.curves.shape == (len(human), 100) and ks.raw_curves.shape == ks.curves.shape
+    assert np.all((ks.kstar >= 0) & (ks.kstar <= 100))
+    aligned = ks.kstar_for(chunks)
+    assert np.all(aligned[chunks.is_robot.numpy()] == 0)
+    assert np.array_equal(aligned[~chunks.is_robot.numpy()], ks.kstar)
+    assert np.all(np.diff(ks.usable_fraction) >= 0)  # usable share can only grow with k
+    saved = pd.read_parquet(ks.save(tmp_path / "kstar.parquet"))
+    assert list(saved.columns[:3]) == ["demo", "frame", "kstar"] and saved.shape[1] == 103
+    with pytest.raises(DataError, match="no k"):
+        ks.kstar_for(ChunkSet(chunks.obs[:1], chunks.actions[:1], torch.tensor([False]),
+                              np.array(["ghost"], dtype=object), np.array([0])))
+    for name, path in [("acc", plot_accuracy_per_k({"action_only": study[2].val_accuracy}, tmp_path / "a.png")),
+                       ("use", plot_usable_fraction({"x": ks.usable_fraction}, tmp_path / "u.png")),
+                       ("loss", plot_loss_curves({"clf": study[2].losses}, tmp_path / "l.png"))]:
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+
+
+def test_batched_grid_equals_per_k_forward(study):
+    chunks, _, clf, _ = study
+    human = chunks.human().subset(np.arange(5))
+    # Re-create the grid's noise: same generator, same draw order.
+    (sl, logits, _), = list(_grid_logits(clf, human, num_draws=3, seed=7, chunks_per_batch=8))
+    gen = torch.Generator().manual_seed(7)
+    clean = clf.normalizer.action.normalize(human.actions)
+    obs = clf.normalizer.normalize_obs(human.obs)
+    noise = torch.randn((5 * 100 * 3, 16, 7), generator=gen).view(5, 100, 3, 16, 7)
+    sched = make_train_scheduler()
+    with torch.no_grad():
+        for k in (0, 37, 99):  # the slow way: one forward per k
+            ks = torch.full((5 * 3,), k)
+            rows = clean[:, None].expand(5, 3, 16, 7).reshape(-1, 16, 7)
+            noisy = noise_chunks(sched, rows, ks, noise[:, k].reshape(-1, 16, 7))
+            slow = clf.model(ks, noisy, obs[:, None].expand(5, 3, 2, obs.shape[-1]).reshape(-1, 2, obs.shape[-1]))
+            assert torch.allclose(slow.view(5, 3), logits[:, k], atol=1e-4)
+    decision, raw = probability_curves(clf, human, num_draws=3, seed=7)
+    assert np.allclose(decision, raw)  # action_only: no prior to remove
+    assert np.allclose(raw, torch.sigmoid(logits).mean(-1).numpy(), atol=1e-6)
+
+
+def test_kstar_rules_on_hand_made_curves():
+    curves = np.array([[0.1, 0.6, 0.3, 0.7, 0.8],  # paper: first >= 0.5 at k=1; monotone: stays from 3
+                       [0.1, 0.2, 0.3, 0.4, 0.45],  # never reaches 0.5: k* = K
+                       [0.5, 0.5, 0.5, 0.5, 0.5]])
+    assert kstar_from_curves(curves).tolist() == [1, 5, 0]
+    assert kstar_from_curves(curves, rule="monotone", monotone_eps=0.05).tolist() == [3, 4, 0]
+    assert kstar_from_curves(curves, rule="monotone", monotone_eps=0.0).tolist() == [3, 5, 0]
+    assert usable_fraction(np.array([0, 2, 5]), 5).tolist() == pytest.approx([1 / 3, 1 / 3, 2 / 3, 2 / 3, 2 / 3])
+    smooth = ema_along_k(curves, 0.5)
+    expected = curves.copy()
+    for k in range(1, 5):
+        expected[:, k] = 0.5 * expected[:, k - 1] + 0.5 * curves[:, k]
+    assert np.allclose(smooth, expected)
+    with pytest.raises(ValueError):
+        kstar_from_curves(curves, rule="other")
+
+
+def test_state_conditioned_classifier_hits_the_state_prior_pitfall():
+    """Human starts are wider than the robot's: the paper's classifier rejects A-like humans there."""
+    chunks, strategy_of = make_study_data(SPEC, seed=1, chunk_cfg=CHUNK)
+    cfg = dict(num_steps=1200, hidden_dims=[128, 128], progress=False, seed=0)
+    found = {}
+    for variant in ("state_conditioned", "action_only"):
+        clf = train_classifier(chunks, ClassifierConfig(variant=variant, **cfg), evaluate=False)
+        found[variant] = kstar_summary(annotate_kstar(clf, chunks, KStarConfig(num_draws=1)), strategy_of)
+    assert found["state_conditioned"]["never_used_a_like"] > 0.4, found
+    assert found["action_only"]["never_used_a_like"] < 0.1
+
+
+def test_xdiffusion_keeps_sampled_actions_closer_to_a_than_naive(study):
+    chunks, _, _, ks = study
+    cfg = TrainConfig(num_steps=300, batch_size=64, progress=False, chunk=CHUNK,
+                      unet=UNetConfig(down_dims=[32, 64], n_groups=8, diffusion_step_embed_dim=32))
+    cfg.optim.lr, cfg.optim.warmup_steps, cfg.optim.ema_power = 2e-3, 30, 0.5
+    result = objective_study(chunks, SPEC, cfg, kstar=ks.kstar_for(chunks), methods=("naive", "xdiffusion"))
+    naive, xdiff = result["naive"], result["xdiffusion"]
+    assert xdiff["dist_to_a"] < naive["dist_to_a"] - 0.05, result
+    assert xdiff["fraction_b_like"] < naive["fraction_b_like"] - 0.3, result
