@@ -100,8 +100,9 @@ def test_errors_are_clear(dataset, tmp_path):
     runner = CliRunner()
     res = runner.invoke(main, ["sim", "generate", "--task", "juggle", "--out", str(tmp_path)])
     assert res.exit_code != 0 and "unknown task 'juggle'" in res.output
-    res = runner.invoke(main, ["sim", "generate", "--task", "mug_on_rack", "--out", str(tmp_path)])
-    assert res.exit_code != 0 and "not implemented" in res.output
+    res = runner.invoke(main, ["sim", "generate", "--task", "push_plate", "--human-demos", "-2", "--out",
+                               str(tmp_path)])
+    assert res.exit_code != 0 and "must be >= 0" in res.output
 
 
 def test_expert_check_cli_prints_success_rate_last():
