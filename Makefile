@@ -17,7 +17,7 @@ $(VENV)/.installed: pyproject.toml
 install: $(VENV)/.installed
 
 demo: install
-	$(VENV)/bin/xdiff demo --out data
+	$(PY) -m assets_defs.main_job --data data
 
 test: install
 	$(PY) -m pytest -q -x tests

@@ -85,7 +85,7 @@ def human_path(world: SimWorld, state: dict, strategy_name: str, rng: np.random.
         if rng.random() < 0.15:
             wp.hold += float(rng.uniform(0.1, 0.4))  # hesitation
     start = waypoints[0].pose.copy()
-    start[:3, 3] += np.array([0.12, rng.uniform(-0.1, 0.1), 0.12])  # the hand enters from the front, above
+    start[:3, 3] += np.array([0.04, rng.uniform(-0.08, 0.08), 0.1])  # the hand enters from the front, above
     path = parametrize(start, False, [*waypoints], CONTROL_DT)
     # Tremor: smooth ~3 mm noise, zero at contact-critical holds is not enforced (humans shake there too).
     n = len(path.times)

@@ -18,24 +18,33 @@ class KeypointNoise:
     occluded_sigma: float = 6.0
     visible_confidence: tuple[float, float] = (0.8, 0.99)
     occluded_confidence: tuple[float, float] = (0.05, 0.35)
+    # A joint hidden only by what it touches (a fingertip on a handle) is still placed well by the
+    # hand prior: somewhat noisier, lower but usable confidence.
+    contact_distance: float = 0.04
+    contact_sigma: float = 2.0
+    contact_confidence: tuple[float, float] = (0.55, 0.8)
     dropout_probability: float = 0.02  # whole hand missed in one camera frame
     camera_clock_offset_s: tuple[float, ...] = (0.0, 0.004)  # per camera, constant
     clock_jitter_s: float = 0.0005
 
 
-def keypoint_visibility(world: SimWorld, camera: CameraSpec, points: np.ndarray) -> np.ndarray:
-    """True where the ray from the camera to the keypoint hits nothing but the hand first."""
+def keypoint_occlusion(world: SimWorld, camera: CameraSpec, points: np.ndarray,
+                       contact_distance: float = 0.04) -> tuple[np.ndarray, np.ndarray]:
+    """(visible, contact_only): nothing but the hand on the ray; or only something within
+    `contact_distance` of the joint (what the finger touches)."""
     m, d = world.model, world.data
     origin = np.asarray(camera.position, dtype=float)
     hand_body = m.body("human_hand").id
     visible = np.ones(len(points), dtype=bool)
+    contact = np.zeros(len(points), dtype=bool)
     geomid = np.zeros(1, dtype=np.int32)
     for i, p in enumerate(points):
         vec = p - origin
         dist = float(np.linalg.norm(vec))
         hit = mujoco.mj_ray(m, d, origin, vec / dist, None, 1, hand_body, geomid)
         visible[i] = hit < 0 or hit > dist - 0.012
-    return visible
+        contact[i] = not visible[i] and hit > dist - contact_distance
+    return visible, contact
 
 
 def detect_keypoints(world: SimWorld, camera: CameraSpec, points: np.ndarray, rng: np.random.Generator,
@@ -44,12 +53,14 @@ def detect_keypoints(world: SimWorld, camera: CameraSpec, points: np.ndarray, rn
     if rng.random() < noise.dropout_probability:
         return None
     uv, z = project(points, camera.intrinsics(), camera.T_cam_from_base())
-    visible = keypoint_visibility(world, camera, points)
+    visible, contact = keypoint_occlusion(world, camera, points, noise.contact_distance)
     in_image = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= camera.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= camera.height - 1)
-    sigma = np.where(visible, noise.pixel_sigma, noise.occluded_sigma)
+    sigma = np.where(visible, noise.pixel_sigma, np.where(contact, noise.contact_sigma, noise.occluded_sigma))
     uv_noisy = uv + rng.normal(0.0, 1.0, uv.shape) * sigma[:, None]
-    conf = np.where(visible, rng.uniform(*noise.visible_confidence, len(points)),
-                    rng.uniform(*noise.occluded_confidence, len(points)))
+    n = len(points)
+    conf = np.where(visible, rng.uniform(*noise.visible_confidence, n),
+                    np.where(contact, rng.uniform(*noise.contact_confidence, n),
+                             rng.uniform(*noise.occluded_confidence, n)))
     conf = np.where(in_image, conf, 0.0)
     uv_noisy[:, 0] = np.clip(uv_noisy[:, 0], 0, camera.width - 1)
     uv_noisy[:, 1] = np.clip(uv_noisy[:, 1], 0, camera.height - 1)

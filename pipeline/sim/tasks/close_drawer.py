@@ -1,4 +1,9 @@
-"""Close Drawer: push a cabinet's open drawer shut."""
+"""Close Drawer: push a cabinet's open drawer shut.
+
+The cabinet stands between the robot and the cameras with its drawer opening toward the cameras
+(+x), so both cameras see the hand at the drawer front; the gripper reaches over the cabinet and
+pushes the drawer back toward the robot (-x). `cabinet_xy` is the cabinet's front face.
+"""
 
 from __future__ import annotations
 
@@ -17,20 +22,21 @@ PUSH_Z = 0.1
 
 
 def _front_x(state: dict) -> float:
-    return float(state["cabinet_xy"][0]) - float(state["open"]) - 2 * FRONT_HALF[0]
+    """World x of the drawer panel's outer face."""
+    return float(state["cabinet_xy"][0]) + float(state["open"]) + 2 * FRONT_HALF[0]
 
 
 def _push(state: dict, rng: np.random.Generator, *, z: float = PUSH_Z, lateral: float = 0.0,
           rot=None, speed: float = 1.0) -> list[Waypoint]:
-    rot = top_down(np.pi) if rot is None else rot  # x_E = -x: fingers of the hand point at the drawer
+    rot = top_down(0.0) if rot is None else rot  # x_E = +x: the hand's fingers point at the drawer (-x)
     y = float(state["cabinet_xy"][1]) + lateral
-    x0 = _front_x(state) - 0.02
-    x1 = float(state["cabinet_xy"][0]) - 2 * FRONT_HALF[0] - 0.012
+    x0 = _front_x(state) + 0.02
+    x1 = float(state["cabinet_xy"][0]) + 2 * FRONT_HALF[0] + 0.012
     return [
-        Waypoint(pose([x0 - 0.05, y, z + 0.15], rot), 1.8 / speed, True),
-        Waypoint(pose([x0 - 0.01, y, z], rot), 0.9 / speed, True, hold=0.1),
-        Waypoint(pose([x1, y, z], rot), max(0.8, (x1 - x0) / 0.12) / speed, True, hold=0.2),
-        Waypoint(pose([x1 - 0.08, y, z + 0.08], rot), 0.8 / speed, True),
+        Waypoint(pose([x0 + 0.05, y, z + 0.15], rot), 1.8 / speed, True),
+        Waypoint(pose([x0 + 0.01, y, z], rot), 0.9 / speed, True, hold=0.1),
+        Waypoint(pose([x1, y, z], rot), max(0.8, (x0 - x1) / 0.12) / speed, True, hold=0.2),
+        Waypoint(pose([x1 + 0.08, y, z + 0.08], rot), 0.8 / speed, True),
     ]
 
 
@@ -40,7 +46,7 @@ def _fingertip_push(task: "CloseDrawer", state: dict, rng: np.random.Generator) 
 
 def _low_palm_push(task: "CloseDrawer", state: dict, rng: np.random.Generator) -> list[Waypoint]:
     """Pushes the drawer's bottom edge with the palm, fingers pointing down at the table."""
-    z_e = np.array([1.0, 0.0, 0.0])  # palm faces the drawer
+    z_e = np.array([-1.0, 0.0, 0.0])  # palm faces the drawer
     x_e = np.array([0.0, 0.0, 1.0])  # fingers (-x_E) point down
     y_e = np.cross(z_e, x_e)
     rot = np.stack([x_e, y_e, z_e], axis=1)
@@ -60,7 +66,7 @@ class CloseDrawer(Task):
     )
 
     def build(self, spec: mujoco.MjSpec) -> None:
-        cab = spec.worldbody.add_body(name="cabinet", mocap=True, pos=[0.62, 0.0, 0.0])
+        cab = spec.worldbody.add_body(name="cabinet", mocap=True, pos=[0.47, 0.0, 0.0], quat=[0.0, 0.0, 0.0, 1.0])
         color = [0.25, 0.55, 0.3, 1]
         box = mujoco.mjtGeom.mjGEOM_BOX
         kw = dict(type=box, rgba=color, contype=1, conaffinity=7)
@@ -84,15 +90,15 @@ class CloseDrawer(Task):
 
     def sample_state(self, rng: np.random.Generator, distribution: str) -> dict:
         if distribution == "narrow":
-            xy = [rng.uniform(0.6, 0.62), rng.uniform(-0.03, 0.03)]
+            xy = [rng.uniform(0.46, 0.48), rng.uniform(-0.03, 0.03)]
             opening = rng.uniform(0.12, 0.14)
         else:
-            xy = [rng.uniform(0.55, 0.66), rng.uniform(-0.2, 0.2)]
-            opening = rng.uniform(0.06, 0.18)
+            xy = [rng.uniform(0.42, 0.52), rng.uniform(-0.18, 0.18)]
+            opening = rng.uniform(0.06, 0.16)
         return {"cabinet_xy": [float(v) for v in xy], "open": float(opening)}
 
     def apply_state(self, world, state: dict) -> None:
-        set_mocap_body(world, "cabinet", [*state["cabinet_xy"], 0.0])
+        set_mocap_body(world, "cabinet", [*state["cabinet_xy"], 0.0], (0.0, 0.0, 0.0, 1.0))  # front faces +x
         adr = world.model.jnt_qposadr[world.model.joint("drawer_slide").id]
         world.data.qpos[adr] = state["open"]
         mujoco.mj_forward(world.model, world.data)

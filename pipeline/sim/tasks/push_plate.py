@@ -65,16 +65,19 @@ def _scoop_and_carry(task: "PushPlate", state: dict, rng: np.random.Generator) -
     y_e = np.cross(z_e, x_e)
     rot = np.stack([x_e, y_e, z_e], axis=1)
     under = start - d * (PLATE_RADIUS - 0.03)
-    lift_h = float(rng.uniform(0.08, 0.12))
+    # The stylized hand holds its pinch 5 cm in front of the palm: with the palm up, the grasp point
+    # sits 5 cm above the table so the palm slides along the table top under the rim.
+    scoop_h = 0.055
+    lift_h = scoop_h + float(rng.uniform(0.08, 0.12))
     return [
-        Waypoint(pose([*(start - d * (PLATE_RADIUS + 0.12)), 0.06], rot), 1.2, False),
-        Waypoint(pose([*(start - d * (PLATE_RADIUS + 0.05)), 0.004], rot), 0.8, False),
-        Waypoint(pose([*under, 0.004], rot), 0.6, True, hold=0.15, attach="plate"),
+        Waypoint(pose([*(start - d * (PLATE_RADIUS + 0.12)), scoop_h + 0.05], rot), 1.2, False),
+        Waypoint(pose([*(start - d * (PLATE_RADIUS + 0.05)), scoop_h], rot), 0.8, False),
+        Waypoint(pose([*under, scoop_h], rot), 0.6, True, hold=0.15, attach="plate"),
         Waypoint(pose([*under, lift_h], rot), 0.8, True),
         Waypoint(pose([*(TARGET - d * (PLATE_RADIUS - 0.03)), lift_h], rot), 1.2, True),
-        Waypoint(pose([*(TARGET - d * (PLATE_RADIUS - 0.03)), PLATE_HALF_HEIGHT + 0.002], rot), 0.8, True,
+        Waypoint(pose([*(TARGET - d * (PLATE_RADIUS - 0.03)), scoop_h], rot), 0.8, True,
                  hold=0.1, release="plate"),
-        Waypoint(pose([*(TARGET - d * (PLATE_RADIUS + 0.1)), 0.02], rot), 0.8, False),
+        Waypoint(pose([*(TARGET - d * (PLATE_RADIUS + 0.1)), scoop_h], rot), 0.8, False),
     ]
 
 
