@@ -9,7 +9,7 @@ import dagster as dg
 from dagster._core.storage.event_log.base import AssetRecordsFilter
 
 from assets_defs.executors import per_demo_execution
-from assets_defs.raw import RAW_KINDS, RawFolder, observation, scan_raw
+from assets_defs.raw import RAW_KINDS, RawFolder, new_tasks, observation, scan_raw, tasks
 from assets_defs.storage import RawData
 from pipeline.errors import DataError
 from pipeline.io import layout
@@ -25,8 +25,9 @@ def _calibration_ready(instance: dg.DagsterInstance, raw_root, demo_id: str) -> 
         session = layout.read_meta(raw_root, "human", demo_id).calibration
     except DataError:
         return True  # let the run fail on its own partition with the real message
-    return instance.get_latest_materialization_event(
-        dg.AssetKey("camera_rig"), partition=session) is not None
+    records = instance.fetch_materializations(
+        AssetRecordsFilter(asset_key=dg.AssetKey("camera_rig"), asset_partitions=[session]), limit=1).records
+    return bool(records)
 
 
 def evaluate_raw_sensor(instance: dg.DagsterInstance, raw_root, cursor: str | None,
@@ -42,6 +43,9 @@ def evaluate_raw_sensor(instance: dg.DagsterInstance, raw_root, cursor: str | No
     folders = scan_raw(raw_root, known, settle_seconds=settle_seconds)
     state = dict(known)
     partition_requests, events, runs = [], [], []
+    task_keys = new_tasks(instance, raw_root, folders)
+    if task_keys:
+        partition_requests.append(tasks.build_add_request(task_keys))
     for kind in RAW_KINDS:
         existing = set(instance.get_dynamic_partitions(kind.partitions_def.name))
         mine: list[RawFolder] = [f for f in folders if f.kind is kind]
@@ -77,9 +81,10 @@ def build_raw_sensor(jobs: Sequence[dg.UnresolvedAssetJobDefinition]) -> dg.Sens
 
 
 def per_demo_updates_since(instance: dg.DagsterInstance, leaf_keys: Sequence[dg.AssetKey],
-                           fan_in_key: dg.AssetKey) -> tuple[int, int]:
-    """(number of per-demo leaf materializations after the last fan-in materialization, newest storage id)."""
-    last = instance.fetch_materializations(AssetRecordsFilter(asset_key=fan_in_key), limit=1).records
+                           fan_in_key: dg.AssetKey, task: str | None = None) -> tuple[int, int]:
+    """(per-demo leaf materializations after the last fan-in materialization [of `task`], newest storage id)."""
+    last = instance.fetch_materializations(
+        AssetRecordsFilter(asset_key=fan_in_key, asset_partitions=[task] if task else None), limit=1).records
     after = last[0].storage_id if last else None
     count, newest = 0, after or 0
     for key in leaf_keys:
@@ -98,11 +103,14 @@ def per_demo_updates_since(instance: dg.DagsterInstance, leaf_keys: Sequence[dg.
 def build_retrain_schedule(training_job: dg.UnresolvedAssetJobDefinition, leaf_keys: Sequence[dg.AssetKey],
                            fan_in_key: dg.AssetKey) -> dg.ScheduleDefinition:
     @dg.schedule(name="retrain_schedule", job=training_job, cron_schedule=RETRAIN_CRON,
-                 description="Retrains the fan-in assets when new demos arrived since the last training.")
+                 description="Retrains each task's fan-in assets when demos arrived since its last training.")
     def retrain_schedule(context: dg.ScheduleEvaluationContext):
-        count, newest = per_demo_updates_since(context.instance, leaf_keys, fan_in_key)
-        if count == 0:
-            return dg.SkipReason("no per-demo materializations since the last training run")
-        return dg.RunRequest(run_key=f"retrain-after-{newest}", tags={"xdiff/new_demo_outputs": str(count)})
+        requests = []
+        for task in context.instance.get_dynamic_partitions(tasks.name):
+            count, newest = per_demo_updates_since(context.instance, leaf_keys, fan_in_key, task)
+            if count:
+                requests.append(dg.RunRequest(partition_key=task, run_key=f"retrain-{task}-after-{newest}",
+                                              tags={"xdiff/new_demo_outputs": str(count)}))
+        return requests or dg.SkipReason("no per-demo materializations since the last training run")
 
     return retrain_schedule

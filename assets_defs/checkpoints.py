@@ -37,6 +37,9 @@ def _tensor_dict(values: Mapping[str, Any], what: str) -> dict[str, Any]:
         raise TypeError(f"{what}: pass model.state_dict(), never the model object")
     out = {}
     for key, value in values.items():
+        if isinstance(value, Mapping):  # nested (e.g. a normalizer's obs/action parts): dotted keys
+            out.update({f"{key}.{k}": v for k, v in _tensor_dict(value, f"{what}[{key!r}]").items()})
+            continue
         if isinstance(value, np.ndarray):
             value = torch.from_numpy(value)
         if isinstance(value, (int, float)):
@@ -44,6 +47,18 @@ def _tensor_dict(values: Mapping[str, Any], what: str) -> dict[str, Any]:
         if not isinstance(value, torch.Tensor):
             raise TypeError(f"{what}[{key!r}] is {type(value).__name__}, expected a tensor")
         out[str(key)] = value.detach().cpu()
+    return out
+
+
+def unflatten(values: Mapping[str, Any]) -> dict[str, Any]:
+    """Inverse of the dotted-key flattening: {"action.scale": t} -> {"action": {"scale": t}}."""
+    out: dict[str, Any] = {}
+    for key, value in values.items():
+        *parents, leaf = key.split(".")
+        node = out
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
     return out
 
 
@@ -81,18 +96,23 @@ def load_checkpoint(folder: UPath) -> Checkpoint:
 
 
 class CheckpointIOManager(dg.ConfigurableIOManager):
-    """Stores `Checkpoint` outputs under <base_path>/<asset>/{weights.pt,config.json}."""
+    """Stores `Checkpoint` outputs under <base_path>/<asset>[/<partition>]/{weights.pt,config.json}."""
 
     base_path: str = default_outputs_root()
 
-    def _folder(self, key: dg.AssetKey) -> UPath:
-        return UPath(self.base_path).joinpath(*key.path)
+    def folder(self, key: dg.AssetKey, partition: str | None = None) -> UPath:
+        """<base>/<asset>/ or, for a partitioned asset, <base>/<asset>/<partition>/."""
+        path = UPath(self.base_path).joinpath(*key.path)
+        return path / partition if partition is not None else path
+
+    def _context_folder(self, context: dg.OutputContext | dg.InputContext) -> UPath:
+        return self.folder(context.asset_key, context.asset_partition_key if context.has_asset_partitions else None)
 
     def handle_output(self, context: dg.OutputContext, obj: Checkpoint) -> None:
         if not isinstance(obj, Checkpoint):
             raise TypeError(f"{context.asset_key.to_user_string()}: expected a Checkpoint, got "
                             f"{type(obj).__name__}")
-        context.add_output_metadata(save_checkpoint(self._folder(context.asset_key), obj))
+        context.add_output_metadata(save_checkpoint(self._context_folder(context), obj))
 
     def load_input(self, context: dg.InputContext) -> Checkpoint:
-        return load_checkpoint(self._folder(context.asset_key))
+        return load_checkpoint(self._context_folder(context))

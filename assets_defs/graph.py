@@ -10,7 +10,8 @@ import dagster as dg
 from assets_defs.automation import build_raw_sensor, build_retrain_schedule
 from assets_defs.checkpoints import CheckpointIOManager
 from assets_defs.executors import per_demo_execution, per_demo_executor, training_executor
-from assets_defs.raw import KIND_BY_NAME, raw_source_specs
+from assets_defs.raw import raw_source_specs
+from assets_defs.settings import TrainingSettings
 from assets_defs.storage import OutputStore, ParquetJsonIOManager, RawData
 
 STAGE_MODULES = (
@@ -60,8 +61,8 @@ def build_definitions() -> tuple[dg.Definitions, Graph]:
                       all(g == group for g in a.group_names_by_key.values()) for k in a.keys]
         if group_keys:
             graph.jobs[job_name] = dg.define_asset_job(
-                job_name, selection=dg.AssetSelection.assets(*group_keys),
-                partitions_def=KIND_BY_NAME[group].partitions_def, executor_def=per_demo_executor,
+                job_name, selection=dg.AssetSelection.assets(*group_keys), executor_def=per_demo_executor,
+                tags={"xdiff/kind": "per_demo"},
                 config=per_demo_execution())
     training_keys = [k for a in graph.assets if set(a.group_names_by_key.values()) == {"training"}
                      for k in a.keys]
@@ -71,7 +72,8 @@ def build_definitions() -> tuple[dg.Definitions, Graph]:
         sensors.append(build_raw_sensor(per_demo_jobs))
     if training_keys:
         graph.jobs[TRAINING_JOB] = dg.define_asset_job(
-            TRAINING_JOB, selection=dg.AssetSelection.assets(*training_keys), executor_def=training_executor)
+            TRAINING_JOB, selection=dg.AssetSelection.assets(*training_keys), executor_def=training_executor,
+            tags={"xdiff/kind": "training"})
         leaves = [dg.AssetKey(k) for k in PER_DEMO_LEAVES if dg.AssetKey(k) in keys]
         if dg.AssetKey(FAN_IN_ROOT) in keys and leaves:
             schedules.append(build_retrain_schedule(graph.jobs[TRAINING_JOB], leaves, dg.AssetKey(FAN_IN_ROOT)))
@@ -85,6 +87,7 @@ def build_definitions() -> tuple[dg.Definitions, Graph]:
             "store": OutputStore(),
             "io_manager": ParquetJsonIOManager(),
             "checkpoint_io_manager": CheckpointIOManager(),
+            "training": TrainingSettings(),
         },
     )
     return defs, graph

@@ -12,6 +12,12 @@ import time
 from pathlib import Path
 
 
+# Training budget sized so the whole main job fits in 15 minutes on 2 cores; the paper-scale
+# budgets are the TrainingSettings defaults (UI / `xdiff bench paper`).
+MAIN_JOB_TRAINING = {"classifier_steps": 400, "policy_steps": 250, "batch_size": 64,
+                     "unet_down_dims": [32, 64, 128], "classifier_hidden_dims": [128, 128]}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path, default=Path("data"), help="data root (raw/, truth/, outputs/)")
@@ -35,7 +41,7 @@ def main() -> None:
     from assets_defs.run import materialize_all
 
     print("[2/3] materializing the asset graph into", data / "dagster_home", flush=True)
-    result = materialize_all(data / "raw", data / "outputs", data / "dagster_home")
+    result = materialize_all(data / "raw", data / "outputs", data / "dagster_home", training=MAIN_JOB_TRAINING)
     print(result.table())
 
     print("[3/3] results (numeric metadata of each asset's latest materialization)")

@@ -24,6 +24,8 @@ DATA_VERSION_TAG = "dagster/data_version"
 calibration_sessions = dg.DynamicPartitionsDefinition(name="calibration_sessions")
 human_demos = dg.DynamicPartitionsDefinition(name="human_demos")
 robot_demos = dg.DynamicPartitionsDefinition(name="robot_demos")
+# Tasks seen in demo meta.json files: the fan-in training assets are partitioned by task.
+tasks = dg.DynamicPartitionsDefinition(name="tasks")
 
 
 def _list_sessions(raw_root: Path) -> list[str]:
@@ -119,6 +121,21 @@ def scan_raw(raw_root: str | Path, known: dict[str, list[str]] | None = None,
     return found
 
 
+def demo_task(raw_root: str | Path, folder: RawFolder) -> str | None:
+    """The task named in a demo's meta.json (None for calibration sessions or unreadable metadata)."""
+    if folder.kind.name == "calibration":
+        return None
+    try:
+        return layout.read_meta(raw_root, folder.kind.name, folder.key).task
+    except DataError:
+        return None  # the demo's own run reports the problem
+
+
+def new_tasks(instance: dg.DagsterInstance, raw_root: str | Path, folders: Iterable[RawFolder]) -> list[str]:
+    found = {t for f in folders if (t := demo_task(raw_root, f))}
+    return sorted(found - set(instance.get_dynamic_partitions(tasks.name)))
+
+
 def observation(folder: RawFolder) -> dg.AssetObservation:
     return dg.AssetObservation(
         asset_key=folder.kind.source_key,
@@ -140,13 +157,16 @@ def latest_observed_versions(instance: dg.DagsterInstance, kind: RawKind) -> dic
     return out
 
 
-def register_raw(instance: dg.DagsterInstance, folders: Iterable[RawFolder]) -> list[RawFolder]:
+def register_raw(instance: dg.DagsterInstance, folders: Iterable[RawFolder],
+                 raw_root: str | Path | None = None) -> list[RawFolder]:
     """Add missing partitions and record new content hashes directly on `instance`.
 
     Used by `run.materialize_all` (outside a sensor). Returns the folders that were new or changed.
     """
     changed = []
     folders = list(folders)
+    if raw_root is not None and (task_keys := new_tasks(instance, raw_root, folders)):
+        instance.add_dynamic_partitions(tasks.name, task_keys)
     for kind in RAW_KINDS:
         mine = [f for f in folders if f.kind is kind]
         existing = set(instance.get_dynamic_partitions(kind.partitions_def.name))

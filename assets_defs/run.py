@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import time
 from collections import defaultdict
-from concurrent.futures import ThreadPoolExecutor
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable
@@ -25,7 +26,7 @@ from dagster._time import get_current_datetime
 
 from assets_defs.executors import CPU_COUNT, per_demo_execution
 from assets_defs.paths import run_config_for
-from assets_defs.raw import KIND_BY_NAME, register_raw, scan_raw
+from assets_defs.raw import register_raw, scan_raw
 
 
 def _job(name: str) -> dg.JobDefinition:
@@ -53,6 +54,8 @@ def training_job() -> dg.JobDefinition:
 
 _BUILDERS = {f.__name__: f for f in (calibration_job, human_demo_job, robot_demo_job, training_job)}
 _JOB_KIND = {"calibration_job": "calibration", "human_demo_job": "human", "robot_demo_job": "robot"}
+_JOB_PARTITIONS = {"calibration_job": "calibration_sessions", "human_demo_job": "human_demos",
+                   "robot_demo_job": "robot_demos", "training_job": "tasks"}
 # Calibration first (human demos need the rig), then every demo, then the fan-in training chain.
 PHASES = (("calibration", ("calibration_job",)), ("demos", ("robot_demo_job", "human_demo_job")),
           ("training", ("training_job",)))
@@ -127,6 +130,15 @@ def unsynced_plan(instance: dg.DagsterInstance, asset_graph, job_keys: Iterable[
     return plan
 
 
+def _error_text(error) -> str:
+    """The user-facing message: the innermost cause of Dagster's wrapper errors."""
+    if error is None:
+        return "failed"
+    while error.cause is not None and "Error occurred while executing" in error.message:
+        error = error.cause
+    return error.message.strip()
+
+
 def _outcome(instance: dg.DagsterInstance, job: str, partition: str | None, assets: list[dg.AssetKey],
              result) -> RunOutcome:
     starts: dict[str, float] = {}
@@ -140,8 +152,14 @@ def _outcome(instance: dg.DagsterInstance, job: str, partition: str | None, asse
         elif event.event_type == DagsterEventType.STEP_SUCCESS and event.step_key in starts:
             outcome.step_seconds[event.step_key] = record.timestamp - starts[event.step_key]
         elif event.event_type == DagsterEventType.STEP_FAILURE:
-            error = event.step_failure_data.error
-            outcome.errors.append(f"{event.step_key}: {error.message.strip() if error else 'failed'}")
+            outcome.errors.append(f"{event.step_key}: {_error_text(event.step_failure_data.error)}")
+    if not result.success and not outcome.errors:  # failed outside any step (e.g. executor start-up)
+        for record in instance.all_logs(result.run_id, of_type={DagsterEventType.RUN_FAILURE,
+                                                                  DagsterEventType.ENGINE_EVENT}):
+            error = getattr(record.dagster_event.event_specific_data, "error", None)
+            if error is not None:
+                outcome.errors.append(_error_text(error))
+        outcome.errors = outcome.errors or ["run failed"]
     return outcome
 
 
@@ -155,31 +173,71 @@ def _execute(instance: dg.DagsterInstance, job: str, partition: str | None, asse
         return _outcome(instance, job, partition, assets, result)
 
 
+def _execute_in_worker(instance_ref, job: str, partition: str | None, assets: list[str],
+                       run_config: dict) -> RunOutcome:
+    """One run in a pool process. Runs are never started from several threads of one process:
+    Dagster reconfigures `logging` per run, which deadlocks against another run's log calls."""
+    with dg.DagsterInstance.from_ref(instance_ref) as instance:
+        return _execute(instance, job, partition, [dg.AssetKey.from_user_string(a) for a in assets], run_config)
+
+
 def materialize_all(raw_root: str | Path, outputs_root: str | Path, dagster_home: str | Path | None = None, *,
-                    instance: dg.DagsterInstance | None = None, in_process: bool = False,
-                    parallel_runs: int | None = None, log: Callable[[str], None] = print) -> Summary:
+                    instance: dg.DagsterInstance | None = None, mode: str = "multiprocess",
+                    parallel_runs: int | None = None, training: dict | None = None,
+                    log: Callable[[str], None] = print) -> Summary:
     """Register raw folders, then run every unsynced partition and the fan-in chain.
 
     `dagster_home` is the persistent instance (the one `make ui` shows); or pass `instance`.
-    `in_process` runs per-demo steps in this process (tests); otherwise each per-demo run uses the
-    multiprocess executor, and up to `parallel_runs` (default: CPU count) demo runs go at once.
+    `mode`:
+      "multiprocess" (default) up to `parallel_runs` (default: CPU count) per-demo runs at once,
+                     each in a pool process, each step in its own process (multiprocess executor);
+      "pool"         the same pool of runs, steps in-process (less start-up cost per step);
+      "in_process"   everything in this process, one run after another (tests).
+    Callers of the first two need an `if __name__ == "__main__":` guard (forked workers).
+    `training` overrides TrainingSettings (classifier_steps, policy_steps, batch_size, ...).
     Returns a Summary with per-run outcomes and per-stage wall times; failures do not raise.
     """
+    if mode not in ("multiprocess", "pool", "in_process"):
+        raise ValueError(f"unknown mode {mode!r}")
+    if instance is not None:
+        return _materialize(instance, raw_root, outputs_root, mode, parallel_runs, training, log)
+    if dagster_home is None:
+        raise ValueError("pass dagster_home or instance")
+    Path(dagster_home).mkdir(parents=True, exist_ok=True)
+    config_file = Path(dagster_home) / "dagster.yaml"
+    if not config_file.exists():  # the embedded SQLite instance `make ui` shows; deploy.md for more
+        config_file.write_text("# Embedded SQLite storage in this folder (see docs/deploy.md to scale out).\n"
+                               "telemetry:\n  enabled: false\n")
+    with dg.DagsterInstance.from_config(str(Path(dagster_home).resolve())) as owned:
+        return _materialize(owned, raw_root, outputs_root, mode, parallel_runs, training, log)
+
+
+def _materialize(instance, raw_root, outputs_root, mode, parallel_runs, training, log) -> Summary:
     from assets_defs.definitions import defs, graph
 
     started = time.perf_counter()
     raw_root, outputs_root = Path(raw_root).resolve(), Path(outputs_root).resolve()
-    if instance is None:
-        if dagster_home is None:
-            raise ValueError("pass dagster_home or instance")
-        Path(dagster_home).mkdir(parents=True, exist_ok=True)
-        instance = dg.DagsterInstance.from_config(str(Path(dagster_home).resolve()))
     summary = Summary(missing_stages=dict(graph.missing))
-    changed = register_raw(instance, scan_raw(raw_root))
+    changed = register_raw(instance, scan_raw(raw_root), raw_root)
     log(f"raw folders new or changed since last registration: {len(changed)}")
     asset_graph = defs.resolve_asset_graph()
-    base_config = run_config_for(raw_root, outputs_root)
+    base_config = run_config_for(raw_root, outputs_root, training)
     workers = max(1, parallel_runs or CPU_COUNT)
+    pool = None
+    if mode != "in_process":  # pool workers fork from a server that has imported the definitions once
+        context = multiprocessing.get_context("forkserver")
+        context.set_forkserver_preload(["assets_defs.definitions"])
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=context)
+    try:
+        _run_phases(instance, defs, graph, asset_graph, base_config, mode != "multiprocess", pool, summary, log)
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    summary.total_seconds = time.perf_counter() - started
+    return summary
+
+
+def _run_phases(instance, defs, graph, asset_graph, base_config, steps_in_process, pool, summary, log) -> None:
     for phase, job_names in PHASES:
         phase_start = time.perf_counter()
         work = []
@@ -188,22 +246,24 @@ def materialize_all(raw_root: str | Path, outputs_root: str | Path, dagster_home
                 continue
             job_keys = graph.jobs[job_name].selection.resolve(asset_graph)
             kind = _JOB_KIND.get(job_name)
-            partitions = instance.get_dynamic_partitions(KIND_BY_NAME[kind].partitions_def.name) \
-                if kind else [None]
-            config = {**base_config, **(per_demo_execution(in_process) if kind else {})}
+            partitions = instance.get_dynamic_partitions(_JOB_PARTITIONS[job_name])
+            config = {**base_config, **(per_demo_execution(steps_in_process) if kind else {})}
             for partition, assets in unsynced_plan(instance, asset_graph, job_keys, partitions).items():
                 work.append((job_name, partition, assets, config))
         if not work:
             summary.phase_seconds[phase] = 0.0
             continue
         log(f"phase {phase}: {len(work)} run(s)")
-        pool_size = 1 if in_process or phase == "training" else workers
-        with ThreadPoolExecutor(max_workers=pool_size) as pool:
-            outcomes = list(pool.map(lambda w: _execute(instance, *w), work))
+        # Training (in-process executor) and single runs go here; a pool only pays off for several.
+        if pool is None or phase == "training" or len(work) == 1:
+            outcomes = [_execute(instance, *w) for w in work]
+        else:
+            ref = instance.get_ref()
+            futures = [pool.submit(_execute_in_worker, ref, job, partition, [a.to_user_string() for a in assets],
+                                   config) for job, partition, assets, config in work]
+            outcomes = [f.result() for f in futures]
         summary.runs.extend(outcomes)
         summary.phase_seconds[phase] = time.perf_counter() - phase_start
         for o in outcomes:
             if not o.success:
                 log(f"  failed: {o.job}[{o.partition}]: {' | '.join(o.errors)[:300]}")
-    summary.total_seconds = time.perf_counter() - started
-    return summary

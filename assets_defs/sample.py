@@ -1,8 +1,9 @@
-"""Tiny raw trees for tests and the benchmark.
+"""Tiny raw trees for tests and the benchmark, in docs/data-format.md v1.
 
-Prefers the simulator (`pipeline.sim.generate`, when it exists); otherwise builds a raw tree from
-the geometry stage's synthetic helpers (checkerboard captures, projected hand keypoints) plus
-straight-line robot episodes, all in docs/data-format.md v1.
+Built from the geometry stage's synthetic helpers (rendered checkerboard captures, projected
+hand keypoints with noise) plus smooth robot episodes with logged TCP poses: a few seconds to
+write, every hand fully visible, so every stage has work to do. The simulator
+(`xdiff sim generate`) is the realistic source; `bench/incremental.py --source sim` uses it.
 """
 
 from __future__ import annotations
@@ -12,11 +13,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pipeline.io import atomic
+from pipeline.io import atomic, layout
 from pipeline.io.layout import write_meta
 
 SESSION = "calib_000"
 TASK = "push_plate"
+SCENE = {"plate_xy": [0.5, 0.0]}  # initial object layout the feasibility replay starts from
 
 
 def write_calibration(raw_root: Path, session: str = SESSION, num_views: int = 8, seed: int = 0) -> dict:
@@ -36,10 +38,12 @@ def write_human(raw_root: Path, demo_id: str, cams: dict, seed: int, num_frames:
     R, wrist, aperture = syn.hand_track(num_frames, rng)
     records = syn.observe_keypoints(cams, syn.hand_keypoints(R, wrist, aperture), noise_px=0.5, rng=rng)
     syn.write_human_demo(raw_root, demo_id, records, task=TASK, calibration=session)
+    meta = layout.read_meta(raw_root, "human", demo_id).raw
+    write_meta(raw_root, {**{k: v for k, v in meta.items() if k != "format_version"}, "scene": SCENE})
 
 
 def write_robot(raw_root: Path, demo_id: str, seed: int, num_frames: int = 40, fps: float = 10.0,
-                session: str = SESSION) -> None:
+                session: str = SESSION, task: str = TASK) -> None:
     rng = np.random.default_rng(seed)
     s = np.linspace(0.0, 1.0, num_frames)
     start = np.array([0.35, -0.15, 0.25]) + rng.uniform(-0.03, 0.03, 3)
@@ -57,8 +61,8 @@ def write_robot(raw_root: Path, demo_id: str, seed: int, num_frames: int = 40, f
         frame[f"ee_pos_{axis}"] = pos[:, k]
     for k, (axis, value) in enumerate(zip("wxyz", (0.0, 1.0, 0.0, 0.0))):  # TCP pointing down
         frame[f"ee_quat_{axis}"] = value
-    write_meta(raw_root, {"demo_id": demo_id, "embodiment": "robot", "task": TASK, "calibration": session,
-                          "cameras": ["cam0", "cam1"], "fps": fps, "num_frames": num_frames,
+    write_meta(raw_root, {"demo_id": demo_id, "embodiment": "robot", "task": task, "calibration": session,
+                          "cameras": ["cam0", "cam1"], "fps": fps, "num_frames": num_frames, "scene": SCENE,
                           "robot": {"urdf": "example-robot-data:panda", "ee_frame": "panda_hand_tcp"}})
     atomic.write_parquet(Path(raw_root) / "robot" / demo_id / "episode.parquet", frame)
 

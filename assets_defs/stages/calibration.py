@@ -6,9 +6,10 @@ import matplotlib.pyplot as plt
 
 from assets_defs.plots import plot_metadata
 from assets_defs.raw import calibration_sessions
-from assets_defs.stages.common import check_result, data_errors_as_failures
+from assets_defs.stages.common import check_result, data_errors_as_failures, raw_data_version
 from assets_defs.storage import OutputStore, RawData
 from pipeline.geometry.calibration import CalibrationConfig, calibrate_session
+from pipeline.io.layout import calibration_dir
 
 MAX_RMS_PX = 1.0  # reprojection error above this means the rig would corrupt every 3D stage
 
@@ -41,7 +42,8 @@ def camera_rig(context: dg.AssetExecutionContext, raw: RawData, store: OutputSto
         result = calibrate_session(raw.path(), context.partition_key, CalibrationConfig())
     rig = result.rig.to_json()
     rms = {c: float(m.camera.rms_px) for c, m in result.per_camera.items()}
-    yield dg.Output(rig, metadata={
+    version = raw_data_version(context, calibration_dir(raw.path(), context.partition_key))
+    yield dg.Output(rig, data_version=version, metadata={
         "cameras": len(rig["cameras"]),
         "max_rms_px": max(rms.values()),
         "rms_px": dg.MetadataValue.json(rms),

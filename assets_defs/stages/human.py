@@ -1,5 +1,7 @@
 """Per human demo: keypoints_2d -> keypoints_3d -> retargeted_trajectory -> feasibility_replay."""
 
+import hashlib
+
 import dagster as dg
 import matplotlib.pyplot as plt
 import numpy as np
@@ -7,13 +9,13 @@ import pandas as pd
 
 from assets_defs.plots import plot_metadata
 from assets_defs.raw import human_demos
-from assets_defs.stages.common import ALL_SESSIONS, check_result, data_errors_as_failures
-from assets_defs.stages.quality import (MAX_EE_SPEED_M_S, MIN_KEYPOINT_COVERAGE, keypoint_coverage,
+from assets_defs.stages.common import ALL_SESSIONS, check_result, data_errors_as_failures, raw_data_version
+from assets_defs.stages.quality import (MAX_EE_SPEED_M_S, MAX_NON_FINITE, MIN_KEYPOINT_COVERAGE, keypoint_coverage,
                                         trajectory_ok, trajectory_problems)
 from assets_defs.storage import OutputStore, RawData
 from pipeline.geometry.keypoints import IngestConfig, ingest_demo
 from pipeline.geometry.rig import rig_from_json
-from pipeline.io.layout import read_meta
+from pipeline.io.layout import demo_dir, read_meta
 
 MISSING: dict[str, str] = {}
 ASSETS: list = []
@@ -52,8 +54,11 @@ def keypoints_2d(context: dg.AssetExecutionContext, raw: RawData, store: OutputS
     with data_errors_as_failures():
         table = ingest_demo(raw.path(), demo, sizes, IngestConfig(), meta=meta)
     coverage = keypoint_coverage(table, meta.cameras, meta.num_frames)
-    yield dg.Output(table, metadata={"coverage": dg.MetadataValue.json(coverage),
-                                     "mean_confidence": float(table["confidence"].mean())})
+    rig_bytes = store.asset_path("camera_rig", meta.calibration, ".json").read_bytes()
+    version = raw_data_version(context, demo_dir(raw.path(), "human", demo), hashlib.sha256(rig_bytes).hexdigest())
+    yield dg.Output(table, data_version=version,
+                    metadata={"coverage": dg.MetadataValue.json(coverage),
+                              "mean_confidence": float(table["confidence"].mean())})
     worst = min(coverage.values())
     yield check_result("keypoint_coverage", worst >= MIN_KEYPOINT_COVERAGE, worst_camera_coverage=worst,
                        threshold=MIN_KEYPOINT_COVERAGE)
@@ -117,7 +122,8 @@ else:
     @dg.asset(
         partitions_def=human_demos, group_name="human", code_version="retarget-v1", kinds={"pandas", "parquet"},
         check_specs=[dg.AssetCheckSpec("trajectory_jumps", asset="retargeted_trajectory", blocking=True,
-                                       description=f"finite poses, TCP speed <= {MAX_EE_SPEED_M_S} m/s")],
+                                       description=f"<= {MAX_NON_FINITE:.0%} frames without a pose, "
+                                                   f"TCP speed <= {MAX_EE_SPEED_M_S} m/s")],
     )
     def retargeted_trajectory(context: dg.AssetExecutionContext, keypoints_3d: pd.DataFrame, raw: RawData,
                               store: OutputStore):
@@ -133,3 +139,35 @@ else:
                            max_allowed_speed_m_s=MAX_EE_SPEED_M_S)
 
     ASSETS.append(retargeted_trajectory)
+
+try:
+    from pipeline.geometry.feasibility import FeasibilityConfig, replay_trajectory
+    if "retargeted_trajectory" in MISSING:
+        raise ImportError("needs retargeted_trajectory")
+except ImportError as exc:
+    MISSING["feasibility_replay"] = str(exc)
+else:
+    @dg.asset(
+        partitions_def=human_demos, group_name="human", code_version="feasibility-v1", kinds={"mujoco", "parquet"},
+    )
+    def feasibility_replay(context: dg.AssetExecutionContext, retargeted_trajectory: pd.DataFrame,
+                           raw: RawData) -> dg.Output:
+        """Replay of the retargeted trajectory on the simulated Panda: feasible or not, and why."""
+        meta = _meta(raw, context.partition_key)
+        scene = meta.raw.get("scene")
+        if not isinstance(scene, dict):
+            raise dg.Failure(description=f"the scene layout the replay starts from is missing "
+                                         f"[demo={meta.demo_id}, file={raw.path() / 'human' / meta.demo_id / 'meta.json'}, "
+                                         f"field=scene]")
+        with data_errors_as_failures():
+            result = replay_trajectory(retargeted_trajectory, meta.task, scene, FeasibilityConfig())
+        row = pd.DataFrame([{"demo": result.demo, "feasible": bool(result.feasible),
+                             "failure_reason": result.failure_reason or "",
+                             "tracking_error_mean_m": result.tracking_error_mean_m,
+                             "tracking_error_max_m": result.tracking_error_max_m,
+                             "missing_fraction": result.missing_fraction}])
+        return dg.Output(row, metadata={"feasible": bool(result.feasible),
+                                        "failure_reason": result.failure_reason or "",
+                                        "tracking_error_max_m": float(result.tracking_error_max_m)})
+
+    ASSETS.append(feasibility_replay)

@@ -9,6 +9,7 @@ from pipeline.schema import EE_POS
 
 MAX_EE_SPEED_M_S = 2.0  # faster than a Panda's TCP can move: a tracking or retargeting glitch
 MIN_KEYPOINT_COVERAGE = 0.5  # share of frames with a detected hand, in the worst camera
+MAX_NON_FINITE = 0.25  # frames without a pose (long keypoint gaps); the feasibility replay's own limit
 
 
 def keypoint_coverage(keypoints: pd.DataFrame, cameras, num_frames: int) -> dict[str, float]:
@@ -36,4 +37,19 @@ def trajectory_problems(trajectory: pd.DataFrame, fps: float | None = None) -> d
 
 
 def trajectory_ok(problems: dict[str, float]) -> bool:
-    return problems["non_finite_fraction"] == 0.0 and problems["max_speed_m_s"] <= MAX_EE_SPEED_M_S
+    return problems["non_finite_fraction"] <= MAX_NON_FINITE and problems["max_speed_m_s"] <= MAX_EE_SPEED_M_S
+
+
+def longest_finite_run(trajectory: pd.DataFrame, columns) -> pd.DataFrame:
+    """The longest run of consecutive frames whose `columns` are all finite (chunks must not span gaps)."""
+    ordered = trajectory.sort_values("frame")
+    finite = np.isfinite(ordered[list(columns)].to_numpy(float)).all(axis=1)
+    best, best_len, start = (0, 0), 0, None
+    for i, ok in enumerate([*finite, False]):
+        if ok and start is None:
+            start = i
+        elif not ok and start is not None:
+            if i - start > best_len:
+                best, best_len = (start, i), i - start
+            start = None
+    return ordered.iloc[best[0]:best[1]]

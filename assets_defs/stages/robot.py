@@ -5,11 +5,11 @@ import matplotlib.pyplot as plt
 
 from assets_defs.plots import plot_metadata
 from assets_defs.raw import robot_demos
-from assets_defs.stages.common import check_result, data_errors_as_failures
+from assets_defs.stages.common import check_result, data_errors_as_failures, raw_data_version
 from assets_defs.stages.quality import MAX_EE_SPEED_M_S, trajectory_ok, trajectory_problems
 from assets_defs.storage import OutputStore, RawData
 from pipeline.geometry.retarget import RobotConfig, robot_trajectory as unify_robot_episode
-from pipeline.io.layout import read_meta, read_robot_episode
+from pipeline.io.layout import demo_dir, read_meta, read_robot_episode
 
 MISSING: dict[str, str] = {}
 
@@ -37,7 +37,8 @@ def robot_trajectory(context: dg.AssetExecutionContext, raw: RawData, store: Out
         meta = read_meta(raw.path(), "robot", demo)
         traj = unify_robot_episode(read_robot_episode(raw.path(), demo), meta, RobotConfig())
     problems = trajectory_problems(traj, meta.fps)
-    yield dg.Output(traj, metadata={**problems, **plot_metadata(_trajectory_figure(traj),
+    version = raw_data_version(context, demo_dir(raw.path(), "robot", demo))
+    yield dg.Output(traj, data_version=version, metadata={**problems, **plot_metadata(_trajectory_figure(traj),
                                                                 f"robot_trajectory/{demo}", store)})
     yield check_result("trajectory_jumps", trajectory_ok(problems), **problems,
                        max_allowed_speed_m_s=MAX_EE_SPEED_M_S)

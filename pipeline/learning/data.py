@@ -114,9 +114,10 @@ def keypoint_state(frame: pd.DataFrame) -> tuple[np.ndarray, list[str]]:
     """
     from scipy.spatial.transform import Rotation
 
-    pos = frame[EE_POS].to_numpy(np.float64)
-    rot = Rotation.from_rotvec(frame[EE_ROTVEC].to_numpy(np.float64)).as_matrix()
-    grip = frame[GRIPPER].to_numpy(np.float64)
+    # pandas 3 hands out read-only views; scipy's Cython rotation code needs writable buffers.
+    pos = np.array(frame[EE_POS].to_numpy(np.float64))
+    rot = Rotation.from_rotvec(np.array(frame[EE_ROTVEC].to_numpy(np.float64))).as_matrix()
+    grip = np.array(frame[GRIPPER].to_numpy(np.float64))
     half = 0.5 * FINGER_OPEN_WIDTH * (1.0 - grip)
     y_axis = rot[:, :, 1]
     tip_a = pos + half[:, None] * y_axis

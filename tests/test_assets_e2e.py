@@ -1,0 +1,200 @@
+"""End to end on a temporary instance: full materialization, incremental reruns, bad-demo isolation."""
+
+import json
+import os
+import shutil
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+import dagster as dg  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+import pytest  # noqa: E402
+from dagster._core.storage.event_log.base import AssetRecordsFilter  # noqa: E402
+
+from upath import UPath  # noqa: E402
+
+from assets_defs import sample  # noqa: E402
+from assets_defs.checkpoints import load_checkpoint  # noqa: E402
+from assets_defs.definitions import defs, graph  # noqa: E402
+from assets_defs.run import materialize_all, unsynced_plan  # noqa: E402
+from assets_defs.stages.training import policy_from_checkpoint  # noqa: E402
+
+TINY = dict(classifier_steps=40, policy_steps=2, batch_size=16, kstar_draws=1, unet_down_dims=[16, 32],
+            classifier_hidden_dims=[32, 32], min_classifier_accuracy=0.0, torch_threads=1)
+HUMAN_CHAIN = ["keypoints_2d", "keypoints_3d", "retargeted_trajectory", "feasibility_replay"]
+FAN_IN = ["training_chunks", "embodiment_classifier", "kstar_annotations", "policy_robot_only", "policy_naive",
+          "policy_filtered", "policy_xdiffusion", "policy_demodiffusion",
+          "training_chunks_keypoints", "policy_pointpolicy"]
+FAN_IN = [a for a in FAN_IN if a not in graph.missing]  # pointpolicy waits for keypoint_state to work
+ALL_KEYS = sorted(defs.resolve_asset_graph().materializable_asset_keys, key=lambda k: k.to_user_string())
+
+
+def _run(world, **kw):
+    return materialize_all(world / "raw", world / "out", world / "home", mode="in_process", training=TINY,
+                           log=lambda _: None, **kw)
+
+
+def _materialized_since(world, after_id):
+    """{(asset, partition)} materialized after event-log storage id `after_id`, read from the event log."""
+    out = set()
+    with dg.DagsterInstance.from_config(str(world / "home")) as instance:
+        for key in ALL_KEYS:
+            records = instance.fetch_materializations(
+                AssetRecordsFilter(asset_key=key, after_storage_id=after_id), limit=1000).records
+            out |= {(key.to_user_string(), r.partition_key) for r in records}
+    return out
+
+
+def _last_id(world):
+    with dg.DagsterInstance.from_config(str(world / "home")) as instance:
+        return instance.event_log_storage.get_maximum_record_id() or 0
+
+
+@pytest.fixture(scope="module")
+def baseline(tmp_path_factory):
+    world = tmp_path_factory.mktemp("baseline")
+    sample.write_tiny_raw(world / "raw", human=2, robot=2, seed=1)
+    summary = _run(world)
+    return world, summary
+
+
+@pytest.fixture
+def world(baseline, tmp_path):
+    copy = tmp_path / "world"
+    shutil.copytree(baseline[0], copy)
+    return copy
+
+
+def test_whole_graph_materializes_with_metadata(baseline):
+    world, summary = baseline
+    assert not summary.failures, summary.table()
+    done = _materialized_since(world, 0)
+    humans, robots = [sample.human_id(i) for i in range(2)], [sample.robot_id(i) for i in range(2)]
+    expected = {("camera_rig", sample.SESSION)} | {(a, h) for a in HUMAN_CHAIN for h in humans} | \
+        {("robot_trajectory", r) for r in robots} | {(a, sample.TASK) for a in FAN_IN}
+    assert done == expected
+    assert set(summary.stage_seconds()) == {a for a, _ in expected}
+    with dg.DagsterInstance.from_config(str(world / "home")) as instance:
+        record = instance.fetch_materializations(
+            AssetRecordsFilter(asset_key=dg.AssetKey("robot_trajectory"), asset_partitions=[robots[0]]),
+            limit=1).records[0]
+        meta = record.asset_materialization.metadata
+        path = meta["dagster/uri"].value
+        assert path == str(world / "out" / "robot_trajectory" / f"{robots[0]}.parquet")
+        assert meta["dagster/row_count"].value == len(pd.read_parquet(path)) == 40
+        assert "ee_pos_x" in [c.name for c in meta["dagster/column_schema"].value.columns]
+        assert meta["plot/robot_trajectory/" + robots[0]].value.startswith("![")
+        checks = instance.event_log_storage.get_latest_asset_check_execution_by_key(
+            [dg.AssetCheckKey(dg.AssetKey("camera_rig"), "calibration_error")])
+        assert checks
+    policy_dir = world / "out" / "policy_xdiffusion" / sample.TASK
+    assert json.loads((policy_dir / "config.json").read_text())["config"]["train"]["method"] == "xdiffusion"
+    policy = policy_from_checkpoint(load_checkpoint(UPath(policy_dir)))
+    chunk = policy.predict_chunk(np.zeros((2, 7)))
+    assert chunk.shape == (16, 7) and np.isfinite(chunk).all()
+    kstar = pd.read_parquet(world / "out" / "kstar_annotations" / f"{sample.TASK}.parquet")
+    assert {"demo", "frame", "kstar", "p_000", "p_099"} <= set(kstar.columns)
+    assert set(kstar["demo"]) == set(humans) and kstar["kstar"].between(0, 100).all()
+    assert not list((world / "out").rglob(".*.tmp"))
+
+
+def test_second_run_without_changes_does_nothing(world):
+    before = _last_id(world)
+    summary = _run(world)
+    assert summary.runs == []
+    assert _materialized_since(world, before) == set()
+
+
+def test_adding_one_demo_reruns_only_its_partitions_and_the_fan_in(world):
+    from pipeline.geometry import synthetic as syn
+
+    before = _last_id(world)
+    new = sample.human_id(7)
+    sample.write_human(world / "raw", new, syn.two_camera_rig(), seed=77)
+    summary = _run(world)
+    assert not summary.failures, summary.table()
+    assert _materialized_since(world, before) == {(a, new) for a in HUMAN_CHAIN} | {(a, sample.TASK) for a in FAN_IN}
+
+
+def test_changing_one_robot_demo_reruns_only_that_partition_and_the_fan_in(world):
+    before = _last_id(world)
+    demo = sample.robot_id(1)
+    episode_path = world / "raw" / "robot" / demo / "episode.parquet"
+    episode = pd.read_parquet(episode_path)
+    episode["ee_pos_z"] += 0.01
+    episode.to_parquet(episode_path)
+    summary = _run(world)
+    assert not summary.failures, summary.table()
+    assert _materialized_since(world, before) == {("robot_trajectory", demo)} | {(a, sample.TASK) for a in FAN_IN}
+
+
+def test_new_retargeting_code_version_stales_only_retargeting_and_downstream(world):
+    bumped = dg.map_asset_specs(
+        lambda spec: spec.replace_attributes(code_version="retarget-v2")
+        if spec.key == dg.AssetKey("retargeted_trajectory") else spec, graph.assets)
+    from assets_defs.raw import raw_source_specs
+
+    asset_graph = dg.Definitions(assets=[*raw_source_specs, *bumped], resources=defs.resources).resolve_asset_graph()
+    humans = [sample.human_id(i) for i in range(2)]
+    with dg.DagsterInstance.from_config(str(world / "home")) as instance:
+        def plan(job, partitions):
+            keys = graph.jobs[job].selection.resolve(asset_graph)
+            return {p: sorted(k.to_user_string() for k in v)
+                    for p, v in unsynced_plan(instance, asset_graph, keys, partitions).items()}
+
+        assert plan("human_demo_job", humans) == {h: ["feasibility_replay", "retargeted_trajectory"] for h in humans}
+        assert plan("calibration_job", [sample.SESSION]) == {}
+        assert plan("robot_demo_job", [sample.robot_id(i) for i in range(2)]) == {}
+        # The unchanged definitions see nothing to do.
+        current = defs.resolve_asset_graph()
+        keys = graph.jobs["human_demo_job"].selection.resolve(current)
+        assert unsynced_plan(instance, current, keys, humans) == {}
+
+
+def test_malformed_demo_fails_only_its_partition(world):
+    from pipeline.geometry import synthetic as syn
+
+    before = _last_id(world)
+    good, bad = sample.human_id(8), sample.human_id(9)
+    sample.write_human(world / "raw", good, syn.two_camera_rig(), seed=88)
+    sample.write_human(world / "raw", bad, syn.two_camera_rig(), seed=99)
+    keypoints = world / "raw" / "human" / bad / "cam1" / "keypoints.jsonl"
+    lines = keypoints.read_text().splitlines()
+    record = json.loads(lines[5])
+    del record["timestamp"]
+    lines[5] = json.dumps(record)
+    keypoints.write_text("\n".join(lines) + "\n")
+
+    summary = _run(world)
+    failed = summary.failures
+    assert [(r.job, r.partition) for r in failed] == [("human_demo_job", bad)]
+    message = " ".join(failed[0].errors)
+    assert f"file={keypoints}" in message and "field=timestamp" in message
+    done = _materialized_since(world, before)
+    assert {(a, good) for a in HUMAN_CHAIN} <= done
+    assert not any(p == bad for _, p in done)
+    assert ("training_chunks", sample.TASK) in done
+    assert not list((world / "out").rglob(f"{bad}*")) and not list((world / "out").rglob(".*.tmp"))
+
+
+def test_fan_in_is_partitioned_by_task(world):
+    other = "stack_blocks"
+    sample.write_robot(world / "raw", f"{other}-robot-0000", seed=5, task=other)
+    summary = _run(world)
+    with dg.DagsterInstance.from_config(str(world / "home")) as instance:
+        assert sorted(instance.get_dynamic_partitions("tasks")) == sorted([sample.TASK, other])
+
+        def chunk_meta(task):
+            record = instance.fetch_materializations(AssetRecordsFilter(
+                asset_key=dg.AssetKey("training_chunks"), asset_partitions=[task]), limit=1).records[0]
+            return record.asset_materialization.metadata
+
+        assert (chunk_meta(other)["robot_demos"].value, chunk_meta(other)["human_demos"].value) == (1, 0)
+        assert (chunk_meta(sample.TASK)["robot_demos"].value, chunk_meta(sample.TASK)["human_demos"].value) == (2, 2)
+    demos = pd.read_parquet(world / "out" / "training_chunks" / f"{other}.parquet", columns=["demo"])["demo"]
+    assert set(demos) == {f"{other}-robot-0000"}
+    # The new task has no human demos: its classifier fails, and only there.
+    assert [(r.job, r.partition) for r in summary.failures] == [("training_job", other)]
+    assert "no human demos" in " ".join(summary.failures[0].errors)
