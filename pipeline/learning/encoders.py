@@ -74,6 +74,11 @@ register_encoder("lowdim_mlp", lambda shape, n, cfg: LowDimMLPEncoder(shape, n, 
 
 def build_encoder(obs_shape: tuple[int, ...], n_obs_steps: int, cfg: EncoderConfig) -> nn.Module:
     if cfg.name not in _REGISTRY:
+        # The image encoders live with the perception stage and register on import.
+        import importlib
+
+        importlib.import_module("pipeline.perception.encoder")
+    if cfg.name not in _REGISTRY:
         raise ValueError(f"unknown observation encoder {cfg.name!r}; registered: {registered_encoders()} "
                          "(image encoders arrive with the segmentation stage via register_encoder)")
     encoder = _REGISTRY[cfg.name](tuple(obs_shape), n_obs_steps, cfg)

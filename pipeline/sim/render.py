@@ -22,7 +22,8 @@ class CameraRenderer:
         if world.task is not None:
             for idx, obj in enumerate(world.task.objects, start=1):
                 for g in range(world.model.ngeom):
-                    if world.model.body(world.model.geom_bodyid[g]).name.startswith(obj):
+                    body = world.model.body(world.model.geom_bodyid[g]).name
+                    if body == obj or body.startswith(f"{obj}_"):  # not "pan" for "panda_link1"
                         self.geom_to_object[g] = idx
 
     def rgb(self, camera: str) -> np.ndarray:

@@ -1,0 +1,209 @@
+"""Embodiment-agnostic observations: masked images with an end-effector overlay, and object keypoints.
+
+Masked image: each task object in a fixed colour on black, then the end-effector keypoints (two
+fingertips, the TCP centre and a wrist point 10 cm back along the approach axis) projected through the
+calibrated camera and drawn as a skeleton. The overlay depends only on (ee pose, gripper width,
+camera), so a robot frame and a human frame with the same unified end-effector state get identical
+pixels wherever the objects match.
+
+Object keypoints: the centroid of each object's mask in every camera, triangulated (DLT) into the
+robot base frame, with a perspective correction for slab-like objects (see object_state). The point
+estimated is palette.ObjectInfo.reference_point on the object (documented in docs/perception.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from pipeline.errors import DataError
+from pipeline.geometry.rig import Rig
+from pipeline.geometry.triangulation import TriangulationConfig, triangulate_views
+from pipeline.perception.segmentation import Segmentation
+
+IMAGE_SIZE = 96
+# Fixed colours (RGB) for object slot i (task-object order) and for the end-effector overlay.
+OBJECT_COLORS = ((40, 110, 255), (255, 200, 0), (200, 40, 220), (0, 200, 80), (255, 80, 40))
+EE_LINE_COLOR = (255, 255, 255)
+EE_TIP_COLORS = ((255, 0, 0), (0, 255, 0))
+EE_CENTRE_COLOR = (255, 255, 255)
+WRIST_OFFSET = np.array([0.0, 0.0, -0.10])  # gripper frame, as the learning core's keypoint state
+MIN_MASK_PIXELS = 4
+
+
+def ee_keypoints(ee_pos: np.ndarray, ee_quat_wxyz: np.ndarray, gripper_width: float) -> np.ndarray:
+    """(4, 3) base-frame points: fingertip a, fingertip b, TCP centre, wrist."""
+    w, x, y, z = np.asarray(ee_quat_wxyz, dtype=float)
+    R = Rotation.from_quat([x, y, z, w]).as_matrix()
+    pos = np.asarray(ee_pos, dtype=float)
+    half = 0.5 * float(np.clip(gripper_width, 0.0, 0.08))
+    return np.stack([pos + half * R[:, 1], pos - half * R[:, 1], pos, pos + R @ WRIST_OFFSET])
+
+
+def _as_masks(masks) -> np.ndarray:
+    if isinstance(masks, Segmentation):
+        return masks.masks
+    arr = np.asarray(masks)
+    if arr.ndim != 3:
+        raise DataError(f"expected (n_objects, H, W) masks, got shape {arr.shape}", field="masks")
+    return arr.astype(bool)
+
+
+def masked_image(masks, ee_pose: tuple[np.ndarray, np.ndarray] | None, gripper_width: float, rig: Rig,
+                 camera: str, size: int = IMAGE_SIZE, roi: tuple[int, int, int, int] | None = None) -> np.ndarray:
+    """(size, size, 3) uint8: objects in fixed colours on black, end-effector keypoints on top.
+
+    masks: a Segmentation or (n_objects, H, W) bool at the camera's resolution.
+    ee_pose: (ee_pos (3,), ee_quat_wxyz (4,)) in the base frame, or None for no overlay.
+    roi: optional (x0, y0, x1, y1) crop of the camera image (e.g. the workspace) before resizing.
+    """
+    if camera not in rig.cameras:
+        raise DataError(f"camera {camera!r} is not in the rig", field="camera")
+    m = _as_masks(masks)
+    h, w = m.shape[1:]
+    x0, y0, x1, y1 = (0, 0, w, h) if roi is None else (int(v) for v in roi)
+    if not (0 <= x0 < x1 <= w and 0 <= y0 < y1 <= h):
+        raise DataError(f"roi {roi} is not inside the {w}x{h} image", field="roi")
+    full = np.zeros((y1 - y0, x1 - x0, 3), dtype=np.uint8)
+    for i, mask in enumerate(m):
+        full[mask[y0:y1, x0:x1]] = OBJECT_COLORS[i % len(OBJECT_COLORS)]
+    img = cv2.resize(full, (size, size), interpolation=cv2.INTER_AREA)
+    if ee_pose is not None:
+        draw_ee_overlay(img, ee_pose, gripper_width, rig, camera, (x1 - x0, y1 - y0), offset=(x0, y0))
+    return img
+
+
+def draw_ee_overlay(img: np.ndarray, ee_pose, gripper_width: float, rig: Rig, camera: str,
+                    source_size: tuple[int, int], offset: tuple[int, int] = (0, 0)) -> np.ndarray:
+    """Draw the end-effector skeleton in place on an image showing the camera region that starts at
+    pixel `offset` and is `source_size` (width, height) large."""
+    cam = rig.cameras[camera]
+    points = ee_keypoints(ee_pose[0], ee_pose[1], gripper_width)
+    if (cam.depth(points) <= 0).any():
+        return img
+    uv = cam.project(points) - np.asarray(offset, dtype=float)
+    scale = np.array([img.shape[1] / source_size[0], img.shape[0] / source_size[1]])
+    # Pixel centres: OpenCV's integer centres map as (u + 0.5) * scale - 0.5.
+    pix = (uv + 0.5) * scale - 0.5
+    shift = 4  # sub-pixel drawing, 1/16 px
+    ip = [tuple(int(round(v * (1 << shift))) for v in p) for p in pix]
+    thickness = max(1, int(round(img.shape[0] / 96)))
+    radius = max(1, int(round(2 * img.shape[0] / 96))) << shift
+    cv2.line(img, ip[3], ip[2], EE_LINE_COLOR, thickness, cv2.LINE_AA, shift)
+    for tip in (0, 1):
+        cv2.line(img, ip[2], ip[tip], EE_LINE_COLOR, thickness, cv2.LINE_AA, shift)
+        cv2.circle(img, ip[tip], radius, EE_TIP_COLORS[tip], -1, cv2.LINE_AA, shift)
+    cv2.circle(img, ip[2], radius, EE_CENTRE_COLOR, -1, cv2.LINE_AA, shift)
+    return img
+
+
+@dataclass
+class ObjectState:
+    objects: tuple[str, ...]
+    position: np.ndarray  # (n_objects, 3) base frame, NaN where not triangulated
+    valid: np.ndarray  # (n_objects,) bool
+    reproj_px: np.ndarray  # (n_objects,)
+
+
+def mask_centroids(masks, min_pixels: int = MIN_MASK_PIXELS) -> tuple[np.ndarray, np.ndarray]:
+    """(n_objects, 2) (u, v) centroids and (n_objects,) confidence (1 if the mask is big enough)."""
+    m = _as_masks(masks)
+    uv = np.full((len(m), 2), np.nan)
+    conf = np.zeros(len(m))
+    for i, mask in enumerate(m):
+        mom = cv2.moments(mask.astype(np.uint8), binaryImage=True)
+        if mom["m00"] >= min_pixels:
+            uv[i] = (mom["m10"] / mom["m00"], mom["m01"] / mom["m00"])
+            conf[i] = 1.0
+    return uv, conf
+
+
+def _plane_centroid(cam, mask: np.ndarray, point: np.ndarray, axis: int = 2, max_pixels: int = 4000
+                    ) -> np.ndarray | None:
+    """Image point of the area centroid of the mask back-projected onto the plane through `point`
+    whose normal is base axis `axis` (2: horizontal plane).
+
+    Plain pixel centroids over-weight the near part of an object (perspective), and two cameras on
+    different sides then disagree, which pushes the triangulated point away from the cameras. Each
+    pixel here is weighted by its footprint on the plane instead.
+    """
+    v, u = np.nonzero(mask)
+    if len(u) == 0:
+        return None
+    if len(u) > max_pixels:  # deterministic thinning for big masks
+        keep = np.linspace(0, len(u) - 1, max_pixels).astype(int)
+        u, v = u[keep], v[keep]
+    uv = np.stack([u, v], axis=1).astype(np.float64)
+    pts = np.concatenate([uv, uv + [1.0, 0.0], uv + [0.0, 1.0]])
+    xy = cam.undistort_normalized(pts)
+    rays = np.concatenate([xy, np.ones((len(xy), 1))], axis=1) @ cam.R  # base-frame directions
+    centre = cam.center_base
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (point[axis] - centre[axis]) / rays[:, axis]
+    if not (np.isfinite(t) & (t > 0)).all():
+        return None
+    P = centre + t[:, None] * rays
+    n = len(uv)
+    p0, pu, pv = P[:n], P[n:2 * n], P[2 * n:]
+    area = np.linalg.norm(np.cross(pu - p0, pv - p0), axis=1)
+    C = (p0 * area[:, None]).sum(axis=0) / max(area.sum(), 1e-12)
+    return cam.project(C[None])[0]
+
+
+def convex_fill(mask: np.ndarray) -> np.ndarray:
+    """The mask's convex hull as a mask: restores a convex object's pixels hidden by something in
+    front of its interior (a pan standing on a plate, a finger across a fork)."""
+    pts = cv2.findNonZero(mask.astype(np.uint8))
+    if pts is None or len(pts) < 3:
+        return mask.astype(bool)
+    out = np.zeros(mask.shape, np.uint8)
+    cv2.fillConvexPoly(out, cv2.convexHull(pts), 1)
+    return out.astype(bool) | mask.astype(bool)
+
+
+def object_state(masks_by_camera: Mapping[str, Segmentation], rig: Rig, *, max_reproj_px: float = 15.0,
+                 perspective_correction: bool = True) -> ObjectState:
+    """Triangulate each object's mask centroid from all cameras that see it (two or more).
+
+    With `perspective_correction`, a second pass replaces each view's pixel centroid by the
+    footprint-weighted centroid on the horizontal plane through the first estimate (_plane_centroid),
+    for flat objects (palette.ObjectInfo.flat; all objects when the masks carry no task). Masks of
+    convex objects (palette.ObjectInfo.convex) are replaced by their convex hull first.
+    """
+    cams = [c for c in masks_by_camera if c in rig.cameras]
+    if len(cams) < 2:
+        raise DataError(f"need masks from two calibrated cameras, got {sorted(masks_by_camera)}", field="camera")
+    objects = masks_by_camera[cams[0]].objects
+    task = getattr(masks_by_camera[cams[0]], "task", None)
+    if task is not None:
+        from pipeline.perception.palette import task_palette
+        flat = [o.flat for o in task_palette(task).objects]
+        axes = [o.slab_axis for o in task_palette(task).objects]
+        convex = [o.convex for o in task_palette(task).objects]
+    else:
+        flat, axes, convex = [True] * len(objects), [2] * len(objects), [False] * len(objects)
+    models = [rig.cameras[c] for c in cams]
+    masks = {c: np.stack([convex_fill(m) if convex[i] else m for i, m in enumerate(_as_masks(masks_by_camera[c]))])
+             for c in cams}
+    uv, conf = zip(*(mask_centroids(masks[c]) for c in cams))
+    uv, conf = np.nan_to_num(np.stack(uv), nan=0.0), np.stack(conf)
+    config = TriangulationConfig(min_confidence=0.5)
+    X, rms, views = triangulate_views(models, uv, conf, config)
+    if perspective_correction:
+        uv = uv.copy()
+        for i in range(len(objects)):
+            if not flat[i] or not np.isfinite(X[i]).all():
+                continue
+            for c, cam in enumerate(cams):
+                if conf[c, i] > 0:
+                    corrected = _plane_centroid(models[c], masks[cam][i], X[i], axes[i])
+                    if corrected is not None:
+                        uv[c, i] = corrected
+        X, rms, views = triangulate_views(models, uv, conf, config)
+    valid = (views >= 2) & np.isfinite(X).all(axis=1) & (rms <= max_reproj_px)
+    X = np.where(valid[:, None], X, np.nan)
+    return ObjectState(tuple(objects), X, valid, rms)

@@ -1,0 +1,134 @@
+"""Colour and geometry facts about each task's objects, read from the task's own MuJoCo build.
+
+`task_palette(name)` is what the default colour segmenter is fitted from: for every task object the
+albedo of its geoms (achromatic geoms such as the drawer's grey handle are skipped: they cannot be
+told apart from the robot's grey fingers by colour), plus the albedos of the scene's non-object
+surfaces (table, robot, fingers, floor, skin, board) that act as competing background classes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import mujoco
+import numpy as np
+
+from pipeline.sim.scene import SKIN_COLOR, TABLE_COLOR
+
+# Scene surfaces that are never task objects (scene.py: table, robot links, fingers, floor, hand, board).
+BACKGROUND_ALBEDOS = {
+    "table": TABLE_COLOR[:3],
+    "robot": (0.92, 0.92, 0.92),
+    "fingers": (0.25, 0.25, 0.25),
+    "floor": (0.3, 0.3, 0.32),
+    "skin": SKIN_COLOR[:3],
+}
+MIN_SATURATION = 0.15  # geoms below this (grey/white) are not used as colour prototypes
+# Objects whose keypoint is one geom's centre rather than the volume centroid of all coloured geoms:
+# the drawer's tray slides inside the cabinet, so what the cameras see (and track) is its front panel.
+REFERENCE_GEOMS = {("close_drawer", "drawer"): ("drawer_front",)}
+# Hollow objects (open boxes) whose silhouette is that of their bounding box: keypoint = box centre.
+BOUNDING_BOX_REFERENCE = {("close_drawer", "cabinet")}
+FLAT_RATIO = 0.4  # object keypoints of flat objects get the horizontal-plane perspective correction
+
+
+@dataclass(frozen=True)
+class ObjectInfo:
+    name: str
+    albedos: tuple[tuple[float, float, float], ...]  # chromatic geom colours, RGB in [0, 1]
+    # Body-frame point the object keypoint estimates: x, y = centroid of the top-view footprint of the
+    # coloured geoms, z = their volume centroid (overrides: REFERENCE_GEOMS, BOUNDING_BOX_REFERENCE).
+    reference_point: tuple[float, float, float]
+    flat: bool = True  # the reference geoms form a slab: thinnest extent <= FLAT_RATIO x the largest
+    slab_axis: int = 2  # base-frame axis of the slab's normal (2 = horizontal slab; objects stand upright)
+    convex: bool = False  # a single box/cylinder/sphere geom: its silhouette is convex
+
+
+@dataclass(frozen=True)
+class TaskPalette:
+    task: str
+    objects: tuple[ObjectInfo, ...]
+    background: dict[str, tuple[float, float, float]]
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(o.name for o in self.objects)
+
+
+def _saturation(rgb) -> float:
+    rgb = np.asarray(rgb, dtype=float)
+    return float((rgb.max() - rgb.min()) / max(rgb.max(), 1e-6))
+
+
+def _geom_volume_and_centre(geom) -> tuple[float, np.ndarray]:
+    size = np.asarray(geom.size, dtype=float)
+    if geom.type == mujoco.mjtGeom.mjGEOM_BOX:
+        vol = 8.0 * size[0] * size[1] * size[2]
+    elif geom.type == mujoco.mjtGeom.mjGEOM_CYLINDER:
+        vol = np.pi * size[0] ** 2 * 2.0 * size[1]
+    elif geom.type == mujoco.mjtGeom.mjGEOM_SPHERE:
+        vol = 4.0 / 3.0 * np.pi * size[0] ** 3
+    else:
+        vol = 0.0
+    return vol, np.asarray(geom.pos, dtype=float)
+
+
+@lru_cache(maxsize=None)
+def task_palette(task_name: str) -> TaskPalette:
+    """Object albedos and reference points of a simulator task (pipeline.sim.tasks)."""
+    from pipeline.sim.tasks import get_task
+
+    task = get_task(task_name)
+    spec = mujoco.MjSpec()
+    task.build(spec)
+    infos = []
+    for obj in task.objects:
+        albedos: list[tuple[float, float, float]] = []
+        volume, moment = 0.0, np.zeros(3)
+        shapes = []
+        all_lo, all_hi = np.full(3, np.inf), np.full(3, -np.inf)
+        top_area, top_moment = 0.0, np.zeros(2)
+        lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+        for body in spec.bodies:
+            if body.name != obj:
+                continue
+            for geom in body.geoms:
+                rgb = tuple(float(c) for c in geom.rgba[:3])
+                if _saturation(rgb) < MIN_SATURATION:
+                    continue
+                if rgb not in albedos:
+                    albedos.append(rgb)
+                shapes.append(geom.type)
+                half = np.asarray(geom.size, dtype=float)
+                if geom.type == mujoco.mjtGeom.mjGEOM_CYLINDER:
+                    half = np.array([half[0], half[0], half[1]])
+                all_lo = np.minimum(all_lo, np.asarray(geom.pos) - half)
+                all_hi = np.maximum(all_hi, np.asarray(geom.pos) + half)
+                ref_geoms = REFERENCE_GEOMS.get((task_name, obj))
+                if ref_geoms is not None and geom.name not in ref_geoms:
+                    continue
+                vol, centre = _geom_volume_and_centre(geom)
+                volume += vol
+                moment += vol * centre
+                half = np.asarray(geom.size, dtype=float)
+                if geom.type == mujoco.mjtGeom.mjGEOM_CYLINDER:
+                    half = np.array([half[0], half[0], half[1]])
+                lo, hi = np.minimum(lo, centre - half), np.maximum(hi, centre + half)
+                area = np.pi * half[0] ** 2 if geom.type == mujoco.mjtGeom.mjGEOM_CYLINDER else 4 * half[0] * half[1]
+                top_area += area
+                top_moment += area * centre[:2]
+        if not albedos:
+            raise ValueError(f"task {task_name!r}: object {obj!r} has no chromatic geom to segment by colour")
+        ref = moment / volume if volume > 0 else np.zeros(3)
+        if top_area > 0:  # x, y: centroid of the top-view footprint (what the plane-weighted estimate sees)
+            ref[:2] = top_moment / top_area
+        if (task_name, obj) in BOUNDING_BOX_REFERENCE:
+            ref = (lo + hi) / 2.0
+        extent = all_hi - all_lo if (task_name, obj) not in REFERENCE_GEOMS else hi - lo
+        axis = int(np.argmin(extent))
+        flat = bool(extent[axis] <= FLAT_RATIO * extent.max())
+        convex = len(shapes) == 1 and shapes[0] in (mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CYLINDER,
+                                                    mujoco.mjtGeom.mjGEOM_SPHERE)
+        infos.append(ObjectInfo(obj, tuple(albedos), tuple(float(v) for v in ref), flat, axis, bool(convex)))
+    return TaskPalette(task_name, tuple(infos), dict(BACKGROUND_ALBEDOS))
