@@ -19,12 +19,15 @@ SETTLE_SECONDS = 5.0  # a folder must be unchanged this long before it is picked
 RETRAIN_CRON = "0 */6 * * *"
 
 
-def _calibration_ready(instance: dg.DagsterInstance, raw_root, demo_id: str) -> bool:
-    """A human demo waits until the camera rig of its calibration session exists."""
+def _calibration_ready(instance: dg.DagsterInstance, raw_root, demo_id: str, embodiment: str = "human") -> bool:
+    """A demo waits until the camera rig of its calibration session exists (human keypoints and the
+    object state of both embodiments need it)."""
     try:
-        session = layout.read_meta(raw_root, "human", demo_id).calibration
+        session = layout.read_meta(raw_root, embodiment, demo_id).calibration
     except DataError:
         return True  # let the run fail on its own partition with the real message
+    if not session:
+        return True
     records = instance.fetch_materializations(
         AssetRecordsFilter(asset_key=dg.AssetKey("camera_rig"), asset_partitions=[session]), limit=1).records
     return bool(records)
@@ -56,8 +59,8 @@ def evaluate_raw_sensor(instance: dg.DagsterInstance, raw_root, cursor: str | No
             if known.get(folder.cursor_key, [None, None])[1] == folder.content_hash:
                 state[folder.cursor_key] = [folder.fingerprint, folder.content_hash]
                 continue
-            if kind.name == "human" and kind.job_name in jobs and \
-                    not _calibration_ready(instance, raw_root, folder.key):
+            if kind.name in ("human", "robot") and kind.job_name in jobs and \
+                    not _calibration_ready(instance, raw_root, folder.key, kind.name):
                 continue  # not recorded in the cursor: retried on the next tick
             events.append(observation(folder))
             state[folder.cursor_key] = [folder.fingerprint, folder.content_hash]

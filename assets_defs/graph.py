@@ -11,20 +11,24 @@ from assets_defs.automation import build_raw_sensor, build_retrain_schedule
 from assets_defs.checkpoints import CheckpointIOManager
 from assets_defs.executors import per_demo_execution, per_demo_executor, training_executor
 from assets_defs.raw import raw_source_specs
-from assets_defs.settings import TrainingSettings
+from assets_defs.settings import EvaluationSettings, TrainingSettings
 from assets_defs.storage import OutputStore, ParquetJsonIOManager, RawData
 
 STAGE_MODULES = (
     "assets_defs.stages.calibration",
     "assets_defs.stages.human",
     "assets_defs.stages.robot",
+    "assets_defs.stages.perception",
     "assets_defs.stages.training",
+    "assets_defs.stages.evaluation",
 )
 # Per-demo leaf assets: their new materializations are what the retraining schedule waits for.
-PER_DEMO_LEAVES = ("feasibility_replay", "retargeted_trajectory", "robot_trajectory")
+PER_DEMO_LEAVES = ("feasibility_replay", "retargeted_trajectory", "robot_trajectory", "object_state",
+                   "robot_object_state")
 FAN_IN_ROOT = "training_chunks"
 JOB_GROUPS = {"calibration_job": "calibration", "human_demo_job": "human", "robot_demo_job": "robot"}
 TRAINING_JOB = "training_job"
+EVALUATION_JOB = "evaluation_job"  # slow closed-loop rollouts: not one of materialize_all's phases
 
 
 @dataclass
@@ -77,6 +81,12 @@ def build_definitions() -> tuple[dg.Definitions, Graph]:
         leaves = [dg.AssetKey(k) for k in PER_DEMO_LEAVES if dg.AssetKey(k) in keys]
         if dg.AssetKey(FAN_IN_ROOT) in keys and leaves:
             schedules.append(build_retrain_schedule(graph.jobs[TRAINING_JOB], leaves, dg.AssetKey(FAN_IN_ROOT)))
+    evaluation_keys = [k for a in graph.assets if set(a.group_names_by_key.values()) == {"evaluation"}
+                       for k in a.keys]
+    if evaluation_keys:
+        graph.jobs[EVALUATION_JOB] = dg.define_asset_job(
+            EVALUATION_JOB, selection=dg.AssetSelection.assets(*evaluation_keys), executor_def=training_executor,
+            tags={"xdiff/kind": "evaluation"})
     defs = dg.Definitions(
         assets=[*raw_source_specs, *graph.assets],
         jobs=list(graph.jobs.values()),
@@ -88,6 +98,7 @@ def build_definitions() -> tuple[dg.Definitions, Graph]:
             "io_manager": ParquetJsonIOManager(),
             "checkpoint_io_manager": CheckpointIOManager(),
             "training": TrainingSettings(),
+            "eval_settings": EvaluationSettings(),
         },
     )
     return defs, graph

@@ -15,3 +15,14 @@ class TrainingSettings(dg.ConfigurableResource):
     unet_down_dims: list[int] = [64, 128, 256]  # policy denoiser width
     classifier_hidden_dims: list[int] = [256, 256, 256]
     min_classifier_accuracy: float = 0.6  # held-out balanced accuracy over the low-noise quarter of k
+
+
+class EvaluationSettings(dg.ConfigurableResource):
+    """Closed-loop bench sizes for the `evaluation` asset (pipeline.eval; not part of the main job)."""
+
+    rollouts: int = 20  # per policy, from the bench's seeded wide-distribution initial states
+    videos: int = 1  # rollouts per policy saved as video + frame strip
+    timeout_factor: float = 1.4
+    bench_seed: int = 7
+    torch_threads: int = CPU_COUNT
+    methods: list[str] = []  # empty: every policy_<method> in the graph

@@ -23,7 +23,8 @@ from assets_defs.stages.training import policy_from_checkpoint  # noqa: E402
 
 TINY = dict(classifier_steps=40, policy_steps=2, batch_size=16, kstar_draws=1, unet_down_dims=[16, 32],
             classifier_hidden_dims=[32, 32], min_classifier_accuracy=0.0, torch_threads=1)
-HUMAN_CHAIN = ["keypoints_2d", "keypoints_3d", "retargeted_trajectory", "feasibility_replay"]
+HUMAN_CHAIN = ["keypoints_2d", "keypoints_3d", "retargeted_trajectory", "feasibility_replay", "object_state"]
+ROBOT_CHAIN = ["robot_trajectory", "robot_object_state"]
 FAN_IN = ["training_chunks", "embodiment_classifier", "kstar_annotations", "policy_robot_only", "policy_naive",
           "policy_filtered", "policy_xdiffusion", "policy_demodiffusion",
           "training_chunks_keypoints", "policy_pointpolicy"]
@@ -73,7 +74,7 @@ def test_whole_graph_materializes_with_metadata(baseline):
     done = _materialized_since(world, 0)
     humans, robots = [sample.human_id(i) for i in range(2)], [sample.robot_id(i) for i in range(2)]
     expected = {("camera_rig", sample.SESSION)} | {(a, h) for a in HUMAN_CHAIN for h in humans} | \
-        {("robot_trajectory", r) for r in robots} | {(a, sample.TASK) for a in FAN_IN}
+        {(a, r) for a in ROBOT_CHAIN for r in robots} | {(a, sample.TASK) for a in FAN_IN}
     assert done == expected
     assert set(summary.stage_seconds()) == {a for a, _ in expected}
     with dg.DagsterInstance.from_config(str(world / "home")) as instance:
@@ -127,7 +128,7 @@ def test_changing_one_robot_demo_reruns_only_that_partition_and_the_fan_in(world
     episode.to_parquet(episode_path)
     summary = _run(world)
     assert not summary.failures, summary.table()
-    assert _materialized_since(world, before) == {("robot_trajectory", demo)} | {(a, sample.TASK) for a in FAN_IN}
+    assert _materialized_since(world, before) == {(a, demo) for a in ROBOT_CHAIN} | {(a, sample.TASK) for a in FAN_IN}
 
 
 def test_new_retargeting_code_version_stales_only_retargeting_and_downstream(world):
@@ -144,7 +145,8 @@ def test_new_retargeting_code_version_stales_only_retargeting_and_downstream(wor
             return {p: sorted(k.to_user_string() for k in v)
                     for p, v in unsynced_plan(instance, asset_graph, keys, partitions).items()}
 
-        assert plan("human_demo_job", humans) == {h: ["feasibility_replay", "retargeted_trajectory"] for h in humans}
+        assert plan("human_demo_job", humans) == {h: ["feasibility_replay", "object_state", "retargeted_trajectory"]
+                                                  for h in humans}
         assert plan("calibration_job", [sample.SESSION]) == {}
         assert plan("robot_demo_job", [sample.robot_id(i) for i in range(2)]) == {}
         # The unchanged definitions see nothing to do.

@@ -14,7 +14,7 @@ from assets_defs.storage import RawData
 
 PER_DEMO = {"camera_rig": "calibration_sessions", "keypoints_2d": "human_demos", "keypoints_3d": "human_demos",
             "retargeted_trajectory": "human_demos", "feasibility_replay": "human_demos",
-            "robot_trajectory": "robot_demos"}
+            "robot_trajectory": "robot_demos", "object_state": "human_demos", "robot_object_state": "robot_demos"}
 FAN_IN = ["training_chunks", "embodiment_classifier", "kstar_annotations", "policy_robot_only", "policy_naive",
           "policy_filtered", "policy_xdiffusion", "policy_demodiffusion",
           "training_chunks_keypoints", "policy_pointpolicy"]
@@ -38,7 +38,9 @@ def test_definitions_load_with_partitions_code_versions_and_checks():
                          ("kstar_annotations", "kstar_distribution")]:
         assert checks[(asset, check)].blocking, (asset, check)
     assert not checks[("training_chunks", "feasibility_rate")].blocking
-    for job in ("calibration_job", "human_demo_job", "robot_demo_job", "training_job"):
+    assert not checks[("object_state", "object_visibility")].blocking
+    assert not checks[("robot_object_state", "object_visibility")].blocking
+    for job in ("calibration_job", "human_demo_job", "robot_demo_job", "training_job", "evaluation_job"):
         defs.resolve_job_def(job)
     assert defs.resolve_sensor_def("raw_data_sensor")
     assert defs.resolve_schedule_def("retrain_schedule").cron_schedule == automation.RETRAIN_CRON
@@ -52,14 +54,17 @@ def test_lineage_human_chain_and_fan_in():
     assert parents("retargeted_trajectory") == {"keypoints_3d"}
     assert parents("feasibility_replay") == {"retargeted_trajectory"}
     assert parents("robot_trajectory") == {"raw_robot_demo"}
-    assert parents("training_chunks") == {"retargeted_trajectory", "feasibility_replay", "robot_trajectory"}
+    assert parents("object_state") == {"raw_human_demo", "camera_rig", "retargeted_trajectory"}
+    assert parents("robot_object_state") == {"raw_robot_demo", "camera_rig", "robot_trajectory"}
+    assert parents("training_chunks") == {"retargeted_trajectory", "feasibility_replay", "robot_trajectory",
+                                          "object_state", "robot_object_state"}
     assert parents("policy_xdiffusion") == {"training_chunks", "kstar_annotations"}
     if "policy_pointpolicy" not in graph.missing:
         assert parents("policy_pointpolicy") == {"training_chunks_keypoints"}
 
 
 def _raw_tree(root):
-    """Minimal folders the sensor can see (it hashes; it does not parse beyond human meta.json)."""
+    """Minimal folders the sensor can see (it hashes; it does not parse beyond the demos' meta.json)."""
     for kind, name, main_file in [("calibration", "calib_000", "session.json"), ("robot", "r-0", "meta.json"),
                                   ("robot", "r-1", "meta.json"), ("human", "h-0", "meta.json")]:
         folder = root / kind / name
@@ -85,14 +90,11 @@ def test_sensor_is_idempotent_and_reacts_to_changes(tmp_path):
     with dg.instance_for_test() as instance:
         first = _tick(instance, tmp_path, None)
         keys = {(r.job_name, r.partition_key) for r in first.run_requests}
-        # The human demo waits until its session's camera_rig exists.
-        assert keys == {("calibration_job", "calib_000"), ("robot_demo_job", "r-0"), ("robot_demo_job", "r-1")}
+        # The demos wait until their session's camera_rig exists (keypoints and object state need it).
+        assert keys == {("calibration_job", "calib_000")}
         assert set(instance.get_dynamic_partitions("robot_demos")) == {"r-0", "r-1"}
         assert set(instance.get_dynamic_partitions("human_demos")) == {"h-0"}
         assert instance.get_dynamic_partitions("tasks") == ["push_plate"]
-        record = instance.get_latest_data_version_record(dg.AssetKey("raw_robot_demo"), True, "r-0")
-        run_key = next(r.run_key for r in first.run_requests if r.partition_key == "r-0")
-        assert run_key == f"robot:r-0:{record.event_log_entry.tags[DATA_VERSION_TAG]}"
 
         second = _tick(instance, tmp_path, first.cursor)
         assert second.run_requests == [] and second.asset_events == []
@@ -103,11 +105,17 @@ def test_sensor_is_idempotent_and_reacts_to_changes(tmp_path):
         assert {r.run_key for r in again.run_requests} == {r.run_key for r in first.run_requests}
 
         instance.report_runless_asset_event(dg.AssetMaterialization("camera_rig", partition="calib_000"))
+        ready = _tick(instance, tmp_path, second.cursor)
+        assert sorted((r.job_name, r.partition_key) for r in ready.run_requests) == [
+            ("human_demo_job", "h-0"), ("robot_demo_job", "r-0"), ("robot_demo_job", "r-1")]
+        record = instance.get_latest_data_version_record(dg.AssetKey("raw_robot_demo"), True, "r-0")
+        run_key = next(r.run_key for r in ready.run_requests if r.partition_key == "r-0")
+        assert run_key == f"robot:r-0:{record.event_log_entry.tags[DATA_VERSION_TAG]}"
+
         (tmp_path / "robot" / "r-1" / "cam0" / "data.bin").write_bytes(b"new take")
-        third = _tick(instance, tmp_path, second.cursor)
-        assert sorted((r.job_name, r.partition_key) for r in third.run_requests) == [
-            ("human_demo_job", "h-0"), ("robot_demo_job", "r-1")]
-        old_r1 = next(r.run_key for r in first.run_requests if r.partition_key == "r-1")
+        third = _tick(instance, tmp_path, ready.cursor)
+        assert sorted((r.job_name, r.partition_key) for r in third.run_requests) == [("robot_demo_job", "r-1")]
+        old_r1 = next(r.run_key for r in ready.run_requests if r.partition_key == "r-1")
         new_r1 = next(r.run_key for r in third.run_requests if r.partition_key == "r-1")
         assert new_r1 != old_r1 and new_r1.startswith("robot:r-1:")
         assert _tick(instance, tmp_path, third.cursor).run_requests == []
@@ -125,7 +133,7 @@ def test_sensor_definition_waits_for_folders_to_settle(tmp_path):
             os.utime(path, (old, old))
         context = dg.build_sensor_context(instance=instance, resources={"raw": RawData(root=str(tmp_path))})
         settled = sensor(context)
-        assert len(settled.run_requests) == 3
+        assert len(settled.run_requests) == 1  # the calibration; the demos wait for its rig
         assert all(r.run_config["execution"]["config"]["multiprocess"]["max_concurrent"] >= 1
                    for r in settled.run_requests)
 

@@ -37,8 +37,60 @@ _HUMAN_TRAJ = "retargeted_trajectory"
 _ROBOT_TRAJ = "robot_trajectory"
 
 
-def _chunks_of(store: OutputStore, asset: str, keys, cfg: ChunkConfig, excluded: dict, task: str):
-    """Chunks of `task`'s demos among the stored partitions of `asset`, one Parquet fragment (demo) at a time."""
+def _task_demos(store: OutputStore, asset: str, keys, task: str) -> list[str]:
+    """Demos of `task` among the stored partitions of `asset` that pass the trajectory check (the ones
+    that can be trained on), one fragment at a time."""
+    dataset = store.dataset(asset, keys)
+    if dataset is None:
+        return []
+    demos = []
+    for fragment in dataset.get_fragments():
+        frame = fragment.to_table(filter=pads.field("task") == task).to_pandas()
+        if not frame.empty and trajectory_ok(trajectory_problems(frame)):
+            demos.append(str(frame["demo"].iloc[0]))
+    return sorted(demos)
+
+
+def _object_columns(store: OutputStore, demos: dict[str, list[str]]) -> list[str]:
+    """obj_<name>_<x|y|z> columns present (with some measured frame) in the object state of *every* usable demo.
+
+    demos: trajectory asset -> demo ids. A demo without object state (no video, perception not
+    materialized) leaves the objects out of the whole task, so human and robot chunks share columns.
+    """
+    common: set[str] | None = None
+    for traj_asset, ids in demos.items():
+        obj_asset = _OBJECT_ASSETS.get(traj_asset)
+        for demo in ids:
+            path = store.asset_path(obj_asset, demo, ".parquet") if obj_asset else None
+            if path is None or not path.exists():
+                return []
+            with path.open("rb") as fh:
+                state = pq.read_table(fh)
+            if state.num_rows == 0:
+                return []
+            cols = set()
+            for name in state.column_names:
+                if name.startswith("obj_") and name.endswith("_valid") and any(state.column(name).to_pylist()):
+                    base = name[: -len("_valid")]
+                    cols |= {f"{base}_{a}" for a in "xyz" if f"{base}_{a}" in state.column_names}
+            common = cols if common is None else common & cols
+    return sorted(common or [])
+
+
+def _join_objects(frame: pd.DataFrame, store: OutputStore, traj_asset: str, demo: str,
+                  columns: list[str]) -> pd.DataFrame:
+    if not columns:
+        return frame
+    with store.asset_path(_OBJECT_ASSETS[traj_asset], demo, ".parquet").open("rb") as fh:
+        state = pq.read_table(fh, columns=["frame", *columns]).to_pandas()
+    state["frame"] = state["frame"].astype(frame["frame"].dtype)
+    return frame.drop(columns=[c for c in columns if c in frame.columns]).merge(state, on="frame", how="left")
+
+
+def _chunks_of(store: OutputStore, asset: str, keys, cfg: ChunkConfig, excluded: dict, task: str,
+               object_columns: list[str] = ()):
+    """Chunks of `task`'s demos among the stored partitions of `asset`, one Parquet fragment (demo) at a time,
+    with the demo's object state joined on frame."""
     dataset = store.dataset(asset, keys)
     if dataset is None:
         return []
@@ -52,6 +104,7 @@ def _chunks_of(store: OutputStore, asset: str, keys, cfg: ChunkConfig, excluded:
         if not trajectory_ok(problems):
             excluded[demo] = f"failed trajectory_jumps: {problems}"
             continue
+        frame = _join_objects(frame, store, asset, demo, list(object_columns))
         run = longest_finite_run(frame, resolve_state_columns(frame.columns, cfg) + list(Q_COLUMNS))
         if len(run) < cfg.horizon:
             excluded[demo] = f"longest gap-free run is {len(run)} frames (< horizon {cfg.horizon})"
@@ -62,9 +115,21 @@ def _chunks_of(store: OutputStore, asset: str, keys, cfg: ChunkConfig, excluded:
 
 from assets_defs.stages import human as _human  # noqa: E402
 
+try:  # per-demo object state (pipeline.perception); without it the chunks have no object columns
+    from assets_defs.stages import perception as _perception  # noqa: E402
+except ImportError as _exc:
+    if "pipeline" not in str(_exc):
+        raise
+    _OBJECT_ASSETS: dict[str, str] = {}
+else:
+    _OBJECT_ASSETS = {traj: _perception.OBJECT_STATE_ASSETS[kind]
+                      for traj, kind in ((_HUMAN_TRAJ, "human"), (_ROBOT_TRAJ, "robot"))
+                      if _perception.OBJECT_STATE_ASSETS[kind] not in _perception.MISSING}
+
 # Every demo partition feeds every task partition; the asset keeps its own task's demos (`task` column).
 _FAN_IN_DEPS = [dg.AssetDep(k, partition_mapping=dg.AllPartitionMapping())
-                for k in (_HUMAN_TRAJ, "feasibility_replay", _ROBOT_TRAJ) if k not in _human.MISSING]
+                for k in (_HUMAN_TRAJ, "feasibility_replay", _ROBOT_TRAJ, *_OBJECT_ASSETS.values())
+                if k not in _human.MISSING]
 
 
 def _chunk_table(context: dg.AssetExecutionContext, store: OutputStore, cfg: ChunkConfig):
@@ -73,8 +138,10 @@ def _chunk_table(context: dg.AssetExecutionContext, store: OutputStore, cfg: Chu
     robot_keys = context.instance.get_dynamic_partitions(robot_demos.name)
     excluded: dict[str, str] = {}
     with data_errors_as_failures():
-        parts = _chunks_of(store, _ROBOT_TRAJ, robot_keys, cfg, excluded, task) + \
-            _chunks_of(store, _HUMAN_TRAJ, human_keys, cfg, excluded, task)
+        obj_cols = _object_columns(store, {_ROBOT_TRAJ: _task_demos(store, _ROBOT_TRAJ, robot_keys, task),
+                                           _HUMAN_TRAJ: _task_demos(store, _HUMAN_TRAJ, human_keys, task)})
+        parts = _chunks_of(store, _ROBOT_TRAJ, robot_keys, cfg, excluded, task, obj_cols) + \
+            _chunks_of(store, _HUMAN_TRAJ, human_keys, cfg, excluded, task, obj_cols)
     if not parts:
         raise dg.Failure(description=f"no demo of task {task!r} produced training chunks",
                          metadata={"excluded": dg.MetadataValue.json(excluded)})
@@ -90,6 +157,7 @@ def _chunk_table(context: dg.AssetExecutionContext, store: OutputStore, cfg: Chu
         "robot_demos": len(chunks.demos("robot")), "human_demos": len(human_in),
         "robot_chunks": int(chunks.is_robot.sum()), "human_chunks": int((~chunks.is_robot).sum()),
         "state_columns": dg.MetadataValue.json(chunks.state_columns),
+        "object_columns": dg.MetadataValue.json(obj_cols),
         "feasible_human_demos": int(sum(feasible.get(d, False) for d in human_in)),
         "excluded_demos": dg.MetadataValue.json(excluded)}
     return table, metadata, feasible

@@ -82,7 +82,11 @@ def draw_ee_overlay(img: np.ndarray, ee_pose, gripper_width: float, rig: Rig, ca
     """Draw the end-effector skeleton in place on an image showing the camera region that starts at
     pixel `offset` and is `source_size` (width, height) large."""
     cam = rig.cameras[camera]
-    points = ee_keypoints(ee_pose[0], ee_pose[1], gripper_width)
+    pos, quat = np.asarray(ee_pose[0], dtype=float), np.asarray(ee_pose[1], dtype=float)
+    if not (np.isfinite(pos).all() and np.isfinite(quat).all() and np.linalg.norm(quat) > 0.5
+            and np.isfinite(gripper_width)):
+        return img  # no pose this frame (a tracking gap): objects only, no overlay
+    points = ee_keypoints(pos, quat, gripper_width)
     if (cam.depth(points) <= 0).any():
         return img
     uv = cam.project(points) - np.asarray(offset, dtype=float)

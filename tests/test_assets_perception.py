@@ -1,0 +1,139 @@
+"""Per-demo object state: a rendered robot demo with video gets object columns; the fan-in joins them
+only when every demo of the task has them."""
+
+import os
+import shutil
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+import dagster as dg  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from assets_defs.stages.perception import robot_object_state  # noqa: E402
+from assets_defs.stages.robot import robot_trajectory  # noqa: E402
+from assets_defs.stages.training import _join_objects, _object_columns  # noqa: E402
+from assets_defs.storage import OutputStore, ParquetJsonIOManager, RawData  # noqa: E402
+
+TASK = "push_plate"
+
+
+def test_robot_object_state_from_video_and_join(tmp_path):
+    from pipeline.perception.synthetic import write_mini_dataset
+
+    write_mini_dataset(tmp_path, TASK, num_frames=3)
+    demo = f"{TASK}-robot-0000"
+    out = tmp_path / "out"
+    (out / "camera_rig").mkdir(parents=True)
+    shutil.copy(tmp_path / "truth" / "calibration" / "calib_000" / "rig.json", out / "camera_rig" / "calib_000.json")
+    instance = dg.DagsterInstance.ephemeral()
+    instance.add_dynamic_partitions("robot_demos", [demo])
+    result = dg.materialize(
+        [robot_trajectory, robot_object_state], partition_key=demo, instance=instance,
+        resources={"raw": RawData(root=str(tmp_path / "raw")), "store": OutputStore(base_path=str(out)),
+                   "io_manager": ParquetJsonIOManager(base_path=str(out))})
+    assert result.success
+    state = pd.read_parquet(out / "robot_object_state" / f"{demo}.parquet")
+    assert len(state) == 3 and list(state["frame"]) == [0, 1, 2]
+    xyz = [c for c in state.columns if c.startswith("obj_") and c[-2:] in ("_x", "_y", "_z")]
+    assert xyz
+    meta = result.asset_materializations_for_node("robot_object_state")[0].metadata
+    assert meta["has_video"].value is True and meta["dagster/row_count"].value == 3
+    assert any(k.startswith("plot/robot_object_state/") for k in meta)
+    assert (out / "observations" / "robot_object_state" / f"{demo}.parquet").exists()
+    checks = {c.check_name: c for c in result.get_asset_check_evaluations()}
+    assert "worst_object_visibility" in checks["object_visibility"].metadata
+
+    store = OutputStore(base_path=str(out))
+    cols = _object_columns(store, {"robot_trajectory": [demo]})
+    measured = {c[: -len("_valid")] for c in state.columns if c.endswith("_valid") and state[c].any()}
+    assert cols == sorted(f"{b}_{a}" for b in measured for a in "xyz")
+    traj = pd.read_parquet(out / "robot_trajectory" / f"{demo}.parquet")
+    joined = _join_objects(traj, store, "robot_trajectory", demo, cols)
+    assert len(joined) == len(traj) and set(cols) <= set(joined.columns)
+    # One demo of the task without object state (no video): no object columns for the task at all.
+    pd.DataFrame({"demo": pd.Series([], dtype=str), "frame": pd.Series([], dtype="int32")}).to_parquet(
+        out / "robot_object_state" / "novideo.parquet")
+    assert _object_columns(store, {"robot_trajectory": [demo, "novideo"]}) == []
+    assert _object_columns(store, {"robot_trajectory": [demo], "retargeted_trajectory": ["not-there"]}) == []
+
+
+def test_report_from_stored_evaluations(tmp_path):
+    import json
+
+    from assets_defs.stages.evaluation import report
+
+    out = tmp_path / "out"
+    (out / "evaluation").mkdir(parents=True)
+    outcome = dict(rollout=0, success=True, failure_mode=None, frames=10, seconds_simulated=1.0, collision=False,
+                   joint_limit_steps=0, max_lift_m=0.0)
+    methods = {m: {"0": {"successes": s, "rollouts": 2, "videos": [],
+                         "outcomes": [outcome, {**outcome, "rollout": 1, "success": bool(s - 1),
+                                                "failure_mode": None if s - 1 else "timeout"}]}}
+               for m, s in (("robot_only", 1), ("xdiffusion", 2))}
+    (out / "evaluation" / f"{TASK}.json").write_text(json.dumps({"task": TASK, "methods": methods,
+                                                                  "config": {"rollouts": 2}}))
+    instance = dg.DagsterInstance.ephemeral()
+    instance.add_dynamic_partitions("tasks", [TASK])
+    result = dg.materialize([report], instance=instance,
+                            resources={"store": OutputStore(base_path=str(out)),
+                                       "io_manager": ParquetJsonIOManager(base_path=str(out))})
+    assert result.success
+    meta = result.asset_materializations_for_node("report")[0].metadata
+    assert "| task |" in meta["report"].value and any(k.startswith("plot/") for k in meta)
+    stored = json.loads((out / "report.json").read_text())
+    assert stored["summary"][TASK]["xdiffusion"]["successes"] == 2
+
+
+def test_evaluation_rolls_out_a_stored_policy(tmp_path):
+    """One short rollout of a 2-step policy stored the way policy_<method> stores it."""
+    import json
+
+    import numpy as np
+
+    from assets_defs import sample
+    from assets_defs.checkpoints import Checkpoint, CheckpointIOManager, save_checkpoint
+    from assets_defs.settings import EvaluationSettings
+    from assets_defs.stages.evaluation import evaluation
+    from pipeline.eval.observe import robot_q
+    from pipeline.learning import TrainConfig, UNetConfig, build_chunks, train_policy
+    from pipeline.learning.config import OptimConfig, to_dict
+    from pipeline.schema import Q_COLUMNS
+    from pipeline.sim.generate import rig_truth
+    from pipeline.sim.robot_model import HOME_Q
+    from pipeline.sim.scene import SimWorld
+    from pipeline.sim.tasks import get_task
+
+    world = SimWorld(get_task(TASK))
+    world.reset(HOME_Q, 0.08)
+    q0 = robot_q(world.tcp_pose(), False)
+    rows = [{"demo": f"d{d}", "embodiment": "robot", "task": TASK, "frame": f,
+             **dict(zip(Q_COLUMNS, q0 + np.array([0.005 * f, 0.002 * d, -0.002 * f, 0, 0, 0, 0])))}
+            for d in range(2) for f in range(20)]
+    chunks = build_chunks(pd.DataFrame(rows))
+    cfg = TrainConfig(method="robot_only", num_steps=2, batch_size=8, progress=False,
+                      unet=UNetConfig(down_dims=[16, 32]), optim=OptimConfig(warmup_steps=1))
+    policy = train_policy(chunks, cfg).policy
+    out = tmp_path / "out"
+    ckpt_io = CheckpointIOManager(base_path=str(out))
+    save_checkpoint(ckpt_io.folder(dg.AssetKey("policy_robot_only"), TASK), Checkpoint(
+        state_dict={f"{s}.{k}": v for s, net in policy.nets.items() for k, v in net.state_dict().items()},
+        normalizer=policy.normalizer.state_dict(),
+        config={"train": to_dict(cfg), "obs_shape": list(chunks.obs_shape), "action_dim": chunks.action_dim,
+                "stages": list(policy.nets), "state_columns": list(chunks.state_columns),
+                "action_columns": list(chunks.action_columns)}, metrics={}))
+    (out / "camera_rig").mkdir(parents=True)
+    (out / "camera_rig" / "calib_000.json").write_text(json.dumps(rig_truth(world, "calib_000")))
+    sample.write_robot(tmp_path / "raw", f"{TASK}-robot-0000", seed=0)
+    instance = dg.DagsterInstance.ephemeral()
+    instance.add_dynamic_partitions("tasks", [TASK])
+    instance.add_dynamic_partitions("robot_demos", [f"{TASK}-robot-0000"])
+    result = dg.materialize([evaluation], partition_key=TASK, instance=instance, resources={
+        "raw": RawData(root=str(tmp_path / "raw")), "store": OutputStore(base_path=str(out)),
+        "io_manager": ParquetJsonIOManager(base_path=str(out)), "checkpoint_io_manager": ckpt_io,
+        "eval_settings": EvaluationSettings(rollouts=1, videos=0, timeout_factor=0.05, torch_threads=1,
+                                            methods=["robot_only"])})
+    assert result.success
+    stored = json.loads((out / "evaluation" / f"{TASK}.json").read_text())
+    entry = stored["methods"]["robot_only"]["0"]
+    assert entry["rollouts"] == 1 and len(entry["outcomes"]) == 1
