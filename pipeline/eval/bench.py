@@ -1,0 +1,336 @@
+"""The paper comparison: train every method on every task over several training seeds and evaluate
+each policy with closed-loop rollouts from the same seeded wide-distribution initial states.
+
+    results = run_paper_bench(BenchConfig(...))      # cached per (task, method, seed); resumes
+    write_report(results, "docs")                    # pipeline.eval.report
+
+Data per task (fixed, as in the paper): 5 robot demos from the narrow distribution and 100 human
+demos from the wide one, generated once into `cache_dir/<task>` and reused by every method and
+seed. Human demos go through the pipeline's own geometry chain (calibration, ingestion,
+triangulation, retargeting, feasibility replay); `filtered` uses the pipeline's replay verdicts,
+never the simulator's labels, which only feed the report's classifier figure.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+import torch
+
+from pipeline.io import atomic
+from pipeline.schema import EE_POS, EE_ROT6D, EE_ROTVEC, GRIPPER, Q_COLUMNS
+from pipeline.learning import (ChunkConfig, ChunkSet, ClassifierConfig, DiffusionConfig, EncoderConfig, KStarConfig,
+                               METHODS, TrainConfig, UNetConfig, annotate_kstar, build_chunks, train_classifier,
+                               train_policy)
+from pipeline.learning.config import OptimConfig
+from pipeline.eval.data import TaskData, prepare_task_data
+from pipeline.eval.rollout import RolloutConfig, initial_state, run_rollout
+
+PAPER_TASKS = ("push_plate", "pan_on_plate", "close_drawer", "mug_on_rack", "bottle_upright")
+BENCH_SEED = 7  # evaluation initial states; fixed once, never tuned toward a method
+
+
+def default_tasks() -> list[str]:
+    from pipeline.sim.tasks import implemented_tasks
+
+    have = set(implemented_tasks())
+    return [t for t in PAPER_TASKS if t in have]
+
+
+@dataclass
+class BenchConfig:
+    tasks: list[str] = field(default_factory=default_tasks)
+    methods: list[str] = field(default_factory=lambda: list(METHODS))
+    seeds: int = 3  # training seeds 0..seeds-1
+    rollouts: int = 50
+    robot_demos: int = 5
+    human_demos: int = 100
+    data_seed: int = 0
+    bench_seed: int = BENCH_SEED
+    # Training budgets (realistic bench defaults; the smoke test passes CI-sized ones).
+    train_steps: int = 2000
+    classifier_steps: int = 1500
+    batch_size: int = 128
+    down_dims: list[int] = field(default_factory=lambda: [64, 128, 256])
+    warmup_steps: int = 200
+    lr: float = 1e-4  # AdamW peak learning rate (cosine decay to 0 at train_steps)
+    rotation: str = "rot6d"  # action/state rotation: "rot6d" (continuous) or "rotvec" (schema q_t)
+    num_inference_steps: int = 10
+    num_threads: int = 1
+    workers: int = 0  # sim generation processes (0: up to 4)
+    videos: int = 2  # rollouts per (task, method, seed 0) saved as video + frame strip
+    image_size: int = 48  # masked-image side per camera (motiontracks)
+    cache_dir: str = "data/bench"
+    timeout_factor: float = 1.4
+    progress: bool = True
+
+    def fingerprint(self, *, what: str) -> str:
+        """Hash of the settings a cached result depends on (not tasks/methods/seeds/rollouts)."""
+        keys = ["robot_demos", "human_demos", "data_seed", "bench_seed", "train_steps", "batch_size", "down_dims", "lr", "rotation",
+                "warmup_steps", "num_inference_steps", "image_size", "timeout_factor"]
+        if what == "classifier":
+            keys = ["robot_demos", "human_demos", "data_seed", "classifier_steps", "rotation"]
+        blob = json.dumps({k: getattr(self, k) for k in keys}, sort_keys=True, default=list)
+        return hashlib.sha1(blob.encode()).hexdigest()[:12]
+
+
+def git_revision(root: Path | None = None) -> str:
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root or Path(__file__).resolve().parents[2],
+                             capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=root or Path(__file__).resolve().parents[2],
+                               capture_output=True, text=True).stdout.strip()
+        return rev + ("+dirty" if dirty else "")
+    except Exception:
+        return "unknown"
+
+
+def auroc(scores: np.ndarray, labels: np.ndarray) -> float:
+    """P(score of a positive > score of a negative), ties count half (Mann-Whitney)."""
+    scores, labels = np.asarray(scores, float), np.asarray(labels, bool)
+    pos, neg = scores[labels], scores[~labels]
+    if len(pos) == 0 or len(neg) == 0:
+        return float("nan")
+    diff = pos[:, None] - neg[None, :]
+    return float((diff > 0).mean() + 0.5 * (diff == 0).mean())
+
+
+def action_columns(rotation: str) -> list[str]:
+    """The policy's action (and q part of its state): schema q_t with axis-angle, or with the 6D rotation.
+
+    The Panda's TCP points down, i.e. its rotation is ~180 deg: the axis-angle vector sits on the
+    |r| = pi shell where it flips sign (the robot demos' rotvec jumps between antipodal values), so
+    regression targets are discontinuous. The 6D form (first two columns of R) is continuous.
+    """
+    if rotation == "rot6d":
+        return [*EE_POS, *EE_ROT6D, GRIPPER]
+    if rotation == "rotvec":
+        return list(Q_COLUMNS)
+    raise ValueError(f"unknown rotation {rotation!r}; expected 'rot6d' or 'rotvec'")
+
+
+def _chunks(data: TaskData, kind: str, rotation: str = "rot6d") -> ChunkSet:
+    from pipeline.learning.data import object_columns
+
+    acts = action_columns(rotation)
+    if kind == "keypoints":
+        table = data.table.copy()
+        for col in EE_ROTVEC:
+            table[col] = table[col].astype(np.float32)  # see observe.keypoint_state_writable
+        return build_chunks(table, ChunkConfig(state_kind="keypoints", action_columns=acts))
+    if kind == "image":
+        # Same windows as build_chunks: gather the rows' images by a row-index state column.
+        table = data.table.copy()
+        table["_row"] = np.arange(len(table), dtype=float)
+        idx = build_chunks(table, ChunkConfig(state_columns=["_row"], action_columns=acts))
+        rows = idx.obs[..., 0].long().numpy()
+        obs = torch.from_numpy(data.images[rows]).float().div_(255.0)
+        return ChunkSet(obs, idx.actions, idx.is_robot, idx.demo, idx.frame, ["masked_image"], idx.action_columns)
+    return build_chunks(data.table, ChunkConfig(state_columns=[*acts, *object_columns(data.table.columns)],
+                                                action_columns=acts))
+
+
+STATE_KIND = {"pointpolicy": "keypoints", "motiontracks": "image"}
+
+
+def _classifier(data: TaskData, chunks: ChunkSet, cfg: BenchConfig, seed: int, log) -> tuple[np.ndarray, dict]:
+    """k* per chunk (aligned with `chunks`) and the report's classifier summary, cached per seed."""
+    folder = data.folder / "classifier"
+    fp = cfg.fingerprint(what="classifier")
+    npy, js = folder / f"kstar-seed{seed}-{fp}.npy", folder / f"summary-seed{seed}-{fp}.json"
+    if npy.is_file() and js.is_file():
+        return np.load(npy), json.loads(js.read_text())
+    log(f"[{data.task}] classifier seed {seed} ({cfg.classifier_steps} steps)")
+    t0 = time.time()
+    can_validate = len(chunks.demos("robot")) >= 2 and len(chunks.demos("human")) >= 2
+    clf = train_classifier(chunks, ClassifierConfig(num_steps=cfg.classifier_steps, seed=seed, progress=False),
+                           DiffusionConfig(num_inference_steps=cfg.num_inference_steps), evaluate=can_validate)
+    ks = annotate_kstar(clf, chunks, KStarConfig(seed=seed))
+    kstar = ks.kstar_for(chunks)
+    truth = np.array([data.demos[d]["feasible_true"] for d in ks.demo])
+    demo_ids = sorted(set(ks.demo.tolist()))
+    demo_k = np.array([ks.kstar[ks.demo == d].mean() for d in demo_ids])
+    demo_infeasible = np.array([not data.demos[d]["feasible_true"] for d in demo_ids])
+    summary = {
+        "seconds": time.time() - t0,
+        "usable_fraction": ks.usable_fraction.tolist(),
+        "curve_feasible_mean": ks.curves[truth].mean(0).tolist() if truth.any() else None,
+        "curve_infeasible_mean": ks.curves[~truth].mean(0).tolist() if (~truth).any() else None,
+        "curve_feasible_q": np.percentile(ks.curves[truth], [25, 75], axis=0).tolist() if truth.any() else None,
+        "curve_infeasible_q": np.percentile(ks.curves[~truth], [25, 75], axis=0).tolist() if (~truth).any() else None,
+        "auroc_kstar_chunk": auroc(ks.kstar, ~truth),
+        "auroc_kstar_demo": auroc(demo_k, demo_infeasible),
+        "median_kstar_feasible": float(np.median(ks.kstar[truth])) if truth.any() else None,
+        "median_kstar_infeasible": float(np.median(ks.kstar[~truth])) if (~truth).any() else None,
+        "never_fraction": float(np.mean(ks.kstar >= clf.diffusion.num_train_timesteps)),
+        "val_accuracy_balanced": (clf.val_accuracy["balanced"].tolist() if clf.val_accuracy else None),
+        "human_chunks": int(len(ks.kstar)), "human_chunks_feasible": int(truth.sum()),
+    }
+    folder.mkdir(parents=True, exist_ok=True)
+    np.save(npy, kstar)
+    atomic.write_json(js, summary)
+    return kstar, summary
+
+
+def _train_cfg(cfg: BenchConfig, method: str, seed: int, encoder: Optional[str]) -> TrainConfig:
+    tc = TrainConfig(method=method, num_steps=cfg.train_steps, batch_size=cfg.batch_size, seed=seed,
+                     progress=False, num_threads=cfg.num_threads,
+                     diffusion=DiffusionConfig(num_inference_steps=cfg.num_inference_steps),
+                     unet=UNetConfig(down_dims=list(cfg.down_dims)),
+                     optim=OptimConfig(warmup_steps=cfg.warmup_steps, lr=cfg.lr))
+    if encoder:
+        tc.encoder = EncoderConfig(name=encoder, output_dim=64)
+    return tc
+
+
+def _strip(frames: list[np.ndarray], n: int = 6) -> np.ndarray:
+    import cv2
+
+    idx = np.linspace(0, len(frames) - 1, n).round().astype(int)
+    small = [cv2.resize(frames[i], (frames[i].shape[1] // 2, frames[i].shape[0] // 2)) for i in idx]
+    return np.concatenate(small, axis=1)
+
+
+def _save_video(path: Path, frames: list[np.ndarray], fps: float = 5.0) -> None:
+    import cv2
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    h, w = frames[0].shape[:2]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+    for f in frames:
+        writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    writer.release()
+
+
+def evaluate_policy(policy, data: TaskData, cfg: BenchConfig, method: str, seed: int, *, world=None,
+                    renderer=None, log=print) -> dict:
+    """Rollouts 0..cfg.rollouts-1 from the bench's seeded initial states."""
+    from pipeline.sim.render import CameraRenderer
+    from pipeline.sim.scene import SimWorld
+    from pipeline.sim.tasks import get_task
+
+    task = get_task(data.task)
+    own = world is None
+    world = world or SimWorld(task)
+    renderer = renderer or CameraRenderer(world)
+    rcfg = RolloutConfig(timeout_factor=cfg.timeout_factor, image_size=int(cfg.image_size))
+    outcomes, videos = [], []
+    kind = STATE_KIND.get(method, "lowdim")
+    from pipeline.eval.rollout import PolicyObserver
+
+    observer = PolicyObserver(policy, world, renderer, data.rig, rcfg, kind)
+    try:
+        for r in range(cfg.rollouts):
+            state = initial_state(data.task, r, cfg.bench_seed, task)
+            record = seed == 0 and r < cfg.videos
+            res = run_rollout(policy, world, renderer, data.rig, state, rollout=r, seed=r, state_kind=kind,
+                              cfg=rcfg, record=record, observer=observer)
+            outcomes.append(res.to_dict())
+            if record and res.video_frames:
+                vpath = data.folder / "videos" / f"{method}-seed{seed}-r{r:03d}.mp4"
+                _save_video(vpath, res.video_frames)
+                sp = data.folder / "videos" / f"{method}-seed{seed}-r{r:03d}-strip.npz"
+                atomic.write_npz(sp, strip=_strip(res.video_frames))
+                videos.append(str(vpath))
+    finally:
+        if own:
+            renderer.close()
+    return {"outcomes": outcomes, "videos": videos}
+
+
+def run_paper_bench(cfg: BenchConfig, *, command: str = "", log: Callable[[str], None] = print) -> dict:
+    """Train and evaluate every (task, method, seed); cached results are reused (resume)."""
+    t_start = time.time()
+    torch.set_num_threads(max(1, int(cfg.num_threads)))
+    results: dict = {"command": command or " ".join(sys.argv), "revision": git_revision(),
+                     "config": asdict(cfg), "tasks": {}, "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    cache = Path(cfg.cache_dir)
+    for task in cfg.tasks:
+        t_task = time.time()
+        need_images = "motiontracks" in cfg.methods
+        data = prepare_task_data(task, cache, robot_demos=cfg.robot_demos, human_demos=cfg.human_demos,
+                                 seed=cfg.data_seed, workers=cfg.workers, images=need_images,
+                                 image_size=int(cfg.image_size), progress=cfg.progress, log=log)
+        humans = [d for d, v in data.demos.items() if v["embodiment"] == "human"]
+        task_out = {"data": {"robot_demos": sum(v["embodiment"] == "robot" for v in data.demos.values()),
+                             "human_demos": len(humans),
+                             "human_feasible_true": int(sum(data.demos[d]["feasible_true"] for d in humans)),
+                             "human_feasible_pred": len(data.feasible_demos),
+                             "replay_agreement": float(np.mean([data.demos[d]["feasible_true"] ==
+                                                                data.demos[d]["feasible_pred"] for d in humans]))
+                             if humans else None},
+                    "methods": {}, "classifier": {}}
+        chunk_sets: dict[str, ChunkSet] = {}
+
+        def chunks_for(kind: str) -> ChunkSet:
+            if kind not in chunk_sets:
+                chunk_sets[kind] = _chunks(data, kind, cfg.rotation)
+            return chunk_sets[kind]
+
+        from pipeline.sim.render import CameraRenderer
+        from pipeline.sim.scene import SimWorld
+        from pipeline.sim.tasks import get_task
+
+        world = SimWorld(get_task(task))
+        renderer = CameraRenderer(world)
+        fp = cfg.fingerprint(what="policy")
+        try:
+            for seed in range(cfg.seeds):
+                for method in cfg.methods:
+                    out_path = data.folder / "results" / f"{method}-seed{seed}-{fp}.json"
+                    cached = json.loads(out_path.read_text()) if out_path.is_file() else None
+                    if cached and cached["rollouts"] >= cfg.rollouts:
+                        entry = dict(cached)
+                        entry["outcomes"] = cached["outcomes"][:cfg.rollouts]
+                        entry["rollouts"] = cfg.rollouts
+                        entry["successes"] = int(sum(o["success"] for o in entry["outcomes"]))
+                        entry["cached"] = True
+                        task_out["methods"].setdefault(method, {})[str(seed)] = entry
+                        log(f"[{task}] {method} seed {seed}: cached {entry['successes']}/{entry['rollouts']}")
+                        if method == "xdiffusion" and str(seed) not in task_out["classifier"]:
+                            _, summary = _classifier(data, chunks_for("lowdim"), cfg, seed, log)
+                            task_out["classifier"][str(seed)] = summary
+                        continue
+                    kind = STATE_KIND.get(method, "lowdim")
+                    chunks = chunks_for(kind)
+                    kstar = None
+                    if method == "xdiffusion":
+                        kstar, summary = _classifier(data, chunks, cfg, seed, log)
+                        task_out["classifier"][str(seed)] = summary
+                    encoder = None
+                    if kind == "image":
+                        from pipeline.eval.encoders import image_encoder_name
+
+                        encoder = image_encoder_name()
+                    t0 = time.time()
+                    log(f"[{task}] train {method} seed {seed} ({cfg.train_steps} steps, {len(chunks)} chunks)")
+                    run = train_policy(chunks, _train_cfg(cfg, method, seed, encoder), kstar=kstar,
+                                       feasible_demos=data.feasible_demos,
+                                       checkpoint_path=data.folder / "policies" / f"{method}-seed{seed}-{fp}.pt")
+                    train_s = time.time() - t0
+                    t1 = time.time()
+                    ev = evaluate_policy(run.policy, data, cfg, method, seed, world=world, renderer=renderer, log=log)
+                    entry = {"task": task, "method": method, "seed": seed, "rollouts": cfg.rollouts,
+                             "successes": int(sum(o["success"] for o in ev["outcomes"])),
+                             "outcomes": ev["outcomes"], "videos": ev["videos"],
+                             "train_seconds": train_s, "eval_seconds": time.time() - t1,
+                             "final_loss": {k: float(np.mean(v[-50:])) for k, v in run.losses.items() if v},
+                             "counted_fraction": run.counted_fraction, "fingerprint": fp}
+                    atomic.write_json(out_path, entry)
+                    task_out["methods"].setdefault(method, {})[str(seed)] = entry
+                    log(f"[{task}] {method} seed {seed}: {entry['successes']}/{cfg.rollouts} "
+                        f"(train {train_s:.0f} s, eval {entry['eval_seconds']:.0f} s)")
+        finally:
+            renderer.close()
+        task_out["seconds"] = time.time() - t_task
+        results["tasks"][task] = task_out
+    results["wall_seconds"] = time.time() - t_start
+    return results

@@ -1,0 +1,109 @@
+"""Policy observations, built the same way for the training demos and in closed-loop rollouts.
+
+State (lowdim methods): q_t = [TCP position, TCP axis-angle, gripper (binary)] plus the object
+points `obj_<name>_<x|y|z>` from `pipeline.perception` on the camera images: colour segmentation
+per camera (`make_segmenter(task)`), then the mask centroids triangulated with the *calibrated* rig
+(`object_state`). An object that cannot be triangulated in a frame keeps its last estimate
+(`Perceiver` is stateful per episode); frames before the first estimate take the first one
+(training tables; in a rollout the very first frame falls back to 0, then holds). Image state
+(motiontracks): `perception.masked_image` of every camera (objects in fixed colours, end-effector
+skeleton on top), stacked along channels. Ground-truth object poses never feed the policy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Mapping, Optional
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from pipeline.geometry.rig import Rig
+
+
+class Perceiver:
+    """Per-episode perception: frames of every camera -> object points (hold-last) and masked images."""
+
+    def __init__(self, task: str, rig: Rig, objects: tuple[str, ...], image_size: int = 48) -> None:
+        from pipeline.perception import make_segmenter
+
+        self.segmenter = make_segmenter(task)
+        if tuple(self.segmenter.objects) != tuple(objects):
+            raise ValueError(f"segmenter objects {self.segmenter.objects} != task objects {objects}")
+        self.rig, self.objects, self.image_size = rig, tuple(objects), int(image_size)
+        self.cameras = tuple(sorted(rig.cameras))
+        self.last: dict[str, np.ndarray] = {}
+
+    def reset(self) -> None:
+        self.last = {}
+
+    def step(self, frames: Mapping[str, np.ndarray], ee_pos=None, ee_quat_wxyz=None, gripper_width: float = 0.0,
+             want_image: bool = False) -> tuple[dict[str, np.ndarray], Optional[np.ndarray]]:
+        from pipeline.perception import masked_image, object_state, segment
+
+        segs = segment({c: frames[c] for c in self.cameras}, self.segmenter)
+        state = object_state(segs, self.rig)
+        out = {}
+        for i, obj in enumerate(self.objects):
+            if state.valid[i]:
+                self.last[obj] = np.asarray(state.position[i], float)
+            out[obj] = self.last.get(obj, np.full(3, np.nan))
+        image = None
+        if want_image:
+            pose = (np.asarray(ee_pos, float), np.asarray(ee_quat_wxyz, float)) if ee_pos is not None else None
+            planes = [masked_image(segs[c], pose, gripper_width, self.rig, c, self.image_size) for c in self.cameras]
+            image = np.concatenate([p.transpose(2, 0, 1) for p in planes], axis=0)  # (3*cams, S, S) uint8
+        return out, image
+
+
+def backfill(values: np.ndarray) -> np.ndarray:
+    """Fill NaN rows per column: leading ones with the first finite value, later ones hold the last."""
+    out = np.array(values, dtype=float, copy=True)
+    for j in range(out.shape[1]):
+        col = out[:, j]
+        ok = np.isfinite(col)
+        if not ok.any():
+            out[:, j] = 0.0
+            continue
+        first = int(np.argmax(ok))
+        col[:first] = col[first]
+        ok[:first] = True
+        idx = np.where(ok, np.arange(len(col)), 0)
+        np.maximum.accumulate(idx, out=idx)
+        out[:, j] = col[idx]
+    return out
+
+
+def robot_q(tcp_pose: np.ndarray, gripper_closed: bool) -> np.ndarray:
+    """q_t from the robot's TCP pose and its binary gripper command (schema.Q_COLUMNS order)."""
+    rotvec = Rotation.from_matrix(tcp_pose[:3, :3]).as_rotvec()
+    return np.concatenate([tcp_pose[:3, 3], rotvec, [1.0 if gripper_closed else 0.0]])
+
+
+def quat_wxyz(R: np.ndarray) -> np.ndarray:
+    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    return np.array([w, x, y, z])
+
+
+def q_to_pose(q: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Inverse of robot_q: (4x4 TCP target, gripper closed)."""
+    T = np.eye(4)
+    T[:3, 3] = q[:3]
+    T[:3, :3] = Rotation.from_rotvec(q[3:6]).as_matrix()
+    return T, bool(q[6] > 0.5)
+
+
+def keypoint_state_writable(frame):
+    """learning.data.keypoint_state on a copy whose rotation columns are float32.
+
+    Under pandas copy-on-write, `frame[cols].to_numpy(np.float64)` can be a read-only view that
+    scipy's Rotation.from_rotvec rejects; a float32 column forces to_numpy to copy. Used for the
+    pointpolicy state both when building training chunks and in rollouts, so both see the same values.
+    """
+    from pipeline.learning.data import keypoint_state
+    from pipeline.schema import EE_ROTVEC
+
+    frame = frame.copy()
+    for col in EE_ROTVEC:
+        frame[col] = frame[col].astype(np.float32)
+    return keypoint_state(frame)

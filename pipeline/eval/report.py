@@ -1,0 +1,354 @@
+"""`docs/results.md`, `docs/results.json` and `docs/results_*.png` from `run_paper_bench`'s results."""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from pipeline.io import atomic
+
+METHOD_LABELS = {"robot_only": "Robot only (DP)", "naive": "Naive", "filtered": "Filtered", "xdiffusion": "X-Diffusion",
+                 "demodiffusion": "DemoDiffusion", "pointpolicy": "Point Policy", "motiontracks": "Motion Tracks"}
+BASELINES = ("robot_only", "naive", "filtered", "demodiffusion", "pointpolicy", "motiontracks")
+TARGET_MARGIN = 16.0  # points above the best baseline, on average
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float, float]:
+    """Mean and Wilson 95% interval of a success rate (pooled over rollouts and seeds)."""
+    if n == 0:
+        return float("nan"), float("nan"), float("nan")
+    p = successes / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return p, max(0.0, centre - half), min(1.0, centre + half)
+
+
+def summarize(results: dict) -> dict:
+    """task -> method -> {successes, rollouts, rate, lo, hi, per_seed, failures}."""
+    out = {}
+    for task, t in results["tasks"].items():
+        out[task] = {}
+        for method, seeds in t["methods"].items():
+            s = sum(e["successes"] for e in seeds.values())
+            n = sum(e["rollouts"] for e in seeds.values())
+            rate, lo, hi = wilson(s, n)
+            fails = Counter(o["failure_mode"] for e in seeds.values() for o in e["outcomes"] if not o["success"])
+            out[task][method] = {"successes": s, "rollouts": n, "rate": rate, "lo": lo, "hi": hi,
+                                 "per_seed": {k: e["successes"] / max(e["rollouts"], 1) for k, e in seeds.items()},
+                                 "failures": dict(fails)}
+    return out
+
+
+def _methods(results: dict) -> list[str]:
+    seen = []
+    for t in results["tasks"].values():
+        for m in t["methods"]:
+            if m not in seen:
+                seen.append(m)
+    order = ["robot_only", "naive", "filtered", "demodiffusion", "pointpolicy", "motiontracks", "xdiffusion"]
+    return [m for m in order if m in seen] + [m for m in seen if m not in order]
+
+
+def averages(summary: dict, methods: list[str]) -> dict[str, float]:
+    return {m: float(np.mean([summary[t][m]["rate"] for t in summary if m in summary[t]])) for m in methods}
+
+
+def target_check(summary: dict, methods: list[str]) -> dict:
+    avg = averages(summary, methods)
+    base = [m for m in methods if m != "xdiffusion"]
+    if "xdiffusion" not in methods or not base:
+        return {"evaluated": False}
+    best_base = max(base, key=lambda m: avg[m])
+    per_task = {}
+    for t, row in summary.items():
+        others = [row[m]["rate"] for m in base if m in row]
+        per_task[t] = bool("xdiffusion" in row and others and row["xdiffusion"]["rate"] > max(others))
+    margin = 100 * (avg["xdiffusion"] - avg[best_base])
+    return {"evaluated": True, "best_on_every_task": all(per_task.values()), "best_per_task": per_task,
+            "best_baseline": best_base, "margin_points": margin, "margin_met": margin >= TARGET_MARGIN,
+            "met": all(per_task.values()) and margin >= TARGET_MARGIN}
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> None:
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
+    atomic.write_bytes(path, buf.getvalue())
+    _plt().close(fig)
+
+
+def plot_bars(summary: dict, methods: list[str], path: Path) -> None:
+    plt = _plt()
+    tasks = list(summary)
+    fig, ax = plt.subplots(figsize=(max(6, 2.2 * len(tasks) + 2), 3.6))
+    width = 0.8 / max(len(methods), 1)
+    for j, m in enumerate(methods):
+        x = np.arange(len(tasks)) + (j - (len(methods) - 1) / 2) * width
+        r = np.array([summary[t].get(m, {}).get("rate", np.nan) for t in tasks])
+        lo = np.array([summary[t].get(m, {}).get("lo", np.nan) for t in tasks])
+        hi = np.array([summary[t].get(m, {}).get("hi", np.nan) for t in tasks])
+        ax.bar(x, 100 * r, width, label=METHOD_LABELS.get(m, m),
+               yerr=100 * np.stack([r - lo, hi - r]), capsize=2, error_kw={"lw": 0.8})
+    ax.set_xticks(np.arange(len(tasks)), tasks)
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=7, ncol=4, loc="upper center", bbox_to_anchor=(0.5, -0.12))
+    ax.set_title("Success per task and method (95% Wilson CI over rollouts x seeds)")
+    _save(fig, path)
+
+
+def plot_table(summary: dict, methods: list[str], path: Path) -> None:
+    plt = _plt()
+    tasks = list(summary)
+    avg = averages(summary, methods)
+    M = np.array([[summary[t].get(m, {}).get("rate", np.nan) for m in methods] for t in tasks] +
+                 [[avg[m] for m in methods]])
+    fig, ax = plt.subplots(figsize=(1.3 * len(methods) + 1.5, 0.5 * (len(tasks) + 1) + 1))
+    ax.imshow(M, vmin=0, vmax=1, cmap="Greens", aspect="auto")
+    for i in range(M.shape[0]):
+        for j in range(M.shape[1]):
+            if i < len(tasks):
+                e = summary[tasks[i]].get(methods[j])
+                txt = f"{100 * e['rate']:.0f}\n[{100 * e['lo']:.0f},{100 * e['hi']:.0f}]" if e else "-"
+            else:
+                txt = f"{100 * M[i, j]:.1f}"
+            ax.text(j, i, txt, ha="center", va="center", fontsize=7)
+    ax.set_xticks(range(len(methods)), [METHOD_LABELS.get(m, m) for m in methods], rotation=30, ha="right", fontsize=8)
+    ax.set_yticks(range(len(tasks) + 1), [*tasks, "average"], fontsize=8)
+    ax.set_title("Success (%) [95% CI]")
+    _save(fig, path)
+
+
+def _classifier_summaries(task_out: dict) -> list[dict]:
+    return [v for _, v in sorted(task_out.get("classifier", {}).items())]
+
+
+def plot_usable_fraction(results: dict, path: Path) -> None:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5, 3.4))
+    for task, t in results["tasks"].items():
+        curves = [np.asarray(s["usable_fraction"]) for s in _classifier_summaries(t)]
+        if curves:
+            c = np.mean(curves, axis=0)
+            ax.plot(np.arange(len(c)), c, label=task)
+    ax.set_xlabel("diffusion step k")
+    ax.set_ylabel("fraction of human chunks used (k* <= k)")
+    ax.set_ylim(0, 1.02)
+    ax.legend(fontsize=8)
+    ax.set_title("Human data used by X-Diffusion vs noise level")
+    _save(fig, path)
+
+
+def usage_fraction(task_out: dict) -> Optional[float]:
+    """Share of (human chunk, k) pairs that count in the X-Diffusion loss (mean of usable_fraction)."""
+    curves = [np.asarray(s["usable_fraction"]) for s in _classifier_summaries(task_out)]
+    return float(np.mean(curves)) if curves else None
+
+
+def plot_gain(results: dict, summary: dict, path: Path) -> None:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5, 3.4))
+    for task, t in results["tasks"].items():
+        row = summary[task]
+        u = usage_fraction(t)
+        if u is None or "xdiffusion" not in row or "robot_only" not in row:
+            continue
+        gain = 100 * (row["xdiffusion"]["rate"] - row["robot_only"]["rate"])
+        ax.scatter([u], [gain])
+        ax.annotate(task, (u, gain), fontsize=8, xytext=(3, 3), textcoords="offset points")
+    ax.axhline(0, color="grey", lw=0.8)
+    ax.set_xlabel("fraction of human data used (mean over k of k* <= k)")
+    ax.set_ylabel("X-Diffusion - robot only (points)")
+    ax.set_title("Gain over robot-only vs human data used")
+    _save(fig, path)
+
+
+def plot_classifier(results: dict, path: Path) -> None:
+    plt = _plt()
+    tasks = [t for t, v in results["tasks"].items() if _classifier_summaries(v)]
+    if not tasks:
+        return
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4 * len(tasks), 3.2), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        s = _classifier_summaries(results["tasks"][task])[0]
+        for key, label, color in (("feasible", "feasible (sim truth)", "tab:green"),
+                                  ("infeasible", "infeasible (sim truth)", "tab:red")):
+            mean = s.get(f"curve_{key}_mean")
+            if mean is None:
+                continue
+            k = np.arange(len(mean))
+            ax.plot(k, mean, color=color, label=label)
+            q = s.get(f"curve_{key}_q")
+            if q is not None:
+                ax.fill_between(k, q[0], q[1], color=color, alpha=0.2)
+        ax.axhline(0.5, color="grey", lw=0.8, ls="--")
+        ax.set_title(f"{task}: AUROC(k*) demo {s['auroc_kstar_demo']:.2f}, chunk {s['auroc_kstar_chunk']:.2f}",
+                     fontsize=8)
+        ax.set_xlabel("k")
+        ax.set_ylabel("classifier p(robot)")
+        ax.set_ylim(0, 1)
+        ax.legend(fontsize=7)
+    _save(fig, path)
+
+
+def _strips(results: dict, out_dir: Path) -> list[str]:
+    """One PNG per task stacking the first recorded rollout of each method (seed 0)."""
+    import cv2
+
+    written = []
+    for task, t in results["tasks"].items():
+        rows, labels = [], []
+        for method, seeds in t["methods"].items():
+            e = seeds.get("0")
+            if not e or not e.get("videos"):
+                continue
+            sp = Path(e["videos"][0]).with_name(Path(e["videos"][0]).stem + "-strip.npz")
+            if not sp.is_file():
+                continue
+            strip = np.load(sp)["strip"].copy()
+            ok = e["outcomes"][0]["success"]
+            cv2.putText(strip, f"{method}: {'success' if ok else e['outcomes'][0]['failure_mode']}", (8, 22),
+                        cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 2)
+            rows.append(strip)
+        if rows:
+            w = max(r.shape[1] for r in rows)
+            rows = [np.pad(r, ((0, 0), (0, w - r.shape[1]), (0, 0))) for r in rows]
+            img = np.concatenate(rows, axis=0)
+            ok, buf = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+            name = f"results_rollouts_{task}.png"
+            atomic.write_bytes(out_dir / name, buf.tobytes())
+            written.append(name)
+    return written
+
+
+def results_json(results: dict) -> dict:
+    out = {"command": results.get("command"), "revision": results.get("revision"),
+           "wall_seconds": results.get("wall_seconds"), "started": results.get("started"),
+           "config": results.get("config"), "tasks": {}}
+    for task, t in results["tasks"].items():
+        out["tasks"][task] = {"data": t.get("data"), "methods": {}}
+        for method, seeds in t["methods"].items():
+            out["tasks"][task]["methods"][method] = {
+                s: {"rollouts": e["rollouts"], "successes": e["successes"],
+                    "failure_modes": dict(Counter(o["failure_mode"] for o in e["outcomes"] if not o["success"])),
+                    "train_seconds": e.get("train_seconds"), "eval_seconds": e.get("eval_seconds")}
+                for s, e in seeds.items()}
+        out["tasks"][task]["classifier"] = {
+            s: {k: v[k] for k in ("auroc_kstar_demo", "auroc_kstar_chunk", "median_kstar_feasible",
+                                   "median_kstar_infeasible", "never_fraction", "human_chunks",
+                                   "human_chunks_feasible")} for s, v in t.get("classifier", {}).items()}
+    return out
+
+
+def _fmt(x, nd=2) -> str:
+    return "n/a" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.{nd}f}"
+
+
+def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str, Path]:
+    """Write results.md, results.json and results_*.png into out_dir; returns the paths."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summary = summarize(results)
+    methods = _methods(results)
+    tasks = list(summary)
+    paths = {"md": out_dir / "results.md", "json": out_dir / "results.json",
+             "table": out_dir / "results_table.png", "bars": out_dir / "results_success_bars.png",
+             "usable": out_dir / "results_usable_fraction.png", "gain": out_dir / "results_gain_vs_usage.png",
+             "classifier": out_dir / "results_classifier.png"}
+    plot_table(summary, methods, paths["table"])
+    plot_bars(summary, methods, paths["bars"])
+    plot_usable_fraction(results, paths["usable"])
+    plot_gain(results, summary, paths["gain"])
+    plot_classifier(results, paths["classifier"])
+    strips = _strips(results, out_dir)
+    atomic.write_json(paths["json"], results_json(results))
+
+    cfg = results.get("config", {})
+    avg = averages(summary, methods)
+    check = target_check(summary, methods)
+    L = ["# Paper bench results", "",
+         "Generated by `pipeline.eval.report.write_report` from `xdiff bench paper` (docs/evaluation.md).", "",
+         f"- command: `{results.get('command')}`",
+         f"- git revision: `{results.get('revision')}`",
+         f"- wall time: {results.get('wall_seconds', float('nan')) / 60:.1f} min (started {results.get('started')},"
+         " includes cached steps at their cache-read cost)",
+         f"- setting: {cfg.get('robot_demos')} robot demos (narrow), {cfg.get('human_demos')} human demos (wide), "
+         f"{cfg.get('seeds')} training seed(s), {cfg.get('rollouts')} rollouts per task/method/seed from the wide "
+         f"distribution (bench seed {cfg.get('bench_seed')}); policy {cfg.get('train_steps')} steps, batch "
+         f"{cfg.get('batch_size')}, U-Net {cfg.get('down_dims')}; classifier {cfg.get('classifier_steps')} steps", "",
+         "## 1. Success rate (%), mean [95% Wilson CI] over rollouts and seeds", "",
+         "| task | " + " | ".join(METHOD_LABELS.get(m, m) for m in methods) + " |",
+         "|---|" + "---|" * len(methods)]
+    for t in tasks:
+        cells = []
+        for m in methods:
+            e = summary[t].get(m)
+            cells.append(f"{100 * e['rate']:.0f} [{100 * e['lo']:.0f}, {100 * e['hi']:.0f}] ({e['successes']}/"
+                         f"{e['rollouts']})" if e else "-")
+        L.append(f"| {t} | " + " | ".join(cells) + " |")
+    L.append("| **average** | " + " | ".join(f"**{100 * avg[m]:.1f}**" for m in methods) + " |")
+    L += ["", "![table](results_table.png)", "", "## 2. Success per task and method", "",
+          "![bars](results_success_bars.png)", "", "Failure modes of failed rollouts (all seeds):", "",
+          "| task | method | " + " | ".join(("collision", "joint_limit", "dropped_object", "timeout")) + " |",
+          "|---|---|---|---|---|---|"]
+    for t in tasks:
+        for m in methods:
+            f = summary[t].get(m, {}).get("failures", {})
+            L.append(f"| {t} | {m} | " + " | ".join(str(f.get(k, 0)) for k in
+                                                   ("collision", "joint_limit", "dropped_object", "timeout")) + " |")
+    L += ["", "## 3. Fraction of human chunks used vs diffusion step", "", "![usable](results_usable_fraction.png)", "",
+          "## 4. X-Diffusion's gain over robot-only vs human data used", "", "![gain](results_gain_vs_usage.png)", "",
+          "| task | human data used | gain (points) |", "|---|---|---|"]
+    for t in tasks:
+        u = usage_fraction(results["tasks"][t])
+        row = summary[t]
+        g = (100 * (row["xdiffusion"]["rate"] - row["robot_only"]["rate"])
+             if "xdiffusion" in row and "robot_only" in row else None)
+        L.append(f"| {t} | {_fmt(u)} | {_fmt(g, 1)} |")
+    L += ["", "## 5. Classifier p(robot) vs k, feasible vs infeasible human demos (simulator labels)", "",
+          "![classifier](results_classifier.png)", "",
+          "| task | seed | AUROC k* (per demo) | AUROC k* (per chunk) | median k* feasible | median k* infeasible "
+          "| share k*=K | val. acc. k=0/50/99 |", "|---|---|---|---|---|---|---|---|"]
+    for t in tasks:
+        for s, c in sorted(results["tasks"][t].get("classifier", {}).items()):
+            acc = c.get("val_accuracy_balanced")
+            acc_s = "/".join(f"{acc[k]:.2f}" for k in (0, 50, 99)) if acc and len(acc) >= 100 else "n/a"
+            L.append(f"| {t} | {s} | {_fmt(c['auroc_kstar_demo'])} | {_fmt(c['auroc_kstar_chunk'])} | "
+                     f"{_fmt(c['median_kstar_feasible'], 0)} | {_fmt(c['median_kstar_infeasible'], 0)} | "
+                     f"{_fmt(c['never_fraction'])} | {acc_s} |")
+    L += ["", "## Data and diagnostics", "",
+          "| task | robot demos | human demos | feasible (sim truth) | feasible (pipeline replay) | replay agreement |",
+          "|---|---|---|---|---|---|"]
+    for t in tasks:
+        d = results["tasks"][t].get("data", {})
+        L.append(f"| {t} | {d.get('robot_demos')} | {d.get('human_demos')} | {d.get('human_feasible_true')} | "
+                 f"{d.get('human_feasible_pred')} | {_fmt(d.get('replay_agreement'))} |")
+    L += ["", "## Target", ""]
+    if check.get("evaluated"):
+        L.append(f"Target: X-Diffusion best on every task and >= {TARGET_MARGIN:.0f} points above the best "
+                 f"baseline on average. Best baseline on average: {check['best_baseline']} "
+                 f"({100 * avg[check['best_baseline']]:.1f}%); X-Diffusion {100 * avg['xdiffusion']:.1f}%, margin "
+                 f"{check['margin_points']:+.1f} points; best on every task: {check['best_on_every_task']} "
+                 f"({', '.join(f'{t}: {v}' for t, v in check['best_per_task'].items())}). "
+                 f"**Target {'met' if check['met'] else 'not met'}.**")
+    if strips:
+        L += ["", "## Rollout frames (seed 0, rollout 0, camera 0)", ""] + [f"![{s}]({s})" for s in strips]
+    if notes:
+        L += ["", "## Analysis", "", notes.strip()]
+    atomic.write_bytes(paths["md"], ("\n".join(L) + "\n").encode())
+    return paths

@@ -1,0 +1,65 @@
+"""CI-sized smoke test of the paper bench, end to end: generate a tiny data set, run the geometry
+chain and perception, train every method for a few steps, roll out, write the report, resume."""
+
+import json
+
+import pytest
+
+from pipeline.eval.bench import BenchConfig, auroc, run_paper_bench
+from pipeline.eval.report import summarize, target_check, wilson, write_report
+from pipeline.learning import METHODS
+
+
+def test_wilson_and_auroc():
+    p, lo, hi = wilson(5, 10)
+    assert p == 0.5 and 0.18 < lo < 0.25 and 0.75 < hi < 0.82
+    assert wilson(0, 4)[1] == 0.0
+    assert auroc([3, 4, 1, 2], [True, True, False, False]) == 1.0
+    assert auroc([1, 1], [True, False]) == 0.5
+
+
+def test_target_check_needs_best_on_every_task_and_margin():
+    res = {"tasks": {t: {"methods": {m: {"0": {"successes": s, "rollouts": 10, "outcomes": []}}
+                                     for m, s in (("robot_only", 2), ("naive", 3), ("xdiffusion", x))}}
+                     for t, x in (("a", 6), ("b", 5))}}
+    check = target_check(summarize(res), ["robot_only", "naive", "xdiffusion"])
+    assert check["best_on_every_task"] and check["best_baseline"] == "naive"
+    assert abs(check["margin_points"] - 25.0) < 1e-9 and check["met"]
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    root = tmp_path_factory.mktemp("bench")
+    cfg = BenchConfig(tasks=["push_plate"], methods=list(METHODS), seeds=1, rollouts=2, robot_demos=1,
+                      human_demos=2, train_steps=3, classifier_steps=3, batch_size=8, down_dims=[16, 32],
+                      warmup_steps=1, num_inference_steps=2, workers=1, videos=1, timeout_factor=0.1,
+                      cache_dir=str(root / "cache"), progress=False)
+    results = run_paper_bench(cfg, command="pytest smoke", log=lambda m: None)
+    return cfg, results, root
+
+
+def test_smoke_bench_end_to_end(smoke):
+    cfg, results, root = smoke
+    task = results["tasks"]["push_plate"]
+    assert set(task["methods"]) == set(METHODS)
+    for method, seeds in task["methods"].items():
+        entry = seeds["0"]
+        assert entry["rollouts"] == 2 and 0 <= entry["successes"] <= 2
+        assert all(o["success"] or o["failure_mode"] for o in entry["outcomes"])
+    assert "0" in task["classifier"] and len(task["classifier"]["0"]["usable_fraction"]) == 100
+    paths = write_report(results, root / "docs")
+    md = paths["md"].read_text()
+    assert "| push_plate |" in md and "pytest smoke" in md and "git revision" in md
+    data = json.loads(paths["json"].read_text())
+    assert data["tasks"]["push_plate"]["methods"]["xdiffusion"]["0"]["rollouts"] == 2
+    for key in ("table", "bars", "usable", "gain", "classifier"):
+        assert paths[key].is_file() and paths[key].stat().st_size > 1000
+    assert (root / "docs" / "results_rollouts_push_plate.png").is_file()
+
+
+def test_smoke_bench_resumes_from_cache(smoke):
+    cfg, results, root = smoke
+    again = run_paper_bench(cfg, command="pytest smoke", log=lambda m: None)
+    for method, seeds in again["tasks"]["push_plate"]["methods"].items():
+        assert seeds["0"].get("cached")
+        assert seeds["0"]["successes"] == results["tasks"]["push_plate"]["methods"][method]["0"]["successes"]
