@@ -47,8 +47,15 @@ def main() -> None:
     print("[3/3] results (numeric metadata of each asset's latest materialization)")
     print(results_table(data / "dagster_home"))
     print(f"main job wall time: {time.perf_counter() - start:.1f} s (simulation {sim_seconds:.1f} s)")
-    if result.failures:
-        raise SystemExit(f"{len(result.failures)} run(s) failed; see the table above and the Dagster UI (make ui)")
+    # A demo stopped by a blocking data-quality check (e.g. too many frames without a hand pose) is the
+    # pipeline working as designed: it is reported, and training goes on without it. Anything else fails.
+    blocked = [r for r in result.failures if r.errors and all("DagsterAssetCheckFailedError" in e for e in r.errors)]
+    crashed = [r for r in result.failures if r not in blocked]
+    if blocked:
+        print(f"{len(blocked)} demo run(s) stopped by blocking data-quality checks (excluded from training): "
+              + ", ".join(str(r.partition) for r in blocked))
+    if crashed:
+        raise SystemExit(f"{len(crashed)} run(s) failed; see the table above and the Dagster UI (make ui)")
 
 
 def results_table(dagster_home: Path) -> str:
