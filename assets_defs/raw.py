@@ -16,7 +16,6 @@ import dagster as dg
 
 from assets_defs.hashing import content_hash, newest_mtime, stat_fingerprint
 from pipeline.io import layout
-from pipeline.io.names import check_name
 from pipeline.errors import DataError
 
 DATA_VERSION_TAG = "dagster/data_version"
@@ -26,21 +25,6 @@ human_demos = dg.DynamicPartitionsDefinition(name="human_demos")
 robot_demos = dg.DynamicPartitionsDefinition(name="robot_demos")
 # Tasks seen in demo meta.json files: the fan-in training assets are partitioned by task.
 tasks = dg.DynamicPartitionsDefinition(name="tasks")
-
-
-def _list_sessions(raw_root: Path) -> list[str]:
-    base = raw_root / "calibration"
-    if not base.is_dir():
-        return []
-    out = []
-    for p in sorted(base.iterdir()):
-        try:
-            check_name(p.name, field="session")
-        except DataError:
-            continue
-        if (p / "session.json").is_file():
-            out.append(p.name)
-    return out
 
 
 @dataclass(frozen=True)
@@ -61,7 +45,7 @@ class RawKind:
 
 RAW_KINDS = (
     RawKind("calibration", calibration_sessions, dg.AssetKey("raw_calibration"), "calibration_job",
-            _list_sessions),
+            layout.list_sessions),
     RawKind("human", human_demos, dg.AssetKey("raw_human_demo"), "human_demo_job",
             lambda root: layout.list_demos(root, "human")),
     RawKind("robot", robot_demos, dg.AssetKey("raw_robot_demo"), "robot_demo_job",

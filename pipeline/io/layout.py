@@ -49,20 +49,30 @@ def camera_dir(demo_path: Path, camera: str, demo_id: str | None = None) -> Path
     return child(demo_path, camera, field="cameras", demo=demo_id)
 
 
-def list_demos(raw_root: str | Path, embodiment: str) -> list[str]:
-    """Demo ids (folder names that are safe and hold a meta.json), sorted."""
-    base = Path(raw_root) / embodiment
+def list_complete_folders(base: str | Path, marker: str, *, field: str) -> list[str]:
+    """Sorted names of sub-folders of `base` that are safe names and hold `marker` (written last)."""
+    base = Path(base)
     if not base.is_dir():
         return []
     out = []
     for p in sorted(base.iterdir()):
         try:
-            check_name(p.name, field="demo_id")
+            check_name(p.name, field=field)
         except DataError:
             continue
-        if (p / "meta.json").is_file():
+        if (p / marker).is_file():
             out.append(p.name)
     return out
+
+
+def list_demos(raw_root: str | Path, embodiment: str) -> list[str]:
+    """Demo ids (folder names that are safe and hold a meta.json), sorted."""
+    return list_complete_folders(Path(raw_root) / embodiment, "meta.json", field="demo_id")
+
+
+def list_sessions(raw_root: str | Path) -> list[str]:
+    """Calibration sessions (safe folder names holding a session.json), sorted."""
+    return list_complete_folders(Path(raw_root) / "calibration", "session.json", field="session")
 
 
 def read_json(path: str | Path, *, demo: str | None = None) -> dict[str, Any]:

@@ -228,24 +228,20 @@ class SimWorld:
         out[:3, 3] = self.data.xpos[bid]
         return out
 
-    def set_hand(self, pose: np.ndarray) -> None:
-        self.data.mocap_pos[self.hand_mocap] = pose[:3, 3]
+    def _set_mocap(self, mocap_id: int, pose: np.ndarray) -> None:
+        self.data.mocap_pos[mocap_id] = pose[:3, 3]
         quat = np.zeros(4)
         mujoco.mju_mat2Quat(quat, pose[:3, :3].reshape(-1))
-        self.data.mocap_quat[self.hand_mocap] = quat
+        self.data.mocap_quat[mocap_id] = quat
+
+    def set_hand(self, pose: np.ndarray) -> None:
+        self._set_mocap(self.hand_mocap, pose)
 
     def hand_pose(self) -> np.ndarray:
-        out = np.eye(4)
-        bid = self.model.body("human_hand").id
-        out[:3, :3] = self.data.xmat[bid].reshape(3, 3)
-        out[:3, 3] = self.data.xpos[bid]
-        return out
+        return self.body_pose("human_hand")
 
     def set_board(self, pose: np.ndarray) -> None:
-        self.data.mocap_pos[self.board_mocap] = pose[:3, 3]
-        quat = np.zeros(4)
-        mujoco.mju_mat2Quat(quat, pose[:3, :3].reshape(-1))
-        self.data.mocap_quat[self.board_mocap] = quat
+        self._set_mocap(self.board_mocap, pose)
         mujoco.mj_forward(self.model, self.data)
 
     def set_hand_contacts(self, enabled: bool) -> None:
