@@ -36,7 +36,7 @@ def tiny_cfg(method: str = "naive", steps: int = 4, **kw) -> TrainConfig:
 def test_chunks_pad_like_diffusion_policy():
     q = np.arange(10, dtype=float)[:, None] * np.ones((1, 7))
     table = pd.DataFrame(q, columns=Q_COLUMNS).assign(demo="d0", embodiment="robot", frame=np.arange(10))
-    cfg = ChunkConfig(horizon=4, n_obs_steps=2, n_action_steps=2)
+    cfg = ChunkConfig(horizon=4, n_obs_steps=2, n_action_steps=2, rotation="rotvec")
     ch = build_chunks(table, cfg)
     # windows start at -(n_obs-1) .. T - H + (n_action-1): T - H + pad_before + pad_after + 1
     assert len(ch) == 10 - 4 + 1 + 1 + 1
@@ -48,10 +48,29 @@ def test_chunks_pad_like_diffusion_policy():
     assert ch.is_robot.all() and ch.state_columns == Q_COLUMNS
 
 
+def test_default_actions_use_a_continuous_rotation_near_pi():
+    from scipy.spatial.transform import Rotation
+
+    # A downward TCP wobbling about x: axis-angle jumps between antipodal vectors, 6D does not.
+    angles = np.pi + np.array([-0.02, 0.02, -0.02, 0.02, -0.02, 0.02])[:, None]
+    rotvec = Rotation.from_euler("x", angles).as_rotvec()
+    table = pd.DataFrame(np.zeros((6, 7)), columns=Q_COLUMNS).assign(demo="d0", embodiment="robot", frame=np.arange(6))
+    table[["ee_rotvec_x", "ee_rotvec_y", "ee_rotvec_z"]] = rotvec
+    ch = build_chunks(table, ChunkConfig(horizon=4, n_obs_steps=1, n_action_steps=1))
+    assert ch.action_columns[3:9] == [f"ee_rot6d_{i}" for i in range(6)]
+    six = ch.obs[:, 0, 3:9].numpy()
+    assert np.abs(np.diff(six, axis=0)).max() < 0.1  # 0.04 rad steps stay small
+    assert np.abs(np.diff(rotvec, axis=0)).max() > 6.0  # while the rotvec flips sign
+    R = Rotation.from_rotvec(rotvec).as_matrix()
+    assert np.allclose(six, np.concatenate([R[:, :, 0], R[:, :, 1]], axis=1)[:len(six)], atol=1e-6)
+    with pytest.raises(ValueError):
+        ChunkConfig(rotation="euler").validate()
+
+
 def test_chunks_pick_object_columns_and_flag_bad_input(frame):
     ch = build_chunks(frame)
     assert ch.state_columns[-3:] == ["obj_target_x", "obj_target_y", "obj_target_z"]
-    assert ch.obs.shape[1:] == (2, 10) and ch.actions.shape[1:] == (16, 7)
+    assert ch.obs.shape[1:] == (2, 13) and ch.actions.shape[1:] == (16, 10)  # 6D rotation by default
     assert set(ch.demos("robot")) == {"robot-000", "robot-001", "robot-002"}
     bad = frame.copy()
     bad.loc[bad.index[30], "ee_pos_y"] = np.nan
@@ -162,8 +181,8 @@ def test_fast_ddim_update_equals_ddim_scheduler(frame):
     fast = result.policy.predict_chunk(obs, seed=5)
     reference = result.policy.predict_chunk(obs, seed=5, use_scheduler_step=True)
     assert np.allclose(fast, reference, atol=1e-5)
-    assert fast.shape == (3, 16, 7)
-    assert result.policy.predict_action(obs[0], seed=5).shape == (8, 7)
+    assert fast.shape == (3, 16, 10)
+    assert result.policy.predict_action(obs[0], seed=5).shape == (8, 10)
     short = result.policy.predict_chunk(obs[0, -1:], seed=5)  # one state: front-padded like training
     assert np.allclose(short, result.policy.predict_chunk(obs[0, -1:].repeat(2, 1), seed=5))
 
@@ -241,7 +260,7 @@ def test_demodiffusion_runs_human_net_first_then_robot(frame):
     assert stages == ["human"] * 6 + ["robot"] * 4
     policy.cfg.demodiffusion_human_fraction = 0.3
     assert [policy._stage_for_step(i, 10) for i in range(10)].count("human") == 3
-    assert policy.predict_chunk(chunks.obs[0]).shape == (16, 7)
+    assert policy.predict_chunk(chunks.obs[0]).shape == (16, 10)
 
 
 class TinyImageEncoder(nn.Module):
@@ -268,11 +287,11 @@ def test_image_encoder_plugs_into_motiontracks_and_classifier(frame):
     cfg = tiny_cfg("motiontracks", steps=2, encoder=EncoderConfig(name="test_tiny_image"))
     run = train_policy(chunks, cfg)
     assert run.policy.normalizer.obs is None  # images pass through un-normalized
-    assert run.policy.predict_chunk(images[0]).shape == (16, 7)
+    assert run.policy.predict_chunk(images[0]).shape == (16, 10)
     clf = train_classifier(chunks, ClassifierConfig(variant="state_conditioned", num_steps=2, progress=False,
                                                     encoder=EncoderConfig(name="test_tiny_image")),
                            evaluate=False)
-    assert clf.model(torch.zeros(2, dtype=torch.long), torch.zeros(2, 16, 7), images[:2]).shape == (2,)
+    assert clf.model(torch.zeros(2, dtype=torch.long), torch.zeros(2, 16, 10), images[:2]).shape == (2,)
 
 
 def test_inference_scheduler_is_ddim_with_configured_steps():

@@ -24,7 +24,7 @@ from pipeline.learning.synthetic import SyntheticSpec
 
 torch.set_num_threads(1)
 SPEC = SyntheticSpec(n_robot=6, n_human=24, frames=32)
-CHUNK = ChunkConfig(horizon=16, n_obs_steps=2, n_action_steps=8)
+CHUNK = ChunkConfig(horizon=16, n_obs_steps=2, n_action_steps=8, rotation="rotvec")  # synthetic q: no flip
 
 
 @pytest.fixture(scope="module")

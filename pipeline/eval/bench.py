@@ -104,17 +104,10 @@ def auroc(scores: np.ndarray, labels: np.ndarray) -> float:
 
 
 def action_columns(rotation: str) -> list[str]:
-    """The policy's action (and q part of its state): schema q_t with axis-angle, or with the 6D rotation.
+    """The policy's action (and q part of its state); see ChunkConfig.rotation."""
+    from pipeline.learning.data import q_columns
 
-    The Panda's TCP points down, i.e. its rotation is ~180 deg: the axis-angle vector sits on the
-    |r| = pi shell where it flips sign (the robot demos' rotvec jumps between antipodal values), so
-    regression targets are discontinuous. The 6D form (first two columns of R) is continuous.
-    """
-    if rotation == "rot6d":
-        return [*EE_POS, *EE_ROT6D, GRIPPER]
-    if rotation == "rotvec":
-        return list(Q_COLUMNS)
-    raise ValueError(f"unknown rotation {rotation!r}; expected 'rot6d' or 'rotvec'")
+    return q_columns(rotation)
 
 
 def _chunks(data: TaskData, kind: str, rotation: str = "rot6d") -> ChunkSet:

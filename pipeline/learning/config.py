@@ -17,9 +17,13 @@ class ChunkConfig:
     horizon: int = 16  # H: length of the predicted action chunk
     n_obs_steps: int = 2  # states given to the policy
     n_action_steps: int = 8  # actions executed per chunk
-    # None: q_t (Q_COLUMNS) plus every obj_<name>_<x|y|z> column, sorted. Otherwise an explicit list.
+    # Rotation of the default action/state columns. "rot6d": position, the 6D rotation (first two
+    # columns of R) and gripper -- continuous. "rotvec": the schema's q_t (Q_COLUMNS); its
+    # axis-angle flips sign near |r| = pi, which is where a downward-pointing Panda TCP sits.
+    rotation: str = "rot6d"
+    # None: the q columns for `rotation` plus every obj_<name>_<x|y|z> column, sorted.
     state_columns: Optional[list[str]] = None
-    action_columns: Optional[list[str]] = None  # None: Q_COLUMNS (a_t = q_{t+1})
+    action_columns: Optional[list[str]] = None  # None: the q columns for `rotation` (a_t = q_{t+1})
     # "lowdim": state columns as above; "keypoints": end-effector points + object points (pointpolicy).
     state_kind: str = "lowdim"
 
@@ -28,6 +32,8 @@ class ChunkConfig:
             raise ValueError("horizon, n_obs_steps and n_action_steps must be >= 1")
         if self.n_obs_steps - 1 + self.n_action_steps > self.horizon:
             raise ValueError("n_obs_steps - 1 + n_action_steps must be <= horizon")
+        if self.rotation not in ("rot6d", "rotvec"):
+            raise ValueError(f"unknown rotation {self.rotation!r}; expected 'rot6d' or 'rotvec'")
         if self.state_kind not in ("lowdim", "keypoints", "image"):
             raise ValueError(f"unknown state_kind {self.state_kind!r}")
 

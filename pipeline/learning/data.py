@@ -21,7 +21,7 @@ import torch
 
 from pipeline.errors import DataError
 from pipeline.learning.config import ChunkConfig
-from pipeline.schema import EE_POS, EE_ROTVEC, GRIPPER, Q_COLUMNS
+from pipeline.schema import EE_POS, EE_ROT6D, EE_ROTVEC, GRIPPER, Q_COLUMNS
 
 OBJECT_COLUMN = re.compile(r"^obj_(.+)_(x|y|z)$")
 EMBODIMENT_LABEL = {"robot": 1, "human": 0}
@@ -99,11 +99,24 @@ def object_columns(columns: Iterable[str]) -> list[str]:
     return sorted(found, key=lambda c: (OBJECT_COLUMN.match(c).group(1), OBJECT_COLUMN.match(c).group(2)))
 
 
+def q_columns(rotation: str = "rot6d") -> list[str]:
+    """The pose + gripper columns a policy acts in: 6D rotation (continuous) or the schema's q_t."""
+    if rotation == "rot6d":
+        return [*EE_POS, *EE_ROT6D, GRIPPER]
+    if rotation == "rotvec":
+        return list(Q_COLUMNS)
+    raise ValueError(f"unknown rotation {rotation!r}; expected 'rot6d' or 'rotvec'")
+
+
+def resolve_action_columns(cfg: ChunkConfig) -> list[str]:
+    return list(cfg.action_columns) if cfg.action_columns is not None else q_columns(cfg.rotation)
+
+
 def resolve_state_columns(columns: Iterable[str], cfg: ChunkConfig) -> list[str]:
     columns = list(columns)
     if cfg.state_columns is not None:
         return list(cfg.state_columns)
-    return [*Q_COLUMNS, *object_columns(columns)]
+    return [*q_columns(cfg.rotation), *object_columns(columns)]
 
 
 def keypoint_state(frame: pd.DataFrame) -> tuple[np.ndarray, list[str]]:
@@ -129,6 +142,20 @@ def keypoint_state(frame: pd.DataFrame) -> tuple[np.ndarray, list[str]]:
     return values, names
 
 
+def with_rot6d(frame: pd.DataFrame) -> pd.DataFrame:
+    """`frame` with the 6D rotation columns derived from the axis-angle ones where they are missing."""
+    if all(c in frame.columns for c in EE_ROT6D) or not all(c in frame.columns for c in EE_ROTVEC):
+        return frame
+    from scipy.spatial.transform import Rotation
+
+    from pipeline.geometry.retarget import rot6d_from_matrix
+
+    rot = Rotation.from_rotvec(np.array(frame[EE_ROTVEC].to_numpy(np.float64))).as_matrix()
+    out = frame.copy()
+    out[EE_ROT6D] = rot6d_from_matrix(rot)
+    return out
+
+
 def _check_columns(frame: pd.DataFrame, needed: Sequence[str], source: Optional[str]) -> None:
     for col in needed:
         if col not in frame.columns:
@@ -140,7 +167,7 @@ def build_chunks(frame: pd.DataFrame, cfg: Optional[ChunkConfig] = None, *,
     """Cut every demo of a unified-trajectory table into chunks.
 
     frame: one row per (demo, frame) with at least demo, embodiment, frame, q_t columns
-        (Q_COLUMNS), the chosen state columns and optional obj_<name>_<x|y|z> columns.
+        (the q columns of cfg.rotation), the chosen state columns and optional obj_<name>_<x|y|z> columns.
     cfg: horizon / n_obs_steps / n_action_steps / columns / state kind.
     source: file name used in error messages.
     Raises DataError naming the demo and field for missing columns, NaNs, unknown embodiments,
@@ -150,7 +177,8 @@ def build_chunks(frame: pd.DataFrame, cfg: Optional[ChunkConfig] = None, *,
     cfg.validate()
     if cfg.state_kind == "image":
         raise DataError("image states are not built from tables; pass an image ChunkSet", field="state_kind")
-    action_cols = list(cfg.action_columns) if cfg.action_columns is not None else list(Q_COLUMNS)
+    action_cols = resolve_action_columns(cfg)
+    frame = with_rot6d(frame)
     _check_columns(frame, ["demo", "embodiment", "frame", *action_cols], source)
     if cfg.state_kind == "lowdim":
         state_cols = resolve_state_columns(frame.columns, cfg)

@@ -16,6 +16,7 @@ import torch
 
 from pipeline.learning.classifier import train_classifier
 from pipeline.learning.config import ClassifierConfig, KStarConfig, TrainConfig
+from pipeline.learning.config import ChunkConfig
 from pipeline.learning.data import ChunkSet, build_chunks
 from pipeline.learning.kstar import KStarResult, annotate_kstar
 from pipeline.learning.metrics import auroc
@@ -89,4 +90,5 @@ def objective_study(chunks: ChunkSet, spec: SyntheticSpec, base_cfg: TrainConfig
 def make_study_data(spec: SyntheticSpec = SyntheticSpec(), seed: int = 0, chunk_cfg=None
                     ) -> tuple[ChunkSet, dict[str, str]]:
     frame, strategy_of = make_two_strategy_frame(spec, seed=seed)
-    return build_chunks(frame, chunk_cfg), strategy_of
+    # The synthetic q_t has small rotations (no axis-angle flip), so the study keeps the schema's q_t.
+    return build_chunks(frame, chunk_cfg or ChunkConfig(rotation="rotvec")), strategy_of
