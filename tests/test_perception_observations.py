@@ -74,6 +74,35 @@ def test_object_centroids_within_1cm(push_plate):
         assert np.linalg.norm(result.position[i] - truth) < 0.01, info.name
 
 
+@pytest.mark.parametrize("state", [
+    {"cabinet_xy": [0.47, 0.0], "open": 0.13},  # narrow (robot) distribution
+    {"cabinet_xy": [0.44, 0.16], "open": 0.06},  # wide: off to the side, drawer nearly shut
+    {"cabinet_xy": [0.51, -0.15], "open": 0.16},  # wide: other side, drawer far out (tray in view)
+    {"cabinet_xy": [0.47, 0.03], "open": 0.0},  # closed
+])
+def test_close_drawer_centroids_within_1cm(state):
+    """Drawer: centre of its front panel's front face; cabinet: centre of its top (palette.REFERENCE_FACES)."""
+    renderer = SceneRenderer("close_drawer")
+    try:
+        scene = renderer.render(state)
+        masks = segment(scene.frames, ColorSegmenter.for_task("close_drawer"))
+        result = object_state(masks, scene.rig)
+        assert result.valid.all()
+        for i, info in enumerate(task_palette("close_drawer").objects):
+            pose = scene.object_poses[info.name]
+            truth = pose[:3, 3] + pose[:3, :3] @ np.asarray(info.reference_point)
+            assert np.linalg.norm(result.position[i] - truth) < 0.01, (info.name, result.position[i] - truth)
+    finally:
+        renderer.close()
+
+
+def test_close_drawer_reference_points_are_face_centres():
+    objects = {o.name: o for o in task_palette("close_drawer").objects}
+    assert np.allclose(objects["drawer"].reference_point, (-0.02, 0.0, 0.10))  # panel front (body -x = world +x)
+    assert np.allclose(objects["cabinet"].reference_point, (0.15, 0.0, 0.20))  # top of the cabinet
+    assert objects["drawer"].slab_axis == 0 and objects["cabinet"].slab_axis == 2
+
+
 def test_absent_object_is_flagged_not_triangulated(push_plate):
     scene = push_plate.render({"plate_xy": [0.5, -0.05]}, hide=("plate",))
     masks = segment(scene.frames, ColorSegmenter.for_task("push_plate"))

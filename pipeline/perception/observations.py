@@ -126,15 +126,10 @@ def mask_centroids(masks, min_pixels: int = MIN_MASK_PIXELS) -> tuple[np.ndarray
     return uv, conf
 
 
-def _plane_centroid(cam, mask: np.ndarray, point: np.ndarray, axis: int = 2, max_pixels: int = 4000
-                    ) -> np.ndarray | None:
-    """Image point of the area centroid of the mask back-projected onto the plane through `point`
-    whose normal is base axis `axis` (2: horizontal plane).
-
-    Plain pixel centroids over-weight the near part of an object (perspective), and two cameras on
-    different sides then disagree, which pushes the triangulated point away from the cameras. Each
-    pixel here is weighted by its footprint on the plane instead.
-    """
+def _backproject(cam, mask: np.ndarray, point: np.ndarray, axis: int, max_pixels: int
+                 ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Mask pixels back-projected onto the plane through `point` with normal base axis `axis`:
+    (N, 3) points and (N,) their footprint areas on that plane."""
     v, u = np.nonzero(mask)
     if len(u) == 0:
         return None
@@ -153,9 +148,75 @@ def _plane_centroid(cam, mask: np.ndarray, point: np.ndarray, axis: int = 2, max
     P = centre + t[:, None] * rays
     n = len(uv)
     p0, pu, pv = P[:n], P[n:2 * n], P[2 * n:]
-    area = np.linalg.norm(np.cross(pu - p0, pv - p0), axis=1)
-    C = (p0 * area[:, None]).sum(axis=0) / max(area.sum(), 1e-12)
+    return p0, np.linalg.norm(np.cross(pu - p0, pv - p0), axis=1)
+
+
+def _plane_centroid(cam, mask: np.ndarray, point: np.ndarray, axis: int = 2, max_pixels: int = 4000
+                    ) -> np.ndarray | None:
+    """Image point of the area centroid of the mask back-projected onto the plane through `point`
+    whose normal is base axis `axis` (2: horizontal plane).
+
+    Plain pixel centroids over-weight the near part of an object (perspective), and two cameras on
+    different sides then disagree, which pushes the triangulated point away from the cameras. Each
+    pixel here is weighted by its footprint on the plane instead.
+    """
+    hit = _backproject(cam, mask, point, axis, max_pixels)
+    if hit is None:
+        return None
+    P, area = hit
+    C = (P * area[:, None]).sum(axis=0) / max(area.sum(), 1e-12)
     return cam.project(C[None])[0]
+
+
+FACE_EDGE_QUANTILE = 0.005  # share of the mask's plane area beyond a face edge (colour bleed, speckle)
+
+
+def _weighted_quantile(values: np.ndarray, weights: np.ndarray, q: float) -> float:
+    order = np.argsort(values)
+    cum = np.cumsum(weights[order])
+    return float(values[order[min(int(np.searchsorted(cum, q * cum[-1])), len(order) - 1)]])
+
+
+def _face_centroid(cam, mask: np.ndarray, point: np.ndarray, axis: int, half: tuple[float, float, float],
+                   max_pixels: int = 6000) -> np.ndarray | None:
+    """Image point of the centre of an object's rectangular outer face that the camera sees: the face
+    of an axis-aligned box with half extents `half` whose normal is base axis `axis` (palette
+    REFERENCE_FACES: the drawer's front panel, the cabinet's top), from a mask that also shows the
+    object's parts behind that face's plane (the drawer's tray above and beside its panel; the
+    cabinet's side wall, front edges and inside below its top).
+
+    The mask is back-projected onto the face's plane through `point`. Anything behind that plane lands
+    on it displaced towards the camera, so along each in-plane axis the face's edge on the side away
+    from the camera is a clean mask edge (for the drawer's front: its lower edge and the far lateral
+    edge; for the cabinet's top: its back edge and the far side edge). The face's centre is placed from
+    those two edges and its known size; an edge sits where FACE_EDGE_QUANTILE of the mask's plane area
+    lies beyond it, measured within the face's extent along the other axis. Triangulating these image
+    points from two cameras fixes the plane's depth; object_state repeats this from the new estimate.
+    """
+    hit = _backproject(cam, mask, point, axis, max_pixels)
+    if hit is None:
+        return None
+    P, area = hit
+    if area.sum() <= 0:
+        return None
+    in_plane = [a for a in range(3) if a != axis]
+
+    def centre(a: int, keep: np.ndarray) -> float:
+        if cam.center_base[a] > point[a]:  # camera on the high side: the low edge is clean
+            return _weighted_quantile(P[keep, a], area[keep], FACE_EDGE_QUANTILE) + half[a]
+        return _weighted_quantile(P[keep, a], area[keep], 1.0 - FACE_EDGE_QUANTILE) - half[a]
+
+    everything = np.ones(len(P), dtype=bool)
+    first = {a: centre(a, everything) for a in in_plane}
+    C = np.asarray(point, dtype=float).copy()
+    for a in in_plane:
+        b = in_plane[1] if a == in_plane[0] else in_plane[0]
+        band = np.abs(P[:, b] - first[b]) <= half[b]  # within the face's extent along the other axis
+        C[a] = centre(a, band) if area[band].sum() > 0 else first[a]
+    return cam.project(C[None])[0]
+
+
+FACE_ITERATIONS = 4  # face keypoints: back-project onto the plane through the last estimate, repeat
 
 
 def convex_fill(mask: np.ndarray) -> np.ndarray:
@@ -176,7 +237,9 @@ def object_state(masks_by_camera: Mapping[str, Segmentation], rig: Rig, *, max_r
     With `perspective_correction`, a second pass replaces each view's pixel centroid by the
     footprint-weighted centroid on the horizontal plane through the first estimate (_plane_centroid),
     for flat objects (palette.ObjectInfo.flat; all objects when the masks carry no task). Masks of
-    convex objects (palette.ObjectInfo.convex) are replaced by their convex hull first.
+    convex objects (palette.ObjectInfo.convex) are replaced by their convex hull first. Face objects
+    (palette.ObjectInfo.face_half, palette.REFERENCE_FACES) use _face_centroid instead, repeated
+    FACE_ITERATIONS times from each new estimate.
     """
     cams = [c for c in masks_by_camera if c in rig.cameras]
     if len(cams) < 2:
@@ -188,8 +251,10 @@ def object_state(masks_by_camera: Mapping[str, Segmentation], rig: Rig, *, max_r
         flat = [o.flat for o in task_palette(task).objects]
         axes = [o.slab_axis for o in task_palette(task).objects]
         convex = [o.convex for o in task_palette(task).objects]
+        faces = [o.face_half for o in task_palette(task).objects]
     else:
         flat, axes, convex = [True] * len(objects), [2] * len(objects), [False] * len(objects)
+        faces = [None] * len(objects)
     models = [rig.cameras[c] for c in cams]
     masks = {c: np.stack([convex_fill(m) if convex[i] else m for i, m in enumerate(_as_masks(masks_by_camera[c]))])
              for c in cams}
@@ -198,16 +263,31 @@ def object_state(masks_by_camera: Mapping[str, Segmentation], rig: Rig, *, max_r
     config = TriangulationConfig(min_confidence=0.5)
     X, rms, views = triangulate_views(models, uv, conf, config)
     if perspective_correction:
-        uv = uv.copy()
-        for i in range(len(objects)):
-            if not flat[i] or not np.isfinite(X[i]).all():
-                continue
-            for c, cam in enumerate(cams):
-                if conf[c, i] > 0:
-                    corrected = _plane_centroid(models[c], masks[cam][i], X[i], axes[i])
-                    if corrected is not None:
-                        uv[c, i] = corrected
-        X, rms, views = triangulate_views(models, uv, conf, config)
+        passes = FACE_ITERATIONS if any(f is not None for f in faces) else 1
+        for p in range(passes):
+            uv = uv.copy()
+            redo = False
+            for i in range(len(objects)):
+                if not flat[i] or not np.isfinite(X[i]).all() or (p > 0 and faces[i] is None):
+                    continue
+                redo = True
+                for c, cam in enumerate(cams):
+                    if conf[c, i] > 0:
+                        if faces[i] is not None:
+                            corrected = _face_centroid(models[c], masks[cam][i], X[i], axes[i], faces[i])
+                        else:
+                            corrected = _plane_centroid(models[c], masks[cam][i], X[i], axes[i])
+                        if corrected is not None:
+                            uv[c, i] = corrected
+            if not redo:
+                break
+            X_new, rms_new, views_new = triangulate_views(models, uv, conf, config)
+            if p == 0:
+                X, rms, views = X_new, rms_new, views_new
+            else:  # later passes only refine the face objects
+                for i in range(len(objects)):
+                    if faces[i] is not None:
+                        X[i], rms[i], views[i] = X_new[i], rms_new[i], views_new[i]
     valid = (views >= 2) & np.isfinite(X).all(axis=1) & (rms <= max_reproj_px)
     X = np.where(valid[:, None], X, np.nan)
     return ObjectState(tuple(objects), X, valid, rms)

@@ -28,8 +28,14 @@ MIN_SATURATION = 0.15  # geoms below this (grey/white) are not used as colour pr
 # Objects whose keypoint is one geom's centre rather than the volume centroid of all coloured geoms:
 # the drawer's tray slides inside the cabinet, so what the cameras see (and track) is its front panel.
 REFERENCE_GEOMS = {("close_drawer", "drawer"): ("drawer_front",)}
-# Hollow objects (open boxes) whose silhouette is that of their bounding box: keypoint = box centre.
-BOUNDING_BOX_REFERENCE = {("close_drawer", "cabinet")}
+# Objects whose keypoint is the centre of one outer face of the bounding box of their reference
+# geoms (REFERENCE_GEOMS, else all coloured geoms), given by the face's outward normal in the body
+# frame: a face that both cameras see whole, while the rest of the object shows in varying parts.
+# The drawer: its front panel's front (world +x = body -x: the cabinet is turned 180 degrees about z
+# and opens towards the cameras); its tray shows above and beside the panel as far as the drawer is
+# open. The cabinet: its top; what shows of its front (edges, inside) depends on the drawer.
+# Estimate: observations._face_centroid (the face's edges away from the camera plus its known size).
+REFERENCE_FACES = {("close_drawer", "drawer"): (-1, 0, 0), ("close_drawer", "cabinet"): (0, 0, 1)}
 FLAT_RATIO = 0.4  # object keypoints of flat objects get the horizontal-plane perspective correction
 
 
@@ -38,11 +44,14 @@ class ObjectInfo:
     name: str
     albedos: tuple[tuple[float, float, float], ...]  # chromatic geom colours, RGB in [0, 1]
     # Body-frame point the object keypoint estimates: x, y = centroid of the top-view footprint of the
-    # coloured geoms, z = their volume centroid (overrides: REFERENCE_GEOMS, BOUNDING_BOX_REFERENCE).
+    # coloured geoms, z = their volume centroid (overrides: REFERENCE_GEOMS, REFERENCE_FACES).
     reference_point: tuple[float, float, float]
     flat: bool = True  # the reference geoms form a slab: thinnest extent <= FLAT_RATIO x the largest
     slab_axis: int = 2  # base-frame axis of the slab's normal (2 = horizontal slab; objects stand upright)
     convex: bool = False  # a single box/cylinder/sphere geom: its silhouette is convex
+    # REFERENCE_FACES objects: half extents (base axes) of the box whose face is the keypoint; the face's
+    # normal is base axis `slab_axis`. None for every other object.
+    face_half: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -123,12 +132,19 @@ def task_palette(task_name: str) -> TaskPalette:
         ref = moment / volume if volume > 0 else np.zeros(3)
         if top_area > 0:  # x, y: centroid of the top-view footprint (what the plane-weighted estimate sees)
             ref[:2] = top_moment / top_area
-        if (task_name, obj) in BOUNDING_BOX_REFERENCE:
-            ref = (lo + hi) / 2.0
         extent = all_hi - all_lo if (task_name, obj) not in REFERENCE_GEOMS else hi - lo
         axis = int(np.argmin(extent))
         flat = bool(extent[axis] <= FLAT_RATIO * extent.max())
         convex = len(shapes) == 1 and shapes[0] in (mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CYLINDER,
                                                     mujoco.mjtGeom.mjGEOM_SPHERE)
-        infos.append(ObjectInfo(obj, tuple(albedos), tuple(float(v) for v in ref), flat, axis, bool(convex)))
+        face_half = None
+        normal = REFERENCE_FACES.get((task_name, obj))
+        if normal is not None:  # centre of the reference box's outer face with this outward normal
+            n = np.asarray(normal, dtype=float)
+            axis = int(np.argmax(np.abs(n)))  # body axes are base axes up to sign (upright, yaw 0 or 180)
+            ref = (lo + hi) / 2.0 + n * (hi - lo) / 2.0
+            face_half = tuple(float(v) for v in (hi - lo) / 2.0)
+            flat, convex = True, False
+        infos.append(ObjectInfo(obj, tuple(albedos), tuple(float(v) for v in ref), flat, axis, bool(convex),
+                                face_half))
     return TaskPalette(task_name, tuple(infos), dict(BACKGROUND_ALBEDOS))
