@@ -14,8 +14,12 @@ from pathlib import Path
 
 # Training budget sized so the whole main job fits in 15 minutes on 2 cores; the paper-scale
 # budgets are the TrainingSettings defaults (UI / `xdiff bench paper`).
+# Policies: 250 steps at lr 1e-4 (500-step warm-up) left losses near 1, so the short run uses lr 1e-3 with
+# a 25-step warm-up. policy_motiontracks (image CNN) gets fewer steps and smaller batches.
 MAIN_JOB_TRAINING = {"classifier_steps": 400, "policy_steps": 250, "batch_size": 64,
-                     "unet_down_dims": [32, 64, 128], "classifier_hidden_dims": [128, 128]}
+                     "policy_lr": 1e-3, "policy_warmup_steps": 25,
+                     "unet_down_dims": [32, 64, 128], "classifier_hidden_dims": [128, 128],
+                     "image_policy_steps": 60, "image_batch_size": 16, "image_encoder_widths": [16, 32, 64]}
 
 
 def main() -> None:

@@ -12,7 +12,15 @@ class TrainingSettings(dg.ConfigurableResource):
     kstar_draws: int = 4
     seed: int = 0
     torch_threads: int = CPU_COUNT
+    policy_lr: float = 1e-4  # AdamW peak learning rate of the policies (after the linear warm-up)
+    policy_warmup_steps: int = 500
     unet_down_dims: list[int] = [64, 128, 256]  # policy denoiser width
+    # policy_motiontracks (image state): its own, smaller budget; images are resized to image_size
+    # (the rollout observer's masked-image size, pipeline.eval BenchConfig.image_size) and every camera stacked.
+    image_policy_steps: int = 3000
+    image_batch_size: int = 64
+    image_size: int = 48
+    image_encoder_widths: list[int] = [32, 64, 128]
     classifier_hidden_dims: list[int] = [256, 256, 256]
     min_classifier_accuracy: float = 0.6  # held-out balanced accuracy over the low-noise quarter of k
 

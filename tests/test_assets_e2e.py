@@ -22,12 +22,14 @@ from assets_defs.run import materialize_all, unsynced_plan  # noqa: E402
 from assets_defs.stages.training import policy_from_checkpoint  # noqa: E402
 
 TINY = dict(classifier_steps=40, policy_steps=2, batch_size=16, kstar_draws=1, unet_down_dims=[16, 32],
-            classifier_hidden_dims=[32, 32], min_classifier_accuracy=0.0, torch_threads=1)
+            classifier_hidden_dims=[32, 32], min_classifier_accuracy=0.0, torch_threads=1,
+            policy_lr=1e-3, policy_warmup_steps=1, image_policy_steps=2, image_batch_size=4,
+            image_encoder_widths=[8, 16])
 HUMAN_CHAIN = ["keypoints_2d", "keypoints_3d", "retargeted_trajectory", "feasibility_replay", "object_state"]
 ROBOT_CHAIN = ["robot_trajectory", "robot_object_state"]
 FAN_IN = ["training_chunks", "embodiment_classifier", "kstar_annotations", "policy_robot_only", "policy_naive",
           "policy_filtered", "policy_xdiffusion", "policy_demodiffusion",
-          "training_chunks_keypoints", "policy_pointpolicy"]
+          "training_chunks_keypoints", "policy_pointpolicy", "policy_motiontracks"]
 FAN_IN = [a for a in FAN_IN if a not in graph.missing]  # pointpolicy waits for keypoint_state to work
 ALL_KEYS = sorted(defs.resolve_asset_graph().materializable_asset_keys, key=lambda k: k.to_user_string())
 
@@ -90,11 +92,24 @@ def test_whole_graph_materializes_with_metadata(baseline):
         checks = instance.event_log_storage.get_latest_asset_check_execution_by_key(
             [dg.AssetCheckKey(dg.AssetKey("camera_rig"), "calibration_error")])
         assert checks
+    from pipeline.learning.data import q_columns
+
     policy_dir = world / "out" / "policy_xdiffusion" / sample.TASK
-    assert json.loads((policy_dir / "config.json").read_text())["config"]["train"]["method"] == "xdiffusion"
+    config = json.loads((policy_dir / "config.json").read_text())["config"]
+    assert config["train"]["method"] == "xdiffusion"
+    # 6D rotation for actions and q_t (the learning core's default), recorded in the checkpoint.
+    assert config["action_columns"] == q_columns("rot6d") == config["state_columns"][:10]
+    assert config["rotation"] == config["train"]["chunk"]["rotation"] == "rot6d"
+    assert (config["train"]["optim"]["lr"], config["train"]["optim"]["warmup_steps"]) == (TINY["policy_lr"], 1)
+    classifier = json.loads((world / "out" / "embodiment_classifier" / sample.TASK / "config.json").read_text())
+    assert classifier["config"]["action_columns"] == q_columns("rot6d")
     policy = policy_from_checkpoint(load_checkpoint(UPath(policy_dir)))
-    chunk = policy.predict_chunk(np.zeros((2, 7)))
-    assert chunk.shape == (16, 7) and np.isfinite(chunk).all()
+    chunk = policy.predict_chunk(np.zeros((2, len(config["state_columns"]))))
+    assert chunk.shape == (16, 10) and np.isfinite(chunk).all()
+    # The sample demos have no video: policy_motiontracks is materialized untrained, saying why.
+    if "policy_motiontracks" in FAN_IN:
+        mt = json.loads((world / "out" / "policy_motiontracks" / sample.TASK / "config.json").read_text())["config"]
+        assert mt["trained"] is False and "masked images" in mt["reason"]
     kstar = pd.read_parquet(world / "out" / "kstar_annotations" / f"{sample.TASK}.parquet")
     assert {"demo", "frame", "kstar", "p_000", "p_099"} <= set(kstar.columns)
     assert set(kstar["demo"]) == set(humans) and kstar["kstar"].between(0, 100).all()
@@ -179,6 +194,56 @@ def test_malformed_demo_fails_only_its_partition(world):
     assert not any(p == bad for _, p in done)
     assert ("training_chunks", sample.TASK) in done
     assert not list((world / "out").rglob(f"{bad}*")) and not list((world / "out").rglob(".*.tmp"))
+
+
+def _latest_metadata(world, asset, partition):
+    with dg.DagsterInstance.from_config(str(world / "home")) as instance:
+        record = instance.fetch_materializations(AssetRecordsFilter(
+            asset_key=dg.AssetKey(asset), asset_partitions=[partition]), limit=1).records[0]
+        return record.asset_materialization.metadata
+
+
+def test_demo_blocked_by_a_check_stays_out_of_training_in_later_runs(world):
+    """The old bug: a blocking check stops the demo's downstream steps only in the run where it fails; the next
+    "materialize unsynced" run re-runs them (keypoints_2d is stored), and the demo used to reach training."""
+    from pipeline.geometry import synthetic as syn
+
+    bad = sample.human_id(5)
+    sample.write_human(world / "raw", bad, syn.two_camera_rig(), seed=55)
+    path = world / "raw" / "human" / bad / "cam1" / "keypoints.jsonl"
+    original = path.read_text()
+    records = [json.loads(line) for line in original.splitlines()]
+    for record in records:  # cam1 sees the hand in 1 frame of 3 (< 50 %); the gaps are short enough to fill
+        if record["frame"] % 3:
+            record["hands"] = []
+    path.write_text("".join(json.dumps(r) + "\n" for r in records))
+
+    first = _run(world)
+    assert [(r.job, r.partition) for r in first.failures] == [("human_demo_job", bad)]
+    assert "keypoint_coverage" in " ".join(first.failures[0].errors)
+    assert not (world / "out" / "retargeted_trajectory" / f"{bad}.parquet").exists()
+
+    before = _last_id(world)
+    second = _run(world)
+    assert not second.failures, second.table()
+    done = _materialized_since(world, before)
+    # Its downstream steps ran this time (nothing in this run failed a check) ...
+    assert {(a, bad) for a in ("keypoints_3d", "retargeted_trajectory", "feasibility_replay")} <= done
+    assert ("training_chunks", sample.TASK) in done
+    # ... but the fan-in reads the check's latest evaluation and keeps the demo out.
+    meta = _latest_metadata(world, "training_chunks", sample.TASK)
+    excluded = meta["excluded_demos"].value
+    assert "keypoint_coverage" in excluded[bad] and "worst_camera_coverage" in excluded[bad]
+    assert meta["human_demos"].value == 2
+    demos = set(pd.read_parquet(world / "out" / "training_chunks" / f"{sample.TASK}.parquet", columns=["demo"])["demo"])
+    assert bad not in demos and {sample.human_id(0), sample.human_id(1)} <= demos
+    assert _run(world).runs == []  # and that is a stable state
+
+    # Fixing the raw data re-runs keypoints_2d; the check passes and the demo is trained on again.
+    path.write_text(original)
+    third = _run(world)
+    assert not third.failures, third.table()
+    assert bad not in _latest_metadata(world, "training_chunks", sample.TASK)["excluded_demos"].value
 
 
 def test_fan_in_is_partitioned_by_task(world):

@@ -17,7 +17,7 @@ PER_DEMO = {"camera_rig": "calibration_sessions", "keypoints_2d": "human_demos",
             "robot_trajectory": "robot_demos", "object_state": "human_demos", "robot_object_state": "robot_demos"}
 FAN_IN = ["training_chunks", "embodiment_classifier", "kstar_annotations", "policy_robot_only", "policy_naive",
           "policy_filtered", "policy_xdiffusion", "policy_demodiffusion",
-          "training_chunks_keypoints", "policy_pointpolicy"]
+          "training_chunks_keypoints", "policy_pointpolicy", "policy_motiontracks"]
 FAN_IN = [a for a in FAN_IN if a not in graph.missing]  # pointpolicy waits for keypoint_state to work
 
 
@@ -40,6 +40,7 @@ def test_definitions_load_with_partitions_code_versions_and_checks():
     assert not checks[("training_chunks", "feasibility_rate")].blocking
     assert not checks[("object_state", "object_visibility")].blocking
     assert not checks[("robot_object_state", "object_visibility")].blocking
+    assert not checks[("policy_motiontracks", "image_observations")].blocking
     for job in ("calibration_job", "human_demo_job", "robot_demo_job", "training_job", "evaluation_job"):
         defs.resolve_job_def(job)
     assert defs.resolve_sensor_def("raw_data_sensor")
@@ -61,6 +62,34 @@ def test_lineage_human_chain_and_fan_in():
     assert parents("policy_xdiffusion") == {"training_chunks", "kstar_annotations"}
     if "policy_pointpolicy" not in graph.missing:
         assert parents("policy_pointpolicy") == {"training_chunks_keypoints"}
+    assert parents("policy_motiontracks") == {"training_chunks"}
+    assert "policy_motiontracks" not in graph.missing
+
+
+def test_main_job_training_budget():
+    from assets_defs.main_job import MAIN_JOB_TRAINING
+    from assets_defs.settings import TrainingSettings
+
+    settings = TrainingSettings(**MAIN_JOB_TRAINING)  # every key is a real setting
+    assert settings.policy_lr == 1e-3 and 0 < settings.policy_warmup_steps < settings.policy_steps <= 500
+    assert settings.image_policy_steps <= settings.policy_steps and settings.image_batch_size <= settings.batch_size
+    assert TrainingSettings().policy_lr == 1e-4  # paper-scale default unchanged
+
+
+def test_stage_import_records_why_an_asset_is_missing():
+    from assets_defs.stages import human
+
+    try:
+        assert human._stage_import("probe_a", "pipeline.no_such_module", "x") is None
+        assert "no_such_module" in human.MISSING["probe_a"]
+        assert human._stage_import("probe_b", "pipeline.schema", "Q_COLUMNS", needs="probe_a") is None
+        assert human.MISSING["probe_b"] == "needs probe_a"
+        assert human._stage_import("probe_c", "pipeline.schema", "NOT_A_NAME") is None
+        (cols,) = human._stage_import("probe_d", "pipeline.schema", "Q_COLUMNS")
+        assert len(cols) == 7 and "probe_d" not in human.MISSING
+    finally:
+        for key in ("probe_a", "probe_b", "probe_c", "probe_d"):
+            human.MISSING.pop(key, None)
 
 
 def _raw_tree(root):

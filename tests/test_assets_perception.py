@@ -137,3 +137,83 @@ def test_evaluation_rolls_out_a_stored_policy(tmp_path):
     stored = json.loads((out / "evaluation" / f"{TASK}.json").read_text())
     entry = stored["methods"]["robot_only"]["0"]
     assert entry["rollouts"] == 1 and len(entry["outcomes"]) == 1
+
+
+def test_policy_motiontracks_trains_on_stored_masked_images(tmp_path):
+    """policy_motiontracks: training_chunks' rows with the stored masked images (every camera stacked) as the
+    state, the registered image encoder; a demo without stored images is left out and reported."""
+    import json
+
+    import numpy as np
+
+    from assets_defs.checkpoints import CheckpointIOManager, load_checkpoint
+    from assets_defs.settings import TrainingSettings
+    from assets_defs.stages.chunk_table import chunks_to_table
+    from assets_defs.stages.training import policy_from_checkpoint, policy_motiontracks
+    from pipeline.learning import build_chunks
+    from pipeline.learning.data import q_columns
+    from pipeline.perception.store import observation_rows
+    from pipeline.schema import Q_COLUMNS
+
+    out = tmp_path / "out"
+    rng = np.random.default_rng(0)
+    frames = 20
+    demos = {"r-0": "robot", "h-0": "human", "h-1": "human"}
+    rows = [{"demo": d, "embodiment": e, "task": TASK, "frame": f,
+             **dict(zip(Q_COLUMNS, [0.4 + 0.01 * f, 0.0, 0.2, np.pi, 0.0, 0.0, float(f > 10)]))}
+            for d, e in demos.items() for f in range(frames)]
+    chunks = build_chunks(pd.DataFrame(rows))
+    (out / "training_chunks").mkdir(parents=True)
+    import pyarrow.parquet as pq
+
+    pq.write_table(chunks_to_table(chunks, {}, 2), out / "training_chunks" / f"{TASK}.parquet")
+    for demo, asset in (("r-0", "robot_object_state"), ("h-0", "object_state")):  # h-1: no video, no images
+        table = pd.concat([observation_rows(demo, cam, rng.integers(0, 255, (frames, 24, 24, 3), dtype=np.uint8),
+                                            np.zeros((frames, 0), bool), ()) for cam in ("cam1", "cam0")])
+        (out / "observations" / asset).mkdir(parents=True, exist_ok=True)
+        table.to_parquet(out / "observations" / asset / f"{demo}.parquet")
+    instance = dg.DagsterInstance.ephemeral()
+    instance.add_dynamic_partitions("tasks", [TASK])
+    ckpt_io = CheckpointIOManager(base_path=str(out))
+    training = TrainingSettings(image_policy_steps=2, image_batch_size=4, image_size=16, image_encoder_widths=[8, 16],
+                                unet_down_dims=[16, 32], torch_threads=1, policy_lr=1e-3, policy_warmup_steps=1)
+    result = dg.materialize([policy_motiontracks], partition_key=TASK, instance=instance, resources={
+        "store": OutputStore(base_path=str(out)), "checkpoint_io_manager": ckpt_io, "training": training})
+    assert result.success
+    meta = result.asset_materializations_for_node("policy_motiontracks")[0].metadata
+    assert meta["trained"].value is True and meta["image_shape"].value == [6, 16, 16]
+    assert list(meta["demos_without_images"].value) == ["h-1"]
+    assert meta["chunks"].value == sum(chunks.demo != "h-1")
+    (check,) = result.get_asset_check_evaluations()
+    assert check.check_name == "image_observations" and not check.passed
+    assert check.severity == dg.AssetCheckSeverity.WARN
+    config = json.loads((out / "policy_motiontracks" / TASK / "config.json").read_text())["config"]
+    assert config["train"]["encoder"]["name"] == "masked_image_cnn" and config["image_size"] == 16
+    assert config["action_columns"] == q_columns("rot6d") and config["state_columns"] == ["masked_image"]
+    policy = policy_from_checkpoint(load_checkpoint(ckpt_io.folder(dg.AssetKey("policy_motiontracks"), TASK)))
+    chunk = policy.predict_chunk(np.zeros((2, 6, 16, 16), np.float32))
+    assert chunk.shape == (16, 10) and np.isfinite(chunk).all()
+
+
+def test_image_chunks_like_keeps_rows_and_windows():
+    import numpy as np
+
+    from pipeline.learning import build_chunks
+    from pipeline.perception.image_chunks import image_chunks_like
+    from pipeline.schema import Q_COLUMNS
+
+    rows = [{"demo": "d", "embodiment": "robot", "frame": f, **dict(zip(Q_COLUMNS, [0.01 * f, 0, 0, 0, 0, 0, 0]))}
+            for f in range(5, 25)]  # a gap-free run starting at frame 5
+    chunks = build_chunks(pd.DataFrame(rows))
+    images = {"d": np.arange(30, dtype=np.uint8)[:, None, None, None] * np.ones((1, 3, 2, 2), np.uint8)}
+    out = image_chunks_like(chunks, images)
+    assert torch_equal(out.actions, chunks.actions) and list(out.frame) == list(chunks.frame)
+    firsts = out.obs[:, :, 0, 0, 0].numpy() * 255
+    expected = np.stack([np.clip([f - 1, f], 5, None) for f in chunks.frame])
+    assert np.allclose(firsts, expected)
+
+
+def torch_equal(a, b) -> bool:
+    import torch
+
+    return bool(torch.equal(a, b))

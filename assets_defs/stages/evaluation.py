@@ -17,7 +17,8 @@ from assets_defs.checkpoints import load_checkpoint
 from assets_defs.raw import robot_demos, human_demos, tasks
 from assets_defs.settings import EvaluationSettings
 from assets_defs.stages.common import data_errors_as_failures
-from assets_defs.stages.training import ASSETS as _TRAINING_ASSETS, POLICY_METHODS, policy_from_checkpoint
+from assets_defs.stages.training import (ASSETS as _TRAINING_ASSETS, POLICY_METHODS, policy_from_checkpoint,
+                                        policy_trained)
 from assets_defs.storage import OutputStore, RawData
 from assets_defs.checkpoints import CheckpointIOManager
 from pipeline.eval import BenchConfig, evaluate_policy, summarize, write_report
@@ -63,10 +64,16 @@ def evaluation(context: dg.AssetExecutionContext, raw: RawData, store: OutputSto
                       progress=False)
     torch.set_num_threads(eval_settings.torch_threads)
     methods = [m for m in (eval_settings.methods or EVAL_METHODS) if m in EVAL_METHODS]
-    out, rates = {}, {}
+    out, rates, skipped = {}, {}, {}
     for method in methods:
         ckpt = load_checkpoint(checkpoint_io_manager.folder(dg.AssetKey(f"policy_{method}"), task))
+        if not policy_trained(ckpt):  # e.g. policy_motiontracks on data without video
+            skipped[method] = str(ckpt.config.get("reason", "not trained"))
+            context.log.warning(f"{task} {method}: skipped, {skipped[method]}")
+            continue
         policy = policy_from_checkpoint(ckpt)
+        if "image_size" in ckpt.config:  # image-state policies: render the size they were trained on
+            cfg.image_size = int(ckpt.config["image_size"])
         with data_errors_as_failures():
             ev = evaluate_policy(policy, data, cfg, method, 0, log=context.log.info)
         successes = int(sum(o["success"] for o in ev["outcomes"]))
@@ -74,7 +81,8 @@ def evaluation(context: dg.AssetExecutionContext, raw: RawData, store: OutputSto
         rates[method] = successes / max(len(ev["outcomes"]), 1)
         context.log.info(f"{task} {method}: {successes}/{len(ev['outcomes'])}")
     return dg.Output({"task": task, "methods": out, "config": {"rollouts": cfg.rollouts, "bench_seed": cfg.bench_seed}},
-                     metadata={"success_rate": dg.MetadataValue.json(rates), "rollouts": cfg.rollouts})
+                     metadata={"success_rate": dg.MetadataValue.json(rates), "rollouts": cfg.rollouts,
+                               "skipped": dg.MetadataValue.json(skipped)})
 
 
 def _png_md(path: Path) -> dg.MetadataValue:

@@ -1,6 +1,7 @@
 """Per human demo: keypoints_2d -> keypoints_3d -> retargeted_trajectory -> feasibility_replay."""
 
 import hashlib
+import importlib
 
 import dagster as dg
 import matplotlib.pyplot as plt
@@ -21,6 +22,19 @@ MISSING: dict[str, str] = {}
 ASSETS: list = []
 
 RIG_DEP = dg.AssetDep("camera_rig", partition_mapping=ALL_SESSIONS)
+
+
+def _stage_import(asset: str, module: str, *names: str, needs: str | None = None) -> tuple | None:
+    """`names` from the pipeline module behind `asset`, or None with the reason in MISSING (the module has not
+    landed, or the asset it reads from, `needs`, is itself missing)."""
+    try:
+        if needs is not None and needs in MISSING:
+            raise ImportError(f"needs {needs}")
+        mod = importlib.import_module(module)
+        return tuple(getattr(mod, name) for name in names)
+    except (ImportError, AttributeError) as exc:
+        MISSING[asset] = str(exc)
+        return None
 
 
 def _meta(raw: RawData, demo: str):
@@ -66,11 +80,10 @@ def keypoints_2d(context: dg.AssetExecutionContext, raw: RawData, store: OutputS
 
 ASSETS.append(keypoints_2d)
 
-try:
-    from pipeline.geometry.triangulation import TriangulationConfig, triangulate_demo
-except ImportError as exc:
-    MISSING["keypoints_3d"] = str(exc)
-else:
+_imported = _stage_import("keypoints_3d", "pipeline.geometry.triangulation", "TriangulationConfig", "triangulate_demo")
+if _imported:
+    TriangulationConfig, triangulate_demo = _imported
+
     def _reprojection_figure(points: pd.DataFrame):
         fig, ax = plt.subplots(figsize=(4, 2.5))
         per_frame = points.groupby("frame")["reproj_err_px"].median()
@@ -100,13 +113,11 @@ else:
 
     ASSETS.append(keypoints_3d)
 
-try:
-    from pipeline.geometry.retarget import RetargetConfig, retarget_hand
-    if "keypoints_3d" in MISSING:
-        raise ImportError("needs keypoints_3d")
-except ImportError as exc:
-    MISSING["retargeted_trajectory"] = str(exc)
-else:
+_imported = _stage_import("retargeted_trajectory", "pipeline.geometry.retarget", "RetargetConfig", "retarget_hand",
+                          needs="keypoints_3d")
+if _imported:
+    RetargetConfig, retarget_hand = _imported
+
     def _trajectory_figure(traj: pd.DataFrame):
         fig = plt.figure(figsize=(3.2, 3.2))
         ax = fig.add_subplot(projection="3d")
@@ -140,13 +151,11 @@ else:
 
     ASSETS.append(retargeted_trajectory)
 
-try:
-    from pipeline.geometry.feasibility import FeasibilityConfig, replay_trajectory
-    if "retargeted_trajectory" in MISSING:
-        raise ImportError("needs retargeted_trajectory")
-except ImportError as exc:
-    MISSING["feasibility_replay"] = str(exc)
-else:
+_imported = _stage_import("feasibility_replay", "pipeline.geometry.feasibility", "FeasibilityConfig",
+                          "replay_trajectory", needs="retargeted_trajectory")
+if _imported:
+    FeasibilityConfig, replay_trajectory = _imported
+
     @dg.asset(
         partitions_def=human_demos, group_name="human", code_version="feasibility-v1", kinds={"mujoco", "parquet"},
     )

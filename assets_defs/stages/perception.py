@@ -101,29 +101,30 @@ def _object_state(context: dg.AssetExecutionContext, raw: RawData, store: Output
 _CHECK_DESC = f"every task object is triangulated in >= {MIN_OBJECT_VISIBILITY:.0%} of frames (warn; no video: warn)"
 
 
-@dg.asset(
-    partitions_def=human_demos, deps=[dg.AssetKey("raw_human_demo"), RIG_DEP], group_name="human",
-    code_version="object-state-v1", kinds={"opencv", "parquet"},
-    check_specs=[dg.AssetCheckSpec("object_visibility", asset="object_state", blocking=False,
-                                   description=_CHECK_DESC)],
-)
-def object_state(context: dg.AssetExecutionContext, retargeted_trajectory: pd.DataFrame, raw: RawData,
-                 store: OutputStore):
-    """Task-object keypoints per frame (segmented in every camera, triangulated), and masked images with the
-    retargeted gripper drawn in."""
-    yield from _object_state(context, raw, store, "human", retargeted_trajectory)
+def _object_state_asset(embodiment: str, partitions_def, trajectory_asset: str, group: str, doc: str):
+    """The object-state asset of one embodiment: same body, its own partitions, trajectory input and check."""
+    name = OBJECT_STATE_ASSETS[embodiment]
+
+    @dg.asset(
+        name=name, partitions_def=partitions_def, deps=[dg.AssetKey(f"raw_{embodiment}_demo"), RIG_DEP],
+        ins={"trajectory": dg.AssetIn(trajectory_asset)}, group_name=group,
+        code_version="object-state-v1", kinds={"opencv", "parquet"},
+        check_specs=[dg.AssetCheckSpec("object_visibility", asset=name, blocking=False, description=_CHECK_DESC)],
+        description=doc,
+    )
+    def _asset(context: dg.AssetExecutionContext, trajectory: pd.DataFrame, raw: RawData, store: OutputStore):
+        yield from _object_state(context, raw, store, embodiment, trajectory)
+
+    return _asset
 
 
-@dg.asset(
-    partitions_def=robot_demos, deps=[dg.AssetKey("raw_robot_demo"), RIG_DEP], group_name="robot",
-    code_version="object-state-v1", kinds={"opencv", "parquet"},
-    check_specs=[dg.AssetCheckSpec("object_visibility", asset="robot_object_state", blocking=False,
-                                   description=_CHECK_DESC)],
-)
-def robot_object_state(context: dg.AssetExecutionContext, robot_trajectory: pd.DataFrame, raw: RawData,
-                       store: OutputStore):
-    """Task-object keypoints per frame of a robot demo (same segmenter and rig as the human demos)."""
-    yield from _object_state(context, raw, store, "robot", robot_trajectory)
+object_state = _object_state_asset(
+    "human", human_demos, "retargeted_trajectory", "human",
+    "Task-object keypoints per frame (segmented in every camera, triangulated), and masked images with the "
+    "retargeted gripper drawn in.")
+robot_object_state = _object_state_asset(
+    "robot", robot_demos, "robot_trajectory", "robot",
+    "Task-object keypoints per frame of a robot demo (same segmenter and rig as the human demos).")
 
 
 from assets_defs.stages import human as _human  # noqa: E402

@@ -18,9 +18,12 @@ from assets_defs.stages.common import check_result, data_errors_as_failures
 from assets_defs.stages.quality import longest_finite_run, trajectory_ok, trajectory_problems
 from assets_defs.storage import OutputStore
 from pipeline.learning.classifier import ClassifierResult, EmbodimentClassifier, train_classifier
-from pipeline.learning.config import (ChunkConfig, ClassifierConfig, DiffusionConfig, KStarConfig, TrainConfig, UNetConfig,
-                                      from_dict, to_dict)
-from pipeline.learning.data import build_chunks, concat_chunks, resolve_state_columns
+from dagster._core.storage.asset_check_execution_record import (COMPLETED_ASSET_CHECK_EXECUTION_RECORD_STATUSES,
+                                                                AssetCheckExecutionRecordStatus)
+
+from pipeline.learning.config import (ChunkConfig, ClassifierConfig, DiffusionConfig, EncoderConfig, KStarConfig,
+                                      OptimConfig, TrainConfig, UNetConfig, from_dict, to_dict)
+from pipeline.learning.data import build_chunks, concat_chunks, resolve_action_columns, resolve_state_columns, with_rot6d
 from pipeline.learning.kstar import annotate_kstar
 from pipeline.learning.normalizer import ChunkNormalizer
 from pipeline.learning.training import train_policy
@@ -29,24 +32,96 @@ from pipeline.schema import Q_COLUMNS
 MISSING: dict[str, str] = {}
 ASSETS: list = []
 MIN_FEASIBLE_RATE = 0.1
+# The chunking every fan-in asset uses: the learning core's defaults (6D rotation for actions and q_t).
+CHUNK_CONFIG = ChunkConfig()
 # The policy methods that train from the low-dimensional chunk table.
-POLICY_METHODS = ("robot_only", "naive", "filtered", "xdiffusion", "demodiffusion", "pointpolicy")
-MISSING["policy_motiontracks"] = "needs image observations and an image encoder (segmentation issue)"
+LOWDIM_METHODS = ("robot_only", "naive", "filtered", "xdiffusion", "demodiffusion", "pointpolicy")
+# ... and the one that trains on the stored masked images (image state, naive co-training).
+IMAGE_METHODS = ("motiontracks",)
+POLICY_METHODS = (*LOWDIM_METHODS, *IMAGE_METHODS)
 
 _HUMAN_TRAJ = "retargeted_trajectory"
 _ROBOT_TRAJ = "robot_trajectory"
 
 
-def _task_demos(store: OutputStore, asset: str, keys, task: str) -> list[str]:
-    """Demos of `task` among the stored partitions of `asset` that pass the trajectory check (the ones
-    that can be trained on), one fragment at a time."""
+def _demo_check_assets():
+    """The per-demo assets (human and robot chains) that carry blocking checks."""
+    from assets_defs.stages import robot as _robot
+
+    return [a for a in [*_human.ASSETS, *_robot.ASSETS]
+            if isinstance(a.partitions_def, dg.DynamicPartitionsDefinition)
+            and a.partitions_def.name in (human_demos.name, robot_demos.name)
+            and any(spec.blocking for spec in a.check_specs)]
+
+
+def _check_results_by_materialization(storage, check_key: dg.AssetCheckKey) -> dict:
+    """Completed evaluations of one check, keyed by the storage id (and run id) of the materialization each one
+    checked, newest first. (Dagster 1.13 records a non-partitioned check's result without the partition, so
+    a result is tied to its demo through the materialization it targeted.)"""
+    by_target: dict = {}
+    cursor = None
+    while True:
+        page = storage.get_asset_check_execution_history(
+            check_key, limit=1000, cursor=cursor, status=set(COMPLETED_ASSET_CHECK_EXECUTION_RECORD_STATUSES))
+        for record in page:
+            evaluation = record.evaluation
+            target = evaluation.target_materialization_data if evaluation is not None else None
+            by_target.setdefault(("storage", target.storage_id) if target else ("run", record.run_id), record)
+            by_target.setdefault(("run", record.run_id), record)
+        if len(page) < 1000:
+            return by_target
+        cursor = page[-1].id
+
+
+def blocked_demos(instance: dg.DagsterInstance, demos: dict[str, list[str]]) -> dict[str, str]:
+    """Demo -> why it is blocked: a per-demo blocking check (keypoint_coverage, trajectory_jumps, ...) failed,
+    with ERROR severity, on the demo's *latest* materialization of the checked asset.
+
+    demos: partitions-definition name (human_demos / robot_demos) -> demo ids. This reads the stored
+    check results, not the current run's, so a demo stopped by a check stays out of training in every
+    later run (e.g. "materialize unsynced" re-running its downstream steps), until the checked asset is
+    re-materialized (new raw data, new code) and the check passes.
+    """
+    from dagster._core.storage.event_log.base import AssetRecordsFilter
+
+    out: dict[str, str] = {}
+    for assets_def in _demo_check_assets():
+        ids = demos.get(assets_def.partitions_def.name, [])
+        for spec in assets_def.check_specs:
+            if not spec.blocking or not ids:
+                continue
+            results = _check_results_by_materialization(instance.event_log_storage, spec.key)
+            if not any(r.status == AssetCheckExecutionRecordStatus.FAILED for r in results.values()):
+                continue
+            for demo in ids:
+                if demo in out:
+                    continue
+                latest = instance.fetch_materializations(
+                    AssetRecordsFilter(asset_key=spec.asset_key, asset_partitions=[demo]), limit=1).records
+                if not latest:
+                    continue
+                record = results.get(("storage", latest[0].storage_id)) or results.get(("run", latest[0].run_id))
+                if record is None or record.status != AssetCheckExecutionRecordStatus.FAILED:
+                    continue
+                evaluation = record.evaluation
+                if evaluation is not None and evaluation.severity != dg.AssetCheckSeverity.ERROR:
+                    continue  # a WARN result does not block downstream steps either
+                details = {k: getattr(v, "value", v) for k, v in (evaluation.metadata if evaluation else {}).items()}
+                out[demo] = (f"failed blocking check {spec.asset_key.to_user_string()}:{spec.name} "
+                             f"(run {record.run_id[:8]}): {details}")
+    return out
+
+
+def _task_demos(store: OutputStore, asset: str, keys, task: str, blocked: dict[str, str]) -> list[str]:
+    """Demos of `task` among the stored partitions of `asset` that pass the trajectory check and no blocking
+    check failed on (the ones that can be trained on), one fragment at a time."""
     dataset = store.dataset(asset, keys)
     if dataset is None:
         return []
     demos = []
     for fragment in dataset.get_fragments():
         frame = fragment.to_table(filter=pads.field("task") == task).to_pandas()
-        if not frame.empty and trajectory_ok(trajectory_problems(frame)):
+        if not frame.empty and str(frame["demo"].iloc[0]) not in blocked and trajectory_ok(trajectory_problems(frame)):
             demos.append(str(frame["demo"].iloc[0]))
     return sorted(demos)
 
@@ -88,7 +163,7 @@ def _join_objects(frame: pd.DataFrame, store: OutputStore, traj_asset: str, demo
 
 
 def _chunks_of(store: OutputStore, asset: str, keys, cfg: ChunkConfig, excluded: dict, task: str,
-               object_columns: list[str] = ()):
+               object_columns: list[str] = (), blocked: dict[str, str] | None = None):
     """Chunks of `task`'s demos among the stored partitions of `asset`, one Parquet fragment (demo) at a time,
     with the demo's object state joined on frame."""
     dataset = store.dataset(asset, keys)
@@ -100,12 +175,17 @@ def _chunks_of(store: OutputStore, asset: str, keys, cfg: ChunkConfig, excluded:
         if frame.empty:
             continue
         demo = str(frame["demo"].iloc[0])
+        if demo in (blocked or {}):
+            excluded[demo] = blocked[demo]
+            continue
         problems = trajectory_problems(frame)
         if not trajectory_ok(problems):
             excluded[demo] = f"failed trajectory_jumps: {problems}"
             continue
-        frame = _join_objects(frame, store, asset, demo, list(object_columns))
-        run = longest_finite_run(frame, resolve_state_columns(frame.columns, cfg) + list(Q_COLUMNS))
+        frame = with_rot6d(_join_objects(frame, store, asset, demo, list(object_columns)))
+        needed = [*resolve_state_columns(frame.columns, cfg), *resolve_action_columns(cfg),
+                  *(Q_COLUMNS if cfg.state_kind == "keypoints" else [])]  # keypoint state: from the axis-angle pose
+        run = longest_finite_run(frame, list(dict.fromkeys(needed)))
         if len(run) < cfg.horizon:
             excluded[demo] = f"longest gap-free run is {len(run)} frames (< horizon {cfg.horizon})"
             continue
@@ -137,11 +217,12 @@ def _chunk_table(context: dg.AssetExecutionContext, store: OutputStore, cfg: Chu
     human_keys = context.instance.get_dynamic_partitions(human_demos.name)
     robot_keys = context.instance.get_dynamic_partitions(robot_demos.name)
     excluded: dict[str, str] = {}
+    blocked = blocked_demos(context.instance, {human_demos.name: human_keys, robot_demos.name: robot_keys})
     with data_errors_as_failures():
-        obj_cols = _object_columns(store, {_ROBOT_TRAJ: _task_demos(store, _ROBOT_TRAJ, robot_keys, task),
-                                           _HUMAN_TRAJ: _task_demos(store, _HUMAN_TRAJ, human_keys, task)})
-        parts = _chunks_of(store, _ROBOT_TRAJ, robot_keys, cfg, excluded, task, obj_cols) + \
-            _chunks_of(store, _HUMAN_TRAJ, human_keys, cfg, excluded, task, obj_cols)
+        obj_cols = _object_columns(store, {_ROBOT_TRAJ: _task_demos(store, _ROBOT_TRAJ, robot_keys, task, blocked),
+                                           _HUMAN_TRAJ: _task_demos(store, _HUMAN_TRAJ, human_keys, task, blocked)})
+        parts = _chunks_of(store, _ROBOT_TRAJ, robot_keys, cfg, excluded, task, obj_cols, blocked) + \
+            _chunks_of(store, _HUMAN_TRAJ, human_keys, cfg, excluded, task, obj_cols, blocked)
     if not parts:
         raise dg.Failure(description=f"no demo of task {task!r} produced training chunks",
                          metadata={"excluded": dg.MetadataValue.json(excluded)})
@@ -157,6 +238,7 @@ def _chunk_table(context: dg.AssetExecutionContext, store: OutputStore, cfg: Chu
         "robot_demos": len(chunks.demos("robot")), "human_demos": len(human_in),
         "robot_chunks": int(chunks.is_robot.sum()), "human_chunks": int((~chunks.is_robot).sum()),
         "state_columns": dg.MetadataValue.json(chunks.state_columns),
+        "action_columns": dg.MetadataValue.json(chunks.action_columns), "rotation": cfg.rotation,
         "object_columns": dg.MetadataValue.json(obj_cols),
         "feasible_human_demos": int(sum(feasible.get(d, False) for d in human_in)),
         "excluded_demos": dg.MetadataValue.json(excluded)}
@@ -165,13 +247,13 @@ def _chunk_table(context: dg.AssetExecutionContext, store: OutputStore, cfg: Chu
 
 @dg.asset(
     deps=_FAN_IN_DEPS, partitions_def=tasks,
-    group_name="training", code_version="chunks-v1", kinds={"pyarrow", "parquet"},
+    group_name="training", code_version="chunks-v2", kinds={"pyarrow", "parquet"},
     check_specs=[dg.AssetCheckSpec("feasibility_rate", asset="training_chunks", blocking=False,
                                    description=f"at least {MIN_FEASIBLE_RATE:.0%} of human demos replay feasibly")],
 )
 def training_chunks(context: dg.AssetExecutionContext, store: OutputStore):
     """(obs, action-chunk) samples, low-dimensional state, from every demo, read lazily partition by partition."""
-    table, metadata, feasible = _chunk_table(context, store, ChunkConfig())
+    table, metadata, feasible = _chunk_table(context, store, CHUNK_CONFIG)
     rate = float(np.mean(list(feasible.values()))) if feasible else 0.0
     yield dg.Output(table, metadata=metadata)
     yield check_result("feasibility_rate", rate >= MIN_FEASIBLE_RATE, blocking_severity=False,
@@ -193,11 +275,11 @@ def _keypoint_state_error() -> str | None:
 
 @dg.asset(
     deps=_FAN_IN_DEPS, partitions_def=tasks,
-    group_name="training", code_version="chunks-keypoints-v1", kinds={"pyarrow", "parquet"},
+    group_name="training", code_version="chunks-keypoints-v2", kinds={"pyarrow", "parquet"},
 )
 def training_chunks_keypoints(context: dg.AssetExecutionContext, store: OutputStore) -> dg.Output:
     """The same samples with the Point-Policy state (end-effector and object points), for policy_pointpolicy."""
-    table, metadata, _ = _chunk_table(context, store, ChunkConfig(state_kind="keypoints"))
+    table, metadata, _ = _chunk_table(context, store, ChunkConfig(rotation=CHUNK_CONFIG.rotation, state_kind="keypoints"))
     return dg.Output(table, metadata=metadata)
 
 
@@ -257,7 +339,8 @@ def embodiment_classifier(context: dg.AssetExecutionContext, store: OutputStore,
         config={"classifier": to_dict(cfg), "diffusion": to_dict(diffusion), "horizon": chunks.horizon,
                 "action_dim": chunks.action_dim, "obs_shape": list(chunks.obs_shape),
                 "n_obs_steps": int(chunks.obs.shape[1]), "train_demos": result.train_demos,
-                "val_demos": result.val_demos},
+                "val_demos": result.val_demos, "state_columns": list(chunks.state_columns),
+                "action_columns": list(chunks.action_columns)},
         metrics={"heldout_low_k_accuracy": low_k, "final_loss": float(np.mean(result.losses[-50:])),
                  "accuracy_by_k": None if accuracy is None else accuracy.tolist()})
     plots = plot_metadata(_curve_figure(np.arange(len(result.losses)), {"loss": result.losses}, "step", "BCE"),
@@ -320,12 +403,52 @@ def kstar_annotations(context: dg.AssetExecutionContext, embodiment_classifier: 
 ASSETS.append(kstar_annotations)
 
 
+def _train_config(training: TrainingSettings, method: str, **overrides) -> TrainConfig:
+    """The policy TrainConfig from the training resource: the fan-in's chunking (CHUNK_CONFIG), optimizer
+    learning rate and warm-up from the settings."""
+    cfg = dict(method=method, num_steps=training.policy_steps, batch_size=training.batch_size, seed=training.seed,
+               progress=False, num_threads=training.torch_threads, chunk=CHUNK_CONFIG,
+               unet=UNetConfig(down_dims=list(training.unet_down_dims)),
+               optim=OptimConfig(lr=training.policy_lr, warmup_steps=training.policy_warmup_steps))
+    return TrainConfig(**{**cfg, **overrides})
+
+
+def _check_columns(chunks, cfg: TrainConfig, asset: str) -> None:
+    """The stored chunks must act in the columns the training config names (a stale table, e.g. axis-angle
+    actions from before the 6D default, is refused rather than trained on)."""
+    want = resolve_action_columns(cfg.chunk)
+    if list(chunks.action_columns) != want:
+        raise dg.Failure(description=f"{asset} has action columns {list(chunks.action_columns)}, the training "
+                                     f"config expects {want} (rotation={cfg.chunk.rotation!r}); re-materialize "
+                                     f"{asset} [field=action_columns]")
+
+
+def _policy_output(context, store: OutputStore, method: str, cfg: TrainConfig, chunks, result,
+                   extra_config: dict | None = None, extra_metadata: dict | None = None) -> dg.Output:
+    state = {f"{stage}.{k}": v for stage, net in result.policy.nets.items() for k, v in net.state_dict().items()}
+    final = {stage: float(np.mean(v[-50:])) for stage, v in result.losses.items()}
+    ckpt = Checkpoint(
+        state_dict=state, normalizer=result.policy.normalizer.state_dict(),
+        config={"train": to_dict(cfg), "obs_shape": list(chunks.obs_shape), "action_dim": chunks.action_dim,
+                "stages": list(result.policy.nets), "state_columns": list(chunks.state_columns),
+                "action_columns": list(chunks.action_columns), "rotation": cfg.chunk.rotation,
+                "trained": True, **(extra_config or {})},
+        metrics={"final_loss": float(np.mean(list(final.values()))), "counted_fraction": result.counted_fraction,
+                 **{f"final_loss_{k}": v for k, v in final.items()}})
+    fig = _curve_figure(np.arange(len(next(iter(result.losses.values())))), result.losses, "step", "loss")
+    context.log.info(f"policy_{method}: final loss {final}")
+    plots = plot_metadata(fig, f"policy_{method}/{context.partition_key}_loss", store)
+    return dg.Output(ckpt, metadata={"chunks": len(chunks), "trained": True,
+                                     "action_columns": dg.MetadataValue.json(list(chunks.action_columns)),
+                                     "lr": cfg.optim.lr, "warmup_steps": cfg.optim.warmup_steps,
+                                     **(extra_metadata or {}), **plots})
+
+
 def _train_policy(context, store: OutputStore, training: TrainingSettings, method: str,
                   kstar_table: pd.DataFrame | None) -> dg.Output:
     table, chunks = _read_chunks(context, store, _chunk_asset(method))
-    cfg = TrainConfig(method=method, num_steps=training.policy_steps, batch_size=training.batch_size,
-                      seed=training.seed, progress=False, num_threads=training.torch_threads,
-                      unet=UNetConfig(down_dims=list(training.unet_down_dims)))
+    cfg = _train_config(training, method)
+    _check_columns(chunks, cfg, _chunk_asset(method))
     kwargs = {}
     if kstar_table is not None:  # robot chunks always count (k* = 0)
         k_by_chunk = {(d, int(f)): int(k) for d, f, k in
@@ -341,19 +464,7 @@ def _train_policy(context, store: OutputStore, training: TrainingSettings, metho
         kwargs["feasible_demos"] = feasible_demos(table)
     with data_errors_as_failures():
         result = train_policy(chunks, cfg, **kwargs)
-    state = {f"{stage}.{k}": v for stage, net in result.policy.nets.items() for k, v in net.state_dict().items()}
-    final = {stage: float(np.mean(v[-50:])) for stage, v in result.losses.items()}
-    ckpt = Checkpoint(
-        state_dict=state, normalizer=result.policy.normalizer.state_dict(),
-        config={"train": to_dict(cfg), "obs_shape": list(chunks.obs_shape), "action_dim": chunks.action_dim,
-                "stages": list(result.policy.nets), "state_columns": list(chunks.state_columns),
-                "action_columns": list(chunks.action_columns)},
-        metrics={"final_loss": float(np.mean(list(final.values()))), "counted_fraction": result.counted_fraction,
-                 **{f"final_loss_{k}": v for k, v in final.items()}})
-    fig = _curve_figure(np.arange(len(next(iter(result.losses.values())))), result.losses, "step", "loss")
-    context.log.info(f"policy_{method}: final loss {final}")
-    plots = plot_metadata(fig, f"policy_{method}/{context.partition_key}_loss", store)
-    return dg.Output(ckpt, metadata={"chunks": len(chunks), **plots})
+    return _policy_output(context, store, method, cfg, chunks, result)
 
 
 def _chunk_asset(method: str) -> str:
@@ -362,7 +473,7 @@ def _chunk_asset(method: str) -> str:
 
 def _policy_asset(method: str):
     spec = dict(name=f"policy_{method}", deps=[_chunk_asset(method)], partitions_def=tasks, group_name="training",
-                code_version=f"policy-{method}-v1", io_manager_key="checkpoint_io_manager", kinds={"pytorch"},
+                code_version=f"policy-{method}-v2", io_manager_key="checkpoint_io_manager", kinds={"pytorch"},
                 description=f"Diffusion Policy trained with the {method!r} recipe.")
     if method == "xdiffusion":
         @dg.asset(**spec)
@@ -376,15 +487,102 @@ def _policy_asset(method: str):
     return policy
 
 
-for _method in POLICY_METHODS:
+for _method in LOWDIM_METHODS:
     if f"policy_{_method}" not in MISSING:
         ASSETS.append(_policy_asset(_method))
+
+
+# --- motiontracks: image state (the stored masked images), naive co-training ---------------------------------
+
+try:  # the masked-image CNN is registered with the learning core by pipeline.perception
+    from pipeline.eval.encoders import image_encoder_name
+    from pipeline.perception.image_chunks import image_chunks_like, stack_cameras
+    IMAGE_ENCODER = image_encoder_name()
+except (ImportError, RuntimeError) as _exc:
+    MISSING["policy_motiontracks"] = f"needs the perception stage's image encoder: {_exc}"
+    IMAGE_ENCODER = None
+
+
+def stored_images(store: OutputStore, chunks, size: int) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """{demo: (T, 3 * cameras, size, size) uint8} from the masked images the per-demo perception assets stored
+    (observations/<object_state | robot_object_state>/<demo>.parquet), for the demos of `chunks`; and
+    demo -> why it has none (no video: the object-state asset stored no observations)."""
+    images, missing = {}, {}
+    robot = set(chunks.demos("robot"))
+    for demo in chunks.demos():
+        traj = _ROBOT_TRAJ if demo in robot else _HUMAN_TRAJ
+        obj_asset = _OBJECT_ASSETS.get(traj)
+        path = store.asset_path(f"observations/{obj_asset}", demo, ".parquet") if obj_asset else None
+        if path is None or not path.exists():
+            missing[demo] = f"no stored masked images ({obj_asset or 'object state'} has no observations: no video)"
+            continue
+        with path.open("rb") as fh:
+            table = pq.read_table(fh, columns=["demo", "camera", "frame", "png"]).to_pandas()
+        if table.empty:
+            missing[demo] = "stored observations are empty"
+            continue
+        images[demo] = stack_cameras(table, size)
+    return images, missing
+
+
+def _untrained(context, cfg: TrainConfig, reason: str, missing: dict[str, str]):
+    """No demo pair with images (e.g. keypoint-only data): an empty checkpoint saying why, and a WARN check."""
+    context.log.warning(f"policy_motiontracks[{context.partition_key}] not trained: {reason}")
+    ckpt = Checkpoint(state_dict={}, config={"train": to_dict(cfg), "trained": False, "reason": reason})
+    yield dg.Output(ckpt, metadata={"trained": False, "reason": reason,
+                                    "demos_without_images": dg.MetadataValue.json(missing)})
+    yield check_result("image_observations", False, blocking_severity=False, reason=reason,
+                       demos_without_images=len(missing))
+
+
+if "policy_motiontracks" not in MISSING:
+    @dg.asset(
+        name="policy_motiontracks", deps=["training_chunks"], partitions_def=tasks, group_name="training",
+        code_version="policy-motiontracks-v1", io_manager_key="checkpoint_io_manager", kinds={"pytorch"},
+        check_specs=[dg.AssetCheckSpec("image_observations", asset="policy_motiontracks", blocking=False,
+                                       description="the task has robot and human demos with stored masked images")],
+    )
+    def policy_motiontracks(context: dg.AssetExecutionContext, store: OutputStore, training: TrainingSettings):
+        """Motion Tracks-style baseline: Diffusion Policy with the masked-image state (every camera stacked),
+        naive co-training on robot and human chunks, the registered image encoder. The chunks are
+        training_chunks' rows (same demos, frames and actions), their state swapped for the stored images."""
+        _, lowdim = _read_chunks(context, store)
+        encoder = EncoderConfig(name=IMAGE_ENCODER, output_dim=64,
+                                kwargs={"widths": list(training.image_encoder_widths)})
+        cfg = _train_config(training, "motiontracks", num_steps=training.image_policy_steps,
+                            batch_size=training.image_batch_size, encoder=encoder)
+        _check_columns(lowdim, cfg, "training_chunks")
+        with data_errors_as_failures():
+            images, missing = stored_images(store, lowdim, training.image_size)
+        usable = lowdim.select_demos(images)
+        if len(usable.robot()) == 0 or len(usable.human()) == 0:
+            yield from _untrained(context, cfg, "no robot and human demos with stored masked images "
+                                                f"({len(images)} demo(s) with images)", missing)
+            return
+        torch.set_num_threads(training.torch_threads)
+        with data_errors_as_failures():
+            chunks = image_chunks_like(usable, images)
+            result = train_policy(chunks, cfg)
+        yield _policy_output(context, store, "motiontracks", cfg, chunks, result,
+                             extra_config={"image_size": int(training.image_size)},
+                             extra_metadata={"image_shape": dg.MetadataValue.json(list(chunks.obs_shape)),
+                                             "demos_without_images": dg.MetadataValue.json(missing)})
+        yield check_result("image_observations", not missing, blocking_severity=False,
+                           image_demos=len(images), demos_without_images=len(missing))
+
+    ASSETS.append(policy_motiontracks)
+
+
+def policy_trained(ckpt: Checkpoint) -> bool:
+    return bool(ckpt.config.get("trained", True))
 
 
 def policy_from_checkpoint(ckpt: Checkpoint):
     """Inference DiffusionPolicy from a policy_<method> checkpoint (EMA weights)."""
     from pipeline.learning.policy import DenoiserNet, DiffusionPolicy
 
+    if not policy_trained(ckpt):
+        raise ValueError(f"this policy checkpoint was not trained: {ckpt.config.get('reason')}")
     cfg = from_dict(TrainConfig, ckpt.config["train"])
     obs_shape = tuple(ckpt.config["obs_shape"])
     nets = {}

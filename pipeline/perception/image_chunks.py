@@ -60,3 +60,61 @@ def build_image_chunks(trajectory: pd.DataFrame, images: Mapping[str, np.ndarray
     columns = ["masked_image", *(Q_COLUMNS if proprio else [])]
     return ChunkSet(torch.from_numpy(np.stack(obs)), base.actions, base.is_robot, base.demo, base.frame,
                     columns, list(base.action_columns))
+
+
+def stack_cameras(observations: pd.DataFrame, size: Optional[int] = None) -> np.ndarray:
+    """One demo's stored observations (demo, camera, frame, png; pipeline.perception.store) ->
+    (T, 3 * cameras, S, S) uint8: every camera's masked image, cameras in sorted order (the rollout
+    observer's layout, pipeline.eval.observe), resized to `size` x `size` when given."""
+    import cv2
+
+    from pipeline.perception.store import decode_png
+
+    for col in ("demo", "camera", "frame", "png"):
+        if col not in observations.columns:
+            raise DataError("required column is missing", field=col)
+    demos = observations["demo"].astype(str).unique()
+    if len(demos) != 1:
+        raise DataError(f"expected one demo's observations, got {len(demos)}", field="demo")
+    demo = str(demos[0])
+    planes = []
+    for camera in sorted(observations["camera"].astype(str).unique()):
+        part = observations[observations["camera"].astype(str) == camera].sort_values("frame")
+        if not (part["frame"].to_numpy() == np.arange(len(part))).all():
+            raise DataError(f"camera {camera}: frames are not 0..T-1", demo=demo, field="frame")
+        imgs = [decode_png(b, demo=demo, frame=int(f)) for b, f in zip(part["png"], part["frame"])]
+        if size is not None:
+            imgs = [img if img.shape[:2] == (size, size) else cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
+                    for img in imgs]
+        planes.append(np.stack(imgs).transpose(0, 3, 1, 2))
+    if len({p.shape for p in planes}) != 1:
+        raise DataError("cameras have different frame counts or image sizes", demo=demo, field="png")
+    return np.ascontiguousarray(np.concatenate(planes, axis=1))
+
+
+def image_chunks_like(chunks: ChunkSet, images: Mapping[str, np.ndarray]) -> ChunkSet:
+    """The image-state ChunkSet aligned row for row with a low-dim one (same actions, demos, frames, order).
+
+    images: {demo: (T, C, H, W) uint8}, frame n at index n (see stack_cameras). A chunk whose current
+    step is frame f gets the images of frames f - n_obs_steps + 1 .. f, clamped to the demo's first
+    chunk frame (build_chunks pads the start of each demo, or of its gap-free run, the same way).
+    """
+    if len(chunks) == 0:
+        raise DataError("no chunks", field="demo")
+    n = int(chunks.obs.shape[1])
+    first = {str(d): int(chunks.frame[chunks.demo == d].min()) for d in set(chunks.demo.tolist())}
+    obs = None
+    for i, (demo, frame) in enumerate(zip(chunks.demo, chunks.frame)):
+        demo = str(demo)
+        if demo not in images:
+            raise DataError("no masked images for this demo", demo=demo, field="images")
+        imgs = images[demo]
+        window = np.clip(np.arange(int(frame) - n + 1, int(frame) + 1), first[demo], None)
+        if window.max() >= len(imgs):
+            raise DataError(f"frame {int(window.max())} has no masked image ({len(imgs)} stored)", demo=demo,
+                            field="frame")
+        if obs is None:
+            obs = np.empty((len(chunks), n, *imgs.shape[1:]), dtype=np.float32)
+        obs[i] = imgs[window].astype(np.float32) / 255.0
+    return ChunkSet(torch.from_numpy(obs), chunks.actions.clone(), chunks.is_robot.clone(), chunks.demo.copy(),
+                    chunks.frame.copy(), ["masked_image"], list(chunks.action_columns))
