@@ -22,13 +22,18 @@ MUG_RADIUS, MUG_HALF = 0.032, 0.045  # the mug frame sits at the body's centre, 
 HANDLE_Z = -0.005  # handle ring height in the mug frame
 BAR_HALF = 0.004  # half thickness of the ring's bars (in the table plane)
 BAR_HALF_HEIGHT = 0.006
-OPENING_HALF_WIDTH = 0.018  # the ring's opening: across the handle direction ...
-OPENING_OUTER = 0.068  # ... and from the mug wall out to this radius
-OPENING_CENTRE = (MUG_RADIUS + OPENING_OUTER) / 2
 RACK_XY = np.array([0.5, 0.2])
-PEG_RADIUS, PEG_HEIGHT = 0.006, 0.1
+# A 20 mm peg (real mug-tree pegs are 12-20 mm), 6 cm taller than the mug: a 12 mm, 10 cm peg was 3-4 px
+# wide at 640x480 and mostly hidden once the mug stood beside it, so a pixel of colour bleed on each edge
+# cost the colour segmenter ~10 % IoU (0.84 against the 0.9 target).
+PEG_RADIUS, PEG_HEIGHT = 0.010, 0.15
+PEG_CLEARANCE = 0.012  # gap between the centred peg and the opening's edges, on all four sides
+FOOT_RADIUS = PEG_RADIUS + 0.006  # the foot stays 6 mm clear of the placed mug's wall
+OPENING_HALF_WIDTH = PEG_RADIUS + PEG_CLEARANCE  # the ring's opening: across the handle direction ...
+OPENING_OUTER = MUG_RADIUS + 2 * OPENING_HALF_WIDTH  # ... and from the mug wall out to this radius
+OPENING_CENTRE = (MUG_RADIUS + OPENING_OUTER) / 2
 GRIP_BELOW_RIM = 0.028  # TCP this far below the mug's rim for the top-down pinch
-CARRY_Z = 0.23  # TCP height while carrying: the handle clears the peg's top
+CARRY_Z = PEG_HEIGHT + 0.13  # TCP height while carrying: the mug's base clears the peg's top by 6.8 cm
 RESTING_TOL = 0.01
 
 
@@ -65,7 +70,8 @@ def _pinch_body(state: dict, *, carry: float = CARRY_Z, grip_below_rim: float = 
 
 
 def _pinch_body_human(task: "MugOnRack", state: dict, rng: np.random.Generator) -> list[Waypoint]:
-    return _pinch_body(state, carry=float(rng.uniform(0.22, 0.26)), grip_below_rim=float(rng.uniform(0.022, 0.032)))
+    return _pinch_body(state, carry=PEG_HEIGHT + float(rng.uniform(0.12, 0.16)),
+                       grip_below_rim=float(rng.uniform(0.022, 0.032)))
 
 
 def _handle_pinch_low(task: "MugOnRack", state: dict, rng: np.random.Generator) -> list[Waypoint]:
@@ -83,7 +89,7 @@ def _handle_pinch_low(task: "MugOnRack", state: dict, rng: np.random.Generator) 
     start = np.asarray(state["mug_xy"]) + bar * handle[:2]
     place = _place_xy(state) + bar * handle[:2]
     outside = start + 0.1 * handle[:2]
-    carry = float(rng.uniform(0.17, 0.21))
+    carry = PEG_HEIGHT + float(rng.uniform(0.07, 0.11))
     return [
         Waypoint(pose([*outside, z_bar + 0.05], rot), 1.5, False),
         Waypoint(pose([*outside, z_bar], rot), 0.6, False),
@@ -132,7 +138,7 @@ class MugOnRack(Task):
                      size=[BAR_HALF, OPENING_HALF_WIDTH + 2 * BAR_HALF, BAR_HALF_HEIGHT], mass=0.01, **kw)
         rack = spec.worldbody.add_body(name="rack", pos=[*RACK_XY, 0.0])
         rack_kw = dict(type=mujoco.mjtGeom.mjGEOM_CYLINDER, rgba=[0.5, 0.85, 0.1, 1], contype=1, conaffinity=7)
-        rack.add_geom(name="rack_foot", pos=[0, 0, 0.003], size=[0.012, 0.003, 0], **rack_kw)
+        rack.add_geom(name="rack_foot", pos=[0, 0, 0.003], size=[FOOT_RADIUS, 0.003, 0], **rack_kw)
         rack.add_geom(name="rack_peg", pos=[0, 0, PEG_HEIGHT / 2], size=[PEG_RADIUS, PEG_HEIGHT / 2, 0], **rack_kw)
 
     def sample_state(self, rng: np.random.Generator, distribution: str) -> dict:
