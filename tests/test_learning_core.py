@@ -129,6 +129,21 @@ def test_normalizer_round_trip_and_limits():
         LimitsNormalizer.fit(torch.tensor([[float("nan")]]))
 
 
+def test_min_span_keeps_sensor_noise_on_a_fixed_object_small():
+    # A fixed fork seen through perception: 3.0 m +- 1 mm. Without a span floor its noise fills [-1, 1].
+    gen = torch.Generator().manual_seed(0)
+    fork = 3.0 + 0.001 * torch.randn(200, 1, generator=gen)
+    moving = torch.linspace(0.0, 0.5, 200)[:, None]
+    data = torch.cat([fork, moving], dim=1)
+    plain = LimitsNormalizer.fit(data).normalize(data)
+    floored = LimitsNormalizer.fit(data, min_span=0.1).normalize(data)
+    assert plain[:, 0].abs().max() > 0.99  # noise stretched to the full range
+    assert floored[:, 0].abs().max() < 0.1  # 1 mm noise stays ~1/20 of the range
+    assert torch.allclose(floored[:, 1], plain[:, 1])  # wide features are unchanged
+    chunk_norm = ChunkNormalizer.fit(data[:, None], data[:, None])
+    assert torch.allclose(chunk_norm.obs.scale, LimitsNormalizer.fit(data, min_span=0.1).scale)
+
+
 def test_noise_chunks_is_the_ddpm_forward_process():
     sched = make_train_scheduler()
     assert sched.config.num_train_timesteps == 100 and sched.config.beta_schedule == "squaredcos_cap_v2"

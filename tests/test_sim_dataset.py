@@ -109,3 +109,18 @@ def test_expert_check_cli_prints_success_rate_last():
     res = CliRunner().invoke(main, ["sim", "expert-check", "--task", "close_drawer", "--episodes", "2"])
     assert res.exit_code == 0, res.output
     assert res.output.strip().splitlines()[-1] == "success_rate=1.00"
+
+
+def test_skip_existing_adds_only_missing_demos_and_they_match_a_fresh_run(tmp_path):
+    base = dict(task="push_plate", robot_demos=0, seed=5, workers=1, calibration_views=4, render_video=False)
+    generate(GenerateConfig(human_demos=1, out=tmp_path / "grow", **base), progress=False)
+    first = tmp_path / "grow" / "raw" / "human" / "push_plate-human-0000" / "meta.json"
+    stamp = first.stat().st_mtime_ns
+    added = generate(GenerateConfig(human_demos=2, out=tmp_path / "grow", skip_existing=True, **base), progress=False)
+    assert list(added.demo_id) == ["push_plate-human-0001"]  # only the missing index ran
+    assert first.stat().st_mtime_ns == stamp
+    generate(GenerateConfig(human_demos=2, out=tmp_path / "fresh", **base), progress=False)
+    for d in ("push_plate-human-0000", "push_plate-human-0001"):
+        grown = pd.read_parquet(tmp_path / "grow" / "truth" / "human" / d / "keypoints3d.parquet")
+        fresh = pd.read_parquet(tmp_path / "fresh" / "truth" / "human" / d / "keypoints3d.parquet")
+        pd.testing.assert_frame_equal(grown, fresh)

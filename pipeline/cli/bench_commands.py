@@ -19,12 +19,14 @@ def _csv(value: str | None) -> list[str] | None:
 @click.option("--rollouts", default=50, show_default=True, type=int, help="rollouts per task, method and seed")
 @click.option("--robot-demos", default=5, show_default=True, type=int)
 @click.option("--human-demos", default=100, show_default=True, type=int)
-@click.option("--steps", "train_steps", default=None, type=int, help="policy training steps (default 2000)")
-@click.option("--classifier-steps", default=None, type=int, help="classifier steps (default 1500)")
+@click.option("--steps", "train_steps", default=None, type=int, help="policy training steps (default: BenchConfig)")
+@click.option("--classifier-steps", default=None, type=int, help="classifier steps (default: BenchConfig)")
 @click.option("--batch-size", default=None, type=int)
-@click.option("--lr", default=None, type=float, help="policy peak learning rate (default 1e-4)")
+@click.option("--lr", default=None, type=float, help="policy peak learning rate (default: BenchConfig)")
 @click.option("--down-dims", default=None, help="U-Net widths, e.g. 64,128,256")
 @click.option("--workers", default=0, type=int, help="sim generation processes (0: up to 4)")
+@click.option("--jobs", default=1, show_default=True, type=int,
+              help="(task, method, seed) jobs trained and evaluated in parallel processes")
 @click.option("--threads", default=1, show_default=True, type=int, help="torch threads")
 @click.option("--cache", "cache_dir", default="data/bench", show_default=True,
               help="data, policies and per-(task, method, seed) results; a rerun resumes from it")
@@ -32,7 +34,7 @@ def _csv(value: str | None) -> list[str] | None:
 @click.option("--notes", default=None, type=click.Path(exists=True, dir_okay=False),
               help="markdown file appended to results.md as its analysis section")
 def paper_command(tasks, methods, seeds, rollouts, robot_demos, human_demos, train_steps, classifier_steps,
-                  batch_size, lr, down_dims, workers, threads, cache_dir, out_dir, notes) -> None:
+                  batch_size, lr, down_dims, workers, jobs, threads, cache_dir, out_dir, notes) -> None:
     """Train and evaluate every method on every task; write docs/results.md, .json and figures."""
     from pathlib import Path
 
@@ -40,7 +42,7 @@ def paper_command(tasks, methods, seeds, rollouts, robot_demos, human_demos, tra
     from pipeline.eval.report import write_report
 
     cfg = BenchConfig(seeds=seeds, rollouts=rollouts, robot_demos=robot_demos, human_demos=human_demos,
-                      workers=workers, num_threads=threads, cache_dir=cache_dir)
+                      workers=workers, jobs=jobs, num_threads=threads, cache_dir=cache_dir)
     if tasks:
         cfg.tasks = _csv(tasks)
     if methods:

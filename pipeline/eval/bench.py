@@ -55,17 +55,21 @@ class BenchConfig:
     human_demos: int = 100
     data_seed: int = 0
     bench_seed: int = BENCH_SEED
-    # Training budgets (realistic bench defaults; the smoke test passes CI-sized ones).
-    train_steps: int = 2000
+    # Training budgets, sized for this 2-core CPU (docs/evaluation.md: 1500 steps left a robot-only
+    # policy at 21 mm in-sample error and 0/5 on its own training distribution; 6000 steps: 3.7 mm, 5/6).
+    # The smoke test passes CI-sized ones.
+    train_steps: int = 6000
     classifier_steps: int = 1500
-    batch_size: int = 128
-    down_dims: list[int] = field(default_factory=lambda: [64, 128, 256])
+    batch_size: int = 64
+    down_dims: list[int] = field(default_factory=lambda: [32, 64, 128])
     warmup_steps: int = 200
-    lr: float = 1e-4  # AdamW peak learning rate (cosine decay to 0 at train_steps)
+    lr: float = 1e-3  # AdamW peak learning rate (cosine decay to 0 at train_steps)
+    image_encoder_widths: list[int] = field(default_factory=lambda: [16, 32, 64])  # motiontracks CNN
     rotation: str = "rot6d"  # action/state rotation: "rot6d" (continuous) or "rotvec" (schema q_t)
     num_inference_steps: int = 10
     num_threads: int = 1
     workers: int = 0  # sim generation processes (0: up to 4)
+    jobs: int = 1  # (task, method, seed) jobs trained and evaluated in parallel processes
     videos: int = 2  # rollouts per (task, method, seed 0) saved as video + frame strip
     image_size: int = 48  # masked-image side per camera (motiontracks)
     cache_dir: str = "data/bench"
@@ -75,10 +79,15 @@ class BenchConfig:
     def fingerprint(self, *, what: str) -> str:
         """Hash of the settings a cached result depends on (not tasks/methods/seeds/rollouts)."""
         keys = ["robot_demos", "human_demos", "data_seed", "bench_seed", "train_steps", "batch_size", "down_dims", "lr", "rotation",
-                "warmup_steps", "num_inference_steps", "image_size", "timeout_factor"]
+                "warmup_steps", "num_inference_steps", "image_size", "timeout_factor", "image_encoder_widths",
+                "normalizer"]
         if what == "classifier":
             keys = ["robot_demos", "human_demos", "data_seed", "classifier_steps", "rotation"]
-        blob = json.dumps({k: getattr(self, k) for k in keys}, sort_keys=True, default=list)
+        from pipeline.learning.normalizer import DEFAULT_MIN_SPAN
+
+        values = {k: getattr(self, k) for k in keys if k != "normalizer"}
+        values["normalizer_min_span"] = DEFAULT_MIN_SPAN  # results depend on it; not a bench setting
+        blob = json.dumps(values, sort_keys=True, default=list)
         return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
 
@@ -180,7 +189,7 @@ def _train_cfg(cfg: BenchConfig, method: str, seed: int, encoder: Optional[str])
                      unet=UNetConfig(down_dims=list(cfg.down_dims)),
                      optim=OptimConfig(warmup_steps=cfg.warmup_steps, lr=cfg.lr))
     if encoder:
-        tc.encoder = EncoderConfig(name=encoder, output_dim=64)
+        tc.encoder = EncoderConfig(name=encoder, output_dim=64, kwargs={"widths": list(cfg.image_encoder_widths)})
     return tc
 
 
@@ -239,19 +248,120 @@ def evaluate_policy(policy, data: TaskData, cfg: BenchConfig, method: str, seed:
     return {"outcomes": outcomes, "videos": videos}
 
 
+def _task_data(cfg: BenchConfig, task: str, log=print) -> TaskData:
+    return prepare_task_data(task, Path(cfg.cache_dir), robot_demos=cfg.robot_demos, human_demos=cfg.human_demos,
+                             seed=cfg.data_seed, workers=cfg.workers, images="motiontracks" in cfg.methods,
+                             image_size=int(cfg.image_size), progress=cfg.progress, log=log)
+
+
+def _result_path(data: TaskData, cfg: BenchConfig, method: str, seed: int) -> Path:
+    return data.folder / "results" / f"{method}-seed{seed}-{cfg.fingerprint(what='policy')}.json"
+
+
+def _cached_entry(path: Path, cfg: BenchConfig) -> Optional[dict]:
+    cached = json.loads(path.read_text()) if path.is_file() else None
+    if not cached or cached["rollouts"] < cfg.rollouts:
+        return None
+    entry = dict(cached)
+    entry["outcomes"] = cached["outcomes"][:cfg.rollouts]
+    entry["rollouts"] = cfg.rollouts
+    entry["successes"] = int(sum(o["success"] for o in entry["outcomes"]))
+    entry["cached"] = True
+    return entry
+
+
+def train_and_evaluate(cfg: BenchConfig, task: str, method: str, seed: int, log=print) -> dict:
+    """One (task, method, seed): train (k* first for xdiffusion), roll out, cache the result JSON."""
+    torch.set_num_threads(max(1, int(cfg.num_threads)))
+    data = _task_data(cfg, task, log)
+    out_path = _result_path(data, cfg, method, seed)
+    cached = _cached_entry(out_path, cfg)
+    if cached:
+        return cached
+    kind = STATE_KIND.get(method, "lowdim")
+    chunks = _chunks(data, kind, cfg.rotation)
+    kstar = None
+    if method == "xdiffusion":
+        kstar, _ = _classifier(data, chunks, cfg, seed, log)
+    encoder = None
+    if kind == "image":
+        from pipeline.eval.encoders import image_encoder_name
+
+        encoder = image_encoder_name()
+    t0 = time.time()
+    log(f"[{task}] train {method} seed {seed} ({cfg.train_steps} steps, {len(chunks)} chunks)")
+    run = train_policy(chunks, _train_cfg(cfg, method, seed, encoder), kstar=kstar, feasible_demos=data.feasible_demos,
+                       checkpoint_path=data.folder / "policies" / f"{method}-seed{seed}-{cfg.fingerprint(what='policy')}.pt")
+    train_s = time.time() - t0
+    t1 = time.time()
+    ev = evaluate_policy(run.policy, data, cfg, method, seed, log=log)
+    entry = {"task": task, "method": method, "seed": seed, "rollouts": cfg.rollouts,
+             "successes": int(sum(o["success"] for o in ev["outcomes"])),
+             "outcomes": ev["outcomes"], "videos": ev["videos"],
+             "train_seconds": train_s, "eval_seconds": time.time() - t1,
+             "final_loss": {k: float(np.mean(v[-50:])) for k, v in run.losses.items() if v},
+             "counted_fraction": run.counted_fraction, "fingerprint": cfg.fingerprint(what="policy")}
+    atomic.write_json(out_path, entry)
+    log(f"[{task}] {method} seed {seed}: {entry['successes']}/{cfg.rollouts} "
+        f"(train {train_s:.0f} s, eval {entry['eval_seconds']:.0f} s)")
+    return entry
+
+
+def _job(args: tuple) -> tuple[str, str, int, dict]:
+    cfg_dict, task, method, seed = args
+    cfg = BenchConfig(**cfg_dict)
+    return task, method, seed, train_and_evaluate(cfg, task, method, seed, log=lambda m: print(m, flush=True))
+
+
 def run_paper_bench(cfg: BenchConfig, *, command: str = "", log: Callable[[str], None] = print) -> dict:
-    """Train and evaluate every (task, method, seed); cached results are reused (resume)."""
+    """Train and evaluate every (task, method, seed); cached results are reused (resume).
+
+    cfg.jobs > 1 runs that many (task, method, seed) jobs in parallel processes (each with
+    cfg.num_threads torch threads); results are the same as sequentially: every job is seeded.
+    """
+    from tqdm import tqdm
+
     t_start = time.time()
     torch.set_num_threads(max(1, int(cfg.num_threads)))
     results: dict = {"command": command or " ".join(sys.argv), "revision": git_revision(),
                      "config": asdict(cfg), "tasks": {}, "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-    cache = Path(cfg.cache_dir)
+    datas = {task: _task_data(cfg, task, log) for task in cfg.tasks}
+    t_data = time.time() - t_start
+    todo, entries = [], {}
     for task in cfg.tasks:
-        t_task = time.time()
-        need_images = "motiontracks" in cfg.methods
-        data = prepare_task_data(task, cache, robot_demos=cfg.robot_demos, human_demos=cfg.human_demos,
-                                 seed=cfg.data_seed, workers=cfg.workers, images=need_images,
-                                 image_size=int(cfg.image_size), progress=cfg.progress, log=log)
+        for seed in range(cfg.seeds):
+            for method in cfg.methods:
+                cached = _cached_entry(_result_path(datas[task], cfg, method, seed), cfg)
+                if cached:
+                    entries[(task, method, seed)] = cached
+                    log(f"[{task}] {method} seed {seed}: cached {cached['successes']}/{cached['rollouts']}")
+                else:
+                    todo.append((task, method, seed))
+    # Classifiers first (xdiffusion needs k*; the report needs every seed's summary), in this process.
+    for task in cfg.tasks:
+        if "xdiffusion" in cfg.methods:
+            for seed in range(cfg.seeds):
+                _classifier(datas[task], _chunks(datas[task], "lowdim", cfg.rotation), cfg, seed, log)
+    # Slow jobs first so the pool's tail is short.
+    cost = {"motiontracks": 4, "demodiffusion": 2}
+    todo.sort(key=lambda j: -cost.get(j[1], 1))
+    bar = tqdm(total=len(todo), desc="bench jobs", disable=not cfg.progress)
+    if int(cfg.jobs) > 1 and len(todo) > 1:
+        import multiprocessing as mp
+
+        cfg_dict = asdict(cfg)
+        cfg_dict["progress"] = False
+        with mp.get_context("spawn").Pool(min(int(cfg.jobs), len(todo))) as pool:
+            for task, method, seed, entry in pool.imap_unordered(_job, [(cfg_dict, *j) for j in todo]):
+                entries[(task, method, seed)] = entry
+                bar.update()
+    else:
+        for task, method, seed in todo:
+            entries[(task, method, seed)] = train_and_evaluate(cfg, task, method, seed, log)
+            bar.update()
+    bar.close()
+    for task in cfg.tasks:
+        data = datas[task]
         humans = [d for d, v in data.demos.items() if v["embodiment"] == "human"]
         task_out = {"data": {"robot_demos": sum(v["embodiment"] == "robot" for v in data.demos.values()),
                              "human_demos": len(humans),
@@ -261,69 +371,15 @@ def run_paper_bench(cfg: BenchConfig, *, command: str = "", log: Callable[[str],
                                                                 data.demos[d]["feasible_pred"] for d in humans]))
                              if humans else None},
                     "methods": {}, "classifier": {}}
-        chunk_sets: dict[str, ChunkSet] = {}
-
-        def chunks_for(kind: str) -> ChunkSet:
-            if kind not in chunk_sets:
-                chunk_sets[kind] = _chunks(data, kind, cfg.rotation)
-            return chunk_sets[kind]
-
-        from pipeline.sim.render import CameraRenderer
-        from pipeline.sim.scene import SimWorld
-        from pipeline.sim.tasks import get_task
-
-        world = SimWorld(get_task(task))
-        renderer = CameraRenderer(world)
-        fp = cfg.fingerprint(what="policy")
-        try:
-            for seed in range(cfg.seeds):
-                for method in cfg.methods:
-                    out_path = data.folder / "results" / f"{method}-seed{seed}-{fp}.json"
-                    cached = json.loads(out_path.read_text()) if out_path.is_file() else None
-                    if cached and cached["rollouts"] >= cfg.rollouts:
-                        entry = dict(cached)
-                        entry["outcomes"] = cached["outcomes"][:cfg.rollouts]
-                        entry["rollouts"] = cfg.rollouts
-                        entry["successes"] = int(sum(o["success"] for o in entry["outcomes"]))
-                        entry["cached"] = True
-                        task_out["methods"].setdefault(method, {})[str(seed)] = entry
-                        log(f"[{task}] {method} seed {seed}: cached {entry['successes']}/{entry['rollouts']}")
-                        if method == "xdiffusion" and str(seed) not in task_out["classifier"]:
-                            _, summary = _classifier(data, chunks_for("lowdim"), cfg, seed, log)
-                            task_out["classifier"][str(seed)] = summary
-                        continue
-                    kind = STATE_KIND.get(method, "lowdim")
-                    chunks = chunks_for(kind)
-                    kstar = None
-                    if method == "xdiffusion":
-                        kstar, summary = _classifier(data, chunks, cfg, seed, log)
-                        task_out["classifier"][str(seed)] = summary
-                    encoder = None
-                    if kind == "image":
-                        from pipeline.eval.encoders import image_encoder_name
-
-                        encoder = image_encoder_name()
-                    t0 = time.time()
-                    log(f"[{task}] train {method} seed {seed} ({cfg.train_steps} steps, {len(chunks)} chunks)")
-                    run = train_policy(chunks, _train_cfg(cfg, method, seed, encoder), kstar=kstar,
-                                       feasible_demos=data.feasible_demos,
-                                       checkpoint_path=data.folder / "policies" / f"{method}-seed{seed}-{fp}.pt")
-                    train_s = time.time() - t0
-                    t1 = time.time()
-                    ev = evaluate_policy(run.policy, data, cfg, method, seed, world=world, renderer=renderer, log=log)
-                    entry = {"task": task, "method": method, "seed": seed, "rollouts": cfg.rollouts,
-                             "successes": int(sum(o["success"] for o in ev["outcomes"])),
-                             "outcomes": ev["outcomes"], "videos": ev["videos"],
-                             "train_seconds": train_s, "eval_seconds": time.time() - t1,
-                             "final_loss": {k: float(np.mean(v[-50:])) for k, v in run.losses.items() if v},
-                             "counted_fraction": run.counted_fraction, "fingerprint": fp}
-                    atomic.write_json(out_path, entry)
-                    task_out["methods"].setdefault(method, {})[str(seed)] = entry
-                    log(f"[{task}] {method} seed {seed}: {entry['successes']}/{cfg.rollouts} "
-                        f"(train {train_s:.0f} s, eval {entry['eval_seconds']:.0f} s)")
-        finally:
-            renderer.close()
-        task_out["seconds"] = time.time() - t_task
+        for seed in range(cfg.seeds):
+            for method in cfg.methods:
+                task_out["methods"].setdefault(method, {})[str(seed)] = entries[(task, method, seed)]
+            if "xdiffusion" in cfg.methods:
+                _, summary = _classifier(data, _chunks(data, "lowdim", cfg.rotation), cfg, seed, log)
+                task_out["classifier"][str(seed)] = summary
+        task_out["seconds"] = sum(e.get("train_seconds", 0) + e.get("eval_seconds", 0)
+                                  for m in task_out["methods"].values() for e in m.values() if not e.get("cached"))
         results["tasks"][task] = task_out
+    results["data_seconds"] = t_data
     results["wall_seconds"] = time.time() - t_start
     return results

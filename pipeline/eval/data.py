@@ -38,7 +38,8 @@ from pipeline.schema import EE_POS, EE_QUAT, EE_ROT6D, EE_ROTVEC, GRIPPER, GRIPP
 from pipeline.eval.observe import Perceiver, backfill
 
 CALIBRATION_SESSION = "calib_000"
-DATA_VERSION = 2
+DATA_VERSION = 3
+SIM_VERSION = 2  # bump when the simulator's demos change (the generated cache is then rebuilt)
 
 
 @dataclass
@@ -61,11 +62,16 @@ def _generate(task: str, folder: Path, robot_demos: int, human_demos: int, seed:
     from pipeline.sim.generate import GenerateConfig, generate
 
     marker = folder / "gen" / "DONE.json"
-    want = {"task": task, "robot_demos": robot_demos, "human_demos": human_demos, "seed": seed}
+    want = {"task": task, "robot_demos": robot_demos, "human_demos": human_demos, "seed": seed, "sim": SIM_VERSION}
     if marker.is_file() and json.loads(marker.read_text()) == want:
         return
+    # Demos are deterministic per (seed, task, index): a cache from the same seed and sim version only
+    # needs the missing indices (e.g. going from 20 to 100 human demos).
+    old = json.loads(marker.read_text()) if marker.is_file() else {}
+    same_source = all(old.get(k) == want[k] for k in ("task", "seed", "sim"))
     generate(GenerateConfig(task=task, robot_demos=robot_demos, human_demos=human_demos, seed=seed,
-                            out=folder / "gen", overwrite=True, workers=workers, render_video=True),
+                            out=folder / "gen", overwrite=True, workers=workers, render_video=True,
+                            truth_masks=False, skip_existing=same_source),
              progress=progress)
     atomic.write_json(marker, want)
 
@@ -175,8 +181,12 @@ def prepare_task_data(task: str, cache_dir, *, robot_demos: int = 5, human_demos
     log(f"[{task}] calibration, geometry chain, perception")
     rig = calibrate_session(raw, CALIBRATION_SESSION, CalibrationConfig()).rig
     write_rig(folder / "rig.json", rig)
+    from pipeline.sim.generate import demo_name
+
+    wanted = {demo_name(task, "robot", i) for i in range(robot_demos)} | \
+        {demo_name(task, "human", i) for i in range(human_demos)}
     jobs = [(task, str(raw), str(truth), kind, demo, rig.to_json(), int(image_size), bool(images))
-            for kind in ("robot", "human") for demo in list_demos(raw, kind) if demo.startswith(f"{task}-")]
+            for kind in ("robot", "human") for demo in list_demos(raw, kind) if demo in wanted]
     n_workers = min(int(workers) or 1, len(jobs))
     if n_workers <= 1:
         outputs = [_process_demo(job) for job in jobs]

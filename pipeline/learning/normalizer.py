@@ -2,6 +2,11 @@
 
 scale = 2 / (max - min), offset = -1 - scale * min. Dimensions whose range is below `range_eps`
 get scale 1 and are centred on 0 (as Diffusion Policy does), so constants never blow up.
+
+`min_span` widens every range narrower than it around its midpoint. Without it, a feature that is
+constant up to sensor noise (a fixed fork seen by the cameras, the downward TCP's rotation) is
+stretched to [-1, 1]: its noise becomes a large input the network memorizes per frame, and in a
+rollout the fresh noise conditions it on nonsense. Units are the table's (m, 6D rotation, 0/1).
 """
 
 from __future__ import annotations
@@ -11,6 +16,9 @@ import torch
 from pipeline.errors import DataError
 
 
+DEFAULT_MIN_SPAN = 0.1  # 10 cm / 0.1 in 6D rotation units
+
+
 class LimitsNormalizer:
     def __init__(self, scale: torch.Tensor, offset: torch.Tensor, data_min: torch.Tensor,
                  data_max: torch.Tensor) -> None:
@@ -18,7 +26,8 @@ class LimitsNormalizer:
         self.data_min, self.data_max = data_min.float(), data_max.float()
 
     @classmethod
-    def fit(cls, data: torch.Tensor, *, range_eps: float = 1e-4, name: str = "data") -> "LimitsNormalizer":
+    def fit(cls, data: torch.Tensor, *, range_eps: float = 1e-4, min_span: float = 0.0,
+            name: str = "data") -> "LimitsNormalizer":
         """Fit over all leading dims; statistics are per entry of the last dim."""
         flat = data.reshape(-1, data.shape[-1]).double()
         if flat.shape[0] == 0:
@@ -26,6 +35,9 @@ class LimitsNormalizer:
         if not torch.isfinite(flat).all():
             raise DataError("cannot fit a normalizer on non-finite values", field=name)
         lo, hi = flat.min(0).values, flat.max(0).values
+        if min_span > 0:
+            mid, half = 0.5 * (lo + hi), 0.5 * torch.clamp(hi - lo, min=float(min_span))
+            lo, hi = mid - half, mid + half
         span = hi - lo
         flat_dims = span < range_eps
         scale = torch.where(flat_dims, torch.ones_like(span), 2.0 / torch.where(flat_dims, torch.ones_like(span), span))
@@ -59,9 +71,10 @@ class ChunkNormalizer:
         self.obs, self.action = obs, action  # obs None: pass through (e.g. images)
 
     @classmethod
-    def fit(cls, obs: torch.Tensor, actions: torch.Tensor, *, lowdim_obs: bool = True) -> "ChunkNormalizer":
-        return cls(LimitsNormalizer.fit(obs, name="obs") if lowdim_obs else None,
-                   LimitsNormalizer.fit(actions, name="actions"))
+    def fit(cls, obs: torch.Tensor, actions: torch.Tensor, *, lowdim_obs: bool = True,
+            min_span: float = DEFAULT_MIN_SPAN) -> "ChunkNormalizer":
+        return cls(LimitsNormalizer.fit(obs, name="obs", min_span=min_span) if lowdim_obs else None,
+                   LimitsNormalizer.fit(actions, name="actions", min_span=min_span))
 
     def normalize_obs(self, obs: torch.Tensor) -> torch.Tensor:
         return obs if self.obs is None else self.obs.normalize(obs)

@@ -53,7 +53,13 @@ class GenerateConfig:
     overwrite: bool = False
     workers: int = 0  # 0 = CPU count
     render_video: bool = True
+    truth_masks: bool = True  # with render_video: also render the ground-truth object masks (segmentation eval)
     calibration_views: int = 18
+    skip_existing: bool = False  # keep complete demos already in `out` (deterministic per index) and add the rest
+
+
+def demo_name(task_name: str, kind: str, index: int) -> str:
+    return f"{task_name}-{kind}-{index:04d}"
 
 
 def _rng(seed: int, *parts) -> np.random.Generator:
@@ -120,8 +126,10 @@ def _write_png(path: Path, rgb: np.ndarray) -> None:
 class _Recorder:
     """Per-frame callback: renders videos and masks and runs the simulated keypoint detector."""
 
-    def __init__(self, world: SimWorld, rng: np.random.Generator, human: bool, render_video: bool) -> None:
+    def __init__(self, world: SimWorld, rng: np.random.Generator, human: bool, render_video: bool,
+                 truth_masks: bool = True) -> None:
         self.world, self.rng, self.human, self.render_video = world, rng, human, render_video
+        self.truth_masks = truth_masks
         self.renderer = CameraRenderer(world) if render_video else None
         self.noise = KeypointNoise()
         self.frames = {c.name: [] for c in world.cameras}
@@ -135,7 +143,8 @@ class _Recorder:
         if self.render_video:
             for cam in world.cameras:
                 self.frames[cam.name].append(self.renderer.rgb(cam.name))
-                self.masks[cam.name].append(self.renderer.object_mask(cam.name))
+                if self.truth_masks:
+                    self.masks[cam.name].append(self.renderer.object_mask(cam.name))
         if self.human:
             aperture = log.apertures[-1]
             points = hand_model.keypoints_world(world.hand_pose(), aperture)
@@ -231,9 +240,9 @@ def _meta(demo_id: str, embodiment: str, task: str, world: SimWorld, num_frames:
 
 
 def generate_human_demo(world: SimWorld, raw: Path, truth: Path, task_name: str, index: int, seed: int,
-                        render_video: bool = True) -> dict:
+                        render_video: bool = True, truth_masks: bool = True) -> dict:
     task = world.task
-    demo_id = f"{task_name}-human-{index:04d}"
+    demo_id = demo_name(task_name, "human", index)
     rng = _rng(seed, task_name, "human", index)
     weights = np.array([s.weight for s in task.strategies])
     # The strategy is drawn once; only the scene and the execution are redrawn if the human fails,
@@ -247,7 +256,7 @@ def generate_human_demo(world: SimWorld, raw: Path, truth: Path, task_name: str,
             break
     else:
         raise GenerationError(f"{demo_id}: the simulated human failed {MAX_ATTEMPTS} times")
-    recorder = _Recorder(world, _rng(seed, task_name, "human-sensors", index), True, render_video)
+    recorder = _Recorder(world, _rng(seed, task_name, "human-sensors", index), True, render_video, truth_masks)
     log = run_human(world, state, path, on_frame=recorder, hand_contacts=strategy.hand_contacts)
     recorder.close()
     replay = replay_ee_path(world, state, np.asarray(log.timestamps), np.stack(log.ee_poses),
@@ -262,6 +271,7 @@ def generate_human_demo(world: SimWorld, raw: Path, truth: Path, task_name: str,
                          noise, use_parquet=index % 2 == 1)
         if render_video:
             _write_video(cdir / "video.mp4", recorder.frames[cam.name], FRAME_RATE)
+        if render_video and truth_masks:
             atomic.write_npz(tdir / f"masks_{cam.name}.npz", masks=np.stack(recorder.masks[cam.name]),
                              objects=np.array(task.objects))
     kp = np.stack(recorder.keypoints3d)
@@ -286,9 +296,9 @@ def generate_human_demo(world: SimWorld, raw: Path, truth: Path, task_name: str,
 
 
 def generate_robot_demo(world: SimWorld, raw: Path, truth: Path, task_name: str, index: int, seed: int,
-                        render_video: bool = True) -> dict:
+                        render_video: bool = True, truth_masks: bool = True) -> dict:
     task = world.task
-    demo_id = f"{task_name}-robot-{index:04d}"
+    demo_id = demo_name(task_name, "robot", index)
     rng = _rng(seed, task_name, "robot", index)
     for attempt in range(MAX_ATTEMPTS):
         state = task.sample_state(rng, "narrow")
@@ -298,7 +308,7 @@ def generate_robot_demo(world: SimWorld, raw: Path, truth: Path, task_name: str,
             break
     else:
         raise GenerationError(f"{demo_id}: the expert failed {MAX_ATTEMPTS} times")
-    recorder = _Recorder(world, rng, False, render_video)
+    recorder = _Recorder(world, rng, False, render_video, truth_masks)
     log = run_robot_expert(world, state, np.random.default_rng(plan_seed), on_frame=recorder)
     recorder.close()
     ddir = demo_dir(raw, "robot", demo_id)
@@ -319,8 +329,9 @@ def generate_robot_demo(world: SimWorld, raw: Path, truth: Path, task_name: str,
     if render_video:
         for cam in world.cameras:
             _write_video(ddir / cam.name / "video.mp4", recorder.frames[cam.name], FRAME_RATE)
-            atomic.write_npz(tdir / f"masks_{cam.name}.npz", masks=np.stack(recorder.masks[cam.name]),
-                             objects=np.array(task.objects))
+            if truth_masks:
+                atomic.write_npz(tdir / f"masks_{cam.name}.npz", masks=np.stack(recorder.masks[cam.name]),
+                                 objects=np.array(task.objects))
     atomic.write_parquet(tdir / "trajectory.parquet", _trajectory_table(log, task, human=False))
     atomic.write_json(tdir / "scene.json", {"format_version": FORMAT_VERSION, "state": state})
     atomic.write_json(ddir / "meta.json", {"format_version": FORMAT_VERSION,
@@ -335,12 +346,12 @@ _WORLD_CACHE: dict[str, SimWorld] = {}
 
 
 def _job(args: tuple) -> dict:
-    kind, task_name, index, seed, raw, truth, render_video = args
+    kind, task_name, index, seed, raw, truth, render_video, truth_masks = args
     world = _WORLD_CACHE.get(task_name)
     if world is None:
         world = _WORLD_CACHE[task_name] = SimWorld(get_task(task_name))
     fn = generate_human_demo if kind == "human" else generate_robot_demo
-    return fn(world, Path(raw), Path(truth), task_name, index, seed, render_video)
+    return fn(world, Path(raw), Path(truth), task_name, index, seed, render_video, truth_masks)
 
 
 def generate(config: GenerateConfig, progress: bool = True) -> pd.DataFrame:
@@ -353,6 +364,11 @@ def generate(config: GenerateConfig, progress: bool = True) -> pd.DataFrame:
                               f"(got --robot-demos {config.robot_demos}, --human-demos {config.human_demos})")
     raw, truth = Path(config.out) / "raw", Path(config.out) / "truth"
     existing = [d for kind in ("human", "robot") for d in list_demos(raw, kind) if d.startswith(f"{config.task}-")]
+    if existing and config.skip_existing:
+        keep = set(existing)
+        existing = []
+    else:
+        keep = set()
     if existing and not config.overwrite:
         raise GenerationError(f"{raw} already holds {len(existing)} demos of task {config.task!r} "
                               f"(e.g. {existing[0]}); pass --overwrite to replace them")
@@ -365,10 +381,11 @@ def generate(config: GenerateConfig, progress: bool = True) -> pd.DataFrame:
                     shutil.rmtree(truth_dir(truth, kind, d), ignore_errors=True)
     if not (raw / "calibration" / CALIBRATION_SESSION / "session.json").is_file():
         generate_calibration(raw, truth, config.seed, config.calibration_views)
-    jobs = [("robot", config.task, i, config.seed, str(raw), str(truth), config.render_video)
-            for i in range(config.robot_demos)]
-    jobs += [("human", config.task, i, config.seed, str(raw), str(truth), config.render_video)
-             for i in range(config.human_demos)]
+    media = (config.render_video, config.truth_masks)
+    jobs = [("robot", config.task, i, config.seed, str(raw), str(truth), *media) for i in range(config.robot_demos)
+            if demo_name(config.task, "robot", i) not in keep]
+    jobs += [("human", config.task, i, config.seed, str(raw), str(truth), *media) for i in range(config.human_demos)
+             if demo_name(config.task, "human", i) not in keep]
     workers = config.workers or min(os.cpu_count() or 1, 4)
     results = []
     bar = tqdm(total=len(jobs), desc=f"sim {config.task}", unit="demo", disable=not progress)
@@ -382,5 +399,7 @@ def generate(config: GenerateConfig, progress: bool = True) -> pd.DataFrame:
                 results.append(res)
                 bar.update()
     bar.close()
+    if not results:  # everything was already there (skip_existing)
+        return pd.DataFrame(columns=["demo_id", "kind", "strategy", "feasible", "failure_reason", "frames"])
     summary = pd.DataFrame(results).sort_values("demo_id").reset_index(drop=True)
     return summary
