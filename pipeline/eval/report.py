@@ -259,6 +259,12 @@ def _fmt(x, nd=2) -> str:
     return "n/a" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.{nd}f}"
 
 
+def _job_seconds(results: dict) -> float:
+    return float(sum(e.get("train_seconds", 0.0) + e.get("eval_seconds", 0.0)
+                     for t in results.get("tasks", {}).values() for seeds in t.get("methods", {}).values()
+                     for e in seeds.values()))
+
+
 def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str, Path]:
     """Write results.md, results.json and results_*.png into out_dir; returns the paths."""
     out_dir = Path(out_dir)
@@ -287,6 +293,9 @@ def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str,
          f"- git revision: `{results.get('revision')}`",
          f"- wall time: {results.get('wall_seconds', float('nan')) / 60:.1f} min (started {results.get('started')},"
          " includes cached steps at their cache-read cost)",
+         f"- job time: {_job_seconds(results) / 60:.1f} min of training + rollouts summed over the "
+         f"(task, method, seed) jobs as they were computed (cached ones count at their original cost; "
+         f"`--jobs {cfg.get('jobs', 1)}` ran that many at once)",
          f"- setting: {cfg.get('robot_demos')} robot demos (narrow), {cfg.get('human_demos')} human demos (wide), "
          f"{cfg.get('seeds')} training seed(s), {cfg.get('rollouts')} rollouts per task/method/seed from the wide "
          f"distribution (bench seed {cfg.get('bench_seed')}); policy {cfg.get('train_steps')} steps, batch "
