@@ -73,7 +73,8 @@ def test_main_job_training_budget():
     settings = TrainingSettings(**MAIN_JOB_TRAINING)  # every key is a real setting
     assert settings.policy_lr == 1e-3 and 0 < settings.policy_warmup_steps < settings.policy_steps <= 500
     assert settings.image_policy_steps <= settings.policy_steps and settings.image_batch_size <= settings.batch_size
-    assert TrainingSettings().policy_lr == 1e-4  # paper-scale default unchanged
+    full = TrainingSettings()  # the UI default: the paper bench's validated budget (docs/evaluation.md)
+    assert full.policy_steps == 6000 and full.policy_lr == 1e-3 and full.policy_steps > 10 * settings.policy_steps
 
 
 def test_stage_import_records_why_an_asset_is_missing():
