@@ -63,15 +63,18 @@ def test_overlay_lands_on_the_projected_tcp(push_plate):
 
 
 def test_object_centroids_within_1cm(push_plate):
-    state = {"plate_xy": [0.5, -0.05]}
-    scene = push_plate.render(state)
-    masks = segment(scene.frames, ColorSegmenter.for_task("push_plate"))
+    assert_centroids_within_1cm("push_plate", push_plate.render({"plate_xy": [0.5, -0.05]}))
+
+
+def assert_centroids_within_1cm(task: str, scene) -> None:
+    """Every object's triangulated keypoint vs the palette's reference point on the true pose."""
+    masks = segment(scene.frames, ColorSegmenter.for_task(task))
     result = object_state(masks, scene.rig)
     assert result.valid.all()
-    for i, info in enumerate(task_palette("push_plate").objects):
+    for i, info in enumerate(task_palette(task).objects):
         pose = scene.object_poses[info.name]
         truth = pose[:3, 3] + pose[:3, :3] @ np.asarray(info.reference_point)
-        assert np.linalg.norm(result.position[i] - truth) < 0.01, info.name
+        assert np.linalg.norm(result.position[i] - truth) < 0.01, (info.name, result.position[i] - truth)
 
 
 @pytest.mark.parametrize("state", [
@@ -84,14 +87,7 @@ def test_close_drawer_centroids_within_1cm(state):
     """Drawer: centre of its front panel's front face; cabinet: centre of its top (palette.REFERENCE_FACES)."""
     renderer = SceneRenderer("close_drawer")
     try:
-        scene = renderer.render(state)
-        masks = segment(scene.frames, ColorSegmenter.for_task("close_drawer"))
-        result = object_state(masks, scene.rig)
-        assert result.valid.all()
-        for i, info in enumerate(task_palette("close_drawer").objects):
-            pose = scene.object_poses[info.name]
-            truth = pose[:3, 3] + pose[:3, :3] @ np.asarray(info.reference_point)
-            assert np.linalg.norm(result.position[i] - truth) < 0.01, (info.name, result.position[i] - truth)
+        assert_centroids_within_1cm("close_drawer", renderer.render(state))
     finally:
         renderer.close()
 
