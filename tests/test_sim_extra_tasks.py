@@ -1,11 +1,12 @@
-"""Mug On Rack and Bottle Upright: scene, expert, human strategies and their replay, distributions, success."""
+"""Mug On Rack and Bottle Upright: scene, human strategies and their replay, distributions, success (their expert
+check is the shared one in test_sim_world.py)."""
 
 import mujoco
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pipeline.sim.episodes import human_path, run_human, run_robot_expert
+from pipeline.sim.episodes import human_path, run_human
 from pipeline.sim.replay import replay_ee_path
 from pipeline.sim.scene import SimWorld
 from pipeline.sim.tasks import get_task, implemented_tasks
@@ -34,19 +35,6 @@ def test_scene_compiles_with_task_objects(worlds, name):
         world.step_control(None, None)
     assert np.isfinite(world.data.qpos).all()
     assert not world.task.success(world, {}), "the initial state must not already be a success"
-
-
-@pytest.mark.parametrize("name", TASKS)
-def test_expert_succeeds_on_wide_distribution_seeds(worlds, name):
-    world = worlds[name]
-    for seed in range(3):
-        rng = np.random.default_rng([seed, 99])
-        state = world.task.sample_state(rng, "wide")
-        log = run_robot_expert(world, state, rng)
-        assert log.success, (name, seed, state)
-        q = np.stack(log.joint_pos)
-        dq = np.abs(np.diff(q, axis=0)) / np.diff(log.timestamps)[:, None]
-        assert np.all(dq <= world.kin.limits.velocity * 1.05)
 
 
 @pytest.mark.parametrize("name,strategy,feasible", [

@@ -12,11 +12,12 @@ from pipeline.sim.scene import SimWorld
 from pipeline.sim.tasks import TASK_NAMES, get_task, implemented_tasks
 
 IMPLEMENTED = ["push_plate", "pan_on_plate", "close_drawer"]
+ALL_TASKS = implemented_tasks()  # the expert check runs on every task (extra tasks: test_sim_extra_tasks.py)
 
 
 @pytest.fixture(scope="module")
 def worlds():
-    return {name: SimWorld(get_task(name)) for name in IMPLEMENTED}
+    return {name: SimWorld(get_task(name)) for name in ALL_TASKS}
 
 
 def test_registry_lists_all_five_tasks_and_rejects_unknown():
@@ -61,7 +62,7 @@ def test_ik_respects_joint_limits_and_reaches_target():
     assert np.all(q >= kin.limits.lower) and np.all(q <= kin.limits.upper)
 
 
-@pytest.mark.parametrize("name", IMPLEMENTED)
+@pytest.mark.parametrize("name", ALL_TASKS)
 def test_expert_succeeds_on_wide_distribution_seeds(worlds, name):
     world = worlds[name]
     for seed in range(3):
