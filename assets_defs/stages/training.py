@@ -112,18 +112,30 @@ def blocked_demos(instance: dg.DagsterInstance, demos: dict[str, list[str]]) -> 
     return out
 
 
-def _task_demos(store: OutputStore, asset: str, keys, task: str, blocked: dict[str, str]) -> list[str]:
-    """Demos of `task` among the stored partitions of `asset` that pass the trajectory check and no blocking
-    check failed on (the ones that can be trained on), one fragment at a time."""
+def _task_frames(store: OutputStore, asset: str, keys, task: str):
+    """(demo, trajectory frame, file) of `task`'s demos among the stored partitions of `asset`, one Parquet
+    fragment (demo) at a time."""
     dataset = store.dataset(asset, keys)
     if dataset is None:
-        return []
-    demos = []
+        return
     for fragment in dataset.get_fragments():
         frame = fragment.to_table(filter=pads.field("task") == task).to_pandas()
-        if not frame.empty and str(frame["demo"].iloc[0]) not in blocked and trajectory_ok(trajectory_problems(frame)):
-            demos.append(str(frame["demo"].iloc[0]))
-    return sorted(demos)
+        if not frame.empty:
+            yield str(frame["demo"].iloc[0]), frame, fragment.path
+
+
+def _unusable_reason(demo: str, frame: pd.DataFrame, blocked: dict[str, str]) -> str | None:
+    """Why a demo cannot be trained on (a failed blocking check, then the trajectory check), or None."""
+    if demo in blocked:
+        return blocked[demo]
+    problems = trajectory_problems(frame)
+    return None if trajectory_ok(problems) else f"failed trajectory_jumps: {problems}"
+
+
+def _task_demos(store: OutputStore, asset: str, keys, task: str, blocked: dict[str, str]) -> list[str]:
+    """Demos of `task` among the stored partitions of `asset` that can be trained on."""
+    return sorted(demo for demo, frame, _ in _task_frames(store, asset, keys, task)
+                  if _unusable_reason(demo, frame, blocked) is None)
 
 
 def _object_columns(store: OutputStore, demos: dict[str, list[str]]) -> list[str]:
@@ -166,21 +178,11 @@ def _chunks_of(store: OutputStore, asset: str, keys, cfg: ChunkConfig, excluded:
                object_columns: list[str] = (), blocked: dict[str, str] | None = None):
     """Chunks of `task`'s demos among the stored partitions of `asset`, one Parquet fragment (demo) at a time,
     with the demo's object state joined on frame."""
-    dataset = store.dataset(asset, keys)
-    if dataset is None:
-        return []
     parts = []
-    for fragment in dataset.get_fragments():
-        frame = fragment.to_table(filter=pads.field("task") == task).to_pandas()
-        if frame.empty:
-            continue
-        demo = str(frame["demo"].iloc[0])
-        if demo in (blocked or {}):
-            excluded[demo] = blocked[demo]
-            continue
-        problems = trajectory_problems(frame)
-        if not trajectory_ok(problems):
-            excluded[demo] = f"failed trajectory_jumps: {problems}"
+    for demo, frame, path in _task_frames(store, asset, keys, task):
+        reason = _unusable_reason(demo, frame, blocked or {})
+        if reason is not None:
+            excluded[demo] = reason
             continue
         frame = with_rot6d(_join_objects(frame, store, asset, demo, list(object_columns)))
         needed = [*resolve_state_columns(frame.columns, cfg), *resolve_action_columns(cfg),
@@ -189,7 +191,7 @@ def _chunks_of(store: OutputStore, asset: str, keys, cfg: ChunkConfig, excluded:
         if len(run) < cfg.horizon:
             excluded[demo] = f"longest gap-free run is {len(run)} frames (< horizon {cfg.horizon})"
             continue
-        parts.append(build_chunks(run, cfg, source=fragment.path))
+        parts.append(build_chunks(run, cfg, source=path))
     return parts
 
 
