@@ -266,6 +266,45 @@ def test_xdiffusion_counts_fewer_samples_than_naive(frame):
     assert abs(run.counted_fraction["policy"] - share_robot) < 0.25
 
 
+def test_valid_pair_sampling_draws_the_masked_objectives_pairs_and_only_those():
+    from pipeline.learning.training import _draw_samples, _Stage
+
+    K, n = 100, 4
+    kstar = torch.tensor([0, 50, 90, 100])  # robot-like, half usable, late, never usable
+    stage = _Stage("policy", torch.zeros(n, 3), torch.zeros(n, 2, 2), kstar, None, None, None)
+    cfg = tiny_cfg("xdiffusion")
+    cfg.batch_size = 200_000
+    idx, k = _draw_samples(stage, cfg, K, torch.Generator().manual_seed(0))
+    assert (k >= kstar[idx]).all() and (k < K).all() and not (idx == 3).any()
+    # Uniform over the 100 + 50 + 10 valid pairs: chunk shares 100:50:10, k uniform within each.
+    share = torch.bincount(idx, minlength=n).double() / len(idx)
+    assert torch.allclose(share[:3], torch.tensor([100, 50, 10], dtype=torch.float64) / 160, atol=0.01)
+    assert abs(k[idx == 1].double().mean().item() - 74.5) < 0.5
+    # The masked draws, kept where k >= k*, have the same distribution.
+    cfg.kstar_sampling = "masked"
+    midx, mk = _draw_samples(stage, cfg, K, torch.Generator().manual_seed(1))
+    kept = mk >= kstar[midx]
+    mshare = torch.bincount(midx[kept], minlength=n).double() / int(kept.sum())
+    assert torch.allclose(share, mshare, atol=0.01)
+    assert 0.35 < kept.double().mean().item() < 0.45  # 160 of 400 pairs: the masked draws waste ~60 %
+    stage.kstar = torch.full((n,), K)
+    cfg.kstar_sampling = "valid_pairs"
+    with pytest.raises(DataError, match="k\\* = K"):
+        _draw_samples(stage, cfg, K, torch.Generator().manual_seed(0))
+
+
+def test_xdiffusion_sampling_modes_train_and_report_the_counted_share(frame):
+    chunks = build_chunks(frame)
+    kstar = np.where(chunks.is_robot.numpy(), 0, 50)
+    pairs = train_policy(chunks, tiny_cfg("xdiffusion", steps=2), kstar=kstar)
+    expected = (chunks.is_robot.float() + 0.5 * (~chunks.is_robot).float()).mean().item()
+    assert abs(pairs.counted_fraction["policy"] - expected) < 1e-6
+    masked = train_policy(chunks, tiny_cfg("xdiffusion", steps=2, kstar_sampling="masked"), kstar=kstar)
+    assert masked.counted_fraction["policy"] < 1
+    with pytest.raises(ValueError, match="kstar_sampling"):
+        train_policy(chunks, tiny_cfg("xdiffusion", kstar_sampling="sometimes"), kstar=kstar)
+
+
 def test_demodiffusion_runs_human_net_first_then_robot(frame):
     chunks = build_chunks(frame)
     run = train_policy(chunks, tiny_cfg("demodiffusion", steps=2))

@@ -474,8 +474,9 @@ def _chunk_asset(method: str) -> str:
 
 
 def _policy_asset(method: str):
+    version = "v3" if method == "xdiffusion" else "v2"  # v3: batches of valid (chunk, k) pairs
     spec = dict(name=f"policy_{method}", deps=[_chunk_asset(method)], partitions_def=tasks, group_name="training",
-                code_version=f"policy-{method}-v2", io_manager_key="checkpoint_io_manager", kinds={"pytorch"},
+                code_version=f"policy-{method}-{version}", io_manager_key="checkpoint_io_manager", kinds={"pytorch"},
                 description=f"Diffusion Policy trained with the {method!r} recipe.")
     if method == "xdiffusion":
         @dg.asset(**spec)

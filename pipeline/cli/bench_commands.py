@@ -24,6 +24,8 @@ def _csv(value: str | None) -> list[str] | None:
 @click.option("--batch-size", default=None, type=int)
 @click.option("--lr", default=None, type=float, help="policy peak learning rate (default: BenchConfig)")
 @click.option("--down-dims", default=None, help="U-Net widths, e.g. 64,128,256")
+@click.option("--kstar-sampling", type=click.Choice(["valid_pairs", "masked"]), default=None,
+              help="xdiffusion batches: only (chunk, k >= k*) pairs, or uniform draws masked (default: BenchConfig)")
 @click.option("--workers", default=0, type=int, help="sim generation processes (0: up to 4)")
 @click.option("--jobs", default=1, show_default=True, type=int,
               help="(task, method, seed) jobs trained and evaluated in parallel processes")
@@ -34,7 +36,7 @@ def _csv(value: str | None) -> list[str] | None:
 @click.option("--notes", default=None, type=click.Path(exists=True, dir_okay=False),
               help="markdown file appended to results.md as its analysis section")
 def paper_command(tasks, methods, seeds, rollouts, robot_demos, human_demos, train_steps, classifier_steps,
-                  batch_size, lr, down_dims, workers, jobs, threads, cache_dir, out_dir, notes) -> None:
+                  batch_size, lr, down_dims, kstar_sampling, workers, jobs, threads, cache_dir, out_dir, notes) -> None:
     """Train and evaluate every method on every task; write docs/results.md, .json and figures."""
     from pathlib import Path
 
@@ -55,6 +57,8 @@ def paper_command(tasks, methods, seeds, rollouts, robot_demos, human_demos, tra
         cfg.batch_size = batch_size
     if lr is not None:
         cfg.lr = lr
+    if kstar_sampling:
+        cfg.kstar_sampling = kstar_sampling
     if down_dims:
         cfg.down_dims = [int(v) for v in _csv(down_dims)]
     command = "xdiff " + " ".join(shlex.quote(a) for a in sys.argv[1:])

@@ -66,6 +66,7 @@ class BenchConfig:
     lr: float = 1e-3  # AdamW peak learning rate (cosine decay to 0 at train_steps)
     image_encoder_widths: list[int] = field(default_factory=lambda: [16, 32, 64])  # motiontracks CNN
     rotation: str = "rot6d"  # action/state rotation: "rot6d" (continuous) or "rotvec" (schema q_t)
+    kstar_sampling: str = "valid_pairs"  # xdiffusion batches (TrainConfig.kstar_sampling)
     num_inference_steps: int = 10
     num_threads: int = 1
     workers: int = 0  # sim generation processes (0: up to 4)
@@ -76,8 +77,12 @@ class BenchConfig:
     timeout_factor: float = 1.4
     progress: bool = True
 
-    def fingerprint(self, *, what: str) -> str:
-        """Hash of the settings a cached result depends on (not tasks/methods/seeds/rollouts)."""
+    def fingerprint(self, *, what: str, method: Optional[str] = None) -> str:
+        """Hash of the settings a cached result depends on (not tasks/methods/seeds/rollouts).
+
+        method: settings only one method reads join its hash (xdiffusion: kstar_sampling, left out
+        for "masked", the only behaviour before the setting existed, so those results stay valid).
+        """
         keys = ["robot_demos", "human_demos", "data_seed", "bench_seed", "train_steps", "batch_size", "down_dims", "lr", "rotation",
                 "warmup_steps", "num_inference_steps", "image_size", "timeout_factor", "image_encoder_widths",
                 "normalizer"]
@@ -87,6 +92,8 @@ class BenchConfig:
 
         values = {k: getattr(self, k) for k in keys if k != "normalizer"}
         values["normalizer_min_span"] = DEFAULT_MIN_SPAN  # results depend on it; not a bench setting
+        if what == "policy" and method == "xdiffusion" and self.kstar_sampling != "masked":
+            values["kstar_sampling"] = self.kstar_sampling
         blob = json.dumps(values, sort_keys=True, default=list)
         return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
@@ -187,7 +194,7 @@ def _train_cfg(cfg: BenchConfig, method: str, seed: int, encoder: Optional[str])
                      progress=False, num_threads=cfg.num_threads,
                      diffusion=DiffusionConfig(num_inference_steps=cfg.num_inference_steps),
                      unet=UNetConfig(down_dims=list(cfg.down_dims)),
-                     optim=OptimConfig(warmup_steps=cfg.warmup_steps, lr=cfg.lr))
+                     optim=OptimConfig(warmup_steps=cfg.warmup_steps, lr=cfg.lr), kstar_sampling=cfg.kstar_sampling)
     if encoder:
         tc.encoder = EncoderConfig(name=encoder, output_dim=64, kwargs={"widths": list(cfg.image_encoder_widths)})
     return tc
@@ -255,7 +262,7 @@ def _task_data(cfg: BenchConfig, task: str, log=print) -> TaskData:
 
 
 def _result_path(data: TaskData, cfg: BenchConfig, method: str, seed: int) -> Path:
-    return data.folder / "results" / f"{method}-seed{seed}-{cfg.fingerprint(what='policy')}.json"
+    return data.folder / "results" / f"{method}-seed{seed}-{cfg.fingerprint(what='policy', method=method)}.json"
 
 
 def _cached_entry(path: Path, cfg: BenchConfig) -> Optional[dict]:
@@ -288,10 +295,11 @@ def train_and_evaluate(cfg: BenchConfig, task: str, method: str, seed: int, log=
         from pipeline.eval.encoders import image_encoder_name
 
         encoder = image_encoder_name()
+    fp = cfg.fingerprint(what="policy", method=method)
     t0 = time.time()
     log(f"[{task}] train {method} seed {seed} ({cfg.train_steps} steps, {len(chunks)} chunks)")
     run = train_policy(chunks, _train_cfg(cfg, method, seed, encoder), kstar=kstar, feasible_demos=data.feasible_demos,
-                       checkpoint_path=data.folder / "policies" / f"{method}-seed{seed}-{cfg.fingerprint(what='policy')}.pt")
+                       checkpoint_path=data.folder / "policies" / f"{method}-seed{seed}-{fp}.pt")
     train_s = time.time() - t0
     t1 = time.time()
     ev = evaluate_policy(run.policy, data, cfg, method, seed, log=log)
@@ -300,7 +308,7 @@ def train_and_evaluate(cfg: BenchConfig, task: str, method: str, seed: int, log=
              "outcomes": ev["outcomes"], "videos": ev["videos"],
              "train_seconds": train_s, "eval_seconds": time.time() - t1,
              "final_loss": {k: float(np.mean(v[-50:])) for k, v in run.losses.items() if v},
-             "counted_fraction": run.counted_fraction, "fingerprint": cfg.fingerprint(what="policy")}
+             "counted_fraction": run.counted_fraction, "fingerprint": fp}
     atomic.write_json(out_path, entry)
     log(f"[{task}] {method} seed {seed}: {entry['successes']}/{cfg.rollouts} "
         f"(train {train_s:.0f} s, eval {entry['eval_seconds']:.0f} s)")

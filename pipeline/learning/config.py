@@ -88,6 +88,10 @@ class TrainConfig:
     # "fp32", or "bf16": CPU autocast of the denoiser forward (weights, optimizer, EMA stay fp32).
     precision: str = "fp32"
     demodiffusion_human_fraction: float = 0.6  # share of reverse steps run by the human-data policy
+    # xdiffusion batches: "valid_pairs" draws (chunk, k) uniformly from the pairs with k >= k*
+    # (every draw counts); "masked" draws chunks and k uniformly and masks k < k* (the same
+    # objective in expectation, with the masked share of each batch spent on nothing).
+    kstar_sampling: str = "valid_pairs"
     chunk: ChunkConfig = field(default_factory=ChunkConfig)
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
     unet: UNetConfig = field(default_factory=UNetConfig)
@@ -99,6 +103,8 @@ class TrainConfig:
             raise ValueError(f"unknown method {self.method!r}; expected one of {METHODS}")
         if self.precision not in ("fp32", "bf16"):
             raise ValueError(f"unknown precision {self.precision!r}")
+        if self.kstar_sampling not in ("valid_pairs", "masked"):
+            raise ValueError(f"unknown kstar_sampling {self.kstar_sampling!r}; expected 'valid_pairs' or 'masked'")
         if not 0.0 <= self.demodiffusion_human_fraction <= 1.0:
             raise ValueError("demodiffusion_human_fraction must be in [0, 1]")
         self.chunk.validate()

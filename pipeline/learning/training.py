@@ -12,7 +12,8 @@ Methods (TrainConfig.method):
 
 Masked loss (xdiffusion): per-sample MSE l_i over (H, D); weight w_i = 1 for robot samples and
 for human samples with k_i >= k*_i, else 0; loss = sum(w_i l_i) / max(sum(w_i), 1), the mean over
-counted samples (see docs/learning.md for why).
+counted samples (see docs/learning.md for why). By default batches are drawn from the counted
+(sample, k) pairs only (TrainConfig.kstar_sampling), so every draw counts.
 """
 
 from __future__ import annotations
@@ -58,7 +59,8 @@ class TrainResult:
     losses: dict[str, list[float]]  # per stage, one value per step
     steps: int
     checkpoint: Optional[Path] = None
-    counted_fraction: dict[str, float] = field(default_factory=dict)  # xdiffusion: share of samples counted
+    # xdiffusion: share of (sample, k) pairs the loss counts (masked: of the draws; valid_pairs: of all pairs)
+    counted_fraction: dict[str, float] = field(default_factory=dict)
     step_seconds: list[float] = field(default_factory=list)  # wall time of each step of this run
 
 
@@ -80,6 +82,28 @@ def masked_denoising_loss(pred: torch.Tensor, target: torch.Tensor, k: torch.Ten
     counted = k >= kstar
     weights = counted.to(per_sample.dtype)
     return (per_sample * weights).sum() / weights.sum().clamp_min(1.0), counted
+
+
+def _draw_samples(stage: _Stage, cfg: TrainConfig, K: int, generator: torch.Generator
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(sample indices, diffusion steps) of one batch.
+
+    Uniform over samples and k, except xdiffusion with kstar_sampling="valid_pairs": uniform over
+    the (sample, k) pairs with k >= k* (sample i is drawn with weight K - k*_i, then k uniform in
+    [k*_i, K)). That is the distribution the masked mean sees after masking, without the draws it
+    throws away.
+    """
+    n, batch = stage.actions.shape[0], cfg.batch_size
+    if stage.kstar is None or cfg.kstar_sampling == "masked":
+        return torch.randint(n, (batch,), generator=generator), torch.randint(K, (batch,), generator=generator)
+    weights = (K - stage.kstar).clamp_min(0).double()
+    if float(weights.sum()) <= 0:
+        raise DataError("no (chunk, k) pair is usable: every chunk has k* = K", field="kstar")
+    idx = torch.multinomial(weights, batch, replacement=True, generator=generator)
+    low = stage.kstar[idx]
+    u = torch.rand(batch, generator=generator, dtype=torch.float64)
+    k = (low + (u * (K - low)).long()).clamp_max(K - 1)
+    return idx, k
 
 
 def _select_training_chunks(chunks: ChunkSet, cfg: TrainConfig, kstar, feasible_demos
@@ -230,9 +254,8 @@ def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_dem
         tic = time.perf_counter()
         lr = lr_at(step, cfg)
         for s in stages:
-            idx = torch.randint(s.actions.shape[0], (cfg.batch_size,), generator=generator)
+            idx, k = _draw_samples(s, cfg, K, generator)
             clean = s.actions[idx]
-            k = torch.randint(K, (cfg.batch_size,), generator=generator)
             eps = torch.randn(clean.shape, generator=generator)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
                 pred = s.net(noise_chunks(scheduler, clean, k, eps), k, s.obs[idx])
@@ -262,8 +285,11 @@ def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_dem
                                                                        cfg.num_steps, generator, losses))
     policy = DiffusionPolicy({s.name: s.ema.model for s in stages}, normalizer, cfg, chunks.obs_shape,
                              state_columns=chunks.state_columns, action_columns=chunks.action_columns)
-    return TrainResult(policy, losses, cfg.num_steps, saved,
-                       {n: counted_total[n] / max(seen_total[n], 1) for n in counted_total}, step_seconds)
+    counted = {n: counted_total[n] / max(seen_total[n], 1) for n in counted_total}
+    for s in stages:
+        if s.kstar is not None and cfg.kstar_sampling == "valid_pairs":
+            counted[s.name] = float((K - s.kstar).clamp_min(0).sum()) / (K * len(s.kstar))
+    return TrainResult(policy, losses, cfg.num_steps, saved, counted, step_seconds)
 
 
 def _restore(path, cfg: TrainConfig, stages: list[_Stage], generator: torch.Generator,
