@@ -3,10 +3,11 @@ chain and perception, train every method for a few steps, roll out, write the re
 
 import json
 
+import numpy as np
 import pytest
 
 from pipeline.eval.bench import BenchConfig, auroc, run_paper_bench
-from pipeline.eval.report import summarize, target_check, wilson, write_report
+from pipeline.eval.report import claims_check, summarize, target_check, wilson, write_report
 from pipeline.learning import METHODS
 
 
@@ -25,6 +26,27 @@ def test_target_check_needs_best_on_every_task_and_margin():
     check = target_check(summarize(res), ["robot_only", "naive", "xdiffusion"])
     assert check["best_on_every_task"] and check["best_baseline"] == "naive"
     assert abs(check["margin_points"] - 25.0) < 1e-9 and check["met"]
+
+
+def test_claims_check_judges_each_claim_and_whether_the_bench_resolves_it():
+    rates = {"a": {"robot_only": 2, "naive": 3, "filtered": 14, "xdiffusion": 6},
+             "b": {"robot_only": 5, "naive": 4, "filtered": 4, "xdiffusion": 3}}
+    usable = {"a": np.linspace(0.2, 1.0, 100), "b": np.linspace(0.1, 0.4, 100)}
+    res = {"tasks": {t: {"methods": {m: {"0": {"successes": s, "rollouts": 20, "outcomes": []}} for m, s in r.items()},
+                         "classifier": {"0": {"usable_fraction": usable[t].tolist()}}} for t, r in rates.items()}}
+    summary = summarize(res)
+    claims = claims_check(res, summary, list(rates["a"]))
+    fvn = claims["filtered_beats_naive"]
+    assert fvn["holds"] and fvn["per_task"]["a"]["separated"] and not fvn["per_task"]["b"]["holds"]
+    assert abs(fvn["average_diff_points"] - 27.5) < 1e-9
+    pos = claims["positive_transfer_every_task"]
+    assert not pos["holds"] and pos["per_task"]["a"]["holds"] and not pos["per_task"]["b"]["holds"]
+    use = claims["usage_rises_with_k_and_varies_by_task"]
+    assert use["holds"] and abs(use["spread"] - 0.35) < 1e-6
+    assert not claims["xdiffusion_best_by_16_points"]["met"]
+    usable["b"] = usable["b"][::-1]  # falling with k: the claim no longer holds
+    res["tasks"]["b"]["classifier"]["0"]["usable_fraction"] = usable["b"].tolist()
+    assert not claims_check(res, summary, list(rates["a"]))["usage_rises_with_k_and_varies_by_task"]["holds"]
 
 
 @pytest.fixture(scope="module")
@@ -49,9 +71,11 @@ def test_smoke_bench_end_to_end(smoke):
     assert "0" in task["classifier"] and len(task["classifier"]["0"]["usable_fraction"]) == 100
     paths = write_report(results, root / "docs")
     md = paths["md"].read_text()
-    assert "| push_plate |" in md and "pytest smoke" in md and "git revision" in md
+    assert "| push_plate |" in md and "pytest smoke" in md and "git revision" in md and "paper's claims" in md
     data = json.loads(paths["json"].read_text())
     assert data["tasks"]["push_plate"]["methods"]["xdiffusion"]["0"]["rollouts"] == 2
+    assert set(data["claims"]) == {"xdiffusion_best_by_16_points", "filtered_beats_naive",
+                                   "positive_transfer_every_task", "usage_rises_with_k_and_varies_by_task"}
     for key in ("table", "bars", "usable", "gain", "classifier"):
         assert paths[key].is_file() and paths[key].stat().st_size > 1000
     assert (root / "docs" / "results_rollouts_push_plate.png").is_file()

@@ -74,6 +74,47 @@ def target_check(summary: dict, methods: list[str]) -> dict:
             "met": all(per_task.values()) and margin >= TARGET_MARGIN}
 
 
+USAGE_SPREAD = 0.05  # "varies by task": mean usage differs by at least this much between two tasks
+
+
+def _compare(summary: dict, better: str, worse: str) -> dict:
+    """Per task: is `better`'s rate above `worse`'s, and do their 95% intervals separate."""
+    rows = {t: row for t, row in summary.items() if better in row and worse in row}
+    per_task = {t: {"diff_points": 100 * (r[better]["rate"] - r[worse]["rate"]),
+                    "holds": bool(r[better]["rate"] > r[worse]["rate"]),
+                    "separated": bool(r[better]["lo"] > r[worse]["hi"])} for t, r in rows.items()}
+    avg = (100 * float(np.mean([r[better]["rate"] - r[worse]["rate"] for r in rows.values()]))) if rows else None
+    return {"per_task": per_task, "average_diff_points": avg}
+
+
+def claims_check(results: dict, summary: dict, methods: list[str]) -> dict:
+    """The paper's four claims, each judged on this bench's numbers.
+
+    holds: the point estimates go the paper's way; separated (per task): the two Wilson 95%
+    intervals do not overlap, i.e. the bench resolves the difference.
+    """
+    out = {"xdiffusion_best_by_16_points": target_check(summary, methods)}
+    fvn = _compare(summary, "filtered", "naive")
+    fvn["holds"] = bool(fvn["per_task"]) and fvn["average_diff_points"] > 0
+    out["filtered_beats_naive"] = fvn
+    pos = _compare(summary, "xdiffusion", "robot_only")
+    pos["holds"] = bool(pos["per_task"]) and all(v["holds"] for v in pos["per_task"].values())
+    out["positive_transfer_every_task"] = pos
+    usage = {}
+    for task, t in results["tasks"].items():
+        curves = [np.asarray(c["usable_fraction"]) for c in _classifier_summaries(t)]
+        if curves:
+            c = np.mean(curves, axis=0)
+            usage[task] = {"mean": float(c.mean()), "at_k0": float(c[0]), "at_kmax": float(c[-1]),
+                           "rises": bool(c[-1] > c[0] and np.all(np.diff(c) >= -1e-9))}
+    spread = (max(u["mean"] for u in usage.values()) - min(u["mean"] for u in usage.values())) if usage else None
+    out["usage_rises_with_k_and_varies_by_task"] = {
+        "per_task": usage, "spread": spread,
+        "holds": bool(usage) and all(u["rises"] for u in usage.values())
+        and (len(usage) < 2 or spread >= USAGE_SPREAD)}
+    return out
+
+
 def _plt():
     import matplotlib
 
@@ -237,9 +278,10 @@ def _strips(results: dict, out_dir: Path) -> list[str]:
 
 
 def results_json(results: dict) -> dict:
+    summary = summarize(results)
     out = {"command": results.get("command"), "revision": results.get("revision"),
            "wall_seconds": results.get("wall_seconds"), "started": results.get("started"),
-           "config": results.get("config"), "tasks": {}}
+           "config": results.get("config"), "claims": claims_check(results, summary, _methods(results)), "tasks": {}}
     for task, t in results["tasks"].items():
         out["tasks"][task] = {"data": t.get("data"), "methods": {}}
         for method, seeds in t["methods"].items():
@@ -251,7 +293,8 @@ def results_json(results: dict) -> dict:
         out["tasks"][task]["classifier"] = {
             s: {k: v[k] for k in ("auroc_kstar_demo", "auroc_kstar_chunk", "median_kstar_feasible",
                                    "median_kstar_infeasible", "never_fraction", "human_chunks",
-                                   "human_chunks_feasible")} for s, v in t.get("classifier", {}).items()}
+                                   "human_chunks_feasible", "usable_fraction")}
+            for s, v in t.get("classifier", {}).items()}
     return out
 
 
@@ -355,6 +398,26 @@ def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str,
                  f"{check['margin_points']:+.1f} points; best on every task: {check['best_on_every_task']} "
                  f"({', '.join(f'{t}: {v}' for t, v in check['best_per_task'].items())}). "
                  f"**Target {'met' if check['met'] else 'not met'}.**")
+    claims = claims_check(results, summary, methods)
+    L += ["", "## The paper's claims on this bench", "",
+          "\"holds\": the point estimates go the paper's way; \"separated\": the two 95% intervals do not "
+          "overlap (the bench resolves the difference).", "",
+          "| claim | verdict | per task |", "|---|---|---|"]
+    L.append(f"| X-Diffusion best on every task, +{TARGET_MARGIN:.0f} points on average | "
+             f"{'holds' if check.get('met') else 'does not hold'} | "
+             f"margin {_fmt(check.get('margin_points'), 1)} points over {check.get('best_baseline')} |")
+    for key, label in (("filtered_beats_naive", "Filtered beats naive co-training"),
+                       ("positive_transfer_every_task", "Positive transfer (X-Diffusion > robot only) on every task")):
+        c = claims[key]
+        cells = "; ".join(f"{t}: {v['diff_points']:+.0f}{' (separated)' if v['separated'] else ''}"
+                          for t, v in c["per_task"].items())
+        L.append(f"| {label} | {'holds' if c['holds'] else 'does not hold'} "
+                 f"(average {_fmt(c['average_diff_points'], 1)} points) | {cells} |")
+    u = claims["usage_rises_with_k_and_varies_by_task"]
+    cells = "; ".join(f"{t}: {v['at_k0']:.2f} at k=0 to {v['at_kmax']:.2f} at k=K-1, mean {v['mean']:.2f}"
+                      for t, v in u["per_task"].items())
+    L.append(f"| Human data used rises with k and varies by task | {'holds' if u['holds'] else 'does not hold'} "
+             f"(spread of the means {_fmt(u['spread'])}) | {cells} |")
     if strips:
         L += ["", "## Rollout frames (seed 0, rollout 0, camera 0)", ""] + [f"![{s}]({s})" for s in strips]
     if notes:
