@@ -18,6 +18,7 @@ truth/ only feasibility.json is read, and only for the report's classifier figur
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
@@ -158,7 +159,8 @@ def prepare_task_data(task: str, cache_dir, *, robot_demos: int = 5, human_demos
                       progress: bool = True, log=print) -> TaskData:
     """Generate (cached) and process one task's demos into the training table.
 
-    workers: processes for generation and for the per-demo geometry + perception pass.
+    workers: processes for generation and for the per-demo geometry + perception pass (0: the CPU
+        count, at most 4).
     """
     folder = Path(cache_dir) / task
     _generate(task, folder, robot_demos, human_demos, seed, workers, progress)
@@ -187,7 +189,7 @@ def prepare_task_data(task: str, cache_dir, *, robot_demos: int = 5, human_demos
         {demo_name(task, "human", i) for i in range(human_demos)}
     jobs = [(task, str(raw), str(truth), kind, demo, rig.to_json(), int(image_size), bool(images))
             for kind in ("robot", "human") for demo in list_demos(raw, kind) if demo in wanted]
-    n_workers = min(int(workers) or 1, len(jobs))
+    n_workers = min(int(workers) or min(os.cpu_count() or 1, 4), len(jobs))  # 0: as in generation
     if n_workers <= 1:
         outputs = [_process_demo(job) for job in jobs]
     else:
