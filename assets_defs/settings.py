@@ -17,6 +17,7 @@ class TrainingSettings(dg.ConfigurableResource):
     policy_lr: float = 1e-3  # AdamW peak learning rate of the policies (after the linear warm-up)
     policy_warmup_steps: int = 200
     unet_down_dims: list[int] = [32, 64, 128]  # policy denoiser width
+    kstar_sampling: str = "valid_pairs"  # policy_xdiffusion batches: "valid_pairs" or "masked" (docs/learning.md)
     # policy_motiontracks (image state): its own budget; images are resized to image_size
     # (the rollout observer's masked-image size, pipeline.eval BenchConfig.image_size) and every camera stacked.
     image_policy_steps: int = 6000

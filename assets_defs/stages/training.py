@@ -411,7 +411,8 @@ def _train_config(training: TrainingSettings, method: str, **overrides) -> Train
     cfg = dict(method=method, num_steps=training.policy_steps, batch_size=training.batch_size, seed=training.seed,
                progress=False, num_threads=training.torch_threads, chunk=CHUNK_CONFIG,
                unet=UNetConfig(down_dims=list(training.unet_down_dims)),
-               optim=OptimConfig(lr=training.policy_lr, warmup_steps=training.policy_warmup_steps))
+               optim=OptimConfig(lr=training.policy_lr, warmup_steps=training.policy_warmup_steps),
+               kstar_sampling=training.kstar_sampling)
     return TrainConfig(**{**cfg, **overrides})
 
 
