@@ -127,3 +127,41 @@ def test_robot_bad_ee_frame_and_quaternion():
     with pytest.raises(DataError) as err:
         rt.robot_trajectory(ep, meta)
     assert err.value.field == "ee_quat_w" and err.value.demo == meta.demo_id
+
+
+def _rigid_hand(frames=40, seed=1):
+    """A moving, turning hand that holds its pinch (fingertips fixed in the hand frame)."""
+    R, wrist, _ = syn.hand_track(frames, np.random.default_rng(seed))
+    return syn.hand_keypoints(R, wrist, np.full(frames, 0.3))
+
+
+def test_hidden_palm_joints_come_back_from_the_rigid_palm_fit():
+    kp3 = _rigid_hand()
+    hidden = kp3.copy()
+    hidden[5:15, rt.PINKY_MCP] = np.nan
+    hidden[20:30, rt.WRIST] = np.nan
+    hidden[33, [rt.WRIST, rt.INDEX_MCP, rt.RING_MCP]] = np.nan  # two palm points left: not enough for a fit
+    filled, which = rt.fill_palm(hidden)
+    np.testing.assert_allclose(filled[5:15, rt.PINKY_MCP], kp3[5:15, rt.PINKY_MCP], atol=1e-9)
+    np.testing.assert_allclose(filled[20:30, rt.WRIST], kp3[20:30, rt.WRIST], atol=1e-9)
+    assert which[5:15].all() and which[20:30].all() and not which[33] and not which[:5].any()
+    assert np.isnan(filled[33, rt.WRIST]).all()
+
+
+def test_hidden_fingertips_are_filled_in_the_hand_frame_up_to_the_gap_limit():
+    kp3 = _rigid_hand()
+    ts = np.arange(len(kp3)) / 10
+    hidden = kp3.copy()
+    hidden[8:20, 4] = np.nan  # thumb tip behind the object for 1.2 s while the hand turns
+    hidden[25:28, 8] = np.nan
+    filled, which = rt.fill_occluded_fingertips(hidden, ts, max_gap_s=2.0)
+    np.testing.assert_allclose(filled[8:20, 4], kp3[8:20, 4], atol=1e-9)  # exact: the pinch is held
+    np.testing.assert_allclose(filled[25:28, 8], kp3[25:28, 8], atol=1e-9)
+    assert which[8:20].all() and which[25:28].all() and which.sum() == 15
+    short, _ = rt.fill_occluded_fingertips(hidden, ts, max_gap_s=1.0)  # 1.2 s gap is over the limit
+    assert np.isnan(short[8:20, 4]).all() and np.isfinite(short[25:28, 8]).all()
+    traj = rt.retarget_hand(_points_table(hidden), demo="d", task="push_plate")
+    np.testing.assert_allclose(traj[EE_POS].to_numpy(), (kp3[:, 4] + kp3[:, 8]) / 2, atol=1e-9)
+    off = rt.retarget_hand(_points_table(hidden), demo="d", task="push_plate",
+                           config=rt.RetargetConfig(fingertip_fill_max_gap_s=0.0))
+    assert off[EE_POS].isna().any(axis=1).sum() == 15

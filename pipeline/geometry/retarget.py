@@ -25,7 +25,7 @@ from scipy.spatial.transform import Rotation
 from pipeline.errors import DataError
 from pipeline.io.layout import ROBOT_EE_COLUMNS, ROBOT_JOINT_COLUMNS, DemoMeta
 from pipeline.schema import (EE_POS, EE_QUAT, EE_ROT6D, EE_ROTVEC, GRIPPER, GRIPPER_WIDTH, INDEX_MCP, INDEX_TIP,
-                             MIDDLE_MCP, PINKY_MCP, Q_COLUMNS, THUMB_TIP, UNIFIED_TRAJECTORY_COLUMNS, WRIST)
+                             MIDDLE_MCP, PINKY_MCP, Q_COLUMNS, RING_MCP, THUMB_TIP, UNIFIED_TRAJECTORY_COLUMNS, WRIST)
 
 try:  # the simulator documents the hand frame and owns the fixed offset it was generated with
     from pipeline.sim.hand import HAND_TO_EE_ROTATION as _SIM_HAND_TO_EE
@@ -47,6 +47,10 @@ class RetargetConfig:
     close_below_m: float = 0.05  # thumb-index distance that closes the gripper
     open_above_m: float = 0.06  # ... and that opens it again (hysteresis band in between)
     max_width_m: float = PANDA_MAX_WIDTH
+    # Occlusion fill: hidden palm joints from a rigid fit of the visible ones (fill_palm), and a
+    # fingertip hidden (e.g. behind a grasped mug) while the palm is tracked interpolated in the
+    # hand frame for gaps up to this long (s); 0 turns both off (those frames stay missing).
+    fingertip_fill_max_gap_s: float = 10.0
 
 
 # --- Rotation forms ----------------------------------------------------------------------------
@@ -124,6 +128,81 @@ def hand_frames(keypoints: np.ndarray) -> np.ndarray:
     return np.stack([x, y, z], axis=-1)
 
 
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """[start, stop) of every run of True in a 1-D mask."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
+    return list(zip(edges[::2], edges[1::2]))
+
+
+PALM_JOINTS = (WRIST, INDEX_MCP, MIDDLE_MCP, RING_MCP, PINKY_MCP)  # move together as one rigid body
+
+
+def fill_palm(keypoints: np.ndarray, min_points: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """Fill hidden palm joints from the visible ones with a rigid fit (Kabsch) of the demo's palm.
+
+    The template is the median palm shape, in the hand frame, over the frames that see the whole
+    palm; a frame that sees at least `min_points` palm joints gets the rest from the fitted pose.
+    Returns (keypoints, filled (F,) bool).
+    """
+    out = keypoints.copy()
+    filled = np.zeros(len(keypoints), bool)
+    palm = keypoints[:, PALM_JOINTS]  # (F, 5, 3)
+    seen = np.isfinite(palm).all(axis=2)
+    whole = seen.all(axis=1)
+    if not whole.any():
+        return out, filled
+    R = hand_frames(keypoints[whole])
+    template = np.median(np.einsum("fji,fpj->fpi", R, palm[whole] - palm[whole, :1]), axis=0)  # (5, 3)
+    for f in np.flatnonzero(~whole & (seen.sum(axis=1) >= min_points)):
+        vis = seen[f]
+        src, dst = template[vis], palm[f, vis]
+        sc, dc = src.mean(axis=0), dst.mean(axis=0)
+        U, _, Vt = np.linalg.svd((src - sc).T @ (dst - dc))
+        d = np.sign(np.linalg.det(Vt.T @ U.T))
+        rot = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+        for k in np.flatnonzero(~vis):
+            out[f, PALM_JOINTS[k]] = rot @ (template[k] - sc) + dc
+        filled[f] = True
+    return out, filled
+
+
+def fill_occluded_fingertips(keypoints: np.ndarray, timestamps: np.ndarray, max_gap_s: float,
+                             joints: tuple[int, ...] = (THUMB_TIP, INDEX_TIP)) -> tuple[np.ndarray, np.ndarray]:
+    """Fill fingertips that are missing while the palm (wrist and MCPs) is tracked.
+
+    A grasping hand holds its fingertips nearly still relative to the palm, so a hidden tip is
+    interpolated in the hand frame (wrist origin, `hand_frames` axes) between the nearest frames that
+    measured it, held at the ends, for gaps up to `max_gap_s`. Returns (keypoints, filled (F,) bool).
+    """
+    out = keypoints.copy()
+    filled = np.zeros(len(keypoints), bool)
+    if max_gap_s <= 0 or len(keypoints) == 0:
+        return out, filled
+    R = hand_frames(keypoints)
+    wrist = keypoints[:, WRIST]
+    palm = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(wrist).all(axis=1)
+    ts = np.asarray(timestamps, float)
+    dt = np.nanmedian(np.diff(ts)) if np.isfinite(ts).sum() > 1 else np.nan
+    max_frames = int(max_gap_s / dt) if np.isfinite(dt) and dt > 0 else 0
+    frames = np.arange(len(keypoints), dtype=float)
+    for j in joints:
+        seen = np.isfinite(keypoints[:, j]).all(axis=1)
+        known = seen & palm
+        if not known.any():
+            continue
+        local = np.einsum("fji,fj->fi", R[known], keypoints[known, j] - wrist[known])  # R^T (p - wrist)
+        for start, stop in _runs(~seen):
+            if stop - start > max_frames:
+                continue
+            idx = np.arange(start, stop)[palm[start:stop]]
+            if len(idx) == 0:
+                continue
+            est = np.stack([np.interp(frames[idx], frames[known], local[:, a]) for a in range(3)], axis=1)
+            out[idx, j] = wrist[idx] + np.einsum("fij,fj->fi", R[idx], est)
+            filled[idx] = True
+    return out, filled
+
+
 def gripper_hysteresis(width: np.ndarray, close_below: float, open_above: float, start_closed: bool = False
                        ) -> np.ndarray:
     """Binary closed state (1.0 closed) with hysteresis; NaN widths keep the previous state."""
@@ -147,6 +226,9 @@ def retarget_hand(points: pd.DataFrame, *, demo: str, task: str, config: Retarge
     kp = points_array(points)
     F = len(kp)
     frame_ts = points.groupby("frame")["timestamp"].first().reindex(np.arange(F)).to_numpy(float)
+    if config.fingertip_fill_max_gap_s > 0:
+        kp, _ = fill_palm(kp)
+        kp, _ = fill_occluded_fingertips(kp, frame_ts, config.fingertip_fill_max_gap_s)
     R_L = hand_frames(kp)
     R_E = R_L @ np.asarray(config.hand_to_ee_rotation, dtype=float)
     grasp = (kp[:, THUMB_TIP] + kp[:, INDEX_TIP]) / 2
