@@ -131,7 +131,7 @@ if _imported:
         return fig
 
     @dg.asset(
-        partitions_def=human_demos, group_name="human", code_version="retarget-v1", kinds={"pandas", "parquet"},
+        partitions_def=human_demos, group_name="human", code_version="retarget-v2", kinds={"pandas", "parquet"},
         check_specs=[dg.AssetCheckSpec("trajectory_jumps", asset="retargeted_trajectory", blocking=True,
                                        description=f"<= {MAX_NON_FINITE:.0%} frames without a pose, "
                                                    f"TCP speed <= {MAX_EE_SPEED_M_S} m/s")],

@@ -31,7 +31,7 @@ from pipeline.learning import (ChunkConfig, ChunkSet, ClassifierConfig, Diffusio
                                METHODS, TrainConfig, UNetConfig, annotate_kstar, build_chunks, train_classifier,
                                train_policy)
 from pipeline.learning.config import OptimConfig
-from pipeline.eval.data import TaskData, prepare_task_data
+from pipeline.eval.data import DATA_VERSION, TaskData, prepare_task_data
 from pipeline.eval.rollout import RolloutConfig, initial_state, run_rollout
 
 PAPER_TASKS = ("push_plate", "pan_on_plate", "close_drawer", "mug_on_rack", "bottle_upright")
@@ -92,6 +92,7 @@ class BenchConfig:
 
         values = {k: getattr(self, k) for k in keys if k != "normalizer"}
         values["normalizer_min_span"] = DEFAULT_MIN_SPAN  # results depend on it; not a bench setting
+        values["data_version"] = DATA_VERSION  # a rebuilt training table invalidates classifiers and policies
         if what == "policy" and method == "xdiffusion" and self.kstar_sampling != "masked":
             values["kstar_sampling"] = self.kstar_sampling
         blob = json.dumps(values, sort_keys=True, default=list)

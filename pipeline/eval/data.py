@@ -39,7 +39,7 @@ from pipeline.schema import EE_POS, EE_QUAT, EE_ROT6D, EE_ROTVEC, GRIPPER, GRIPP
 from pipeline.eval.observe import Perceiver, backfill
 
 CALIBRATION_SESSION = "calib_000"
-DATA_VERSION = 3
+DATA_VERSION = 4  # bump when the table's geometry or perception changes (4: occlusion fill in retargeting)
 SIM_VERSION = 2  # bump when the simulator's demos change (the generated cache is then rebuilt)
 
 
