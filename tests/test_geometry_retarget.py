@@ -139,13 +139,17 @@ def test_hidden_palm_joints_come_back_from_the_rigid_palm_fit():
     kp3 = _rigid_hand()
     hidden = kp3.copy()
     hidden[5:15, rt.PINKY_MCP] = np.nan
-    hidden[20:30, rt.WRIST] = np.nan
-    hidden[33, [rt.WRIST, rt.INDEX_MCP, rt.RING_MCP]] = np.nan  # two palm points left: not enough for a fit
+    hidden[20:30, rt.RING_MCP] = np.nan
+    hidden[33, [rt.WRIST, rt.INDEX_MCP]] = np.nan  # three palm points left: fewer than the fit needs
+    hidden[36:38, rt.WRIST] = np.nan  # the four MCPs alone are nearly a line: their roll is undetermined
     filled, which = rt.fill_palm(hidden)
     np.testing.assert_allclose(filled[5:15, rt.PINKY_MCP], kp3[5:15, rt.PINKY_MCP], atol=1e-9)
-    np.testing.assert_allclose(filled[20:30, rt.WRIST], kp3[20:30, rt.WRIST], atol=1e-9)
-    assert which[5:15].all() and which[20:30].all() and not which[33] and not which[:5].any()
-    assert np.isnan(filled[33, rt.WRIST]).all()
+    np.testing.assert_allclose(filled[20:30, rt.RING_MCP], kp3[20:30, rt.RING_MCP], atol=1e-9)
+    assert which[5:15].all() and which[20:30].all() and not which[:5].any()
+    assert not which[33] and np.isnan(filled[33, rt.WRIST]).all()
+    assert not which[36:38].any() and np.isnan(filled[36:38, rt.WRIST]).all()
+    loose, _ = rt.fill_palm(hidden, min_spread=0.0)  # without the guard the line case is filled anyway
+    assert np.isfinite(loose[36:38, rt.WRIST]).all()
 
 
 def test_hidden_fingertips_are_filled_in_the_hand_frame_up_to_the_gap_limit():

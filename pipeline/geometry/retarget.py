@@ -137,11 +137,13 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
 PALM_JOINTS = (WRIST, INDEX_MCP, MIDDLE_MCP, RING_MCP, PINKY_MCP)  # move together as one rigid body
 
 
-def fill_palm(keypoints: np.ndarray, min_points: int = 4) -> tuple[np.ndarray, np.ndarray]:
+def fill_palm(keypoints: np.ndarray, min_points: int = 4, min_spread: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
     """Fill hidden palm joints from the visible ones with a rigid fit (Kabsch) of the demo's palm.
 
     The template is the median palm shape, in the hand frame, over the frames that see the whole
-    palm; a frame that sees at least `min_points` palm joints gets the rest from the fitted pose.
+    palm; a frame that sees at least `min_points` palm joints gets the rest from the fitted pose,
+    unless the visible ones are close to a line (second singular value of the centred template
+    points below `min_spread` times the first), where the roll about that line is undetermined.
     Returns (keypoints, filled (F,) bool).
     """
     out = keypoints.copy()
@@ -157,6 +159,9 @@ def fill_palm(keypoints: np.ndarray, min_points: int = 4) -> tuple[np.ndarray, n
         vis = seen[f]
         src, dst = template[vis], palm[f, vis]
         sc, dc = src.mean(axis=0), dst.mean(axis=0)
+        spread = np.linalg.svd(src - sc, compute_uv=False)
+        if spread[1] < min_spread * spread[0]:  # e.g. the four MCPs without the wrist: nearly a line
+            continue
         U, _, Vt = np.linalg.svd((src - sc).T @ (dst - dc))
         d = np.sign(np.linalg.det(Vt.T @ U.T))
         rot = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
