@@ -148,7 +148,7 @@ def test_changing_one_robot_demo_reruns_only_that_partition_and_the_fan_in(world
 
 def test_new_retargeting_code_version_stales_only_retargeting_and_downstream(world):
     bumped = dg.map_asset_specs(
-        lambda spec: spec.replace_attributes(code_version="retarget-v2")
+        lambda spec: spec.replace_attributes(code_version=f"{spec.code_version}-bumped")
         if spec.key == dg.AssetKey("retargeted_trajectory") else spec, graph.assets)
     from assets_defs.raw import raw_source_specs
 
