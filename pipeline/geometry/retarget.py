@@ -128,12 +128,6 @@ def hand_frames(keypoints: np.ndarray) -> np.ndarray:
     return np.stack([x, y, z], axis=-1)
 
 
-def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
-    """[start, stop) of every run of True in a 1-D mask."""
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
-    return list(zip(edges[::2], edges[1::2]))
-
-
 PALM_JOINTS = (WRIST, INDEX_MCP, MIDDLE_MCP, RING_MCP, PINKY_MCP)  # move together as one rigid body
 
 
@@ -189,6 +183,8 @@ def fill_occluded_fingertips(keypoints: np.ndarray, timestamps: np.ndarray, max_
     ts = np.asarray(timestamps, float)
     dt = np.nanmedian(np.diff(ts)) if np.isfinite(ts).sum() > 1 else np.nan
     max_frames = int(max_gap_s / dt) if np.isfinite(dt) and dt > 0 else 0
+    from pipeline.geometry.triangulation import true_runs
+
     frames = np.arange(len(keypoints), dtype=float)
     for j in joints:
         seen = np.isfinite(keypoints[:, j]).all(axis=1)
@@ -196,7 +192,7 @@ def fill_occluded_fingertips(keypoints: np.ndarray, timestamps: np.ndarray, max_
         if not known.any():
             continue
         local = np.einsum("fji,fj->fi", R[known], keypoints[known, j] - wrist[known])  # R^T (p - wrist)
-        for start, stop in _runs(~seen):
+        for start, stop in true_runs(~seen):
             if stop - start > max_frames:
                 continue
             idx = np.arange(start, stop)[palm[start:stop]]

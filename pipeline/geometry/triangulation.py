@@ -141,14 +141,18 @@ def _fill_and_smooth(series: np.ndarray, valid: np.ndarray, config: Triangulatio
             status[fill_mask] = STATUS_FILLED
     window = config.smooth_window
     if window and window > 1:
-        have = np.isfinite(out).all(axis=1)
-        edges = np.flatnonzero(np.diff(np.concatenate([[0], have.astype(int), [0]])))
-        for a, b in zip(edges[::2], edges[1::2]):
+        for a, b in true_runs(np.isfinite(out).all(axis=1)):
             n = b - a
             win = min(window, n if n % 2 else n - 1)
             if win > config.smooth_order + 1:
                 out[a:b] = savgol_filter(out[a:b], win, config.smooth_order, axis=0, mode="interp")
     return out, status
+
+
+def true_runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """[start, stop) of every run of True in a 1-D mask."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], np.asarray(mask).astype(np.int8), [0]])))
+    return list(zip(edges[::2], edges[1::2]))
 
 
 def triangulate_demo(keypoints: pd.DataFrame, rig: Rig, config: TriangulationConfig = TriangulationConfig(),
