@@ -80,8 +80,7 @@ class BenchConfig:
     def fingerprint(self, *, what: str, method: Optional[str] = None) -> str:
         """Hash of the settings a cached result depends on (not tasks/methods/seeds/rollouts).
 
-        method: settings only one method reads join its hash (xdiffusion: kstar_sampling, left out
-        for "masked", the only behaviour before the setting existed, so those results stay valid).
+        method: settings only one method reads join its hash (xdiffusion: kstar_sampling).
         """
         keys = ["robot_demos", "human_demos", "data_seed", "bench_seed", "train_steps", "batch_size", "down_dims", "lr", "rotation",
                 "warmup_steps", "num_inference_steps", "image_size", "timeout_factor", "image_encoder_widths",
@@ -93,7 +92,7 @@ class BenchConfig:
         values = {k: getattr(self, k) for k in keys if k != "normalizer"}
         values["normalizer_min_span"] = DEFAULT_MIN_SPAN  # results depend on it; not a bench setting
         values["data_version"] = DATA_VERSION  # a rebuilt training table invalidates classifiers and policies
-        if what == "policy" and method == "xdiffusion" and self.kstar_sampling != "masked":
+        if what == "policy" and method == "xdiffusion":
             values["kstar_sampling"] = self.kstar_sampling
         blob = json.dumps(values, sort_keys=True, default=list)
         return hashlib.sha1(blob.encode()).hexdigest()[:12]
