@@ -84,6 +84,11 @@ def masked_denoising_loss(pred: torch.Tensor, target: torch.Tensor, k: torch.Ten
     return (per_sample * weights).sum() / weights.sum().clamp_min(1.0), counted
 
 
+def _valid_pair_counts(kstar: torch.Tensor, K: int) -> torch.Tensor:
+    """Per sample, how many k in [0, K) satisfy k >= k*."""
+    return (K - kstar).clamp_min(0)
+
+
 def _draw_samples(stage: _Stage, cfg: TrainConfig, K: int, generator: torch.Generator
                   ) -> tuple[torch.Tensor, torch.Tensor]:
     """(sample indices, diffusion steps) of one batch.
@@ -96,7 +101,7 @@ def _draw_samples(stage: _Stage, cfg: TrainConfig, K: int, generator: torch.Gene
     n, batch = stage.actions.shape[0], cfg.batch_size
     if stage.kstar is None or cfg.kstar_sampling == "masked":
         return torch.randint(n, (batch,), generator=generator), torch.randint(K, (batch,), generator=generator)
-    weights = (K - stage.kstar).clamp_min(0).double()
+    weights = _valid_pair_counts(stage.kstar, K).double()
     if float(weights.sum()) <= 0:
         raise DataError("no (chunk, k) pair is usable: every chunk has k* = K", field="kstar")
     idx = torch.multinomial(weights, batch, replacement=True, generator=generator)
@@ -288,7 +293,7 @@ def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_dem
     counted = {n: counted_total[n] / max(seen_total[n], 1) for n in counted_total}
     for s in stages:
         if s.kstar is not None and cfg.kstar_sampling == "valid_pairs":
-            counted[s.name] = float((K - s.kstar).clamp_min(0).sum()) / (K * len(s.kstar))
+            counted[s.name] = float(_valid_pair_counts(s.kstar, K).sum()) / (K * len(s.kstar))
     return TrainResult(policy, losses, cfg.num_steps, saved, counted, step_seconds)
 
 
