@@ -6,11 +6,11 @@ import json
 from typing import Iterable, Sequence
 
 import dagster as dg
-from dagster._core.storage.event_log.base import AssetRecordsFilter
 
 from assets_defs.executors import per_demo_execution
+from assets_defs.jobs import PER_DEMO_JOBS
 from assets_defs.raw import RAW_KINDS, RawFolder, new_tasks, observation, scan_raw, tasks
-from assets_defs.storage import RawData
+from assets_defs.resources import RawData
 from pipeline.errors import DataError
 from pipeline.io import layout
 
@@ -29,7 +29,7 @@ def _calibration_ready(instance: dg.DagsterInstance, raw_root, demo_id: str, emb
     if not session:
         return True
     records = instance.fetch_materializations(
-        AssetRecordsFilter(asset_key=dg.AssetKey("camera_rig"), asset_partitions=[session]), limit=1).records
+        dg.AssetRecordsFilter(asset_key=dg.AssetKey("camera_rig"), asset_partitions=[session]), limit=1).records
     return bool(records)
 
 
@@ -72,29 +72,25 @@ def evaluate_raw_sensor(instance: dg.DagsterInstance, raw_root, cursor: str | No
                            asset_events=events, cursor=json.dumps(state, sort_keys=True))
 
 
-def build_raw_sensor(jobs: Sequence[dg.UnresolvedAssetJobDefinition]) -> dg.SensorDefinition:
-    job_names = [j.name for j in jobs]
-
-    @dg.sensor(name="raw_data_sensor", jobs=list(jobs), minimum_interval_seconds=SENSOR_INTERVAL_S,
-               description="Watches data/raw/ for new or changed demo folders.")
-    def raw_data_sensor(context: dg.SensorEvaluationContext, raw: RawData) -> dg.SensorResult:
-        return evaluate_raw_sensor(context.instance, raw.path(), context.cursor, job_names, SETTLE_SECONDS)
-
-    return raw_data_sensor
+@dg.sensor(name="raw_data_sensor", jobs=list(PER_DEMO_JOBS), minimum_interval_seconds=SENSOR_INTERVAL_S,
+           description="Watches data/raw/ for new or changed demo folders.")
+def raw_data_sensor(context: dg.SensorEvaluationContext, raw: RawData) -> dg.SensorResult:
+    return evaluate_raw_sensor(context.instance, raw.path(), context.cursor,
+                               [k.job_name for k in RAW_KINDS], SETTLE_SECONDS)
 
 
 def per_demo_updates_since(instance: dg.DagsterInstance, leaf_keys: Sequence[dg.AssetKey],
                            fan_in_key: dg.AssetKey, task: str | None = None) -> tuple[int, int]:
     """(per-demo leaf materializations after the last fan-in materialization [of `task`], newest storage id)."""
     last = instance.fetch_materializations(
-        AssetRecordsFilter(asset_key=fan_in_key, asset_partitions=[task] if task else None), limit=1).records
+        dg.AssetRecordsFilter(asset_key=fan_in_key, asset_partitions=[task] if task else None), limit=1).records
     after = last[0].storage_id if last else None
     count, newest = 0, after or 0
     for key in leaf_keys:
         cursor = None
         while True:
             page = instance.fetch_materializations(
-                AssetRecordsFilter(asset_key=key, after_storage_id=after), limit=1000, cursor=cursor)
+                dg.AssetRecordsFilter(asset_key=key, after_storage_id=after), limit=1000, cursor=cursor)
             count += len(page.records)
             newest = max([newest, *(r.storage_id for r in page.records)])
             if not page.has_more:
@@ -103,17 +99,17 @@ def per_demo_updates_since(instance: dg.DagsterInstance, leaf_keys: Sequence[dg.
     return count, newest
 
 
-def build_retrain_schedule(training_job: dg.UnresolvedAssetJobDefinition, leaf_keys: Sequence[dg.AssetKey],
-                           fan_in_key: dg.AssetKey) -> dg.ScheduleDefinition:
-    @dg.schedule(name="retrain_schedule", job=training_job, cron_schedule=RETRAIN_CRON,
-                 description="Retrains each task's fan-in assets when demos arrived since its last training.")
-    def retrain_schedule(context: dg.ScheduleEvaluationContext):
-        requests = []
-        for task in context.instance.get_dynamic_partitions(tasks.name):
-            count, newest = per_demo_updates_since(context.instance, leaf_keys, fan_in_key, task)
-            if count:
-                requests.append(dg.RunRequest(partition_key=task, run_key=f"retrain-{task}-after-{newest}",
-                                              tags={"xdiff/new_demo_outputs": str(count)}))
-        return requests or dg.SkipReason("no per-demo materializations since the last training run")
+# Per-demo outputs whose new materializations mean a task has new training data.
+RETRAIN_LEAVES = [dg.AssetKey("human_verdict"), dg.AssetKey("robot_verdict")]
 
-    return retrain_schedule
+
+@dg.schedule(name="retrain_schedule", job_name="training_job", cron_schedule=RETRAIN_CRON,
+             description="Retrains each task's fan-in assets when demos arrived since its last training.")
+def retrain_schedule(context: dg.ScheduleEvaluationContext):
+    requests = []
+    for task in context.instance.get_dynamic_partitions(tasks.name):
+        count, newest = per_demo_updates_since(context.instance, RETRAIN_LEAVES, dg.AssetKey("training_chunks"), task)
+        if count:
+            requests.append(dg.RunRequest(partition_key=task, run_key=f"retrain-{task}-after-{newest}",
+                                          tags={"xdiff/new_demo_outputs": str(count)}))
+    return requests or dg.SkipReason("no per-demo materializations since the last training run")

@@ -12,14 +12,9 @@ import time
 from pathlib import Path
 
 
-# Training budget sized so the whole main job fits in 15 minutes on 2 cores; the paper-scale
-# budgets are the TrainingSettings defaults (UI / `xdiff bench paper`).
-# Policies: 250 steps at lr 1e-4 (500-step warm-up) left losses near 1, so the short run uses lr 1e-3 with
-# a 25-step warm-up. policy_motiontracks (image CNN) gets fewer steps and smaller batches.
-MAIN_JOB_TRAINING = {"classifier_steps": 400, "policy_steps": 250, "batch_size": 64,
-                     "policy_lr": 1e-3, "policy_warmup_steps": 25,
-                     "unet_down_dims": [32, 64, 128], "classifier_hidden_dims": [128, 128],
-                     "image_policy_steps": 60, "image_batch_size": 16, "image_encoder_widths": [16, 32, 64]}
+# The run's config: the `main_job` preset of pipeline.config (sized so the whole job fits in 15 minutes on
+# 2 cores; `paper` is the bench's validated budget).
+PRESET = "main_job"
 
 
 def main() -> None:
@@ -45,21 +40,16 @@ def main() -> None:
     from assets_defs.run import materialize_all
 
     print("[2/3] materializing the asset graph into", data / "dagster_home", flush=True)
-    result = materialize_all(data / "raw", data / "outputs", data / "dagster_home", training=MAIN_JOB_TRAINING)
+    result = materialize_all(data / "raw", data / "outputs", data / "dagster_home", preset=PRESET)
     print(result.table())
 
     print("[3/3] results (numeric metadata of each asset's latest materialization)")
     print(results_table(data / "dagster_home"))
     print(f"main job wall time: {time.perf_counter() - start:.1f} s (simulation {sim_seconds:.1f} s)")
-    # A demo stopped by a blocking data-quality check (e.g. too many frames without a hand pose) is the
-    # pipeline working as designed: it is reported, and training goes on without it. Anything else fails.
-    blocked = [r for r in result.failures if r.errors and all("DagsterAssetCheckFailedError" in e for e in r.errors)]
-    crashed = [r for r in result.failures if r not in blocked]
-    if blocked:
-        print(f"{len(blocked)} demo run(s) stopped by blocking data-quality checks (excluded from training): "
-              + ", ".join(str(r.partition) for r in blocked))
-    if crashed:
-        raise SystemExit(f"{len(crashed)} run(s) failed; see the table above and the Dagster UI (make ui)")
+    # A demo whose data-quality check failed is the pipeline working as designed: its run is green, its verdict
+    # row keeps it out of training, and the fan-in lists it under excluded_demos. Any failed run is a real failure.
+    if result.failures:
+        raise SystemExit(f"{len(result.failures)} run(s) failed; see the table above and the Dagster UI (make ui)")
 
 
 def results_table(dagster_home: Path) -> str:

@@ -14,17 +14,13 @@ from typing import Callable, Iterable
 
 import dagster as dg
 
-from assets_defs.hashing import content_hash, newest_mtime, stat_fingerprint
+from pipeline.io.folder_hash import content_hash, newest_mtime, stat_fingerprint
 from pipeline.io import layout
 from pipeline.errors import DataError
 
 DATA_VERSION_TAG = "dagster/data_version"
 
-calibration_sessions = dg.DynamicPartitionsDefinition(name="calibration_sessions")
-human_demos = dg.DynamicPartitionsDefinition(name="human_demos")
-robot_demos = dg.DynamicPartitionsDefinition(name="robot_demos")
-# Tasks seen in demo meta.json files: the fan-in training assets are partitioned by task.
-tasks = dg.DynamicPartitionsDefinition(name="tasks")
+from assets_defs.partitions import calibration_sessions, human_demos, robot_demos, tasks  # noqa: E402
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ from dagster._core.events import DagsterEventType
 from dagster._time import get_current_datetime
 
 from assets_defs.executors import CPU_COUNT, per_demo_execution
-from assets_defs.paths import run_config_for
+from assets_defs.resources import run_config_for
 from assets_defs.raw import register_raw, scan_raw
 
 
@@ -52,7 +52,16 @@ def training_job() -> dg.JobDefinition:
     return _job("training_job")
 
 
-_BUILDERS = {f.__name__: f for f in (calibration_job, human_demo_job, robot_demo_job, training_job)}
+def evaluation_job() -> dg.JobDefinition:
+    return _job("evaluation_job")
+
+
+def report_job() -> dg.JobDefinition:
+    return _job("report_job")
+
+
+_BUILDERS = {f.__name__: f for f in (calibration_job, human_demo_job, robot_demo_job, training_job, evaluation_job,
+                                     report_job)}
 _JOB_KIND = {"calibration_job": "calibration", "human_demo_job": "human", "robot_demo_job": "robot"}
 _JOB_PARTITIONS = {"calibration_job": "calibration_sessions", "human_demo_job": "human_demos",
                    "robot_demo_job": "robot_demos", "training_job": "tasks"}
@@ -77,7 +86,6 @@ class Summary:
     runs: list[RunOutcome] = field(default_factory=list)
     phase_seconds: dict[str, float] = field(default_factory=dict)
     total_seconds: float = 0.0
-    missing_stages: dict[str, str] = field(default_factory=dict)
 
     def stage_seconds(self) -> dict[str, tuple[int, float]]:
         """asset -> (partitions materialized, summed step wall time)."""
@@ -183,7 +191,7 @@ def _execute_in_worker(instance_ref, job: str, partition: str | None, assets: li
 
 def materialize_all(raw_root: str | Path, outputs_root: str | Path, dagster_home: str | Path | None = None, *,
                     instance: dg.DagsterInstance | None = None, mode: str = "multiprocess",
-                    parallel_runs: int | None = None, training: dict | None = None,
+                    parallel_runs: int | None = None, preset: str | None = None, overrides: dict | None = None,
                     log: Callable[[str], None] = print) -> Summary:
     """Register raw folders, then run every unsynced partition and the fan-in chain.
 
@@ -194,13 +202,13 @@ def materialize_all(raw_root: str | Path, outputs_root: str | Path, dagster_home
       "pool"         the same pool of runs, steps in-process (less start-up cost per step);
       "in_process"   everything in this process, one run after another (tests).
     Callers of the first two need an `if __name__ == "__main__":` guard (forked workers).
-    `training` overrides TrainingSettings (classifier_steps, policy_steps, batch_size, ...).
+    `preset` / `overrides` pick the run's pipeline.config.RunConfig (default: the definitions' preset).
     Returns a Summary with per-run outcomes and per-stage wall times; failures do not raise.
     """
     if mode not in ("multiprocess", "pool", "in_process"):
         raise ValueError(f"unknown mode {mode!r}")
     if instance is not None:
-        return _materialize(instance, raw_root, outputs_root, mode, parallel_runs, training, log)
+        return _materialize(instance, raw_root, outputs_root, mode, parallel_runs, preset, overrides, log)
     if dagster_home is None:
         raise ValueError("pass dagster_home or instance")
     Path(dagster_home).mkdir(parents=True, exist_ok=True)
@@ -209,19 +217,19 @@ def materialize_all(raw_root: str | Path, outputs_root: str | Path, dagster_home
         config_file.write_text("# Embedded SQLite storage in this folder (see docs/deploy.md to scale out).\n"
                                "telemetry:\n  enabled: false\n")
     with dg.DagsterInstance.from_config(str(Path(dagster_home).resolve())) as owned:
-        return _materialize(owned, raw_root, outputs_root, mode, parallel_runs, training, log)
+        return _materialize(owned, raw_root, outputs_root, mode, parallel_runs, preset, overrides, log)
 
 
-def _materialize(instance, raw_root, outputs_root, mode, parallel_runs, training, log) -> Summary:
-    from assets_defs.definitions import defs, graph
+def _materialize(instance, raw_root, outputs_root, mode, parallel_runs, preset, overrides, log) -> Summary:
+    from assets_defs.definitions import defs
 
     started = time.perf_counter()
     raw_root, outputs_root = Path(raw_root).resolve(), Path(outputs_root).resolve()
-    summary = Summary(missing_stages=dict(graph.missing))
+    summary = Summary()
     changed = register_raw(instance, scan_raw(raw_root), raw_root)
     log(f"raw folders new or changed since last registration: {len(changed)}")
     asset_graph = defs.resolve_asset_graph()
-    base_config = run_config_for(raw_root, outputs_root, training)
+    base_config = run_config_for(raw_root, outputs_root, preset, overrides)
     workers = max(1, parallel_runs or CPU_COUNT)
     pool = None
     if mode != "in_process":  # pool workers fork from a server that has imported the definitions once
@@ -229,7 +237,7 @@ def _materialize(instance, raw_root, outputs_root, mode, parallel_runs, training
         context.set_forkserver_preload(["assets_defs.definitions"])
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=context)
     try:
-        _run_phases(instance, defs, graph, asset_graph, base_config, mode != "multiprocess", pool, summary, log)
+        _run_phases(instance, defs, asset_graph, base_config, mode != "multiprocess", pool, summary, log)
     finally:
         if pool is not None:
             pool.shutdown()
@@ -237,16 +245,15 @@ def _materialize(instance, raw_root, outputs_root, mode, parallel_runs, training
     return summary
 
 
-def _run_phases(instance, defs, graph, asset_graph, base_config, steps_in_process, pool, summary, log) -> None:
+def _run_phases(instance, defs, asset_graph, base_config, steps_in_process, pool, summary, log) -> None:
     for phase, job_names in PHASES:
         phase_start = time.perf_counter()
         work = []
         for job_name in job_names:
-            if job_name not in graph.jobs:
-                continue
-            job_keys = graph.jobs[job_name].selection.resolve(asset_graph)
+            job_keys = defs.resolve_job_def(job_name).asset_layer.selected_asset_keys
             kind = _JOB_KIND.get(job_name)
-            partitions = instance.get_dynamic_partitions(_JOB_PARTITIONS[job_name])
+            partitions = (instance.get_dynamic_partitions(_JOB_PARTITIONS[job_name]) if _JOB_PARTITIONS[job_name]
+                          else [None])
             config = {**base_config, **(per_demo_execution(steps_in_process) if kind else {})}
             for partition, assets in unsynced_plan(instance, asset_graph, job_keys, partitions).items():
                 work.append((job_name, partition, assets, config))
@@ -255,7 +262,7 @@ def _run_phases(instance, defs, graph, asset_graph, base_config, steps_in_proces
             continue
         log(f"phase {phase}: {len(work)} run(s)")
         # Training (in-process executor) and single runs go here; a pool only pays off for several.
-        if pool is None or phase == "training" or len(work) == 1:
+        if pool is None or not _JOB_KIND.get(work[0][0]) or len(work) == 1:
             outcomes = [_execute(instance, *w) for w in work]
         else:
             ref = instance.get_ref()

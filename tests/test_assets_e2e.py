@@ -11,31 +11,26 @@ import dagster as dg  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 import pytest  # noqa: E402
-from dagster._core.storage.event_log.base import AssetRecordsFilter  # noqa: E402
-
-from upath import UPath  # noqa: E402
-
 from assets_defs import sample  # noqa: E402
-from assets_defs.checkpoints import load_checkpoint  # noqa: E402
-from assets_defs.definitions import defs, graph  # noqa: E402
+from assets_defs import jobs  # noqa: E402
+from assets_defs.definitions import ASSETS, defs  # noqa: E402
 from assets_defs.run import materialize_all, unsynced_plan  # noqa: E402
-from assets_defs.stages.training import policy_from_checkpoint  # noqa: E402
+from pipeline.learning.methods import METHOD_TABLE  # noqa: E402
+from pipeline.learning.policy import DiffusionPolicy  # noqa: E402
 
-TINY = dict(classifier_steps=40, policy_steps=2, batch_size=16, kstar_draws=1, unet_down_dims=[16, 32],
-            classifier_hidden_dims=[32, 32], min_classifier_accuracy=0.0, torch_threads=1,
-            policy_lr=1e-3, policy_warmup_steps=1, image_policy_steps=2, image_batch_size=4,
-            image_encoder_widths=[8, 16])
-HUMAN_CHAIN = ["keypoints_2d", "keypoints_3d", "retargeted_trajectory", "feasibility_replay", "object_state"]
-ROBOT_CHAIN = ["robot_trajectory", "robot_object_state"]
-FAN_IN = ["training_chunks", "embodiment_classifier", "kstar_annotations", "policy_robot_only", "policy_naive",
-          "policy_filtered", "policy_xdiffusion", "policy_demodiffusion",
-          "training_chunks_keypoints", "policy_pointpolicy", "policy_motiontracks"]
-FAN_IN = [a for a in FAN_IN if a not in graph.missing]  # pointpolicy waits for keypoint_state to work
+TINY = {"classifier.num_steps": 40, "policy.num_steps": 2, "policy.optim.warmup_steps": 1,
+        "quality.min_classifier_accuracy": 0.0, "torch_threads": 1}
+HUMAN_CHAIN = ["keypoints_2d", "keypoints_3d", "retargeted_trajectory", "feasibility_replay", "object_state",
+               "human_verdict"]
+ROBOT_CHAIN = ["robot_trajectory", "robot_object_state", "robot_verdict"]
+# Every row of the method table is an asset; no filtered list.
+FAN_IN = ["training_chunks", "embodiment_classifier", "kstar_annotations", "training_chunks_keypoints",
+          *(f"policy_{m}" for m in METHOD_TABLE)]
 ALL_KEYS = sorted(defs.resolve_asset_graph().materializable_asset_keys, key=lambda k: k.to_user_string())
 
 
 def _run(world, **kw):
-    return materialize_all(world / "raw", world / "out", world / "home", mode="in_process", training=TINY,
+    return materialize_all(world / "raw", world / "out", world / "home", mode="in_process", preset="ci", overrides=TINY,
                            log=lambda _: None, **kw)
 
 
@@ -45,7 +40,7 @@ def _materialized_since(world, after_id):
     with dg.DagsterInstance.from_config(str(world / "home")) as instance:
         for key in ALL_KEYS:
             records = instance.fetch_materializations(
-                AssetRecordsFilter(asset_key=key, after_storage_id=after_id), limit=1000).records
+                dg.AssetRecordsFilter(asset_key=key, after_storage_id=after_id), limit=1000).records
             out |= {(key.to_user_string(), r.partition_key) for r in records}
     return out
 
@@ -81,7 +76,7 @@ def test_whole_graph_materializes_with_metadata(baseline):
     assert set(summary.stage_seconds()) == {a for a, _ in expected}
     with dg.DagsterInstance.from_config(str(world / "home")) as instance:
         record = instance.fetch_materializations(
-            AssetRecordsFilter(asset_key=dg.AssetKey("robot_trajectory"), asset_partitions=[robots[0]]),
+            dg.AssetRecordsFilter(asset_key=dg.AssetKey("robot_trajectory"), asset_partitions=[robots[0]]),
             limit=1).records[0]
         meta = record.asset_materialization.metadata
         path = meta["dagster/uri"].value
@@ -95,21 +90,20 @@ def test_whole_graph_materializes_with_metadata(baseline):
     from pipeline.learning.data import q_columns
 
     policy_dir = world / "out" / "policy_xdiffusion" / sample.TASK
-    config = json.loads((policy_dir / "config.json").read_text())["config"]
+    config = json.loads((policy_dir / "config.json").read_text())
     assert config["train"]["method"] == "xdiffusion"
     # 6D rotation for actions and q_t (the learning core's default), recorded in the checkpoint.
     assert config["action_columns"] == q_columns("rot6d") == config["state_columns"][:10]
-    assert config["rotation"] == config["train"]["chunk"]["rotation"] == "rot6d"
-    assert (config["train"]["optim"]["lr"], config["train"]["optim"]["warmup_steps"]) == (TINY["policy_lr"], 1)
+    assert config["train"]["chunk"]["rotation"] == "rot6d"
+    assert config["train"]["optim"]["warmup_steps"] == TINY["policy.optim.warmup_steps"]
     classifier = json.loads((world / "out" / "embodiment_classifier" / sample.TASK / "config.json").read_text())
-    assert classifier["config"]["action_columns"] == q_columns("rot6d")
-    policy = policy_from_checkpoint(load_checkpoint(UPath(policy_dir)))
+    assert classifier["action_dim"] == len(q_columns("rot6d"))
+    policy = DiffusionPolicy.load(policy_dir)
     chunk = policy.predict_chunk(np.zeros((2, len(config["state_columns"]))))
     assert chunk.shape == (16, 10) and np.isfinite(chunk).all()
     # The sample demos have no video: policy_motiontracks is materialized untrained, saying why.
-    if "policy_motiontracks" in FAN_IN:
-        mt = json.loads((world / "out" / "policy_motiontracks" / sample.TASK / "config.json").read_text())["config"]
-        assert mt["trained"] is False and "masked images" in mt["reason"]
+    mt = json.loads((world / "out" / "policy_motiontracks" / sample.TASK / "config.json").read_text())
+    assert mt["trained"] is False and "masked images" in mt["reason"]
     kstar = pd.read_parquet(world / "out" / "kstar_annotations" / f"{sample.TASK}.parquet")
     assert {"demo", "frame", "kstar", "p_000", "p_099"} <= set(kstar.columns)
     assert set(kstar["demo"]) == set(humans) and kstar["kstar"].between(0, 100).all()
@@ -149,24 +143,24 @@ def test_changing_one_robot_demo_reruns_only_that_partition_and_the_fan_in(world
 def test_new_retargeting_code_version_stales_only_retargeting_and_downstream(world):
     bumped = dg.map_asset_specs(
         lambda spec: spec.replace_attributes(code_version=f"{spec.code_version}-bumped")
-        if spec.key == dg.AssetKey("retargeted_trajectory") else spec, graph.assets)
+        if spec.key == dg.AssetKey("retargeted_trajectory") else spec, ASSETS)
     from assets_defs.raw import raw_source_specs
 
     asset_graph = dg.Definitions(assets=[*raw_source_specs, *bumped], resources=defs.resources).resolve_asset_graph()
     humans = [sample.human_id(i) for i in range(2)]
     with dg.DagsterInstance.from_config(str(world / "home")) as instance:
         def plan(job, partitions):
-            keys = graph.jobs[job].selection.resolve(asset_graph)
+            keys = getattr(jobs, job).selection.resolve(asset_graph)
             return {p: sorted(k.to_user_string() for k in v)
                     for p, v in unsynced_plan(instance, asset_graph, keys, partitions).items()}
 
-        assert plan("human_demo_job", humans) == {h: ["feasibility_replay", "object_state", "retargeted_trajectory"]
-                                                  for h in humans}
+        assert plan("human_demo_job", humans) == {h: ["feasibility_replay", "human_verdict", "object_state",
+                                                      "retargeted_trajectory"] for h in humans}
         assert plan("calibration_job", [sample.SESSION]) == {}
         assert plan("robot_demo_job", [sample.robot_id(i) for i in range(2)]) == {}
         # The unchanged definitions see nothing to do.
         current = defs.resolve_asset_graph()
-        keys = graph.jobs["human_demo_job"].selection.resolve(current)
+        keys = jobs.human_demo_job.selection.resolve(current)
         assert unsynced_plan(instance, current, keys, humans) == {}
 
 
@@ -198,14 +192,15 @@ def test_malformed_demo_fails_only_its_partition(world):
 
 def _latest_metadata(world, asset, partition):
     with dg.DagsterInstance.from_config(str(world / "home")) as instance:
-        record = instance.fetch_materializations(AssetRecordsFilter(
+        record = instance.fetch_materializations(dg.AssetRecordsFilter(
             asset_key=dg.AssetKey(asset), asset_partitions=[partition]), limit=1).records[0]
         return record.asset_materialization.metadata
 
 
-def test_demo_blocked_by_a_check_stays_out_of_training_in_later_runs(world):
-    """The old bug: a blocking check stops the demo's downstream steps only in the run where it fails; the next
-    "materialize unsynced" run re-runs them (keypoints_2d is stored), and the demo used to reach training."""
+def test_demo_failing_a_quality_check_is_green_data_and_stays_out_of_training(world):
+    """A failed per-demo check is data: the run is green, the check is red with the reason in words, the demo's
+    verdict row says why, and the fan-in (which reads verdict rows, not run history) leaves the demo out in this
+    and every later run, until its raw data is fixed."""
     from pipeline.geometry import synthetic as syn
 
     bad = sample.human_id(5)
@@ -219,27 +214,22 @@ def test_demo_blocked_by_a_check_stays_out_of_training_in_later_runs(world):
     path.write_text("".join(json.dumps(r) + "\n" for r in records))
 
     first = _run(world)
-    assert [(r.job, r.partition) for r in first.failures] == [("human_demo_job", bad)]
-    assert "keypoint_coverage" in " ".join(first.failures[0].errors)
-    assert not (world / "out" / "retargeted_trajectory" / f"{bad}.parquet").exists()
-
-    before = _last_id(world)
-    second = _run(world)
-    assert not second.failures, second.table()
-    done = _materialized_since(world, before)
-    # Its downstream steps ran this time (nothing in this run failed a check) ...
-    assert {(a, bad) for a in ("keypoints_3d", "retargeted_trajectory", "feasibility_replay")} <= done
-    assert ("training_chunks", sample.TASK) in done
-    # ... but the fan-in reads the check's latest evaluation and keeps the demo out.
-    meta = _latest_metadata(world, "training_chunks", sample.TASK)
-    excluded = meta["excluded_demos"].value
-    assert "keypoint_coverage" in excluded[bad] and "worst_camera_coverage" in excluded[bad]
-    assert meta["human_demos"].value == 2
+    assert not first.failures, first.table()
+    verdict = pd.read_parquet(world / "out" / "human_verdict" / f"{bad}.parquet")
+    assert not verdict["usable"].iloc[0] and "keypoint_coverage" in verdict["reason"].iloc[0]
+    assert "camera cam1 sees the hand in" in verdict["reason"].iloc[0]
+    with dg.DagsterInstance.from_config(str(world / "home")) as instance:
+        check = instance.event_log_storage.get_latest_asset_check_execution_by_key(
+            [dg.AssetCheckKey(dg.AssetKey("keypoints_2d"), "keypoint_coverage")])
+        evaluation = next(iter(check.values())).evaluation
+        assert not evaluation.passed and evaluation.severity == dg.AssetCheckSeverity.ERROR
+    excluded = _latest_metadata(world, "training_chunks", sample.TASK)["excluded_demos"].value
+    assert "keypoint_coverage" in excluded[bad]
     demos = set(pd.read_parquet(world / "out" / "training_chunks" / f"{sample.TASK}.parquet", columns=["demo"])["demo"])
     assert bad not in demos and {sample.human_id(0), sample.human_id(1)} <= demos
-    assert _run(world).runs == []  # and that is a stable state
+    assert _run(world).runs == []  # a stable state: the blocked demo is not rescheduled
 
-    # Fixing the raw data re-runs keypoints_2d; the check passes and the demo is trained on again.
+    # Fixing the raw data re-runs its chain; the check passes and the demo is trained on again.
     path.write_text(original)
     third = _run(world)
     assert not third.failures, third.table()
@@ -254,7 +244,7 @@ def test_fan_in_is_partitioned_by_task(world):
         assert sorted(instance.get_dynamic_partitions("tasks")) == sorted([sample.TASK, other])
 
         def chunk_meta(task):
-            record = instance.fetch_materializations(AssetRecordsFilter(
+            record = instance.fetch_materializations(dg.AssetRecordsFilter(
                 asset_key=dg.AssetKey("training_chunks"), asset_partitions=[task]), limit=1).records[0]
             return record.asset_materialization.metadata
 

@@ -12,7 +12,7 @@ import torch
 from upath import UPath
 
 from assets_defs.checkpoints import Checkpoint, CheckpointIOManager, load_checkpoint, save_checkpoint
-from assets_defs.hashing import content_hash, stat_fingerprint
+from pipeline.io.folder_hash import content_hash, stat_fingerprint
 from assets_defs.plots import plot_metadata
 from assets_defs.storage import OutputStore, ParquetJsonIOManager, atomic_write
 

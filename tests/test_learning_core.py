@@ -12,7 +12,7 @@ from pipeline.errors import DataError
 from pipeline.learning import (ChunkConfig, ChunkSet, DiffusionConfig, EncoderConfig, TrainConfig, UNetConfig,
                                build_chunks, chunks_from_parquet, load_checkpoint, load_policy,
                                make_inference_scheduler, make_train_scheduler, masked_denoising_loss, noise_chunks,
-                               register_encoder, train_policy)
+                               train_policy)
 from pipeline.learning.normalizer import ChunkNormalizer, LimitsNormalizer
 from pipeline.learning.synthetic import SyntheticSpec, make_two_strategy_frame
 from pipeline.learning.training import lr_at
@@ -331,10 +331,11 @@ class TinyImageEncoder(nn.Module):
         return self.conv(obs.flatten(0, 1)).view(b, t * 4)
 
 
-def test_image_encoder_plugs_into_motiontracks_and_classifier(frame):
+def test_image_encoder_plugs_into_motiontracks_and_classifier(frame, monkeypatch):
     from pipeline.learning import ClassifierConfig, train_classifier
+    from pipeline.learning.encoders import ENCODERS
 
-    register_encoder("test_tiny_image", TinyImageEncoder, image=True)
+    monkeypatch.setitem(ENCODERS, "test_tiny_image", lambda shape, n, cfg: TinyImageEncoder(shape, n, cfg))
     low = build_chunks(frame)
     images = torch.rand(len(low), 2, 3, 8, 8)
     chunks = ChunkSet(images, low.actions, low.is_robot, low.demo, low.frame, [], low.action_columns)

@@ -6,7 +6,6 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-import pipeline.perception  # noqa: F401  (registers the image encoders)
 from pipeline.learning.config import ChunkConfig, EncoderConfig, TrainConfig, UNetConfig
 from pipeline.learning.encoders import IMAGE_ENCODERS, build_encoder
 from pipeline.learning.training import train_policy
@@ -24,7 +23,7 @@ def _trajectory(demos=(("r-0", "robot"), ("h-0", "human")), length=12):
     return pd.DataFrame(rows)
 
 
-def test_encoders_are_registered_as_image_encoders_and_use_groupnorm():
+def test_image_encoders_are_in_the_table_and_use_groupnorm():
     assert {"masked_image_cnn", "masked_image_proprio_cnn"} <= IMAGE_ENCODERS
     enc = build_encoder((3, 32, 32), 2, EncoderConfig(name="masked_image_cnn", output_dim=16))
     modules = list(enc.modules())

@@ -1,48 +1,91 @@
-"""Helpers shared by the stage assets."""
+"""What every stage asset shares: pipeline Checks as asset check results, DataErrors as step failures, the rig of
+a demo's session, explicit data versions of the per-demo roots, and figures as metadata."""
 
 from __future__ import annotations
 
+import base64
 import contextlib
 import hashlib
+import io
 import warnings
 from pathlib import Path
 from typing import Iterator
 
 import dagster as dg
 
-from assets_defs.hashing import content_hash
-
+from pipeline.config import stage_version
 from pipeline.errors import DataError
+from pipeline.io.folder_hash import content_hash
+from pipeline.quality import ERROR, Check
 
 ALL_SESSIONS = dg.AllPartitionMapping()
+RIG_DEP = dg.AssetDep("camera_rig", partition_mapping=ALL_SESSIONS)
 # Output(data_version=...) is "beta" in Dagster 1.13; it is the documented way to state a version.
 warnings.filterwarnings("ignore", message=r".*`data_version`.*", category=Warning)
 
 
+def code_version(stage: str, method: str | None = None) -> str:
+    """The asset's code_version: its code revision plus a hash of the sub-config it reads (definitions' preset)."""
+    from assets_defs.resources import PRESET
+    from pipeline.config import load_config
+
+    return stage_version(stage, load_config(PRESET), method)
+
+
 @contextlib.contextmanager
 def data_errors_as_failures() -> Iterator[None]:
-    """Turn a DataError into a step Failure whose message and metadata name the file and field."""
+    """Turn a DataError into a step Failure whose message and metadata name the file and field (no traceback)."""
     try:
         yield
     except DataError as exc:
         meta = {k: v for k, v in {"file": exc.path, "field": exc.field, "demo": exc.demo}.items() if v}
-        raise dg.Failure(description=str(exc), metadata=meta, allow_retries=False) from exc
+        raise dg.Failure(description=str(exc), metadata=meta, allow_retries=False) from None
 
 
-def check_result(name: str, passed: bool, blocking_severity: bool = True, **metadata) -> dg.AssetCheckResult:
+def check_spec(stage: str, name: str, description: str, blocking: bool = False) -> dg.AssetCheckSpec:
+    """Per-demo checks do not block: a failed one is data (the demo's verdict row keeps it out of training) and
+    the run stays green. Only a bad camera rig, which would corrupt every demo of its session, blocks."""
+    return dg.AssetCheckSpec(name, asset=stage, blocking=blocking, description=description)
+
+
+def check_result(check: Check, partition: str | None = None) -> dg.AssetCheckResult:
+    figures = {k: (v if isinstance(v, (int, float, str, bool)) else dg.MetadataValue.json(v))
+               for k, v in check.figures.items()}
     return dg.AssetCheckResult(
-        check_name=name, passed=bool(passed),
-        severity=dg.AssetCheckSeverity.ERROR if blocking_severity else dg.AssetCheckSeverity.WARN,
-        metadata=metadata)
+        check_name=check.name, passed=bool(check.passed), description=check.reason,
+        severity=dg.AssetCheckSeverity.ERROR if check.severity == ERROR else dg.AssetCheckSeverity.WARN,
+        metadata={"reason": check.reason, **({"demo": partition} if partition else {}), **figures})
 
 
 def raw_data_version(context: dg.AssetExecutionContext, folder: Path, *extra: str) -> dg.DataVersion:
-    """Data version of an asset computed straight from a raw folder: hash(code version, folder content, extra).
-
-    Dagster does not fold the observed versions of a *partitioned* source asset into its
-    downstream data versions, so the per-demo root assets state theirs explicitly; everything
-    downstream then gets new versions exactly when the raw bytes or the code change.
-    """
+    """hash(code version, folder content, extra): Dagster does not fold the observed versions of a partitioned
+    source asset into its downstream versions, so the per-demo roots state theirs explicitly."""
     code = context.assets_def.code_versions_by_key[context.asset_key] or ""
     digest = hashlib.sha256("\0".join([code, content_hash(folder), *extra]).encode()).hexdigest()
     return dg.DataVersion(digest[:32])
+
+
+def session_rig(store, session: str):
+    """(Rig, sha256 of its JSON) of a calibration session's materialized camera_rig."""
+    from pipeline.geometry.rig import rig_from_json
+
+    path = store.asset_path("camera_rig", session, ".json")
+    if not path.exists():
+        raise dg.Failure(description=f"camera_rig for calibration session {session!r} is not materialized "
+                                     f"[field=calibration]")
+    with data_errors_as_failures():
+        return rig_from_json(store.read_json("camera_rig", session), path), hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def figure_metadata(fig, name: str, store=None) -> dict[str, dg.MetadataValue]:
+    """`plot/<name>` (an inline PNG in Markdown) and, with a store, `plot/<name>_path` (the PNG under artifacts/)."""
+    import matplotlib.pyplot as plt
+
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=80, bbox_inches="tight")
+    plt.close(fig)
+    png = buffer.getvalue()
+    out = {f"plot/{name}": dg.MetadataValue.md(f"![{name}](data:image/png;base64,{base64.b64encode(png).decode()})")}
+    if store is not None:
+        out[f"plot/{name}_path"] = dg.MetadataValue.path(str(store.write_artifact(f"{name}.png", png)))
+    return out

@@ -1,47 +1,42 @@
-"""Per robot demo: robot_trajectory (the unified trajectory from the logged episode)."""
+"""Per robot demo: robot_trajectory (the unified trajectory of the logged episode) and robot_verdict (after
+robot_object_state, in perception.py)."""
 
 import dagster as dg
-import matplotlib.pyplot as plt
+import pandas as pd
 
-from assets_defs.plots import plot_metadata
-from assets_defs.raw import robot_demos
-from assets_defs.stages.common import check_result, data_errors_as_failures, raw_data_version
-from assets_defs.stages.quality import MAX_EE_SPEED_M_S, trajectory_ok, trajectory_problems
-from assets_defs.storage import OutputStore, RawData
-from pipeline.geometry.retarget import RobotConfig, robot_trajectory as unify_robot_episode
-from pipeline.io.layout import demo_dir, read_meta, read_robot_episode
-
-MISSING: dict[str, str] = {}
+from assets_defs.partitions import robot_demos
+from assets_defs.resources import RawData, Settings, Store
+from assets_defs.stages.common import (check_result, check_spec, code_version, data_errors_as_failures,
+                                       figure_metadata, raw_data_version)
+from pipeline import figures, process
+from pipeline.io.folder_hash import content_hash
+from pipeline.io.layout import demo_dir, read_meta
 
 
-def _trajectory_figure(traj):
-    fig = plt.figure(figsize=(3.2, 3.2))
-    ax = fig.add_subplot(projection="3d")
-    ax.plot(traj["ee_pos_x"], traj["ee_pos_y"], traj["ee_pos_z"], lw=1)
-    ax.set_xlabel("x")
-    ax.set_ylabel("y")
-    ax.set_zlabel("z")
-    return fig
-
-
-@dg.asset(
-    partitions_def=robot_demos, deps=[dg.AssetKey("raw_robot_demo")], group_name="robot",
-    code_version="robot-unify-v1", kinds={"pinocchio", "parquet"},
-    check_specs=[dg.AssetCheckSpec("trajectory_jumps", asset="robot_trajectory", blocking=True,
-                                   description=f"finite poses, TCP speed <= {MAX_EE_SPEED_M_S} m/s")],
-)
-def robot_trajectory(context: dg.AssetExecutionContext, raw: RawData, store: OutputStore):
+@dg.asset(partitions_def=robot_demos, deps=[dg.AssetKey("raw_robot_demo")], group_name="robot",
+          code_version=code_version("robot_trajectory"), kinds={"pinocchio", "parquet"},
+          check_specs=[check_spec("robot_trajectory", "trajectory_jumps", "finite poses, TCP speed within a Panda's")])
+def robot_trajectory(context: dg.AssetExecutionContext, raw: RawData, store: Store, settings: Settings):
     """Logged robot episode -> unified trajectory (logged TCP pose, or Pinocchio FK)."""
     demo = context.partition_key
     with data_errors_as_failures():
         meta = read_meta(raw.path(), "robot", demo)
-        traj = unify_robot_episode(read_robot_episode(raw.path(), demo), meta, RobotConfig())
-    problems = trajectory_problems(traj, meta.fps)
-    version = raw_data_version(context, demo_dir(raw.path(), "robot", demo))
-    yield dg.Output(traj, data_version=version, metadata={**problems, **plot_metadata(_trajectory_figure(traj),
-                                                                f"robot_trajectory/{demo}", store)})
-    yield check_result("trajectory_jumps", trajectory_ok(problems), **problems,
-                       max_allowed_speed_m_s=MAX_EE_SPEED_M_S)
+        trajectory, check = process.unify_robot(raw.path(), meta, settings.config())
+    yield dg.Output(trajectory, data_version=raw_data_version(context, demo_dir(raw.path(), "robot", demo)),
+                    metadata={"non_finite_fraction": check.figures["non_finite_fraction"],
+                              **figure_metadata(figures.trajectory_3d(trajectory), f"robot_trajectory/{demo}",
+                                                store.get())})
+    yield check_result(check, demo)
 
 
-ASSETS = [robot_trajectory]
+@dg.asset(partitions_def=robot_demos, group_name="robot", code_version=code_version("demo_verdict"),
+          kinds={"pandas", "parquet"})
+def robot_verdict(context: dg.AssetExecutionContext, robot_trajectory: pd.DataFrame,
+                  robot_object_state: pd.DataFrame, raw: RawData, settings: Settings) -> dg.Output:
+    """The demo's verdict row: usable for training or not, why, and the raw content it was made from."""
+    with data_errors_as_failures():
+        meta = read_meta(raw.path(), "robot", context.partition_key)
+    state = robot_object_state if not robot_object_state.empty else None
+    checks = process.robot_checks(meta, robot_trajectory, state, settings.config())
+    row = process.demo_verdict(meta, content_hash(demo_dir(raw.path(), "robot", meta.demo_id)), checks, None, state)
+    return dg.Output(row, metadata={"usable": bool(row["usable"].iloc[0]), "reason": str(row["reason"].iloc[0])})

@@ -1,8 +1,6 @@
-"""`xdiff` command line. Each sub-module registers its own commands via `register(main)`."""
+"""`xdiff` command line. Each command module registers its own commands via `register(main)`."""
 
 from __future__ import annotations
-
-import importlib
 
 import click
 
@@ -22,21 +20,8 @@ def bench_group() -> None:
     """Benchmarks and the paper comparison."""
 
 
-# Command modules, each owned by one stage. Missing modules are simply not registered.
-_COMMAND_MODULES = [
-    "pipeline.cli.sim_commands",
-    "pipeline.cli.demo_command",
-    "pipeline.cli.geometry_commands",
-    "pipeline.cli.learning_commands",
-    "pipeline.cli.segmentation_commands",
-    "pipeline.cli.bench_commands",
-]
+from pipeline.cli import (bench_commands, geometry_commands, learning_commands,  # noqa: E402
+                          segmentation_commands, sim_commands)
 
-for _name in _COMMAND_MODULES:
-    try:
-        _module = importlib.import_module(_name)
-    except ModuleNotFoundError as exc:
-        if exc.name != _name:
-            raise
-        continue
+for _module in (sim_commands, geometry_commands, learning_commands, segmentation_commands, bench_commands):
     _module.register(main)

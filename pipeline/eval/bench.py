@@ -13,7 +13,7 @@ never the simulator's labels, which only feed the report's classifier figure.
 
 from __future__ import annotations
 
-import hashlib
+import dataclasses
 import json
 import subprocess
 import sys
@@ -26,12 +26,12 @@ import numpy as np
 import torch
 
 from pipeline.io import atomic
-from pipeline.schema import EE_POS, EE_ROT6D, EE_ROTVEC, GRIPPER, Q_COLUMNS
-from pipeline.learning import (ChunkConfig, ChunkSet, ClassifierConfig, DiffusionConfig, EncoderConfig, KStarConfig,
-                               METHODS, TrainConfig, UNetConfig, annotate_kstar, build_chunks, train_classifier,
-                               train_policy)
-from pipeline.learning.config import OptimConfig
-from pipeline.eval.data import DATA_VERSION, TaskData, prepare_task_data
+from pipeline.config import RunConfig, config_hash, load_config, stage_version
+from pipeline.learning import ChunkSet, annotate_kstar, train_classifier
+from pipeline.learning.kstar import KStarResult
+from pipeline.learning.methods import METHOD_TABLE, METHODS
+from pipeline.learning.training import train_method
+from pipeline.eval.bench_data import TaskData, per_demo_version, prepare_task_data
 from pipeline.eval.rollout import RolloutConfig, initial_state, run_rollout
 
 PAPER_TASKS = ("push_plate", "pan_on_plate", "close_drawer", "mug_on_rack", "bottle_upright")
@@ -55,47 +55,36 @@ class BenchConfig:
     human_demos: int = 100
     data_seed: int = 0
     bench_seed: int = BENCH_SEED
-    # Training budgets, sized for this 2-core CPU (docs/evaluation.md: 1500 steps left a robot-only
-    # policy at 21 mm in-sample error and 0/5 on its own training distribution; 6000 steps: 3.7 mm, 5/6).
-    # The smoke test passes CI-sized ones.
-    train_steps: int = 6000
-    classifier_steps: int = 1500
-    batch_size: int = 64
-    down_dims: list[int] = field(default_factory=lambda: [32, 64, 128])
-    warmup_steps: int = 200
-    lr: float = 1e-3  # AdamW peak learning rate (cosine decay to 0 at train_steps)
-    image_encoder_widths: list[int] = field(default_factory=lambda: [16, 32, 64])  # motiontracks CNN
-    rotation: str = "rot6d"  # action/state rotation: "rot6d" (continuous) or "rotvec" (schema q_t)
-    kstar_sampling: str = "valid_pairs"  # xdiffusion batches (TrainConfig.kstar_sampling)
-    num_inference_steps: int = 10
+    # Everything the pipeline does (geometry, perception, chunks, classifier, k*, policy budgets) comes from one
+    # pipeline.config preset plus dotted overrides, the same tree the asset graph uses.
+    preset: str = "paper"
+    overrides: dict = field(default_factory=dict)
+    image_size: int = 48  # masked-image side per camera the image-state policy sees (rollout observer)
     num_threads: int = 1
     workers: int = 0  # sim generation processes (0: up to 4)
     jobs: int = 1  # (task, method, seed) jobs trained and evaluated in parallel processes
     videos: int = 2  # rollouts per (task, method, seed 0) saved as video + frame strip
-    image_size: int = 48  # masked-image side per camera (motiontracks)
     cache_dir: str = "data/bench"
     timeout_factor: float = 1.4
     progress: bool = True
 
+    def run_config(self) -> RunConfig:
+        overrides = {"perception.policy_image_size": int(self.image_size), **self.overrides}
+        return load_config(self.preset, overrides)
+
     def fingerprint(self, *, what: str, method: Optional[str] = None) -> str:
-        """Hash of the settings a cached result depends on (not tasks/methods/seeds/rollouts).
-
-        method: settings only one method reads join its hash (xdiffusion: kstar_sampling).
-        """
-        keys = ["robot_demos", "human_demos", "data_seed", "bench_seed", "train_steps", "batch_size", "down_dims", "lr", "rotation",
-                "warmup_steps", "num_inference_steps", "image_size", "timeout_factor", "image_encoder_widths",
-                "normalizer"]
+        """Cache key of a classifier or a policy result: the data (sizes, seed, per-demo stage versions), the
+        stage's own version (code revision + config, pipeline.config.stage_version) and the bench settings the
+        result depends on (not tasks/methods/seeds/rollouts)."""
+        run = self.run_config()
+        data = [self.robot_demos, self.human_demos, self.data_seed, per_demo_version(run),
+                stage_version("training_chunks", run)]
         if what == "classifier":
-            keys = ["robot_demos", "human_demos", "data_seed", "classifier_steps", "rotation"]
-        from pipeline.learning.normalizer import DEFAULT_MIN_SPAN
-
-        values = {k: getattr(self, k) for k in keys if k != "normalizer"}
-        values["normalizer_min_span"] = DEFAULT_MIN_SPAN  # results depend on it; not a bench setting
-        values["data_version"] = DATA_VERSION  # a rebuilt training table invalidates classifiers and policies
-        if what == "policy" and method == "xdiffusion":
-            values["kstar_sampling"] = self.kstar_sampling
-        blob = json.dumps(values, sort_keys=True, default=list)
-        return hashlib.sha1(blob.encode()).hexdigest()[:12]
+            return config_hash(data, stage_version("embodiment_classifier", run), stage_version("kstar_annotations", run),
+                               run.policy.diffusion)
+        return config_hash(data, stage_version("policy", run, method), self.bench_seed, self.timeout_factor,
+                           self.image_size, self.fingerprint(what="classifier") if METHOD_TABLE[method].needs_kstar
+                           else None)
 
 
 def git_revision(root: Path | None = None) -> str:
@@ -119,51 +108,26 @@ def auroc(scores: np.ndarray, labels: np.ndarray) -> float:
     return float((diff > 0).mean() + 0.5 * (diff == 0).mean())
 
 
-def action_columns(rotation: str) -> list[str]:
-    """The policy's action (and q part of its state); see ChunkConfig.rotation."""
-    from pipeline.learning.data import q_columns
-
-    return q_columns(rotation)
+def state_kind(method: str) -> str:
+    return METHOD_TABLE[method].state_kind
 
 
-def _chunks(data: TaskData, kind: str, rotation: str = "rot6d") -> ChunkSet:
-    from pipeline.learning.data import object_columns
+def _classifier(data: TaskData, chunks: ChunkSet, cfg: BenchConfig, seed: int, log) -> tuple[KStarResult, dict]:
+    """k* of the task's human chunks and the report's classifier summary, cached per seed."""
+    import pandas as pd
 
-    acts = action_columns(rotation)
-    if kind == "keypoints":
-        table = data.table.copy()
-        for col in EE_ROTVEC:
-            table[col] = table[col].astype(np.float32)  # see observe.keypoint_state_writable
-        return build_chunks(table, ChunkConfig(state_kind="keypoints", action_columns=acts))
-    if kind == "image":
-        # Same windows as build_chunks: gather the rows' images by a row-index state column.
-        table = data.table.copy()
-        table["_row"] = np.arange(len(table), dtype=float)
-        idx = build_chunks(table, ChunkConfig(state_columns=["_row"], action_columns=acts))
-        rows = idx.obs[..., 0].long().numpy()
-        obs = torch.from_numpy(data.images[rows]).float().div_(255.0)
-        return ChunkSet(obs, idx.actions, idx.is_robot, idx.demo, idx.frame, ["masked_image"], idx.action_columns)
-    return build_chunks(data.table, ChunkConfig(state_columns=[*acts, *object_columns(data.table.columns)],
-                                                action_columns=acts))
-
-
-STATE_KIND = {"pointpolicy": "keypoints", "motiontracks": "image"}
-
-
-def _classifier(data: TaskData, chunks: ChunkSet, cfg: BenchConfig, seed: int, log) -> tuple[np.ndarray, dict]:
-    """k* per chunk (aligned with `chunks`) and the report's classifier summary, cached per seed."""
     folder = data.folder / "classifier"
     fp = cfg.fingerprint(what="classifier")
-    npy, js = folder / f"kstar-seed{seed}-{fp}.npy", folder / f"summary-seed{seed}-{fp}.json"
-    if npy.is_file() and js.is_file():
-        return np.load(npy), json.loads(js.read_text())
-    log(f"[{data.task}] classifier seed {seed} ({cfg.classifier_steps} steps)")
+    table, js = folder / f"kstar-seed{seed}-{fp}.parquet", folder / f"summary-seed{seed}-{fp}.json"
+    if table.is_file() and js.is_file():
+        return KStarResult.from_frame(pd.read_parquet(table)), json.loads(js.read_text())
+    run = cfg.run_config()
+    log(f"[{data.task}] classifier seed {seed} ({run.classifier.num_steps} steps)")
     t0 = time.time()
     can_validate = len(chunks.demos("robot")) >= 2 and len(chunks.demos("human")) >= 2
-    clf = train_classifier(chunks, ClassifierConfig(num_steps=cfg.classifier_steps, seed=seed, progress=False),
-                           DiffusionConfig(num_inference_steps=cfg.num_inference_steps), evaluate=can_validate)
-    ks = annotate_kstar(clf, chunks, KStarConfig(seed=seed))
-    kstar = ks.kstar_for(chunks)
+    clf = train_classifier(chunks, dataclasses.replace(run.classifier, seed=seed, progress=False), run.policy.diffusion,
+                           evaluate=can_validate)
+    ks = annotate_kstar(clf, chunks, dataclasses.replace(run.kstar, seed=seed))
     truth = np.array([data.demos[d]["feasible_true"] for d in ks.demo])
     demo_ids = sorted(set(ks.demo.tolist()))
     demo_k = np.array([ks.kstar[ks.demo == d].mean() for d in demo_ids])
@@ -184,19 +148,14 @@ def _classifier(data: TaskData, chunks: ChunkSet, cfg: BenchConfig, seed: int, l
         "human_chunks": int(len(ks.kstar)), "human_chunks_feasible": int(truth.sum()),
     }
     folder.mkdir(parents=True, exist_ok=True)
-    np.save(npy, kstar)
+    atomic.write_parquet(table, ks.to_frame())
     atomic.write_json(js, summary)
-    return kstar, summary
+    return ks, summary
 
 
-def _train_cfg(cfg: BenchConfig, method: str, seed: int, encoder: Optional[str]) -> TrainConfig:
-    tc = TrainConfig(method=method, num_steps=cfg.train_steps, batch_size=cfg.batch_size, seed=seed,
-                     progress=False, num_threads=cfg.num_threads,
-                     diffusion=DiffusionConfig(num_inference_steps=cfg.num_inference_steps),
-                     unet=UNetConfig(down_dims=list(cfg.down_dims)),
-                     optim=OptimConfig(warmup_steps=cfg.warmup_steps, lr=cfg.lr), kstar_sampling=cfg.kstar_sampling)
-    if encoder:
-        tc.encoder = EncoderConfig(name=encoder, output_dim=64, kwargs={"widths": list(cfg.image_encoder_widths)})
+def _train_cfg(cfg: BenchConfig, method: str, seed: int):
+    tc = cfg.run_config().train_config(method, seed)
+    tc.num_threads, tc.progress = int(cfg.num_threads), False
     return tc
 
 
@@ -219,34 +178,34 @@ def _save_video(path: Path, frames: list[np.ndarray], fps: float = 5.0) -> None:
     writer.release()
 
 
-def evaluate_policy(policy, data: TaskData, cfg: BenchConfig, method: str, seed: int, *, world=None,
-                    renderer=None, log=print) -> dict:
-    """Rollouts 0..cfg.rollouts-1 from the bench's seeded initial states."""
+def evaluate_policy(policy, task_name: str, rig, folder: Path, cfg: BenchConfig, method: str, seed: int, *,
+                    world=None, renderer=None, log=print) -> dict:
+    """Rollouts 0..cfg.rollouts-1 from the bench's seeded initial states (videos under folder/videos)."""
     from pipeline.sim.render import CameraRenderer
     from pipeline.sim.scene import SimWorld
     from pipeline.sim.tasks import get_task
 
-    task = get_task(data.task)
+    task = get_task(task_name)
     own = world is None
     world = world or SimWorld(task)
     renderer = renderer or CameraRenderer(world)
     rcfg = RolloutConfig(timeout_factor=cfg.timeout_factor, image_size=int(cfg.image_size))
     outcomes, videos = [], []
-    kind = STATE_KIND.get(method, "lowdim")
+    kind = state_kind(method)
     from pipeline.eval.rollout import PolicyObserver
 
-    observer = PolicyObserver(policy, world, renderer, data.rig, rcfg, kind)
+    observer = PolicyObserver(policy, world, renderer, rig, rcfg, kind)
     try:
         for r in range(cfg.rollouts):
-            state = initial_state(data.task, r, cfg.bench_seed, task)
+            state = initial_state(task_name, r, cfg.bench_seed, task)
             record = seed == 0 and r < cfg.videos
-            res = run_rollout(policy, world, renderer, data.rig, state, rollout=r, seed=r, state_kind=kind,
+            res = run_rollout(policy, world, renderer, rig, state, rollout=r, seed=r, state_kind=kind,
                               cfg=rcfg, record=record, observer=observer)
             outcomes.append(res.to_dict())
             if record and res.video_frames:
-                vpath = data.folder / "videos" / f"{method}-seed{seed}-r{r:03d}.mp4"
+                vpath = Path(folder) / "videos" / f"{method}-seed{seed}-r{r:03d}.mp4"
                 _save_video(vpath, res.video_frames)
-                sp = data.folder / "videos" / f"{method}-seed{seed}-r{r:03d}-strip.npz"
+                sp = Path(folder) / "videos" / f"{method}-seed{seed}-r{r:03d}-strip.npz"
                 atomic.write_npz(sp, strip=_strip(res.video_frames))
                 videos.append(str(vpath))
     finally:
@@ -256,9 +215,9 @@ def evaluate_policy(policy, data: TaskData, cfg: BenchConfig, method: str, seed:
 
 
 def _task_data(cfg: BenchConfig, task: str, log=print) -> TaskData:
-    return prepare_task_data(task, Path(cfg.cache_dir), robot_demos=cfg.robot_demos, human_demos=cfg.human_demos,
-                             seed=cfg.data_seed, workers=cfg.workers, images="motiontracks" in cfg.methods,
-                             image_size=int(cfg.image_size), progress=cfg.progress, log=log)
+    return prepare_task_data(task, Path(cfg.cache_dir), cfg.run_config(), robot_demos=cfg.robot_demos,
+                             human_demos=cfg.human_demos, seed=cfg.data_seed, workers=cfg.workers,
+                             progress=cfg.progress, log=log)
 
 
 def _result_path(data: TaskData, cfg: BenchConfig, method: str, seed: int) -> Path:
@@ -285,24 +244,17 @@ def train_and_evaluate(cfg: BenchConfig, task: str, method: str, seed: int, log=
     cached = _cached_entry(out_path, cfg)
     if cached:
         return cached
-    kind = STATE_KIND.get(method, "lowdim")
-    chunks = _chunks(data, kind, cfg.rotation)
-    kstar = None
-    if method == "xdiffusion":
-        kstar, _ = _classifier(data, chunks, cfg, seed, log)
-    encoder = None
-    if kind == "image":
-        from pipeline.eval.encoders import image_encoder_name
-
-        encoder = image_encoder_name()
+    chunks = data.chunks(state_kind(method), int(cfg.image_size))
+    kstar = _classifier(data, data.chunks("lowdim"), cfg, seed, log)[0] if METHOD_TABLE[method].needs_kstar else None
     fp = cfg.fingerprint(what="policy", method=method)
+    tc = _train_cfg(cfg, method, seed)
     t0 = time.time()
-    log(f"[{task}] train {method} seed {seed} ({cfg.train_steps} steps, {len(chunks)} chunks)")
-    run = train_policy(chunks, _train_cfg(cfg, method, seed, encoder), kstar=kstar, feasible_demos=data.feasible_demos,
-                       checkpoint_path=data.folder / "policies" / f"{method}-seed{seed}-{fp}.pt")
+    log(f"[{task}] train {method} seed {seed} ({tc.num_steps} steps, {len(chunks)} chunks)")
+    run = train_method(chunks, tc, kstar=kstar, feasible=data.feasible)
+    run.policy.save(data.folder / "policies" / f"{method}-seed{seed}-{fp}")
     train_s = time.time() - t0
     t1 = time.time()
-    ev = evaluate_policy(run.policy, data, cfg, method, seed, log=log)
+    ev = evaluate_policy(run.policy, task, data.rig, data.folder, cfg, method, seed, log=log)
     entry = {"task": task, "method": method, "seed": seed, "rollouts": cfg.rollouts,
              "successes": int(sum(o["success"] for o in ev["outcomes"])),
              "outcomes": ev["outcomes"], "videos": ev["videos"],
@@ -349,7 +301,7 @@ def run_paper_bench(cfg: BenchConfig, *, command: str = "", log: Callable[[str],
     for task in cfg.tasks:
         if "xdiffusion" in cfg.methods:
             for seed in range(cfg.seeds):
-                _classifier(datas[task], _chunks(datas[task], "lowdim", cfg.rotation), cfg, seed, log)
+                _classifier(datas[task], datas[task].chunks("lowdim"), cfg, seed, log)
     # Slow jobs first so the pool's tail is short.
     cost = {"motiontracks": 4, "demodiffusion": 2}
     todo.sort(key=lambda j: -cost.get(j[1], 1))
@@ -373,8 +325,10 @@ def run_paper_bench(cfg: BenchConfig, *, command: str = "", log: Callable[[str],
         humans = [d for d, v in data.demos.items() if v["embodiment"] == "human"]
         task_out = {"data": {"robot_demos": sum(v["embodiment"] == "robot" for v in data.demos.values()),
                              "human_demos": len(humans),
+                             "human_demos_trained": len(data.chunks("lowdim").demos("human")),
                              "human_feasible_true": int(sum(data.demos[d]["feasible_true"] for d in humans)),
-                             "human_feasible_pred": len(data.feasible_demos),
+                             "human_feasible_pred": int(sum(data.feasible.values())),
+                             "excluded": dict(data.excluded),
                              "replay_agreement": float(np.mean([data.demos[d]["feasible_true"] ==
                                                                 data.demos[d]["feasible_pred"] for d in humans]))
                              if humans else None},
@@ -383,7 +337,7 @@ def run_paper_bench(cfg: BenchConfig, *, command: str = "", log: Callable[[str],
             for method in cfg.methods:
                 task_out["methods"].setdefault(method, {})[str(seed)] = entries[(task, method, seed)]
             if "xdiffusion" in cfg.methods:
-                _, summary = _classifier(data, _chunks(data, "lowdim", cfg.rotation), cfg, seed, log)
+                _, summary = _classifier(data, data.chunks("lowdim"), cfg, seed, log)
                 task_out["classifier"][str(seed)] = summary
         task_out["seconds"] = sum(e.get("train_seconds", 0) + e.get("eval_seconds", 0)
                                   for m in task_out["methods"].values() for e in m.values() if not e.get("cached"))

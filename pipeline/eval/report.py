@@ -341,9 +341,8 @@ def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str,
          f"`--jobs {cfg.get('jobs', 1)}` ran that many at once)",
          f"- setting: {cfg.get('robot_demos')} robot demos (narrow), {cfg.get('human_demos')} human demos (wide), "
          f"{cfg.get('seeds')} training seed(s), {cfg.get('rollouts')} rollouts per task/method/seed from the wide "
-         f"distribution (bench seed {cfg.get('bench_seed')}); policy {cfg.get('train_steps')} steps, batch "
-         f"{cfg.get('batch_size')}, U-Net {cfg.get('down_dims')}; classifier {cfg.get('classifier_steps')} steps; "
-         f"X-Diffusion batches: {cfg.get('kstar_sampling', 'masked')} (TrainConfig.kstar_sampling)", "",
+         f"distribution (bench seed {cfg.get('bench_seed')}); config preset `{cfg.get('preset')}` with overrides "
+         f"`{cfg.get('overrides', {})}` (pipeline.config)", "",
          "## 1. Success rate (%), mean [95% Wilson CI] over rollouts and seeds", "",
          "| task | " + " | ".join(METHOD_LABELS.get(m, m) for m in methods) + " |",
          "|---|" + "---|" * len(methods)]

@@ -14,7 +14,7 @@ from pipeline.learning.classifier import ClassifierResult, EmbodimentClassifier,
 from pipeline.learning.config import (CLASSIFIER_VARIANTS, METHODS, ChunkConfig, ClassifierConfig, DiffusionConfig,
                                       EncoderConfig, KStarConfig, OptimConfig, TrainConfig, UNetConfig)
 from pipeline.learning.data import ChunkSet, build_chunks, chunks_from_parquet, concat_chunks
-from pipeline.learning.encoders import ObservationEncoder, build_encoder, register_encoder
+from pipeline.learning.encoders import ENCODERS, IMAGE_ENCODERS, ObservationEncoder, build_encoder
 from pipeline.learning.kstar import (KStarResult, annotate_kstar, ema_along_k, kstar_from_curves, per_k_accuracy,
                                      probability_curves, usable_fraction)
 from pipeline.learning.noise import make_inference_scheduler, make_train_scheduler, noise_chunks

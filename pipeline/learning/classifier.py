@@ -13,7 +13,7 @@ Variants (ClassifierConfig.variant):
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import Iterator, Optional
 
 import numpy as np
 import torch
@@ -22,7 +22,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from pipeline.errors import DataError
-from pipeline.learning.config import ClassifierConfig, DiffusionConfig
+from pipeline.learning.config import ClassifierConfig, DiffusionConfig, from_dict, to_dict
 from pipeline.learning.data import ChunkSet
 from pipeline.learning.encoders import build_encoder
 from pipeline.learning.noise import make_train_scheduler, noise_chunks
@@ -51,6 +51,8 @@ class EmbodimentClassifier(nn.Module):
         super().__init__()
         cfg.validate()
         self.variant, self.prior_reference, self.K = cfg.variant, cfg.prior_reference, num_train_timesteps
+        self.horizon, self.action_dim, self.obs_shape, self.n_obs_steps = (int(horizon), int(action_dim),
+                                                                            tuple(obs_shape), int(n_obs_steps))
         hidden = list(cfg.hidden_dims)
         self.k_embed = SinusoidalStepEmbedding(cfg.k_embed_dim)
         self.in_action = nn.Linear(horizon * action_dim, hidden[0])
@@ -109,6 +111,36 @@ class ClassifierResult:
     val_demos: list[str]
     losses: list[float] = field(default_factory=list)
     val_accuracy: Optional[dict[str, np.ndarray]] = None  # from per_k_accuracy on the held-out demos
+
+    def save(self, folder, *, metrics: Optional[dict] = None, extra: Optional[dict] = None):
+        """<folder>/config.json + model.pt (classifier and normalizer in one state dict)."""
+        from pipeline.learning.artifact import save_artifact
+
+        m = self.model
+        config = {"format": CLASSIFIER_FORMAT, "classifier": to_dict(self.config), "diffusion": to_dict(self.diffusion),
+                  "horizon": m.horizon, "action_dim": m.action_dim, "obs_shape": list(m.obs_shape),
+                  "n_obs_steps": m.n_obs_steps, "train_demos": self.train_demos, "val_demos": self.val_demos,
+                  "losses": list(self.losses),
+                  "val_accuracy": {k: np.asarray(v).tolist() for k, v in (self.val_accuracy or {}).items()},
+                  "metrics": dict(metrics if metrics is not None else getattr(self, "metrics", {})), **(extra or {})}
+        return save_artifact(folder, config, {"model": m.state_dict(), "normalizer": self.normalizer.state_dict()})
+
+    @classmethod
+    def load(cls, folder) -> "ClassifierResult":
+        from pipeline.learning.artifact import load_artifact, module_state, subtree
+
+        config, tensors = load_artifact(folder, CLASSIFIER_FORMAT)
+        cfg, diffusion = from_dict(ClassifierConfig, config["classifier"]), from_dict(DiffusionConfig, config["diffusion"])
+        model = EmbodimentClassifier(config["horizon"], config["action_dim"], tuple(config["obs_shape"]),
+                                     config["n_obs_steps"], cfg, diffusion.num_train_timesteps)
+        model.load_state_dict(module_state(tensors, "model"))
+        model.eval().requires_grad_(False)
+        accuracy = {k: np.asarray(v) for k, v in config.get("val_accuracy", {}).items()} or None
+        return cls(model, ChunkNormalizer.from_state_dict(subtree(tensors, "normalizer")), cfg, diffusion,
+                   config["train_demos"], config["val_demos"], config.get("losses", []), accuracy)
+
+
+CLASSIFIER_FORMAT = "xdiff-classifier-1"
 
 
 def split_demos(chunks: ChunkSet, val_fraction: float, seed: int) -> tuple[list[str], list[str]]:
@@ -178,8 +210,74 @@ def train_classifier(chunks: ChunkSet, cfg: Optional[ClassifierConfig] = None,
     model.eval().requires_grad_(False)
     result = ClassifierResult(model, normalizer, cfg, diffusion, train_demos, val_demos, losses)
     if evaluate and val_demos:
-        from pipeline.learning.kstar import per_k_accuracy
-
         result.val_accuracy = per_k_accuracy(result, chunks.select_demos(val_demos), num_draws=eval_draws,
                                              seed=cfg.seed + 1)
     return result
+
+
+def grid_logit_blocks(result: ClassifierResult, chunks: ChunkSet, num_draws: int, seed: int, chunks_per_batch: int
+                 ) -> Iterator[tuple[slice, torch.Tensor, torch.Tensor]]:
+    """Yield (chunk slice, logits (C, K, draws), reference logit z_ref (C,)) block by block.
+
+    z_ref is 0 except for the state_prior_removed variant.
+    """
+    model, K = result.model, result.diffusion.num_train_timesteps
+    scheduler = make_train_scheduler(result.diffusion)
+    generator = torch.Generator().manual_seed(seed)
+    obs_all = result.normalizer.normalize_obs(chunks.obs)
+    act_all = result.normalizer.action.normalize(chunks.actions)
+    k_values = torch.arange(K)
+    horizon, adim = chunks.horizon, chunks.action_dim
+    with torch.inference_mode():
+        for start in range(0, len(chunks), chunks_per_batch):
+            sl = slice(start, min(start + chunks_per_batch, len(chunks)))
+            clean, obs = act_all[sl], obs_all[sl]
+            c = clean.shape[0]
+            rows = clean[:, None, None].expand(c, K, num_draws, horizon, adim).reshape(-1, horizon, adim)
+            ks = k_values[None, :, None].expand(c, K, num_draws).reshape(-1)
+            noise = torch.randn(rows.shape, generator=generator)
+            noisy = noise_chunks(scheduler, rows, ks, noise).view(c, K, num_draws, horizon, adim)
+            logits = model.grid_logits(noisy, k_values, obs)
+            z_ref = torch.zeros(c)
+            if model.variant == "state_prior_removed":
+                if model.prior_reference == "state_only":
+                    z_ref = model.state_only_logit(obs)
+                else:  # own logit on (almost) pure noise at k = K-1
+                    prior_rows = clean[:, None].expand(c, PRIOR_DRAWS, horizon, adim).reshape(-1, horizon, adim)
+                    prior_k = torch.full((prior_rows.shape[0],), K - 1, dtype=torch.long)
+                    prior_noisy = noise_chunks(scheduler, prior_rows, prior_k,
+                                               torch.randn(prior_rows.shape, generator=generator))
+                    z_ref = model.grid_logits(prior_noisy.view(c, 1, PRIOR_DRAWS, horizon, adim),
+                                              k_values[-1:], obs).mean(dim=(1, 2))
+            yield sl, logits, z_ref
+
+
+def per_k_accuracy(result: ClassifierResult, chunks: ChunkSet, *, num_draws: int = 2, seed: int = 1,
+                   chunks_per_batch: int = 32) -> dict[str, np.ndarray]:
+    """Held-out accuracy at each k (per draw, threshold 0.5), balanced over embodiments.
+
+    Keys: k, robot, human, balanced (the classifier's own logit) and, for state_prior_removed,
+    balanced_prior_removed (the decision logit z - z_ref).
+    """
+    K = result.diffusion.num_train_timesteps
+    is_robot = chunks.is_robot
+    correct = {name: torch.zeros(K) for name in ("robot", "human", "robot_adj", "human_adj")}
+    for sl, logits, z_ref in grid_logit_blocks(result, chunks, num_draws, seed, chunks_per_batch):
+        label = is_robot[sl][:, None, None]
+        for suffix, z in (("", logits), ("_adj", logits - z_ref[:, None, None])):
+            right = (z >= 0) == label  # (C, K, D)
+            correct["robot" + suffix] += (right & label).float().mean(-1).sum(0)
+            correct["human" + suffix] += (right & ~label).float().mean(-1).sum(0)
+    n_robot, n_human = int(is_robot.sum()), int((~is_robot).sum())
+    if n_robot == 0 or n_human == 0:
+        raise DataError("per-k accuracy needs held-out chunks of both embodiments", field="embodiment")
+    out = {"k": np.arange(K)}
+    for suffix in ("", "_adj"):
+        robot_acc = (correct["robot" + suffix] / n_robot).numpy()
+        human_acc = (correct["human" + suffix] / n_human).numpy()
+        if suffix == "":
+            out["robot"], out["human"] = robot_acc, human_acc
+            out["balanced"] = 0.5 * (robot_acc + human_acc)
+        elif result.config.variant == "state_prior_removed":
+            out["balanced_prior_removed"] = 0.5 * (robot_acc + human_acc)
+    return out

@@ -7,7 +7,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
-METHODS = ("robot_only", "naive", "filtered", "xdiffusion", "demodiffusion", "pointpolicy", "motiontracks")
+from pipeline.learning.methods import METHODS  # noqa: E402  (the method table is the one list)
 CLASSIFIER_VARIANTS = ("action_only", "state_conditioned", "state_prior_removed")
 
 

@@ -79,6 +79,61 @@ class ChunkSet:
     def human(self) -> "ChunkSet":
         return self.subset(~self.is_robot)
 
+    # --- Arrow form: one row per chunk (demo, embodiment, frame, feasible, obs, actions flattened) -----------
+
+    def to_arrow(self, feasible: Optional[dict] = None):
+        """Columns demo, embodiment, frame, feasible, obs and actions (flattened float32 lists); the schema
+        metadata key b"xdiff" holds the shapes and the state/action column names."""
+        import json
+
+        import pyarrow as pa
+
+        n, feasible = len(self), feasible or {}
+        obs = self.obs.reshape(n, -1).numpy().astype(np.float32)
+        actions = self.actions.reshape(n, -1).numpy().astype(np.float32)
+        is_robot = self.is_robot.numpy()
+        table = pa.table({
+            "demo": pa.array(self.demo.astype(str)),
+            "embodiment": pa.array(np.where(is_robot, "robot", "human")),
+            "frame": pa.array(self.frame.astype(np.int64)),
+            "feasible": pa.array([bool(r) or bool(feasible.get(str(d), False)) for r, d in zip(is_robot, self.demo)]),
+            "obs": pa.FixedSizeListArray.from_arrays(pa.array(obs.ravel()), obs.shape[1]),
+            "actions": pa.FixedSizeListArray.from_arrays(pa.array(actions.ravel()), actions.shape[1]),
+        })
+        meta = {"obs_shape": list(self.obs.shape[1:]), "action_shape": list(self.actions.shape[1:]),
+                "state_columns": list(self.state_columns), "action_columns": list(self.action_columns)}
+        return table.replace_schema_metadata({ARROW_META_KEY: json.dumps(meta).encode()})
+
+    @classmethod
+    def from_arrow(cls, table) -> "ChunkSet":
+        import json
+
+        if table.schema.metadata is None or ARROW_META_KEY not in table.schema.metadata:
+            raise DataError("not a chunk table (no xdiff schema metadata)", field="schema")
+        meta = json.loads(table.schema.metadata[ARROW_META_KEY])
+        n = table.num_rows
+
+        def dense(name: str, shape: list[int]) -> torch.Tensor:
+            flat = table.column(name).combine_chunks().flatten().to_numpy(zero_copy_only=False)
+            return torch.from_numpy(np.asarray(flat, dtype=np.float32).reshape(n, *shape).copy())
+
+        return cls(obs=dense("obs", meta["obs_shape"]), actions=dense("actions", meta["action_shape"]),
+                   is_robot=torch.from_numpy(np.asarray(table.column("embodiment").to_pylist()) == "robot"),
+                   demo=np.asarray(table.column("demo").to_pylist(), dtype=object),
+                   frame=np.asarray(table.column("frame").to_numpy(), dtype=np.int64),
+                   state_columns=meta["state_columns"], action_columns=meta["action_columns"])
+
+
+ARROW_META_KEY = b"xdiff"
+
+
+def feasible_demos_of(table) -> list[str]:
+    """Human demos marked feasible in a chunk table's `feasible` column (the filtered method's D_H+)."""
+    demos = np.asarray(table.column("demo").to_pylist(), dtype=object)
+    human = np.asarray(table.column("embodiment").to_pylist()) == "human"
+    ok = np.asarray(table.column("feasible").to_pylist(), dtype=bool)
+    return sorted(set(demos[human & ok].tolist()))
+
 
 def concat_chunks(parts: Sequence[ChunkSet]) -> ChunkSet:
     if not parts:

@@ -1,12 +1,8 @@
 """Observation encoders: (B, n_obs_steps, *obs_shape) -> (B, output_dim) features.
 
-Both the policy and the embodiment classifier build their encoder with `build_encoder`, so a new
-encoder (the masked-image GroupNorm CNN of the segmentation issue) plugs in for both by calling
-
-    register_encoder("masked_image_cnn", factory)
-
-where `factory(obs_shape, n_obs_steps, cfg: EncoderConfig) -> nn.Module` returns a module with an
-integer `output_dim` attribute. Use nn.GroupNorm, not BatchNorm, so EMA weights stay valid.
+Both the policy and the embodiment classifier build their encoder with `build_encoder` from the static
+table `ENCODERS`: name -> factory(obs_shape, n_obs_steps, cfg: EncoderConfig) -> nn.Module with an integer
+`output_dim`. A new encoder is one more row. Use nn.GroupNorm, not BatchNorm, so EMA weights stay valid.
 """
 
 from __future__ import annotations
@@ -27,19 +23,6 @@ class ObservationEncoder(Protocol):
 
 
 EncoderFactory = Callable[[tuple[int, ...], int, EncoderConfig], nn.Module]
-_REGISTRY: dict[str, EncoderFactory] = {}
-IMAGE_ENCODERS: set[str] = set()
-
-
-def register_encoder(name: str, factory: EncoderFactory, *, image: bool = False) -> None:
-    """Make `name` available to EncoderConfig.name. `image=True` marks encoders for image states."""
-    _REGISTRY[name] = factory
-    if image:
-        IMAGE_ENCODERS.add(name)
-
-
-def registered_encoders() -> list[str]:
-    return sorted(_REGISTRY)
 
 
 class LowDimIdentityEncoder(nn.Module):
@@ -67,21 +50,30 @@ class LowDimMLPEncoder(nn.Module):
         return self.net(obs.flatten(1))
 
 
-register_encoder("lowdim_identity", lambda shape, n, cfg: LowDimIdentityEncoder(shape, n))
-register_encoder("lowdim_mlp", lambda shape, n, cfg: LowDimMLPEncoder(shape, n, list(cfg.hidden_dims),
-                                                                       cfg.output_dim))
+def _masked_image(proprio: bool) -> EncoderFactory:
+    def factory(shape, n, cfg: EncoderConfig) -> nn.Module:
+        from pipeline.learning.image_encoder import MaskedImageEncoder
+
+        return MaskedImageEncoder(shape, n, cfg.output_dim, int(cfg.kwargs.get("proprio_dim", 7)) if proprio else 0,
+                                  tuple(cfg.kwargs.get("widths", (32, 64, 128))))
+    return factory
+
+
+ENCODERS: dict[str, EncoderFactory] = {
+    "lowdim_identity": lambda shape, n, cfg: LowDimIdentityEncoder(shape, n),
+    "lowdim_mlp": lambda shape, n, cfg: LowDimMLPEncoder(shape, n, list(cfg.hidden_dims), cfg.output_dim),
+    # obs (C, H, W) masked images in [0, 1]; the proprio variant packs q_t in one extra plane.
+    "masked_image_cnn": _masked_image(proprio=False),
+    "masked_image_proprio_cnn": _masked_image(proprio=True),
+}
+IMAGE_ENCODERS = frozenset({"masked_image_cnn", "masked_image_proprio_cnn"})
+MASKED_IMAGE_ENCODER = "masked_image_cnn"  # the image-state method's encoder
 
 
 def build_encoder(obs_shape: tuple[int, ...], n_obs_steps: int, cfg: EncoderConfig) -> nn.Module:
-    if cfg.name not in _REGISTRY:
-        # The image encoders live with the perception stage and register on import.
-        import importlib
-
-        importlib.import_module("pipeline.perception.encoder")
-    if cfg.name not in _REGISTRY:
-        raise ValueError(f"unknown observation encoder {cfg.name!r}; registered: {registered_encoders()} "
-                         "(image encoders arrive with the segmentation stage via register_encoder)")
-    encoder = _REGISTRY[cfg.name](tuple(obs_shape), n_obs_steps, cfg)
+    if cfg.name not in ENCODERS:
+        raise ValueError(f"unknown observation encoder {cfg.name!r}; known: {sorted(ENCODERS)}")
+    encoder = ENCODERS[cfg.name](tuple(obs_shape), n_obs_steps, cfg)
     if not isinstance(getattr(encoder, "output_dim", None), int):
         raise TypeError(f"encoder {cfg.name!r} must expose an integer output_dim")
     return encoder

@@ -17,47 +17,10 @@ import torch
 
 from pipeline.errors import DataError
 from pipeline.io import atomic
-from pipeline.learning.classifier import PRIOR_DRAWS, ClassifierResult
+from pipeline.learning.classifier import ClassifierResult, grid_logit_blocks, per_k_accuracy  # noqa: F401
 from pipeline.learning.config import KStarConfig, to_dict
 from pipeline.learning.data import ChunkSet
 from pipeline.learning.noise import make_train_scheduler, noise_chunks
-
-
-def _grid_logits(result: ClassifierResult, chunks: ChunkSet, num_draws: int, seed: int, chunks_per_batch: int
-                 ) -> Iterator[tuple[slice, torch.Tensor, torch.Tensor]]:
-    """Yield (chunk slice, logits (C, K, draws), reference logit z_ref (C,)) block by block.
-
-    z_ref is 0 except for the state_prior_removed variant.
-    """
-    model, K = result.model, result.diffusion.num_train_timesteps
-    scheduler = make_train_scheduler(result.diffusion)
-    generator = torch.Generator().manual_seed(seed)
-    obs_all = result.normalizer.normalize_obs(chunks.obs)
-    act_all = result.normalizer.action.normalize(chunks.actions)
-    k_values = torch.arange(K)
-    horizon, adim = chunks.horizon, chunks.action_dim
-    with torch.inference_mode():
-        for start in range(0, len(chunks), chunks_per_batch):
-            sl = slice(start, min(start + chunks_per_batch, len(chunks)))
-            clean, obs = act_all[sl], obs_all[sl]
-            c = clean.shape[0]
-            rows = clean[:, None, None].expand(c, K, num_draws, horizon, adim).reshape(-1, horizon, adim)
-            ks = k_values[None, :, None].expand(c, K, num_draws).reshape(-1)
-            noise = torch.randn(rows.shape, generator=generator)
-            noisy = noise_chunks(scheduler, rows, ks, noise).view(c, K, num_draws, horizon, adim)
-            logits = model.grid_logits(noisy, k_values, obs)
-            z_ref = torch.zeros(c)
-            if model.variant == "state_prior_removed":
-                if model.prior_reference == "state_only":
-                    z_ref = model.state_only_logit(obs)
-                else:  # own logit on (almost) pure noise at k = K-1
-                    prior_rows = clean[:, None].expand(c, PRIOR_DRAWS, horizon, adim).reshape(-1, horizon, adim)
-                    prior_k = torch.full((prior_rows.shape[0],), K - 1, dtype=torch.long)
-                    prior_noisy = noise_chunks(scheduler, prior_rows, prior_k,
-                                               torch.randn(prior_rows.shape, generator=generator))
-                    z_ref = model.grid_logits(prior_noisy.view(c, 1, PRIOR_DRAWS, horizon, adim),
-                                              k_values[-1:], obs).mean(dim=(1, 2))
-            yield sl, logits, z_ref
 
 
 def probability_curves(result: ClassifierResult, chunks: ChunkSet, *, num_draws: int = 4, seed: int = 0,
@@ -69,7 +32,7 @@ def probability_curves(result: ClassifierResult, chunks: ChunkSet, *, num_draws:
     """
     n, K = len(chunks), result.diffusion.num_train_timesteps
     decision, raw = np.empty((n, K), np.float32), np.empty((n, K), np.float32)
-    for sl, logits, z_ref in _grid_logits(result, chunks, num_draws, seed, chunks_per_batch):
+    for sl, logits, z_ref in grid_logit_blocks(result, chunks, num_draws, seed, chunks_per_batch):
         raw[sl] = torch.sigmoid(logits).mean(-1).numpy()
         decision[sl] = torch.sigmoid(logits - z_ref[:, None, None]).mean(-1).numpy()
     return decision, raw
@@ -145,6 +108,18 @@ class KStarResult:
         curves = pd.DataFrame(self.curves, columns=[f"p_{k:03d}" for k in range(self.num_train_timesteps)])
         return pd.concat([table, curves], axis=1)
 
+    @classmethod
+    def from_frame(cls, frame: pd.DataFrame, variant: str = "", config: Optional[KStarConfig] = None) -> "KStarResult":
+        """Inverse of to_frame (the stored kstar_annotations table)."""
+        for col in ("demo", "frame", "kstar"):
+            if col not in frame.columns:
+                raise DataError("k* table column is missing", field=col)
+        curve_cols = sorted(c for c in frame.columns if c.startswith("p_"))
+        curves = frame[curve_cols].to_numpy(float)
+        kstar = frame["kstar"].to_numpy(np.int64)
+        return cls(frame["demo"].to_numpy(dtype=object), frame["frame"].to_numpy(np.int64), kstar, curves, curves,
+                   usable_fraction(kstar, len(curve_cols)), config or KStarConfig(), variant)
+
     def save(self, path) -> Path:
         """Parquet with one row per human chunk plus <path>.json with the usable fraction and config."""
         path = Path(path)
@@ -167,34 +142,3 @@ def annotate_kstar(result: ClassifierResult, chunks: ChunkSet, cfg: Optional[KSt
     ks = kstar_from_curves(curves, threshold=cfg.threshold, rule=cfg.rule, monotone_eps=cfg.monotone_eps)
     return KStarResult(human.demo.copy(), human.frame.copy(), ks, curves, raw, usable_fraction(ks, K), cfg,
                        result.config.variant)
-
-
-def per_k_accuracy(result: ClassifierResult, chunks: ChunkSet, *, num_draws: int = 2, seed: int = 1,
-                   chunks_per_batch: int = 32) -> dict[str, np.ndarray]:
-    """Held-out accuracy at each k (per draw, threshold 0.5), balanced over embodiments.
-
-    Keys: k, robot, human, balanced (the classifier's own logit) and, for state_prior_removed,
-    balanced_prior_removed (the decision logit z - z_ref).
-    """
-    K = result.diffusion.num_train_timesteps
-    is_robot = chunks.is_robot
-    correct = {name: torch.zeros(K) for name in ("robot", "human", "robot_adj", "human_adj")}
-    for sl, logits, z_ref in _grid_logits(result, chunks, num_draws, seed, chunks_per_batch):
-        label = is_robot[sl][:, None, None]
-        for suffix, z in (("", logits), ("_adj", logits - z_ref[:, None, None])):
-            right = (z >= 0) == label  # (C, K, D)
-            correct["robot" + suffix] += (right & label).float().mean(-1).sum(0)
-            correct["human" + suffix] += (right & ~label).float().mean(-1).sum(0)
-    n_robot, n_human = int(is_robot.sum()), int((~is_robot).sum())
-    if n_robot == 0 or n_human == 0:
-        raise DataError("per-k accuracy needs held-out chunks of both embodiments", field="embodiment")
-    out = {"k": np.arange(K)}
-    for suffix in ("", "_adj"):
-        robot_acc = (correct["robot" + suffix] / n_robot).numpy()
-        human_acc = (correct["human" + suffix] / n_human).numpy()
-        if suffix == "":
-            out["robot"], out["human"] = robot_acc, human_acc
-            out["balanced"] = 0.5 * (robot_acc + human_acc)
-        elif result.config.variant == "state_prior_removed":
-            out["balanced_prior_removed"] = 0.5 * (robot_acc + human_acc)
-    return out

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import warnings
 from typing import Optional, Union
 
@@ -10,7 +11,7 @@ import torch
 from torch import nn
 
 from pipeline.errors import DataError
-from pipeline.learning.config import TrainConfig
+from pipeline.learning.config import TrainConfig, from_dict
 from pipeline.learning.encoders import build_encoder
 from pipeline.learning.noise import make_inference_scheduler
 from pipeline.learning.normalizer import ChunkNormalizer
@@ -157,8 +158,67 @@ class DiffusionPolicy:
         start = self.n_obs_steps - 1
         return chunk[..., start:start + self.cfg.chunk.n_action_steps, :]
 
-    @classmethod
-    def load(cls, path, *, use_ema: bool = True) -> "DiffusionPolicy":
-        from pipeline.learning.training import load_policy
+    # --- the model artifact (pipeline.learning.artifact) ---------------------------------------------------
 
-        return load_policy(path, use_ema=use_ema)
+    def save(self, folder, *, metrics: Optional[dict] = None, extra: Optional[dict] = None):
+        """<folder>/config.json + model.pt (nets and normalizer in one state dict)."""
+        from pipeline.learning.artifact import save_artifact
+        from pipeline.learning.config import to_dict
+
+        config = {"format": POLICY_FORMAT, "train": to_dict(self.cfg), "obs_shape": list(self.obs_shape),
+                  "action_dim": self._action_dim, "stages": list(self.nets), "state_columns": self.state_columns,
+                  "action_columns": self.action_columns,
+                  "metrics": dict(metrics if metrics is not None else getattr(self, "metrics", {})),
+                  **(extra if extra is not None else getattr(self, "artifact_extra", {}))}
+        tensors = {"nets": {name: net.state_dict() for name, net in self.nets.items()},
+                   "normalizer": self.normalizer.state_dict()}
+        return save_artifact(folder, config, tensors)
+
+    @classmethod
+    def load(cls, folder) -> "DiffusionPolicy":
+        from pipeline.learning.artifact import load_artifact, module_state, subtree
+
+        config, tensors = load_artifact(folder, POLICY_FORMAT)
+        if not config.get("trained", True):
+            raise DataError(f"this policy was not trained: {config.get('reason')}", path=str(folder), field="trained")
+        cfg = from_dict(TrainConfig, config["train"])
+        obs_shape = tuple(int(v) for v in config["obs_shape"])
+        nets = {}
+        for name in config["stages"]:
+            net = DenoiserNet(obs_shape, int(config["action_dim"]), cfg)
+            net.load_state_dict(module_state(tensors, f"nets.{name}"))
+            nets[name] = net
+        policy = cls(nets, ChunkNormalizer.from_state_dict(subtree(tensors, "normalizer")), cfg, obs_shape,
+                     state_columns=config["state_columns"], action_columns=config["action_columns"])
+        policy.artifact_config = config
+        return policy
+
+
+POLICY_FORMAT = "xdiff-policy-2"
+
+
+class UntrainedPolicy:
+    """What a policy asset stores when its method cannot train on the task's data (e.g. the image method on
+    keypoint-only demos): a config.json saying why, no weights. `policy_trained` tells them apart."""
+
+    def __init__(self, method: str, reason: str) -> None:
+        self.method, self.reason = method, reason
+
+    def save(self, folder):
+        from pipeline.io.store import atomic_write
+        from upath import UPath
+
+        text = json.dumps({"format": POLICY_FORMAT, "trained": False, "method": self.method, "reason": self.reason})
+        atomic_write(UPath(folder) / "config.json", lambda fh: fh.write(text.encode()))
+        return folder
+
+
+def policy_trained(folder) -> tuple[bool, str]:
+    """(trained, reason) from a policy artifact's config.json."""
+    from upath import UPath
+
+    path = UPath(folder) / "config.json"
+    if not path.exists():
+        return False, "not materialized"
+    config = json.loads(path.read_text())
+    return bool(config.get("trained", True)), str(config.get("reason", ""))

@@ -33,7 +33,6 @@ from pipeline.io import atomic
 from pipeline.learning.config import TrainConfig, from_json, to_dict, to_json
 from pipeline.learning.data import ChunkSet
 from pipeline.learning.ema import EMA
-from pipeline.learning.encoders import IMAGE_ENCODERS
 from pipeline.learning.noise import make_train_scheduler, noise_chunks
 from pipeline.learning.normalizer import ChunkNormalizer
 from pipeline.learning.policy import DenoiserNet, DiffusionPolicy
@@ -126,9 +125,6 @@ def _select_training_chunks(chunks: ChunkSet, cfg: TrainConfig, kstar, feasible_
         raise DataError("pointpolicy needs a keypoint state: build chunks with ChunkConfig(state_kind='keypoints')",
                         field="state_kind")
     if method == "motiontracks":
-        if cfg.encoder.name not in IMAGE_ENCODERS:
-            raise ValueError(f"motiontracks needs an image encoder registered with register_encoder(..., image=True);"
-                             f" got {cfg.encoder.name!r}. It arrives with the segmentation issue.")
         if len(chunks.obs_shape) != 3:
             raise DataError(f"motiontracks needs image observations (C, H, W); got {chunks.obs_shape}", field="obs")
     if method in ("naive", "pointpolicy", "motiontracks"):
@@ -214,6 +210,21 @@ def load_policy(path, *, use_ema: bool = True) -> DiffusionPolicy:
         nets[name] = net
     return DiffusionPolicy(nets, ChunkNormalizer.from_state_dict(payload["normalizer"]), cfg, obs_shape,
                            state_columns=payload["state_columns"], action_columns=payload["action_columns"])
+
+
+def train_method(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible: Optional[dict] = None) -> TrainResult:
+    """Train one method of the method table from a task's chunks: the one call the `policy_<method>` assets and
+    the bench make. kstar: a KStarResult (needed by methods with needs_kstar); feasible: human demo -> the
+    feasibility replay's verdict (methods that train on feasible human demos only)."""
+    from pipeline.learning.methods import METHOD_TABLE
+
+    spec = METHOD_TABLE[cfg.method]
+    if spec.needs_kstar and kstar is None:
+        raise ValueError(f"{cfg.method} needs k* (a KStarResult from annotate_kstar)")
+    human = set(chunks.demos("human"))
+    return train_policy(chunks, cfg, kstar=kstar.kstar_for(chunks) if spec.needs_kstar else None,
+                        feasible_demos=sorted(d for d, ok in (feasible or {}).items() if ok and d in human)
+                        if spec.needs_feasible else None)
 
 
 def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_demos: Optional[Iterable[str]] = None,

@@ -4,8 +4,6 @@
     masks = segment({"cam0": rgb0, "cam1": rgb1}, seg)      # {camera: Segmentation}
     state = object_state(masks, rig)                        # triangulated object keypoints
     img = masked_image(masks["cam0"], (ee_pos, ee_quat), gripper_width, rig, "cam0")
-
-Importing this package registers the image encoders with the learning core.
 """
 
 from pipeline.perception.observations import (IMAGE_SIZE, ObjectState, ee_keypoints, mask_centroids, masked_image,
@@ -13,7 +11,6 @@ from pipeline.perception.observations import (IMAGE_SIZE, ObjectState, ee_keypoi
 from pipeline.perception.palette import TaskPalette, task_palette
 from pipeline.perception.segmentation import (ColorSegmenter, ColorSegmenterConfig, Segmentation, Segmenter,
                                               make_segmenter, segment)
-from pipeline.perception import encoder as _encoder  # noqa: F401  (registers the image encoders)
 
 __all__ = ["IMAGE_SIZE", "ObjectState", "ee_keypoints", "mask_centroids", "masked_image", "object_state",
            "TaskPalette", "task_palette", "ColorSegmenter", "ColorSegmenterConfig", "Segmentation", "Segmenter",

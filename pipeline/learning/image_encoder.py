@@ -1,6 +1,6 @@
 """Image encoders for the learning core (Diffusion Policy's ResNet-style CNN, with GroupNorm, no torchvision).
 
-Registered with pipeline.learning.encoders.register_encoder(..., image=True):
+Listed in pipeline.learning.encoders.ENCODERS (image encoders):
 - `masked_image_cnn`: obs (C, H, W) images in [0, 1] (the motiontracks baseline's image state).
 - `masked_image_proprio_cnn`: obs (C + 1, H, W): C image planes plus one plane whose first
   `proprio_dim` entries (row-major) hold the proprioceptive state q_t (see image_chunks.pack_proprio).
@@ -89,16 +89,3 @@ class MaskedImageEncoder(nn.Module):
             q = flat[:, self.channels].flatten(1)[:, :self.proprio_dim]
             feats = torch.cat([feats, self.proprio(q)], dim=-1)
         return feats.view(b, n * feats.shape[-1])
-
-
-def register() -> None:
-    from pipeline.learning.encoders import register_encoder
-
-    register_encoder("masked_image_cnn", lambda shape, n, cfg: MaskedImageEncoder(
-        shape, n, cfg.output_dim, 0, tuple(cfg.kwargs.get("widths", (32, 64, 128)))), image=True)
-    register_encoder("masked_image_proprio_cnn", lambda shape, n, cfg: MaskedImageEncoder(
-        shape, n, cfg.output_dim, int(cfg.kwargs.get("proprio_dim", 7)),
-        tuple(cfg.kwargs.get("widths", (32, 64, 128)))), image=True)
-
-
-register()

@@ -1,0 +1,200 @@
+"""One config tree for the whole path from raw files to a policy, with named presets.
+
+    cfg = load_config("main_job", {"policy.num_steps": 500})   # a preset plus dotted overrides
+    cfg.retarget, cfg.chunk, cfg.policy ...                       # each stage reads its own part
+
+The asset graph (`assets_defs`, preset from `XDIFF_PRESET`), `make demo` (`main_job`) and
+`xdiff bench paper` (`paper`) all start from a preset here, so there is one set of names and
+defaults. Every stage's cache key -- a Dagster `code_version`, a bench cache file name -- is
+`stage_version(stage, cfg)`: a hash of the sub-configs the stage reads plus its code revision
+in `CODE_REVISIONS`. A config change therefore re-runs exactly the stages that read it; only a
+change of a stage's *code* needs its revision bumped here.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+from pipeline.geometry.calibration import CalibrationConfig
+from pipeline.geometry.feasibility import FeasibilityConfig
+from pipeline.geometry.keypoints import IngestConfig
+from pipeline.geometry.retarget import RetargetConfig, RobotConfig
+from pipeline.geometry.triangulation import TriangulationConfig
+from pipeline.learning.config import (ChunkConfig, ClassifierConfig, DiffusionConfig, KStarConfig, OptimConfig,
+                                      TrainConfig, UNetConfig)
+
+
+@dataclass(frozen=True)
+class QualityConfig:
+    """Per-demo data-quality rules: a demo failing an `error` rule never reaches training."""
+    min_keypoint_coverage: float = 0.5  # share of frames with a detected hand, in the worst camera
+    max_non_finite: float = 0.25  # share of frames without a pose
+    max_ee_speed_m_s: float = 2.0  # faster than a Panda's TCP can move: a tracking or retargeting glitch
+    min_object_visibility: float = 0.5  # warn: every task object triangulated in this share of frames
+    min_feasible_rate: float = 0.1  # warn (per task): share of replayed human demos that are feasible
+    min_classifier_accuracy: float = 0.6  # held-out balanced accuracy over the low-noise quarter of k
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    stored_image_size: int = 96  # masked images stored per demo (pipeline.perception.observations.IMAGE_SIZE)
+    policy_image_size: int = 48  # what the image-state policy sees (resized from the stored ones)
+
+
+@dataclass
+class ImagePolicyConfig:
+    """The image-state method (motiontracks): its own budget, the CNN it needs."""
+    num_steps: int = 6000
+    batch_size: int = 64
+    encoder_widths: list[int] = field(default_factory=lambda: [16, 32, 64])
+
+
+@dataclass
+class EvaluationConfig:
+    rollouts: int = 20  # per policy, from the bench's seeded wide-distribution initial states
+    videos: int = 1  # rollouts per policy saved as video + frame strip
+    timeout_factor: float = 1.4
+    bench_seed: int = 7  # evaluation initial states; fixed once, never tuned toward a method
+    methods: list[str] = field(default_factory=list)  # empty: every method of the method table
+
+
+@dataclass
+class RunConfig:
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
+    ingest: IngestConfig = field(default_factory=IngestConfig)
+    triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
+    retarget: RetargetConfig = field(default_factory=RetargetConfig)
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    feasibility: FeasibilityConfig = field(default_factory=FeasibilityConfig)
+    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
+    quality: QualityConfig = field(default_factory=QualityConfig)
+    chunk: ChunkConfig = field(default_factory=ChunkConfig)
+    classifier: ClassifierConfig = field(default_factory=ClassifierConfig)
+    kstar: KStarConfig = field(default_factory=KStarConfig)
+    # The policy recipe every method starts from (method, chunk and seed are set per asset / bench job).
+    policy: TrainConfig = field(default_factory=TrainConfig)
+    image_policy: ImagePolicyConfig = field(default_factory=ImagePolicyConfig)
+    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    torch_threads: int = 0  # 0: the CPU count
+
+    def train_config(self, method: str, seed: int | None = None) -> TrainConfig:
+        """The TrainConfig of one method: the policy recipe with this run's chunking and diffusion."""
+        from pipeline.learning.methods import METHOD_TABLE
+
+        spec = METHOD_TABLE[method]
+        cfg = copy.deepcopy(self.policy)
+        cfg.method = method
+        cfg.chunk = dataclasses.replace(self.chunk, state_kind=spec.state_kind)
+        if seed is not None:
+            cfg.seed = int(seed)
+        if spec.state_kind == "image":
+            from pipeline.learning.config import EncoderConfig
+            from pipeline.learning.encoders import MASKED_IMAGE_ENCODER
+
+            cfg.num_steps, cfg.batch_size = self.image_policy.num_steps, self.image_policy.batch_size
+            cfg.encoder = EncoderConfig(name=MASKED_IMAGE_ENCODER, output_dim=64,
+                                        kwargs={"widths": list(self.image_policy.encoder_widths)})
+        return cfg
+
+
+# --- presets --------------------------------------------------------------------------------------------------
+
+def _paper() -> RunConfig:
+    """The paper bench's validated CPU budget (docs/evaluation.md "Budget": 1500 policy steps left a robot-only
+    push_plate policy at 0/5 on its own training distribution, 6000 steps at 5/6)."""
+    return RunConfig(
+        classifier=ClassifierConfig(num_steps=1500, batch_size=256, progress=False),
+        policy=TrainConfig(num_steps=6000, batch_size=64, progress=False, unet=UNetConfig(down_dims=[32, 64, 128]),
+                           optim=OptimConfig(lr=1e-3, warmup_steps=200)),
+        torch_threads=1)
+
+
+def _main_job() -> RunConfig:
+    """Sized so the whole main job fits in 15 minutes on 2 cores. 250 policy steps at lr 1e-4 (500-step warm-up)
+    left losses near 1, so the short run uses lr 1e-3 with a 25-step warm-up."""
+    cfg = _paper()
+    cfg.classifier = ClassifierConfig(num_steps=400, batch_size=64, hidden_dims=[128, 128], progress=False)
+    cfg.policy = TrainConfig(num_steps=250, batch_size=64, progress=False, unet=UNetConfig(down_dims=[32, 64, 128]),
+                             optim=OptimConfig(lr=1e-3, warmup_steps=25))
+    cfg.image_policy = ImagePolicyConfig(num_steps=60, batch_size=16)
+    cfg.evaluation = EvaluationConfig(rollouts=3, videos=1)
+    cfg.torch_threads = 0
+    return cfg
+
+
+def _ci() -> RunConfig:
+    """Seconds per stage: for tests of the wiring, never for results."""
+    cfg = _main_job()
+    cfg.classifier = ClassifierConfig(num_steps=60, batch_size=32, hidden_dims=[32, 32], progress=False)
+    cfg.policy = TrainConfig(num_steps=30, batch_size=16, progress=False, unet=UNetConfig(down_dims=[16, 32]),
+                             optim=OptimConfig(lr=1e-3, warmup_steps=5))
+    cfg.image_policy = ImagePolicyConfig(num_steps=4, batch_size=4, encoder_widths=[4, 8])
+    cfg.evaluation = EvaluationConfig(rollouts=1, videos=0)
+    cfg.kstar = KStarConfig(num_draws=1)
+    return cfg
+
+
+PRESETS = {"paper": _paper, "main_job": _main_job, "ci": _ci}
+
+
+def load_config(preset: str = "paper", overrides: Mapping[str, Any] | None = None) -> RunConfig:
+    """A preset with dotted overrides, e.g. {"policy.num_steps": 100, "classifier.batch_size": 64}."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; expected one of {sorted(PRESETS)}")
+    cfg = PRESETS[preset]()
+    for dotted, value in (overrides or {}).items():
+        cfg = _override(cfg, dotted.split("."), value, dotted)
+    return cfg
+
+
+def _override(node: Any, path: list[str], value: Any, dotted: str) -> Any:
+    if not dataclasses.is_dataclass(node) or path[0] not in {f.name for f in dataclasses.fields(node)}:
+        raise ValueError(f"config has no field {dotted!r}")
+    current = getattr(node, path[0])
+    new = value if len(path) == 1 else _override(current, path[1:], value, dotted)
+    if isinstance(current, tuple) and isinstance(new, list):
+        new = tuple(new)
+    return dataclasses.replace(node, **{path[0]: new})
+
+
+def as_dict(cfg: Any) -> Any:
+    return dataclasses.asdict(cfg) if dataclasses.is_dataclass(cfg) else cfg
+
+
+# --- versions -------------------------------------------------------------------------------------------------
+
+# Bump a stage's revision when its *code* changes what it outputs (config changes are hashed).
+CODE_REVISIONS = {
+    "camera_rig": 1, "keypoints_2d": 1, "keypoints_3d": 1, "retargeted_trajectory": 2, "feasibility_replay": 1,
+    "robot_trajectory": 1, "object_state": 1, "demo_verdict": 1, "training_chunks": 3, "embodiment_classifier": 2,
+    "kstar_annotations": 1, "policy": 3, "evaluation": 1, "report": 1,
+}
+# The sub-configs each stage reads (policy_<method> assets read the method's TrainConfig too).
+STAGE_CONFIG = {
+    "camera_rig": ("calibration",), "keypoints_2d": ("ingest", "quality"), "keypoints_3d": ("triangulation",),
+    "retargeted_trajectory": ("retarget", "quality"), "feasibility_replay": ("feasibility",),
+    "robot_trajectory": ("robot", "quality"), "object_state": ("perception", "quality"), "demo_verdict": ("quality",),
+    "training_chunks": ("chunk", "quality"), "embodiment_classifier": ("classifier", "quality"),
+    "kstar_annotations": ("kstar",), "policy": ("image_policy",), "evaluation": ("evaluation",), "report": (),
+}
+
+
+def config_hash(*parts: Any) -> str:
+    blob = json.dumps([as_dict(p) for p in parts], sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:10]
+
+
+def stage_version(stage: str, cfg: RunConfig, method: str | None = None) -> str:
+    """`<stage>-r<code revision>-<hash of the sub-configs it reads>`: a Dagster code_version / bench cache key."""
+    parts = [getattr(cfg, name) for name in STAGE_CONFIG[stage]]
+    if method is not None:
+        train = as_dict(cfg.train_config(method))
+        for key in ("progress", "log_every", "checkpoint_every", "num_threads", "seed"):
+            train.pop(key)
+        parts.append(train)
+    return f"{stage}-r{CODE_REVISIONS[stage]}-{config_hash(*parts)}"

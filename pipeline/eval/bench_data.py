@@ -1,0 +1,181 @@
+"""Per-task bench data on the product's own path: generate (cached), then every demo through pipeline.process
+into an output store with the asset graph's layout, then the fan-in (pipeline.learning.dataset).
+
+Cache layout (BenchConfig.cache_dir / <task>):
+    gen/raw, gen/truth, gen/DONE.json   pipeline.sim.generate output (robot demos narrow, human demos wide)
+    outputs/                            an OutputStore: camera_rig/, retargeted_trajectory/, robot_trajectory/,
+                                        object_state/, observations/, feasibility_replay/, human_verdict/, ...
+    outputs/bench_stamps/<demo>.json    raw content hash + per-demo stage versions of the stored outputs
+
+A demo is reprocessed only when its raw bytes or a per-demo stage's version (code revision + config) change,
+so the bench shares the asset graph's per-demo caching rule. From truth/ only feasibility.json is read, and
+only for the report's classifier figure.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+from pipeline.config import RunConfig, config_hash, stage_version
+from pipeline.errors import DataError
+from pipeline.geometry.rig import Rig, rig_from_json
+from pipeline.io import atomic
+from pipeline.io.folder_hash import content_hash
+from pipeline.io.layout import demo_dir, list_demos, truth_dir
+from pipeline.io.store import OutputStore
+from pipeline.learning.data import ChunkSet
+from pipeline.learning.dataset import (FEASIBILITY_ASSET, OBJECT_STATE_ASSET, TRAJECTORY_ASSET, VERDICT_ASSET,
+                                       TaskChunks, observations_asset, stored_images, task_chunks_from_store)
+
+CALIBRATION_SESSION = "calib_000"
+SIM_VERSION = 2  # bump when the simulator's demos change (the generated cache is then rebuilt)
+PER_DEMO_STAGES = ("keypoints_2d", "keypoints_3d", "retargeted_trajectory", "feasibility_replay", "robot_trajectory",
+                   "object_state", "demo_verdict")
+
+
+def per_demo_version(cfg: RunConfig) -> str:
+    return config_hash([stage_version(s, cfg) for s in ("camera_rig", *PER_DEMO_STAGES)])
+
+
+@dataclass
+class TaskData:
+    task: str
+    rig: Rig
+    folder: Path
+    store: OutputStore
+    raw: Path
+    chunk_cfg: object
+    demos: dict  # demo id -> embodiment, feasible_pred, feasible_true, strategy (truth: report only)
+    excluded: dict = field(default_factory=dict)  # demo -> why it is not trained on (processing errors included)
+    _tables: dict = field(default_factory=dict)
+
+    def task_chunks(self, state_kind: str = "lowdim") -> TaskChunks:
+        """The fan-in of the asset graph (pipeline.learning.dataset) over the stored per-demo outputs."""
+        if state_kind not in self._tables:
+            kind = "keypoints" if state_kind == "keypoints" else "lowdim"
+            humans = [d for d, v in self.demos.items() if v["embodiment"] == "human"]
+            robots = [d for d, v in self.demos.items() if v["embodiment"] == "robot"]
+            self._tables[state_kind] = task_chunks_from_store(self.store, self.raw, self.task, humans, robots,
+                                                              dataclasses.replace(self.chunk_cfg, state_kind=kind))
+        return self._tables[state_kind]
+
+    def chunks(self, state_kind: str, image_size: int = 48) -> ChunkSet:
+        if state_kind != "image":
+            return self.task_chunks(state_kind).chunks
+        from pipeline.perception.image_chunks import image_chunks_like
+
+        low = self.task_chunks("lowdim").chunks
+        images, _ = stored_images(self.store, low, image_size)
+        return image_chunks_like(low.select_demos(images), images)
+
+    @property
+    def feasible(self) -> dict[str, bool]:
+        return self.task_chunks("lowdim").feasible
+
+
+def _generate(task: str, folder: Path, robot_demos: int, human_demos: int, seed: int, workers: int,
+              progress: bool) -> None:
+    from pipeline.sim.generate import GenerateConfig, generate
+
+    marker = folder / "gen" / "DONE.json"
+    want = {"task": task, "robot_demos": robot_demos, "human_demos": human_demos, "seed": seed, "sim": SIM_VERSION}
+    if marker.is_file() and json.loads(marker.read_text()) == want:
+        return
+    # Demos are deterministic per (seed, task, index): a cache from the same seed and sim version only
+    # needs the missing indices (e.g. going from 20 to 100 human demos).
+    old = json.loads(marker.read_text()) if marker.is_file() else {}
+    same_source = all(old.get(k) == want[k] for k in ("task", "seed", "sim"))
+    generate(GenerateConfig(task=task, robot_demos=robot_demos, human_demos=human_demos, seed=seed,
+                            out=folder / "gen", overwrite=True, workers=workers, render_video=True,
+                            truth_masks=False, skip_existing=same_source),
+             progress=progress)
+    atomic.write_json(marker, want)
+
+
+def _store_demo(store: OutputStore, result) -> None:
+    """Write one DemoResult in the asset graph's layout."""
+    demo, kind = result.meta.demo_id, result.meta.embodiment
+    store.write_table(TRAJECTORY_ASSET[kind], demo, result.trajectory)
+    if result.object_state is not None:
+        store.write_table(OBJECT_STATE_ASSET[kind], demo, result.object_state)
+        store.write_table(observations_asset(kind), demo, result.observations)
+    if result.feasibility is not None:
+        store.write_table(FEASIBILITY_ASSET, demo, result.feasibility)
+    store.write_table(VERDICT_ASSET[kind], demo, result.verdict)
+
+
+def _process_demo(job: tuple) -> tuple[str, Optional[str]]:
+    """One demo through pipeline.process into the store (a pool worker): (demo, error or None)."""
+    from pipeline import process
+
+    raw, store_root, kind, demo, rig_json, cfg, stamp = job
+    store = OutputStore(store_root)
+    rig = rig_from_json(rig_json)
+    raw_hash = content_hash(demo_dir(raw, kind, demo))
+    stamp_path = store.asset_path("bench_stamps", demo, ".json")
+    want = {"raw_hash": raw_hash, "version": stamp}
+    if stamp_path.exists() and json.loads(stamp_path.read_text()) == want:
+        return demo, None
+    try:
+        fn = process.process_human_demo if kind == "human" else process.process_robot_demo
+        _store_demo(store, fn(raw, demo, rig, cfg, raw_hash=raw_hash))
+    except DataError as exc:  # the asset graph's step would fail the same way: the demo has no verdict
+        return demo, str(exc)
+    store.write_json("bench_stamps", demo, want)
+    return demo, None
+
+
+def prepare_task_data(task: str, cache_dir, cfg: RunConfig, *, robot_demos: int = 5, human_demos: int = 100,
+                      seed: int = 0, workers: int = 0, progress: bool = True, log=print) -> TaskData:
+    """Generate (cached) and process one task's demos through pipeline.process into the task's output store.
+
+    workers: processes for generation and for the per-demo pass (0: the CPU count, at most 4).
+    """
+    from pipeline import process
+    from pipeline.sim.generate import demo_name
+
+    folder = Path(cache_dir) / task
+    _generate(task, folder, robot_demos, human_demos, seed, workers, progress)
+    raw, truth = folder / "gen" / "raw", folder / "gen" / "truth"
+    store = OutputStore(folder / "outputs")
+    if store.exists("camera_rig", CALIBRATION_SESSION, ".json") and \
+            store.read_json("camera_rig", CALIBRATION_SESSION).get("_version") == stage_version("camera_rig", cfg):
+        rig = rig_from_json(store.read_json("camera_rig", CALIBRATION_SESSION))
+    else:
+        result, _ = process.calibrate(raw, CALIBRATION_SESSION, cfg)
+        rig = result.rig
+        store.write_json("camera_rig", CALIBRATION_SESSION, {**rig.to_json(), "_version": stage_version("camera_rig", cfg)})
+    wanted = {demo_name(task, "robot", i) for i in range(robot_demos)} | \
+        {demo_name(task, "human", i) for i in range(human_demos)}
+    stamp = per_demo_version(cfg)
+    jobs = [(raw, str(store.root), kind, demo, rig.to_json(), cfg, stamp)
+            for kind in ("robot", "human") for demo in list_demos(raw, kind) if demo in wanted]
+    n_workers = min(int(workers) or min(os.cpu_count() or 1, 4), len(jobs))
+    if n_workers <= 1:
+        outputs = [_process_demo(job) for job in jobs]
+    else:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(n_workers) as pool:
+            outputs = pool.map(_process_demo, jobs)
+    data = TaskData(task, rig, folder, store, raw, cfg.chunk, {})
+    for (_, _, kind, demo, *_), (_, error) in zip(jobs, outputs):
+        if error:
+            log(f"[{task}] {demo}: not processed: {error}")
+            data.excluded[demo] = error
+            continue
+        info = {"embodiment": kind, "feasible_pred": kind == "robot", "feasible_true": True, "strategy": "expert"}
+        if kind == "human":
+            verdict = store.read_frame(VERDICT_ASSET["human"], demo)
+            truth_feas = json.loads((truth_dir(truth, "human", demo) / "feasibility.json").read_text())
+            info.update(feasible_pred=bool(verdict["feasible"].iloc[0]), feasible_true=bool(truth_feas["feasible"]),
+                        strategy=truth_feas.get("strategy"), failure_true=truth_feas.get("failure_reason"))
+        data.demos[demo] = info
+    data.excluded.update(data.task_chunks("lowdim").excluded)
+    return data
+
