@@ -8,43 +8,59 @@ import dagster as dg
 import pytest
 
 from assets_defs import automation
-from assets_defs.definitions import defs, graph
+from assets_defs.definitions import ASSETS, defs
 from assets_defs.raw import DATA_VERSION_TAG
-from assets_defs.storage import RawData
+from assets_defs.resources import RawData
+from pipeline.learning.methods import METHOD_TABLE
 
 PER_DEMO = {"camera_rig": "calibration_sessions", "keypoints_2d": "human_demos", "keypoints_3d": "human_demos",
             "retargeted_trajectory": "human_demos", "feasibility_replay": "human_demos",
-            "robot_trajectory": "robot_demos", "object_state": "human_demos", "robot_object_state": "robot_demos"}
-FAN_IN = ["training_chunks", "embodiment_classifier", "kstar_annotations", "policy_robot_only", "policy_naive",
-          "policy_filtered", "policy_xdiffusion", "policy_demodiffusion",
-          "training_chunks_keypoints", "policy_pointpolicy", "policy_motiontracks"]
-FAN_IN = [a for a in FAN_IN if a not in graph.missing]  # pointpolicy waits for keypoint_state to work
+            "human_verdict": "human_demos", "robot_trajectory": "robot_demos", "object_state": "human_demos",
+            "robot_object_state": "robot_demos", "robot_verdict": "robot_demos"}
+# Every asset the method table implies, with no filtering.
+FAN_IN = ["training_chunks", "embodiment_classifier", "kstar_annotations", "training_chunks_keypoints",
+          *(f"policy_{m}" for m in METHOD_TABLE), "evaluation"]
 
 
 def test_definitions_load_with_partitions_code_versions_and_checks():
     asset_graph = defs.resolve_asset_graph()
     keys = {k.to_user_string() for k in asset_graph.get_all_asset_keys()}
-    assert set(PER_DEMO) | set(FAN_IN) | {"raw_calibration", "raw_human_demo", "raw_robot_demo"} <= keys
+    assert set(PER_DEMO) | set(FAN_IN) | {"raw_calibration", "raw_human_demo", "raw_robot_demo", "report"} <= keys
     for name in [*PER_DEMO, *FAN_IN]:
         node = asset_graph.get(dg.AssetKey(name))
         assert node.code_version, name
         partitions = node.partitions_def
         assert isinstance(partitions, dg.DynamicPartitionsDefinition), name
         assert partitions.name == PER_DEMO.get(name, "tasks"), name  # fan-in: one partition per task
-    checks = {(c.asset_key.to_user_string(), c.name): c for a in graph.assets for c in a.check_specs}
-    for asset, check in [("camera_rig", "calibration_error"), ("keypoints_2d", "keypoint_coverage"),
-                         ("retargeted_trajectory", "trajectory_jumps"), ("robot_trajectory", "trajectory_jumps"),
-                         ("embodiment_classifier", "classifier_heldout_accuracy"),
+    checks = {(c.asset_key.to_user_string(), c.name): c for a in ASSETS for c in a.check_specs}
+    # A bad rig or classifier stops its task; a per-demo check is data (the demo's verdict row), never a red run.
+    for asset, check in [("camera_rig", "calibration_error"), ("embodiment_classifier", "classifier_heldout_accuracy"),
                          ("kstar_annotations", "kstar_distribution")]:
         assert checks[(asset, check)].blocking, (asset, check)
-    assert not checks[("training_chunks", "feasibility_rate")].blocking
-    assert not checks[("object_state", "object_visibility")].blocking
-    assert not checks[("robot_object_state", "object_visibility")].blocking
-    assert not checks[("policy_motiontracks", "image_observations")].blocking
-    for job in ("calibration_job", "human_demo_job", "robot_demo_job", "training_job", "evaluation_job"):
+    for asset, check in [("keypoints_2d", "keypoint_coverage"), ("retargeted_trajectory", "trajectory_jumps"),
+                         ("robot_trajectory", "trajectory_jumps"), ("training_chunks", "feasibility_rate"),
+                         ("object_state", "object_visibility"), ("robot_object_state", "object_visibility")]:
+        assert not checks[(asset, check)].blocking, (asset, check)
+    for job in ("calibration_job", "human_demo_job", "robot_demo_job", "training_job", "evaluation_job", "report_job"):
         defs.resolve_job_def(job)
     assert defs.resolve_sensor_def("raw_data_sensor")
     assert defs.resolve_schedule_def("retrain_schedule").cron_schedule == automation.RETRAIN_CRON
+
+
+def test_code_versions_follow_the_config_hash():
+    from pipeline.config import load_config, stage_version
+
+    main, paper = load_config("main_job"), load_config("paper")
+    # Per-demo stages read the same sub-configs in both presets; the policies' budgets differ.
+    assert stage_version("retargeted_trajectory", main) == stage_version("retargeted_trajectory", paper)
+    assert stage_version("policy", main, "naive") != stage_version("policy", paper, "naive")
+    changed = load_config("main_job", {"retarget.close_below_m": 0.06})
+    assert stage_version("retargeted_trajectory", changed) != stage_version("retargeted_trajectory", main)
+    assert stage_version("keypoints_3d", changed) == stage_version("keypoints_3d", main)
+    node = defs.resolve_asset_graph().get(dg.AssetKey("retargeted_trajectory"))
+    assert node.code_version == stage_version("retargeted_trajectory", main)  # the definitions' preset
+    with pytest.raises(ValueError, match="no field"):
+        load_config("main_job", {"policy.no_such_field": 1})
 
 
 def test_lineage_human_chain_and_fan_in():
@@ -57,40 +73,22 @@ def test_lineage_human_chain_and_fan_in():
     assert parents("robot_trajectory") == {"raw_robot_demo"}
     assert parents("object_state") == {"raw_human_demo", "camera_rig", "retargeted_trajectory"}
     assert parents("robot_object_state") == {"raw_robot_demo", "camera_rig", "robot_trajectory"}
-    assert parents("training_chunks") == {"retargeted_trajectory", "feasibility_replay", "robot_trajectory",
-                                          "object_state", "robot_object_state"}
+    assert parents("human_verdict") == {"keypoints_2d", "retargeted_trajectory", "feasibility_replay", "object_state"}
+    assert parents("training_chunks") == {"human_verdict", "robot_verdict", "retargeted_trajectory",
+                                          "feasibility_replay", "robot_trajectory", "object_state",
+                                          "robot_object_state"}
     assert parents("policy_xdiffusion") == {"training_chunks", "kstar_annotations"}
-    if "policy_pointpolicy" not in graph.missing:
-        assert parents("policy_pointpolicy") == {"training_chunks_keypoints"}
+    assert parents("policy_pointpolicy") == {"training_chunks_keypoints"}
     assert parents("policy_motiontracks") == {"training_chunks"}
-    assert "policy_motiontracks" not in graph.missing
 
 
-def test_main_job_training_budget():
-    from assets_defs.main_job import MAIN_JOB_TRAINING
-    from assets_defs.settings import TrainingSettings
+def test_pipeline_library_imports_no_dagster():
+    import subprocess
+    import sys
 
-    settings = TrainingSettings(**MAIN_JOB_TRAINING)  # every key is a real setting
-    assert settings.policy_lr == 1e-3 and 0 < settings.policy_warmup_steps < settings.policy_steps <= 500
-    assert settings.image_policy_steps <= settings.policy_steps and settings.image_batch_size <= settings.batch_size
-    full = TrainingSettings()  # the UI default: the paper bench's validated budget (docs/evaluation.md)
-    assert full.policy_steps == 6000 and full.policy_lr == 1e-3 and full.policy_steps > 10 * settings.policy_steps
-
-
-def test_stage_import_records_why_an_asset_is_missing():
-    from assets_defs.stages import human
-
-    try:
-        assert human._stage_import("probe_a", "pipeline.no_such_module", "x") is None
-        assert "no_such_module" in human.MISSING["probe_a"]
-        assert human._stage_import("probe_b", "pipeline.schema", "Q_COLUMNS", needs="probe_a") is None
-        assert human.MISSING["probe_b"] == "needs probe_a"
-        assert human._stage_import("probe_c", "pipeline.schema", "NOT_A_NAME") is None
-        (cols,) = human._stage_import("probe_d", "pipeline.schema", "Q_COLUMNS")
-        assert len(cols) == 7 and "probe_d" not in human.MISSING
-    finally:
-        for key in ("probe_a", "probe_b", "probe_c", "probe_d"):
-            human.MISSING.pop(key, None)
+    code = ("import sys, pipeline.process, pipeline.learning.dataset, pipeline.eval.bench, pipeline.cli; "
+            "sys.exit(any(m == 'dagster' or m.startswith('dagster.') for m in sys.modules))")
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
 
 
 def _raw_tree(root):
@@ -107,7 +105,7 @@ def _raw_tree(root):
 
 
 def _tick(instance, root, cursor):
-    result = automation.evaluate_raw_sensor(instance, root, cursor, list(graph.jobs), settle_seconds=0)
+    result = automation.evaluate_raw_sensor(instance, root, cursor, [k.job_name for k in __import__('assets_defs.raw', fromlist=['RAW_KINDS']).RAW_KINDS], settle_seconds=0)
     for request in result.dynamic_partitions_requests:  # what the daemon does with them
         instance.add_dynamic_partitions(request.partitions_def_name, list(request.partition_keys))
     for event in result.asset_events:
@@ -179,15 +177,15 @@ def test_retrain_schedule_fires_only_after_new_demo_outputs():
                                                                     repository_def=defs.get_repository_def()))
 
         assert evaluate().skip_message and not evaluate().run_requests
-        instance.report_runless_asset_event(dg.AssetMaterialization("robot_trajectory", partition="r-0"))
+        instance.report_runless_asset_event(dg.AssetMaterialization("robot_verdict", partition="r-0"))
         fired = evaluate().run_requests
         assert sorted(r.partition_key for r in fired) == ["push_plate", "stack_cups"]
         assert all(r.tags["xdiff/new_demo_outputs"] == "1" for r in fired)
         for task in ("push_plate", "stack_cups"):
             instance.report_runless_asset_event(dg.AssetMaterialization("training_chunks", partition=task))
         assert not evaluate().run_requests  # trained since: nothing new
-        instance.report_runless_asset_event(dg.AssetMaterialization("robot_trajectory", partition="r-0"))
-        instance.report_runless_asset_event(dg.AssetMaterialization("robot_trajectory", partition="r-1"))
+        instance.report_runless_asset_event(dg.AssetMaterialization("robot_verdict", partition="r-0"))
+        instance.report_runless_asset_event(dg.AssetMaterialization("robot_verdict", partition="r-1"))
         instance.report_runless_asset_event(dg.AssetMaterialization("training_chunks", partition="stack_cups"))
         second = evaluate().run_requests
         assert [(r.partition_key, r.tags["xdiff/new_demo_outputs"]) for r in second] == [("push_plate", "2")]

@@ -12,8 +12,7 @@ import pandas as pd  # noqa: E402
 
 from assets_defs.stages.perception import robot_object_state  # noqa: E402
 from assets_defs.stages.robot import robot_trajectory  # noqa: E402
-from assets_defs.stages.training import _join_objects, _object_columns  # noqa: E402
-from assets_defs.storage import OutputStore, ParquetJsonIOManager, RawData  # noqa: E402
+from assets_defs.resources import ModelIOManager, ParquetJsonIOManager, RawData, Settings, Store  # noqa: E402
 
 TASK = "push_plate"
 
@@ -30,8 +29,8 @@ def test_robot_object_state_from_video_and_join(tmp_path):
     instance.add_dynamic_partitions("robot_demos", [demo])
     result = dg.materialize(
         [robot_trajectory, robot_object_state], partition_key=demo, instance=instance,
-        resources={"raw": RawData(root=str(tmp_path / "raw")), "store": OutputStore(base_path=str(out)),
-                   "io_manager": ParquetJsonIOManager(base_path=str(out))})
+        resources={"raw": RawData(root=str(tmp_path / "raw")), "store": Store(base_path=str(out)),
+                   "io_manager": ParquetJsonIOManager(base_path=str(out)), "settings": Settings(preset="ci")})
     assert result.success
     state = pd.read_parquet(out / "robot_object_state" / f"{demo}.parquet")
     assert len(state) == 3 and list(state["frame"]) == [0, 1, 2]
@@ -44,18 +43,19 @@ def test_robot_object_state_from_video_and_join(tmp_path):
     checks = {c.check_name: c for c in result.get_asset_check_evaluations()}
     assert "worst_object_visibility" in checks["object_visibility"].metadata
 
-    store = OutputStore(base_path=str(out))
-    cols = _object_columns(store, {"robot_trajectory": [demo]})
-    measured = {c[: -len("_valid")] for c in state.columns if c.endswith("_valid") and state[c].any()}
-    assert cols == sorted(f"{b}_{a}" for b in measured for a in "xyz")
+    # The fan-in: a demo without object state (no video) is left out of a task that has object state, never the
+    # task's objects.
+    from pipeline.learning.config import ChunkConfig
+    from pipeline.learning.dataset import DemoOutputs, assemble_task_chunks
+
     traj = pd.read_parquet(out / "robot_trajectory" / f"{demo}.parquet")
-    joined = _join_objects(traj, store, "robot_trajectory", demo, cols)
-    assert len(joined) == len(traj) and set(cols) <= set(joined.columns)
-    # One demo of the task without object state (no video): no object columns for the task at all.
-    pd.DataFrame({"demo": pd.Series([], dtype=str), "frame": pd.Series([], dtype="int32")}).to_parquet(
-        out / "robot_object_state" / "novideo.parquet")
-    assert _object_columns(store, {"robot_trajectory": [demo, "novideo"]}) == []
-    assert _object_columns(store, {"robot_trajectory": [demo], "retargeted_trajectory": ["not-there"]}) == []
+    measured = {c[: -len("_valid")] for c in state.columns if c.endswith("_valid") and state[c].any()}
+    usable = {"usable": True, "reason": "", "raw_hash": "h", "feasible": True}
+    task = assemble_task_chunks(TASK, [DemoOutputs(demo, "robot", usable, traj, state),
+                                       DemoOutputs("novideo", "robot", usable, traj.assign(demo="novideo"), None)],
+                                ChunkConfig(horizon=2, n_obs_steps=1, n_action_steps=1))
+    assert task.object_columns == sorted(f"{b}_{a}" for b in measured for a in "xyz")
+    assert task.excluded == {"novideo": "no object state (no video)"} and task.demos == [demo]
 
 
 def test_report_from_stored_evaluations(tmp_path):
@@ -76,7 +76,7 @@ def test_report_from_stored_evaluations(tmp_path):
     instance = dg.DagsterInstance.ephemeral()
     instance.add_dynamic_partitions("tasks", [TASK])
     result = dg.materialize([report], instance=instance,
-                            resources={"store": OutputStore(base_path=str(out)),
+                            resources={"store": Store(base_path=str(out)),
                                        "io_manager": ParquetJsonIOManager(base_path=str(out))})
     assert result.success
     meta = result.asset_materializations_for_node("report")[0].metadata
@@ -92,8 +92,6 @@ def test_evaluation_rolls_out_a_stored_policy(tmp_path):
     import numpy as np
 
     from assets_defs import sample
-    from assets_defs.checkpoints import Checkpoint, CheckpointIOManager, save_checkpoint
-    from assets_defs.settings import EvaluationSettings
     from assets_defs.stages.evaluation import evaluation
     from pipeline.eval.observe import robot_q
     from pipeline.learning import TrainConfig, UNetConfig, build_chunks, train_policy
@@ -115,13 +113,13 @@ def test_evaluation_rolls_out_a_stored_policy(tmp_path):
                       unet=UNetConfig(down_dims=[16, 32]), optim=OptimConfig(warmup_steps=1))
     policy = train_policy(chunks, cfg).policy
     out = tmp_path / "out"
-    ckpt_io = CheckpointIOManager(base_path=str(out))
-    save_checkpoint(ckpt_io.folder(dg.AssetKey("policy_robot_only"), TASK), Checkpoint(
-        state_dict={f"{s}.{k}": v for s, net in policy.nets.items() for k, v in net.state_dict().items()},
-        normalizer=policy.normalizer.state_dict(),
-        config={"train": to_dict(cfg), "obs_shape": list(chunks.obs_shape), "action_dim": chunks.action_dim,
-                "stages": list(policy.nets), "state_columns": list(chunks.state_columns),
-                "action_columns": list(chunks.action_columns)}, metrics={}))
+    models = ModelIOManager(base_path=str(out))
+    policy.save(models.folder("policy_robot_only", TASK))
+    from pipeline.quality import verdict_row
+
+    (out / "robot_verdict").mkdir(parents=True)
+    verdict_row(f"{TASK}-robot-0000", "robot", TASK, "h", []).to_parquet(
+        out / "robot_verdict" / f"{TASK}-robot-0000.parquet")
     (out / "camera_rig").mkdir(parents=True)
     (out / "camera_rig" / "calib_000.json").write_text(json.dumps(rig_truth(world, "calib_000")))
     sample.write_robot(tmp_path / "raw", f"{TASK}-robot-0000", seed=0)
@@ -129,10 +127,11 @@ def test_evaluation_rolls_out_a_stored_policy(tmp_path):
     instance.add_dynamic_partitions("tasks", [TASK])
     instance.add_dynamic_partitions("robot_demos", [f"{TASK}-robot-0000"])
     result = dg.materialize([evaluation], partition_key=TASK, instance=instance, resources={
-        "raw": RawData(root=str(tmp_path / "raw")), "store": OutputStore(base_path=str(out)),
-        "io_manager": ParquetJsonIOManager(base_path=str(out)), "checkpoint_io_manager": ckpt_io,
-        "eval_settings": EvaluationSettings(rollouts=1, videos=0, timeout_factor=0.05, torch_threads=1,
-                                            methods=["robot_only"])})
+        "raw": RawData(root=str(tmp_path / "raw")), "store": Store(base_path=str(out)),
+        "io_manager": ParquetJsonIOManager(base_path=str(out)), "model_io_manager": models,
+        "settings": Settings(preset="ci", overrides={"evaluation.rollouts": 1, "evaluation.videos": 0,
+                                                     "evaluation.timeout_factor": 0.05, "torch_threads": 1,
+                                                     "evaluation.methods": ["robot_only"]})})
     assert result.success
     stored = json.loads((out / "evaluation" / f"{TASK}.json").read_text())
     entry = stored["methods"]["robot_only"]["0"]
@@ -146,10 +145,8 @@ def test_policy_motiontracks_trains_on_stored_masked_images(tmp_path):
 
     import numpy as np
 
-    from assets_defs.checkpoints import CheckpointIOManager, load_checkpoint
-    from assets_defs.settings import TrainingSettings
-    from assets_defs.stages.chunk_table import chunks_to_table
-    from assets_defs.stages.training import policy_from_checkpoint, policy_motiontracks
+    from assets_defs.stages.training import POLICY_ASSETS
+    from pipeline.learning.policy import DiffusionPolicy
     from pipeline.learning import build_chunks
     from pipeline.learning.data import q_columns
     from pipeline.perception.store import observation_rows
@@ -166,7 +163,7 @@ def test_policy_motiontracks_trains_on_stored_masked_images(tmp_path):
     (out / "training_chunks").mkdir(parents=True)
     import pyarrow.parquet as pq
 
-    pq.write_table(chunks_to_table(chunks, {}, 2), out / "training_chunks" / f"{TASK}.parquet")
+    pq.write_table(chunks.to_arrow({}), out / "training_chunks" / f"{TASK}.parquet")
     for demo, asset in (("r-0", "robot_object_state"), ("h-0", "object_state")):  # h-1: no video, no images
         table = pd.concat([observation_rows(demo, cam, rng.integers(0, 255, (frames, 24, 24, 3), dtype=np.uint8),
                                             np.zeros((frames, 0), bool), ()) for cam in ("cam1", "cam0")])
@@ -174,23 +171,22 @@ def test_policy_motiontracks_trains_on_stored_masked_images(tmp_path):
         table.to_parquet(out / "observations" / asset / f"{demo}.parquet")
     instance = dg.DagsterInstance.ephemeral()
     instance.add_dynamic_partitions("tasks", [TASK])
-    ckpt_io = CheckpointIOManager(base_path=str(out))
-    training = TrainingSettings(image_policy_steps=2, image_batch_size=4, image_size=16, image_encoder_widths=[8, 16],
-                                unet_down_dims=[16, 32], torch_threads=1, policy_lr=1e-3, policy_warmup_steps=1)
+    models = ModelIOManager(base_path=str(out))
+    settings = Settings(preset="ci", overrides={"image_policy.num_steps": 2, "image_policy.batch_size": 4,
+                                                "perception.policy_image_size": 16, "image_policy.encoder_widths": [8, 16],
+                                                "torch_threads": 1})
+    (policy_motiontracks,) = [a for a in POLICY_ASSETS if a.key == dg.AssetKey("policy_motiontracks")]
     result = dg.materialize([policy_motiontracks], partition_key=TASK, instance=instance, resources={
-        "store": OutputStore(base_path=str(out)), "checkpoint_io_manager": ckpt_io, "training": training})
+        "store": Store(base_path=str(out)), "model_io_manager": models, "settings": settings})
     assert result.success
     meta = result.asset_materializations_for_node("policy_motiontracks")[0].metadata
-    assert meta["trained"].value is True and meta["image_shape"].value == [6, 16, 16]
+    assert meta["trained"].value is True
     assert list(meta["demos_without_images"].value) == ["h-1"]
     assert meta["chunks"].value == sum(chunks.demo != "h-1")
-    (check,) = result.get_asset_check_evaluations()
-    assert check.check_name == "image_observations" and not check.passed
-    assert check.severity == dg.AssetCheckSeverity.WARN
-    config = json.loads((out / "policy_motiontracks" / TASK / "config.json").read_text())["config"]
-    assert config["train"]["encoder"]["name"] == "masked_image_cnn" and config["image_size"] == 16
+    config = json.loads((out / "policy_motiontracks" / TASK / "config.json").read_text())
+    assert config["train"]["encoder"]["name"] == "masked_image_cnn" and config["obs_shape"] == [6, 16, 16]
     assert config["action_columns"] == q_columns("rot6d") and config["state_columns"] == ["masked_image"]
-    policy = policy_from_checkpoint(load_checkpoint(ckpt_io.folder(dg.AssetKey("policy_motiontracks"), TASK)))
+    policy = DiffusionPolicy.load(models.folder("policy_motiontracks", TASK))
     chunk = policy.predict_chunk(np.zeros((2, 6, 16, 16), np.float32))
     assert chunk.shape == (16, 10) and np.isfinite(chunk).all()
 

@@ -5,16 +5,17 @@ import json
 
 import dagster as dg
 import matplotlib.pyplot as plt
+import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 import torch
 from upath import UPath
 
-from assets_defs.checkpoints import Checkpoint, CheckpointIOManager, load_checkpoint, save_checkpoint
 from pipeline.io.folder_hash import content_hash, stat_fingerprint
-from assets_defs.plots import plot_metadata
-from assets_defs.storage import OutputStore, ParquetJsonIOManager, atomic_write
+from assets_defs.resources import ModelIOManager, ParquetJsonIOManager
+from assets_defs.stages.common import figure_metadata
+from pipeline.io.store import OutputStore, atomic_write
 
 
 def _materialize(assets, resources, partition=None, instance=None):
@@ -80,7 +81,7 @@ def test_failed_write_keeps_previous_file_and_leaves_no_temp(tmp_path):
 
 
 def test_store_dataset_reads_only_requested_existing_partitions(tmp_path):
-    store = OutputStore(base_path=str(tmp_path))
+    store = OutputStore(tmp_path)
     for key in ("d1", "d2"):
         path = store.asset_path("traj", key, ".parquet")
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -92,46 +93,59 @@ def test_store_dataset_reads_only_requested_existing_partitions(tmp_path):
     assert store.dataset("traj", ["nope"]) is None
 
 
-def test_checkpoint_roundtrip_is_weights_only(tmp_path):
-    model = torch.nn.Linear(3, 2)
-    ckpt = Checkpoint(state_dict=model.state_dict(), config={"in": 3, "out": 2},
-                      normalizer={"scale": torch.ones(3)}, metrics={"accuracy": 0.9})
-    folder = UPath(tmp_path / "clf")
-    meta = save_checkpoint(folder, ckpt)
-    assert meta["num_parameters"] == 8 and meta["metric/accuracy"] == 0.9
-    loaded = load_checkpoint(folder)
-    assert torch.equal(loaded.state_dict["weight"], model.weight.detach())
-    assert loaded.config == {"in": 3, "out": 2} and loaded.metrics == {"accuracy": 0.9}
-    torch.load(folder / "weights.pt", weights_only=True)  # loadable without unpickling code
-    with pytest.raises(TypeError, match="never the model"):
-        save_checkpoint(folder, Checkpoint(state_dict=model, config={}))
-    with pytest.raises(TypeError, match="expected a tensor"):
-        save_checkpoint(folder, Checkpoint(state_dict={"w": model}, config={}))
+def _tiny_policy():
+    from pipeline.learning.config import ChunkConfig, TrainConfig, UNetConfig
+    from pipeline.learning.normalizer import ChunkNormalizer
+    from pipeline.learning.policy import DenoiserNet, DiffusionPolicy
+
+    cfg = TrainConfig(unet=UNetConfig(down_dims=[8, 16]), chunk=ChunkConfig())
+    normalizer = ChunkNormalizer.fit(torch.rand(5, 2, 3), torch.rand(5, 16, 4))
+    return DiffusionPolicy({"policy": DenoiserNet((3,), 4, cfg)}, normalizer, cfg, (3,), state_columns=["a", "b", "c"],
+                           action_columns=["p", "q", "r", "s"])
 
 
-def test_checkpoint_io_manager_records_metadata(tmp_path):
-    @dg.asset(io_manager_key="checkpoint_io_manager")
-    def tiny_model() -> Checkpoint:
-        return Checkpoint(state_dict=torch.nn.Linear(2, 1).state_dict(), config={"dim": 2})
+def test_policy_artifact_roundtrip_is_weights_only_and_predicts_the_same(tmp_path):
+    from pipeline.errors import DataError
+    from pipeline.learning.policy import DiffusionPolicy
 
-    @dg.asset(io_manager_key="checkpoint_io_manager")
-    def not_a_checkpoint():
-        return torch.nn.Linear(2, 1)
+    policy = _tiny_policy()
+    policy.metrics = {"final_loss": 0.5}
+    folder = policy.save(tmp_path / "policy")
+    config = json.loads((tmp_path / "policy" / "config.json").read_text())
+    assert config["format"] == "xdiff-policy-2" and config["metrics"] == {"final_loss": 0.5}
+    flat = torch.load(tmp_path / "policy" / "model.pt", weights_only=True)  # loadable without unpickling code
+    assert any(k.startswith("normalizer.action.") for k in flat) and any(k.startswith("nets.policy.") for k in flat)
+    loaded = DiffusionPolicy.load(folder)
+    obs = np.random.default_rng(0).random((2, 3))
+    assert np.array_equal(loaded.predict_chunk(obs, seed=1), policy.predict_chunk(obs, seed=1))
+    (tmp_path / "policy" / "model.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(DataError, match="cannot load model weights"):
+        DiffusionPolicy.load(folder)
 
-    mgr = CheckpointIOManager(base_path=str(tmp_path))
-    result = _materialize([tiny_model], {"checkpoint_io_manager": mgr})
+
+def test_model_io_manager_saves_through_the_artifact(tmp_path):
+    @dg.asset(io_manager_key="model_io_manager")
+    def policy_naive():
+        return _tiny_policy()
+
+    @dg.asset(io_manager_key="model_io_manager")
+    def not_a_model():
+        return [1, 2]
+
+    mgr = ModelIOManager(base_path=str(tmp_path))
+    result = _materialize([policy_naive], {"model_io_manager": mgr})
     assert result.success
-    meta = result.asset_materializations_for_node("tiny_model")[0].metadata
-    assert meta["dagster/uri"].value == str(tmp_path / "tiny_model")
-    assert meta["num_parameters"].value == 3
-    assert not _materialize([not_a_checkpoint], {"checkpoint_io_manager": mgr}).success
-    assert not (tmp_path / "not_a_checkpoint").exists()
+    assert result.asset_materializations_for_node("policy_naive")[0].metadata["dagster/uri"].value == \
+        str(tmp_path / "policy_naive")
+    assert (tmp_path / "policy_naive" / "model.pt").is_file()
+    assert not _materialize([not_a_model], {"model_io_manager": mgr}).success
+    assert not (tmp_path / "not_a_model").exists()
 
 
 def test_plot_metadata_embeds_png_and_saves_file(tmp_path):
     fig, ax = plt.subplots()
     ax.plot([0, 1], [1, 0])
-    meta = plot_metadata(fig, "demo/curve", OutputStore(base_path=str(tmp_path)))
+    meta = figure_metadata(fig, "demo/curve", OutputStore(tmp_path))
     md = meta["plot/demo/curve"].value
     png = base64.b64decode(md.split("base64,")[1].rstrip(")"))
     assert png[:8] == b"\x89PNG\r\n\x1a\n"

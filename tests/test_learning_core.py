@@ -333,9 +333,10 @@ class TinyImageEncoder(nn.Module):
 
 def test_image_encoder_plugs_into_motiontracks_and_classifier(frame, monkeypatch):
     from pipeline.learning import ClassifierConfig, train_classifier
-    from pipeline.learning.encoders import ENCODERS
+    from pipeline.learning import encoders
 
-    monkeypatch.setitem(ENCODERS, "test_tiny_image", lambda shape, n, cfg: TinyImageEncoder(shape, n, cfg))
+    monkeypatch.setitem(encoders.ENCODERS, "test_tiny_image", lambda shape, n, cfg: TinyImageEncoder(shape, n, cfg))
+    monkeypatch.setattr(encoders, "IMAGE_ENCODERS", encoders.IMAGE_ENCODERS | {"test_tiny_image"})
     low = build_chunks(frame)
     images = torch.rand(len(low), 2, 3, 8, 8)
     chunks = ChunkSet(images, low.actions, low.is_robot, low.demo, low.frame, [], low.action_columns)

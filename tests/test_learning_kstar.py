@@ -18,7 +18,7 @@ from pipeline.learning import (ChunkConfig, ChunkSet, ClassifierConfig, KStarCon
                                plot_usable_fraction, probability_curves, split_demos, train_classifier,
                                usable_fraction)
 from pipeline.learning.experiments import kstar_summary, make_study_data, objective_study
-from pipeline.learning.kstar import _grid_logits
+from pipeline.learning.classifier import grid_logit_blocks as _grid_logits
 from pipeline.learning.noise import make_train_scheduler, noise_chunks
 from pipeline.learning.synthetic import SyntheticSpec
 

@@ -74,7 +74,7 @@ def _object_xyz(state: pd.DataFrame, columns: list[str]) -> pd.DataFrame:
     from pipeline.eval.observe import backfill
 
     ordered = state.sort_values("frame")
-    values = ordered[columns].to_numpy(float)
+    values = np.array(ordered[columns].to_numpy(float))  # a writable copy (pandas may hand out a read-only view)
     for j, col in enumerate(columns):
         valid_col = col.rsplit("_", 1)[0] + "_valid"
         if valid_col in ordered.columns:

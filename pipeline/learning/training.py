@@ -125,6 +125,11 @@ def _select_training_chunks(chunks: ChunkSet, cfg: TrainConfig, kstar, feasible_
         raise DataError("pointpolicy needs a keypoint state: build chunks with ChunkConfig(state_kind='keypoints')",
                         field="state_kind")
     if method == "motiontracks":
+        from pipeline.learning import encoders
+
+        if cfg.encoder.name not in encoders.IMAGE_ENCODERS:
+            raise ValueError(f"motiontracks needs an image encoder ({sorted(encoders.IMAGE_ENCODERS)}); "
+                             f"got {cfg.encoder.name!r}")
         if len(chunks.obs_shape) != 3:
             raise DataError(f"motiontracks needs image observations (C, H, W); got {chunks.obs_shape}", field="obs")
     if method in ("naive", "pointpolicy", "motiontracks"):
