@@ -53,9 +53,13 @@ def test_claims_check_judges_each_claim_and_whether_the_bench_resolves_it():
 def smoke(tmp_path_factory):
     root = tmp_path_factory.mktemp("bench")
     cfg = BenchConfig(tasks=["push_plate"], methods=list(METHODS), seeds=1, rollouts=2, robot_demos=1,
-                      human_demos=2, train_steps=3, classifier_steps=3, batch_size=8, down_dims=[16, 32],
-                      warmup_steps=1, num_inference_steps=2, workers=1, videos=1, timeout_factor=0.1,
-                      cache_dir=str(root / "cache"), progress=False)
+                      human_demos=2, workers=1, videos=1, timeout_factor=0.1, cache_dir=str(root / "cache"),
+                      progress=False, preset="ci",
+                      overrides={"policy.num_steps": 3, "classifier.num_steps": 3, "policy.batch_size": 8,
+                                 "policy.optim.warmup_steps": 1, "policy.diffusion.num_inference_steps": 2,
+                                 "image_policy.num_steps": 2,
+                                 # the two scoop demos of this tiny set lose the hand in 39 % of frames (issue 13)
+                                 "quality.max_non_finite": 0.5})
     results = run_paper_bench(cfg, command="pytest smoke", log=lambda m: None)
     return cfg, results, root
 
@@ -87,3 +91,28 @@ def test_smoke_bench_resumes_from_cache(smoke):
     for method, seeds in again["tasks"]["push_plate"]["methods"].items():
         assert seeds["0"].get("cached")
         assert seeds["0"]["successes"] == results["tasks"]["push_plate"]["methods"][method]["0"]["successes"]
+
+
+def test_bench_table_is_the_asset_graphs_table_on_the_same_raw_data(smoke, tmp_path):
+    """One pipeline: the bench's training table for a task equals the one the asset graph builds from the same raw
+    files (same demos kept, same rows, same columns, same values)."""
+    import pyarrow.parquet as pq
+
+    from assets_defs.run import materialize_all
+    from pipeline.eval.bench_data import prepare_task_data
+
+    cfg, _, root = smoke
+    raw = root / "cache" / "push_plate" / "gen" / "raw"
+    summary = materialize_all(raw, tmp_path / "out", tmp_path / "home", mode="in_process", preset=cfg.preset,
+                              overrides={**cfg.overrides, "quality.min_classifier_accuracy": 0.0},
+                              log=lambda _: None)
+    assert "training_chunks" in {a for r in summary.runs for a in r.assets}
+    graph = pq.read_table(tmp_path / "out" / "training_chunks" / "push_plate.parquet")
+    bench = prepare_task_data("push_plate", root / "cache", cfg.run_config(), robot_demos=1, human_demos=2, workers=1,
+                              progress=False, log=lambda _: None).task_chunks("lowdim").to_arrow()
+    assert graph.schema.metadata == bench.schema.metadata  # shapes, state and action columns
+    assert graph.column_names == bench.column_names
+    assert sorted(set(graph.column("demo").to_pylist())) == sorted(set(bench.column("demo").to_pylist()))
+    assert graph.num_rows == bench.num_rows > 0
+    for name in graph.column_names:
+        assert graph.column(name).to_pylist() == bench.column(name).to_pylist(), name
