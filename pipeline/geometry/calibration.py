@@ -3,16 +3,21 @@
 Steps (per session, see docs/geometry.md):
 1. detect the board in every `<camera>/board_*.png` (findChessboardCorners + cornerSubPix) and fix
    the 180-degree corner-order ambiguity with `board.origin_square`;
-2. `cv2.calibrateCamera` per camera (views with outlying error dropped once);
-3. `cv2.solvePnP` on `<camera>/anchor.png` -> T_cam_from_base via `anchor.T_base_from_board`;
+   (the sub-pixel window of each corner is half its observed spacing to its grid neighbours);
+2. `cv2.calibrateCamera` per camera (views with outlying error dropped once), then once more with the
+   anchor view added, so the intrinsics and the anchor pose are fitted together;
+3. `cv2.solvePnP` + `cv2.solvePnPRefineLM` on `<camera>/anchor.png` -> T_cam_from_base via
+   `anchor.T_base_from_board` (which must be rigid, see `check_rigid`);
 4. joint refinement with `cv2.stereoCalibrate` of every camera against the reference camera on the
    views both saw at the same time (same file name, anchor included), accepted only when the shared
    views really were simultaneous (stereo RMS under a threshold); then the reference camera's base
-   pose is re-solved from all cameras' anchor corners at once.
+   pose is re-solved from all cameras' anchor corners at once. When the refinement is dropped, the
+   result says so (`stereo_refined`, `warnings`) and why, and a warning is logged.
 """
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -27,6 +32,8 @@ from pipeline.geometry.synthetic import BoardSpec
 from pipeline.io.layout import calibration_dir, read_json
 from pipeline.io.names import check_name, child
 
+log = logging.getLogger(__name__)
+RIGID_TOLERANCE = 1e-4  # max |R^T R - I| entry and |det R - 1| for T_base_from_board
 
 @dataclass(frozen=True)
 class CalibrationConfig:
@@ -68,6 +75,38 @@ class CalibrationResult:
     rig: Rig
     per_camera: dict[str, CameraCalibration]
     joint_refinement: dict[str, float | None] = field(default_factory=dict)  # camera -> stereo RMS, None if not used
+    stereo_refined: bool = False  # True when at least one camera pair was refined jointly
+    stereo_reason: str | None = None  # why the joint refinement was dropped (for some or all cameras)
+    warnings: list[str] = field(default_factory=list)
+
+    def metadata(self) -> dict:
+        """JSON-friendly summary for asset metadata and checks."""
+        return {"stereo_refined": self.stereo_refined, "stereo_reason": self.stereo_reason,
+                "joint_refinement_rms_px": dict(self.joint_refinement), "warnings": list(self.warnings)}
+
+
+def check_rigid(T: object, *, path: str | Path | None = None, field: str = "anchor.T_base_from_board",
+                tolerance: float = RIGID_TOLERANCE) -> np.ndarray:
+    """`T` as a 4x4 float array if it is a finite rigid transform (R orthonormal, det +1, last row 0 0 0 1,
+    each to `tolerance`), else DataError naming the file and field and what is wrong."""
+    try:
+        T = np.asarray(T, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise DataError(f"not a numeric 4x4 matrix: {exc}", path=path, field=field) from exc
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise DataError(f"must be a finite 4x4 matrix, got shape {T.shape}", path=path, field=field)
+    if not np.allclose(T[3], [0, 0, 0, 1], atol=tolerance, rtol=0):
+        raise DataError(f"last row must be [0, 0, 0, 1], got {T[3].tolist()}", path=path, field=field)
+    R = T[:3, :3]
+    ortho = float(np.abs(R.T @ R - np.eye(3)).max())
+    det = float(np.linalg.det(R))
+    if det < 0:
+        raise DataError(f"rotation is a reflection (det {det:.6f}); a board pose must be a proper rotation",
+                        path=path, field=field)
+    if ortho > tolerance or abs(det - 1) > tolerance:
+        raise DataError(f"rotation is not orthonormal (max |R^T R - I| = {ortho:.2e}, det {det:.6f}, tolerance "
+                        f"{tolerance:g}): scaled or sheared", path=path, field=field)
+    return T
 
 
 def read_session(raw_root: str | Path, session: str) -> SessionSpec:
@@ -102,10 +141,9 @@ def read_session(raw_root: str | Path, session: str) -> SessionSpec:
                         field="board.origin_square")
     anchor = obj.get("anchor") or {}
     anchor_image = check_name(anchor.get("image", "anchor.png"), field="anchor.image", path=path)
-    T = np.asarray(anchor.get("T_base_from_board"), dtype=float)
-    if T.shape != (4, 4) or not np.isfinite(T).all() or not np.allclose(T[3], [0, 0, 0, 1]):
-        raise DataError("T_base_from_board must be a finite 4x4 rigid transform", path=path,
-                        field="anchor.T_base_from_board")
+    if "T_base_from_board" not in anchor:
+        raise DataError("required field is missing", path=path, field="anchor.T_base_from_board")
+    T = check_rigid(anchor["T_base_from_board"], path=path)
     return SessionSpec(session=session, path=folder, cameras=cameras,
                        board=BoardSpec(cols, rows, square, origin == "black"),
                        anchor_image=anchor_image, T_base_from_board=T)
@@ -140,6 +178,56 @@ def orient_corners(gray: np.ndarray, corners: np.ndarray, board: BoardSpec) -> n
     return corners if origin_is_black == board.origin_black else corners[::-1].copy()
 
 
+SUBPIX_WINDOW_FRACTION = 0.5  # cornerSubPix half-window = this x the corner's spacing (corner_spacing)
+CLEARANCE_FACTOR = 1.25  # spacing cap: this x the height of the corner's grid cells
+SUBPIX_WINDOW_RANGE = (2, 11)  # clipped to this many pixels
+
+
+def corner_spacing(corners: np.ndarray, board: BoardSpec) -> np.ndarray:
+    """(cols*rows,) pixel spacing of each corner: the distance to its nearest grid neighbour, capped by
+    CLEARANCE_FACTOR x the smallest height of the grid cells it belongs to (|a x b| / max(|a|, |b|) for the
+    cell's sides a, b), so that a strongly foreshortened or sheared cell does not get a window that
+    reaches the edges of the next corners."""
+    grid = np.asarray(corners, dtype=np.float64).reshape(board.rows, board.cols, 2)
+    along_row = np.linalg.norm(np.diff(grid, axis=1), axis=-1)  # (rows, cols-1)
+    along_col = np.linalg.norm(np.diff(grid, axis=0), axis=-1)  # (rows-1, cols)
+    out = np.full((board.rows, board.cols), np.inf)
+    out[:, :-1] = np.minimum(out[:, :-1], along_row)
+    out[:, 1:] = np.minimum(out[:, 1:], along_row)
+    out[:-1] = np.minimum(out[:-1], along_col)
+    out[1:] = np.minimum(out[1:], along_col)
+    a = grid[:-1, 1:] - grid[:-1, :-1]  # (rows-1, cols-1) cell side along a row
+    b = grid[1:, :-1] - grid[:-1, :-1]  # cell side along a column
+    area = np.abs(a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0])
+    height = CLEARANCE_FACTOR * area / np.maximum(np.maximum(np.linalg.norm(a, axis=-1),
+                                                             np.linalg.norm(b, axis=-1)), 1e-9)
+    for dr in (0, 1):
+        for dc in (0, 1):
+            view = out[dr:board.rows - 1 + dr, dc:board.cols - 1 + dc]
+            np.minimum(view, height, out=view)
+    return out.ravel()
+
+
+def subpix_windows(corners: np.ndarray, board: BoardSpec) -> np.ndarray:
+    """Per-corner cornerSubPix half-window: half the corner's own spacing (corner_spacing), so that a board
+    seen small or obliquely (the anchor on the table) gets small windows on its far side, larger ones elsewhere."""
+    lo, hi = SUBPIX_WINDOW_RANGE
+    return np.clip(np.round(SUBPIX_WINDOW_FRACTION * corner_spacing(corners, board)), lo, hi).astype(int)
+
+
+def refine_corners(gray: np.ndarray, corners: np.ndarray, board: BoardSpec) -> np.ndarray:
+    """cornerSubPix with a window sized from each corner's observed spacing (subpix_windows)."""
+    corners = np.asarray(corners, dtype=np.float32).reshape(-1, 2)
+    criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
+    windows = subpix_windows(corners, board)
+    out = corners.copy()
+    for half in np.unique(windows):
+        idx = np.flatnonzero(windows == half)
+        out[idx] = cv2.cornerSubPix(gray, corners[idx].reshape(-1, 1, 2).copy(), (int(half), int(half)), (-1, -1),
+                                    criteria).reshape(-1, 2)
+    return out
+
+
 def detect_board(gray: np.ndarray, board: BoardSpec) -> np.ndarray | None:
     """(cols*rows, 2) sub-pixel corners in the board's object-point order, or None."""
     pattern = (board.cols, board.rows)
@@ -154,13 +242,7 @@ def detect_board(gray: np.ndarray, board: BoardSpec) -> np.ndarray | None:
             found, corners = cv2.findChessboardCornersSB(gray, pattern, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
             if not found:
                 return None
-    corners = corners.reshape(-1, 2).astype(np.float32)
-    grid = corners.reshape(board.rows, board.cols, 2)
-    spacing = min(np.linalg.norm(np.diff(grid, axis=0), axis=-1).min(),
-                  np.linalg.norm(np.diff(grid, axis=1), axis=-1).min())
-    half = int(np.clip(round(spacing * 0.5), 2, 11))
-    criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
-    corners = cv2.cornerSubPix(gray, corners.reshape(-1, 1, 2), (half, half), (-1, -1), criteria).reshape(-1, 2)
+    corners = refine_corners(gray, corners.reshape(-1, 2).astype(np.float32), board)
     return orient_corners(gray, corners.astype(np.float64), board)
 
 
@@ -260,6 +342,8 @@ def calibrate_session(raw_root: str | Path, session: str, config: CalibrationCon
             _, K, dist, errors = _calibrate(obj, views, size, flags)
         else:
             rejected = []
+        # The anchor view joins the intrinsics fit: one more (oblique, table-level) view of the board.
+        _, K, dist, _ = _calibrate(obj, {**views, spec.anchor_image: anchor}, size, flags)
         T, anchor_rms = _anchor_pose(obj, anchor, K, dist, spec.T_base_from_board)
         ambiguous = False
         if board_is_symmetric(spec.board):
@@ -281,10 +365,23 @@ def calibrate_session(raw_root: str | Path, session: str, config: CalibrationCon
         per_camera[cam] = CameraCalibration(model, sorted(views), rejected, undetected, anchor_rms, ambiguous)
         detections[cam], anchors[cam] = views, anchor
     joint: dict[str, float | None] = {cam: None for cam in spec.cameras}
-    if config.refine_jointly and len(spec.cameras) > 1:
-        per_camera, joint = _refine_jointly(spec, per_camera, detections, anchors, config)
+    dropped: list[str] = []
+    if not config.refine_jointly:
+        reason = "joint refinement disabled (CalibrationConfig.refine_jointly=False)"
+    elif len(spec.cameras) < 2:
+        reason = "only one camera: no stereo refinement"
+    else:
+        per_camera, joint, dropped = _refine_jointly(spec, per_camera, detections, anchors, config)
+        reason = "; ".join(dropped) or None
+    refined = any(v is not None for v in joint.values())
+    warnings = []
+    if dropped or (config.refine_jointly and not refined):
+        warnings.append(f"session {spec.session}: stereo refinement dropped: {reason}")
+        for text in warnings:
+            log.warning(text)
     rig = Rig(session=spec.session, cameras={c: per_camera[c].camera for c in spec.cameras})
-    return CalibrationResult(rig=rig, per_camera=per_camera, joint_refinement=joint)
+    return CalibrationResult(rig=rig, per_camera=per_camera, joint_refinement=joint, stereo_refined=refined,
+                             stereo_reason=reason, warnings=warnings)
 
 
 def _refine_jointly(spec, per_camera, detections, anchors, config):
@@ -297,9 +394,12 @@ def _refine_jointly(spec, per_camera, detections, anchors, config):
     models = {c: per_camera[c].camera for c in cams}
     # Intrinsics come from the many single-camera views; the stereo step estimates only R, t.
     stereo_flags = cv2.CALIB_FIX_INTRINSIC
+    dropped: list[str] = []  # why a camera pair was left out, in words
     for cam in cams[1:]:
         shared = sorted(set(detections[ref]) & set(detections[cam]))
         if len(shared) < config.min_shared_views:
+            dropped.append(f"{ref}-{cam}: {len(shared)} board views with the same file name in both cameras "
+                           f"(need {config.min_shared_views})")
             continue
         pts_ref = [detections[ref][n].astype(np.float32) for n in shared] + [anchors[ref].astype(np.float32)]
         pts_cam = [detections[cam][n].astype(np.float32) for n in shared] + [anchors[cam].astype(np.float32)]
@@ -309,6 +409,9 @@ def _refine_jointly(spec, per_camera, detections, anchors, config):
             m.dist.copy(), (m.width, m.height), flags=stereo_flags,
             criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12))
         if rms > config.max_joint_rms_px:  # the shared file names were not simultaneous captures
+            dropped.append(f"{ref}-{cam}: stereo RMS {rms:.2f} px over {len(shared)} shared views exceeds "
+                           f"{config.max_joint_rms_px:g} px: views with the same file name were probably not "
+                           f"taken at the same instant")
             continue
         joint[cam] = float(rms)
         relative[cam] = make_T(R, t)
@@ -318,7 +421,7 @@ def _refine_jointly(spec, per_camera, detections, anchors, config):
             joint[ref] = float(rms)
     linked = [c for c in cams if c in relative]
     if len(linked) < 2:
-        return per_camera, joint
+        return per_camera, joint, dropped
     # Base pose of the reference camera from every linked camera's anchor corners at once.
     start = models[ref].T_cam_from_base
 
@@ -341,7 +444,7 @@ def _refine_jointly(spec, per_camera, detections, anchors, config):
         m = replace(m, T_cam_from_base=relative[c] @ T_ref,
                     rms_px=_rms_with(m.K, m.dist, spec.board.object_points(), detections[c]))
         out[c] = replace(per_camera[c], camera=m)
-    return out, joint
+    return out, joint, dropped
 
 
 def calibrate_and_write(raw_root: str | Path, session: str, out_path: str | Path,
