@@ -218,7 +218,7 @@ def evaluate_geometry(raw: str | Path, truth: str | Path, config: GeometryConfig
     for demo in list_demos(raw, "robot"):
         try:
             meta = read_meta(raw, "robot", demo)
-            episode = read_robot_episode(raw, demo)
+            episode = read_robot_episode(raw, demo, meta)
             trajectory = robot_trajectory(episode, meta, config.robot)
         except DataError as exc:
             report.errors[demo] = str(exc)

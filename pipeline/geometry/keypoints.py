@@ -16,7 +16,8 @@ import numpy as np
 import pandas as pd
 
 from pipeline.errors import DataError
-from pipeline.io.layout import DemoMeta, camera_dir, demo_dir, read_meta
+from pipeline.io.layout import (INT32_MAX, DemoMeta, camera_dir, check_frame_indices, check_numeric_column, demo_dir,
+                                 read_meta)
 from pipeline.schema import KEYPOINT_COLUMNS, NUM_HAND_JOINTS
 
 RAW_KEYPOINT_COLUMNS = ["frame", "timestamp", "hand", "is_right", "joint", "u", "v", "confidence"]
@@ -60,10 +61,14 @@ def read_keypoints_jsonl(path: str | Path, *, demo: str | None = None) -> pd.Dat
                 raise _fail(f"{where} is not an object", path, demo, "frame")
             frame, ts, hands = rec.get("frame"), rec.get("timestamp"), rec.get("hands")
             if not isinstance(frame, int) or isinstance(frame, bool):
-                raise _fail(f"{where}: frame must be an integer", path, demo, "frame")
+                raise _fail(f"{where}: frame must be an integer, got {frame!r:.60}", path, demo, "frame")
+            if not 0 <= frame <= INT32_MAX:
+                raise _fail(f"{where}: frame index {frame} outside 0..{INT32_MAX} (int32)", path, demo, "frame")
             if not isinstance(ts, (int, float)) or isinstance(ts, bool) or not np.isfinite(ts):
-                raise _fail(f"{where}: timestamp must be a finite number", path, demo, "timestamp")
-            if prev is not None and frame <= prev[0]:
+                raise _fail(f"{where}: timestamp must be a finite number, got {ts!r:.60}", path, demo, "timestamp")
+            if prev is not None and frame == prev[0]:
+                raise _fail(f"duplicate frame {frame} ({where})", path, demo, "frame")
+            if prev is not None and frame < prev[0]:
                 raise _fail(f"frame indices must strictly increase ({prev[0]} then {frame}, {where})", path,
                             demo, "frame")
             if prev is not None and ts <= prev[1]:
@@ -81,10 +86,18 @@ def read_keypoints_jsonl(path: str | Path, *, demo: str | None = None) -> pd.Dat
                 continue
             hand = hands[0]
             kp = hand.get("keypoints") if isinstance(hand, dict) else None
-            try:
-                arr = np.asarray(kp, dtype=np.float64)
-            except (TypeError, ValueError) as exc:
-                raise _fail(f"{where}: keypoints are not numeric", path, demo, "hands.keypoints") from exc
+            if not isinstance(kp, list) or not all(isinstance(row, list) for row in kp):
+                raise _fail(f"{where}: keypoints must be a list of [u, v, confidence] rows", path, demo,
+                            "hands.keypoints")
+            bad = [v for row in kp for v in row if not isinstance(v, (int, float)) or isinstance(v, bool)]
+            if bad:
+                raise _fail(f"{where} (frame {frame}): keypoint value {bad[0]!r:.60} is not a JSON number (strings, "
+                            f"numeric ones too, are refused)", path, demo, "hands.keypoints")
+            is_right = hand.get("is_right", True)
+            if not isinstance(is_right, bool):
+                raise _fail(f"{where} (frame {frame}): is_right must be true or false, got {is_right!r:.60}", path,
+                            demo, "hands.is_right")
+            arr = np.asarray(kp, dtype=np.float64)
             if arr.ndim != 2 or arr.shape[1] != 3:
                 raise _fail(f"{where}: keypoints must be rows of [u, v, confidence]", path, demo, "hands.keypoints")
             if arr.shape[0] != NUM_HAND_JOINTS:
@@ -93,7 +106,7 @@ def read_keypoints_jsonl(path: str | Path, *, demo: str | None = None) -> pd.Dat
             rows_frame.append(frame)
             rows_ts.append(float(ts))
             rows_hand.append(0)
-            rows_right.append(bool(hand.get("is_right", True)))
+            rows_right.append(is_right)
             kps.append(arr)
     n = len(kps)
     kp_all = np.stack(kps) if n else np.zeros((0, NUM_HAND_JOINTS, 3))
@@ -118,6 +131,18 @@ def read_keypoints_parquet(path: str | Path, *, demo: str | None = None) -> pd.D
     for col in RAW_KEYPOINT_COLUMNS:
         if col not in table.columns:
             raise _fail("required column is missing", path, demo, col)
+    for col in ("frame", "hand", "joint"):
+        check_numeric_column(table, col, path=path, demo=demo, integer=True)
+    for col in ("timestamp", "u", "v", "confidence"):
+        check_numeric_column(table, col, path=path, demo=demo)
+    if not pd.api.types.is_bool_dtype(table["is_right"].dtype):
+        raise _fail(f"is_right must be a boolean column, got {table['is_right'].dtype}", path, demo, "is_right")
+    check_frame_indices(table["frame"].to_numpy(np.int64), path=path, demo=demo, num_frames=None, unique=False)
+    dup = table.duplicated(["frame", "hand", "joint"])
+    if dup.any():
+        k = int(np.flatnonzero(dup.to_numpy())[0])
+        raise _fail(f"duplicate frame {int(table['frame'].iloc[k])}: joint {int(table['joint'].iloc[k])} appears "
+                    f"more than once", path, demo, "frame")
     hands = table.groupby("frame")["hand"].nunique()
     if (hands > 1).any() or (table["hand"] != 0).any():
         bad = int(hands.index[hands.argmax()]) if (hands > 1).any() else int(table.loc[table["hand"] != 0, "frame"].iloc[0])
