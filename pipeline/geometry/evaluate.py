@@ -189,15 +189,14 @@ def evaluate_geometry(raw: str | Path, truth: str | Path, config: GeometryConfig
         if config.run_feasibility:
             try:
                 feas_truth = _read_plain_json(tdir / "feasibility.json", demo)
-                state = meta.raw.get("scene")  # the operator's object layout, from meta.json
-                if not isinstance(state, dict):
-                    raise DataError("meta.json has no scene layout for the replay", demo=demo, field="scene")
+                state = meta.raw.get("scene")  # the operator's object layout, from meta.json (optional)
                 result = replay_trajectory(trajectory, meta.task, state, config.feasibility)
-                predicted[demo] = result.feasible
                 labels[demo] = _feasibility_truth(feas_truth)
+                if not result.skipped:  # skipped replays (no scene) are left out of the agreement
+                    predicted[demo] = result.feasible
                 report.per_demo[demo].update(feasible=result.feasible, failure_reason=result.failure_reason,
                                              tracking_error_mean_m=result.tracking_error_mean_m,
-                                             truth_feasible=labels[demo])
+                                             truth_feasible=labels[demo], feasibility_skipped=result.skip_reason)
                 if out is not None:
                     atomic.write_json(child(Path(out) / "human", demo, field="demo_id") / "feasibility.json",
                                       result.to_dict())

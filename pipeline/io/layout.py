@@ -205,16 +205,23 @@ def check_numeric_column(frame: pd.DataFrame, col: str, *, path: Path, demo: str
     return values
 
 
+def _is_number_text(value: object) -> bool:
+    try:
+        float(value)
+        return True
+    except (TypeError, ValueError):
+        return False
+
+
 def _refuse_non_numeric(series: pd.Series, path: Path, demo: str | None, col: str) -> None:
+    """Raise the DataError for a column that is not numeric: the first non-numeric text if any, else the
+    first numeric string (numbers stored as text are refused too: nothing is coerced)."""
     values = series.to_numpy(dtype=object)
-    strings = np.array([isinstance(v, (str, bytes)) for v in values], dtype=bool)
-    if strings.any():
-        k = int(np.flatnonzero(strings)[0])
-        try:
-            float(values[k])
-            kind = "numeric string"
-        except (TypeError, ValueError):
-            kind = "non-numeric string"
+    texts = [k for k, v in enumerate(values) if isinstance(v, (str, bytes))]
+    if texts:
+        wrong = [k for k in texts if not _is_number_text(values[k])]
+        k = wrong[0] if wrong else texts[0]
+        kind = "non-numeric string" if wrong else "numeric string"
         raise DataError(f"column holds text, not numbers ({kind} {values[k]!r:.60} at row {k}); write it as a "
                         f"numeric Parquet column", path=path, demo=demo, field=col)
     raise DataError(f"column type {series.dtype} is not numeric", path=path, demo=demo, field=col)
