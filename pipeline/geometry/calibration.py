@@ -89,10 +89,15 @@ def check_rigid(T: object, *, path: str | Path | None = None, field: str = "anch
                 tolerance: float = RIGID_TOLERANCE) -> np.ndarray:
     """`T` as a 4x4 float array if it is a finite rigid transform (R orthonormal, det +1, last row 0 0 0 1,
     each to `tolerance`), else DataError naming the file and field and what is wrong."""
+    if isinstance(T, (list, tuple)):  # from JSON: numbers only (a number written as text is refused)
+        rows = T if all(isinstance(r, (list, tuple)) for r in T) else [T]
+        bad = [v for r in rows for v in r if not isinstance(v, (int, float)) or isinstance(v, bool)]
+        if bad:
+            raise DataError(f"must be a finite 4x4 matrix of numbers, found {bad[0]!r:.40}", path=path, field=field)
     try:
         T = np.asarray(T, dtype=float)
     except (TypeError, ValueError) as exc:
-        raise DataError(f"not a numeric 4x4 matrix: {exc}", path=path, field=field) from exc
+        raise DataError(f"must be a finite 4x4 matrix of numbers: {exc}", path=path, field=field) from exc
     if T.shape != (4, 4) or not np.isfinite(T).all():
         raise DataError(f"must be a finite 4x4 matrix, got shape {T.shape}", path=path, field=field)
     if not np.allclose(T[3], [0, 0, 0, 1], atol=tolerance, rtol=0):

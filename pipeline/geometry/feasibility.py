@@ -96,12 +96,13 @@ def scene_from_object_state(task: str, object_state: pd.DataFrame | None, *, dem
 
     reference = {o.name: np.asarray(o.reference_point, dtype=float) for o in task_palette(task).objects}
     first = object_state.sort_values("frame").head(SCENE_FRAMES)
+    objects = {key: key[:-3] for key in keys if key.endswith("_xy") and key[:-3] in task_obj.objects}
+    other = [key for key in keys if key not in objects]
+    if other:
+        return None, (f"task {task}'s initial layout needs {', '.join(map(repr, other))}, which object positions "
+                      f"alone cannot give; add meta.json 'scene'")
     state = {}
-    for key in keys:
-        obj = key[:-3] if key.endswith("_xy") else None
-        if obj is None or obj not in task_obj.objects:
-            return None, (f"task {task}'s initial layout needs {key!r}, which object positions alone cannot give; "
-                          f"add meta.json 'scene'")
+    for key, obj in objects.items():
         if np.linalg.norm(reference[obj][:2]) > MAX_REFERENCE_OFFSET_M:
             return None, (f"the {obj} keypoint is off the body's axis, so its position needs the {obj}'s yaw; "
                           f"add meta.json 'scene'")
