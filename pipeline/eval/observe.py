@@ -22,12 +22,17 @@ from pipeline.geometry.rig import Rig
 
 
 class Perceiver:
-    """Per-episode perception: frames of every camera -> object points (hold-last) and masked images."""
+    """Per-episode perception: frames of every camera -> object points (hold-last) and masked images.
 
-    def __init__(self, task: str, rig: Rig, objects: tuple[str, ...], image_size: int = 48) -> None:
+    segmenter: share one across perceivers of the same task (batched rollouts); its colour lookup
+    table is built once. Default: a new `make_segmenter(task)`.
+    """
+
+    def __init__(self, task: str, rig: Rig, objects: tuple[str, ...], image_size: int = 48, *,
+                 segmenter=None) -> None:
         from pipeline.perception import make_segmenter
 
-        self.segmenter = make_segmenter(task)
+        self.segmenter = segmenter if segmenter is not None else make_segmenter(task)
         if tuple(self.segmenter.objects) != tuple(objects):
             raise ValueError(f"segmenter objects {self.segmenter.objects} != task objects {objects}")
         self.rig, self.objects, self.image_size = rig, tuple(objects), int(image_size)
@@ -54,6 +59,27 @@ class Perceiver:
             planes = [masked_image(segs[c], pose, gripper_width, self.rig, c, self.image_size) for c in self.cameras]
             image = np.concatenate([p.transpose(2, 0, 1) for p in planes], axis=0)  # (3*cams, S, S) uint8
         return out, image
+
+
+def rig_at_resolution(rig: Rig, width: int, height: int) -> Rig:
+    """The rig with every camera's intrinsics rescaled to a (width, height) image of the same view.
+
+    Pixel centres sit at integers (OpenCV): u' = (u + 0.5) * s - 0.5. Distortion is in normalized
+    coordinates and does not change. Same rig back when the size already matches.
+    """
+    import dataclasses
+
+    cams = {}
+    for name, cam in rig.cameras.items():
+        if (cam.width, cam.height) == (int(width), int(height)):
+            cams[name] = cam
+            continue
+        sx, sy = width / cam.width, height / cam.height
+        K = np.array(cam.K, dtype=float).copy()
+        K[0, 0], K[0, 1], K[0, 2] = K[0, 0] * sx, K[0, 1] * sx, (K[0, 2] + 0.5) * sx - 0.5
+        K[1, 1], K[1, 2] = K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5
+        cams[name] = dataclasses.replace(cam, width=int(width), height=int(height), K=K)
+    return dataclasses.replace(rig, cameras=cams)
 
 
 def backfill(values: np.ndarray) -> np.ndarray:

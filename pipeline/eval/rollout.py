@@ -6,21 +6,32 @@ the frame before each re-planning step is observed too, for the n_obs_steps = 2 
 n_action_steps actions. Each action (a q_t target at the 10 Hz frame rate) is interpolated over the
 frame's 50 Hz control steps; every control step goes through `ArmController` (Pinocchio IK with
 joint position and velocity limits) and MuJoCo physics. The task's predicate decides success.
+Only the frames the policy observes are rendered and segmented.
 
 Failure modes (first that applies, for failed rollouts): collision (a robot link into the table by
 more than 2 mm), joint_limit (more than 5% of control steps could not reach the IK target with a
 joint at its limit), dropped_object (a graspable object lifted by more than 3 cm that ends back
 within 1 cm of its start height), timeout (none of these: the predicate never held).
+
+Two drivers share one per-episode state machine (`_Episode`), so they execute the same code:
+`run_rollout` (one episode, `policy.predict_action` per re-plan) and `run_rollouts_batched` (all
+episodes of a job in lockstep, each with its own SimWorld and perception state, one renderer
+context, and one policy call per re-plan for every episode that needs one, through
+`sample_actions_batched`). Each episode keeps its own seeded noise stream; the batched sampler's
+arithmetic is batch-invariant, so both drivers give the same outcomes bit for bit (tested).
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from typing import Optional
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 import pandas as pd
+import torch
+import torch.nn.functional as F
 from scipy.spatial.transform import Rotation, Slerp
+from torch.overrides import TorchFunctionMode
 
 from pipeline.sim.control import ArmController
 from pipeline.sim.episodes import FRAME_RATE, STEPS_PER_FRAME
@@ -28,7 +39,8 @@ from pipeline.sim.render import CameraRenderer
 from pipeline.sim.robot_model import HOME_Q
 from pipeline.sim.scene import SimWorld
 from pipeline.sim.tasks import TASK_NAMES
-from pipeline.eval.observe import Perceiver, keypoint_state_writable, q_to_pose, quat_wxyz, robot_q
+from pipeline.eval.observe import (Perceiver, keypoint_state_writable, q_to_pose, quat_wxyz, rig_at_resolution,
+                                   robot_q)
 from pipeline.geometry.retarget import matrix_from_rot6d, rot6d_from_matrix
 from pipeline.schema import EE_POS, EE_ROT6D, EE_ROTVEC, GRIPPER, Q_COLUMNS
 
@@ -42,6 +54,16 @@ class RolloutConfig:
     joint_limit_fraction: float = 0.05
     lift_m: float = 0.03
     image_size: int = 48  # masked-image side (pixels), as in the training table
+    # Renderers made by `make_renderer` (batched rollouts): image scale against the cameras' own
+    # 640x480, and MSAA samples (None: the model's 4, as the demo videos were rendered).
+    render_scale: float = 1.0
+    render_samples: Optional[int] = None
+
+
+def make_renderer(world: SimWorld, cfg: RolloutConfig) -> CameraRenderer:
+    cam = world.cameras[0]
+    w, h = int(round(cam.width * cfg.render_scale)), int(round(cam.height * cfg.render_scale))
+    return CameraRenderer(world, w, h, samples=cfg.render_samples)
 
 
 @dataclass
@@ -71,21 +93,37 @@ def initial_state(task_name: str, rollout: int, bench_seed: int, task=None) -> d
     return task.sample_state(rng, "wide")
 
 
+def noise_seed(seed: int, replan: int) -> int:
+    """The policy's sampling seed at re-plan `replan` of the rollout seeded `seed`."""
+    return int(seed) * 100003 + int(replan)
+
+
 class PolicyObserver:
-    """Builds the policy's observation from rendered frames (lowdim, keypoints or image state)."""
+    """Builds the policy's observation from rendered frames (lowdim, keypoints or image state).
+
+    The renderer may be shared with other worlds (it renders `world.data`); the rig is rescaled
+    to the renderer's image size. segmenter: shared across observers of one task (optional).
+    """
 
     def __init__(self, policy, world: SimWorld, renderer: CameraRenderer, rig, cfg: RolloutConfig,
-                 state_kind: str) -> None:
+                 state_kind: str, *, segmenter=None) -> None:
         self.policy, self.world, self.renderer, self.cfg = policy, world, renderer, cfg
         self.state_kind = state_kind
-        self.perceiver = Perceiver(world.task.name, rig, tuple(world.task.objects), int(cfg.image_size))
+        rig = rig_at_resolution(rig, renderer.width, renderer.height)
+        self.perceiver = Perceiver(world.task.name, rig, tuple(world.task.objects), int(cfg.image_size),
+                                   segmenter=segmenter)
 
     def reset(self) -> None:
         self.perceiver.reset()
 
+    def render(self) -> dict[str, np.ndarray]:
+        return {c: self.renderer.rgb(c, self.world.data) for c in self.perceiver.cameras}
+
     def observe(self, gripper_closed: bool) -> tuple[np.ndarray, np.ndarray]:
         """(observation, camera-0 RGB frame)."""
-        frames = {c: self.renderer.rgb(c) for c in self.perceiver.cameras}
+        return self.from_frames(self.render(), gripper_closed)
+
+    def from_frames(self, frames: dict[str, np.ndarray], gripper_closed: bool) -> tuple[np.ndarray, np.ndarray]:
         tcp = self.world.tcp_pose()
         est, image = self.perceiver.step(frames, tcp[:3, 3], quat_wxyz(tcp[:3, :3]), self.world.gripper_width(),
                                          want_image=self.state_kind == "image")
@@ -120,92 +158,352 @@ def action_to_pose(action: np.ndarray, columns: list[str]) -> tuple[np.ndarray, 
 
 
 def _interpolate(T0: np.ndarray, T1: np.ndarray, n: int) -> list[np.ndarray]:
-    rots = Rotation.from_matrix(np.stack([T0[:3, :3], T1[:3, :3]]))
-    slerp = Slerp([0.0, 1.0], rots)
+    """n poses from T0 (exclusive) to T1 (inclusive): linear position, slerped rotation.
+
+    One Slerp evaluation for all n fractions; equal bit for bit to evaluating them one at a time.
+    """
+    slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([T0[:3, :3], T1[:3, :3]])))
+    fractions = [i / n for i in range(1, n + 1)]
+    rotations = slerp(fractions).as_matrix()
     out = []
-    for i in range(1, n + 1):
-        s = i / n
+    for s, R in zip(fractions, rotations):
         T = np.eye(4)
         T[:3, 3] = (1 - s) * T0[:3, 3] + s * T1[:3, 3]
-        T[:3, :3] = slerp([s]).as_matrix()[0]
+        T[:3, :3] = R
         out.append(T)
     return out
+
+
+class _Episode:
+    """One rollout's state, advanced one action (frame) at a time by either driver.
+
+    Order of work per re-plan, as the original single-episode loop: observe, plan, then per action
+    interpolate + control + physics; the frame before the next re-plan is observed; after the chunk
+    the predicate is checked (then settle and confirm).
+    """
+
+    def __init__(self, policy, world: SimWorld, observer: PolicyObserver, state: dict, *, rollout: int, seed: int,
+                 cfg: RolloutConfig, record: bool) -> None:
+        self.policy, self.world, self.observer, self.state, self.cfg = policy, world, observer, state, cfg
+        self.rollout, self.seed, self.record = int(rollout), int(seed), bool(record)
+        task = self.task = world.task
+        observer.reset()
+        world.reset(HOME_Q, 0.08)
+        task.apply_state(world, state)
+        world.step_control(HOME_Q, False)
+        self.controller = ArmController(world)
+        self.start_z = {o: world.body_pose(o)[2, 3] for o in task.graspable_objects}
+        self.max_lift = 0.0
+        self.max_frames = int(round(cfg.timeout_factor * task.episode_seconds * FRAME_RATE))
+        self.n_obs = policy.n_obs_steps
+        self.history: list[np.ndarray] = []
+        self.video: list[np.ndarray] = []
+        self.gripper_closed = False
+        self.target = world.tcp_pose()
+        self.collision = False
+        self.frame, self.replan = 0, 0
+        self.success = False
+        self.queue: Optional[np.ndarray] = None  # actions of the current chunk
+        self.a_idx = 0
+        self.done = self.frame >= self.max_frames
+        self._result: Optional[RolloutResult] = None
+        if self.done:
+            self._finish()
+
+    @property
+    def needs_plan(self) -> bool:
+        return not self.done and self.queue is None
+
+    def add_observation(self, frames: dict[str, np.ndarray]) -> None:
+        obs, img = self.observer.from_frames(frames, self.gripper_closed)
+        self.history.append(obs)
+        self.history = self.history[-self.n_obs:]
+        if self.record and img is not None:
+            self.video.append(img)
+
+    def observation_history(self) -> np.ndarray:
+        return np.stack(self.history)
+
+    def next_noise_seed(self) -> int:
+        return noise_seed(self.seed, self.replan)
+
+    def set_plan(self, actions: np.ndarray) -> None:
+        self.queue, self.a_idx = actions, 0
+        self.replan += 1
+
+    def step(self) -> bool:
+        """Execute the next action of the chunk; True if the frame after it must be observed."""
+        action = self.queue[self.a_idx]
+        new_target, closed = action_to_pose(np.asarray(action, dtype=float), self.policy.action_columns)
+        world, cfg = self.world, self.cfg
+        for T in _interpolate(self.target, new_target, STEPS_PER_FRAME):
+            self.controller.step(T, closed)
+            self.collision = self.collision or world.robot_table_contact(min_depth=cfg.collision_depth_m)
+        self.target, self.gripper_closed = new_target, closed
+        self.frame += 1
+        for o, z0 in self.start_z.items():
+            self.max_lift = max(self.max_lift, world.body_pose(o)[2, 3] - z0)
+        observe = self.n_obs > 1 and self.a_idx == len(self.queue) - 2
+        self.a_idx += 1
+        return observe
+
+    @property
+    def chunk_over(self) -> bool:
+        return self.queue is not None and (self.a_idx >= len(self.queue) or self.frame >= self.max_frames)
+
+    def end_chunk(self) -> None:
+        """After the chunk: success check (settle with the last target held, then confirm)."""
+        task, world = self.task, self.world
+        self.queue = None
+        if task.success(world, self.state):
+            for _ in range(int(task.settle_seconds * FRAME_RATE) * STEPS_PER_FRAME):
+                self.controller.step(self.target, self.gripper_closed)
+            self.success = bool(task.success(world, self.state))
+            if self.success:
+                self._finish()
+                return
+        if self.frame >= self.max_frames:
+            self._finish()
+
+    def _finish(self) -> None:
+        task, world, cfg = self.task, self.world, self.cfg
+        self.done = True
+        success = self.success or bool(task.success(world, self.state))
+        dropped = False
+        if self.start_z:
+            final_lift = max(world.body_pose(o)[2, 3] - z0 for o, z0 in self.start_z.items())
+            dropped = self.max_lift > cfg.lift_m and final_lift < 0.01
+        s = self.controller.stats
+        mode = None
+        if not success:
+            if self.collision:
+                mode = "collision"
+            elif s.joint_limit_steps > cfg.joint_limit_fraction * max(s.steps, 1):
+                mode = "joint_limit"
+            elif dropped:
+                mode = "dropped_object"
+            else:
+                mode = "timeout"
+        self._result = RolloutResult(rollout=self.rollout, success=success, failure_mode=mode, frames=self.frame,
+                                     seconds_simulated=self.frame / FRAME_RATE, collision=bool(self.collision),
+                                     joint_limit_steps=int(s.joint_limit_steps), max_lift_m=float(self.max_lift),
+                                     video_frames=self.video)
+
+    def result(self) -> RolloutResult:
+        assert self._result is not None, "episode not finished"
+        return self._result
 
 
 def run_rollout(policy, world: SimWorld, renderer: CameraRenderer, rig, state: dict, *, rollout: int = 0,
                 seed: int = 0, state_kind: str = "lowdim", cfg: RolloutConfig = RolloutConfig(),
                 record: bool = False, observer: Optional[PolicyObserver] = None) -> RolloutResult:
     """One closed-loop episode from `state`. Deterministic given (policy, state, seed)."""
-    task = world.task
     observer = observer or PolicyObserver(policy, world, renderer, rig, cfg, state_kind)
-    observer.reset()
-    world.reset(HOME_Q, 0.08)
-    task.apply_state(world, state)
-    world.step_control(HOME_Q, False)
-    controller = ArmController(world)
-    start_z = {o: world.body_pose(o)[2, 3] for o in task.graspable_objects}
-    max_lift, dropped = 0.0, False
-    max_frames = int(round(cfg.timeout_factor * task.episode_seconds * FRAME_RATE))
-    n_obs = policy.n_obs_steps
-    n_act = policy.cfg.chunk.n_action_steps
-    history: list[np.ndarray] = []
-    video = []
-    gripper_closed = False
-    target = world.tcp_pose()
-    collision = False
-    frame, replan = 0, 0
-    success = False
-    while frame < max_frames:
-        obs, img = observer.observe(gripper_closed)
-        history.append(obs)
-        history = history[-n_obs:]
-        if record and img is not None:
-            video.append(img)
-        actions = policy.predict_action(np.stack(history), seed=int(seed) * 100003 + replan)
-        replan += 1
-        for a_idx, action in enumerate(actions):
-            new_target, closed = action_to_pose(np.asarray(action, dtype=float), policy.action_columns)
-            for T in _interpolate(target, new_target, STEPS_PER_FRAME):
-                controller.step(T, closed)
-                collision = collision or world.robot_table_contact(min_depth=cfg.collision_depth_m)
-            target, gripper_closed = new_target, closed
-            frame += 1
-            for o, z0 in start_z.items():
-                lift = world.body_pose(o)[2, 3] - z0
-                max_lift = max(max_lift, lift)
-            # The frame before the next re-planning step is observed too (n_obs history).
-            if n_obs > 1 and a_idx == len(actions) - 2:
-                obs_prev, img = observer.observe(gripper_closed)
-                history.append(obs_prev)
-                history = history[-n_obs:]
-                if record and img is not None:
-                    video.append(img)
-            if frame >= max_frames:
-                break
-        if task.success(world, state):
-            # Settle with the last target held, then confirm.
-            for _ in range(int(task.settle_seconds * FRAME_RATE) * STEPS_PER_FRAME):
-                controller.step(target, gripper_closed)
-            success = bool(task.success(world, state))
-            if success:
-                break
-    if not success:
-        success = bool(task.success(world, state))
-    if start_z:
-        final_lift = max(world.body_pose(o)[2, 3] - z0 for o, z0 in start_z.items())
-        dropped = max_lift > cfg.lift_m and final_lift < 0.01
-    s = controller.stats
-    mode = None
-    if not success:
-        if collision:
-            mode = "collision"
-        elif s.joint_limit_steps > cfg.joint_limit_fraction * max(s.steps, 1):
-            mode = "joint_limit"
-        elif dropped:
-            mode = "dropped_object"
-        else:
-            mode = "timeout"
-    return RolloutResult(rollout=rollout, success=success, failure_mode=mode, frames=frame,
-                         seconds_simulated=frame / FRAME_RATE, collision=bool(collision),
-                         joint_limit_steps=int(s.joint_limit_steps), max_lift_m=float(max_lift),
-                         video_frames=video)
+    ep = _Episode(policy, world, observer, state, rollout=rollout, seed=seed, cfg=cfg, record=record)
+    while not ep.done:
+        ep.add_observation(observer.render())
+        ep.set_plan(policy.predict_action(ep.observation_history(), seed=ep.next_noise_seed()))
+        while not ep.chunk_over:
+            if ep.step():
+                ep.add_observation(observer.render())
+        ep.end_chunk()
+    return ep.result()
+
+
+# --- batched sampling ---------------------------------------------------------------------------------
+
+
+class BatchInvariantMatmuls(TorchFunctionMode):
+    """Inside: every matrix product of a batched forward is done per sample (torch.bmm slices with
+    the shapes a batch-1 call has), so each row's result does not depend on the batch size.
+
+    oneDNN/MKL pick different GEMM kernels (different summation orders) for different M: a
+    linear layer at M = B differs from M = 1 by ~1e-5, and a convolution lowered to one GEMM over
+    B*T rows differs from T rows. Here: F.linear and torch.matmul with one side batched become
+    torch.bmm over per-sample slices; F.conv1d / F.conv_transpose1d (the U-Net's large-batch path)
+    become the same unfold-GEMM as its small-batch path (pipeline.learning.unet.Conv1d), in bmm.
+    Transcendental element-wise ops (Mish, sin, exp, ...) take SIMD lanes or a scalar tail by an
+    element's position in the whole tensor, and the two differ in the last bit: they run per sample
+    unless a sample's size is a multiple of _LANE_BLOCK (then every element is in a full vector
+    either way). Exact ops (add, mul, GroupNorm's per-group sums) are per-sample already. Inference only.
+    """
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        if func in _TRANSCENDENTAL:
+            x = args[0] if args else None
+            if isinstance(x, torch.Tensor) and x.dim() >= 2 and x.shape[0] > 1 and x[0].numel() % _LANE_BLOCK:
+                return torch.cat([func(x[i:i + 1], *args[1:], **kwargs) for i in range(x.shape[0])])
+            return func(*args, **kwargs)
+        if func is F.linear:
+            return _linear(*args, **kwargs)
+        if func is torch.matmul or func is torch.Tensor.matmul or func is torch.Tensor.__matmul__:
+            out = _matmul(*args, **kwargs)
+            if out is not None:
+                return out
+        if func is F.conv1d:
+            out = _conv1d(*args, **kwargs)
+            if out is not None:
+                return out
+        if func is F.conv_transpose1d:
+            out = _conv_transpose1d(*args, **kwargs)
+            if out is not None:
+                return out
+        return func(*args, **kwargs)
+
+
+_LANE_BLOCK = 64  # floats: a multiple of every SIMD loop step (AVX-512: 2 x 16)
+_TRANSCENDENTAL = frozenset([
+    F.mish, F.silu, F.gelu, F.softplus, F.elu, torch.tanh, torch.sigmoid, torch.exp, torch.log, torch.log1p,
+    torch.sin, torch.cos, torch.Tensor.tanh, torch.Tensor.sigmoid, torch.Tensor.exp, torch.Tensor.log,
+    torch.Tensor.log1p, torch.Tensor.sin, torch.Tensor.cos])
+
+
+def _linear(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor] = None) -> torch.Tensor:
+    b = x.shape[0]
+    rows = x.reshape(b, -1, x.shape[-1])
+    out = torch.bmm(rows, weight.t().expand(b, -1, -1))
+    if bias is not None:
+        out = out + bias
+    return out.reshape(*x.shape[:-1], weight.shape[0])
+
+
+def _matmul(a: torch.Tensor, b: torch.Tensor, **kwargs) -> Optional[torch.Tensor]:
+    if kwargs:
+        return None
+    if a.dim() == 3 and b.dim() == 2:
+        return torch.bmm(a, b.expand(a.shape[0], -1, -1))
+    if a.dim() == 2 and b.dim() == 3:
+        return torch.bmm(a.expand(b.shape[0], -1, -1), b)
+    return None
+
+
+def _int1(v) -> Optional[int]:
+    if isinstance(v, int):
+        return v
+    if isinstance(v, (tuple, list)) and len(v) == 1 and isinstance(v[0], int):
+        return v[0]
+    return None
+
+
+def _conv1d(x, weight, bias=None, stride=1, padding=0, dilation=1, groups=1) -> Optional[torch.Tensor]:
+    stride, padding, dilation = _int1(stride), _int1(padding), _int1(dilation)
+    if x.dim() != 3 or groups != 1 or dilation != 1 or stride is None or padding is None:
+        return None
+    out_ch, k = weight.shape[0], weight.shape[2]
+    w = weight.reshape(out_ch, -1)
+    if k == 1 and stride == 1 and padding == 0:
+        out = _matmul(w, x)
+    else:
+        cols = F.pad(x, (padding, padding)).unfold(2, k, stride)  # (B, C, T_out, k)
+        cols = cols.permute(0, 2, 1, 3).flatten(2)  # (B, T_out, C*k)
+        out = _matmul(cols, w.t()).transpose(1, 2)
+    return out if bias is None else out + bias[:, None]
+
+
+def _conv_transpose1d(x, weight, bias=None, stride=1, padding=0, output_padding=0, groups=1,
+                      dilation=1) -> Optional[torch.Tensor]:
+    stride, padding = _int1(stride), _int1(padding)
+    if x.dim() != 3 or groups != 1 or _int1(dilation) != 1 or _int1(output_padding) != 0 or stride is None \
+            or padding is None:
+        return None
+    in_ch, out_ch, k = weight.shape
+    b, _, t = x.shape
+    y = _matmul(x.transpose(1, 2), weight.reshape(in_ch, -1)).view(b, t, -1, k)
+    full = x.new_zeros((b, out_ch, (t - 1) * stride + k))
+    for j in range(k):
+        full[:, :, j:j + (t - 1) * stride + 1:stride] += y[..., j].transpose(1, 2)
+    out = full[:, :, padding:full.shape[-1] - padding]
+    return out if bias is None else out + bias[:, None]
+
+
+@torch.inference_mode()
+def sample_chunks_batched(policy, obs_batch, generators: Sequence[torch.Generator]) -> np.ndarray:
+    """(B, H, action_dim) chunks: row i equals `policy.predict_chunk(obs_batch[i], generator=generators[i])`.
+
+    The same DDIM loop as DiffusionPolicy.predict_chunk (its coefficients, update and stage
+    choice), with each row's initial noise drawn from its own generator, the observation encoder
+    run per row, and the U-Net run once per DDIM step on the whole batch under
+    BatchInvariantMatmuls.
+    """
+    obs_n = policy._prepare_obs(obs_batch)
+    batch = obs_n.shape[0]
+    if len(generators) != batch:
+        raise ValueError(f"{len(generators)} generators for a batch of {batch}")
+    shape = (1, policy.cfg.chunk.horizon, policy._action_dim)
+    x = torch.cat([torch.randn(shape, generator=g) for g in generators])
+    features = {name: torch.cat([net.encoder(obs_n[i:i + 1]) for i in range(batch)])
+                for name, net in policy.nets.items()}
+    coefficients = policy._ddim_coefficients()
+    fast = policy.scheduler.config.prediction_type == "epsilon"
+    with BatchInvariantMatmuls():
+        for i, coef in enumerate(coefficients):
+            name = policy._stage_for_step(i, len(coefficients))
+            t = torch.full((batch,), coef[0], dtype=torch.long)
+            eps = policy.nets[name].unet(x, t, features[name])
+            x = policy._ddim_update(eps, x, coef) if fast else policy.scheduler.step(eps, coef[0], x).prev_sample
+    return policy.normalizer.action.unnormalize(x).numpy()
+
+
+def sample_actions_batched(policy, obs_batch, generators: Sequence[torch.Generator]) -> np.ndarray:
+    """(B, n_action_steps, action_dim): row i equals `policy.predict_action(obs_batch[i], generator=generators[i])`."""
+    chunk = sample_chunks_batched(policy, obs_batch, generators)
+    start = policy.n_obs_steps - 1
+    return chunk[:, start:start + policy.cfg.chunk.n_action_steps, :]
+
+
+# --- batched driver ------------------------------------------------------------------------------------
+
+
+def run_rollouts_batched(policy, task, rig, states: Sequence[dict], *, rollouts: Optional[Sequence[int]] = None,
+                         seeds: Optional[Sequence[int]] = None, state_kind: str = "lowdim",
+                         cfg: RolloutConfig = RolloutConfig(), record: Callable[[int], bool] = lambda r: False,
+                         renderer: Optional[CameraRenderer] = None) -> list[RolloutResult]:
+    """All episodes in lockstep in this process: results equal `run_rollout` per episode.
+
+    task: a Task or task name. states[i] starts episode i, labelled rollouts[i] (default i) and
+    seeded seeds[i] (default rollouts[i], as the bench seeds rollout r with r). Every episode has
+    its own SimWorld and perception state; all share one renderer context and one segmenter.
+    At each frame, every episode whose action queue is empty is observed and planned in one
+    batched policy call; finished episodes drop out.
+    """
+    from pipeline.perception import make_segmenter
+    from pipeline.sim.tasks import get_task
+
+    task = get_task(task) if isinstance(task, str) else task
+    rollouts = list(range(len(states))) if rollouts is None else [int(r) for r in rollouts]
+    seeds = list(rollouts) if seeds is None else [int(s) for s in seeds]
+    if not (len(states) == len(rollouts) == len(seeds)):
+        raise ValueError("states, rollouts and seeds must have the same length")
+    if not states:
+        return []
+    worlds = [SimWorld(task) for _ in states]
+    own = renderer is None
+    renderer = renderer or make_renderer(worlds[0], cfg)
+    segmenter = make_segmenter(task.name)
+    try:
+        episodes = []
+        for world, state, r, s in zip(worlds, states, rollouts, seeds):
+            observer = PolicyObserver(policy, world, renderer, rig, cfg, state_kind, segmenter=segmenter)
+            episodes.append(_Episode(policy, world, observer, state, rollout=r, seed=s, cfg=cfg, record=record(r)))
+        active = [ep for ep in episodes if not ep.done]
+        while active:
+            planning = [ep for ep in active if ep.needs_plan]
+            if planning:
+                for ep in planning:
+                    ep.add_observation(ep.observer.render())
+                gens = [torch.Generator().manual_seed(ep.next_noise_seed()) for ep in planning]
+                actions = sample_actions_batched(policy, np.stack([ep.observation_history() for ep in planning]),
+                                                 gens)
+                for ep, a in zip(planning, actions):
+                    ep.set_plan(a)
+            for ep in active:
+                if ep.step():
+                    ep.add_observation(ep.observer.render())
+                if ep.chunk_over:
+                    ep.end_chunk()
+            active = [ep for ep in active if not ep.done]
+        return [ep.result() for ep in episodes]
+    finally:
+        if own:
+            renderer.close()

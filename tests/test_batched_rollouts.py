@@ -1,0 +1,114 @@
+"""Batched rollouts (one process, lockstep, one policy call per re-plan) equal sequential ones bit for bit."""
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from pipeline.eval.observe import rig_at_resolution, robot_q
+from pipeline.eval.rollout import (RolloutConfig, initial_state, make_renderer, run_rollout, run_rollouts_batched,
+                                   sample_actions_batched)
+from pipeline.geometry.rig import rig_from_json
+from pipeline.learning import TrainConfig, UNetConfig, build_chunks, train_policy
+from pipeline.learning.config import DiffusionConfig, OptimConfig
+from pipeline.schema import Q_COLUMNS
+from pipeline.sim.episodes import run_robot_expert
+from pipeline.sim.generate import rig_truth
+from pipeline.sim.render import CameraRenderer
+from pipeline.sim.robot_model import HOME_Q
+from pipeline.sim.scene import SimWorld
+from pipeline.sim.tasks import get_task
+
+TASK = "push_plate"
+
+
+def _quick_success_task():
+    """push_plate whose predicate holds once sim time passes the state's `succeed_after_s` (drop-out test)."""
+    base = type(get_task(TASK))
+
+    class QuickSuccess(base):
+        def success(self, world, state):
+            return world.data.time >= state.get("succeed_after_s", np.inf)
+
+    return QuickSuccess()
+
+
+@pytest.fixture(scope="module")
+def setup():
+    torch.set_num_threads(1)
+    task = get_task(TASK)
+    world = SimWorld(task)
+    rows = []
+    for d in range(2):  # expert episodes: the policy moves the arm over the objects
+        rng = np.random.default_rng([99, d])
+        log = run_robot_expert(world, task.sample_state(rng, "wide"), rng)
+        for f in range(log.num_frames):
+            row = {"demo": f"{TASK}-robot-{d:04d}", "embodiment": "robot", "task": TASK, "frame": f,
+                   **dict(zip(Q_COLUMNS, robot_q(log.ee_poses[f], bool(log.gripper_closed[f]))))}
+            for o, pose in log.object_poses[f].items():
+                row.update({f"obj_{o}_{a}": float(pose[k, 3]) for k, a in enumerate("xyz")})
+            rows.append(row)
+    cfg = TrainConfig(method="robot_only", num_steps=30, batch_size=16, progress=False,
+                      unet=UNetConfig(down_dims=[16, 32]), optim=OptimConfig(warmup_steps=5, lr=1e-3),
+                      diffusion=DiffusionConfig(num_inference_steps=4))
+    policy = train_policy(build_chunks(pd.DataFrame(rows)), cfg).policy
+    world.reset(HOME_Q, 0.08)
+    rig = rig_from_json(rig_truth(world, "calib_000"))
+    return world, rig, policy
+
+
+def test_batched_sampling_equals_per_row_predict_action(setup):
+    _, _, policy = setup
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(-1, 1, (11, 2, policy.obs_shape[0])).astype(np.float32)
+    seeds = [int(s) for s in rng.integers(0, 10**6, 11)]
+    want = np.stack([policy.predict_action(obs[i], seed=seeds[i]) for i in range(11)])
+    for bs in (1, 4, 11):  # below and above the U-Net's small-batch GEMM threshold (8)
+        got = np.concatenate([sample_actions_batched(policy, obs[j:j + bs],
+                                                     [torch.Generator().manual_seed(s) for s in seeds[j:j + bs]])
+                              for j in range(0, 11, bs)])
+        assert got.shape == want.shape
+        assert np.array_equal(got, want), f"batch {bs}: max diff {np.abs(got - want).max()}"
+    with pytest.raises(ValueError):
+        sample_actions_batched(policy, obs[:3], [torch.Generator()])
+
+
+def test_batched_rollouts_equal_sequential_with_drop_out(setup):
+    world, rig, policy = setup
+    task = _quick_success_task()
+    cfg = RolloutConfig(timeout_factor=0.35)  # 32 frames: 4 re-plans
+    states = [initial_state(TASK, r, 7) for r in range(4)]
+    for state, t in zip(states, (1.0, 2.2, np.inf, 0.5)):  # succeed at different re-plans; one never does
+        state["succeed_after_s"] = t
+    seq_world = SimWorld(task)
+    renderer = CameraRenderer(seq_world)
+    try:
+        seq = [run_rollout(policy, seq_world, renderer, rig, s, rollout=r, seed=r, cfg=cfg, record=True)
+               for r, s in enumerate(states)]
+    finally:
+        renderer.close()
+    bat = run_rollouts_batched(policy, task, rig, states, cfg=cfg, record=lambda r: True)
+    assert [b.rollout for b in bat] == [0, 1, 2, 3]
+    for a, b in zip(seq, bat):
+        assert a.to_dict() == b.to_dict()  # success, failure mode, frames, max lift (a float), joint-limit steps
+        assert len(a.video_frames) == len(b.video_frames) > 0
+        assert all(np.array_equal(x, y) for x, y in zip(a.video_frames, b.video_frames))
+    assert [b.success for b in bat] == [True, True, False, True]
+    frames = [b.frames for b in bat]
+    assert frames[3] < frames[0] < frames[1] < frames[2] == 32  # finished episodes dropped out early
+
+
+def test_reduced_resolution_rig_and_renderer(setup):
+    world, rig, _ = setup
+    half = rig_at_resolution(rig, 320, 240)
+    cam, cam2 = rig.cameras["cam0"], half.cameras["cam0"]
+    assert (cam2.width, cam2.height) == (320, 240) and rig.cameras["cam0"].width == 640
+    # A base-frame point lands on the same spot of the view: u' = (u + 0.5) / 2 - 0.5.
+    p = np.array([[0.5, 0.05, 0.1]])
+    assert np.allclose((cam.project(p) + 0.5) / 2 - 0.5, cam2.project(p), atol=1e-9)
+    r = make_renderer(world, RolloutConfig(render_scale=0.5, render_samples=0))
+    try:
+        assert r.rgb("cam0").shape == (240, 320, 3) and r.samples == 0
+        assert world.model.vis.quality.offsamples == 4 and world.model.vis.global_.offwidth == 640
+    finally:
+        r.close()
