@@ -24,7 +24,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.errors import DataError
 from pipeline.io.layout import ROBOT_EE_COLUMNS, ROBOT_JOINT_COLUMNS, DemoMeta
-from pipeline.schema import (EE_POS, EE_QUAT, EE_ROT6D, EE_ROTVEC, GRIPPER, GRIPPER_WIDTH, INDEX_MCP, INDEX_TIP,
+from pipeline.schema import (NUM_HAND_JOINTS, EE_POS, EE_QUAT, EE_ROT6D, EE_ROTVEC, GRIPPER, GRIPPER_WIDTH, INDEX_MCP, INDEX_TIP,
                              MIDDLE_MCP, PINKY_MCP, Q_COLUMNS, RING_MCP, THUMB_TIP, UNIFIED_TRAJECTORY_COLUMNS, WRIST)
 
 try:  # the simulator documents the hand frame and owns the fixed offset it was generated with
@@ -51,6 +51,9 @@ class RetargetConfig:
     # fingertip hidden (e.g. behind a grasped mug) while the palm is tracked interpolated in the
     # hand frame for gaps up to this long (s); 0 turns both off (those frames stay missing).
     fingertip_fill_max_gap_s: float = 10.0
+    # Frames whose palm is fitted (hidden or low-confidence palm joints): Savitzky-Golay window (frames)
+    # over the fitted palm orientation; 0 or 1 turns it off.
+    palm_smooth_window: int = 15
 
 
 # --- Rotation forms ----------------------------------------------------------------------------
@@ -131,38 +134,80 @@ def hand_frames(keypoints: np.ndarray) -> np.ndarray:
 PALM_JOINTS = (WRIST, INDEX_MCP, MIDDLE_MCP, RING_MCP, PINKY_MCP)  # move together as one rigid body
 
 
-def fill_palm(keypoints: np.ndarray, min_points: int = 4, min_spread: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
-    """Fill hidden palm joints from the visible ones with a rigid fit (Kabsch) of the demo's palm.
+def fill_palm(keypoints: np.ndarray, min_points: int = 4, min_spread: float = 0.3, *,
+              trusted: np.ndarray | None = None, sigma: np.ndarray | None = None, smooth_window: int = 0
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Fill hidden or low-confidence palm joints from a rigid fit (weighted Kabsch) of the demo's palm.
 
-    The template is the median palm shape, in the hand frame, over the frames that see the whole
-    palm; a frame that sees at least `min_points` palm joints gets the rest from the fitted pose,
-    unless the visible ones are close to a line (second singular value of the centred template
-    points below `min_spread` times the first), where the roll about that line is undetermined.
+    The template is the median palm shape, in the hand frame, over the frames whose palm joints are
+    all `trusted` (default: finite). A frame with an untrusted or missing palm joint but at least
+    `min_points` finite ones gets the rigid pose that best fits its finite joints, each weighted by
+    1 / sigma^2 (`sigma` (F, 21) m, the triangulation's uncertainty; default equal weights), and its
+    untrusted and missing palm joints are replaced by the fitted ones. Skipped where the finite ones
+    are close to a line (second singular value of the centred template points below `min_spread`
+    times the first), where the roll about that line is undetermined. With `smooth_window` > 2 the
+    fitted orientations are smoothed over each run of fitted frames (_smooth_rotation_runs).
     Returns (keypoints, filled (F,) bool).
     """
     out = keypoints.copy()
     filled = np.zeros(len(keypoints), bool)
     palm = keypoints[:, PALM_JOINTS]  # (F, 5, 3)
     seen = np.isfinite(palm).all(axis=2)
-    whole = seen.all(axis=1)
+    trust = seen if trusted is None else seen & np.asarray(trusted, bool)[:, PALM_JOINTS]
+    whole = trust.all(axis=1)
     if not whole.any():
         return out, filled
+    if sigma is None:
+        weight = np.ones(seen.shape)
+    else:
+        s = np.asarray(sigma, float)[:, PALM_JOINTS]
+        floor = np.nanmedian(s[trust]) if np.isfinite(s[trust]).any() else 1e-3
+        with np.errstate(divide="ignore", invalid="ignore"):
+            weight = 1.0 / np.square(np.where(np.isfinite(s), np.maximum(s, floor), floor))
     R = hand_frames(keypoints[whole])
     template = np.median(np.einsum("fji,fpj->fpi", R, palm[whole] - palm[whole, :1]), axis=0)  # (5, 3)
+    rots, anchors = np.full((len(keypoints), 3, 3), np.nan), np.full((len(keypoints), 2, 3), np.nan)
     for f in np.flatnonzero(~whole & (seen.sum(axis=1) >= min_points)):
         vis = seen[f]
-        src, dst = template[vis], palm[f, vis]
-        sc, dc = src.mean(axis=0), dst.mean(axis=0)
-        spread = np.linalg.svd(src - sc, compute_uv=False)
+        src, dst, w = template[vis], palm[f, vis], weight[f, vis]
+        w = w / w.sum()
+        sc, dc = w @ src, w @ dst
+        spread = np.linalg.svd(src - src.mean(axis=0), compute_uv=False)
         if spread[1] < min_spread * spread[0]:  # e.g. the four MCPs without the wrist: nearly a line
             continue
-        U, _, Vt = np.linalg.svd((src - sc).T @ (dst - dc))
+        U, _, Vt = np.linalg.svd((src - sc).T @ (w[:, None] * (dst - dc)))
         d = np.sign(np.linalg.det(Vt.T @ U.T))
-        rot = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
-        for k in np.flatnonzero(~vis):
-            out[f, PALM_JOINTS[k]] = rot @ (template[k] - sc) + dc
+        rots[f], anchors[f] = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T, (sc, dc)
         filled[f] = True
+    if smooth_window > 2:
+        rots = _smooth_rotation_runs(rots, filled, smooth_window)
+    for f in np.flatnonzero(filled):
+        sc, dc = anchors[f]
+        for k in np.flatnonzero(~trust[f]):
+            out[f, PALM_JOINTS[k]] = rots[f] @ (template[k] - sc) + dc
     return out, filled
+
+
+def _smooth_rotation_runs(rots: np.ndarray, mask: np.ndarray, window: int, order: int = 2) -> np.ndarray:
+    """Savitzky-Golay smoothing of (F, 3, 3) rotations over each run of `mask` frames (on sign-continuous
+    quaternions, renormalized): the fitted palm's orientation is noisy frame to frame where it rests on
+    low-confidence joints, while a hand turns smoothly."""
+    from scipy.signal import savgol_filter
+
+    from pipeline.geometry.triangulation import true_runs
+
+    out = rots.copy()
+    for a, b in true_runs(mask):
+        n = b - a
+        win = min(window, n if n % 2 else n - 1)
+        if win <= order + 1:
+            continue
+        q = Rotation.from_matrix(rots[a:b]).as_quat()
+        flip = np.cumsum(np.concatenate([[0], (np.sum(q[1:] * q[:-1], axis=1) < 0).astype(int)])) % 2
+        q[flip == 1] *= -1
+        q = savgol_filter(q, win, order, axis=0, mode="interp")
+        out[a:b] = Rotation.from_quat(q / np.linalg.norm(q, axis=1, keepdims=True)).as_matrix()
+    return out
 
 
 def fill_occluded_fingertips(keypoints: np.ndarray, timestamps: np.ndarray, max_gap_s: float,
@@ -219,6 +264,22 @@ def gripper_hysteresis(width: np.ndarray, close_below: float, open_above: float,
     return out
 
 
+def point_quality(points: pd.DataFrame, num_frames: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """(trusted (F, 21) bool: measured from confident views or short-gap filled; sigma (F, 21) m or
+    None) from a POINT_COLUMNS table; tables without status / sigma_m trust every finite point."""
+    from pipeline.geometry.triangulation import STATUS_LOW_CONFIDENCE
+
+    trusted = np.ones((num_frames, NUM_HAND_JOINTS), bool)
+    fr, jt = points["frame"].to_numpy(int), points["joint"].to_numpy(int)
+    if "status" in points.columns:
+        trusted[fr, jt] = points["status"].to_numpy() != STATUS_LOW_CONFIDENCE
+    sigma = None
+    if "sigma_m" in points.columns:
+        sigma = np.full((num_frames, NUM_HAND_JOINTS), np.nan)
+        sigma[fr, jt] = points["sigma_m"].to_numpy(float)
+    return trusted, sigma
+
+
 def retarget_hand(points: pd.DataFrame, *, demo: str, task: str, config: RetargetConfig = RetargetConfig()
                   ) -> pd.DataFrame:
     """Triangulated POINT_COLUMNS table (pipeline.geometry.triangulation) -> unified trajectory."""
@@ -227,8 +288,9 @@ def retarget_hand(points: pd.DataFrame, *, demo: str, task: str, config: Retarge
     kp = points_array(points)
     F = len(kp)
     frame_ts = points.groupby("frame")["timestamp"].first().reindex(np.arange(F)).to_numpy(float)
+    trusted, sigma = point_quality(points, F)
     if config.fingertip_fill_max_gap_s > 0:
-        kp, _ = fill_palm(kp)
+        kp, _ = fill_palm(kp, trusted=trusted, sigma=sigma, smooth_window=config.palm_smooth_window)
         kp, _ = fill_occluded_fingertips(kp, frame_ts, config.fingertip_fill_max_gap_s)
     R_L = hand_frames(kp)
     R_E = R_L @ np.asarray(config.hand_to_ee_rotation, dtype=float)

@@ -7,9 +7,17 @@ are never at infinity). Each view contributes two rows
 pass divides each view's rows by its depth (P3 . X) so the algebraic error approximates the image
 error (the standard iteratively reweighted DLT).
 
-Temporal step: interior gaps of at most `max_fill_gap` frames are filled by cubic interpolation
-(PCHIP), longer gaps stay NaN with status "gap". Then a Savitzky-Golay filter runs over each
-contiguous run. Savitzky-Golay because the whole demo is available offline: it is zero-phase (no lag
+Occluded joints: a HaMeR-style regressor still places a hidden joint from the hand prior, with low
+confidence and several pixels of error. A joint with fewer than two views at `min_confidence` is
+triangulated again from every view at or above `fallback_min_confidence`, weighted by confidence
+(status "low_confidence"), so a hand hidden in one camera (fingers under a plate) keeps a 3D point.
+Each point carries `sigma_m`, the expected 3D error from the view geometry and a confidence ->
+pixel-noise model (sigma_px = `confidence_sigma_px` / confidence), which later stages read as the
+point's uncertainty.
+
+Temporal step: interior gaps of at most `max_fill_gap` frames between confident points are filled
+by cubic interpolation (PCHIP); frames still empty take the low-confidence point where there is one;
+the rest stay NaN with status "gap". Then a Savitzky-Golay filter runs over each contiguous run. Savitzky-Golay because the whole demo is available offline: it is zero-phase (no lag
 in the grasp timing, unlike the causal one-euro filter, which is built for interactive latency), and
 its local polynomial keeps velocity peaks while averaging white detection noise.
 """
@@ -27,14 +35,21 @@ from pipeline.errors import DataError
 from pipeline.geometry.rig import CameraModel, Rig
 from pipeline.schema import NUM_HAND_JOINTS
 
-POINT_COLUMNS = ["demo", "frame", "timestamp", "joint", "x", "y", "z", "reproj_err_px", "num_views", "status"]
+POINT_COLUMNS = ["demo", "frame", "timestamp", "joint", "x", "y", "z", "reproj_err_px", "num_views", "status",
+                 "sigma_m"]
 STATUS_MEASURED, STATUS_FILLED, STATUS_GAP = "measured", "filled", "gap"
+STATUS_LOW_CONFIDENCE = "low_confidence"  # only low-confidence views (an occluded joint), weighted by confidence
 
 
 @dataclass(frozen=True)
 class TriangulationConfig:
     min_confidence: float = 0.3  # views below this are skipped
     max_reproj_px: float = 8.0  # a triangulated point worse than this is treated as missing
+    # Joints without two views at min_confidence: triangulated from all views at or above this
+    # (weighted by confidence) and accepted up to fallback_max_reproj_px; 0 disables the fallback.
+    fallback_min_confidence: float = 0.05
+    fallback_max_reproj_px: float = 25.0
+    confidence_sigma_px: float = 0.9  # pixel noise model for sigma_m: sigma_px = this / confidence
     reweight_by_depth: bool = True
     max_fill_gap: int = 3  # frames; longer gaps are flagged, not filled
     smooth_window: int = 7  # Savitzky-Golay window (frames, odd); 0 or 1 disables smoothing
@@ -121,24 +136,63 @@ def _reprojection(cameras: list[CameraModel], X: np.ndarray, uv: np.ndarray, use
     return rms, d2
 
 
-def _fill_and_smooth(series: np.ndarray, valid: np.ndarray, config: TriangulationConfig
-                     ) -> tuple[np.ndarray, np.ndarray]:
-    """series (F, 3) with NaN where invalid -> (filled+smoothed (F, 3), status (F,) str)."""
+def point_sigma(cameras: list[CameraModel], X: np.ndarray, confidence: np.ndarray, used: np.ndarray,
+                sigma_px_at_full: float) -> np.ndarray:
+    """(N,) expected 3D error (m, sqrt of the covariance's trace) of points X (N, 3) triangulated from
+    the `used` (C, N) views, each with pixel noise sigma_px_at_full / confidence (first-order
+    propagation through the cameras' projections); NaN where fewer than two views are used."""
+    N = len(X)
+    info = np.zeros((N, 3, 3))
+    finite = np.isfinite(X).all(axis=1)
+    Xs = np.where(finite[:, None], X, 0.0)
+    for c, cam in enumerate(cameras):
+        Xc = Xs @ cam.T_cam_from_base[:3, :3].T + cam.T_cam_from_base[:3, 3]
+        z = np.where(np.abs(Xc[:, 2]) > 1e-9, Xc[:, 2], 1e-9)
+        R = cam.T_cam_from_base[:3, :3]
+        # d(x, y)/dX of the pinhole projection, in pixels (fx, fy): rows (f/z) (R_k - (X_k/z) R_3).
+        J = np.stack([cam.K[0, 0] * (R[0] - (Xc[:, 0] / z)[:, None] * R[2]),
+                      cam.K[1, 1] * (R[1] - (Xc[:, 1] / z)[:, None] * R[2])], axis=1) / z[:, None, None]
+        with np.errstate(divide="ignore"):
+            w = np.where(used[c] & (confidence[c] > 0), (confidence[c] / sigma_px_at_full) ** 2, 0.0)
+        info += w[:, None, None] * np.einsum("nki,nkj->nij", J, J)
+    out = np.full(N, np.nan)
+    ok = finite & (used.sum(axis=0) >= 2) & (np.linalg.det(info) > 0)
+    if ok.any():
+        out[ok] = np.sqrt(np.trace(np.linalg.inv(info[ok]), axis1=1, axis2=2))
+    return out
+
+
+def _fill_short_gaps(out: np.ndarray, status: np.ndarray, max_gap: int) -> None:
+    """In place: interior NaN gaps of at most `max_gap` frames of out (F, 3) get cubic (PCHIP)
+    interpolation from the finite frames and status "filled"."""
+    idx = np.flatnonzero(np.isfinite(out).all(axis=1))
+    if len(idx) < 2:
+        return
+    gap_len = np.diff(idx) - 1
+    short = (gap_len > 0) & (gap_len <= max_gap)
+    fill_mask = np.zeros(len(out), dtype=bool)
+    for start, length in zip(idx[:-1][short], gap_len[short]):
+        fill_mask[start + 1:start + 1 + length] = True
+    if fill_mask.any():
+        out[fill_mask] = PchipInterpolator(idx, out[idx], axis=0)(np.flatnonzero(fill_mask))
+        status[fill_mask] = STATUS_FILLED
+
+
+def _fill_and_smooth(series: np.ndarray, valid: np.ndarray, config: TriangulationConfig,
+                     fallback: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """series (F, 3) with NaN where invalid -> (filled+smoothed (F, 3), status (F,) str).
+
+    fallback (F, 3): low-confidence points (NaN where none), used where no confident point or short
+    fill exists."""
     F = len(series)
     status = np.where(valid, STATUS_MEASURED, STATUS_GAP).astype(object)
     out = np.where(valid[:, None], series, np.nan)
-    idx = np.flatnonzero(valid)
-    if len(idx) >= 2:
-        # Interior gaps no longer than max_fill_gap get interpolated.
-        gap_len = np.diff(idx) - 1
-        fill_mask = np.zeros(F, dtype=bool)
-        for start, length in zip(idx[:-1][(gap_len > 0) & (gap_len <= config.max_fill_gap)],
-                                 gap_len[(gap_len > 0) & (gap_len <= config.max_fill_gap)]):
-            fill_mask[start + 1:start + 1 + length] = True
-        if fill_mask.any():
-            interp = PchipInterpolator(idx, series[idx], axis=0)
-            out[fill_mask] = interp(np.flatnonzero(fill_mask))
-            status[fill_mask] = STATUS_FILLED
+    _fill_short_gaps(out, status, config.max_fill_gap)
+    if fallback is not None and np.isfinite(fallback).any():
+        low = ~np.isfinite(out).all(axis=1) & np.isfinite(fallback).all(axis=1)
+        out[low] = fallback[low]
+        status[low] = STATUS_LOW_CONFIDENCE
+        _fill_short_gaps(out, status, config.max_fill_gap)  # e.g. a one-frame detector miss inside a hidden run
     window = config.smooth_window
     if window and window > 1:
         for a, b in true_runs(np.isfinite(out).all(axis=1)):
@@ -182,13 +236,39 @@ def triangulate_demo(keypoints: pd.DataFrame, rig: Rig, config: TriangulationCon
     uv[cam_index[inside], fr[inside], jt[inside]] = keypoints[["u", "v"]].to_numpy(np.float64)[inside]
     conf[cam_index[inside], fr[inside], jt[inside]] = keypoints["confidence"].to_numpy(np.float64)[inside]
     models = [rig.cameras[c] for c in cams]
-    X, rms, views = triangulate_views(models, uv.reshape(C, F * J, 2), conf.reshape(C, F * J), config)
-    X, rms, views = X.reshape(F, J, 3), rms.reshape(F, J), views.reshape(F, J)
+    uv_flat, conf_flat = uv.reshape(C, F * J, 2), conf.reshape(C, F * J)
+    X, rms, views = triangulate_views(models, uv_flat, conf_flat, config)
+    used = np.isfinite(conf_flat) & (conf_flat >= config.min_confidence)
     valid = np.isfinite(X).all(axis=-1) & (rms <= config.max_reproj_px)
+    sigma = point_sigma(models, X, conf_flat, used, config.confidence_sigma_px)
+    low_X = np.full_like(X, np.nan)
+    if config.fallback_min_confidence > 0:
+        # Joints without two confident views: every view down to the fallback threshold, weighted.
+        retry = (used.sum(axis=0) < 2) & ((np.isfinite(conf_flat) & (conf_flat >= config.fallback_min_confidence)).sum(axis=0) >= 2)
+        if retry.any():
+            low_cfg = TriangulationConfig(min_confidence=config.fallback_min_confidence,
+                                          max_reproj_px=config.fallback_max_reproj_px,
+                                          reweight_by_depth=config.reweight_by_depth)
+            Xl, rms_l, views_l = triangulate_views(models, uv_flat[:, retry], conf_flat[:, retry], low_cfg)
+            good = np.isfinite(Xl).all(axis=1) & (rms_l <= config.fallback_max_reproj_px)
+            idx = np.flatnonzero(retry)[good]
+            low_X[idx], rms[idx], views[idx] = Xl[good], rms_l[good], views_l[good]
+            low_used = conf_flat[:, idx] >= config.fallback_min_confidence
+            sigma[idx] = point_sigma(models, Xl[good], conf_flat[:, idx], low_used, config.confidence_sigma_px)
+    X, rms, views, sigma = X.reshape(F, J, 3), rms.reshape(F, J), views.reshape(F, J), sigma.reshape(F, J)
+    valid, low_X = valid.reshape(F, J), low_X.reshape(F, J, 3)
     smoothed = np.empty_like(X)
     status = np.empty((F, J), dtype=object)
     for j in range(J):  # one time series per joint
-        smoothed[:, j], status[:, j] = _fill_and_smooth(X[:, j], valid[:, j], config)
+        smoothed[:, j], status[:, j] = _fill_and_smooth(X[:, j], valid[:, j], config, low_X[:, j])
+    measured = (status == STATUS_MEASURED) | (status == STATUS_LOW_CONFIDENCE)
+    sigma = np.where(measured, sigma, np.nan)
+    for j in range(J):  # filled frames: the uncertainty of the points they were interpolated between
+        known = np.isfinite(sigma[:, j])
+        fill = status[:, j] == STATUS_FILLED
+        if fill.any() and known.any():
+            sigma[fill, j] = np.interp(np.flatnonzero(fill), np.flatnonzero(known), sigma[known, j])
+    reported = valid | (status == STATUS_LOW_CONFIDENCE)
     if timestamps is None:
         ref_ts = keypoints[keypoints["camera"] == cams[0]].groupby("frame")["timestamp"].first()
         timestamps = np.array(ref_ts.reindex(np.arange(F)).to_numpy(dtype=float))
@@ -201,8 +281,8 @@ def triangulate_demo(keypoints: pd.DataFrame, rig: Rig, config: TriangulationCon
         "timestamp": np.repeat(np.asarray(timestamps, dtype=float), J),
         "joint": np.tile(np.arange(J, dtype=np.int8), F),
         "x": smoothed[..., 0].ravel(), "y": smoothed[..., 1].ravel(), "z": smoothed[..., 2].ravel(),
-        "reproj_err_px": np.where(valid, rms, np.nan).ravel(), "num_views": views.ravel().astype(np.int8),
-        "status": status.ravel().astype(str)})[POINT_COLUMNS]
+        "reproj_err_px": np.where(reported, rms, np.nan).ravel(), "num_views": views.ravel().astype(np.int8),
+        "status": status.ravel().astype(str), "sigma_m": sigma.ravel()})[POINT_COLUMNS]
 
 
 def points_array(points: pd.DataFrame) -> np.ndarray:
