@@ -26,7 +26,8 @@ def register(main: click.Group) -> None:
     def eval_segmentation(raw: Path, truth: Path, rig_path: Path | None, stride: int, tasks: tuple[str, ...]) -> None:
         """Mean IoU per task object (visible / occluded frames) and object-centroid error in cm."""
         from pipeline.geometry.rig import load_rig
-        from pipeline.perception.evaluate import CENTROID_TARGET_CM, IOU_TARGET, evaluate_segmentation
+        from pipeline.perception.evaluate import (CENTROID_TARGET_CM, IOU_TARGET, ORIENTATION_TARGET_DEG,
+                                                  evaluate_segmentation)
 
         rig = load_rig(rig_path) if rig_path else None
         report = evaluate_segmentation(raw, truth, rig=rig, stride=stride, tasks=list(tasks) or None)
@@ -38,9 +39,17 @@ def register(main: click.Group) -> None:
             click.echo(f"{r.task:<14}{r.object:<10}{_fmt(r.iou_visible):>12}{r.n_visible:>6}"
                        f"{_fmt(r.iou_occluded):>14}{r.n_occluded:>6}{_fmt(r.centroid_cm, 2):>13}{r.n_centroid:>6}"
                        f"{_fmt(r.centroid_half_cm, 2):>13}{_fmt(r.centroid_all_cm, 2):>9}")
+        oriented = rows[rows["n_orientation"] > 0]
+        if len(oriented):
+            click.echo(f"{'task':<14}{'object':<10}{'orient. deg':>12}{'p90':>7}{'unocc.':>8}{'(n)':>6}"
+                       f"{'coverage':>10}{'part cm':>9}  (orientation: object -> part keypoint direction, medians)")
+            for r in oriented.itertuples():
+                click.echo(f"{r.task:<14}{r.object:<10}{_fmt(r.orientation_deg, 2):>12}{_fmt(r.orientation_p90_deg, 1):>7}"
+                           f"{_fmt(r.orientation_unoccluded_deg, 2):>8}{r.n_orientation:>6}"
+                           f"{_fmt(r.orientation_coverage, 3):>10}{_fmt(r.part_cm, 2):>9}")
         click.echo(f"targets: IoU visible >= {IOU_TARGET} per object, centroid <= {CENTROID_TARGET_CM} cm "
                    "(IoU: frames where the object is at least half visible; centroid: frames where it is >= 90% visible "
-                   "in every camera)")
+                   f"in every camera), orientation median <= {ORIENTATION_TARGET_DEG:g} deg (all measured frames)")
         click.echo(f"segmentation_ok={'true' if report.ok() else 'false'}")
 
     perception = main.commands.get("perception")

@@ -13,7 +13,8 @@ from tqdm import tqdm
 from pipeline.errors import DataError
 from pipeline.geometry.rig import Rig
 from pipeline.io import layout
-from pipeline.perception.observations import IMAGE_SIZE, masked_image, object_state
+from pipeline.perception.observations import IMAGE_SIZE, masked_image, object_state, state_names
+from pipeline.perception.palette import task_palette
 from pipeline.perception.segmentation import Segmenter, make_segmenter
 from pipeline.perception.store import object_state_table, observation_rows, write_observations
 from pipeline.perception.video import iter_frames
@@ -23,7 +24,9 @@ from pipeline.schema import EE_POS, EE_QUAT, GRIPPER_WIDTH
 @dataclass
 class DemoObservations:
     observations: pd.DataFrame  # demo, camera, frame, png, present_<object>
-    object_state: pd.DataFrame  # demo, frame, obj_<name>_{x,y,z,valid}
+    # demo, frame, obj_<name>_{x,y,z,valid} for every observations.state_names(task): the objects, then
+    # <object>_<part> (e.g. obj_pan_handle_x) for the objects whose orientation the task needs
+    object_state: pd.DataFrame
 
 
 def _ee_rows(trajectory: Optional[pd.DataFrame], demo: str):
@@ -59,8 +62,14 @@ def build_demo_observations(raw: str | Path, embodiment: str, demo: str, rig: Ri
     n_obj = len(segmenter.objects)
     images = {cam: np.zeros((meta.num_frames, size, size, 3), np.uint8) for cam in meta.cameras}
     present = {cam: np.zeros((meta.num_frames, n_obj), bool) for cam in meta.cameras}
-    positions = np.full((meta.num_frames, n_obj, 3), np.nan)
-    valid = np.zeros((meta.num_frames, n_obj), bool)
+    names = tuple(segmenter.objects)
+    try:  # a simulator task: its part keypoints too
+        if names == task_palette(meta.task).names:
+            names = state_names(meta.task)
+    except (KeyError, ValueError):
+        pass
+    positions = np.full((meta.num_frames, len(names), 3), np.nan)
+    valid = np.zeros((meta.num_frames, len(names)), bool)
     for t in tqdm(range(meta.num_frames), desc=f"observe {demo}", unit="frame", disable=not progress):
         segs = {}
         pose, width = None, 0.0
@@ -75,10 +84,13 @@ def build_demo_observations(raw: str | Path, embodiment: str, demo: str, rig: Ri
             present[cam][t] = seg.present
             images[cam][t] = masked_image(seg, pose, width, rig, cam, size, (roi or {}).get(cam))
         state = object_state(segs, rig)
-        positions[t], valid[t] = state.position, state.valid
+        positions[t, :n_obj], valid[t, :n_obj] = state.position, state.valid
+        with_part = [i for i, p in enumerate(state.parts) if p is not None]
+        if len(names) > n_obj and with_part:  # the part keypoints, in state_names order
+            positions[t, n_obj:], valid[t, n_obj:] = state.part_position[with_part], state.part_valid[with_part]
     obs = pd.concat([observation_rows(demo, cam, images[cam], present[cam], segmenter.objects)
                      for cam in meta.cameras], ignore_index=True)
-    return DemoObservations(obs, object_state_table(demo, segmenter.objects, positions, valid))
+    return DemoObservations(obs, object_state_table(demo, names, positions, valid))
 
 
 def write_demo_observations(out_dir: str | Path, demo: str, result: DemoObservations) -> tuple[Path, Path]:

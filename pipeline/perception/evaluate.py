@@ -6,6 +6,12 @@ pixels it shows with the robot and hand removed >= 0.5) and, separately, over oc
 pose, judged on frames where the object is unoccluded (>= 90% visible in every camera: a mask
 centroid of a half-hidden object moves by up to half its length) and also reported for half-visible
 and for all triangulated frames. Truth labels are re-rendered with exact body matching (see truth_render.py).
+
+Orientation (objects with a coloured part, palette.PART_GEOMS): the angle between the measured
+object -> part keypoint direction (ObjectState.part_direction) and the true one (the palette's
+body-frame reference points on the true body pose), on every frame where both keypoints are
+triangulated and, separately, on unoccluded frames; plus the part keypoint's position error.
+Target: median <= ORIENTATION_TARGET_DEG per object over all triangulated frames.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ IOU_TARGET = 0.9
 CENTROID_TARGET_CM = 1.0
 HALF_VISIBLE = 0.5
 UNOCCLUDED = 0.9  # centroid target frames: the object shows >= 90% of itself in every camera
+ORIENTATION_TARGET_DEG = 10.0
 
 
 @dataclass
@@ -40,11 +47,17 @@ class SegmentationReport:
     centroid_cm: dict[tuple[str, str], list[float]] = field(default_factory=lambda: defaultdict(list))
     centroid_half_cm: dict[tuple[str, str], list[float]] = field(default_factory=lambda: defaultdict(list))
     centroid_all_cm: dict[tuple[str, str], list[float]] = field(default_factory=lambda: defaultdict(list))
+    orientation_deg: dict[tuple[str, str], list[float]] = field(default_factory=lambda: defaultdict(list))
+    orientation_unoccluded_deg: dict[tuple[str, str], list[float]] = field(default_factory=lambda: defaultdict(list))
+    part_cm: dict[tuple[str, str], list[float]] = field(default_factory=lambda: defaultdict(list))
+    part_frames: dict[tuple[str, str], int] = field(default_factory=lambda: defaultdict(int))  # frames with an estimate due
     frames: int = 0
 
     def rows(self) -> pd.DataFrame:
         keys = sorted(set(self.iou_visible) | set(self.iou_occluded) | set(self.centroid_all_cm))
         mean = lambda d, k: float(np.mean(d[k])) if d.get(k) else float("nan")
+        median = lambda d, k: float(np.median(d[k])) if d.get(k) else float("nan")
+        p90 = lambda d, k: float(np.percentile(d[k], 90)) if d.get(k) else float("nan")
         return pd.DataFrame([{
             "task": t, "object": o,
             "iou_visible": mean(self.iou_visible, (t, o)), "n_visible": len(self.iou_visible.get((t, o), [])),
@@ -52,17 +65,27 @@ class SegmentationReport:
             "centroid_cm": mean(self.centroid_cm, (t, o)), "n_centroid": len(self.centroid_cm.get((t, o), [])),
             "centroid_half_cm": mean(self.centroid_half_cm, (t, o)),
             "centroid_all_cm": mean(self.centroid_all_cm, (t, o)),
+            "orientation_deg": median(self.orientation_deg, (t, o)),
+            "orientation_p90_deg": p90(self.orientation_deg, (t, o)),
+            "orientation_unoccluded_deg": median(self.orientation_unoccluded_deg, (t, o)),
+            "n_orientation": len(self.orientation_deg.get((t, o), [])),
+            "orientation_coverage": (len(self.orientation_deg.get((t, o), [])) / self.part_frames[(t, o)]
+                                     if self.part_frames.get((t, o)) else float("nan")),
+            "part_cm": median(self.part_cm, (t, o)),
         } for t, o in keys])
 
     def ok(self) -> bool:
         rows = self.rows()
         if rows.empty:
             return False
-        return bool((rows["iou_visible"] >= IOU_TARGET).all() and (rows["centroid_cm"] <= CENTROID_TARGET_CM).all())
+        oriented = rows[[bool(self.part_frames.get((t, o))) for t, o in zip(rows["task"], rows["object"])]]
+        return bool((rows["iou_visible"] >= IOU_TARGET).all() and (rows["centroid_cm"] <= CENTROID_TARGET_CM).all()
+                    and (oriented["orientation_deg"] <= ORIENTATION_TARGET_DEG).all())
 
 
-def reference_points(task: str, trajectory: pd.DataFrame, demo: str) -> dict[str, np.ndarray]:
-    """Per object (T, 3): the palette's body-frame reference point on the true body pose."""
+def reference_points(task: str, trajectory: pd.DataFrame, demo: str, parts: bool = False) -> dict[str, np.ndarray]:
+    """Per object (T, 3): the palette's body-frame reference point on the true body pose; with
+    `parts`, also `<object>_<part>` for the part reference point of objects that have one."""
     out = {}
     for obj in task_palette(task).objects:
         cols = [f"obj_{obj.name}_{a}" for a in ("x", "y", "z", "qw", "qx", "qy", "qz")]
@@ -72,7 +95,16 @@ def reference_points(task: str, trajectory: pd.DataFrame, demo: str) -> dict[str
         v = trajectory[cols].to_numpy(float)
         R = Rotation.from_quat(v[:, [4, 5, 6, 3]]).as_matrix()
         out[obj.name] = v[:, :3] + R @ np.asarray(obj.reference_point)
+        if parts and obj.part is not None:
+            out[f"{obj.name}_{obj.part}"] = v[:, :3] + R @ np.asarray(obj.part_reference_point)
     return out
+
+
+def direction_error_deg(measured: np.ndarray, true: np.ndarray) -> float:
+    """Angle (degrees) between two 3-vectors."""
+    a, b = np.asarray(measured, float), np.asarray(true, float)
+    c = float(np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b)))
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
 def evaluate_segmentation(raw: str | Path, truth: str | Path, *, rig: Rig | None = None, stride: int = 2,
@@ -105,7 +137,7 @@ def evaluate_segmentation(raw: str | Path, truth: str | Path, *, rig: Rig | None
         ddir = layout.demo_dir(raw, embodiment, demo)
         frames = {c: read_frames(layout.camera_dir(ddir, c, demo), demo=demo, num_frames=meta.num_frames)
                   for c in meta.cameras}
-        refs = reference_points(meta.task, trajectory, demo)
+        refs = reference_points(meta.task, trajectory, demo, parts=True)
         renderer, segmenter = renderers[meta.task], segmenters[meta.task]
         for t in range(0, meta.num_frames, stride):
             q, width = robot_joints(episode, t, demo) if episode is not None else (None, None)
@@ -137,6 +169,18 @@ def evaluate_segmentation(raw: str | Path, truth: str | Path, *, rig: Rig | None
                         report.centroid_cm[(meta.task, name)].append(err)
                     if half_visible[i]:
                         report.centroid_half_cm[(meta.task, name)].append(err)
+                part = state.parts[i] if state.parts else None
+                if part is None:
+                    continue
+                key, true_part = (meta.task, name), refs[f"{name}_{part}"][t]
+                report.part_frames[key] += 1
+                if state.part_valid[i]:
+                    report.part_cm[key].append(float(np.linalg.norm(state.part_position[i] - true_part) * 100.0))
+                if state.valid[i] and state.part_valid[i]:
+                    ang = direction_error_deg(state.part_direction()[i], true_part - refs[name][t])
+                    report.orientation_deg[key].append(ang)
+                    if unoccluded_all[i]:
+                        report.orientation_unoccluded_deg[key].append(ang)
             report.frames += 1
     for r in renderers.values():
         r.close()

@@ -9,6 +9,12 @@ pixels wherever the objects match.
 Object keypoints: the centroid of each object's mask in every camera, triangulated (DLT) into the
 robot base frame, with a perspective correction for slab-like objects (see object_state). The point
 estimated is palette.ObjectInfo.reference_point on the object (documented in docs/perception.md).
+Objects whose orientation a task needs (palette.PART_GEOMS: pan handle, mug handle, bottle cap) get a
+second keypoint, their coloured part's centroid triangulated the same way; the direction from the
+object keypoint to the part keypoint is the object's orientation (`part_direction`).
+
+State columns (`state_columns`, `ObjectState.row`): obj_<object>_{x,y,z} for every object, then
+obj_<object>_<part>_{x,y,z} for every object with a part (e.g. obj_pan_handle_x, obj_bottle_cap_z).
 """
 
 from __future__ import annotations
@@ -111,6 +117,45 @@ class ObjectState:
     position: np.ndarray  # (n_objects, 3) base frame, NaN where not triangulated
     valid: np.ndarray  # (n_objects,) bool
     reproj_px: np.ndarray  # (n_objects,)
+    parts: tuple[str | None, ...] = ()  # per object: its part's name (palette.ObjectInfo.part) or None
+    part_position: np.ndarray | None = None  # (n_objects, 3) the part keypoints, NaN where none / not seen
+    part_valid: np.ndarray | None = None  # (n_objects,) bool
+
+    def part_direction(self) -> np.ndarray:
+        """(n_objects, 3) unit vectors from each object keypoint to its part keypoint (NaN where either
+        is missing): the object's orientation as far as the task needs it."""
+        if self.part_position is None:
+            return np.full((len(self.objects), 3), np.nan)
+        d = self.part_position - self.position
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    def row(self) -> dict[str, float]:
+        """The state columns (`state_columns`) of this frame; NaN where not measured."""
+        out = {}
+        for i, name in enumerate(self.objects):
+            for k, a in enumerate("xyz"):
+                out[f"obj_{name}_{a}"] = float(self.position[i, k])
+        for i, (name, part) in enumerate(zip(self.objects, self.parts)):
+            if part is not None:
+                for k, a in enumerate("xyz"):
+                    out[f"obj_{name}_{part}_{a}"] = float(self.part_position[i, k])
+        return out
+
+
+def state_names(task: str) -> tuple[str, ...]:
+    """The keypoint names of a task's object state, in column order: every object, then
+    `<object>_<part>` for every object with a part (palette.PART_GEOMS)."""
+    from pipeline.perception.palette import task_palette
+
+    objects = task_palette(task).objects
+    return tuple(o.name for o in objects) + tuple(f"{o.name}_{o.part}" for o in objects if o.part is not None)
+
+
+def state_columns(task: str) -> list[str]:
+    """obj_<name>_{x,y,z} for every `state_names(task)`: the object-state columns of the training
+    tables and of rollouts (the learning core picks up every obj_<name>_<x|y|z> column)."""
+    return [f"obj_{name}_{a}" for name in state_names(task) for a in "xyz"]
 
 
 def mask_centroids(masks, min_pixels: int = MIN_MASK_PIXELS) -> tuple[np.ndarray, np.ndarray]:
@@ -246,8 +291,9 @@ def object_state(masks_by_camera: Mapping[str, Segmentation], rig: Rig, *, max_r
         raise DataError(f"need masks from two calibrated cameras, got {sorted(masks_by_camera)}", field="camera")
     objects = masks_by_camera[cams[0]].objects
     task = getattr(masks_by_camera[cams[0]], "task", None)
+    from pipeline.perception.palette import task_palette
+
     if task is not None:
-        from pipeline.perception.palette import task_palette
         flat = [o.flat for o in task_palette(task).objects]
         axes = [o.slab_axis for o in task_palette(task).objects]
         convex = [o.convex for o in task_palette(task).objects]
@@ -290,4 +336,53 @@ def object_state(masks_by_camera: Mapping[str, Segmentation], rig: Rig, *, max_r
                         X[i], rms[i], views[i] = X_new[i], rms_new[i], views_new[i]
     valid = (views >= 2) & np.isfinite(X).all(axis=1) & (rms <= max_reproj_px)
     X = np.where(valid[:, None], X, np.nan)
-    return ObjectState(tuple(objects), X, valid, rms)
+    parts, heights = (None,) * len(objects), np.full(len(objects), np.nan)
+    if task is not None:
+        infos = task_palette(task).objects
+        parts = tuple(o.part for o in infos)
+        for i, o in enumerate(infos):
+            if o.part_on_plane:  # the object stands upright: the part's plane sits at a fixed height on it
+                heights[i] = X[i, 2] + o.part_reference_point[2] - o.reference_point[2]
+    part_X, part_valid = _part_keypoints(masks_by_camera, cams, models, parts, max_reproj_px, heights)
+    return ObjectState(tuple(objects), X, valid, rms, parts, part_X, part_valid)
+
+
+def _part_keypoints(masks_by_camera: Mapping[str, Segmentation], cams: list[str], models, parts, max_reproj_px: float,
+                    plane_heights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Keypoints of the objects' coloured parts ((n, 3), NaN where none; (n,) valid).
+
+    Objects with a finite `plane_heights[i]` (palette.ObjectInfo.part_on_plane: upright objects, the
+    part's plane height from the object keypoint) get the area-weighted mean of every camera's part
+    mask back-projected onto that horizontal plane: one camera is enough, and cameras that see
+    different pieces of the part (the rest hidden by the object) each put theirs where it is, where
+    triangulating two different pieces' centroids errs along depth. The others get their part mask
+    centroids triangulated (two views or more)."""
+    n = len(parts)
+    X = np.full((n, 3), np.nan)
+    valid = np.zeros(n, dtype=bool)
+    want = [i for i, p in enumerate(parts) if p is not None]
+    seg_parts = [getattr(masks_by_camera[c], "parts", None) for c in cams]
+    if not want or any(sp is None for sp in seg_parts):
+        return X, valid
+    uv, conf = zip(*(mask_centroids(sp[want]) for sp in seg_parts))
+    uv, conf = np.nan_to_num(np.stack(uv), nan=0.0), np.stack(conf)
+    Xp, rms, views = triangulate_views(models, uv, conf, TriangulationConfig(min_confidence=0.5))
+    ok = (views >= 2) & np.isfinite(Xp).all(axis=1) & (rms <= max_reproj_px)
+    Xp = np.where(ok[:, None], Xp, np.nan)
+    for k, i in enumerate(want):
+        if not np.isfinite(plane_heights[i]):
+            continue
+        ok[k], Xp[k] = False, np.nan
+        point = np.array([0.0, 0.0, plane_heights[i]])
+        total, moment = 0.0, np.zeros(3)
+        for c, sp in enumerate(seg_parts):
+            hit = _backproject(models[c], sp[i], point, 2, 4000) if conf[c, k] > 0 else None
+            if hit is not None:
+                P, area = hit
+                total += area.sum()
+                moment += (P * area[:, None]).sum(axis=0)
+        if total > 0:
+            Xp[k], ok[k] = moment / total, True
+    X[want] = Xp
+    valid[want] = ok
+    return X, valid

@@ -36,6 +36,18 @@ REFERENCE_GEOMS = {("close_drawer", "drawer"): ("drawer_front",)}
 # open. The cabinet: its top; what shows of its front (edges, inside) depends on the drawer.
 # Estimate: observations._face_centroid (the face's edges away from the camera plus its known size).
 REFERENCE_FACES = {("close_drawer", "drawer"): (-1, 0, 0), ("close_drawer", "cabinet"): (0, 0, 1)}
+# Objects whose orientation the task needs, and the part of them (its geoms, coloured apart from the
+# rest of the object) whose keypoint gives it: the object keypoint -> part keypoint direction.
+# The flag: the object stays upright, so the part lies in a horizontal plane at a fixed height above
+# the object keypoint, and its keypoint is the mean of the cameras' part masks back-projected onto
+# that plane (observations._part_keypoints). That needs only one camera (the pan's handle behind the
+# pan in one view) and does not mix different pieces of the part seen by different cameras (the mug's
+# handle ring, half hidden by the mug's body); otherwise the part centroid is triangulated.
+PART_GEOMS = {
+    ("pan_on_plate", "pan"): ("handle", ("pan_handle",), True),
+    ("mug_on_rack", "mug"): ("handle", ("mug_handle_left", "mug_handle_right", "mug_handle_outer"), True),
+    ("bottle_upright", "bottle"): ("cap", ("bottle_cap",), False),  # the bottle lies, then stands
+}
 FLAT_RATIO = 0.4  # object keypoints of flat objects get the horizontal-plane perspective correction
 
 
@@ -52,6 +64,12 @@ class ObjectInfo:
     # REFERENCE_FACES objects: half extents (base axes) of the box whose face is the keypoint; the face's
     # normal is base axis `slab_axis`. None for every other object.
     face_half: tuple[float, float, float] | None = None
+    # PART_GEOMS objects: the part's name, its albedos (none shared with the rest of the object) and
+    # the body-frame point its keypoint estimates (volume centroid of the part's geoms).
+    part: str | None = None
+    part_albedos: tuple[tuple[float, float, float], ...] = ()
+    part_reference_point: tuple[float, float, float] | None = None
+    part_on_plane: bool = False  # PART_GEOMS flag: upright object, keypoint from the part's plane footprints
 
 
 @dataclass(frozen=True)
@@ -145,6 +163,36 @@ def task_palette(task_name: str) -> TaskPalette:
             ref = (lo + hi) / 2.0 + n * (hi - lo) / 2.0
             face_half = tuple(float(v) for v in (hi - lo) / 2.0)
             flat, convex = True, False
+        part = _part_info(task_name, obj, spec, albedos)
         infos.append(ObjectInfo(obj, tuple(albedos), tuple(float(v) for v in ref), flat, axis, bool(convex),
-                                face_half))
+                                face_half, *part))
     return TaskPalette(task_name, tuple(infos), dict(BACKGROUND_ALBEDOS))
+
+
+def _part_info(task_name: str, obj: str, spec, albedos: list) -> tuple:
+    """(part name, part albedos, part reference point, on plane) of a PART_GEOMS object, else
+    (None, (), None, False)."""
+    entry = PART_GEOMS.get((task_name, obj))
+    if entry is None:
+        return None, (), None, False
+    part, geom_names, on_plane = entry
+    part_rgb, other_rgb, volume, moment = [], [], 0.0, np.zeros(3)
+    for body in spec.bodies:
+        if body.name != obj:
+            continue
+        for geom in body.geoms:
+            rgb = tuple(float(c) for c in geom.rgba[:3])
+            if geom.name in geom_names:
+                if rgb not in part_rgb:
+                    part_rgb.append(rgb)
+                vol, centre = _geom_volume_and_centre(geom)
+                volume += vol
+                moment += vol * centre
+            elif _saturation(rgb) >= MIN_SATURATION:
+                other_rgb.append(rgb)
+    if volume <= 0 or not part_rgb:
+        raise ValueError(f"task {task_name!r}: object {obj!r} has no part geoms {geom_names}")
+    if any(rgb in other_rgb or _saturation(rgb) < MIN_SATURATION for rgb in part_rgb):
+        raise ValueError(f"task {task_name!r}: the {part} of {obj!r} needs a chromatic colour of its own")
+    assert all(rgb in albedos for rgb in part_rgb)
+    return part, tuple(part_rgb), tuple(float(v) for v in moment / volume), bool(on_plane)

@@ -11,7 +11,8 @@ surfaces (table, white robot, grey fingers, floor, skin), so the arm and the han
 pixels instead of leaking into an object. Then, per object: dark pixels (unlit or black background)
 are dropped, a 3x3 closing fills specular pinholes and compression speckle, and connected components
 smaller than `min_area` are removed. Masks are disjoint. An object with no surviving pixels gets an
-empty mask and `present=False`.
+empty mask and `present=False`. Objects with a coloured part (palette.PART_GEOMS: the pan's and the
+mug's handle, the bottle's cap) also get the part's pixels inside their mask (`Segmentation.parts`).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from pipeline.perception.palette import TaskPalette, task_palette
 
 
 AMBIGUOUS = 255  # lookup-table entry: classify the pixel exactly
+PART_LABEL = 100  # class id PART_LABEL + i: a pixel of object i's coloured part (palette.ObjectInfo.part)
 
 
 @dataclass
@@ -36,6 +38,9 @@ class Segmentation:
     masks: np.ndarray  # (n_objects, H, W) bool, disjoint
     present: np.ndarray  # (n_objects,) bool: False = empty mask (absent or fully occluded)
     task: str | None = None  # lets object_state look up per-object geometry (palette)
+    # (n_objects, H, W) bool: the pixels of each object's coloured part (palette.ObjectInfo.part), a
+    # subset of its mask; all False for objects without one. None: the segmenter finds no parts.
+    parts: np.ndarray | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -85,7 +90,7 @@ class ColorSegmenter:
         for i, obj in enumerate(palette.objects, start=1):
             for rgb in obj.albedos:
                 albedos.append(rgb)
-                owner.append(i)
+                owner.append(PART_LABEL + i if rgb in obj.part_albedos else i)
         for rgb in palette.background.values():
             albedos.append(rgb)
             owner.append(0)
@@ -124,7 +129,8 @@ class ColorSegmenter:
         return cls(task_palette(task), config)
 
     def classify(self, rgb: np.ndarray) -> np.ndarray:
-        """Per-pixel class before clean-up: (H, W) uint8, 0 background, i for object i."""
+        """Per-pixel class before clean-up: (H, W) uint8, 0 background, i for object i (1-based),
+        PART_LABEL + i for object i's coloured part."""
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise DataError(f"expected an (H, W, 3) uint8 RGB frame, got {rgb.shape} {rgb.dtype}", field="frame")
         if self.config.chroma_radius > 0:
@@ -142,22 +148,27 @@ class ColorSegmenter:
         min_area = max(1, int(round(self.config.min_area_fraction * h * w)))
         kernel = np.ones((self.config.close_kernel,) * 2, np.uint8) if self.config.close_kernel > 1 else None
         masks = np.zeros((len(self.objects), h, w), dtype=bool)
+        parts = np.zeros((len(self.objects), h, w), dtype=bool)
         taken = np.zeros((h, w), dtype=bool)
         for i in range(len(self.objects)):
-            m = (labels == i + 1).astype(np.uint8)
+            own = (labels == i + 1) | (labels == PART_LABEL + i + 1)
+            m = own.astype(np.uint8)
             x, y, bw, bh = cv2.boundingRect(m)
             if bw == 0:
                 continue
             pad = self.config.close_kernel
             x0, y0, x1, y1 = max(x - pad, 0), max(y - pad, 0), min(x + bw + pad, w), min(y + bh + pad, h)
-            crop, crop_labels = m[y0:y1, x0:x1], labels[y0:y1, x0:x1]
+            crop, crop_own = m[y0:y1, x0:x1], own[y0:y1, x0:x1]
             if kernel is not None:
                 # Closing may only claim pixels no other object owns.
-                crop = cv2.morphologyEx(crop, cv2.MORPH_CLOSE, kernel) & ((crop_labels == 0) | (crop_labels == i + 1))
+                crop = cv2.morphologyEx(crop, cv2.MORPH_CLOSE, kernel) & ((labels[y0:y1, x0:x1] == 0) | crop_own)
             masks[i, y0:y1, x0:x1] = _drop_small_components(crop, min_area) & ~taken[y0:y1, x0:x1]
             taken |= masks[i]
+            if self.palette.objects[i].part is not None:
+                part = masks[i, y0:y1, x0:x1] & (labels[y0:y1, x0:x1] == PART_LABEL + i + 1)
+                parts[i, y0:y1, x0:x1] = _drop_small_components(part, min_area)
         return Segmentation(self.objects, masks, masks.reshape(len(self.objects), -1).any(axis=1),
-                            self.palette.task)
+                            self.palette.task, parts)
 
 
 def _guided_filter(guide: np.ndarray, src: np.ndarray, radius: int, eps: float) -> np.ndarray:

@@ -19,6 +19,7 @@ from pipeline.sim.motion import Waypoint, pose, top_down
 from pipeline.sim.tasks.base import HumanStrategy, Task, set_free_body, tilt_deg, yaw_quat
 
 MUG_RADIUS, MUG_HALF = 0.032, 0.045  # the mug frame sits at the body's centre, handle along +x
+HANDLE_COLOR = [0.15, 0.35, 0.9, 1]
 HANDLE_Z = -0.005  # handle ring height in the mug frame
 BAR_HALF = 0.004  # half thickness of the ring's bars (in the table plane)
 BAR_HALF_HEIGHT = 0.006
@@ -130,12 +131,14 @@ class MugOnRack(Task):
                      mass=0.001)
         side_centre = (MUG_RADIUS - 0.002 + OPENING_OUTER + 2 * BAR_HALF) / 2
         side_half = (OPENING_OUTER + 2 * BAR_HALF - MUG_RADIUS + 0.002) / 2
+        # A blue handle: a colour of its own lets perception find the handle, so the mug's yaw.
+        handle_kw = {**kw, "rgba": HANDLE_COLOR}
         for name, sign in (("left", 1), ("right", -1)):
             mug.add_geom(name=f"mug_handle_{name}", type=box,
                          pos=[side_centre, sign * (OPENING_HALF_WIDTH + BAR_HALF), HANDLE_Z],
-                         size=[side_half, BAR_HALF, BAR_HALF_HEIGHT], mass=0.01, **kw)
+                         size=[side_half, BAR_HALF, BAR_HALF_HEIGHT], mass=0.01, **handle_kw)
         mug.add_geom(name="mug_handle_outer", type=box, pos=[OPENING_OUTER + BAR_HALF, 0, HANDLE_Z],
-                     size=[BAR_HALF, OPENING_HALF_WIDTH + 2 * BAR_HALF, BAR_HALF_HEIGHT], mass=0.01, **kw)
+                     size=[BAR_HALF, OPENING_HALF_WIDTH + 2 * BAR_HALF, BAR_HALF_HEIGHT], mass=0.01, **handle_kw)
         rack = spec.worldbody.add_body(name="rack", pos=[*RACK_XY, 0.0])
         rack_kw = dict(type=mujoco.mjtGeom.mjGEOM_CYLINDER, rgba=[0.5, 0.85, 0.1, 1], contype=1, conaffinity=7)
         rack.add_geom(name="rack_foot", pos=[0, 0, 0.003], size=[FOOT_RADIUS, 0.003, 0], **rack_kw)

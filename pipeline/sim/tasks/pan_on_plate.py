@@ -12,6 +12,7 @@ PLATE_XY = np.array([0.5, 0.22])
 PLATE_RADIUS, PLATE_HALF_HEIGHT = 0.1, 0.006
 PAN_RADIUS, PAN_HALF_HEIGHT = 0.07, 0.02
 HANDLE_HALF = (0.05, 0.012, 0.01)
+HANDLE_COLOR = [0.15, 0.6, 0.25, 1]
 HANDLE_Z = 0.03  # handle centre above the pan's base centre height
 GRASP_ALONG_HANDLE = PAN_RADIUS + 0.035
 SUCCESS_RADIUS = 0.05
@@ -103,8 +104,9 @@ class PanOnPlate(Task):
         color = [0.8, 0.25, 0.1, 1]
         pan.add_geom(name="pan_base", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[PAN_RADIUS, PAN_HALF_HEIGHT, 0],
                      rgba=color, mass=0.15, friction=[0.6, 0.02, 0.001])
+        # A green silicone handle: a colour of its own lets perception find the handle, so the pan's yaw.
         pan.add_geom(name="pan_handle", type=mujoco.mjtGeom.mjGEOM_BOX,
-                     pos=[PAN_RADIUS + HANDLE_HALF[0] - 0.005, 0, HANDLE_Z], size=list(HANDLE_HALF), rgba=color,
+                     pos=[PAN_RADIUS + HANDLE_HALF[0] - 0.005, 0, HANDLE_Z], size=list(HANDLE_HALF), rgba=HANDLE_COLOR,
                      mass=0.03, friction=[1.5, 0.05, 0.001], condim=4)
         plate = spec.worldbody.add_body(name="plate", pos=[*PLATE_XY, PLATE_HALF_HEIGHT])
         plate.add_geom(name="plate_geom", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
