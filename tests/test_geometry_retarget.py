@@ -29,7 +29,7 @@ def _hand(frames=50, seed=0):
 def test_noise_free_hand_gives_the_exact_tcp_pose():
     R_L, kp3 = _hand()
     traj = rt.retarget_hand(_points_table(kp3), demo="d", task="push_plate")
-    assert list(traj.columns) == UNIFIED_TRAJECTORY_COLUMNS
+    assert list(traj.columns) == [*UNIFIED_TRAJECTORY_COLUMNS, rt.POSE_UNCERTAINTY]
     offset = np.asarray(rt.RetargetConfig().hand_to_ee_rotation)
     R_true = R_L @ offset
     R = rt.matrix_from_rot6d(traj[EE_ROT6D].to_numpy())
@@ -110,7 +110,7 @@ def test_robot_fk_and_logged_poses_agree():
     logged = rt.robot_trajectory(ep, meta)
     fk = rt.robot_trajectory(ep.drop(columns=EE_POS + EE_QUAT), meta)
     np.testing.assert_allclose(logged[Q_COLUMNS].to_numpy(), fk[Q_COLUMNS].to_numpy(), atol=1e-9)
-    assert list(fk.columns) == UNIFIED_TRAJECTORY_COLUMNS and set(fk["embodiment"]) == {"robot"}
+    assert list(fk.columns) == [*UNIFIED_TRAJECTORY_COLUMNS, rt.POSE_UNCERTAINTY] and (fk[rt.POSE_UNCERTAINTY] == 0).all() and set(fk["embodiment"]) == {"robot"}
     assert fk["gripper"].tolist() == (np.arange(20) > 10).astype(float).tolist()
     # The TCP is 10.34 cm past the flange along the hand's z axis.
     flange = rt.panda_fk(ep[[f"joint_pos_{i}" for i in range(7)]].to_numpy(), "panda_hand")
@@ -169,3 +169,23 @@ def test_hidden_fingertips_are_filled_in_the_hand_frame_up_to_the_gap_limit():
     off = rt.retarget_hand(_points_table(hidden), demo="d", task="push_plate",
                            config=rt.RetargetConfig(fingertip_fill_max_gap_s=0.0))
     assert off[EE_POS].isna().any(axis=1).sum() == 15
+
+
+def test_weighted_palm_fit_trusts_confident_joints_over_low_confidence_ones():
+    """Three palm joints measured only from low-confidence views (off by 2 cm) and two confident ones:
+    the rigid fit weighted by sigma puts the low-confidence joints back near the truth."""
+    kp3 = _rigid_hand(frames=30)
+    noisy = kp3.copy()
+    trusted = np.ones(kp3.shape[:2], bool)
+    sigma = np.full(kp3.shape[:2], 0.003)
+    rng = np.random.default_rng(0)
+    low = [rt.MIDDLE_MCP, rt.RING_MCP, rt.PINKY_MCP]
+    noisy[10:25, low] += rng.normal(0, 0.02 / np.sqrt(3), (15, 3, 3))
+    trusted[10:25, low] = False
+    sigma[10:25, low] = 0.02
+    fitted, which = rt.fill_palm(noisy, trusted=trusted, sigma=sigma)
+    assert which[10:25].all() and not which[:10].any()
+    before = np.linalg.norm(noisy[10:25, low] - kp3[10:25, low], axis=-1)
+    after = np.linalg.norm(fitted[10:25, low] - kp3[10:25, low], axis=-1)
+    assert np.median(after) < 0.5 * np.median(before)
+    np.testing.assert_allclose(fitted[10:25, [rt.WRIST, rt.INDEX_MCP]], kp3[10:25, [rt.WRIST, rt.INDEX_MCP]])

@@ -121,3 +121,29 @@ def test_unknown_camera_and_single_view():
         tri.triangulate_demo(table.replace({"camera": {"cam1": "camX"}}), Rig("s", cams))
     with pytest.raises(DataError, match="two cameras"):
         tri.triangulate_demo(table[table["camera"] == "cam0"], Rig("s", cams))
+
+
+def test_joints_hidden_in_one_camera_fall_back_to_low_confidence_views():
+    """A long run where cam1 only guesses some joints (confidence 0.2, 6 px noise): those joints are
+    triangulated from both views, weighted, flagged low_confidence and given a larger sigma_m."""
+    cams = _cameras()
+    kp3 = _track(frames=40)
+    F = len(kp3)
+    conf = np.full((2, F, 21), 0.9)
+    hidden = (slice(5, 35), [5, 9, 13, 17])
+    conf[1][hidden] = 0.2
+    table = _table(cams, kp3, 1.0, seed=2, conf=conf)
+    cam1 = (table["camera"] == "cam1").to_numpy()
+    rng = np.random.default_rng(5)
+    guessed = cam1 & table["frame"].between(5, 34).to_numpy() & table["joint"].isin([5, 9, 13, 17]).to_numpy()
+    table.loc[guessed, ["u", "v"]] += rng.normal(0, 6.0, (guessed.sum(), 2))
+    pts = tri.triangulate_demo(table, Rig("s", cams))
+    status = pts["status"].to_numpy().reshape(F, 21)
+    assert (status[hidden] == tri.STATUS_LOW_CONFIDENCE).all()
+    assert (status[:5] == tri.STATUS_MEASURED).all()
+    err = np.linalg.norm(tri.points_array(pts) - kp3, axis=-1)
+    assert np.isfinite(err).all() and np.median(err[hidden]) < 0.02
+    sigma = pts["sigma_m"].to_numpy().reshape(F, 21)
+    assert np.isfinite(sigma).all() and np.median(sigma[hidden]) > 2 * np.median(sigma[:5])
+    off = tri.triangulate_demo(table, Rig("s", cams), tri.TriangulationConfig(fallback_min_confidence=0.0))
+    assert np.isnan(tri.points_array(off)[hidden]).all()  # the hard cut: no point at all

@@ -33,6 +33,11 @@ except ImportError:  # pragma: no cover - same values, kept for installs without
     _SIM_HAND_TO_EE = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
 
 PANDA_MAX_WIDTH = 0.08
+# Extra trajectory column after the schema's: the expected error (m) of the keypoints the pose is
+# computed from (POSE_JOINTS), the root mean square of the triangulation's per-point sigma_m (0 for
+# robot poses, NaN where unknown). Large where the hand was hidden in a camera and tracked from
+# low-confidence views; the chunk builder may weight or drop frames by it.
+POSE_UNCERTAINTY = "pose_uncertainty_m"
 EE_FRAME = "panda_hand_tcp"
 
 
@@ -95,9 +100,10 @@ def _rotvec(R: np.ndarray) -> np.ndarray:
 
 
 def unified_table(demo: str, embodiment: str, task: str, frames: np.ndarray, timestamps: np.ndarray,
-                  positions: np.ndarray, rotations: np.ndarray, gripper: np.ndarray, width: np.ndarray
-                  ) -> pd.DataFrame:
-    """Assemble UNIFIED_TRAJECTORY_COLUMNS from per-frame poses (NaN rows allowed for long gaps)."""
+                  positions: np.ndarray, rotations: np.ndarray, gripper: np.ndarray, width: np.ndarray,
+                  uncertainty: np.ndarray | float = np.nan) -> pd.DataFrame:
+    """Assemble UNIFIED_TRAJECTORY_COLUMNS + POSE_UNCERTAINTY from per-frame poses (NaN rows allowed
+    for long gaps)."""
     table = pd.DataFrame({"demo": demo, "embodiment": embodiment, "task": task,
                           "frame": np.asarray(frames, dtype=np.int32),
                           "timestamp": np.asarray(timestamps, dtype=np.float64)})
@@ -107,7 +113,8 @@ def unified_table(demo: str, embodiment: str, task: str, frames: np.ndarray, tim
             table[col] = values[:, k]
     table[GRIPPER] = np.asarray(gripper, dtype=np.float64)
     table[GRIPPER_WIDTH] = np.asarray(width, dtype=np.float64)
-    return table[UNIFIED_TRAJECTORY_COLUMNS]
+    table[POSE_UNCERTAINTY] = np.broadcast_to(np.asarray(uncertainty, dtype=np.float64), len(table))
+    return table[[*UNIFIED_TRAJECTORY_COLUMNS, POSE_UNCERTAINTY]]
 
 
 def q_and_actions(trajectory: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
@@ -132,6 +139,7 @@ def hand_frames(keypoints: np.ndarray) -> np.ndarray:
 
 
 PALM_JOINTS = (WRIST, INDEX_MCP, MIDDLE_MCP, RING_MCP, PINKY_MCP)  # move together as one rigid body
+POSE_JOINTS = (WRIST, THUMB_TIP, INDEX_MCP, INDEX_TIP, MIDDLE_MCP, PINKY_MCP)  # what the TCP pose is computed from
 
 
 def fill_palm(keypoints: np.ndarray, min_points: int = 4, min_spread: float = 0.3, *,
@@ -291,7 +299,12 @@ def retarget_hand(points: pd.DataFrame, *, demo: str, task: str, config: Retarge
     trusted, sigma = point_quality(points, F)
     if config.fingertip_fill_max_gap_s > 0:
         kp, _ = fill_palm(kp, trusted=trusted, sigma=sigma, smooth_window=config.palm_smooth_window)
-        kp, _ = fill_occluded_fingertips(kp, frame_ts, config.fingertip_fill_max_gap_s)
+        kp, tips_filled = fill_occluded_fingertips(kp, frame_ts, config.fingertip_fill_max_gap_s)
+        if sigma is not None:  # a tip placed from the hand frame is as good as the palm it rides on
+            for j in (THUMB_TIP, INDEX_TIP):
+                hole = tips_filled & ~np.isfinite(sigma[:, j])
+                sigma[hole, j] = np.nanmax(sigma[hole][:, PALM_JOINTS], axis=1, initial=-np.inf)
+            sigma[~np.isfinite(sigma)] = np.nan
     R_L = hand_frames(kp)
     R_E = R_L @ np.asarray(config.hand_to_ee_rotation, dtype=float)
     grasp = (kp[:, THUMB_TIP] + kp[:, INDEX_TIP]) / 2
@@ -299,7 +312,11 @@ def retarget_hand(points: pd.DataFrame, *, demo: str, task: str, config: Retarge
     distance = np.linalg.norm(kp[:, THUMB_TIP] - kp[:, INDEX_TIP], axis=-1)
     width = np.clip(distance, 0.0, config.max_width_m)
     closed = gripper_hysteresis(distance, config.close_below_m, config.open_above_m)
-    return unified_table(demo, "human", task, np.arange(F), frame_ts, pos, R_E, closed, width)
+    uncertainty = np.full(F, np.nan)
+    if sigma is not None:
+        uncertainty = np.sqrt(np.mean(np.square(sigma[:, POSE_JOINTS]), axis=1))
+        uncertainty[~np.isfinite(pos).all(axis=1)] = np.nan
+    return unified_table(demo, "human", task, np.arange(F), frame_ts, pos, R_E, closed, width, uncertainty)
 
 
 # --- Robot -------------------------------------------------------------------------------------
@@ -370,4 +387,4 @@ def robot_trajectory(episode: pd.DataFrame, meta: DemoMeta, config: RobotConfig 
     width = episode["gripper_width"].to_numpy(float)
     closed = (episode["gripper_command"].to_numpy() == 1).astype(float)
     return unified_table(meta.demo_id, "robot", meta.task, episode["frame"].to_numpy(),
-                         episode["timestamp"].to_numpy(float), pos, R, closed, width)
+                         episode["timestamp"].to_numpy(float), pos, R, closed, width, 0.0)
