@@ -24,7 +24,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.errors import DataError
 from pipeline.io.layout import ROBOT_EE_COLUMNS, ROBOT_JOINT_COLUMNS, DemoMeta
-from pipeline.schema import (EE_POS, EE_QUAT, EE_ROT6D, EE_ROTVEC, GRIPPER, GRIPPER_WIDTH, INDEX_MCP, INDEX_TIP,
+from pipeline.schema import (NUM_HAND_JOINTS, EE_POS, EE_QUAT, EE_ROT6D, EE_ROTVEC, GRIPPER, GRIPPER_WIDTH, INDEX_MCP, INDEX_TIP,
                              MIDDLE_MCP, PINKY_MCP, Q_COLUMNS, RING_MCP, THUMB_TIP, UNIFIED_TRAJECTORY_COLUMNS, WRIST)
 
 try:  # the simulator documents the hand frame and owns the fixed offset it was generated with
@@ -33,6 +33,11 @@ except ImportError:  # pragma: no cover - same values, kept for installs without
     _SIM_HAND_TO_EE = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
 
 PANDA_MAX_WIDTH = 0.08
+# Extra trajectory column after the schema's: the expected error (m) of the keypoints the pose is
+# computed from (POSE_JOINTS), the root mean square of the triangulation's per-point sigma_m (0 for
+# robot poses, NaN where unknown). Large where the hand was hidden in a camera and tracked from
+# low-confidence views; the chunk builder may weight or drop frames by it.
+POSE_UNCERTAINTY = "pose_uncertainty_m"
 EE_FRAME = "panda_hand_tcp"
 
 
@@ -51,6 +56,9 @@ class RetargetConfig:
     # fingertip hidden (e.g. behind a grasped mug) while the palm is tracked interpolated in the
     # hand frame for gaps up to this long (s); 0 turns both off (those frames stay missing).
     fingertip_fill_max_gap_s: float = 10.0
+    # Frames whose palm is fitted (hidden or low-confidence palm joints): Savitzky-Golay window (frames)
+    # over the fitted palm orientation; 0 or 1 turns it off.
+    palm_smooth_window: int = 15
 
 
 # --- Rotation forms ----------------------------------------------------------------------------
@@ -92,9 +100,10 @@ def _rotvec(R: np.ndarray) -> np.ndarray:
 
 
 def unified_table(demo: str, embodiment: str, task: str, frames: np.ndarray, timestamps: np.ndarray,
-                  positions: np.ndarray, rotations: np.ndarray, gripper: np.ndarray, width: np.ndarray
-                  ) -> pd.DataFrame:
-    """Assemble UNIFIED_TRAJECTORY_COLUMNS from per-frame poses (NaN rows allowed for long gaps)."""
+                  positions: np.ndarray, rotations: np.ndarray, gripper: np.ndarray, width: np.ndarray,
+                  uncertainty: np.ndarray | float = np.nan) -> pd.DataFrame:
+    """Assemble UNIFIED_TRAJECTORY_COLUMNS + POSE_UNCERTAINTY from per-frame poses (NaN rows allowed
+    for long gaps)."""
     table = pd.DataFrame({"demo": demo, "embodiment": embodiment, "task": task,
                           "frame": np.asarray(frames, dtype=np.int32),
                           "timestamp": np.asarray(timestamps, dtype=np.float64)})
@@ -104,7 +113,8 @@ def unified_table(demo: str, embodiment: str, task: str, frames: np.ndarray, tim
             table[col] = values[:, k]
     table[GRIPPER] = np.asarray(gripper, dtype=np.float64)
     table[GRIPPER_WIDTH] = np.asarray(width, dtype=np.float64)
-    return table[UNIFIED_TRAJECTORY_COLUMNS]
+    table[POSE_UNCERTAINTY] = np.broadcast_to(np.asarray(uncertainty, dtype=np.float64), len(table))
+    return table[[*UNIFIED_TRAJECTORY_COLUMNS, POSE_UNCERTAINTY]]
 
 
 def q_and_actions(trajectory: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
@@ -129,40 +139,83 @@ def hand_frames(keypoints: np.ndarray) -> np.ndarray:
 
 
 PALM_JOINTS = (WRIST, INDEX_MCP, MIDDLE_MCP, RING_MCP, PINKY_MCP)  # move together as one rigid body
+POSE_JOINTS = (WRIST, THUMB_TIP, INDEX_MCP, INDEX_TIP, MIDDLE_MCP, PINKY_MCP)  # what the TCP pose is computed from
 
 
-def fill_palm(keypoints: np.ndarray, min_points: int = 4, min_spread: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
-    """Fill hidden palm joints from the visible ones with a rigid fit (Kabsch) of the demo's palm.
+def fill_palm(keypoints: np.ndarray, min_points: int = 4, min_spread: float = 0.3, *,
+              trusted: np.ndarray | None = None, sigma: np.ndarray | None = None, smooth_window: int = 0
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Fill hidden or low-confidence palm joints from a rigid fit (weighted Kabsch) of the demo's palm.
 
-    The template is the median palm shape, in the hand frame, over the frames that see the whole
-    palm; a frame that sees at least `min_points` palm joints gets the rest from the fitted pose,
-    unless the visible ones are close to a line (second singular value of the centred template
-    points below `min_spread` times the first), where the roll about that line is undetermined.
+    The template is the median palm shape, in the hand frame, over the frames whose palm joints are
+    all `trusted` (default: finite). A frame with an untrusted or missing palm joint but at least
+    `min_points` finite ones gets the rigid pose that best fits its finite joints, each weighted by
+    1 / sigma^2 (`sigma` (F, 21) m, the triangulation's uncertainty; default equal weights), and its
+    untrusted and missing palm joints are replaced by the fitted ones. Skipped where the finite ones
+    are close to a line (second singular value of the centred template points below `min_spread`
+    times the first), where the roll about that line is undetermined. With `smooth_window` > 2 the
+    fitted orientations are smoothed over each run of fitted frames (_smooth_rotation_runs).
     Returns (keypoints, filled (F,) bool).
     """
     out = keypoints.copy()
     filled = np.zeros(len(keypoints), bool)
     palm = keypoints[:, PALM_JOINTS]  # (F, 5, 3)
     seen = np.isfinite(palm).all(axis=2)
-    whole = seen.all(axis=1)
+    trust = seen if trusted is None else seen & np.asarray(trusted, bool)[:, PALM_JOINTS]
+    whole = trust.all(axis=1)
     if not whole.any():
         return out, filled
+    if sigma is None:
+        weight = np.ones(seen.shape)
+    else:
+        s = np.asarray(sigma, float)[:, PALM_JOINTS]
+        floor = np.nanmedian(s[trust]) if np.isfinite(s[trust]).any() else 1e-3
+        with np.errstate(divide="ignore", invalid="ignore"):
+            weight = 1.0 / np.square(np.where(np.isfinite(s), np.maximum(s, floor), floor))
     R = hand_frames(keypoints[whole])
     template = np.median(np.einsum("fji,fpj->fpi", R, palm[whole] - palm[whole, :1]), axis=0)  # (5, 3)
+    rots, anchors = np.full((len(keypoints), 3, 3), np.nan), np.full((len(keypoints), 2, 3), np.nan)
     for f in np.flatnonzero(~whole & (seen.sum(axis=1) >= min_points)):
         vis = seen[f]
-        src, dst = template[vis], palm[f, vis]
-        sc, dc = src.mean(axis=0), dst.mean(axis=0)
-        spread = np.linalg.svd(src - sc, compute_uv=False)
+        src, dst, w = template[vis], palm[f, vis], weight[f, vis]
+        w = w / w.sum()
+        sc, dc = w @ src, w @ dst
+        spread = np.linalg.svd(src - src.mean(axis=0), compute_uv=False)
         if spread[1] < min_spread * spread[0]:  # e.g. the four MCPs without the wrist: nearly a line
             continue
-        U, _, Vt = np.linalg.svd((src - sc).T @ (dst - dc))
+        U, _, Vt = np.linalg.svd((src - sc).T @ (w[:, None] * (dst - dc)))
         d = np.sign(np.linalg.det(Vt.T @ U.T))
-        rot = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
-        for k in np.flatnonzero(~vis):
-            out[f, PALM_JOINTS[k]] = rot @ (template[k] - sc) + dc
+        rots[f], anchors[f] = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T, (sc, dc)
         filled[f] = True
+    if smooth_window > 2:
+        rots = _smooth_rotation_runs(rots, filled, smooth_window)
+    for f in np.flatnonzero(filled):
+        sc, dc = anchors[f]
+        for k in np.flatnonzero(~trust[f]):
+            out[f, PALM_JOINTS[k]] = rots[f] @ (template[k] - sc) + dc
     return out, filled
+
+
+def _smooth_rotation_runs(rots: np.ndarray, mask: np.ndarray, window: int, order: int = 2) -> np.ndarray:
+    """Savitzky-Golay smoothing of (F, 3, 3) rotations over each run of `mask` frames (on sign-continuous
+    quaternions, renormalized): the fitted palm's orientation is noisy frame to frame where it rests on
+    low-confidence joints, while a hand turns smoothly."""
+    from scipy.signal import savgol_filter
+
+    from pipeline.geometry.triangulation import true_runs
+
+    out = rots.copy()
+    for a, b in true_runs(mask):
+        n = b - a
+        win = min(window, n if n % 2 else n - 1)
+        if win <= order + 1:
+            continue
+        q = Rotation.from_matrix(rots[a:b]).as_quat()
+        flip = np.cumsum(np.concatenate([[0], (np.sum(q[1:] * q[:-1], axis=1) < 0).astype(int)])) % 2
+        q[flip == 1] *= -1
+        q = savgol_filter(q, win, order, axis=0, mode="interp")
+        out[a:b] = Rotation.from_quat(q / np.linalg.norm(q, axis=1, keepdims=True)).as_matrix()
+    return out
 
 
 def fill_occluded_fingertips(keypoints: np.ndarray, timestamps: np.ndarray, max_gap_s: float,
@@ -219,6 +272,22 @@ def gripper_hysteresis(width: np.ndarray, close_below: float, open_above: float,
     return out
 
 
+def point_quality(points: pd.DataFrame, num_frames: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """(trusted (F, 21) bool: measured from confident views or short-gap filled; sigma (F, 21) m or
+    None) from a POINT_COLUMNS table; tables without status / sigma_m trust every finite point."""
+    from pipeline.geometry.triangulation import STATUS_LOW_CONFIDENCE
+
+    trusted = np.ones((num_frames, NUM_HAND_JOINTS), bool)
+    fr, jt = points["frame"].to_numpy(int), points["joint"].to_numpy(int)
+    if "status" in points.columns:
+        trusted[fr, jt] = points["status"].to_numpy() != STATUS_LOW_CONFIDENCE
+    sigma = None
+    if "sigma_m" in points.columns:
+        sigma = np.full((num_frames, NUM_HAND_JOINTS), np.nan)
+        sigma[fr, jt] = points["sigma_m"].to_numpy(float)
+    return trusted, sigma
+
+
 def retarget_hand(points: pd.DataFrame, *, demo: str, task: str, config: RetargetConfig = RetargetConfig()
                   ) -> pd.DataFrame:
     """Triangulated POINT_COLUMNS table (pipeline.geometry.triangulation) -> unified trajectory."""
@@ -227,9 +296,15 @@ def retarget_hand(points: pd.DataFrame, *, demo: str, task: str, config: Retarge
     kp = points_array(points)
     F = len(kp)
     frame_ts = points.groupby("frame")["timestamp"].first().reindex(np.arange(F)).to_numpy(float)
+    trusted, sigma = point_quality(points, F)
     if config.fingertip_fill_max_gap_s > 0:
-        kp, _ = fill_palm(kp)
-        kp, _ = fill_occluded_fingertips(kp, frame_ts, config.fingertip_fill_max_gap_s)
+        kp, _ = fill_palm(kp, trusted=trusted, sigma=sigma, smooth_window=config.palm_smooth_window)
+        kp, tips_filled = fill_occluded_fingertips(kp, frame_ts, config.fingertip_fill_max_gap_s)
+        if sigma is not None:  # a tip placed from the hand frame is as good as the palm it rides on
+            for j in (THUMB_TIP, INDEX_TIP):
+                hole = tips_filled & ~np.isfinite(sigma[:, j])
+                sigma[hole, j] = np.nanmax(sigma[hole][:, PALM_JOINTS], axis=1, initial=-np.inf)
+            sigma[~np.isfinite(sigma)] = np.nan
     R_L = hand_frames(kp)
     R_E = R_L @ np.asarray(config.hand_to_ee_rotation, dtype=float)
     grasp = (kp[:, THUMB_TIP] + kp[:, INDEX_TIP]) / 2
@@ -237,7 +312,11 @@ def retarget_hand(points: pd.DataFrame, *, demo: str, task: str, config: Retarge
     distance = np.linalg.norm(kp[:, THUMB_TIP] - kp[:, INDEX_TIP], axis=-1)
     width = np.clip(distance, 0.0, config.max_width_m)
     closed = gripper_hysteresis(distance, config.close_below_m, config.open_above_m)
-    return unified_table(demo, "human", task, np.arange(F), frame_ts, pos, R_E, closed, width)
+    uncertainty = np.full(F, np.nan)
+    if sigma is not None:
+        uncertainty = np.sqrt(np.mean(np.square(sigma[:, POSE_JOINTS]), axis=1))
+        uncertainty[~np.isfinite(pos).all(axis=1)] = np.nan
+    return unified_table(demo, "human", task, np.arange(F), frame_ts, pos, R_E, closed, width, uncertainty)
 
 
 # --- Robot -------------------------------------------------------------------------------------
@@ -308,4 +387,4 @@ def robot_trajectory(episode: pd.DataFrame, meta: DemoMeta, config: RobotConfig 
     width = episode["gripper_width"].to_numpy(float)
     closed = (episode["gripper_command"].to_numpy() == 1).astype(float)
     return unified_table(meta.demo_id, "robot", meta.task, episode["frame"].to_numpy(),
-                         episode["timestamp"].to_numpy(float), pos, R, closed, width)
+                         episode["timestamp"].to_numpy(float), pos, R, closed, width, 0.0)
