@@ -58,7 +58,7 @@ def test_occlusion_fill_keeps_a_grasped_mug_demo_tracked_against_truth(tmp_path)
     meta = read_meta(tmp_path / "raw", "human", demo)
     sizes = {n: (c.width, c.height) for n, c in rig.cameras.items()}
     points = triangulate_demo(ingest_demo(tmp_path / "raw", demo, sizes, IngestConfig(), meta=meta), rig,
-                              TriangulationConfig(), num_frames=meta.num_frames)
+                              TriangulationConfig(fallback_min_confidence=0.0), num_frames=meta.num_frames)
     truth = pd.read_parquet(tmp_path / "truth" / "human" / demo / "trajectory.parquet").set_index("frame")
     stats = {}
     for gap in (0.0, 10.0):
