@@ -86,8 +86,6 @@ def scene_from_object_state(task: str, object_state: pd.DataFrame | None, *, dem
     over the first SCENE_FRAMES frames that see the object. Layouts with a yaw or an opening (which one
     point per object cannot give) are not recovered.
     """
-    import numpy as np
-
     if object_state is None or len(object_state) == 0:
         return None, "no object state for this demo (no video, or the perception stage did not run)"
     task_obj = _get_task(task, demo)
