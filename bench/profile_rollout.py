@@ -144,7 +144,9 @@ def main() -> None:
     ap.add_argument("--train-steps", type=int, default=300)
     ap.add_argument("--policy-cache", default=None, help="checkpoint path: reuse the small policy across runs")
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--scale", type=float, default=0.5, help="render scale of the cheap batched run")
+    ap.add_argument("--scale", type=float, default=0.75, help="render scale of the cheap batched run")
+    ap.add_argument("--raw", action=argparse.BooleanOptionalAction, default=True,
+                    help="cheap run: segment without the chroma restoration")
     ap.add_argument("--samples", type=int, default=0, help="MSAA samples of the cheap batched run")
     ap.add_argument("--cprofile", action="store_true")
     args = ap.parse_args()
@@ -152,10 +154,12 @@ def main() -> None:
     # Warm-up (traced U-Net, segmenter lookup table, GL context) outside the timed runs.
     sequential(policy, task, rig, states[:1], RolloutConfig(timeout_factor=0.2))
     base = RolloutConfig()
-    cheap = RolloutConfig(render_scale=args.scale, render_samples=args.samples)
+    cheap = RolloutConfig(render_scale=args.scale, render_samples=args.samples,
+                          restore_chroma=not args.raw)
     runs = [("sequential (run_rollout per rollout, 640x480, MSAA 4)", sequential, base),
             ("batched (same perception)", batched, base),
-            (f"batched ({int(640 * args.scale)}x{int(480 * args.scale)}, MSAA {args.samples})", batched, cheap)]
+            (f"batched ({int(640 * args.scale)}x{int(480 * args.scale)}, MSAA {args.samples}, "
+             f"{'raw' if args.raw else 'chroma restored'})", batched, cheap)]
     walls = []
     for name, driver, cfg in runs:
         totals, wall, results = profile(driver, policy, task, rig, states, cfg)

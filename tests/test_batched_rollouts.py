@@ -14,7 +14,6 @@ from pipeline.learning.config import DiffusionConfig, OptimConfig
 from pipeline.schema import Q_COLUMNS
 from pipeline.sim.episodes import run_robot_expert
 from pipeline.sim.generate import rig_truth
-from pipeline.sim.render import CameraRenderer
 from pipeline.sim.robot_model import HOME_Q
 from pipeline.sim.scene import SimWorld
 from pipeline.sim.tasks import get_task
@@ -73,15 +72,17 @@ def test_batched_sampling_equals_per_row_predict_action(setup):
         sample_actions_batched(policy, obs[:3], [torch.Generator()])
 
 
-def test_batched_rollouts_equal_sequential_with_drop_out(setup):
+@pytest.mark.parametrize("perception", [{}, {"render_scale": 0.5, "render_samples": 0, "restore_chroma": False}],
+                         ids=["default", "cheap"])
+def test_batched_rollouts_equal_sequential_with_drop_out(setup, perception):
     world, rig, policy = setup
     task = _quick_success_task()
-    cfg = RolloutConfig(timeout_factor=0.35)  # 32 frames: 4 re-plans
+    cfg = RolloutConfig(timeout_factor=0.35, **perception)  # 32 frames: 4 re-plans
     states = [initial_state(TASK, r, 7) for r in range(4)]
     for state, t in zip(states, (1.0, 2.2, np.inf, 0.5)):  # succeed at different re-plans; one never does
         state["succeed_after_s"] = t
     seq_world = SimWorld(task)
-    renderer = CameraRenderer(seq_world)
+    renderer = make_renderer(seq_world, cfg)
     try:
         seq = [run_rollout(policy, seq_world, renderer, rig, s, rollout=r, seed=r, cfg=cfg, record=True)
                for r, s in enumerate(states)]
@@ -89,6 +90,7 @@ def test_batched_rollouts_equal_sequential_with_drop_out(setup):
         renderer.close()
     bat = run_rollouts_batched(policy, task, rig, states, cfg=cfg, record=lambda r: True)
     assert [b.rollout for b in bat] == [0, 1, 2, 3]
+    assert seq[0].video_frames[0].shape == (int(480 * cfg.render_scale), int(640 * cfg.render_scale), 3)
     for a, b in zip(seq, bat):
         assert a.to_dict() == b.to_dict()  # success, failure mode, frames, max lift (a float), joint-limit steps
         assert len(a.video_frames) == len(b.video_frames) > 0

@@ -58,12 +58,22 @@ class RolloutConfig:
     # 640x480, and MSAA samples (None: the model's 4, as the demo videos were rendered).
     render_scale: float = 1.0
     render_samples: Optional[int] = None
+    # The segmenter's chroma restoration (undoes MP4 4:2:0 colour bleed in the demo videos);
+    # rendered rollout frames are not compressed. Used by `make_segmenter_for`.
+    restore_chroma: bool = True
 
 
 def make_renderer(world: SimWorld, cfg: RolloutConfig) -> CameraRenderer:
     cam = world.cameras[0]
     w, h = int(round(cam.width * cfg.render_scale)), int(round(cam.height * cfg.render_scale))
     return CameraRenderer(world, w, h, samples=cfg.render_samples)
+
+
+def make_segmenter_for(task_name: str, cfg: RolloutConfig):
+    from pipeline.perception import ColorSegmenterConfig, make_segmenter
+
+    return make_segmenter(task_name) if cfg.restore_chroma else \
+        make_segmenter(task_name, config=ColorSegmenterConfig(chroma_radius=0))
 
 
 @dataclass
@@ -110,6 +120,8 @@ class PolicyObserver:
         self.policy, self.world, self.renderer, self.cfg = policy, world, renderer, cfg
         self.state_kind = state_kind
         rig = rig_at_resolution(rig, renderer.width, renderer.height)
+        if segmenter is None and not cfg.restore_chroma:
+            segmenter = make_segmenter_for(world.task.name, cfg)
         self.perceiver = Perceiver(world.task.name, rig, tuple(world.task.objects), int(cfg.image_size),
                                    segmenter=segmenter)
 
@@ -467,7 +479,6 @@ def run_rollouts_batched(policy, task, rig, states: Sequence[dict], *, rollouts:
     At each frame, every episode whose action queue is empty is observed and planned in one
     batched policy call; finished episodes drop out.
     """
-    from pipeline.perception import make_segmenter
     from pipeline.sim.tasks import get_task
 
     task = get_task(task) if isinstance(task, str) else task
@@ -480,7 +491,7 @@ def run_rollouts_batched(policy, task, rig, states: Sequence[dict], *, rollouts:
     worlds = [SimWorld(task) for _ in states]
     own = renderer is None
     renderer = renderer or make_renderer(worlds[0], cfg)
-    segmenter = make_segmenter(task.name)
+    segmenter = make_segmenter_for(task.name, cfg)
     try:
         episodes = []
         for world, state, r, s in zip(worlds, states, rollouts, seeds):
