@@ -1,14 +1,16 @@
 """Rollouts per second: the sequential path against batched rollouts, in one run, same policy and starts.
 
     PYTHONPATH=$PWD MUJOCO_GL=egl OMP_NUM_THREADS=1 .venv/bin/python bench/rollout_throughput.py \
-        [--rollouts 100 --sequential-rollouts 100 --task push_plate --policy-cache /tmp/small_policy.pt]
+        [--rollouts 100 --sequential-rollouts 20 --scale 0.75 --task push_plate --policy-cache /tmp/p.pt]
 
 Baseline: `run_rollout` once per start with one world, renderer and observer, as
-`bench.evaluate_policy` runs a job's rollouts. Batched: `run_rollouts_batched` on all starts at once,
-first at the same perception settings (640x480, MSAA 4: outcomes must equal the baseline's, and
-are checked), then with the cheaper rendering (--scale, --samples). --sequential-rollouts below
---rollouts times the baseline on the first starts only (its cost per rollout does not depend on how
-many run; the batched runs' does), and compares outcomes on those starts.
+`bench.evaluate_policy` runs a job's rollouts (640x480, MSAA 4, chroma restored). Batched:
+`run_rollouts_batched`, first at the baseline's perception settings on the baseline's starts
+(outcomes must equal the baseline's, and are checked), then with cheaper perception (--scale,
+--samples, --raw: no chroma restoration) on all --rollouts starts. --sequential-rollouts below
+--rollouts times the baseline on the first starts only: its cost per rollout does not depend on
+how many run (the batched runs' does). Wall and process CPU time are both printed, and both
+ratios: on a shared machine CPU time is the steadier of the two.
 The policy is a small one trained for a few hundred steps on expert episodes (bench/_small_policy.py).
 """
 
@@ -33,12 +35,14 @@ def main() -> None:
     ap.add_argument("--task", default="push_plate")
     ap.add_argument("--rollouts", type=int, default=100)
     ap.add_argument("--sequential-rollouts", type=int, default=None, help="default: --rollouts")
+    ap.add_argument("--same-perception-rollouts", type=int, default=None,
+                    help="batched at the sequential path's perception settings (default: --sequential-rollouts)")
     ap.add_argument("--train-steps", type=int, default=300)
     ap.add_argument("--policy-cache", default=None)
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--scale", type=float, default=0.75)
+    ap.add_argument("--scale", default="0.75", help="render scales of the cheap batched runs (comma list)")
     ap.add_argument("--raw", action=argparse.BooleanOptionalAction, default=True,
-                    help="cheap run: segment without the chroma restoration")
+                    help="cheap runs: segment without the chroma restoration")
     ap.add_argument("--samples", type=int, default=0)
     ap.add_argument("--no-cheap", action="store_true", help="skip the cheaper-rendering batched run")
     args = ap.parse_args()
@@ -47,32 +51,35 @@ def main() -> None:
     sequential(policy, task, rig, states[:1], RolloutConfig(timeout_factor=0.2))  # warm-up (trace, LUT, GL)
     base = RolloutConfig()
 
-    tic = time.perf_counter()
-    seq = sequential(policy, task, rig, states[:n_seq], base)
-    t_seq = time.perf_counter() - tic
-    rate_seq = n_seq / t_seq
-    print(f"sequential  ({n_seq} rollouts, 640x480 MSAA 4): {t_seq:7.1f} s  {rate_seq:.3f} rollouts/s")
+    def timed(driver, n, cfg):
+        wall, cpu = time.perf_counter(), time.process_time()
+        out = driver(policy, task, rig, states[:n], cfg)
+        return out, time.perf_counter() - wall, time.process_time() - cpu
 
-    tic = time.perf_counter()
-    bat = batched(policy, task, rig, states, base)
-    t_bat = time.perf_counter() - tic
-    rate_bat = len(states) / t_bat
-    same = all(a.to_dict() == b.to_dict() for a, b in zip(seq, bat[:n_seq]))
-    print(f"batched     ({len(states)} rollouts, 640x480 MSAA 4): {t_bat:7.1f} s  {rate_bat:.3f} rollouts/s  "
-          f"ratio {rate_bat / rate_seq:.2f}x  outcomes equal to sequential on {n_seq} starts: {same}")
-    if not args.no_cheap:
-        cheap = RolloutConfig(render_scale=args.scale, render_samples=args.samples,
-                          restore_chroma=not args.raw)
-        tic = time.perf_counter()
-        fast = batched(policy, task, rig, states, cheap)
-        t_fast = time.perf_counter() - tic
-        rate_fast = len(states) / t_fast
+    def line(name, n, wall, cpu, ref=None):
+        text = f"{name:<44} {n:4d} rollouts  wall {wall:7.1f} s ({n / wall:.3f}/s)  cpu {cpu:7.1f} s ({n / cpu:.3f}/s)"
+        if ref is not None:
+            text += f"  ratio wall {n / wall / (ref[0] / ref[1]):.2f}x, cpu {n / cpu / (ref[0] / ref[2]):.2f}x"
+        print(text, flush=True)
+
+    seq, w_seq, c_seq = timed(sequential, n_seq, base)
+    ref = (n_seq, w_seq, c_seq)
+    line("sequential, 640x480 MSAA 4", n_seq, w_seq, c_seq)
+    n_same = min(args.same_perception_rollouts or n_seq, args.rollouts)
+    bat, w_bat, c_bat = timed(batched, n_same, base)
+    line("batched, 640x480 MSAA 4", n_same, w_bat, c_bat, ref)
+    same = all(a.to_dict() == b.to_dict() for a, b in zip(seq, bat))
+    print(f"  outcomes equal to sequential on {min(n_seq, n_same)} starts: {same}")
+    for scale in ([] if args.no_cheap else [float(v) for v in args.scale.split(",")]):
+        cheap = RolloutConfig(render_scale=scale, render_samples=args.samples, restore_chroma=not args.raw)
+        fast, w_fast, c_fast = timed(batched, args.rollouts, cheap)
+        line(f"batched, {int(640 * scale)}x{int(480 * scale)} MSAA {args.samples}{' raw' if args.raw else ''}",
+             args.rollouts, w_fast, c_fast, ref)
         agree = sum(a.success == b.success for a, b in zip(bat, fast))
-        print(f"batched     ({len(states)} rollouts, {int(640 * args.scale)}x{int(480 * args.scale)} MSAA "
-              f"{args.samples}{' raw' if args.raw else ''}): {t_fast:7.1f} s  {rate_fast:.3f} rollouts/s  ratio {rate_fast / rate_seq:.2f}x  "
-              f"(success agrees with full rendering on {agree}/{len(states)})")
+        print(f"  successes {sum(r.success for r in fast)}/{args.rollouts}; success agrees with full rendering on "
+              f"{agree}/{min(n_same, args.rollouts)} shared starts")
     print(f"successes: sequential {sum(r.success for r in seq)}/{n_seq}, batched {sum(r.success for r in bat)}/"
-          f"{len(states)}; torch threads {torch.get_num_threads()}")
+          f"{n_same}; torch threads {torch.get_num_threads()}")
     if not same:
         raise SystemExit("batched outcomes differ from sequential")
 
