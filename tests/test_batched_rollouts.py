@@ -50,32 +50,54 @@ def setup():
     cfg = TrainConfig(method="robot_only", num_steps=30, batch_size=16, progress=False,
                       unet=UNetConfig(down_dims=[16, 32]), optim=OptimConfig(warmup_steps=5, lr=1e-3),
                       diffusion=DiffusionConfig(num_inference_steps=4))
-    policy = train_policy(build_chunks(pd.DataFrame(rows)), cfg).policy
+    table = pd.DataFrame(rows)
+    policy = train_policy(build_chunks(table), cfg).policy
     world.reset(HOME_Q, 0.08)
     rig = rig_from_json(rig_truth(world, "calib_000"))
-    return world, rig, policy
+    return world, rig, policy, table
+
+
+def _check_rows_equal(policy, n=11, batch_sizes=(1, 4, 11)):
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(-1, 1, (n, 2, policy.obs_shape[0])).astype(np.float32)
+    seeds = [int(s) for s in rng.integers(0, 10**6, n)]
+    want = np.stack([policy.predict_action(obs[i], seed=seeds[i]) for i in range(n)])
+    for bs in batch_sizes:  # below and above the U-Net's small-batch GEMM threshold (8)
+        got = np.concatenate([sample_actions_batched(policy, obs[j:j + bs],
+                                                     [torch.Generator().manual_seed(s) for s in seeds[j:j + bs]])
+                              for j in range(0, n, bs)])
+        assert got.shape == want.shape
+        assert np.array_equal(got, want), f"batch {bs}: max diff {np.abs(got - want).max()}"
 
 
 def test_batched_sampling_equals_per_row_predict_action(setup):
-    _, _, policy = setup
-    rng = np.random.default_rng(0)
-    obs = rng.uniform(-1, 1, (11, 2, policy.obs_shape[0])).astype(np.float32)
-    seeds = [int(s) for s in rng.integers(0, 10**6, 11)]
-    want = np.stack([policy.predict_action(obs[i], seed=seeds[i]) for i in range(11)])
-    for bs in (1, 4, 11):  # below and above the U-Net's small-batch GEMM threshold (8)
-        got = np.concatenate([sample_actions_batched(policy, obs[j:j + bs],
-                                                     [torch.Generator().manual_seed(s) for s in seeds[j:j + bs]])
-                              for j in range(0, 11, bs)])
-        assert got.shape == want.shape
-        assert np.array_equal(got, want), f"batch {bs}: max diff {np.abs(got - want).max()}"
+    policy = setup[2]
+    _check_rows_equal(policy)
     with pytest.raises(ValueError):
-        sample_actions_batched(policy, obs[:3], [torch.Generator()])
+        sample_actions_batched(policy, np.zeros((3, 2, policy.obs_shape[0]), np.float32), [torch.Generator()])
+
+
+def test_batched_sampling_two_stage_policy_and_mlp_encoder(setup):
+    """DemoDiffusion (human net, then robot net) and a learned observation encoder."""
+    from pipeline.learning.config import EncoderConfig
+
+    table = setup[3]
+    human = table.copy()
+    human["embodiment"] = "human"
+    human["demo"] = human["demo"].str.replace("robot", "human")
+    cfg = TrainConfig(method="demodiffusion", num_steps=3, batch_size=8, progress=False,
+                      unet=UNetConfig(down_dims=[16, 32]), optim=OptimConfig(warmup_steps=1),
+                      diffusion=DiffusionConfig(num_inference_steps=5),
+                      encoder=EncoderConfig(name="lowdim_mlp", hidden_dims=[40], output_dim=24))
+    policy = train_policy(build_chunks(pd.concat([table, human], ignore_index=True)), cfg).policy
+    assert set(policy.nets) == {"human", "robot"}
+    _check_rows_equal(policy, n=10, batch_sizes=(3, 10))
 
 
 @pytest.mark.parametrize("perception", [{}, {"render_scale": 0.5, "render_samples": 0, "restore_chroma": False}],
                          ids=["default", "cheap"])
 def test_batched_rollouts_equal_sequential_with_drop_out(setup, perception):
-    world, rig, policy = setup
+    world, rig, policy, _ = setup
     task = _quick_success_task()
     cfg = RolloutConfig(timeout_factor=0.35, **perception)  # 32 frames: 4 re-plans
     states = [initial_state(TASK, r, 7) for r in range(4)]
@@ -101,7 +123,7 @@ def test_batched_rollouts_equal_sequential_with_drop_out(setup, perception):
 
 
 def test_reduced_resolution_rig_and_renderer(setup):
-    world, rig, _ = setup
+    world, rig = setup[:2]
     half = rig_at_resolution(rig, 320, 240)
     cam, cam2 = rig.cameras["cam0"], half.cameras["cam0"]
     assert (cam2.width, cam2.height) == (320, 240) and rig.cameras["cam0"].width == 640
