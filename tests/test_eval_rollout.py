@@ -44,7 +44,7 @@ def setup():
 
 
 def test_q_pose_round_trip_rotvec_and_rot6d():
-    from pipeline.eval.bench import action_columns
+    from pipeline.learning.data import q_columns as action_columns
     from pipeline.eval.rollout import action_to_pose
     from pipeline.geometry.retarget import rot6d_from_matrix
 
