@@ -22,7 +22,7 @@ SCENE = {"plate_xy": [0.5, 0.0]}  # initial object layout the feasibility replay
 
 
 def write_calibration(raw_root: Path, session: str = SESSION, num_views: int = 8, seed: int = 0) -> dict:
-    from pipeline.geometry import synthetic as syn
+    from pipeline.geometry import synthetic_rig as syn
 
     cams = syn.two_camera_rig()
     board = syn.BoardSpec(8, 5, 0.03, origin_black=True)
@@ -32,7 +32,7 @@ def write_calibration(raw_root: Path, session: str = SESSION, num_views: int = 8
 
 def write_human(raw_root: Path, demo_id: str, cams: dict, seed: int, num_frames: int = 40,
                 session: str = SESSION) -> None:
-    from pipeline.geometry import synthetic as syn
+    from pipeline.geometry import synthetic_rig as syn
 
     rng = np.random.default_rng(seed)
     R, wrist, aperture = syn.hand_track(num_frames, rng)

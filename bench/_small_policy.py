@@ -13,7 +13,7 @@ import pandas as pd
 
 from pipeline.eval.observe import robot_q
 from pipeline.learning import TrainConfig, UNetConfig, build_chunks, train_policy
-from pipeline.learning.config import DiffusionConfig, OptimConfig
+from pipeline.learning.learning_config import DiffusionConfig, OptimConfig
 from pipeline.schema import Q_COLUMNS
 from pipeline.sim.episodes import run_robot_expert
 from pipeline.sim.scene import SimWorld

@@ -40,7 +40,7 @@ def _generate(raw_root: Path, source: str, human: int, robot: int, seed: int) ->
         return add_one
 
     from assets_defs import sample
-    from pipeline.geometry import synthetic as syn
+    from pipeline.geometry import synthetic_rig as syn
 
     sample.write_tiny_raw(raw_root, human=human, robot=robot, seed=seed)
     return lambda: sample.write_human(raw_root, sample.human_id(human), syn.two_camera_rig(), seed=seed * 1000 + 999)

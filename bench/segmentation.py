@@ -49,7 +49,7 @@ def _frames(args) -> dict[str, list[np.ndarray]]:
                     ddir = layout.demo_dir(args.raw, emb, demo)
                     return {c: list(read_frames(ddir / c, demo=demo)[:args.frames]) for c in meta.cameras}
         raise SystemExit(f"no {args.task} demo under {args.raw}")
-    from pipeline.perception.synthetic import SceneRenderer
+    from pipeline.perception.synthetic_scenes import SceneRenderer
 
     renderer = SceneRenderer(args.task)
     rng = np.random.default_rng(0)

@@ -11,7 +11,7 @@ import time
 import cv2
 import numpy as np
 
-from pipeline.geometry import synthetic as syn
+from pipeline.geometry import synthetic_rig as syn
 from pipeline.geometry.triangulation import triangulate_dlt
 
 

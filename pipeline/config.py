@@ -25,7 +25,7 @@ from pipeline.geometry.feasibility import FeasibilityConfig
 from pipeline.geometry.keypoints import IngestConfig
 from pipeline.geometry.retarget import RetargetConfig, RobotConfig
 from pipeline.geometry.triangulation import TriangulationConfig
-from pipeline.learning.config import (ChunkConfig, ClassifierConfig, DiffusionConfig, KStarConfig, OptimConfig,
+from pipeline.learning.learning_config import (ChunkConfig, ClassifierConfig, DiffusionConfig, KStarConfig, OptimConfig,
                                       TrainConfig, UNetConfig)
 
 
@@ -93,7 +93,7 @@ class RunConfig:
         if seed is not None:
             cfg.seed = int(seed)
         if spec.state_kind == "image":
-            from pipeline.learning.config import EncoderConfig
+            from pipeline.learning.learning_config import EncoderConfig
             from pipeline.learning.encoders import MASKED_IMAGE_ENCODER
 
             cfg.num_steps, cfg.batch_size = self.image_policy.num_steps, self.image_policy.batch_size

@@ -51,7 +51,7 @@ def trajectory_3d(trajectory: pd.DataFrame):
 
 def masked_image_strip(observations: pd.DataFrame, demo: str):
     """The middle frame's masked image of every camera, contrast-stretched to its content."""
-    from pipeline.perception.store import decode_png
+    from pipeline.perception.observation_store import decode_png
 
     cams = sorted(observations["camera"].unique())
     frames = observations["frame"]

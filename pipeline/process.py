@@ -41,9 +41,11 @@ def calibrate(raw: str | Path, session: str, cfg: RunConfig):
     rms = {c: float(m.camera.rms_px) for c, m in result.per_camera.items()}
     worst = max(rms.values())
     ok = worst <= MAX_CALIBRATION_RMS_PX
+    refinement = "" if result.stereo_refined else f"; stereo refinement dropped: {result.stereo_reason}"
     check = Check("calibration_error", "camera_rig", ok,
-                  f"board RMS {worst:.2f} px (limit {MAX_CALIBRATION_RMS_PX} px)",
-                  figures={"rms_px": rms, "max_rms_px": worst, "threshold_px": MAX_CALIBRATION_RMS_PX})
+                  f"board RMS {worst:.2f} px (limit {MAX_CALIBRATION_RMS_PX} px){refinement}",
+                  figures={"rms_px": rms, "max_rms_px": worst, "threshold_px": MAX_CALIBRATION_RMS_PX,
+                           "stereo_refined": result.stereo_refined, "stereo_reason": result.stereo_reason or ""})
     return result, check
 
 

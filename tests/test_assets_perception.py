@@ -18,7 +18,7 @@ TASK = "push_plate"
 
 
 def test_robot_object_state_from_video_and_join(tmp_path):
-    from pipeline.perception.synthetic import write_mini_dataset
+    from pipeline.perception.synthetic_scenes import write_mini_dataset
 
     write_mini_dataset(tmp_path, TASK, num_frames=3)
     demo = f"{TASK}-robot-0000"
@@ -45,7 +45,7 @@ def test_robot_object_state_from_video_and_join(tmp_path):
 
     # The fan-in: a demo without object state (no video) is left out of a task that has object state, never the
     # task's objects.
-    from pipeline.learning.config import ChunkConfig
+    from pipeline.learning.learning_config import ChunkConfig
     from pipeline.learning.dataset import DemoOutputs, assemble_task_chunks
 
     traj = pd.read_parquet(out / "robot_trajectory" / f"{demo}.parquet")
@@ -95,7 +95,7 @@ def test_evaluation_rolls_out_a_stored_policy(tmp_path):
     from assets_defs.stages.evaluation import evaluation
     from pipeline.eval.observe import robot_q
     from pipeline.learning import TrainConfig, UNetConfig, build_chunks, train_policy
-    from pipeline.learning.config import OptimConfig, to_dict
+    from pipeline.learning.learning_config import OptimConfig, to_dict
     from pipeline.schema import Q_COLUMNS
     from pipeline.sim.generate import rig_truth
     from pipeline.sim.robot_model import HOME_Q
@@ -149,7 +149,7 @@ def test_policy_motiontracks_trains_on_stored_masked_images(tmp_path):
     from pipeline.learning.policy import DiffusionPolicy
     from pipeline.learning import build_chunks
     from pipeline.learning.data import q_columns
-    from pipeline.perception.store import observation_rows
+    from pipeline.perception.observation_store import observation_rows
     from pipeline.schema import Q_COLUMNS
 
     out = tmp_path / "out"

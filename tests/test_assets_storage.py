@@ -94,7 +94,7 @@ def test_store_dataset_reads_only_requested_existing_partitions(tmp_path):
 
 
 def _tiny_policy():
-    from pipeline.learning.config import ChunkConfig, TrainConfig, UNetConfig
+    from pipeline.learning.learning_config import ChunkConfig, TrainConfig, UNetConfig
     from pipeline.learning.normalizer import ChunkNormalizer
     from pipeline.learning.policy import DenoiserNet, DiffusionPolicy
 

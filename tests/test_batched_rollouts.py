@@ -10,7 +10,7 @@ from pipeline.eval.rollout import (RolloutConfig, initial_state, make_renderer, 
                                    sample_actions_batched)
 from pipeline.geometry.rig import rig_from_json
 from pipeline.learning import TrainConfig, UNetConfig, build_chunks, train_policy
-from pipeline.learning.config import DiffusionConfig, OptimConfig
+from pipeline.learning.learning_config import DiffusionConfig, OptimConfig
 from pipeline.schema import Q_COLUMNS
 from pipeline.sim.episodes import run_robot_expert
 from pipeline.sim.generate import rig_truth
@@ -79,7 +79,7 @@ def test_batched_sampling_equals_per_row_predict_action(setup):
 
 def test_batched_sampling_two_stage_policy_and_mlp_encoder(setup):
     """DemoDiffusion (human net, then robot net) and a learned observation encoder."""
-    from pipeline.learning.config import EncoderConfig
+    from pipeline.learning.learning_config import EncoderConfig
 
     table = setup[3]
     human = table.copy()

@@ -8,7 +8,7 @@ from pipeline.eval.observe import q_to_pose, robot_q
 from pipeline.eval.rollout import RolloutConfig, initial_state, run_rollout
 from pipeline.geometry.rig import rig_from_json
 from pipeline.learning import TrainConfig, UNetConfig, build_chunks, train_policy
-from pipeline.learning.config import OptimConfig
+from pipeline.learning.learning_config import OptimConfig
 from pipeline.schema import Q_COLUMNS
 from pipeline.sim.generate import rig_truth
 from pipeline.sim.render import CameraRenderer

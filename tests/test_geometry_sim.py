@@ -18,7 +18,7 @@ def sim_data(tmp_path_factory):
 
 
 def test_geometry_against_simulator_truth(sim_data, tmp_path):
-    from pipeline.geometry.evaluate import GeometryConfig, evaluate_geometry
+    from pipeline.geometry.geometry_eval import GeometryConfig, evaluate_geometry
     from pipeline.geometry.feasibility import FAILURE_REASONS
 
     report = evaluate_geometry(sim_data / "raw", sim_data / "truth", GeometryConfig(show_progress=False),

@@ -8,7 +8,7 @@ import pytest
 
 from pipeline.geometry.retarget import panda_fk, unified_table
 from pipeline.geometry.rig import Rig
-from pipeline.geometry.synthetic import hand_track, hand_keypoints, two_camera_rig
+from pipeline.geometry.synthetic_rig import hand_track, hand_keypoints, two_camera_rig
 from pipeline.interop.rerun_view import (DemoView, RolloutStep, entity_paths, write_demo_recording,
                                          write_rollout_recording)
 from pipeline.perception.segmentation import Segmentation

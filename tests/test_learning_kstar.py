@@ -20,7 +20,7 @@ from pipeline.learning import (ChunkConfig, ChunkSet, ClassifierConfig, KStarCon
 from pipeline.learning.experiments import kstar_summary, make_study_data, objective_study
 from pipeline.learning.classifier import grid_logit_blocks as _grid_logits
 from pipeline.learning.noise import make_train_scheduler, noise_chunks
-from pipeline.learning.synthetic import SyntheticSpec
+from pipeline.learning.synthetic_strategies import SyntheticSpec
 
 torch.set_num_threads(1)
 SPEC = SyntheticSpec(n_robot=6, n_human=24, frames=32)

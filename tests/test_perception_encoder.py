@@ -6,7 +6,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from pipeline.learning.config import ChunkConfig, EncoderConfig, TrainConfig, UNetConfig
+from pipeline.learning.learning_config import ChunkConfig, EncoderConfig, TrainConfig, UNetConfig
 from pipeline.learning.encoders import IMAGE_ENCODERS, build_encoder
 from pipeline.learning.training import train_policy
 from pipeline.perception.image_chunks import build_image_chunks
@@ -76,7 +76,7 @@ def test_policy_trains_on_image_chunks(method, encoder, proprio):
 
 def test_eval_segmentation_command_prints_verdict_last(tmp_path):
     from pipeline.cli import main
-    from pipeline.perception.synthetic import write_mini_dataset
+    from pipeline.perception.synthetic_scenes import write_mini_dataset
 
     write_mini_dataset(tmp_path, "push_plate", num_frames=2)
     result = CliRunner().invoke(main, ["eval", "segmentation", "--raw", str(tmp_path / "raw"),
@@ -90,7 +90,7 @@ def test_eval_segmentation_command_prints_verdict_last(tmp_path):
 
 def test_state_conditioned_classifier_trains_on_image_chunks():
     from pipeline.learning.classifier import train_classifier
-    from pipeline.learning.config import ClassifierConfig
+    from pipeline.learning.learning_config import ClassifierConfig
 
     traj = _trajectory(demos=(("r-0", "robot"), ("r-1", "robot"), ("h-0", "human"), ("h-1", "human")))
     rng = np.random.default_rng(2)

@@ -22,7 +22,8 @@ def camera_rig(context: dg.AssetExecutionContext, raw: RawData, store: Store, se
     yield dg.Output(result.rig.to_json(), data_version=raw_data_version(context, calibration_dir(raw.path(), session)),
                     metadata={"cameras": len(result.rig.cameras), "max_rms_px": check.figures["max_rms_px"],
                               "rms_px": dg.MetadataValue.json(check.figures["rms_px"]),
-                              "joint_refinement_rms_px": dg.MetadataValue.json(result.joint_refinement),
+                              **{k: dg.MetadataValue.json(v) if isinstance(v, (dict, list)) else ("" if v is None else v)
+                                 for k, v in result.metadata().items()},
                               **figure_metadata(figures.reprojection_bars(result, process.MAX_CALIBRATION_RMS_PX),
                                                 f"camera_rig/{session}_reprojection", store.get())})
     yield check_result(check, session)

@@ -19,7 +19,7 @@ def register(main: click.Group) -> None:
     @click.option("--no-feasibility", is_flag=True, help="Skip the MuJoCo feasibility replay.")
     def eval_geometry(raw: Path, truth: Path, out: Path | None, no_feasibility: bool) -> None:
         """Run the geometry front end on generated data and score it against the ground truth."""
-        from pipeline.geometry.evaluate import GeometryConfig, evaluate_geometry
+        from pipeline.geometry.geometry_eval import GeometryConfig, evaluate_geometry
 
         config = replace(GeometryConfig(), run_feasibility=not no_feasibility)
         report = evaluate_geometry(raw, truth, config, out=out)

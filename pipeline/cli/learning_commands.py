@@ -27,7 +27,7 @@ def register(main: click.Group) -> None:
         from pipeline.io import atomic
         from pipeline.learning import ClassifierConfig, KStarConfig, plot_accuracy_per_k, plot_usable_fraction
         from pipeline.learning.experiments import kstar_study, make_study_data
-        from pipeline.learning.synthetic import SyntheticSpec
+        from pipeline.learning.synthetic_strategies import SyntheticSpec
 
         torch.set_num_threads(threads)
         chunks, strategy_of = make_study_data(SyntheticSpec(human_start_halfwidth=human_halfwidth), seed=seed)

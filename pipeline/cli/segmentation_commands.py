@@ -26,7 +26,7 @@ def register(main: click.Group) -> None:
     def eval_segmentation(raw: Path, truth: Path, rig_path: Path | None, stride: int, tasks: tuple[str, ...]) -> None:
         """Mean IoU per task object (visible / occluded frames) and object-centroid error in cm."""
         from pipeline.geometry.rig import load_rig
-        from pipeline.perception.evaluate import (CENTROID_TARGET_CM, IOU_TARGET, ORIENTATION_TARGET_DEG,
+        from pipeline.perception.segmentation_eval import (CENTROID_TARGET_CM, IOU_TARGET, ORIENTATION_TARGET_DEG,
                                                   evaluate_segmentation)
 
         rig = load_rig(rig_path) if rig_path else None

@@ -32,7 +32,7 @@ from pipeline.learning.kstar import KStarResult
 from pipeline.learning.methods import METHOD_TABLE, METHODS
 from pipeline.learning.training import train_method
 from pipeline.eval.bench_data import TaskData, per_demo_version, prepare_task_data
-from pipeline.eval.rollout import RolloutConfig, initial_state, run_rollout
+from pipeline.eval.rollout import RolloutConfig, initial_state
 
 PAPER_TASKS = ("push_plate", "pan_on_plate", "close_drawer", "mug_on_rack", "bottle_upright")
 BENCH_SEED = 7  # evaluation initial states; fixed once, never tuned toward a method
@@ -179,38 +179,28 @@ def _save_video(path: Path, frames: list[np.ndarray], fps: float = 5.0) -> None:
 
 
 def evaluate_policy(policy, task_name: str, rig, folder: Path, cfg: BenchConfig, method: str, seed: int, *,
-                    world=None, renderer=None, log=print) -> dict:
-    """Rollouts 0..cfg.rollouts-1 from the bench's seeded initial states (videos under folder/videos)."""
-    from pipeline.sim.render import CameraRenderer
-    from pipeline.sim.scene import SimWorld
+                    renderer=None, log=print) -> dict:
+    """Rollouts 0..cfg.rollouts-1 from the bench's seeded initial states, all in lockstep with one batched policy
+    call per re-plan (outcomes equal the sequential `run_rollout`'s, tests/test_batched_rollouts.py); videos of
+    the first cfg.videos rollouts of seed 0 under folder/videos."""
+    from pipeline.eval.rollout import run_rollouts_batched
     from pipeline.sim.tasks import get_task
 
     task = get_task(task_name)
-    own = world is None
-    world = world or SimWorld(task)
-    renderer = renderer or CameraRenderer(world)
     rcfg = RolloutConfig(timeout_factor=cfg.timeout_factor, image_size=int(cfg.image_size))
+    states = [initial_state(task_name, r, cfg.bench_seed, task) for r in range(cfg.rollouts)]
+    recorded = lambda r: seed == 0 and r < cfg.videos  # noqa: E731
+    results = run_rollouts_batched(policy, task, rig, states, state_kind=state_kind(method), cfg=rcfg,
+                                   record=recorded, renderer=renderer)
     outcomes, videos = [], []
-    kind = state_kind(method)
-    from pipeline.eval.rollout import PolicyObserver
-
-    observer = PolicyObserver(policy, world, renderer, rig, rcfg, kind)
-    try:
-        for r in range(cfg.rollouts):
-            state = initial_state(task_name, r, cfg.bench_seed, task)
-            record = seed == 0 and r < cfg.videos
-            res = run_rollout(policy, world, renderer, rig, state, rollout=r, seed=r, state_kind=kind,
-                              cfg=rcfg, record=record, observer=observer)
-            outcomes.append(res.to_dict())
-            if record and res.video_frames:
-                vpath = Path(folder) / "videos" / f"{method}-seed{seed}-r{r:03d}.mp4"
-                _save_video(vpath, res.video_frames)
-                sp = Path(folder) / "videos" / f"{method}-seed{seed}-r{r:03d}-strip.npz"
-                atomic.write_npz(sp, strip=_strip(res.video_frames))
-                videos.append(str(vpath))
-    finally:
-        if own:
-            renderer.close()
+    for r, res in enumerate(results):
+        outcomes.append(res.to_dict())
+        if recorded(r) and res.video_frames:
+            vpath = Path(folder) / "videos" / f"{method}-seed{seed}-r{r:03d}.mp4"
+            _save_video(vpath, res.video_frames)
+            atomic.write_npz(Path(folder) / "videos" / f"{method}-seed{seed}-r{r:03d}-strip.npz",
+                             strip=_strip(res.video_frames))
+            videos.append(str(vpath))
     return {"outcomes": outcomes, "videos": videos}
 
 

@@ -48,11 +48,13 @@ class Perceiver:
 
         segs = segment({c: frames[c] for c in self.cameras}, self.segmenter)
         state = object_state(segs, self.rig)
+        row = state.row()  # obj_<name>_{x,y,z} for every object and object part (perception.state_columns)
         out = {}
-        for i, obj in enumerate(self.objects):
-            if state.valid[i]:
-                self.last[obj] = np.asarray(state.position[i], float)
-            out[obj] = self.last.get(obj, np.full(3, np.nan))
+        for name in dict.fromkeys(c[len("obj_"):-2] for c in row):
+            xyz = np.array([row[f"obj_{name}_{a}"] for a in "xyz"], float)
+            if np.isfinite(xyz).all():  # hold the last estimate through frames where it was not measured
+                self.last[name] = xyz
+            out[name] = self.last.get(name, np.full(3, np.nan))
         image = None
         if want_image:
             pose = (np.asarray(ee_pos, float), np.asarray(ee_quat_wxyz, float)) if ee_pos is not None else None

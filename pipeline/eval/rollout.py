@@ -145,10 +145,10 @@ class PolicyObserver:
         q = robot_q(tcp, gripper_closed)
         row = dict(zip(Q_COLUMNS, (float(v) for v in q)))
         row.update(zip(EE_ROT6D, (float(v) for v in rot6d_from_matrix(tcp[:3, :3]))))
-        for o in self.world.task.objects:
+        for name, xyz in est.items():  # objects and their parts (the training tables' obj_ columns)
             for k, a in enumerate("xyz"):
-                v = float(est[o][k])
-                row[f"obj_{o}_{a}"] = v if np.isfinite(v) else 0.0
+                v = float(xyz[k])
+                row[f"obj_{name}_{a}"] = v if np.isfinite(v) else 0.0
         if self.state_kind == "keypoints":
             values, _ = keypoint_state_writable(pd.DataFrame([row]))
             return values[0].astype(np.float32), first

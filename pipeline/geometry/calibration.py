@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from pipeline.errors import DataError
 from pipeline.geometry.rig import CameraModel, Rig, make_T, write_rig
-from pipeline.geometry.synthetic import BoardSpec
+from pipeline.geometry.synthetic_rig import BoardSpec
 from pipeline.io.layout import calibration_dir, read_json
 from pipeline.io.names import check_name, child
 

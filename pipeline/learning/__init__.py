@@ -11,7 +11,7 @@ Pure Python/PyTorch (no Dagster). See docs/learning.md. Typical use:
 """
 
 from pipeline.learning.classifier import ClassifierResult, EmbodimentClassifier, split_demos, train_classifier
-from pipeline.learning.config import (CLASSIFIER_VARIANTS, METHODS, ChunkConfig, ClassifierConfig, DiffusionConfig,
+from pipeline.learning.learning_config import (CLASSIFIER_VARIANTS, METHODS, ChunkConfig, ClassifierConfig, DiffusionConfig,
                                       EncoderConfig, KStarConfig, OptimConfig, TrainConfig, UNetConfig)
 from pipeline.learning.data import ChunkSet, build_chunks, chunks_from_parquet, concat_chunks
 from pipeline.learning.encoders import ENCODERS, IMAGE_ENCODERS, ObservationEncoder, build_encoder

@@ -22,7 +22,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from pipeline.errors import DataError
-from pipeline.learning.config import ClassifierConfig, DiffusionConfig, from_dict, to_dict
+from pipeline.learning.learning_config import ClassifierConfig, DiffusionConfig, from_dict, to_dict
 from pipeline.learning.data import ChunkSet
 from pipeline.learning.encoders import build_encoder
 from pipeline.learning.noise import make_train_scheduler, noise_chunks

@@ -20,7 +20,7 @@ import pandas as pd
 import torch
 
 from pipeline.errors import DataError
-from pipeline.learning.config import ChunkConfig
+from pipeline.learning.learning_config import ChunkConfig
 from pipeline.schema import EE_POS, EE_ROT6D, EE_ROTVEC, GRIPPER, Q_COLUMNS
 
 OBJECT_COLUMN = re.compile(r"^obj_(.+)_(x|y|z)$")

@@ -25,7 +25,7 @@ from typing import Iterable, Iterator, Optional
 import numpy as np
 import pandas as pd
 
-from pipeline.learning.config import ChunkConfig
+from pipeline.learning.learning_config import ChunkConfig
 from pipeline.learning.data import (ChunkSet, build_chunks, concat_chunks, resolve_action_columns,
                                     resolve_state_columns, with_rot6d)
 from pipeline.quality import longest_finite_run

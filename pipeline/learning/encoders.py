@@ -12,7 +12,7 @@ from typing import Callable, Protocol, runtime_checkable
 import torch
 from torch import nn
 
-from pipeline.learning.config import EncoderConfig
+from pipeline.learning.learning_config import EncoderConfig
 
 
 @runtime_checkable

@@ -15,13 +15,13 @@ import pandas as pd
 import torch
 
 from pipeline.learning.classifier import train_classifier
-from pipeline.learning.config import ClassifierConfig, KStarConfig, TrainConfig
-from pipeline.learning.config import ChunkConfig
+from pipeline.learning.learning_config import ClassifierConfig, KStarConfig, TrainConfig
+from pipeline.learning.learning_config import ChunkConfig
 from pipeline.learning.data import ChunkSet, build_chunks
 from pipeline.learning.kstar import KStarResult, annotate_kstar
 from pipeline.learning.metrics import auroc
 from pipeline.learning.normalizer import LimitsNormalizer
-from pipeline.learning.synthetic import SyntheticSpec, make_two_strategy_frame, strategy_path
+from pipeline.learning.synthetic_strategies import SyntheticSpec, make_two_strategy_frame, strategy_path
 from pipeline.learning.training import train_policy
 from pipeline.schema import EE_POS, EE_ROTVEC, GRIPPER
 

@@ -18,7 +18,7 @@ import torch
 from pipeline.errors import DataError
 from pipeline.io import atomic
 from pipeline.learning.classifier import ClassifierResult, grid_logit_blocks, per_k_accuracy  # noqa: F401
-from pipeline.learning.config import KStarConfig, to_dict
+from pipeline.learning.learning_config import KStarConfig, to_dict
 from pipeline.learning.data import ChunkSet
 from pipeline.learning.noise import make_train_scheduler, noise_chunks
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from diffusers import DDIMScheduler, DDPMScheduler
 
-from pipeline.learning.config import DiffusionConfig
+from pipeline.learning.learning_config import DiffusionConfig
 
 
 def make_train_scheduler(cfg: DiffusionConfig | None = None) -> DDPMScheduler:

@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from pipeline.errors import DataError
-from pipeline.learning.config import TrainConfig, from_dict
+from pipeline.learning.learning_config import TrainConfig, from_dict
 from pipeline.learning.encoders import build_encoder
 from pipeline.learning.noise import make_inference_scheduler
 from pipeline.learning.normalizer import ChunkNormalizer
@@ -163,7 +163,7 @@ class DiffusionPolicy:
     def save(self, folder, *, metrics: Optional[dict] = None, extra: Optional[dict] = None):
         """<folder>/config.json + model.pt (nets and normalizer in one state dict)."""
         from pipeline.learning.artifact import save_artifact
-        from pipeline.learning.config import to_dict
+        from pipeline.learning.learning_config import to_dict
 
         config = {"format": POLICY_FORMAT, "train": to_dict(self.cfg), "obs_shape": list(self.obs_shape),
                   "action_dim": self._action_dim, "stages": list(self.nets), "state_columns": self.state_columns,

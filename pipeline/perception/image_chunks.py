@@ -9,7 +9,7 @@ import pandas as pd
 import torch
 
 from pipeline.errors import DataError
-from pipeline.learning.config import ChunkConfig
+from pipeline.learning.learning_config import ChunkConfig
 from pipeline.learning.data import ChunkSet, build_chunks
 from pipeline.schema import Q_COLUMNS
 
@@ -63,12 +63,12 @@ def build_image_chunks(trajectory: pd.DataFrame, images: Mapping[str, np.ndarray
 
 
 def stack_cameras(observations: pd.DataFrame, size: Optional[int] = None) -> np.ndarray:
-    """One demo's stored observations (demo, camera, frame, png; pipeline.perception.store) ->
+    """One demo's stored observations (demo, camera, frame, png; pipeline.perception.observation_store) ->
     (T, 3 * cameras, S, S) uint8: every camera's masked image, cameras in sorted order (the rollout
     observer's layout, pipeline.eval.observe), resized to `size` x `size` when given."""
     import cv2
 
-    from pipeline.perception.store import decode_png
+    from pipeline.perception.observation_store import decode_png
 
     for col in ("demo", "camera", "frame", "png"):
         if col not in observations.columns:
