@@ -10,10 +10,10 @@ import torch
 from assets_defs.partitions import human_demos, robot_demos, tasks
 from assets_defs.resources import ModelIOManager, RawData, Settings, Store
 from assets_defs.stages.common import code_version, data_errors_as_failures, session_rig
-from pipeline.eval import BenchConfig, evaluate_policy, summarize, write_report
+from pipeline.eval import BenchConfig, summarize, write_report
+from pipeline.eval.bench import evaluate_stored_policies
 from pipeline.learning.dataset import VERDICT_ASSET
 from pipeline.learning.methods import METHOD_TABLE
-from pipeline.learning.policy import DiffusionPolicy, policy_trained
 
 
 def _task_session(context, raw: RawData, store: Store, task: str) -> str:
@@ -41,18 +41,10 @@ def evaluation(context: dg.AssetExecutionContext, raw: RawData, store: Store, se
                         image_size=settings.config().perception.policy_image_size)
     torch.set_num_threads(settings.config().torch_threads or torch.get_num_threads())
     folder = Path(store.get().folder("evaluation", task).path)
-    out, rates, skipped = {}, {}, {}
-    for method in ev_cfg.methods or list(METHOD_TABLE):
-        trained, reason = policy_trained(model_io_manager.folder(f"policy_{method}", task))
-        if not trained:
-            skipped[method] = reason
-            continue
-        with data_errors_as_failures():
-            policy = DiffusionPolicy.load(model_io_manager.folder(f"policy_{method}", task))
-            ev = evaluate_policy(policy, task, rig, folder, bench, method, 0, log=context.log.info)
-        successes = int(sum(o["success"] for o in ev["outcomes"]))
-        out[method] = {"0": {"successes": successes, "rollouts": len(ev["outcomes"]), **ev}}
-        rates[method] = successes / max(len(ev["outcomes"]), 1)
+    with data_errors_as_failures():
+        out, rates, skipped = evaluate_stored_policies(lambda m: model_io_manager.folder(f"policy_{m}", task),
+                                                       ev_cfg.methods or list(METHOD_TABLE), task, rig, folder, bench,
+                                                       log=context.log.info)
     return dg.Output({"task": task, "methods": out, "config": {"rollouts": bench.rollouts, "bench_seed": bench.bench_seed}},
                      metadata={"success_rate": dg.MetadataValue.json(rates), "rollouts": bench.rollouts,
                                "skipped": dg.MetadataValue.json(skipped)})

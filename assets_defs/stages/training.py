@@ -15,12 +15,11 @@ from pipeline import figures
 from pipeline.learning.classifier import ClassifierResult, train_classifier
 from pipeline.learning.data import ChunkSet, feasible_demos_of
 from pipeline.learning.dataset import (FEASIBILITY_ASSET, OBJECT_STATE_ASSET, TRAJECTORY_ASSET, VERDICT_ASSET,
-                                       stored_images, task_chunks_from_store)
+                                       image_state_chunks, task_chunks_from_store)
 from pipeline.learning.kstar import KStarResult, annotate_kstar
 from pipeline.learning.methods import METHOD_TABLE
 from pipeline.learning.policy import UntrainedPolicy
 from pipeline.learning.training import train_method
-from pipeline.perception.image_chunks import image_chunks_like
 from pipeline.quality import Check
 
 # Every demo partition feeds every task partition; a task keeps its own demos (the verdict rows' `task`).
@@ -137,14 +136,11 @@ def _train(context, store: Store, settings: Settings, method: str, kstar_frame: 
     metadata = {}
     if spec.state_kind == "image":
         with data_errors_as_failures():
-            images, missing = stored_images(store.get(), chunks, cfg.perception.policy_image_size)
-        usable = chunks.select_demos(images)
+            chunks, missing = image_state_chunks(store.get(), chunks, cfg.perception.policy_image_size)
         metadata["demos_without_images"] = dg.MetadataValue.json(missing)
-        if len(usable.robot()) == 0 or len(usable.human()) == 0:
-            reason = f"no robot and human demos with stored masked images ({len(images)} demo(s) with images)"
-            context.log.warning(f"policy_{method}[{context.partition_key}] not trained: {reason}")
+        if chunks is None:
+            reason = f"no robot and human demos with stored masked images ({len(missing)} demo(s) without)"
             return dg.Output(UntrainedPolicy(method, reason), metadata={"trained": False, "reason": reason, **metadata})
-        chunks = image_chunks_like(usable, images)
     _threads(settings)
     with data_errors_as_failures():
         result = train_method(chunks, train_cfg, kstar=KStarResult.from_frame(kstar_frame) if spec.needs_kstar else None,

@@ -204,6 +204,27 @@ def evaluate_policy(policy, task_name: str, rig, folder: Path, cfg: BenchConfig,
     return {"outcomes": outcomes, "videos": videos}
 
 
+def evaluate_stored_policies(policy_folder, methods, task_name: str, rig, folder: Path, cfg: BenchConfig,
+                             log=print) -> tuple[dict, dict, dict]:
+    """Roll out each method's stored policy artifact (`policy_folder(method)`): (results per method in the report's
+    {"0": entry} form, success rate per method, method -> why skipped)."""
+    from pipeline.learning.policy import DiffusionPolicy, policy_trained
+
+    out, rates, skipped = {}, {}, {}
+    for method in methods:
+        trained, reason = policy_trained(policy_folder(method))
+        if not trained:
+            skipped[method] = reason
+            continue
+        ev = evaluate_policy(DiffusionPolicy.load(policy_folder(method)), task_name, rig, folder, cfg, method, 0,
+                             log=log)
+        successes = int(sum(o["success"] for o in ev["outcomes"]))
+        out[method] = {"0": {"successes": successes, "rollouts": len(ev["outcomes"]), **ev}}
+        rates[method] = successes / max(len(ev["outcomes"]), 1)
+        log(f"{task_name} {method}: {successes}/{len(ev['outcomes'])}")
+    return out, rates, skipped
+
+
 def _task_data(cfg: BenchConfig, task: str, log=print) -> TaskData:
     return prepare_task_data(task, Path(cfg.cache_dir), cfg.run_config(), robot_demos=cfg.robot_demos,
                              human_demos=cfg.human_demos, seed=cfg.data_seed, workers=cfg.workers,

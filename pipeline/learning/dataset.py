@@ -203,3 +203,16 @@ def stored_images(store, chunks: ChunkSet, size: int) -> tuple[dict[str, np.ndar
             continue
         images[demo] = stack_cameras(table, size)
     return images, missing
+
+
+def image_state_chunks(store, chunks: ChunkSet, size: int) -> tuple[Optional[ChunkSet], dict[str, str]]:
+    """The image-state ChunkSet of the image method: `chunks`' rows with their state swapped for the stored masked
+    images (every camera stacked, resized to `size`); None when no robot *and* human demo has images. Also
+    demo -> why it has none."""
+    from pipeline.perception.image_chunks import image_chunks_like
+
+    images, missing = stored_images(store, chunks, size)
+    usable = chunks.select_demos(images)
+    if len(usable.robot()) == 0 or len(usable.human()) == 0:
+        return None, missing
+    return image_chunks_like(usable, images), missing
