@@ -353,3 +353,5 @@ def test_image_encoder_plugs_into_motiontracks_and_classifier(frame, monkeypatch
 def test_inference_scheduler_is_ddim_with_configured_steps():
     sched = make_inference_scheduler(DiffusionConfig(num_inference_steps=10))
     assert type(sched).__name__ == "DDIMScheduler" and len(sched.timesteps) == 10
+    # trailing spacing: the reverse process starts at the high-noise end K-1, where human chunks train
+    assert sched.timesteps.tolist() == list(range(99, 0, -10))

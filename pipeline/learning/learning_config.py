@@ -45,6 +45,9 @@ class DiffusionConfig:
     prediction_type: str = "epsilon"
     clip_sample: bool = True
     num_inference_steps: int = 10  # DDIM steps
+    # "trailing" (diffusers) starts DDIM at t = K-1, the high-noise end where infeasible human chunks train;
+    # "leading" (the old default) started at t = 90 of 100 and never visited 91-99.
+    timestep_spacing: str = "trailing"
 
 
 @dataclass

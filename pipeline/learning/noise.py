@@ -18,7 +18,7 @@ def make_inference_scheduler(cfg: DiffusionConfig | None = None) -> DDIMSchedule
     cfg = cfg or DiffusionConfig()
     sched = DDIMScheduler(num_train_timesteps=cfg.num_train_timesteps, beta_schedule=cfg.beta_schedule,
                           prediction_type=cfg.prediction_type, clip_sample=cfg.clip_sample,
-                          set_alpha_to_one=True, steps_offset=0)
+                          set_alpha_to_one=True, steps_offset=0, timestep_spacing=cfg.timestep_spacing)
     sched.set_timesteps(cfg.num_inference_steps)
     return sched
 
