@@ -271,7 +271,9 @@ def test_valid_pair_sampling_draws_the_masked_objectives_pairs_and_only_those():
 
     K, n = 100, 4
     kstar = torch.tensor([0, 50, 90, 100])  # robot-like, half usable, late, never usable
-    stage = _Stage("policy", torch.zeros(n, 3), torch.zeros(n, 2, 2), kstar, None, None, None)
+    # One embodiment only: the batch is drawn from the pooled samples.
+    stage = _Stage("policy", torch.zeros(n, 3), torch.zeros(n, 2, 2), kstar, torch.zeros(n, dtype=torch.bool),
+                   None, None, None)
     cfg = tiny_cfg("xdiffusion")
     cfg.batch_size = 200_000
     idx, k = _draw_samples(stage, cfg, K, torch.Generator().manual_seed(0))
@@ -291,6 +293,27 @@ def test_valid_pair_sampling_draws_the_masked_objectives_pairs_and_only_those():
     cfg.kstar_sampling = "valid_pairs"
     with pytest.raises(DataError, match="k\\* = K"):
         _draw_samples(stage, cfg, K, torch.Generator().manual_seed(0))
+
+
+def test_batches_hold_the_robot_fraction_and_humans_draw_valid_pairs():
+    from pipeline.learning.training import _draw_samples, _Stage
+
+    K = 100
+    is_robot = torch.tensor([True, False, False, False, False, False, False, False, False, False])
+    kstar = torch.tensor([0, 0, 50, 50, 90, 90, 100, 100, 100, 100])
+    stage = _Stage("policy", torch.zeros(10, 3), torch.zeros(10, 2, 2), kstar, is_robot, None, None, None)
+    cfg = tiny_cfg("xdiffusion")
+    cfg.batch_size = 10_000
+    idx, k = _draw_samples(stage, cfg, K, torch.Generator().manual_seed(0))
+    assert int(is_robot[idx].sum()) == 5_000  # robot_fraction = 0.5, though robot is 10 % of the chunks
+    assert (k >= kstar[idx]).all() and not (kstar[idx] == 100).any()
+    cfg.robot_fraction = None  # pooled: the robot share follows the data (valid pairs: 100 of 320)
+    idx, _ = _draw_samples(stage, cfg, K, torch.Generator().manual_seed(0))
+    assert abs(is_robot[idx].double().mean().item() - 100 / 320) < 0.02
+    stage.kstar = torch.where(is_robot, 0, K)  # no human pair usable: robot only
+    cfg.robot_fraction = 0.5
+    idx, _ = _draw_samples(stage, cfg, K, torch.Generator().manual_seed(0))
+    assert is_robot[idx].all()
 
 
 def test_xdiffusion_sampling_modes_train_and_report_the_counted_share(frame):

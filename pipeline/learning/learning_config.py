@@ -95,6 +95,10 @@ class TrainConfig:
     # (every draw counts); "masked" draws chunks and k uniformly and masks k < k* (the same
     # objective in expectation, with the masked share of each batch spent on nothing).
     kstar_sampling: str = "valid_pairs"
+    # Share of each batch drawn from robot chunks, for every method that trains on both embodiments (naive,
+    # filtered, xdiffusion, pointpolicy, motiontracks), so the robot data weighs the same for all of them.
+    # None: draw uniformly from the pooled chunks (the robot share is then whatever the data mix is).
+    robot_fraction: Optional[float] = 0.5
     chunk: ChunkConfig = field(default_factory=ChunkConfig)
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
     unet: UNetConfig = field(default_factory=UNetConfig)
@@ -108,6 +112,8 @@ class TrainConfig:
             raise ValueError(f"unknown precision {self.precision!r}")
         if self.kstar_sampling not in ("valid_pairs", "masked"):
             raise ValueError(f"unknown kstar_sampling {self.kstar_sampling!r}; expected 'valid_pairs' or 'masked'")
+        if self.robot_fraction is not None and not 0.0 < self.robot_fraction < 1.0:
+            raise ValueError("robot_fraction must be in (0, 1) or None")
         if not 0.0 <= self.demodiffusion_human_fraction <= 1.0:
             raise ValueError("demodiffusion_human_fraction must be in [0, 1]")
         self.chunk.validate()

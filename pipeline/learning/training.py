@@ -47,6 +47,7 @@ class _Stage:
     obs: torch.Tensor
     actions: torch.Tensor
     kstar: Optional[torch.Tensor]  # (N,) long; None: every sample counts at every k
+    is_robot: torch.Tensor  # (N,) bool
     net: DenoiserNet
     ema: EMA
     optimizer: torch.optim.Optimizer
@@ -88,26 +89,41 @@ def _valid_pair_counts(kstar: torch.Tensor, K: int) -> torch.Tensor:
     return (K - kstar).clamp_min(0)
 
 
-def _draw_samples(stage: _Stage, cfg: TrainConfig, K: int, generator: torch.Generator
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(sample indices, diffusion steps) of one batch.
-
-    Uniform over samples and k, except xdiffusion with kstar_sampling="valid_pairs": uniform over
-    the (sample, k) pairs with k >= k* (sample i is drawn with weight K - k*_i, then k uniform in
-    [k*_i, K)). That is the distribution the masked mean sees after masking, without the draws it
-    throws away.
-    """
-    n, batch = stage.actions.shape[0], cfg.batch_size
-    if stage.kstar is None or cfg.kstar_sampling == "masked":
+def _draw_from(n: int, kstar: Optional[torch.Tensor], cfg: TrainConfig, K: int, batch: int,
+               generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """`batch` (sample index in [0, n), k) draws: uniform over samples and k, or, with k* and
+    kstar_sampling="valid_pairs", uniform over the (sample, k) pairs with k >= k* (sample i drawn with weight
+    K - k*_i, then k uniform in [k*_i, K)): the distribution the masked mean sees after masking, without the
+    draws it throws away."""
+    if kstar is None or cfg.kstar_sampling == "masked":
         return torch.randint(n, (batch,), generator=generator), torch.randint(K, (batch,), generator=generator)
-    weights = _valid_pair_counts(stage.kstar, K).double()
+    weights = _valid_pair_counts(kstar, K).double()
     if float(weights.sum()) <= 0:
         raise DataError("no (chunk, k) pair is usable: every chunk has k* = K", field="kstar")
     idx = torch.multinomial(weights, batch, replacement=True, generator=generator)
-    low = stage.kstar[idx]
+    low = kstar[idx]
     u = torch.rand(batch, generator=generator, dtype=torch.float64)
-    k = (low + (u * (K - low)).long()).clamp_max(K - 1)
-    return idx, k
+    return idx, (low + (u * (K - low)).long()).clamp_max(K - 1)
+
+
+def _draw_samples(stage: _Stage, cfg: TrainConfig, K: int, generator: torch.Generator
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(sample indices, diffusion steps) of one batch. With cfg.robot_fraction and both embodiments in the
+    stage, that share of the batch comes from the robot samples (every k) and the rest from the human ones
+    (X-Diffusion: from their valid (chunk, k >= k*) pairs); else from the pooled samples."""
+    n, batch = stage.actions.shape[0], cfg.batch_size
+    robot = torch.nonzero(stage.is_robot).flatten()
+    human = torch.nonzero(~stage.is_robot).flatten()
+    if cfg.robot_fraction is None or len(robot) == 0 or len(human) == 0:
+        return _draw_from(n, stage.kstar, cfg, K, batch, generator)
+    h_kstar = None if stage.kstar is None else stage.kstar[human]
+    if h_kstar is not None and cfg.kstar_sampling == "valid_pairs" and int(_valid_pair_counts(h_kstar, K).sum()) == 0:
+        r_idx, r_k = _draw_from(len(robot), None, cfg, K, batch, generator)  # no human pair is usable
+        return robot[r_idx], r_k
+    n_robot = min(max(int(round(batch * cfg.robot_fraction)), 1), batch - 1)
+    r_idx, r_k = _draw_from(len(robot), None, cfg, K, n_robot, generator)
+    h_idx, h_k = _draw_from(len(human), h_kstar, cfg, K, batch - n_robot, generator)
+    return torch.cat([robot[r_idx], human[h_idx]]), torch.cat([r_k, h_k])
 
 
 def _select_training_chunks(chunks: ChunkSet, cfg: TrainConfig, kstar, feasible_demos
@@ -246,9 +262,10 @@ def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_dem
     cfg.validate()
     if cfg.num_threads:
         torch.set_num_threads(int(cfg.num_threads))
-    stage_data, mix = _select_training_chunks(chunks, cfg, kstar, feasible_demos)
-    lowdim = len(chunks.obs_shape) == 1
-    normalizer = ChunkNormalizer.fit(mix.obs, mix.actions, lowdim_obs=lowdim)
+    stage_data, _ = _select_training_chunks(chunks, cfg, kstar, feasible_demos)
+    # One normalizer rule for every method: fitted on all of the task's chunks (both embodiments), so no method's
+    # outputs are clipped to the box of the data it happens to train on (DDIM clips x0 to [-1, 1]).
+    normalizer = ChunkNormalizer.fit(chunks.obs, chunks.actions, lowdim_obs=len(chunks.obs_shape) == 1)
 
     torch.manual_seed(cfg.seed)
     generator = torch.Generator().manual_seed(cfg.seed)
@@ -258,7 +275,8 @@ def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_dem
         opt = torch.optim.AdamW(net.parameters(), lr=cfg.optim.lr, betas=tuple(cfg.optim.betas),
                                 weight_decay=cfg.optim.weight_decay, fused=True)
         stages.append(_Stage(name, normalizer.normalize_obs(part.obs), normalizer.action.normalize(part.actions),
-                             ks, net, EMA(net, power=cfg.optim.ema_power, max_decay=cfg.optim.ema_max_decay), opt))
+                             ks, part.is_robot.clone(), net,
+                             EMA(net, power=cfg.optim.ema_power, max_decay=cfg.optim.ema_max_decay), opt))
     losses: dict[str, list[float]] = {s.name: [] for s in stages}
     start = 0
     if resume_from is not None:
