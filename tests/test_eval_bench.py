@@ -76,6 +76,7 @@ def test_smoke_bench_end_to_end(smoke):
     paths = write_report(results, root / "docs")
     md = paths["md"].read_text()
     assert "| push_plate |" in md and "pytest smoke" in md and "git revision" in md and "paper's claims" in md
+    assert "Paired comparisons" in md and "outcomes" in json.loads(paths["json"].read_text())["tasks"]["push_plate"]
     data = json.loads(paths["json"].read_text())
     assert data["tasks"]["push_plate"]["methods"]["xdiffusion"]["0"]["rollouts"] == 2
     assert set(data["claims"]) == {"xdiffusion_best_by_16_points", "filtered_beats_naive",
@@ -116,3 +117,26 @@ def test_bench_table_is_the_asset_graphs_table_on_the_same_raw_data(smoke, tmp_p
     assert graph.num_rows == bench.num_rows > 0
     for name in graph.column_names:
         assert graph.column(name).to_pylist() == bench.column(name).to_pylist(), name
+
+
+def test_paired_comparisons_pair_by_start_and_find_the_best_baseline():
+    from pipeline.eval.report import paired_comparisons
+
+    def entry(successes):
+        return {"0": {"successes": sum(successes), "rollouts": len(successes),
+                      "outcomes": [{"rollout": r, "success": bool(v), "failure_mode": None if v else "timeout"}
+                                   for r, v in enumerate(successes)]}}
+
+    x = [1] * 8 + [0] * 2
+    res = {"tasks": {"a": {"methods": {"xdiffusion": entry(x), "naive": entry([1] * 2 + [0] * 8),
+                                       "robot_only": entry([0] * 10)}},
+                     "b": {"methods": {"xdiffusion": entry(x), "naive": entry(x), "robot_only": entry([0] * 10)}}}}
+    out = paired_comparisons(res, ["robot_only", "naive", "xdiffusion"])
+    naive = out["per_method"]["naive"]
+    assert naive["per_task"]["a"]["diff_points"] == 60 and naive["per_task"]["b"]["diff_points"] == 0
+    assert naive["per_task"]["a"]["reference_only"] == 6 and naive["per_task"]["a"]["other_only"] == 0
+    assert abs(naive["per_task"]["a"]["mcnemar_p"] - 2 * 0.5 ** 6) < 1e-12
+    assert naive["per_task"]["b"]["ci_points"] == [0.0, 0.0]  # identical outcomes: no spread
+    assert out["best_baseline"] == "naive" and abs(out["margin_over_best"]["average_points"] - 30) < 1e-9
+    lo, hi = out["margin_over_best"]["average_ci_points"]
+    assert 0 < lo < 30 < hi

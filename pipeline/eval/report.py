@@ -289,11 +289,64 @@ def results_json(results: dict, claims: dict) -> dict:
                     "failure_modes": dict(Counter(o["failure_mode"] for o in e["outcomes"] if not o["success"])),
                     "train_seconds": e.get("train_seconds"), "eval_seconds": e.get("eval_seconds")}
                 for s, e in seeds.items()}
+        # Every rollout's outcome, so the statistics can be recomputed from this file alone.
+        out["tasks"][task]["outcomes"] = [
+            {"start": int(o["rollout"]), "method": method, "seed": int(s), "success": bool(o["success"]),
+             "failure_mode": o.get("failure_mode")}
+            for method, seeds in t["methods"].items() for s, e in seeds.items() for o in e["outcomes"]]
         out["tasks"][task]["classifier"] = {
             s: {k: v[k] for k in ("auroc_kstar_demo", "auroc_kstar_chunk", "median_kstar_feasible",
                                    "median_kstar_infeasible", "never_fraction", "human_chunks",
                                    "human_chunks_feasible", "usable_fraction")}
             for s, v in t.get("classifier", {}).items()}
+    return out
+
+
+def _outcome_matrix(seeds: dict) -> np.ndarray:
+    """(starts, seeds) 0/1 success of one method on one task, starts in rollout order (every method shares them)."""
+    cols = []
+    for _, entry in sorted(seeds.items()):
+        by_start = {int(o["rollout"]): float(bool(o["success"])) for o in entry["outcomes"]}
+        cols.append([by_start[r] for r in sorted(by_start)])
+    n = min(len(c) for c in cols)
+    return np.array([c[:n] for c in cols], dtype=float).T
+
+
+def paired_comparisons(results: dict, methods: list[str], reference: str = "xdiffusion") -> dict:
+    """`reference` against every other method, paired by start (pipeline.eval.statistics): per task McNemar's
+    exact test (seed 0) and a paired bootstrap 95 % CI of the difference; over tasks, the average margin over
+    the best baseline with its CI."""
+    from pipeline.eval import statistics as st
+
+    if reference not in methods:
+        return {}
+    out: dict = {"reference": reference, "per_method": {}}
+    rates: dict = {}
+    for t, task in results["tasks"].items():
+        rates[t] = {m: float(_outcome_matrix(task["methods"][m]).mean()) for m in methods if m in task["methods"]}
+    for m in (m for m in methods if m != reference):
+        per_task = {}
+        pairs = {}
+        for t, task in results["tasks"].items():
+            if m not in task["methods"] or reference not in task["methods"]:
+                continue
+            a, b = _outcome_matrix(task["methods"][reference]), _outcome_matrix(task["methods"][m])
+            n, k = min(len(a), len(b)), min(a.shape[1], b.shape[1])
+            a, b = a[:n, :k], b[:n, :k]
+            mc = st.mcnemar_exact(a[:, 0], b[:, 0])
+            diff = st.paired_bootstrap_diff(a, b)
+            per_task[t] = {"diff_points": 100 * diff.estimate, "ci_points": [100 * diff.lo, 100 * diff.hi],
+                           "mcnemar_p": mc.p_value, "reference_only": mc.a_only, "other_only": mc.b_only}
+            pairs[t] = (a, b)
+        if pairs:
+            margin = st.average_margin(pairs).margin
+            out["per_method"][m] = {"per_task": per_task, "average_points": 100 * margin.estimate,
+                                    "average_ci_points": [100 * margin.lo, 100 * margin.hi]}
+    baselines = [m for m in methods if m != reference and all(m in r for r in rates.values())]
+    if baselines:
+        best = st.best_baseline(rates, baselines)
+        out["best_baseline"] = best
+        out["margin_over_best"] = out["per_method"].get(best)
     return out
 
 
@@ -325,7 +378,8 @@ def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str,
     plot_classifier(results, paths["classifier"])
     strips = _strips(results, out_dir)
     claims = claims_check(results, summary, methods)
-    atomic.write_json(paths["json"], results_json(results, claims))
+    paired = paired_comparisons(results, methods)
+    atomic.write_json(paths["json"], {**results_json(results, claims), "paired": paired})
 
     cfg = results.get("config", {})
     avg = averages(summary, methods)
@@ -398,6 +452,22 @@ def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str,
                  f"{check['margin_points']:+.1f} points; best on every task: {check['best_on_every_task']} "
                  f"({', '.join(f'{t}: {v}' for t, v in check['best_per_task'].items())}). "
                  f"**Target {'met' if check['met'] else 'not met'}.**")
+    if paired.get("per_method"):
+        L += ["", f"## Paired comparisons: {paired['reference']} minus each method", "",
+              "Same starts and sampling noise for every method. Per task: difference in success points with a "
+              "paired bootstrap 95% CI (starts resampled), and McNemar's exact p (seed 0). Last column: the "
+              "average over tasks with its CI.", "",
+              "| method | " + " | ".join(tasks) + " | average |", "|---|" + "---|" * (len(tasks) + 1)]
+        for m, c in paired["per_method"].items():
+            cells = [(f"{v['diff_points']:+.0f} [{v['ci_points'][0]:+.0f}, {v['ci_points'][1]:+.0f}] "
+                      f"p={v['mcnemar_p']:.2g}") if (v := c["per_task"].get(t)) else "-" for t in tasks]
+            L.append(f"| {m} | " + " | ".join(cells) + f" | {c['average_points']:+.1f} "
+                     f"[{c['average_ci_points'][0]:+.1f}, {c['average_ci_points'][1]:+.1f}] |")
+        if paired.get("margin_over_best"):
+            mb = paired["margin_over_best"]
+            L += ["", f"Margin over the best baseline ({paired['best_baseline']}): {mb['average_points']:+.1f} points, "
+                  f"95% CI [{mb['average_ci_points'][0]:+.1f}, {mb['average_ci_points'][1]:+.1f}] "
+                  f"({'excludes' if mb['average_ci_points'][0] > 0 or mb['average_ci_points'][1] < 0 else 'includes'} 0)."]
     L += ["", "## The paper's claims on this bench", "",
           "\"holds\": the point estimates go the paper's way; \"separated\": the two 95% intervals do not "
           "overlap (the bench resolves the difference).", "",
