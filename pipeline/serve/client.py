@@ -1,0 +1,146 @@
+"""The policy server's client, and a simulated rollout driven through it.
+
+`PolicyClient(host, port)`: `infer(obs)` sends one request (see pipeline/serve/server.py for the
+fields) and returns the reply; an error reply raises `ServerError` naming the field. `reset()`
+starts a new episode on the server.
+
+`run_rollout_via_server`: the simulator renders, the client sends, the server observes and plans.
+It steps the same per-episode state machine as `run_rollout` (`pipeline.eval.rollout._Episode`:
+control, physics, success and failure modes), sends every frame `run_rollout` observes (the frame
+of each re-plan with plan=True, the frame before it with plan=False) and seeds each re-plan
+with (seed, replan index), so it gives the same actions as `run_rollout` with the same seed.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, Optional
+
+import numpy as np
+
+from pipeline.errors import DataError
+from pipeline.serve.server import MAX_MESSAGE_BYTES, pack, unpack
+
+
+class ServerError(DataError):
+    """An error reply from the policy server (`field` names the request field it rejected)."""
+
+
+class PolicyClient:
+    """A websocket connection to `xdiff serve`; `metadata` is what the server sent on connect."""
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 8000, *, connect_timeout: float = 30.0) -> None:
+        from websockets.sync.client import connect
+
+        deadline = time.monotonic() + connect_timeout
+        while True:  # the server may still be loading its policy
+            try:
+                self._ws = connect(f"ws://{host}:{int(port)}", max_size=MAX_MESSAGE_BYTES, compression=None,
+                                   open_timeout=connect_timeout)
+                break
+            except (ConnectionRefusedError, OSError):
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.2)
+        self.metadata: dict = unpack(self._ws.recv())
+
+    def request(self, obs: dict) -> dict:
+        """One request; the reply as the server sent it (error replies included)."""
+        self._ws.send(pack(obs))
+        return unpack(self._ws.recv())
+
+    def infer(self, obs: dict) -> dict:
+        """The reply to `obs`; an error reply raises ServerError(message, field=...)."""
+        reply = self.request(obs)
+        if "error" in reply:
+            err = reply["error"]
+            raise ServerError(f"policy server rejected the request: {err.get('message')}", field=err.get("field"))
+        return reply
+
+    def reset(self, episode: Any = None) -> dict:
+        """Start a new episode (perception state and observation history cleared)."""
+        msg: dict = {"reset": True}
+        if episode is not None:
+            msg["episode"] = episode
+        return self.infer(msg)
+
+    def close(self) -> None:
+        self._ws.close()
+
+    def __enter__(self) -> "PolicyClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def robot_state(world, gripper_closed: bool) -> dict:
+    """The request's `state` from a SimWorld (what a robot's control process would read)."""
+    return {"tcp_pose": world.tcp_pose(), "gripper_closed": bool(gripper_closed),
+            "gripper_width": float(world.gripper_width())}
+
+
+class _PolicySpec:
+    """The two policy attributes the episode state machine reads, from the server's metadata."""
+
+    def __init__(self, metadata: dict) -> None:
+        self.n_obs_steps = int(metadata["n_obs_steps"])
+        self.action_columns = list(metadata["action_columns"])
+
+
+class _RemoteObserver:
+    """Stands in for PolicyObserver in the episode state machine: frames are observed on the server."""
+
+    def __init__(self, client: PolicyClient, world, renderer, episode: Any) -> None:
+        self.client, self.world, self.renderer, self.episode = client, world, renderer, episode
+        self.cameras = tuple(sorted(client.metadata["cameras"]))
+        self._reset = True
+
+    def reset(self) -> None:
+        self._reset = True
+
+    def render(self) -> dict[str, np.ndarray]:
+        return {c: self.renderer.rgb(c, self.world.data) for c in self.cameras}
+
+    def send(self, frames: dict, gripper_closed: bool, *, plan: bool, seed: int = 0, replan: int = 0) -> dict:
+        msg = {"images": frames, "state": robot_state(self.world, gripper_closed), "episode": self.episode,
+               "reset": self._reset, "plan": bool(plan)}
+        if plan:
+            msg.update(seed=int(seed), replan=int(replan))
+        self._reset = False
+        return self.client.infer(msg)
+
+    def from_frames(self, frames: dict, gripper_closed: bool) -> tuple[None, np.ndarray]:
+        self.send(frames, gripper_closed, plan=False)
+        return None, frames[self.cameras[0]]
+
+
+def run_rollout_via_server(client: PolicyClient, world, renderer, state: dict, *, rollout: int = 0, seed: int = 0,
+                           cfg=None, record: bool = False, episode: Any = None,
+                           plans: Optional[list] = None):
+    """One closed-loop episode, planned by the server: the same RolloutResult as `run_rollout`.
+
+    plans: if a list, each plan reply (actions, tcp_targets, timing_ms, ...) is appended to it.
+    """
+    from pipeline.eval.rollout import RolloutConfig, _Episode
+
+    cfg = cfg or RolloutConfig()
+    if world.task.name != client.metadata["task"]:
+        raise DataError(f"the server plans for {client.metadata['task']}, the world is {world.task.name}",
+                        field="task")
+    observer = _RemoteObserver(client, world, renderer, f"rollout-{rollout}" if episode is None else episode)
+    ep = _Episode(_PolicySpec(client.metadata), world, observer, state, rollout=rollout, seed=seed, cfg=cfg,
+                  record=record)
+    while not ep.done:
+        frames = observer.render()
+        reply = observer.send(frames, ep.gripper_closed, plan=True, seed=ep.seed, replan=ep.replan)
+        if ep.record:
+            ep.video.append(frames[observer.cameras[0]])
+        if plans is not None:
+            plans.append(reply)
+        ep.set_plan(np.asarray(reply["actions"]))
+        while not ep.chunk_over:
+            if ep.step():
+                ep.add_observation(observer.render())
+        ep.end_chunk()
+    return ep.result()
