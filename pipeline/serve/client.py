@@ -30,13 +30,17 @@ class PolicyClient:
     """A websocket connection to `xdiff serve`; `metadata` is what the server sent on connect."""
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8000, *, connect_timeout: float = 30.0) -> None:
+        from contextlib import ExitStack
+
         from websockets.sync.client import connect
 
+        self._stack = ExitStack()
         deadline = time.monotonic() + connect_timeout
         while True:  # the server may still be loading its policy
             try:
-                self._ws = connect(f"ws://{host}:{int(port)}", max_size=MAX_MESSAGE_BYTES, compression=None,
-                                   open_timeout=connect_timeout)
+                self._ws = self._stack.enter_context(connect(
+                    f"ws://{host}:{int(port)}", max_size=MAX_MESSAGE_BYTES, compression=None,
+                    open_timeout=connect_timeout))
                 break
             except (ConnectionRefusedError, OSError):
                 if time.monotonic() > deadline:
@@ -65,7 +69,7 @@ class PolicyClient:
         return self.infer(msg)
 
     def close(self) -> None:
-        self._ws.close()
+        self._stack.close()
 
     def __enter__(self) -> "PolicyClient":
         return self

@@ -1,0 +1,54 @@
+"""`xdiff serve`: a trained policy over a websocket (pipeline/serve), for a robot's control process."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import click
+
+
+@click.command("serve")
+@click.option("--policy", "policy_dir", required=True, type=click.Path(path_type=Path),
+              help="policy artifact folder (config.json + model.pt)")
+@click.option("--rig", "rig_path", required=True, type=click.Path(path_type=Path), help="calibrated rig JSON")
+@click.option("--host", default="127.0.0.1", show_default=True)
+@click.option("--port", default=8000, show_default=True, type=int, help="0: any free port")
+@click.option("--task", default=None, help="the policy's task (default: from the artifact's state columns)")
+@click.option("--threads", default=1, show_default=True, help="torch threads")
+@click.option("--inference-steps", default=None, type=int, help="DDIM steps (default: the artifact's)")
+def serve_command(policy_dir: Path, rig_path: Path, host: str, port: int, task: Optional[str], threads: int,
+                  inference_steps: Optional[int]) -> None:
+    """Serve POLICY for the cameras of RIG: images + robot state in, action chunks out (msgpack-numpy)."""
+    import torch
+
+    from pipeline.errors import DataError
+    from pipeline.serve.server import PolicyServer, PolicyService
+
+    torch.set_num_threads(int(threads))
+    try:
+        service = PolicyService.from_paths(policy_dir, rig_path, task)
+    except (DataError, FileNotFoundError) as exc:
+        raise click.ClickException(str(exc)) from None
+    if inference_steps is not None:
+        service.policy.set_inference_steps(int(inference_steps))
+    try:
+        server = PolicyServer(service, host, port)
+    except OSError as exc:
+        raise click.ClickException(f"cannot listen on {host}:{port}: {exc}") from None
+    meta = service.metadata()
+    cams = ", ".join(f"{n} {s[1]}x{s[0]}" for n, s in meta["cameras"].items())
+    click.echo(f"serving {meta['method']} policy for {meta['task']} ({meta['state_kind']} state; cameras {cams}) "
+               f"on ws://{host}:{server.port}", err=True)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        click.echo("stopped", err=True)
+
+
+def register(main: click.Group) -> None:
+    main.add_command(serve_command)
+
+
+if __name__ == "__main__":
+    serve_command()
