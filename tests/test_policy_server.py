@@ -186,3 +186,36 @@ def test_serve_command_reports_a_bad_policy_folder_without_a_traceback(setup, tm
     result = CliRunner().invoke(serve_command, ["--policy", str(tmp_path / "missing"), "--rig",
                                                 str(folder / "rig.json"), "--port", "0"])
     assert result.exit_code == 1 and "Error:" in result.output and "Traceback" not in result.output
+
+
+def test_serve_command_serves_a_request_from_a_subprocess(setup):
+    """`xdiff serve` as its own process: bit-equal actions to the in-thread server for one request."""
+    import os
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    world, renderer, rig, folder, server = setup
+    world.reset(HOME_Q, 0.08)
+    good = _good_request(world, renderer, rig)
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.Popen([sys.executable, str(root / "pipeline" / "cli" / "serve_commands.py"), "--policy",
+                             str(folder / "policy"), "--rig", str(folder / "rig.json"), "--port", "0"],
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(root)})
+    try:
+        port = None
+        for line in proc.stderr:
+            m = re.search(r"on ws://127\.0\.0\.1:(\d+)", line)
+            if m:
+                port = int(m.group(1))
+                break
+        assert port is not None, "server did not start"
+        with PolicyClient("127.0.0.1", port) as client:
+            got = client.infer(good)
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+    with PolicyClient("127.0.0.1", server.port) as client:
+        expected = client.infer(good)
+    assert np.array_equal(got["actions"], expected["actions"])
