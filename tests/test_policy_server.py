@@ -3,6 +3,7 @@
 import numpy as np
 import pandas as pd
 import pytest
+import torch
 
 from pipeline.errors import DataError
 from pipeline.eval.observe import quat_wxyz, robot_q
@@ -201,7 +202,8 @@ def test_serve_command_serves_a_request_from_a_subprocess(setup):
     good = _good_request(world, renderer, rig)
     root = Path(__file__).resolve().parents[1]
     proc = subprocess.Popen([sys.executable, str(root / "pipeline" / "cli" / "serve_commands.py"), "--policy",
-                             str(folder / "policy"), "--rig", str(folder / "rig.json"), "--port", "0"],
+                             str(folder / "policy"), "--rig", str(folder / "rig.json"), "--port", "0",
+                             "--threads", str(torch.get_num_threads())],  # as the in-thread server computes
                             stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(root)})
     try:
         port = None
