@@ -30,6 +30,8 @@ def serve_command(policy_dir: Path, rig_path: Path, host: str, port: int, task: 
         service = PolicyService.from_paths(policy_dir, rig_path, task)
     except (DataError, FileNotFoundError) as exc:
         raise click.ClickException(str(exc)) from None
+    except KeyError as exc:  # a rig or policy config without a required key
+        raise click.ClickException(f"missing key {exc} in {rig_path} or {policy_dir}/config.json") from None
     if inference_steps is not None:
         service.policy.set_inference_steps(int(inference_steps))
     try:
