@@ -43,7 +43,7 @@ def stats(times_s: list[float]) -> tuple[float, float]:
 def make_policy(folder: Path, dims: list[int], steps: int):
     from pipeline.eval.observe import robot_q
     from pipeline.learning import DiffusionConfig, TrainConfig, UNetConfig, build_chunks, train_policy
-    from pipeline.learning.config import OptimConfig
+    from pipeline.learning.learning_config import OptimConfig
     from pipeline.schema import Q_COLUMNS
     from pipeline.sim.robot_model import HOME_Q
     from pipeline.sim.scene import SimWorld

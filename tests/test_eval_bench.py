@@ -54,7 +54,7 @@ def smoke(tmp_path_factory):
     root = tmp_path_factory.mktemp("bench")
     cfg = BenchConfig(tasks=["push_plate"], methods=list(METHODS), seeds=1, rollouts=2, robot_demos=1,
                       human_demos=2, workers=1, videos=1, timeout_factor=0.1, cache_dir=str(root / "cache"),
-                      progress=False, preset="ci",
+                      progress=False, preset="ci", oracle_demos=1,
                       overrides={"policy.num_steps": 3, "classifier.num_steps": 3, "policy.batch_size": 8,
                                  "policy.optim.warmup_steps": 1, "policy.diffusion.num_inference_steps": 2,
                                  "image_policy.num_steps": 2,
@@ -73,6 +73,10 @@ def test_smoke_bench_end_to_end(smoke):
         assert entry["rollouts"] == 2 and 0 <= entry["successes"] <= 2
         assert all(o["success"] or o["failure_mode"] for o in entry["outcomes"])
     assert "0" in task["classifier"] and len(task["classifier"]["0"]["usable_fraction"]) == 100
+    calib = task["calibration"]
+    assert {"expert", "robot_only_narrow", "oracle"} <= set(calib)
+    assert calib["expert"]["rollouts"] == 2 and 0 <= calib["oracle"]["successes"] <= 2
+    assert "Calibration points" in write_report(results, root / "calib")["md"].read_text()
     paths = write_report(results, root / "docs")
     md = paths["md"].read_text()
     assert "| push_plate |" in md and "pytest smoke" in md and "git revision" in md and "paper's claims" in md

@@ -10,7 +10,7 @@ from pipeline.eval.observe import quat_wxyz, robot_q
 from pipeline.eval.rollout import RolloutConfig, initial_state, run_rollout
 from pipeline.geometry.rig import rig_from_json, write_rig
 from pipeline.learning import TrainConfig, UNetConfig, build_chunks, train_policy
-from pipeline.learning.config import OptimConfig
+from pipeline.learning.learning_config import OptimConfig
 from pipeline.learning.policy import DiffusionPolicy
 from pipeline.schema import Q_COLUMNS
 from pipeline.serve import PolicyClient, PolicyServer, ServerError, pack, run_rollout_via_server, unpack

@@ -22,6 +22,10 @@ def _csv(value: str | None) -> list[str] | None:
 @click.option("--preset", default="paper", show_default=True, help="pipeline.config preset")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="dotted config override, JSON value: --set policy.num_steps=16000 --set policy.kstar_sampling='\"masked\"'")
+@click.option("--split", type=click.Choice(["dev", "test"]), default="dev", show_default=True,
+              help="evaluation starts: dev (every choice is made here) or the held-out test starts (final report)")
+@click.option("--calibration/--no-calibration", default=True, show_default=True,
+              help="expert ceiling, robot-only on its narrow starts, oracle on wide robot demos")
 @click.option("--workers", default=0, type=int, help="sim generation processes (0: up to 4)")
 @click.option("--jobs", default=1, show_default=True, type=int,
               help="(task, method, seed) jobs trained and evaluated in parallel processes")
@@ -31,8 +35,8 @@ def _csv(value: str | None) -> list[str] | None:
 @click.option("--out", "out_dir", default="docs", show_default=True, help="where results.md/.json/.png go")
 @click.option("--notes", default=None, type=click.Path(exists=True, dir_okay=False),
               help="markdown file appended to results.md as its analysis section")
-def paper_command(tasks, methods, seeds, rollouts, robot_demos, human_demos, preset, overrides, workers, jobs, threads,
-                  cache_dir, out_dir, notes) -> None:
+def paper_command(tasks, methods, seeds, rollouts, robot_demos, human_demos, preset, overrides, split, calibration,
+                  workers, jobs, threads, cache_dir, out_dir, notes) -> None:
     """Train and evaluate every method on every task; write docs/results.md, .json and figures."""
     from pathlib import Path
 
@@ -41,7 +45,7 @@ def paper_command(tasks, methods, seeds, rollouts, robot_demos, human_demos, pre
 
     cfg = BenchConfig(seeds=seeds, rollouts=rollouts, robot_demos=robot_demos, human_demos=human_demos,
                       workers=workers, jobs=jobs, num_threads=threads, cache_dir=cache_dir, preset=preset,
-                      overrides=parse_overrides(overrides))
+                      overrides=parse_overrides(overrides), split=split, calibration=calibration)
     if tasks:
         cfg.tasks = _csv(tasks)
     if methods:

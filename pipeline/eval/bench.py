@@ -35,7 +35,8 @@ from pipeline.eval.bench_data import TaskData, per_demo_version, prepare_task_da
 from pipeline.eval.rollout import RolloutConfig, initial_state
 
 PAPER_TASKS = ("push_plate", "pan_on_plate", "close_drawer", "mug_on_rack", "bottle_upright")
-BENCH_SEED = 7  # evaluation initial states; fixed once, never tuned toward a method
+BENCH_SEED = 7  # dev starts (the seed every earlier result and choice was made on)
+TEST_SEED = 1007  # held-out test starts, drawn once, for the final report only
 
 
 def default_tasks() -> list[str]:
@@ -54,7 +55,11 @@ class BenchConfig:
     robot_demos: int = 5
     human_demos: int = 100
     data_seed: int = 0
-    bench_seed: int = BENCH_SEED
+    bench_seed: int = BENCH_SEED  # the dev starts: every choice of budget, sampler or threshold was made on them
+    test_seed: int = TEST_SEED  # the held-out test starts: only for the final report, never for a choice
+    split: str = "dev"  # which starts the rollouts use: "dev" or "test"
+    calibration: bool = True  # also report the expert ceiling, robot-only on its narrow starts, and the oracle
+    oracle_demos: int = 25  # wide-distribution robot demos the oracle Diffusion Policy trains on
     # Everything the pipeline does (geometry, perception, chunks, classifier, k*, policy budgets) comes from one
     # pipeline.config preset plus dotted overrides, the same tree the asset graph uses.
     preset: str = "paper"
@@ -67,6 +72,12 @@ class BenchConfig:
     cache_dir: str = "data/bench"
     timeout_factor: float = 1.4
     progress: bool = True
+
+    @property
+    def starts_seed(self) -> int:
+        if self.split not in ("dev", "test"):
+            raise ValueError(f"split must be 'dev' or 'test', got {self.split!r}")
+        return self.bench_seed if self.split == "dev" else self.test_seed
 
     def run_config(self) -> RunConfig:
         overrides = {"perception.policy_image_size": int(self.image_size), **self.overrides}
@@ -82,7 +93,7 @@ class BenchConfig:
         if what == "classifier":
             return config_hash(data, stage_version("embodiment_classifier", run), stage_version("kstar_annotations", run),
                                run.policy.diffusion)
-        return config_hash(data, stage_version("policy", run, method), self.bench_seed, self.timeout_factor,
+        return config_hash(data, stage_version("policy", run, method), self.starts_seed, self.timeout_factor,
                            self.image_size, self.fingerprint(what="classifier") if METHOD_TABLE[method].needs_kstar
                            else None)
 
@@ -179,7 +190,7 @@ def _save_video(path: Path, frames: list[np.ndarray], fps: float = 5.0) -> None:
 
 
 def evaluate_policy(policy, task_name: str, rig, folder: Path, cfg: BenchConfig, method: str, seed: int, *,
-                    renderer=None, log=print) -> dict:
+                    renderer=None, log=print, distribution: str = "wide", label: Optional[str] = None) -> dict:
     """Rollouts 0..cfg.rollouts-1 from the bench's seeded initial states, all in lockstep with one batched policy
     call per re-plan (outcomes equal the sequential `run_rollout`'s, tests/test_batched_rollouts.py); videos of
     the first cfg.videos rollouts of seed 0 under folder/videos."""
@@ -188,7 +199,7 @@ def evaluate_policy(policy, task_name: str, rig, folder: Path, cfg: BenchConfig,
 
     task = get_task(task_name)
     rcfg = RolloutConfig(timeout_factor=cfg.timeout_factor, image_size=int(cfg.image_size))
-    states = [initial_state(task_name, r, cfg.bench_seed, task) for r in range(cfg.rollouts)]
+    states = [initial_state(task_name, r, cfg.starts_seed, task, distribution) for r in range(cfg.rollouts)]
     recorded = lambda r: seed == 0 and r < cfg.videos  # noqa: E731
     results = run_rollouts_batched(policy, task, rig, states, state_kind=state_kind(method), cfg=rcfg,
                                    record=recorded, renderer=renderer)
@@ -196,9 +207,9 @@ def evaluate_policy(policy, task_name: str, rig, folder: Path, cfg: BenchConfig,
     for r, res in enumerate(results):
         outcomes.append(res.to_dict())
         if recorded(r) and res.video_frames:
-            vpath = Path(folder) / "videos" / f"{method}-seed{seed}-r{r:03d}.mp4"
+            vpath = Path(folder) / "videos" / f"{label or method}-seed{seed}-r{r:03d}.mp4"
             _save_video(vpath, res.video_frames)
-            atomic.write_npz(Path(folder) / "videos" / f"{method}-seed{seed}-r{r:03d}-strip.npz",
+            atomic.write_npz(Path(folder) / "videos" / f"{label or method}-seed{seed}-r{r:03d}-strip.npz",
                              strip=_strip(res.video_frames))
             videos.append(str(vpath))
     return {"outcomes": outcomes, "videos": videos}
@@ -223,6 +234,51 @@ def evaluate_stored_policies(policy_folder, methods, task_name: str, rig, folder
         rates[method] = successes / max(len(ev["outcomes"]), 1)
         log(f"{task_name} {method}: {successes}/{len(ev['outcomes'])}")
     return out, rates, skipped
+
+
+def expert_ceiling(task_name: str, cfg: BenchConfig) -> dict:
+    """The scripted robot expert from the exact evaluation starts: the success ceiling of the bench."""
+    from pipeline.sim.episodes import run_robot_expert
+    from pipeline.sim.scene import SimWorld
+    from pipeline.sim.tasks import get_task
+
+    world = SimWorld(get_task(task_name))
+    outcomes = []
+    for r in range(cfg.rollouts):
+        state = initial_state(task_name, r, cfg.starts_seed, world.task)
+        log = run_robot_expert(world, state, np.random.default_rng([cfg.starts_seed, r]))
+        outcomes.append({"rollout": r, "success": bool(log.success), "failure_mode": None if log.success else "expert"})
+    return {"successes": int(sum(o["success"] for o in outcomes)), "rollouts": len(outcomes), "outcomes": outcomes}
+
+
+def calibration_points(cfg: BenchConfig, data: TaskData, log=print) -> dict:
+    """Expert on the evaluation starts (ceiling), robot-only (seed 0) on its own narrow starts, and an oracle
+    Diffusion Policy trained on cfg.oracle_demos wide robot demos, evaluated on the evaluation starts; cached."""
+    task = data.task
+    path = data.folder / "calibration" / f"points-{cfg.fingerprint(what='policy', method='robot_only')}-" \
+                                         f"{cfg.rollouts}-{cfg.oracle_demos}.json"
+    if path.is_file():
+        return json.loads(path.read_text())
+    out = {"expert": expert_ceiling(task, cfg)}
+    log(f"[{task}] expert ceiling {out['expert']['successes']}/{cfg.rollouts}")
+    from pipeline.learning.policy import DiffusionPolicy
+
+    saved = data.folder / "policies" / f"robot_only-seed0-{cfg.fingerprint(what='policy', method='robot_only')}"
+    robot = DiffusionPolicy.load(saved) if (saved / "model.pt").is_file() else \
+        train_method(data.chunks("lowdim"), _train_cfg(cfg, "robot_only", 0)).policy
+    ev = evaluate_policy(robot, task, data.rig, data.folder, cfg, "robot_only", 1, log=log, distribution="narrow",
+                         label="robot_only_narrow")
+    out["robot_only_narrow"] = {"successes": int(sum(o["success"] for o in ev["outcomes"])), **ev}
+    oracle_data = prepare_task_data(task, Path(cfg.cache_dir) / "oracle", cfg.run_config(),
+                                    robot_demos=cfg.oracle_demos, human_demos=0, seed=cfg.data_seed,
+                                    workers=cfg.workers, progress=cfg.progress, log=log, robot_distribution="wide")
+    oracle = train_method(oracle_data.chunks("lowdim"), _train_cfg(cfg, "robot_only", 0)).policy
+    ev = evaluate_policy(oracle, task, data.rig, data.folder, cfg, "robot_only", 1, log=log, label="oracle")
+    out["oracle"] = {"successes": int(sum(o["success"] for o in ev["outcomes"])), **ev}
+    log(f"[{task}] robot-only narrow {out['robot_only_narrow']['successes']}/{cfg.rollouts}, "
+        f"oracle {out['oracle']['successes']}/{cfg.rollouts}")
+    atomic.write_json(path, out)
+    return out
 
 
 def _task_data(cfg: BenchConfig, task: str, log=print) -> TaskData:
@@ -352,6 +408,8 @@ def run_paper_bench(cfg: BenchConfig, *, command: str = "", log: Callable[[str],
                 task_out["classifier"][str(seed)] = summary
         task_out["seconds"] = sum(e.get("train_seconds", 0) + e.get("eval_seconds", 0)
                                   for m in task_out["methods"].values() for e in m.values() if not e.get("cached"))
+        if cfg.calibration:
+            task_out["calibration"] = calibration_points(cfg, data, log)
         results["tasks"][task] = task_out
     results["data_seconds"] = t_data
     results["wall_seconds"] = time.time() - t_start

@@ -79,20 +79,21 @@ class TaskData:
 
 
 def _generate(task: str, folder: Path, robot_demos: int, human_demos: int, seed: int, workers: int,
-              progress: bool) -> None:
+              progress: bool, robot_distribution: str = "narrow") -> None:
     from pipeline.sim.generate import GenerateConfig, generate
 
     marker = folder / "gen" / "DONE.json"
-    want = {"task": task, "robot_demos": robot_demos, "human_demos": human_demos, "seed": seed, "sim": SIM_VERSION}
+    want = {"task": task, "robot_demos": robot_demos, "human_demos": human_demos, "seed": seed, "sim": SIM_VERSION,
+            **({"robot_distribution": robot_distribution} if robot_distribution != "narrow" else {})}
     if marker.is_file() and json.loads(marker.read_text()) == want:
         return
     # Demos are deterministic per (seed, task, index): a cache from the same seed and sim version only
     # needs the missing indices (e.g. going from 20 to 100 human demos).
     old = json.loads(marker.read_text()) if marker.is_file() else {}
-    same_source = all(old.get(k) == want[k] for k in ("task", "seed", "sim"))
+    same_source = all(old.get(k) == want.get(k) for k in ("task", "seed", "sim", "robot_distribution"))
     generate(GenerateConfig(task=task, robot_demos=robot_demos, human_demos=human_demos, seed=seed,
                             out=folder / "gen", overwrite=True, workers=workers, render_video=True,
-                            truth_masks=False, skip_existing=same_source),
+                            truth_masks=False, skip_existing=same_source, robot_distribution=robot_distribution),
              progress=progress)
     atomic.write_json(marker, want)
 
@@ -131,7 +132,8 @@ def _process_demo(job: tuple) -> tuple[str, Optional[str]]:
 
 
 def prepare_task_data(task: str, cache_dir, cfg: RunConfig, *, robot_demos: int = 5, human_demos: int = 100,
-                      seed: int = 0, workers: int = 0, progress: bool = True, log=print) -> TaskData:
+                      seed: int = 0, workers: int = 0, progress: bool = True, log=print,
+                      robot_distribution: str = "narrow") -> TaskData:
     """Generate (cached) and process one task's demos through pipeline.process into the task's output store.
 
     workers: processes for generation and for the per-demo pass (0: the CPU count, at most 4).
@@ -140,7 +142,7 @@ def prepare_task_data(task: str, cache_dir, cfg: RunConfig, *, robot_demos: int 
     from pipeline.sim.generate import demo_name
 
     folder = Path(cache_dir) / task
-    _generate(task, folder, robot_demos, human_demos, seed, workers, progress)
+    _generate(task, folder, robot_demos, human_demos, seed, workers, progress, robot_distribution)
     raw, truth = folder / "gen" / "raw", folder / "gen" / "truth"
     store = OutputStore(folder / "outputs")
     if store.exists("camera_rig", CALIBRATION_SESSION, ".json") and \

@@ -395,7 +395,7 @@ def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str,
          f"`--jobs {cfg.get('jobs', 1)}` ran that many at once)",
          f"- setting: {cfg.get('robot_demos')} robot demos (narrow), {cfg.get('human_demos')} human demos (wide), "
          f"{cfg.get('seeds')} training seed(s), {cfg.get('rollouts')} rollouts per task/method/seed from the wide "
-         f"distribution (bench seed {cfg.get('bench_seed')}); config preset `{cfg.get('preset')}` with overrides "
+         f"distribution ({cfg.get('split', 'dev')} starts); config preset `{cfg.get('preset')}` with overrides "
          f"`{cfg.get('overrides', {})}` (pipeline.config)", "",
          "## 1. Success rate (%), mean [95% Wilson CI] over rollouts and seeds", "",
          "| task | " + " | ".join(METHOD_LABELS.get(m, m) for m in methods) + " |",
@@ -452,6 +452,22 @@ def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str,
                  f"{check['margin_points']:+.1f} points; best on every task: {check['best_on_every_task']} "
                  f"({', '.join(f'{t}: {v}' for t, v in check['best_per_task'].items())}). "
                  f"**Target {'met' if check['met'] else 'not met'}.**")
+    calibrated = {t: results["tasks"][t]["calibration"] for t in tasks if results["tasks"][t].get("calibration")}
+    if calibrated:
+        L += ["", "## Calibration points (success %, [95% Wilson CI])", "",
+              "Expert: the scripted robot expert from the exact evaluation starts (the ceiling). Robot-only narrow: "
+              "the robot-only policy (seed 0) on starts from its own narrow training distribution. Oracle: Diffusion "
+              f"Policy trained on {cfg.get('oracle_demos')} wide-distribution robot demos, on the evaluation starts.",
+              "", "| task | expert | robot-only (narrow starts) | oracle |", "|---|---|---|---|"]
+        for t, c in calibrated.items():
+            cells = []
+            for key in ("expert", "robot_only_narrow", "oracle"):
+                p, lo, hi = wilson(c[key]["successes"], len(c[key]["outcomes"]))
+                cells.append(f"{100 * p:.0f} [{100 * lo:.0f}, {100 * hi:.0f}]")
+            L.append(f"| {t} | " + " | ".join(cells) + " |")
+    L += ["", f"Evaluation starts: split `{cfg.get('split', 'dev')}` (dev seed {cfg.get('bench_seed')}, test seed "
+          f"{cfg.get('test_seed')}). Budgets, samplers and thresholds are chosen on the dev starts only; no choice "
+          "was made on the test starts."]
     if paired.get("per_method"):
         L += ["", f"## Paired comparisons: {paired['reference']} minus each method", "",
               "Same starts and sampling noise for every method. Per task: difference in success points with a "

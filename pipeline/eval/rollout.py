@@ -94,13 +94,13 @@ class RolloutResult:
         return d
 
 
-def initial_state(task_name: str, rollout: int, bench_seed: int, task=None) -> dict:
-    """The seeded wide-distribution start of rollout `rollout`: identical for every method."""
+def initial_state(task_name: str, rollout: int, bench_seed: int, task=None, distribution: str = "wide") -> dict:
+    """The seeded start of rollout `rollout` (wide: the evaluation distribution): identical for every method."""
     from pipeline.sim.tasks import get_task
 
     task = task or get_task(task_name)
     rng = np.random.default_rng([int(bench_seed), TASK_NAMES.index(task_name), int(rollout)])
-    return task.sample_state(rng, "wide")
+    return task.sample_state(rng, distribution)
 
 
 def noise_seed(seed: int, replan: int) -> int:

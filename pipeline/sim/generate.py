@@ -56,6 +56,7 @@ class GenerateConfig:
     truth_masks: bool = True  # with render_video: also render the ground-truth object masks (segmentation eval)
     calibration_views: int = 18
     skip_existing: bool = False  # keep complete demos already in `out` (deterministic per index) and add the rest
+    robot_distribution: str = "narrow"  # "wide": robot demos from the evaluation distribution (the bench's oracle)
 
 
 def demo_name(task_name: str, kind: str, index: int) -> str:
@@ -296,12 +297,12 @@ def generate_human_demo(world: SimWorld, raw: Path, truth: Path, task_name: str,
 
 
 def generate_robot_demo(world: SimWorld, raw: Path, truth: Path, task_name: str, index: int, seed: int,
-                        render_video: bool = True, truth_masks: bool = True) -> dict:
+                        render_video: bool = True, truth_masks: bool = True, distribution: str = "narrow") -> dict:
     task = world.task
     demo_id = demo_name(task_name, "robot", index)
     rng = _rng(seed, task_name, "robot", index)
     for attempt in range(MAX_ATTEMPTS):
-        state = task.sample_state(rng, "narrow")
+        state = task.sample_state(rng, distribution)
         plan_seed = int(rng.integers(2**31))
         trial = run_robot_expert(world, state, np.random.default_rng(plan_seed))
         if trial.success:
@@ -346,12 +347,14 @@ _WORLD_CACHE: dict[str, SimWorld] = {}
 
 
 def _job(args: tuple) -> dict:
-    kind, task_name, index, seed, raw, truth, render_video, truth_masks = args
+    kind, task_name, index, seed, raw, truth, render_video, truth_masks, robot_distribution = args
     world = _WORLD_CACHE.get(task_name)
     if world is None:
         world = _WORLD_CACHE[task_name] = SimWorld(get_task(task_name))
-    fn = generate_human_demo if kind == "human" else generate_robot_demo
-    return fn(world, Path(raw), Path(truth), task_name, index, seed, render_video, truth_masks)
+    if kind == "human":
+        return generate_human_demo(world, Path(raw), Path(truth), task_name, index, seed, render_video, truth_masks)
+    return generate_robot_demo(world, Path(raw), Path(truth), task_name, index, seed, render_video, truth_masks,
+                               robot_distribution)
 
 
 def generate(config: GenerateConfig, progress: bool = True) -> pd.DataFrame:
@@ -381,7 +384,7 @@ def generate(config: GenerateConfig, progress: bool = True) -> pd.DataFrame:
                     shutil.rmtree(truth_dir(truth, kind, d), ignore_errors=True)
     if not (raw / "calibration" / CALIBRATION_SESSION / "session.json").is_file():
         generate_calibration(raw, truth, config.seed, config.calibration_views)
-    media = (config.render_video, config.truth_masks)
+    media = (config.render_video, config.truth_masks, config.robot_distribution)
     jobs = [("robot", config.task, i, config.seed, str(raw), str(truth), *media) for i in range(config.robot_demos)
             if demo_name(config.task, "robot", i) not in keep]
     jobs += [("human", config.task, i, config.seed, str(raw), str(truth), *media) for i in range(config.human_demos)
