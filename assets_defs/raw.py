@@ -3,22 +3,23 @@
 Each raw folder (calibration session, human demo, robot demo) is one partition of an external
 asset. Its data version is the content hash of the folder, reported as an AssetObservation,
 so Dagster's staleness logic marks exactly the partitions downstream of a changed folder.
+
+Registration is per folder (pipeline.io.registry.scan_raw_tree): a folder that is unsafe or unreadable
+becomes a problem that names it, and never stops the others.
 """
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Iterable
 
 import dagster as dg
 
-from pipeline.io.folder_hash import content_hash, newest_mtime, stat_fingerprint
-from pipeline.io import layout
-from pipeline.errors import DataError
+from pipeline.io.registry import RawProblem, scan_raw_tree
 
 DATA_VERSION_TAG = "dagster/data_version"
+TASK_METADATA = "task"  # recorded on each demo's observation: the task whose fan-in the demo feeds
 
 from assets_defs.partitions import calibration_sessions, human_demos, robot_demos, tasks  # noqa: E402
 
@@ -31,23 +32,15 @@ class RawKind:
     partitions_def: dg.DynamicPartitionsDefinition
     source_key: dg.AssetKey
     job_name: str
-    list_keys: Callable[[Path], list[str]]
-
-    def folder(self, raw_root: Path, key: str) -> Path:
-        if self.name == "calibration":
-            return layout.calibration_dir(raw_root, key)
-        return layout.demo_dir(raw_root, self.name, key)
 
 
 RAW_KINDS = (
-    RawKind("calibration", calibration_sessions, dg.AssetKey("raw_calibration"), "calibration_job",
-            layout.list_sessions),
-    RawKind("human", human_demos, dg.AssetKey("raw_human_demo"), "human_demo_job",
-            lambda root: layout.list_demos(root, "human")),
-    RawKind("robot", robot_demos, dg.AssetKey("raw_robot_demo"), "robot_demo_job",
-            lambda root: layout.list_demos(root, "robot")),
+    RawKind("calibration", calibration_sessions, dg.AssetKey("raw_calibration"), "calibration_job"),
+    RawKind("human", human_demos, dg.AssetKey("raw_human_demo"), "human_demo_job"),
+    RawKind("robot", robot_demos, dg.AssetKey("raw_robot_demo"), "robot_demo_job"),
 )
 KIND_BY_NAME = {k.name: k for k in RAW_KINDS}
+KIND_BY_JOB = {k.job_name: k for k in RAW_KINDS}
 
 raw_source_specs = [
     dg.AssetSpec(
@@ -63,10 +56,14 @@ raw_source_specs = [
 
 @dataclass(frozen=True)
 class RawFolder:
+    """A raw folder that passed registration."""
+
     kind: RawKind
     key: str
     fingerprint: str  # cheap stat-based fingerprint
     content_hash: str
+    task: str | None = None  # from meta.json (None for calibration sessions)
+    calibration: str | None = None  # the session a demo names
 
     @property
     def cursor_key(self) -> str:
@@ -74,78 +71,90 @@ class RawFolder:
 
     @property
     def run_key(self) -> str:
+        """The run key of the per-folder run for this content; the sensor and the main job use the same one."""
         return f"{self.kind.name}:{self.key}:{self.content_hash}"
 
 
+@dataclass(frozen=True)
+class RawTree:
+    folders: tuple[RawFolder, ...]
+    problems: tuple[RawProblem, ...]
+
+    def problem_lines(self, include_pending: bool = False) -> list[str]:
+        return [p.message for p in self.problems if include_pending or not p.pending]
+
+    def demo_tasks(self) -> dict[str, str]:
+        """Demo id -> task, for every registered demo."""
+        return {f.key: f.task for f in self.folders if f.task}
+
+
 def scan_raw(raw_root: str | Path, known: dict[str, list[str]] | None = None,
-             settle_seconds: float = 0.0) -> list[RawFolder]:
-    """Every complete raw folder with its content hash.
+             settle_seconds: float = 0.0) -> RawTree:
+    """Every raw folder, each validated on its own: the registered ones, and the problems of the others.
 
     `known` maps "kind/key" to [fingerprint, hash] from an earlier scan: a folder whose stat
     fingerprint is unchanged reuses its hash instead of re-reading every byte. Folders written
-    to within the last `settle_seconds` are skipped (they may still be being copied in).
+    to within the last `settle_seconds` are pending problems (they may still be being copied in).
     """
-    raw_root = Path(raw_root)
-    known = known or {}
-    now = time.time()
-    found = []
-    for kind in RAW_KINDS:
-        for key in kind.list_keys(raw_root):
-            folder = kind.folder(raw_root, key)
-            if settle_seconds and now - newest_mtime(folder) < settle_seconds:
-                continue
-            fingerprint = stat_fingerprint(folder)
-            previous = known.get(f"{kind.name}/{key}")
-            digest = previous[1] if previous and previous[0] == fingerprint else content_hash(folder)
-            found.append(RawFolder(kind, key, fingerprint, digest))
-    return found
+    scan = scan_raw_tree(raw_root, known=known, settle_seconds=settle_seconds)
+    folders = tuple(RawFolder(KIND_BY_NAME[e.kind], e.id, e.fingerprint, e.content_hash, e.task, e.calibration)
+                    for e in scan.entries)
+    return RawTree(folders, tuple(scan.problems))
 
 
-def demo_task(raw_root: str | Path, folder: RawFolder) -> str | None:
-    """The task named in a demo's meta.json (None for calibration sessions or unreadable metadata)."""
-    if folder.kind.name == "calibration":
-        return None
-    try:
-        return layout.read_meta(raw_root, folder.kind.name, folder.key).task
-    except DataError:
-        return None  # the demo's own run reports the problem
-
-
-def new_tasks(instance: dg.DagsterInstance, raw_root: str | Path, folders: Iterable[RawFolder]) -> list[str]:
-    found = {t for f in folders if (t := demo_task(raw_root, f))}
+def new_tasks(instance: dg.DagsterInstance, folders: Iterable[RawFolder]) -> list[str]:
+    found = {f.task for f in folders if f.task}
     return sorted(found - set(instance.get_dynamic_partitions(tasks.name)))
 
 
 def observation(folder: RawFolder) -> dg.AssetObservation:
+    metadata = {"content_hash": folder.content_hash}
+    if folder.task:
+        metadata[TASK_METADATA] = folder.task
     return dg.AssetObservation(
         asset_key=folder.kind.source_key,
         partition=folder.key,
         tags={DATA_VERSION_TAG: folder.content_hash},
-        metadata={"content_hash": folder.content_hash},
+        metadata=metadata,
     )
+
+
+def _latest_observation(instance: dg.DagsterInstance, kind: RawKind, key: str):
+    record = instance.get_latest_data_version_record(kind.source_key, True, key)
+    return record.event_log_entry if record is not None else None
 
 
 def latest_observed_versions(instance: dg.DagsterInstance, kind: RawKind) -> dict[str, str]:
     """Partition key -> last recorded content hash of that raw folder."""
     out = {}
     for key in instance.get_dynamic_partitions(kind.partitions_def.name):
-        record = instance.get_latest_data_version_record(kind.source_key, True, key)
-        if record is not None and record.event_log_entry.tags:
-            version = record.event_log_entry.tags.get(DATA_VERSION_TAG)
-            if version:
-                out[key] = version
+        entry = _latest_observation(instance, kind, key)
+        if entry is not None and entry.tags and (version := entry.tags.get(DATA_VERSION_TAG)):
+            out[key] = version
     return out
 
 
-def register_raw(instance: dg.DagsterInstance, folders: Iterable[RawFolder],
-                 raw_root: str | Path | None = None) -> list[RawFolder]:
+def observed_demo_tasks(instance: dg.DagsterInstance) -> dict[str, str]:
+    """Demo id -> task, as recorded on each demo's latest observation (what the fan-in of that task reads)."""
+    out = {}
+    for kind in RAW_KINDS[1:]:
+        for key in instance.get_dynamic_partitions(kind.partitions_def.name):
+            entry = _latest_observation(instance, kind, key)
+            observed = entry.asset_observation if entry is not None else None
+            task = observed.metadata.get(TASK_METADATA) if observed is not None else None
+            if task is not None:
+                out[key] = task.value
+    return out
+
+
+def register_raw(instance: dg.DagsterInstance, folders: Iterable[RawFolder]) -> list[RawFolder]:
     """Add missing partitions and record new content hashes directly on `instance`.
 
     Used by `run.materialize_all` (outside a sensor). Returns the folders that were new or changed.
     """
     changed = []
     folders = list(folders)
-    if raw_root is not None and (task_keys := new_tasks(instance, raw_root, folders)):
+    if task_keys := new_tasks(instance, folders):
         instance.add_dynamic_partitions(tasks.name, task_keys)
     for kind in RAW_KINDS:
         mine = [f for f in folders if f.kind is kind]

@@ -10,10 +10,12 @@ them; so a second call with unchanged inputs runs nothing.
 
 from __future__ import annotations
 
+import os
+import re
 import time
 from collections import defaultdict
 import multiprocessing
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable
@@ -24,9 +26,17 @@ from dagster._core.definitions.data_version import CachingStaleStatusResolver, S
 from dagster._core.events import DagsterEventType
 from dagster._time import get_current_datetime
 
+from assets_defs.automation import RAW_HASH_TAG, RUN_KEY_TAG
 from assets_defs.executors import CPU_COUNT, per_demo_execution
 from assets_defs.resources import run_config_for
-from assets_defs.raw import register_raw, scan_raw
+from assets_defs.raw import KIND_BY_JOB, RawFolder, register_raw, scan_raw
+
+# The code location `make ui` loads (workspace.yaml: python_module assets_defs.definitions) and its repository:
+# runs tagged with this label show under their jobs and on the Overview timeline of the UI.
+CODE_LOCATION = "assets_defs.definitions"
+REPOSITORY_LABEL = f"__repository__@{CODE_LOCATION}"
+ENTRY_TAG, PID_TAG = "xdiff/entry", "xdiff/pid"
+TEMP_FILE = re.compile(r"^\..+\.tmp$")  # pipeline.io.atomic's temp names: .<name>.<random>.tmp
 
 
 def _job(name: str) -> dg.JobDefinition:
@@ -62,7 +72,6 @@ def report_job() -> dg.JobDefinition:
 
 _BUILDERS = {f.__name__: f for f in (calibration_job, human_demo_job, robot_demo_job, training_job, evaluation_job,
                                      report_job)}
-_JOB_KIND = {"calibration_job": "calibration", "human_demo_job": "human", "robot_demo_job": "robot"}
 _JOB_PARTITIONS = {"calibration_job": "calibration_sessions", "human_demo_job": "human_demos",
                    "robot_demo_job": "robot_demos", "training_job": "tasks"}
 # Calibration first (human demos need the rig), then every demo, then the fan-in training chain.
@@ -86,6 +95,9 @@ class Summary:
     runs: list[RunOutcome] = field(default_factory=list)
     phase_seconds: dict[str, float] = field(default_factory=dict)
     total_seconds: float = 0.0
+    problems: list[str] = field(default_factory=list)  # raw folders refused by registration, with the reason
+    swept_runs: list[str] = field(default_factory=list)  # run ids of killed runs marked failed at the start
+    swept_temp_files: list[str] = field(default_factory=list)
 
     def stage_seconds(self) -> dict[str, tuple[int, float]]:
         """asset -> (partitions materialized, summed step wall time)."""
@@ -109,6 +121,10 @@ class Summary:
                      f"failed: {len(self.failures)}")
         for run in self.failures:
             lines.append(f"  FAILED {run.job}[{run.partition}]: " + " | ".join(run.errors)[:500])
+        lines.extend(f"  REFUSED {line}" for line in self.problems)
+        if self.swept_runs or self.swept_temp_files:
+            lines.append(f"cleaned up after an earlier kill: {len(self.swept_runs)} run(s) marked failed, "
+                         f"{len(self.swept_temp_files)} temp file(s) removed")
         return "\n".join(lines)
 
 
@@ -171,28 +187,145 @@ def _outcome(instance: dg.DagsterInstance, job: str, partition: str | None, asse
     return outcome
 
 
-def _execute(instance: dg.DagsterInstance, job: str, partition: str | None, assets: list[dg.AssetKey],
-             run_config: dict) -> RunOutcome:
-    tags = {"xdiff/entry": "materialize_all"}
+
+def _is_other_tasks_cause(cause, task: str, demo_task: dict[str, str]) -> bool:
+    """Whether a stale cause comes from a demo partition that belongs to another task."""
+    for part in (cause.key, cause.dependency):
+        if part is not None and part.partition_key in demo_task and demo_task[part.partition_key] != task:
+            return True
+    return False
+
+
+def task_plan(instance: dg.DagsterInstance, asset_graph, job_keys: Iterable[dg.AssetKey], task_partitions: Iterable[str],
+              demo_task: dict[str, str]) -> dict[str, list[dg.AssetKey]]:
+    """Task -> fan-in assets to run: those missing, stale by code or by a demo of *that* task, and their downstream.
+
+    The fan-in depends on every demo partition (AllPartitionMapping: Dagster 1.13 has no partition mapping from
+    dynamic demo partitions to the task each demo names), so Dagster marks every task's fan-in stale after any new
+    demo. This keeps the causes that come from the task's own demos and drops the others. It also counts the task's
+    own verdict materializations since its last fan-in, which Dagster skips above 100 upstream partitions.
+    """
+    from assets_defs.automation import RETRAIN_LEAVES, per_demo_updates_since
+
+    resolver = stale_resolver(instance, asset_graph)
+    job_keys = set(job_keys)
+    by_task: dict[str, list[str]] = defaultdict(list)
+    for demo, demo_of in demo_task.items():
+        by_task[demo_of].append(demo)
+    plan = {}
+    for task in task_partitions:
+        new_demo_outputs, _ = per_demo_updates_since(instance, RETRAIN_LEAVES, dg.AssetKey("training_chunks"), task,
+                                                     sorted(by_task.get(task, [])))
+        todo = []
+        for key in job_keys:
+            status = resolver.get_status(key, task)
+            if status == StaleStatus.MISSING or (new_demo_outputs and key == dg.AssetKey("training_chunks")):
+                todo.append(key)
+            elif status == StaleStatus.STALE and not all(
+                    _is_other_tasks_cause(c, task, demo_task) for c in resolver.get_stale_root_causes(key, task)):
+                todo.append(key)
+        selected = set()
+        while todo:
+            key = todo.pop()
+            if key in selected:
+                continue
+            selected.add(key)
+            todo.extend(c for c in asset_graph.get(key).child_keys if c in job_keys)
+        if selected:
+            plan[task] = sorted(selected, key=lambda k: k.to_user_string())
+    return plan
+
+
+def _run_tags(job: str, partition: str | None, folder: RawFolder | None) -> dict[str, str]:
+    """Tags that file the run under its job in the UI and give a per-folder run the sensor's run key."""
+    tags = {ENTRY_TAG: "materialize_all", PID_TAG: str(os.getpid()), ".dagster/repository": REPOSITORY_LABEL}
     if partition is not None:
         tags["dagster/partition"] = partition
+    if folder is not None:
+        tags[RUN_KEY_TAG] = folder.run_key
+        tags[RAW_HASH_TAG] = folder.content_hash
+    return tags
+
+
+def _execute(instance: dg.DagsterInstance, job: str, partition: str | None, assets: list[dg.AssetKey],
+             run_config: dict, tags: dict[str, str]) -> RunOutcome:
+    tags = {**tags, PID_TAG: str(os.getpid())}
     with dg.execute_job(dg.reconstructable(_BUILDERS[job]), instance=instance, run_config=run_config,
                         tags=tags, asset_selection=assets, raise_on_error=False) as result:
         return _outcome(instance, job, partition, assets, result)
 
 
 def _execute_in_worker(instance_ref, job: str, partition: str | None, assets: list[str],
-                       run_config: dict) -> RunOutcome:
+                       run_config: dict, tags: dict[str, str]) -> RunOutcome:
     """One run in a pool process. Runs are never started from several threads of one process:
     Dagster reconfigures `logging` per run, which deadlocks against another run's log calls."""
     with dg.DagsterInstance.from_ref(instance_ref) as instance:
-        return _execute(instance, job, partition, [dg.AssetKey.from_user_string(a) for a in assets], run_config)
+        return _execute(instance, job, partition, [dg.AssetKey.from_user_string(a) for a in assets], run_config,
+                        tags)
+
+
+# --- Clean-up after a killed main job -------------------------------------------------------------
+
+def _process_alive_since(pid: int, since: float) -> bool:
+    """Whether process `pid` exists and started no later than `since` (else the id was reused)."""
+    import psutil
+
+    try:
+        return psutil.Process(pid).create_time() <= since + 1.0
+    except (psutil.NoSuchProcess, psutil.AccessDenied, ValueError):
+        return False
+
+
+def fail_dead_runs(instance: dg.DagsterInstance, started_at: float) -> list[str]:
+    """Mark this entry point's runs that can no longer finish as failed; returns their run ids.
+
+    A run of `materialize_all` that is still queued/started but whose orchestrating process is gone (killed, e.g.
+    `kill -9` of the main job), or that has no process id and began before `started_at`, stays STARTED for good
+    otherwise. Runs launched by the UI or the daemon are left to Dagster's own run monitoring.
+    """
+    active = [dg.DagsterRunStatus.NOT_STARTED, dg.DagsterRunStatus.STARTING, dg.DagsterRunStatus.STARTED,
+              dg.DagsterRunStatus.CANCELING]
+    swept = []
+    for record in instance.get_run_records(dg.RunsFilter(statuses=active, tags={ENTRY_TAG: "materialize_all"})):
+        run = record.dagster_run
+        begun = record.start_time or record.create_timestamp.timestamp()
+        pid = run.tags.get(PID_TAG)
+        alive = _process_alive_since(int(pid), begun) if pid and pid.isdigit() else begun >= started_at
+        if alive:
+            continue
+        instance.report_run_failed(run, message=f"The process running this run (pid {pid}) is gone (killed); "
+                                                "marked failed by the next main job.")
+        swept.append(run.run_id)
+    return swept
+
+
+def sweep_temp_files(outputs_root: Path, started_at: float) -> list[str]:
+    """Remove atomic-write temp files (`.<name>.<random>.tmp`) last written before `started_at`: what a killed
+    writer left behind. A live writer's temp file is younger and is renamed over its target within seconds."""
+    removed = []
+    if not outputs_root.is_dir():
+        return removed
+    for path in outputs_root.rglob(".*.tmp"):
+        try:
+            if TEMP_FILE.match(path.name) and path.is_file() and not path.is_symlink() and \
+                    path.stat().st_mtime < started_at:
+                path.unlink()
+                removed.append(str(path))
+        except FileNotFoundError:
+            continue  # renamed or removed meanwhile
+    return removed
+
+
+# --- The entry point --------------------------------------------------------------------------------
+
+Progress = Callable[[str, int, int], None]  # (phase, runs done, runs in the phase)
 
 
 def materialize_all(raw_root: str | Path, outputs_root: str | Path, dagster_home: str | Path | None = None, *,
                     instance: dg.DagsterInstance | None = None, mode: str = "multiprocess",
                     parallel_runs: int | None = None, preset: str | None = None, overrides: dict | None = None,
-                    log: Callable[[str], None] = print) -> Summary:
+                    log: Callable[[str], None] = print, progress: Progress | None = None,
+                    console_log_level: str | None = None, log_file: str | Path | None = None) -> Summary:
     """Register raw folders, then run every unsynced partition and the fan-in chain.
 
     `dagster_home` is the persistent instance (the one `make ui` shows); or pass `instance`.
@@ -203,12 +336,19 @@ def materialize_all(raw_root: str | Path, outputs_root: str | Path, dagster_home
       "in_process"   everything in this process, one run after another (tests).
     Callers of the first two need an `if __name__ == "__main__":` guard (forked workers).
     `preset` / `overrides` pick the run's pipeline.config.RunConfig (default: the definitions' preset).
+    `progress(phase, done, total)` is called as runs finish. `console_log_level` sets Dagster's console logger of
+    every run (None: Dagster's default, DEBUG; "CRITICAL" keeps the console quiet); the events always go to the
+    instance, and to `log_file` (appended, one line per event) when given.
+    Raw folders refused by registration are listed in the Summary's `problems` and never stop the others.
+    Runs of an earlier, killed call are marked failed and its temp files are removed first.
     Returns a Summary with per-run outcomes and per-stage wall times; failures do not raise.
     """
     if mode not in ("multiprocess", "pool", "in_process"):
         raise ValueError(f"unknown mode {mode!r}")
+    options = dict(mode=mode, parallel_runs=parallel_runs, preset=preset, overrides=overrides, log=log,
+                   progress=progress, console_log_level=console_log_level, log_file=log_file)
     if instance is not None:
-        return _materialize(instance, raw_root, outputs_root, mode, parallel_runs, preset, overrides, log)
+        return _materialize(instance, raw_root, outputs_root, **options)
     if dagster_home is None:
         raise ValueError("pass dagster_home or instance")
     Path(dagster_home).mkdir(parents=True, exist_ok=True)
@@ -217,58 +357,114 @@ def materialize_all(raw_root: str | Path, outputs_root: str | Path, dagster_home
         config_file.write_text("# Embedded SQLite storage in this folder (see docs/deploy.md to scale out).\n"
                                "telemetry:\n  enabled: false\n")
     with dg.DagsterInstance.from_config(str(Path(dagster_home).resolve())) as owned:
-        return _materialize(owned, raw_root, outputs_root, mode, parallel_runs, preset, overrides, log)
+        return _materialize(owned, raw_root, outputs_root, **options)
 
 
-def _materialize(instance, raw_root, outputs_root, mode, parallel_runs, preset, overrides, log) -> Summary:
+def _materialize(instance, raw_root, outputs_root, *, mode, parallel_runs, preset, overrides, log, progress,
+                 console_log_level, log_file) -> Summary:
     from assets_defs.definitions import defs
 
-    started = time.perf_counter()
+    started, started_at = time.perf_counter(), time.time()
     raw_root, outputs_root = Path(raw_root).resolve(), Path(outputs_root).resolve()
     summary = Summary()
-    changed = register_raw(instance, scan_raw(raw_root), raw_root)
+    summary.swept_runs = fail_dead_runs(instance, started_at)
+    summary.swept_temp_files = sweep_temp_files(outputs_root, started_at)
+    if summary.swept_runs or summary.swept_temp_files:
+        log(f"after an earlier kill: marked {len(summary.swept_runs)} run(s) failed, removed "
+            f"{len(summary.swept_temp_files)} temp file(s)")
+    tree = scan_raw(raw_root)
+    summary.problems = tree.problem_lines(include_pending=True)
+    for line in summary.problems:
+        log(f"raw folder refused: {line}")
+    changed = register_raw(instance, tree.folders)
     log(f"raw folders new or changed since last registration: {len(changed)}")
     asset_graph = defs.resolve_asset_graph()
     base_config = run_config_for(raw_root, outputs_root, preset, overrides)
+    if console_log_level:
+        base_config["loggers"] = {"console": {"config": {"log_level": console_log_level.upper()}}}
     workers = max(1, parallel_runs or CPU_COUNT)
     pool = None
     if mode != "in_process":  # pool workers fork from a server that has imported the definitions once
         context = multiprocessing.get_context("forkserver")
         context.set_forkserver_preload(["assets_defs.definitions"])
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=context)
+    log_fh = open(log_file, "a", encoding="utf-8") if log_file else None
     try:
-        _run_phases(instance, defs, asset_graph, base_config, mode != "multiprocess", pool, summary, log)
+        _run_phases(instance, defs, asset_graph, base_config, mode != "multiprocess", pool, summary, log, tree,
+                    progress, log_fh)
     finally:
         if pool is not None:
             pool.shutdown()
+        if log_fh is not None:
+            log_fh.close()
     summary.total_seconds = time.perf_counter() - started
     return summary
 
 
-def _run_phases(instance, defs, asset_graph, base_config, steps_in_process, pool, summary, log) -> None:
+def write_run_log(instance: dg.DagsterInstance, run_id: str, fh) -> None:
+    """Append a run's event stream (what Dagster's console logger would print) to an open text file."""
+    for record in instance.all_logs(run_id):
+        stamp = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(record.timestamp))
+        event = record.dagster_event
+        kind = event.event_type_value if event is not None else "LOG"
+        step = f" {record.step_key}" if record.step_key else ""
+        message = (record.user_message or "").replace("\n", "\n    ")
+        fh.write(f"{stamp} {record.job_name} {run_id[:8]}{step} {logging_level_name(record.level)} {kind}: "
+                 f"{message}\n")
+    fh.flush()
+
+
+def logging_level_name(level: int) -> str:
+    import logging
+
+    return logging.getLevelName(level)
+
+
+def _run_phases(instance, defs, asset_graph, base_config, steps_in_process, pool, summary, log, tree, progress,
+                log_fh) -> None:
+    folders = {(f.kind.name, f.key): f for f in tree.folders}
+    demo_task = tree.demo_tasks()
     for phase, job_names in PHASES:
         phase_start = time.perf_counter()
         work = []
         for job_name in job_names:
             job_keys = defs.resolve_job_def(job_name).asset_layer.selected_asset_keys
-            kind = _JOB_KIND.get(job_name)
-            partitions = (instance.get_dynamic_partitions(_JOB_PARTITIONS[job_name]) if _JOB_PARTITIONS[job_name]
-                          else [None])
+            kind = KIND_BY_JOB.get(job_name)
+            partitions = instance.get_dynamic_partitions(_JOB_PARTITIONS[job_name])
             config = {**base_config, **(per_demo_execution(steps_in_process) if kind else {})}
-            for partition, assets in unsynced_plan(instance, asset_graph, job_keys, partitions).items():
-                work.append((job_name, partition, assets, config))
+            if kind is None:
+                plan = task_plan(instance, asset_graph, job_keys, partitions, demo_task)
+            else:  # only folders that passed registration this time
+                plan = unsynced_plan(instance, asset_graph, job_keys,
+                                     [p for p in partitions if (kind.name, p) in folders])
+            for partition, assets in plan.items():
+                folder = folders.get((kind.name, partition)) if kind else None
+                work.append((job_name, partition, assets, config, _run_tags(job_name, partition, folder)))
         if not work:
             summary.phase_seconds[phase] = 0.0
             continue
         log(f"phase {phase}: {len(work)} run(s)")
+        if progress is not None:
+            progress(phase, 0, len(work))
+        outcomes = []
+
+        def finished(outcome: RunOutcome) -> None:
+            outcomes.append(outcome)
+            if log_fh is not None:
+                write_run_log(instance, outcome.run_id, log_fh)
+            if progress is not None:
+                progress(phase, len(outcomes), len(work))
+
         # Training (in-process executor) and single runs go here; a pool only pays off for several.
-        if pool is None or not _JOB_KIND.get(work[0][0]) or len(work) == 1:
-            outcomes = [_execute(instance, *w) for w in work]
+        if pool is None or not KIND_BY_JOB.get(work[0][0]) or len(work) == 1:
+            for w in work:
+                finished(_execute(instance, *w))
         else:
             ref = instance.get_ref()
             futures = [pool.submit(_execute_in_worker, ref, job, partition, [a.to_user_string() for a in assets],
-                                   config) for job, partition, assets, config in work]
-            outcomes = [f.result() for f in futures]
+                                   config, tags) for job, partition, assets, config, tags in work]
+            for future in as_completed(futures):
+                finished(future.result())
         summary.runs.extend(outcomes)
         summary.phase_seconds[phase] = time.perf_counter() - phase_start
         for o in outcomes:

@@ -91,6 +91,13 @@ def test_pipeline_library_imports_no_dagster():
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
 
 
+SESSION = {"format_version": 1, "session": "calib_000",
+           "cameras": {"cam0": {"width": 320, "height": 240}, "cam1": {"width": 320, "height": 240}},
+           "board": {"type": "checkerboard", "inner_corners": [8, 5], "square_size_m": 0.03, "origin_square": "black"},
+           "anchor": {"image": "anchor.png", "T_base_from_board": [[1.0, 0.0, 0.0, 0.4], [0.0, -1.0, 0.0, 0.05],
+                                                                   [0.0, 0.0, -1.0, 0.001], [0.0, 0.0, 0.0, 1.0]]}}
+
+
 def _raw_tree(root):
     """Minimal folders the sensor can see (it hashes; it does not parse beyond the demos' meta.json)."""
     for kind, name, main_file in [("calibration", "calib_000", "session.json"), ("robot", "r-0", "meta.json"),
@@ -99,6 +106,8 @@ def _raw_tree(root):
         folder.mkdir(parents=True)
         content = {"format_version": 1, "demo_id": name, "embodiment": kind, "task": "push_plate",
                    "calibration": "calib_000", "cameras": ["cam0", "cam1"], "fps": 10.0, "num_frames": 5}
+        if kind == "calibration":
+            content = SESSION
         (folder / main_file).write_text(json.dumps(content))
         (folder / "cam0").mkdir()
         (folder / "cam0" / "data.bin").write_bytes(name.encode())
@@ -166,27 +175,40 @@ def test_sensor_definition_waits_for_folders_to_settle(tmp_path):
                    for r in settled.run_requests)
 
 
-def test_retrain_schedule_fires_only_after_new_demo_outputs():
+def test_retrain_schedule_retrains_only_tasks_whose_own_demos_changed(tmp_path):
+    """Each demo feeds the fan-in of the task its registration recorded; a verdict of one task's demo never
+    retrains another task."""
+    from assets_defs.raw import KIND_BY_NAME, RawFolder, observation
+
     schedule = defs.resolve_schedule_def("retrain_schedule")
     with dg.instance_for_test() as instance:
-        instance.add_dynamic_partitions("robot_demos", ["r-0", "r-1"])
+        instance.add_dynamic_partitions("robot_demos", ["r-0", "r-1", "r-2"])
+        instance.add_dynamic_partitions("human_demos", ["h-0"])
         instance.add_dynamic_partitions("tasks", ["push_plate", "stack_cups"])
+        for kind, demo, task in [("robot", "r-0", "push_plate"), ("robot", "r-1", "stack_cups"),
+                                 ("robot", "r-2", "push_plate"), ("human", "h-0", "stack_cups")]:
+            instance.report_runless_asset_event(observation(RawFolder(KIND_BY_NAME[kind], demo, "fp", "hash", task)))
 
         def evaluate():
-            return schedule.evaluate_tick(dg.build_schedule_context(instance=instance,
-                                                                    repository_def=defs.get_repository_def()))
+            context = dg.build_schedule_context(instance=instance, resources={"raw": RawData(root=str(tmp_path))},
+                                              repository_def=defs.get_repository_def())
+            return schedule.evaluate_tick(context)
+
+        def verdict(demo, asset="robot_verdict"):
+            instance.report_runless_asset_event(dg.AssetMaterialization(asset, partition=demo))
 
         assert evaluate().skip_message and not evaluate().run_requests
-        instance.report_runless_asset_event(dg.AssetMaterialization("robot_verdict", partition="r-0"))
+        verdict("r-0")
         fired = evaluate().run_requests
-        assert sorted(r.partition_key for r in fired) == ["push_plate", "stack_cups"]
-        assert all(r.tags["xdiff/new_demo_outputs"] == "1" for r in fired)
-        for task in ("push_plate", "stack_cups"):
-            instance.report_runless_asset_event(dg.AssetMaterialization("training_chunks", partition=task))
+        assert [(r.partition_key, r.tags["xdiff/new_demo_outputs"]) for r in fired] == [("push_plate", "1")]
+        instance.report_runless_asset_event(dg.AssetMaterialization("training_chunks", partition="push_plate"))
         assert not evaluate().run_requests  # trained since: nothing new
-        instance.report_runless_asset_event(dg.AssetMaterialization("robot_verdict", partition="r-0"))
-        instance.report_runless_asset_event(dg.AssetMaterialization("robot_verdict", partition="r-1"))
+        verdict("h-0", "human_verdict")
+        verdict("r-1")
+        verdict("r-2")
+        second = sorted((r.partition_key, r.tags["xdiff/new_demo_outputs"]) for r in evaluate().run_requests)
+        assert second == [("push_plate", "1"), ("stack_cups", "2")]
         instance.report_runless_asset_event(dg.AssetMaterialization("training_chunks", partition="stack_cups"))
-        second = evaluate().run_requests
-        assert [(r.partition_key, r.tags["xdiff/new_demo_outputs"]) for r in second] == [("push_plate", "2")]
-        assert second[0].run_key != next(r.run_key for r in fired if r.partition_key == "push_plate")
+        third = evaluate().run_requests
+        assert [r.partition_key for r in third] == ["push_plate"]
+        assert third[0].run_key != fired[0].run_key
