@@ -3,6 +3,10 @@
 import dagster as dg
 
 from assets_defs.executors import per_demo_execution, per_demo_executor, training_executor
+from assets_defs.quiet import silence_known_mujoco_warnings
+
+# Every process that runs these jobs imports this module (the forkserver preloads the definitions).
+silence_known_mujoco_warnings()
 
 calibration_job = dg.define_asset_job("calibration_job", selection=dg.AssetSelection.groups("calibration"),
                                       executor_def=per_demo_executor, config=per_demo_execution(),

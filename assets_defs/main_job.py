@@ -1,88 +1,190 @@
 """The README's main job (`make demo`): generate the built-in sample data, materialize the whole asset
-graph into the persistent instance under data/dagster_home (the one `make ui` shows), and print the
-per-stage times and the results table.
+graph into the persistent instance under data/dagster_home (the one `make ui` shows), and end with a short
+report per task.
 
-    python -m assets_defs.main_job --data data
+    python -m assets_defs.main_job --data data [--verbose]
+
+The console shows one progress bar per phase, one line per refused raw folder, per failed run and per demo that a
+quality check kept out of training (with the reason in words), then the summary. Dagster's event stream goes to
+the instance (the UI) and to <data>/main_job.log; `--verbose` prints it on the console too.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import sys
 import time
 from pathlib import Path
-
 
 # The run's config: the `main_job` preset of pipeline.config (sized so the whole job fits in 15 minutes on
 # 2 cores; `paper` is the bench's validated budget).
 PRESET = "main_job"
 
 
-def main() -> None:
+class PhaseBars:
+    """One text progress bar per phase: redrawn in place on a terminal, one line per phase otherwise."""
+
+    def __init__(self, stream=sys.stdout, width: int = 30):
+        self.stream, self.width = stream, width
+        self.tty = hasattr(stream, "isatty") and stream.isatty()
+        self.started: dict[str, float] = {}
+
+    def __call__(self, phase: str, done: int, total: int) -> None:
+        self.started.setdefault(phase, time.perf_counter())
+        if not self.tty and done < total:
+            return
+        filled = int(self.width * done / max(total, 1))
+        line = (f"  {phase:<12}[{'#' * filled}{'.' * (self.width - filled)}] {done}/{total} runs "
+                f"{time.perf_counter() - self.started[phase]:.0f} s")
+        end = "\n" if done >= total else ""
+        self.stream.write(("\r" if self.tty else "") + line + end)
+        self.stream.flush()
+
+
+def _parse_overrides(pairs: list[str]) -> dict:
+    out = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep:
+            raise SystemExit(f"--set expects key=value, got {pair!r}")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path, default=Path("data"), help="data root (raw/, truth/, outputs/)")
     parser.add_argument("--workers", type=int, default=0, help="simulation worker processes (0 = CPU count)")
-    args = parser.parse_args()
+    parser.add_argument("--verbose", action="store_true", help="also print Dagster's event stream on the console")
+    parser.add_argument("--no-sample", action="store_true", help="use the raw tree already under <data>/raw")
+    parser.add_argument("--preset", default=PRESET, help=f"pipeline.config preset (default {PRESET})")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="config override, e.g. --set policy.num_steps=500 (repeatable)")
+    parser.add_argument("--mode", default="multiprocess", choices=("multiprocess", "pool", "in_process"))
+    args = parser.parse_args(argv)
     data = args.data.resolve()
 
-    from pipeline.cli.sim_commands import print_summary
-    from pipeline.sim.sample import SAMPLE_HUMAN_DEMOS, SAMPLE_ROBOT_DEMOS, SAMPLE_SEED, SAMPLE_TASKS, generate_sample
+    from assets_defs.quiet import silence_known_mujoco_warnings
 
+    silence_known_mujoco_warnings()
     start = time.perf_counter()
-    print(f"[1/3] sample data: tasks={','.join(SAMPLE_TASKS)} robot={SAMPLE_ROBOT_DEMOS} "
-          f"human={SAMPLE_HUMAN_DEMOS} seed={SAMPLE_SEED} -> {data}", flush=True)
-    summary = generate_sample(data, workers=args.workers)
-    for task, part in (summary.groupby("task") if not summary.empty else []):
-        print(f"--- {task}")
-        print_summary(part)
-    sim_seconds = time.perf_counter() - start
-    print(f"sample data ready in {sim_seconds:.1f} s", flush=True)
+    sim_seconds = 0.0
+    if not args.no_sample:
+        from pipeline.cli.sim_commands import print_summary
+        from pipeline.sim.sample import SAMPLE_HUMAN_DEMOS, SAMPLE_ROBOT_DEMOS, SAMPLE_SEED, SAMPLE_TASKS, \
+            generate_sample
+
+        print(f"[1/3] sample data: tasks={','.join(SAMPLE_TASKS)} robot={SAMPLE_ROBOT_DEMOS} "
+              f"human={SAMPLE_HUMAN_DEMOS} seed={SAMPLE_SEED} -> {data}", flush=True)
+        summary = generate_sample(data, workers=args.workers)
+        if args.verbose:
+            for task, part in (summary.groupby("task") if not summary.empty else []):
+                print(f"--- {task}")
+                print_summary(part)
+        sim_seconds = time.perf_counter() - start
+        print(f"sample data ready in {sim_seconds:.1f} s", flush=True)
 
     from assets_defs.run import materialize_all
 
-    print("[2/3] materializing the asset graph into", data / "dagster_home", flush=True)
-    result = materialize_all(data / "raw", data / "outputs", data / "dagster_home", preset=PRESET)
-    print(result.table())
+    log_file = data / "main_job.log"
+    data.mkdir(parents=True, exist_ok=True)
+    print(f"[2/3] materializing the asset graph into {data / 'dagster_home'} (events: {log_file})", flush=True)
+    result = materialize_all(data / "raw", data / "outputs", data / "dagster_home", mode=args.mode,
+                             preset=args.preset, overrides=_parse_overrides(args.overrides),
+                             log=print if args.verbose else _quiet_log, progress=PhaseBars(),
+                             console_log_level="DEBUG" if args.verbose else "CRITICAL", log_file=log_file)
+    for line in result.problems:
+        print(f"  refused raw folder: {line}")
+    for run in result.failures:
+        print(f"  FAILED {run.job}[{run.partition}]: {' | '.join(run.errors)[:400]}")
+    if args.verbose:
+        print(result.table())
 
-    print("[3/3] results (numeric metadata of each asset's latest materialization)")
-    print(results_table(data / "dagster_home"))
-    print(f"main job wall time: {time.perf_counter() - start:.1f} s (simulation {sim_seconds:.1f} s)")
+    print("[3/3] results")
+    print(task_report(data / "dagster_home", data / "outputs"))
+    print(f"main job wall time: {time.perf_counter() - start:.1f} s (simulation {sim_seconds:.1f} s); "
+          f"{len(result.runs)} run(s), {len(result.failures)} failed, {len(result.problems)} raw folder(s) refused")
+    print(f"next: `make ui` (Dagster UI: lineage, per-demo plots, checks, runs), the event log {log_file}")
     # A demo whose data-quality check failed is the pipeline working as designed: its run is green, its verdict
     # row keeps it out of training, and the fan-in lists it under excluded_demos. Any failed run is a real failure.
     if result.failures:
-        raise SystemExit(f"{len(result.failures)} run(s) failed; see the table above and the Dagster UI (make ui)")
+        raise SystemExit(f"{len(result.failures)} run(s) failed (listed above); details in {log_file} and `make ui`")
 
 
-def results_table(dagster_home: Path) -> str:
-    """One line per asset (partitions summarized): the numbers its latest materializations recorded."""
+def _quiet_log(line: str) -> None:
+    """The console without --verbose: only what needs a reader (killed-run clean-up); the rest is in the Summary."""
+    if line.startswith("after an earlier kill"):
+        print("  " + line)
+
+
+def _latest(instance, asset: str, partition: str):
     import dagster as dg
 
-    from assets_defs.definitions import defs
+    records = instance.fetch_materializations(
+        dg.AssetRecordsFilter(asset_key=dg.AssetKey(asset), asset_partitions=[partition]), limit=1).records
+    return {k: getattr(v, "value", v) for k, v in records[0].asset_materialization.metadata.items()} if records else None
+
+
+def _kstar_medians(outputs: Path, task: str) -> dict[str, float]:
+    """Median k* of the task's human chunks, split by the demo's feasibility verdict (feasible / infeasible)."""
+    import numpy as np
+    import pandas as pd
+
+    path = outputs / "kstar_annotations" / f"{task}.parquet"
+    if not path.exists():
+        return {}
+    kstar = pd.read_parquet(path, columns=["demo", "kstar"])
+    groups: dict[str, list] = {}
+    for demo, part in kstar.groupby("demo"):
+        verdict = outputs / "human_verdict" / f"{demo}.parquet"
+        feasible = bool(pd.read_parquet(verdict, columns=["feasible"])["feasible"].iloc[0]) \
+            if verdict.exists() else None
+        label = {True: "feasible", False: "infeasible", None: "unknown"}[feasible]
+        groups.setdefault(label, []).extend(part["kstar"].tolist())
+    return {label: float(np.median(values)) for label, values in sorted(groups.items())}
+
+
+def task_report(dagster_home: Path, outputs: Path) -> str:
+    """Per task: demos kept and excluded (one line per excluded demo, with the reason), k* medians, policy losses."""
+    import dagster as dg
+
+    from pipeline.learning.methods import METHOD_TABLE
 
     lines = []
     with dg.DagsterInstance.from_config(str(dagster_home)) as instance:
-        for key in sorted(defs.resolve_asset_graph().get_all_asset_keys(), key=lambda k: k.to_user_string()):
-            records = instance.fetch_materializations(key, limit=200).records
-            latest: dict[str, dict] = {}
-            for rec in records:  # newest first; keep the latest per partition
-                mat = rec.asset_materialization
-                latest.setdefault(mat.partition or "", mat.metadata)
-            if not latest:
+        for task in sorted(instance.get_dynamic_partitions("tasks")):
+            chunks = _latest(instance, "training_chunks", task)
+            if chunks is None:
+                lines.append(f"{task}: not trained yet")
                 continue
-            numbers: dict[str, list[float]] = {}
-            for metadata in latest.values():
-                for name, value in metadata.items():
-                    raw = getattr(value, "value", None)
-                    if isinstance(raw, (int, float)) and not isinstance(raw, bool) and not name.startswith("dagster/"):
-                        numbers.setdefault(name, []).append(float(raw))
-            shown = ", ".join(f"{name}={_summarize(vals)}" for name, vals in sorted(numbers.items())[:8])
-            lines.append(f"{key.to_user_string():<32} partitions={len(latest):<4} {shown}")
-    return "\n".join(lines) if lines else "(no materializations recorded)"
-
-
-def _summarize(values: list[float]) -> str:
-    if len(values) == 1:
-        return f"{values[0]:.4g}"
-    return f"mean {sum(values) / len(values):.4g} [{min(values):.4g}..{max(values):.4g}]"
+            excluded = chunks.get("excluded_demos") or {}
+            lines.append(f"{task}: kept {chunks.get('robot_demos', 0)} robot + {chunks.get('human_demos', 0)} human "
+                         f"demos, excluded {len(excluded)}")
+            for demo, reason in sorted(excluded.items()):
+                lines.append(f"  excluded {demo}: {reason}")
+            medians = _kstar_medians(outputs, task)
+            if medians:
+                lines.append("  k* median: " + ", ".join(f"{label} {value:.0f}" for label, value in medians.items()))
+            losses = []
+            for method in METHOD_TABLE:
+                meta = _latest(instance, f"policy_{method}", task)
+                if meta is None:
+                    losses.append(f"{method} missing")
+                elif meta.get("trained") is False:
+                    losses.append(f"{method} not trained")
+                elif "final_loss" in meta:
+                    losses.append(f"{method} {meta['final_loss']:.3g}")
+            lines.append("  policy final loss: " + ", ".join(losses))
+            evaluation = _latest(instance, "evaluation", task)
+            if evaluation:
+                rates = {k: v for k, v in evaluation.items() if "success" in k and isinstance(v, (int, float))}
+                if rates:
+                    lines.append("  success rate: " + ", ".join(f"{k} {v:.0%}" for k, v in sorted(rates.items())))
+    return "\n".join(lines) if lines else "(no tasks registered)"
 
 
 if __name__ == "__main__":
