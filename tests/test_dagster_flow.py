@@ -1,0 +1,262 @@
+"""The flow a lab lives in, on a CI-sized persistent instance: per-folder registration beside bad folders, the
+sensor after the main job, a new demo retraining only its own task, clean-up after `kill -9`, and the main job's
+console output."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+import dagster as dg  # noqa: E402
+import pytest  # noqa: E402
+
+from assets_defs import automation, sample  # noqa: E402
+from assets_defs.definitions import defs  # noqa: E402
+from assets_defs.raw import RAW_KINDS  # noqa: E402
+from assets_defs.run import REPOSITORY_LABEL, materialize_all  # noqa: E402
+from pipeline.io import layout  # noqa: E402
+from pipeline.learning.methods import METHOD_TABLE  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+TINY = {"classifier.num_steps": 40, "policy.num_steps": 2, "policy.optim.warmup_steps": 1,
+        "quality.min_classifier_accuracy": 0.0, "torch_threads": 1}
+OTHER = "pan_on_plate"
+OTHER_SCENE = {"pan_xy": [0.5, 0.0], "pan_yaw": 0.0}
+HUMAN_CHAIN = ["keypoints_2d", "keypoints_3d", "retargeted_trajectory", "feasibility_replay", "object_state",
+               "human_verdict"]
+FAN_IN = ["training_chunks", "embodiment_classifier", "kstar_annotations", "training_chunks_keypoints",
+          *(f"policy_{m}" for m in METHOD_TABLE)]
+ALL_KEYS = sorted(defs.resolve_asset_graph().materializable_asset_keys, key=lambda k: k.to_user_string())
+JOBS = [k.job_name for k in RAW_KINDS]
+
+
+def _human(raw, demo_id, seed, task=sample.TASK, scene=None):
+    from pipeline.geometry import synthetic as syn
+
+    sample.write_human(raw, demo_id, syn.two_camera_rig(), seed=seed)
+    if task != sample.TASK:
+        meta = layout.read_meta(raw, "human", demo_id).raw
+        layout.write_meta(raw, {**{k: v for k, v in meta.items() if k != "format_version"}, "task": task,
+                                "scene": scene})
+
+
+def _bad_folders(raw):
+    """Four folders registration must refuse, each for its own reason, beside the good ones."""
+    bad_meta = raw / "human" / "push_plate-human-0090"
+    bad_meta.mkdir(parents=True)
+    (bad_meta / "meta.json").write_bytes(b'{"demo_id": "push_plate-human-0090", "task": "\xff\xfe"}')
+    (raw / "human" / "push_plate-human-0091").symlink_to(raw / "human" / sample.human_id(0))
+    dangling = raw / "robot" / "push_plate-robot-0092"
+    shutil.copytree(raw / "robot" / sample.robot_id(0), dangling)
+    layout.write_meta(raw, {**{k: v for k, v in layout.read_meta(raw, "robot", sample.robot_id(0)).raw.items()
+                               if k != "format_version"}, "demo_id": dangling.name})
+    (dangling / "extra.bin").symlink_to(raw / "does-not-exist.bin")
+    spaced = raw / "robot" / "push plate robot"
+    shutil.copytree(raw / "robot" / sample.robot_id(1), spaced)
+    return {"push_plate-human-0090": "UTF-8", "push_plate-human-0091": "symbolic link",
+            "push_plate-robot-0092": "dangling", "push plate robot": "name rule"}
+
+
+def _run(world, **kw):
+    return materialize_all(world / "raw", world / "out", world / "home", mode="in_process", preset="ci",
+                           overrides=TINY, log=lambda _: None, **kw)
+
+
+def _materialized_since(world, after_id):
+    out = set()
+    with dg.DagsterInstance.from_config(str(world / "home")) as instance:
+        for key in ALL_KEYS:
+            records = instance.fetch_materializations(
+                dg.AssetRecordsFilter(asset_key=key, after_storage_id=after_id), limit=1000).records
+            out |= {(key.to_user_string(), r.partition_key) for r in records}
+    return out
+
+
+def _last_id(world):
+    with dg.DagsterInstance.from_config(str(world / "home")) as instance:
+        return instance.event_log_storage.get_maximum_record_id() or 0
+
+
+def _sensor(instance, world, cursor=None, log=None):
+    """One evaluation of the raw sensor, and what the daemon does with its partitions and observations."""
+    result = automation.evaluate_raw_sensor(instance, world / "raw", cursor, JOBS, settle_seconds=0, log=log)
+    for request in result.dynamic_partitions_requests:
+        instance.add_dynamic_partitions(request.partitions_def_name, list(request.partition_keys))
+    for event in result.asset_events:
+        instance.report_runless_asset_event(event)
+    return result
+
+
+@pytest.fixture(scope="module")
+def baseline(tmp_path_factory):
+    world = tmp_path_factory.mktemp("flow")
+    raw = sample.write_tiny_raw(world / "raw", human=2, robot=2, seed=1)
+    for i in range(2):
+        sample.write_robot(raw, f"{OTHER}-robot-{i:04d}", seed=5 + i, task=OTHER)
+        _human(raw, f"{OTHER}-human-{i:04d}", seed=6 + i, task=OTHER, scene=OTHER_SCENE)
+    bad = _bad_folders(raw)
+    return world, _run(world), bad
+
+
+@pytest.fixture
+def world(baseline, tmp_path):
+    copy = tmp_path / "world"
+    shutil.copytree(baseline[0], copy, symlinks=True)
+    link = copy / "raw" / "human" / "push_plate-human-0091"  # keep the symlinked folder pointing inside the copy
+    link.unlink()
+    link.symlink_to(copy / "raw" / "human" / sample.human_id(0))
+    dangling = copy / "raw" / "robot" / "push_plate-robot-0092" / "extra.bin"
+    dangling.unlink()
+    dangling.symlink_to(copy / "raw" / "does-not-exist.bin")
+    return copy
+
+
+def test_bad_folders_are_reported_per_folder_and_never_stop_the_others(baseline, world):
+    _, summary, bad = baseline
+    assert not summary.failures, summary.table()
+    for name, reason in bad.items():
+        lines = [p for p in summary.problems if ascii(name) in p]
+        assert len(lines) == 1 and reason in lines[0], (name, summary.problems)
+        assert "REFUSED" in summary.table() and ascii(name) in summary.table()
+    done = _materialized_since(baseline[0], 0)
+    for task in (sample.TASK, OTHER):
+        assert {(a, task) for a in FAN_IN} <= done
+    assert not any(p in bad for _, p in done)
+    # The sensor logs each refused folder once, naming it and the reason, and goes on with the others.
+    logged = []
+    with dg.DagsterInstance.from_config(str(world / "home")) as instance:
+        first = _sensor(instance, world, log=logged.append)
+        expected = [f"raw folder refused: {p}".replace(str(baseline[0]), str(world)) for p in summary.problems]
+        assert sorted(logged) == sorted(expected)
+        again = []
+        _sensor(instance, world, first.cursor, log=again.append)
+        assert again == []
+
+
+def test_sensor_after_the_main_job_requests_nothing_then_exactly_one_run_for_a_new_demo(world):
+    with dg.DagsterInstance.from_config(str(world / "home")) as instance:
+        # The main job's runs show under their jobs (the UI filters a job's runs by this repository label).
+        for kind, count in (("human_demo_job", 4), ("robot_demo_job", 4), ("calibration_job", 1)):
+            runs = instance.get_run_records(dg.RunsFilter(job_name=kind, tags={".dagster/repository": REPOSITORY_LABEL}))
+            assert len(runs) == count
+            assert all(r.dagster_run.tags[automation.RUN_KEY_TAG].startswith(kind.split("_")[0]) for r in runs)
+        started = time.perf_counter()
+        first = _sensor(instance, world)  # switched on after `make demo`: no cursor
+        assert first.run_requests == [] and first.asset_events == []
+        new = sample.human_id(7)
+        _human(world / "raw", new, seed=77)
+        second = _sensor(instance, world, first.cursor)
+        assert [(r.job_name, r.partition_key) for r in second.run_requests] == [("human_demo_job", new)]
+        hash_ = second.run_requests[0].tags[automation.RAW_HASH_TAG]
+        assert second.run_requests[0].run_key == f"human:{new}:{hash_}"
+        # A sensor with a lost cursor also requests only the new demo.
+        assert [r.partition_key for r in _sensor(instance, world).run_requests] == [new]
+        print(f"sensor: {len(first.run_requests)} then {len(second.run_requests)} run request(s), "
+              f"{time.perf_counter() - started:.2f} s for three evaluations")
+
+
+def test_a_new_demo_of_one_task_retrains_only_that_task(world):
+    before = _last_id(world)
+    new = sample.human_id(7)
+    _human(world / "raw", new, seed=77)
+    summary = _run(world)
+    assert not summary.failures, summary.table()
+    assert [(r.job, r.partition) for r in summary.runs if r.job == "training_job"] == [("training_job", sample.TASK)]
+    assert _materialized_since(world, before) == {(a, new) for a in HUMAN_CHAIN} | {(a, sample.TASK) for a in FAN_IN}
+    with dg.DagsterInstance.from_config(str(world / "home")) as instance:
+        assert automation.retrain_requests(instance, world / "raw") == []
+        # A new demo of the other task, processed by its per-demo job (as the sensor would launch it): the
+        # schedule asks to retrain that task alone.
+        other = f"{OTHER}-robot-0005"
+        sample.write_robot(world / "raw", other, seed=55, task=OTHER)
+        result = _sensor(instance, world)
+        assert [r.partition_key for r in result.run_requests] == [other]
+    from assets_defs.run import run_config_for
+    from assets_defs.executors import per_demo_execution
+
+    with dg.DagsterInstance.from_config(str(world / "home")) as instance:
+        config = {**run_config_for(world / "raw", world / "out", "ci", TINY), **per_demo_execution(True)}
+        job = defs.resolve_job_def("robot_demo_job")
+        assert job.execute_in_process(run_config=config, instance=instance, partition_key=other).success
+        requests = automation.retrain_requests(instance, world / "raw")
+        assert [(r.partition_key, r.tags["xdiff/new_demo_outputs"]) for r in requests] == [(OTHER, "1")]
+
+
+def test_kill_minus_9_mid_materialization_leaves_no_started_run_and_no_temp_file(world):
+    for i in (7, 8):
+        _human(world / "raw", sample.human_id(i), seed=70 + i)
+    stale_temp = world / "out" / "keypoints_2d" / ".push_plate-human-0007.parquet.k1ll3d.tmp"
+    code = ("import sys; from assets_defs.run import materialize_all; "
+            f"materialize_all(sys.argv[1] + '/raw', sys.argv[1] + '/out', sys.argv[1] + '/home', mode='in_process', "
+            f"preset='ci', overrides={TINY!r}, log=lambda _: None, console_log_level='CRITICAL')")
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen([sys.executable, "-c", code, str(world)], env=env, cwd=REPO,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 180
+        with dg.DagsterInstance.from_config(str(world / "home")) as instance:
+            while time.time() < deadline and proc.poll() is None:
+                started = instance.get_run_records(dg.RunsFilter(statuses=[dg.DagsterRunStatus.STARTED],
+                                                                 job_name="human_demo_job"))
+                if started:
+                    break
+                time.sleep(0.2)
+            assert started, "the subprocess never started a per-demo run"
+            time.sleep(1.0)  # mid-run: some steps done, some not
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait()
+            stale_temp.write_bytes(b"")  # what a writer killed between write and rename leaves
+            old = time.time() - 5
+            os.utime(stale_temp, (old, old))
+            killed = started[0].dagster_run.run_id
+            assert instance.get_run_by_id(killed).status == dg.DagsterRunStatus.STARTED
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    summary = _run(world)
+    assert not summary.failures, summary.table()
+    assert killed in summary.swept_runs and str(stale_temp) in summary.swept_temp_files
+    assert not list((world / "out").rglob(".*.tmp"))
+    with dg.DagsterInstance.from_config(str(world / "home")) as instance:
+        assert instance.get_run_by_id(killed).status == dg.DagsterRunStatus.FAILURE
+        active = instance.get_run_records(dg.RunsFilter(statuses=[dg.DagsterRunStatus.STARTED,
+                                                                  dg.DagsterRunStatus.STARTING,
+                                                                  dg.DagsterRunStatus.NOT_STARTED]))
+        assert active == []
+    assert {("human_verdict", sample.human_id(7)), ("human_verdict", sample.human_id(8))} <= \
+        _materialized_since(world, 0)
+
+
+def test_main_job_console_names_a_blocked_demo_in_one_line_without_a_stack_trace(world):
+    bad = sample.human_id(5)
+    _human(world / "raw", bad, seed=55)
+    path = world / "raw" / "human" / bad / "cam1" / "keypoints.jsonl"
+    records = [json.loads(line) for line in path.read_text().splitlines()]
+    for record in records:  # cam1 sees the hand in 1 frame of 3
+        if record["frame"] % 3:
+            record["hands"] = []
+    path.write_text("".join(json.dumps(r) + "\n" for r in records))
+    (world / "dagster_home").symlink_to(world / "home")
+    (world / "outputs").symlink_to(world / "out")
+    overrides = [arg for key, value in TINY.items() for arg in ("--set", f"{key}={value}")]
+    out = subprocess.run([sys.executable, "-m", "assets_defs.main_job", "--data", str(world), "--no-sample",
+                          "--preset", "ci", "--mode", "in_process", *overrides],
+                         env={**os.environ, "PYTHONPATH": str(REPO)}, cwd=REPO, capture_output=True, text=True,
+                         timeout=280)
+    console = out.stdout + out.stderr
+    assert out.returncode == 0, console
+    assert "Traceback" not in console and "DagsterAssetCheckFailedError" not in console
+    assert "Attaching a spec with an empty prefix" not in console
+    assert " - DEBUG - " not in console and "STEP_START" not in console
+    line = next(l for l in console.splitlines() if f"excluded {bad}:" in l)
+    assert "keypoint_coverage" in line and "cam1" in line
+    assert f"{sample.TASK}: kept" in console and "policy final loss:" in console and "make ui" in console
+    log = (world / "main_job.log").read_text()
+    assert "STEP_START" in log and "human_demo_job" in log
