@@ -1,0 +1,82 @@
+"""Multi-process policy training (torchrun, gloo on CPU) against the single-process run with the same global batch
+and seed: losses and weights agree to float32 summation order, and the artifact loads and predicts."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.learning import TrainConfig, UNetConfig, build_chunks, load_policy, train_policy
+from pipeline.learning.distributed import _shares, torchrun_command, train_policy_ddp
+from pipeline.learning.policy import DiffusionPolicy
+from pipeline.learning.synthetic import SyntheticSpec, make_two_strategy_frame
+
+torch.set_num_threads(1)
+
+# Same samples, noise and initial weights: the only difference is the order of float32 sums in the gradient
+# all-reduce. Measured: max per-step loss difference 1.8e-7 over 400 steps (batch 32, xdiffusion).
+LOSS_TOLERANCE = 1e-5
+WEIGHT_TOLERANCE = 1e-5
+
+
+def _cfg(method: str, steps: int) -> TrainConfig:
+    return TrainConfig(method=method, num_steps=steps, batch_size=30, progress=False, checkpoint_every=20,
+                       unet=UNetConfig(down_dims=[16, 32], n_groups=4, diffusion_step_embed_dim=16),
+                       optim=TrainConfig().optim.__class__(warmup_steps=5))
+
+
+@pytest.fixture(scope="module")
+def chunks():
+    return build_chunks(make_two_strategy_frame(SyntheticSpec(n_robot=3, n_human=4, frames=24), seed=3)[0])
+
+
+def test_batch_shares_cover_the_global_batch():
+    shares = _shares(30, 4)
+    assert sorted(s.stop - s.start for s in shares) == [7, 7, 8, 8]
+    assert shares[0].start == 0 and shares[-1].stop == 30
+    assert all(a.stop == b.start for a, b in zip(shares, shares[1:]))
+    cmd = torchrun_command("/tmp/job", 2)
+    assert "--nproc-per-node=2" in cmd and "--master-addr=127.0.0.1" in cmd
+    with pytest.raises(ValueError, match="rdzv_endpoint"):
+        torchrun_command("/tmp/job", 2, nnodes=2)
+
+
+@pytest.mark.parametrize("method", ["xdiffusion", "demodiffusion"])
+def test_two_processes_match_single_process(chunks, method, tmp_path):
+    cfg = _cfg(method, 40)
+    K = cfg.diffusion.num_train_timesteps
+    kstar = None
+    if method == "xdiffusion":  # a spread of k*, so the mask removes part of every batch
+        kstar = np.where(chunks.is_robot.numpy(), 0, np.random.default_rng(0).integers(0, K, len(chunks)))
+    single = train_policy(chunks, cfg, kstar=kstar)
+    ddp = train_policy_ddp(chunks, cfg, 2, kstar=kstar, checkpoint_path=tmp_path / "ddp.pt",
+                           job_dir=tmp_path / "job", timeout=120)
+
+    assert ddp.losses.keys() == single.losses.keys()
+    for stage in single.losses:
+        a, b = np.asarray(single.losses[stage]), np.asarray(ddp.losses[stage])
+        assert a.shape == b.shape == (40,)
+        assert np.abs(a - b).max() < LOSS_TOLERANCE, stage
+        assert abs(a[-10:].mean() - b[-10:].mean()) < LOSS_TOLERANCE
+        assert a[-10:].mean() < a[:5].mean()  # it did train
+        mine, theirs = dict(single.policy.nets[stage].named_parameters()), dict(ddp.policy.nets[stage].named_parameters())
+        assert max(float((mine[k] - theirs[k]).abs().max()) for k in mine) < WEIGHT_TOLERANCE
+    assert ddp.counted_fraction == pytest.approx(single.counted_fraction)
+
+    # The artifact is the single-process one: save/load and the checkpoint both predict like the trained policy.
+    folder = ddp.policy.save(tmp_path / "policy")
+    loaded = DiffusionPolicy.load(folder)
+    obs = chunks.obs[:3]
+    expected = single.policy.predict_chunk(obs, seed=5)
+    assert loaded.predict_chunk(obs, seed=5).shape == expected.shape == (3, cfg.chunk.horizon, chunks.action_dim)
+    assert np.allclose(loaded.predict_chunk(obs, seed=5), expected, atol=1e-4)
+    assert np.allclose(load_policy(tmp_path / "ddp.pt").predict_chunk(obs, seed=5), expected, atol=1e-4)
+    assert (tmp_path / "job" / "result" / "result.json").is_file()
+
+
+def test_more_processes_than_samples_is_refused(chunks):
+    cfg = _cfg("naive", 2)
+    cfg.batch_size = 1
+    with pytest.raises(RuntimeError, match="at most one per sample"):
+        train_policy_ddp(chunks, cfg, 2, timeout=120)
