@@ -78,5 +78,28 @@ def test_two_processes_match_single_process(chunks, method, tmp_path):
 def test_more_processes_than_samples_is_refused(chunks):
     cfg = _cfg("naive", 2)
     cfg.batch_size = 1
-    with pytest.raises(RuntimeError, match="at most one per sample"):
+    with pytest.raises(ValueError, match="at most one per sample"):
         train_policy_ddp(chunks, cfg, 2, timeout=120)
+
+
+def test_cli_trains_from_the_store_on_two_processes(chunks, tmp_path):
+    from click.testing import CliRunner
+
+    from pipeline.cli import main
+    from pipeline.cli.train_commands import register
+    from pipeline.io.store import OutputStore
+
+    if "train" not in main.commands:
+        register(main)
+    OutputStore(tmp_path / "out").write_table("training_chunks", "toy_task", chunks.to_arrow())
+    args = ["train", "--method", "naive", "--task", "toy_task", "--nproc", "2", "--outputs", str(tmp_path / "out"),
+            "--preset", "ci", "--set", "policy.num_steps=6", "--set", "policy.batch_size=8",
+            "--set", "policy.unet.down_dims=[16,32]", "--set", "policy.unet.n_groups=4"]
+    result = CliRunner().invoke(main, args, catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    assert "nproc=2 steps=6" in result.output
+    policy = DiffusionPolicy.load(tmp_path / "out" / "cli" / "policy_naive" / "toy_task")
+    assert policy.predict_chunk(chunks.obs[:2], seed=1).shape[0] == 2
+    missing = CliRunner().invoke(main, ["train", "--method", "xdiffusion", "--task", "toy_task", "--outputs",
+                                        str(tmp_path / "out"), "--preset", "ci"])
+    assert missing.exit_code != 0 and "kstar_annotations" in str(missing.exception)

@@ -273,6 +273,8 @@ def train_policy_ddp(chunks: ChunkSet, cfg: TrainConfig, nproc: int, *, kstar=No
     removed afterwards). Raises RuntimeError with the ranks' output tail if torchrun fails."""
     if nproc < 1:
         raise ValueError(f"nproc must be >= 1 (got {nproc})")
+    if nproc > cfg.batch_size:
+        raise ValueError(f"{nproc} processes for a global batch of {cfg.batch_size}: at most one per sample")
     owned = None
     if job_dir is None:
         owned = tempfile.TemporaryDirectory(prefix="xdiff-ddp-")
@@ -305,6 +307,34 @@ def train_method_ddp(chunks: ChunkSet, cfg: TrainConfig, nproc: int, *, kstar=No
     return train_policy_ddp(chunks, cfg, nproc, kstar=kstar.kstar_for(chunks) if spec.needs_kstar else None,
                             feasible_demos=sorted(d for d, ok in (feasible or {}).items() if ok and d in human)
                             if spec.needs_feasible else None, **kwargs)
+
+
+def train_method_from_store(store, run_cfg, method: str, task: str, *, nproc: int = 1, seed: Optional[int] = None,
+                            **kwargs) -> TrainResult:
+    """Train one method on one task from the output store's fan-in tables (what the policy_<method> asset reads):
+    `training_chunks[_keypoints]/<task>.parquet` and, for methods that need k*, `kstar_annotations/<task>`.
+    nproc == 1 trains in this process (training.train_method); more go through torchrun."""
+    from pipeline.learning.data import feasible_demos_of
+    from pipeline.learning.kstar import KStarResult
+    from pipeline.learning.methods import METHOD_TABLE
+    from pipeline.learning.training import train_method
+
+    if method not in METHOD_TABLE:
+        raise ValueError(f"unknown method {method!r}; one of {sorted(METHOD_TABLE)}")
+    spec = METHOD_TABLE[method]
+    if spec.state_kind == "image":
+        raise ValueError(f"{method} trains on stored masked images; train it through the policy_{method} asset")
+    for asset in (spec.chunk_table, *(["kstar_annotations"] if spec.needs_kstar else [])):
+        if not store.exists(asset, task):
+            raise DataError(f"{asset} of task {task!r} is not in the store (materialize the training group first)",
+                            path=str(store.asset_path(asset, task)), field=asset)
+    table = store.read_table(spec.chunk_table, task)
+    chunks, feasible = ChunkSet.from_arrow(table), {d: True for d in feasible_demos_of(table)}
+    kstar = KStarResult.from_frame(store.read_frame("kstar_annotations", task)) if spec.needs_kstar else None
+    cfg = run_cfg.train_config(method, seed)
+    if nproc == 1:
+        return train_method(chunks, cfg, kstar=kstar, feasible=feasible)
+    return train_method_ddp(chunks, cfg, nproc, kstar=kstar, feasible=feasible, **kwargs)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
