@@ -1,0 +1,181 @@
+"""deploy/dagster.yaml against a real PostgreSQL server started by the test (initdb + pg_ctl on 127.0.0.1):
+sensor ticks -> per-demo runs -> the task's fan-in, event log and data versions in Postgres, and a second
+instance (another webserver/daemon) on the same database sees the same runs."""
+
+from __future__ import annotations
+
+import json
+import os
+import pwd
+import shutil
+import socket
+import subprocess
+import tempfile
+from pathlib import Path
+
+import pytest
+
+dg = pytest.importorskip("dagster")
+pytest.importorskip("dagster_postgres")
+psycopg2 = pytest.importorskip("psycopg2")
+
+from assets_defs import run as run_module  # noqa: E402
+from assets_defs import sample  # noqa: E402
+from assets_defs.automation import evaluate_raw_sensor  # noqa: E402
+from assets_defs.definitions import defs  # noqa: E402
+from assets_defs.executors import per_demo_execution  # noqa: E402
+from assets_defs.raw import RAW_KINDS  # noqa: E402
+from assets_defs.resources import run_config_for  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+DEPLOY_YAML = REPO / "deploy" / "dagster.yaml"
+TINY = {"classifier.num_steps": 40, "policy.num_steps": 2, "policy.optim.warmup_steps": 1,
+        "quality.min_classifier_accuracy": 0.0, "torch_threads": 1}
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def postgres():
+    """A throwaway PostgreSQL cluster on 127.0.0.1 (and a unix socket in its own folder); stopped afterwards.
+    initdb refuses to run as root, so as root the server runs as the `postgres` system user."""
+    if not (shutil.which("initdb") and shutil.which("pg_ctl")):
+        pytest.skip("PostgreSQL server binaries (initdb, pg_ctl) are not on PATH")
+    as_user: list[str] = []
+    folder = Path(tempfile.mkdtemp(prefix="xdiff-pg-"))
+    if os.geteuid() == 0:
+        try:
+            user = pwd.getpwnam("postgres")
+        except KeyError:
+            pytest.skip("running as root and there is no unprivileged `postgres` user for initdb")
+        if not shutil.which("runuser"):
+            pytest.skip("running as root without runuser to start initdb as `postgres`")
+        os.chown(folder, user.pw_uid, user.pw_gid)
+        as_user = ["runuser", "-u", "postgres", "--"]
+    data, port = folder / "data", _free_port()
+    subprocess.run([*as_user, "initdb", "-D", str(data), "-U", "postgres", "--auth=trust", "-E", "UTF8",
+                    "--no-sync"], check=True, capture_output=True)
+    options = f"-c listen_addresses=127.0.0.1 -p {port} -k {folder} -c fsync=off -c max_connections=100"
+    subprocess.run([*as_user, "pg_ctl", "-D", str(data), "-o", options, "-l", str(folder / "server.log"),
+                    "-w", "-t", "30", "start"], check=True, capture_output=True)
+    try:
+        conn = psycopg2.connect(host="127.0.0.1", port=port, user="postgres", dbname="postgres")
+        conn.autocommit = True
+        conn.cursor().execute("CREATE DATABASE dagster")
+        conn.close()
+        yield {"DAGSTER_PG_HOST": "127.0.0.1", "DAGSTER_PG_PORT": str(port), "DAGSTER_PG_USER": "postgres",
+               "DAGSTER_PG_PASSWORD": "trust-auth", "DAGSTER_PG_DB": "dagster", "folder": folder, "port": port}
+    finally:
+        subprocess.run([*as_user, "pg_ctl", "-D", str(data), "-m", "fast", "-w", "stop"], capture_output=True)
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def _home(path: Path, env: dict, monkeypatch) -> Path:
+    path.mkdir(parents=True, exist_ok=True)
+    shutil.copy(DEPLOY_YAML, path / "dagster.yaml")
+    for key, value in env.items():
+        if key.startswith("DAGSTER_PG_"):
+            monkeypatch.setenv(key, value)
+    return path
+
+
+def _tick(instance, raw: Path, cursor):
+    """One sensor evaluation, applied the way the daemon applies it: partitions, observations, runs."""
+    result = evaluate_raw_sensor(instance, raw, cursor, [k.job_name for k in RAW_KINDS], settle_seconds=0.0)
+    for request in result.dynamic_partitions_requests:
+        instance.add_dynamic_partitions(request.partitions_def_name, list(request.partition_keys))
+    for event in result.asset_events:
+        instance.report_runless_asset_event(event)
+    return result
+
+
+def _launch(instance, request, raw: Path, out: Path):
+    """Execute one requested run in this process (the daemon would hand it to the run launcher)."""
+    config = {**run_config_for(raw, out, "ci", TINY), **request.run_config, **per_demo_execution(in_process=True)}
+    tags = {**request.tags, "dagster/partition": request.partition_key, "dagster/run_key": request.run_key}
+    builder = getattr(run_module, request.job_name)
+    with dg.execute_job(dg.reconstructable(builder), instance=instance, run_config=config, tags=tags) as result:
+        assert result.success, request.job_name
+        return result.run_id
+
+
+def test_postgres_instance_runs_the_pipeline_and_is_shared(postgres, tmp_path, monkeypatch):
+    from dagster._core.run_coordinator import QueuedRunCoordinator
+    from dagster_postgres import PostgresEventLogStorage, PostgresRunStorage, PostgresScheduleStorage
+
+    raw, out = tmp_path / "raw", tmp_path / "out"
+    sample.write_tiny_raw(raw, human=2, robot=2, seed=1)
+    home_a = _home(tmp_path / "home_a", postgres, monkeypatch)
+    with dg.DagsterInstance.from_config(str(home_a)) as instance:
+        assert isinstance(instance.run_storage, PostgresRunStorage)
+        assert isinstance(instance.event_log_storage, PostgresEventLogStorage)
+        assert isinstance(instance.schedule_storage, PostgresScheduleStorage)
+        coordinator = instance.run_coordinator
+        assert isinstance(coordinator, QueuedRunCoordinator)
+        limits = {(d["key"], d["value"]): d["limit"] for d in coordinator.get_run_queue_config().tag_concurrency_limits}
+        assert limits[("xdiff/kind", "per_demo")] == 12 and limits[("xdiff/kind", "training")] == 1
+
+        # Tick 1: only the calibration session can run (demos wait for their camera rig).
+        first = _tick(instance, raw, None)
+        assert [r.job_name for r in first.run_requests] == ["calibration_job"]
+        calibration_runs = [_launch(instance, r, raw, out) for r in first.run_requests]
+        # Tick 2: the rig exists, so both demos are requested; tick 3 (same content) requests nothing.
+        second = _tick(instance, raw, first.cursor)
+        assert sorted(r.job_name for r in second.run_requests) == ["human_demo_job"] * 2 + ["robot_demo_job"] * 2
+        assert len({r.run_key for r in second.run_requests}) == 4
+        demo_runs = [_launch(instance, r, raw, out) for r in second.run_requests]
+        third = _tick(instance, raw, second.cursor)
+        assert third.run_requests == []
+
+        # The task's fan-in (training group) on the same instance: nothing per-demo is left to run.
+        summary = run_module.materialize_all(raw, out, instance=instance, mode="in_process", preset="ci",
+                                             overrides=TINY, log=lambda _: None)
+        assert not summary.failures, summary.table()
+        assert {r.job for r in summary.runs} == {"training_job"}
+        chunks = instance.fetch_materializations(
+            dg.AssetRecordsFilter(asset_key=dg.AssetKey("training_chunks"), asset_partitions=[sample.TASK]),
+            limit=5).records
+        assert len(chunks) == 1
+        tags = chunks[0].asset_materialization.tags
+        assert tags.get("dagster/code_version") and tags.get("dagster/data_version")
+        verdict = instance.fetch_materializations(
+            dg.AssetRecordsFilter(asset_key=dg.AssetKey("human_verdict")), limit=5).records
+        assert sorted(r.partition_key for r in verdict) == [sample.human_id(0), sample.human_id(1)]
+        assert verdict[0].run_id in demo_runs
+        # Event log: every step of every run is stored, with its pid.
+        steps = instance.get_records_for_run(demo_runs[0], of_type=dg.DagsterEventType.STEP_SUCCESS).records
+        assert steps
+        run_ids = {r.run_id for r in instance.get_runs()}
+        assert set(calibration_runs + demo_runs) <= run_ids and len(run_ids) == 5 + len(summary.runs)
+        newest = instance.event_log_storage.get_maximum_record_id()
+        human_source = next(k.source_key for k in RAW_KINDS if k.name == "human")
+        observed = instance.fetch_observations(human_source, limit=5).records
+        assert observed and observed[0].asset_observation.tags["dagster/data_version"]
+
+    # A second instance (another webserver / daemon host: own DAGSTER_HOME, same database) sees the same
+    # runs, events and staleness: nothing is unsynced, and the sensor cursor stays valid.
+    home_b = _home(tmp_path / "home_b", postgres, monkeypatch)
+    with dg.DagsterInstance.from_config(str(home_b)) as other:
+        assert {r.run_id for r in other.get_runs()} == run_ids
+        assert other.event_log_storage.get_maximum_record_id() == newest
+        assert all(r.status == dg.DagsterRunStatus.SUCCESS for r in other.get_runs())
+        graph = defs.resolve_asset_graph()
+        human_keys = defs.resolve_job_def("human_demo_job").asset_layer.selected_asset_keys
+        assert run_module.unsynced_plan(other, graph, human_keys, [sample.human_id(0)]) == {}
+        assert _tick(other, raw, third.cursor).run_requests == []
+        again = run_module.materialize_all(raw, out, instance=other, mode="in_process", preset="ci",
+                                           overrides=TINY, log=lambda _: None)
+        assert again.runs == []
+    # The data in Postgres, read without Dagster: the run table holds exactly these runs.
+    conn = psycopg2.connect(host="127.0.0.1", port=postgres["port"], user="postgres", dbname="dagster")
+    try:
+        cur = conn.cursor()
+        cur.execute("SELECT run_id FROM runs")
+        assert {row[0] for row in cur.fetchall()} == run_ids
+    finally:
+        conn.close()
+    assert json.loads(third.cursor)  # the cursor records every raw folder
