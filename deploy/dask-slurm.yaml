@@ -1,0 +1,20 @@
+# Run config for a per-demo job on a SLURM cluster through dask-jobqueue (pip install dask-jobqueue).
+# The dagster-dask executor builds dask_jobqueue.SLURMCluster(**slurm) and submits one Dask task per step.
+# Launch: dagster job launch -m assets_defs.executors -a human_demo_job_dask -c deploy/dask-slurm.yaml
+# NOT exercised by a test (no SLURM here); tests/test_deploy_dask.py uses cluster: existing on loopback.
+execution:
+  config:
+    cluster:
+      slurm:
+        queue: cpu                       # the partition
+        account: my-lab
+        cores: 4
+        processes: 4                     # 4 one-thread Dask workers per job: steps are single-threaded
+        memory: 16GB
+        walltime: "02:00:00"
+        job_extra_directives: ["--exclusive"]
+        job_script_prologue:
+          - source /shared/xdiff/.venv/bin/activate
+          - export MUJOCO_GL=egl OMP_NUM_THREADS=1 XDIFF_OUTPUTS_ROOT=/shared/xdiff/outputs
+        n_workers: 8                     # SLURM jobs started up front (cluster.scale)
+# Every node needs the same code, venv, DAGSTER_HOME (Postgres dagster.yaml) and the raw/output roots.
