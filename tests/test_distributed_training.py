@@ -10,7 +10,7 @@ import torch
 from pipeline.learning import TrainConfig, UNetConfig, build_chunks, load_policy, train_policy
 from pipeline.learning.distributed import _shares, torchrun_command, train_policy_ddp
 from pipeline.learning.policy import DiffusionPolicy
-from pipeline.learning.synthetic import SyntheticSpec, make_two_strategy_frame
+from pipeline.learning.synthetic_strategies import SyntheticSpec, make_two_strategy_frame
 
 torch.set_num_threads(1)
 

@@ -21,8 +21,8 @@ def bench_group() -> None:
 
 
 from pipeline.cli import (bench_commands, geometry_commands, interop_commands, learning_commands,  # noqa: E402
-                          segmentation_commands, serve_commands, sim_commands)
+                          segmentation_commands, serve_commands, sim_commands, train_commands)
 
 for _module in (sim_commands, geometry_commands, learning_commands, segmentation_commands, bench_commands,
-                interop_commands, serve_commands):
+                interop_commands, serve_commands, train_commands):
     _module.register(main)

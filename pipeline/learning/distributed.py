@@ -36,7 +36,7 @@ import torch
 
 from pipeline.errors import DataError
 from pipeline.io import atomic
-from pipeline.learning.config import TrainConfig, from_json, to_json
+from pipeline.learning.learning_config import TrainConfig, from_json, to_json
 from pipeline.learning.data import ChunkSet
 from pipeline.learning.ema import EMA
 from pipeline.learning.noise import make_train_scheduler, noise_chunks
