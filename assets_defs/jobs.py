@@ -3,7 +3,7 @@
 import dagster as dg
 
 from assets_defs.executors import per_demo_execution, per_demo_executor, training_executor
-from assets_defs.quiet import silence_known_mujoco_warnings
+from pipeline.sim.scene import silence_known_mujoco_warnings
 
 # Every process that runs these jobs imports this module (the forkserver preloads the definitions).
 silence_known_mujoco_warnings()

@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     data = args.data.resolve()
 
-    from assets_defs.quiet import silence_known_mujoco_warnings
+    from pipeline.sim.scene import silence_known_mujoco_warnings
 
     silence_known_mujoco_warnings()
     start = time.perf_counter()

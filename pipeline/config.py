@@ -81,6 +81,7 @@ class RunConfig:
     image_policy: ImagePolicyConfig = field(default_factory=ImagePolicyConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
     torch_threads: int = 0  # 0: the CPU count
+    train_nproc: int = 1  # > 1: policies train on that many processes (torchrun, pipeline.learning.distributed)
 
     def train_config(self, method: str, seed: int | None = None) -> TrainConfig:
         """The TrainConfig of one method: the policy recipe with this run's chunking and diffusion."""

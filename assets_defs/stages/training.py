@@ -19,6 +19,7 @@ from pipeline.learning.dataset import (FEASIBILITY_ASSET, OBJECT_STATE_ASSET, TR
 from pipeline.learning.kstar import KStarResult, annotate_kstar
 from pipeline.learning.methods import METHOD_TABLE
 from pipeline.learning.policy import UntrainedPolicy
+from pipeline.learning.distributed import train_method_ddp
 from pipeline.learning.training import train_method
 from pipeline.quality import Check
 
@@ -143,8 +144,11 @@ def _train(context, store: Store, settings: Settings, method: str, kstar_frame: 
             return dg.Output(UntrainedPolicy(method, reason), metadata={"trained": False, "reason": reason, **metadata})
     _threads(settings)
     with data_errors_as_failures():
-        result = train_method(chunks, train_cfg, kstar=KStarResult.from_frame(kstar_frame) if spec.needs_kstar else None,
-                              feasible=feasible)
+        kstar = KStarResult.from_frame(kstar_frame) if spec.needs_kstar else None
+        if cfg.train_nproc > 1:
+            result = train_method_ddp(chunks, train_cfg, cfg.train_nproc, kstar=kstar, feasible=feasible)
+        else:
+            result = train_method(chunks, train_cfg, kstar=kstar, feasible=feasible)
     final = {stage: float(np.mean(v[-50:])) for stage, v in result.losses.items()}
     result.policy.metrics = {"final_loss": float(np.mean(list(final.values()))), **result.counted_fraction}
     steps = np.arange(len(next(iter(result.losses.values()))))

@@ -16,12 +16,34 @@ import warnings
 import mujoco
 import numpy as np
 
+
 from pipeline.sim import hand as hand_model
 from pipeline.sim.cameras import DEFAULT_CAMERAS, CameraSpec
 from pipeline.sim.robot_model import ARM_JOINTS, HOME_Q, PandaKinematics, panda_urdf_for_mujoco
 
 if TYPE_CHECKING:
     from pipeline.sim.tasks.base import Task
+
+
+# MuJoCo prints "WARNING: Attaching a spec with an empty prefix may prevent the model from being saved correctly."
+# from C on every world built (the Panda is attached with an empty prefix on purpose, so joint names stay the
+# URDF's); warnings.catch_warnings does not reach a C-level print, MuJoCo's user warning callback does. Every
+# other MuJoCo warning goes on to Python's `warnings`.
+KNOWN_HARMLESS_MUJOCO_WARNINGS = ("Attaching a spec with an empty prefix",)
+
+
+def _mujoco_warning(message: str) -> None:
+    if any(text in message for text in KNOWN_HARMLESS_MUJOCO_WARNINGS):
+        return
+    warnings.warn(f"MuJoCo: {message.strip()}", RuntimeWarning, stacklevel=2)
+
+
+def silence_known_mujoco_warnings() -> None:
+    """Install the filter as MuJoCo's warning callback in this process (idempotent; done at import)."""
+    mujoco.set_mju_user_warning(_mujoco_warning)
+
+
+silence_known_mujoco_warnings()
 
 PHYSICS_DT = 0.002
 CONTROL_DT = 0.02  # 50 Hz control
@@ -55,9 +77,7 @@ def _add_robot(spec: mujoco.MjSpec) -> None:
     for body in robot.bodies:
         body.gravcomp = 1.0
     frame = spec.worldbody.add_frame()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        spec.attach(robot, frame=frame, prefix="")
+    spec.attach(robot, frame=frame, prefix="")
     for name, damping in zip(ARM_JOINTS, ARM_DAMPING):
         joint = spec.joint(name)
         joint.damping = [damping, 0.0, 0.0]
