@@ -96,7 +96,8 @@ def main(argv: list[str] | None = None) -> None:
     result = materialize_all(data / "raw", data / "outputs", data / "dagster_home", mode=args.mode,
                              preset=args.preset, overrides=_parse_overrides(args.overrides),
                              log=print if args.verbose else _quiet_log, progress=PhaseBars(),
-                             console_log_level="DEBUG" if args.verbose else "CRITICAL", log_file=log_file)
+                             console_log_level="DEBUG" if args.verbose else "CRITICAL", log_file=log_file,
+                             evaluate=True)
     for line in result.problems:
         print(f"  refused raw folder: {line}")
     for run in result.failures:
@@ -108,7 +109,8 @@ def main(argv: list[str] | None = None) -> None:
     print(task_report(data / "dagster_home", data / "outputs"))
     print(f"main job wall time: {time.perf_counter() - start:.1f} s (simulation {sim_seconds:.1f} s); "
           f"{len(result.runs)} run(s), {len(result.failures)} failed, {len(result.problems)} raw folder(s) refused")
-    print(f"next: `make ui` (Dagster UI: lineage, per-demo plots, checks, runs), the event log {log_file}")
+    print(f"next: `make ui` (Dagster UI: lineage, per-demo plots, checks, runs, the report asset), the report page "
+          f"{data / 'outputs' / 'artifacts' / 'report' / 'results.md'}, the event log {log_file}")
     # A demo whose data-quality check failed is the pipeline working as designed: its run is green, its verdict
     # row keeps it out of training, and the fan-in lists it under excluded_demos. Any failed run is a real failure.
     if result.failures:
@@ -181,9 +183,10 @@ def task_report(dagster_home: Path, outputs: Path) -> str:
             lines.append("  policy final loss: " + ", ".join(losses))
             evaluation = _latest(instance, "evaluation", task)
             if evaluation:
-                rates = {k: v for k, v in evaluation.items() if "success" in k and isinstance(v, (int, float))}
-                if rates:
-                    lines.append("  success rate: " + ", ".join(f"{k} {v:.0%}" for k, v in sorted(rates.items())))
+                rates = evaluation.get("success_rate") or {}
+                if isinstance(rates, dict) and rates:
+                    lines.append(f"  success rate over {evaluation.get('rollouts')} simulated rollouts: "
+                                 + ", ".join(f"{k} {v:.0%}" for k, v in sorted(rates.items())))
     return "\n".join(lines) if lines else "(no tasks registered)"
 
 

@@ -73,10 +73,13 @@ def report_job() -> dg.JobDefinition:
 _BUILDERS = {f.__name__: f for f in (calibration_job, human_demo_job, robot_demo_job, training_job, evaluation_job,
                                      report_job)}
 _JOB_PARTITIONS = {"calibration_job": "calibration_sessions", "human_demo_job": "human_demos",
-                   "robot_demo_job": "robot_demos", "training_job": "tasks"}
+                   "robot_demo_job": "robot_demos", "training_job": "tasks", "evaluation_job": "tasks"}
 # Calibration first (human demos need the rig), then every demo, then the fan-in training chain.
 PHASES = (("calibration", ("calibration_job",)), ("demos", ("robot_demo_job", "human_demo_job")),
           ("training", ("training_job",)))
+# With evaluate=True (the main job): a handful of simulated rollouts per task (the preset's evaluation.*), then
+# the report over every task.
+EVALUATION_PHASES = (("evaluation", ("evaluation_job",)), ("report", ("report_job",)))
 
 
 @dataclass
@@ -325,7 +328,8 @@ def materialize_all(raw_root: str | Path, outputs_root: str | Path, dagster_home
                     instance: dg.DagsterInstance | None = None, mode: str = "multiprocess",
                     parallel_runs: int | None = None, preset: str | None = None, overrides: dict | None = None,
                     log: Callable[[str], None] = print, progress: Progress | None = None,
-                    console_log_level: str | None = None, log_file: str | Path | None = None) -> Summary:
+                    console_log_level: str | None = None, log_file: str | Path | None = None,
+                    evaluate: bool = False) -> Summary:
     """Register raw folders, then run every unsynced partition and the fan-in chain.
 
     `dagster_home` is the persistent instance (the one `make ui` shows); or pass `instance`.
@@ -341,12 +345,13 @@ def materialize_all(raw_root: str | Path, outputs_root: str | Path, dagster_home
     instance, and to `log_file` (appended, one line per event) when given.
     Raw folders refused by registration are listed in the Summary's `problems` and never stop the others.
     Runs of an earlier, killed call are marked failed and its temp files are removed first.
+    `evaluate` also runs `evaluation` (per task) and `report` after training.
     Returns a Summary with per-run outcomes and per-stage wall times; failures do not raise.
     """
     if mode not in ("multiprocess", "pool", "in_process"):
         raise ValueError(f"unknown mode {mode!r}")
     options = dict(mode=mode, parallel_runs=parallel_runs, preset=preset, overrides=overrides, log=log,
-                   progress=progress, console_log_level=console_log_level, log_file=log_file)
+                   progress=progress, console_log_level=console_log_level, log_file=log_file, evaluate=evaluate)
     if instance is not None:
         return _materialize(instance, raw_root, outputs_root, **options)
     if dagster_home is None:
@@ -361,7 +366,7 @@ def materialize_all(raw_root: str | Path, outputs_root: str | Path, dagster_home
 
 
 def _materialize(instance, raw_root, outputs_root, *, mode, parallel_runs, preset, overrides, log, progress,
-                 console_log_level, log_file) -> Summary:
+                 console_log_level, log_file, evaluate) -> Summary:
     from assets_defs.definitions import defs
 
     started, started_at = time.perf_counter(), time.time()
@@ -391,7 +396,7 @@ def _materialize(instance, raw_root, outputs_root, *, mode, parallel_runs, prese
     log_fh = open(log_file, "a", encoding="utf-8") if log_file else None
     try:
         _run_phases(instance, defs, asset_graph, base_config, mode != "multiprocess", pool, summary, log, tree,
-                    progress, log_fh)
+                    progress, log_fh, PHASES + (EVALUATION_PHASES if evaluate else ()))
     finally:
         if pool is not None:
             pool.shutdown()
@@ -421,18 +426,21 @@ def logging_level_name(level: int) -> str:
 
 
 def _run_phases(instance, defs, asset_graph, base_config, steps_in_process, pool, summary, log, tree, progress,
-                log_fh) -> None:
+                log_fh, phases=PHASES) -> None:
     folders = {(f.kind.name, f.key): f for f in tree.folders}
     demo_task = tree.demo_tasks()
-    for phase, job_names in PHASES:
+    for phase, job_names in phases:
         phase_start = time.perf_counter()
         work = []
         for job_name in job_names:
             job_keys = defs.resolve_job_def(job_name).asset_layer.selected_asset_keys
             kind = KIND_BY_JOB.get(job_name)
-            partitions = instance.get_dynamic_partitions(_JOB_PARTITIONS[job_name])
+            partitions = (instance.get_dynamic_partitions(_JOB_PARTITIONS[job_name]) if _JOB_PARTITIONS.get(job_name)
+                          else [None])
             config = {**base_config, **(per_demo_execution(steps_in_process) if kind else {})}
-            if kind is None:
+            if partitions == [None]:  # the unpartitioned report
+                plan = unsynced_plan(instance, asset_graph, job_keys, partitions)
+            elif kind is None:
                 plan = task_plan(instance, asset_graph, job_keys, partitions, demo_task)
             else:  # only folders that passed registration this time
                 plan = unsynced_plan(instance, asset_graph, job_keys,

@@ -123,7 +123,8 @@ def _main_job() -> RunConfig:
     cfg.policy = TrainConfig(num_steps=250, batch_size=64, progress=False, unet=UNetConfig(down_dims=[32, 64, 128]),
                              optim=OptimConfig(lr=1e-3, warmup_steps=25))
     cfg.image_policy = ImagePolicyConfig(num_steps=60, batch_size=16)
-    cfg.evaluation = EvaluationConfig(rollouts=3, videos=1)
+    # A handful of simulated rollouts of the X-Diffusion policy per task, so the summary shows a success rate.
+    cfg.evaluation = EvaluationConfig(rollouts=3, videos=1, methods=["xdiffusion"])
     cfg.torch_threads = 0
     return cfg
 
@@ -135,7 +136,7 @@ def _ci() -> RunConfig:
     cfg.policy = TrainConfig(num_steps=30, batch_size=16, progress=False, unet=UNetConfig(down_dims=[16, 32]),
                              optim=OptimConfig(lr=1e-3, warmup_steps=5))
     cfg.image_policy = ImagePolicyConfig(num_steps=4, batch_size=4, encoder_widths=[4, 8])
-    cfg.evaluation = EvaluationConfig(rollouts=1, videos=0)
+    cfg.evaluation = EvaluationConfig(rollouts=1, videos=0, methods=["xdiffusion"])
     cfg.kstar = KStarConfig(num_draws=1)
     return cfg
 
