@@ -25,7 +25,7 @@ from pipeline.geometry.feasibility import FeasibilityConfig
 from pipeline.geometry.keypoints import IngestConfig
 from pipeline.geometry.retarget import RetargetConfig, RobotConfig
 from pipeline.geometry.triangulation import TriangulationConfig
-from pipeline.learning.learning_config import (ChunkConfig, ClassifierConfig, DiffusionConfig, KStarConfig, OptimConfig,
+from pipeline.learning.learning_config import (ChunkConfig, ClassifierConfig, KStarConfig, OptimConfig,
                                       TrainConfig, UNetConfig)
 
 

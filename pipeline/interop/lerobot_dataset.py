@@ -426,7 +426,7 @@ def _episodes_and_stats(episodes, arrays, data: pa.Table, features, video_meta, 
                 row[f"stats/{key}/{name}"] = np.asarray(value).tolist()
         row["meta/episodes/chunk_index"], row["meta/episodes/file_index"] = 0, 0
         row[META_COLUMN] = json.dumps({**ep.meta, "demo_id": ep.demo_id, "embodiment": ep.embodiment},
-                                      default=_json_default)
+                                      default=atomic.json_default)
         rows.append(row)
         offset += T
     total = {k: _jsonable(feature_stats(_column_values(data, k, slice(0, data.num_rows)))) for k in numeric}
@@ -448,14 +448,6 @@ def _aggregate_image_stats(parts: list[dict[str, np.ndarray]]) -> dict[str, Any]
         name = f"q{int(round(q * 100)):02d}"
         out[name] = np.sum(w * np.stack([p[name] for p in parts]), axis=0)
     return _jsonable(out)
-
-
-def _json_default(value: Any) -> Any:
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, (np.floating, np.integer, np.bool_)):
-        return value.item()
-    raise TypeError(f"not JSON serializable: {type(value).__name__}")
 
 
 # --- Reader ---------------------------------------------------------------------------------------

@@ -35,7 +35,7 @@ def write_bytes(target: str | Path, data: bytes) -> None:
 
 
 def write_json(target: str | Path, obj: Any) -> None:
-    write_bytes(target, (json.dumps(obj, indent=2, default=_json_default) + "\n").encode())
+    write_bytes(target, (json.dumps(obj, indent=2, default=json_default) + "\n").encode())
 
 
 def write_parquet(target: str | Path, frame: pd.DataFrame) -> None:
@@ -49,9 +49,12 @@ def write_npz(target: str | Path, **arrays: np.ndarray) -> None:
             np.savez_compressed(fh, **arrays)
 
 
-def _json_default(value: Any) -> Any:
+def json_default(value: Any) -> Any:
+    """json.dumps `default=` for numpy arrays and scalars and paths (every JSON writer of the project uses it)."""
     if isinstance(value, np.ndarray):
         return value.tolist()
     if isinstance(value, (np.floating, np.integer, np.bool_)):
         return value.item()
+    if isinstance(value, Path):
+        return str(value)
     raise TypeError(f"not JSON serializable: {type(value).__name__}")

@@ -24,6 +24,8 @@ import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 from upath import UPath
 
+from pipeline.io.atomic import json_default
+
 _LOCAL_PROTOCOLS = ("", "file", "local")
 
 
@@ -46,18 +48,6 @@ def atomic_write(path: UPath | Path, write: Callable[[Any], None]) -> None:
     finally:
         if tmp.exists():
             tmp.unlink()
-
-
-def json_default(value: Any) -> Any:
-    import numpy as np
-
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, (np.floating, np.integer, np.bool_)):
-        return value.item()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"not JSON serializable: {type(value).__name__}")
 
 
 def to_arrow(obj: pd.DataFrame | pa.Table) -> pa.Table:

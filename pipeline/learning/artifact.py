@@ -18,7 +18,8 @@ import torch
 from upath import UPath
 
 from pipeline.errors import DataError
-from pipeline.io.store import atomic_write, json_default
+from pipeline.io.atomic import json_default
+from pipeline.io.store import atomic_write
 
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.pt"

@@ -38,13 +38,11 @@ from pipeline.errors import DataError
 from pipeline.io import atomic
 from pipeline.learning.learning_config import TrainConfig, from_json, to_json
 from pipeline.learning.data import ChunkSet
-from pipeline.learning.ema import EMA
 from pipeline.learning.noise import make_train_scheduler, noise_chunks
-from pipeline.learning.normalizer import ChunkNormalizer
-from pipeline.learning.policy import DenoiserNet, DiffusionPolicy
+from pipeline.learning.policy import DiffusionPolicy
 from pipeline.learning.training import (TrainResult, _checkpoint_payload, _draw_samples, _restore,
-                                        _select_training_chunks, _Stage, _valid_pair_counts, lr_at,
-                                        masked_denoising_loss, save_checkpoint)
+                                        _valid_pair_counts, build_stages, lr_at, masked_denoising_loss,
+                                        save_checkpoint)
 
 JOB_FORMAT = "xdiff-ddp-job-1"
 
@@ -118,17 +116,7 @@ def train_rank(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_demos
                           max(1, (os.cpu_count() or 1) // int(os.environ.get("LOCAL_WORLD_SIZE", world))))
 
     # Same order of seeding and construction as train_policy: identical initial weights on every rank.
-    stage_data, mix = _select_training_chunks(chunks, cfg, kstar, feasible_demos)
-    normalizer = ChunkNormalizer.fit(mix.obs, mix.actions, lowdim_obs=len(chunks.obs_shape) == 1)
-    torch.manual_seed(cfg.seed)
-    generator = torch.Generator().manual_seed(cfg.seed)
-    stages: list[_Stage] = []
-    for name, (part, ks) in stage_data.items():
-        net = DenoiserNet(chunks.obs_shape, chunks.action_dim, cfg)
-        opt = torch.optim.AdamW(net.parameters(), lr=cfg.optim.lr, betas=tuple(cfg.optim.betas),
-                                weight_decay=cfg.optim.weight_decay, fused=True)
-        stages.append(_Stage(name, normalizer.normalize_obs(part.obs), normalizer.action.normalize(part.actions),
-                             ks, net, EMA(net, power=cfg.optim.ema_power, max_decay=cfg.optim.ema_max_decay), opt))
+    stages, normalizer, generator = build_stages(chunks, cfg, kstar, feasible_demos)
     prior: dict[str, list[float]] = {s.name: [] for s in stages}
     start = _restore(resume_from, cfg, stages, generator, prior) if resume_from is not None else 0
     for s in stages:  # optimizer state moves with the parameters

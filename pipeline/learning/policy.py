@@ -15,8 +15,8 @@ from pipeline.learning.learning_config import TrainConfig, from_dict
 from pipeline.learning.encoders import build_encoder
 from pipeline.learning.noise import make_inference_scheduler
 from pipeline.learning.normalizer import ChunkNormalizer
-from pipeline.learning import unet as unet_module
-from pipeline.learning.unet import ConditionalUnet1D
+
+from pipeline.learning.unet import SMALL_BATCH_GEMM, ConditionalUnet1D
 
 
 class DenoiserNet(nn.Module):
@@ -142,7 +142,7 @@ class DiffusionPolicy:
         """The U-Net call; traced and frozen per (net, batch) for small batches, where Python
         overhead dominates (about 30% of a batch-1 chunk, see docs/learning.md)."""
         net = self.nets[name].unet
-        if not self.trace or batch > unet_module.SMALL_BATCH_GEMM:
+        if not self.trace or batch > SMALL_BATCH_GEMM:
             return net(x, t, cond)
         key = (name, batch)
         if key not in self._traced:

@@ -233,6 +233,27 @@ def load_policy(path, *, use_ema: bool = True) -> DiffusionPolicy:
                            state_columns=payload["state_columns"], action_columns=payload["action_columns"])
 
 
+def build_stages(chunks: ChunkSet, cfg: TrainConfig, kstar=None, feasible_demos=None
+                 ) -> tuple[list[_Stage], ChunkNormalizer, torch.Generator]:
+    """The denoisers of `cfg.method` with their normalized samples, the normalizer and the seeded generator, in the
+    one order that makes runs repeatable (train_policy and every rank of the torchrun path build them here)."""
+    stage_data, _ = _select_training_chunks(chunks, cfg, kstar, feasible_demos)
+    # One normalizer rule for every method: fitted on all of the task's chunks (both embodiments), so no method's
+    # outputs are clipped to the box of the data it happens to train on (DDIM clips x0 to [-1, 1]).
+    normalizer = ChunkNormalizer.fit(chunks.obs, chunks.actions, lowdim_obs=len(chunks.obs_shape) == 1)
+    torch.manual_seed(cfg.seed)
+    generator = torch.Generator().manual_seed(cfg.seed)
+    stages: list[_Stage] = []
+    for name, (part, ks) in stage_data.items():
+        net = DenoiserNet(chunks.obs_shape, chunks.action_dim, cfg)
+        opt = torch.optim.AdamW(net.parameters(), lr=cfg.optim.lr, betas=tuple(cfg.optim.betas),
+                                weight_decay=cfg.optim.weight_decay, fused=True)
+        stages.append(_Stage(name, normalizer.normalize_obs(part.obs), normalizer.action.normalize(part.actions),
+                             ks, part.is_robot.clone(), net,
+                             EMA(net, power=cfg.optim.ema_power, max_decay=cfg.optim.ema_max_decay), opt))
+    return stages, normalizer, generator
+
+
 def train_method(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible: Optional[dict] = None) -> TrainResult:
     """Train one method of the method table from a task's chunks: the one call the `policy_<method>` assets and
     the bench make. kstar: a KStarResult (needed by methods with needs_kstar); feasible: human demo -> the
@@ -262,21 +283,7 @@ def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_dem
     cfg.validate()
     if cfg.num_threads:
         torch.set_num_threads(int(cfg.num_threads))
-    stage_data, _ = _select_training_chunks(chunks, cfg, kstar, feasible_demos)
-    # One normalizer rule for every method: fitted on all of the task's chunks (both embodiments), so no method's
-    # outputs are clipped to the box of the data it happens to train on (DDIM clips x0 to [-1, 1]).
-    normalizer = ChunkNormalizer.fit(chunks.obs, chunks.actions, lowdim_obs=len(chunks.obs_shape) == 1)
-
-    torch.manual_seed(cfg.seed)
-    generator = torch.Generator().manual_seed(cfg.seed)
-    stages: list[_Stage] = []
-    for name, (part, ks) in stage_data.items():
-        net = DenoiserNet(chunks.obs_shape, chunks.action_dim, cfg)
-        opt = torch.optim.AdamW(net.parameters(), lr=cfg.optim.lr, betas=tuple(cfg.optim.betas),
-                                weight_decay=cfg.optim.weight_decay, fused=True)
-        stages.append(_Stage(name, normalizer.normalize_obs(part.obs), normalizer.action.normalize(part.actions),
-                             ks, part.is_robot.clone(), net,
-                             EMA(net, power=cfg.optim.ema_power, max_decay=cfg.optim.ema_max_decay), opt))
+    stages, normalizer, generator = build_stages(chunks, cfg, kstar, feasible_demos)
     losses: dict[str, list[float]] = {s.name: [] for s in stages}
     start = 0
     if resume_from is not None:
