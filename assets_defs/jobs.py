@@ -25,5 +25,9 @@ evaluation_job = dg.define_asset_job("evaluation_job", selection=dg.AssetSelecti
 report_job = dg.define_asset_job("report_job", selection=dg.AssetSelection.assets("report"),
                                  executor_def=training_executor, tags={"xdiff/kind": "report"})
 
+# LeRobot v3.0 export of each task's trained-on demos (video encoding: minutes per task, not in the main job).
+export_job = dg.define_asset_job("export_job", selection=dg.AssetSelection.groups("export"),
+                                 executor_def=training_executor, tags={"xdiff/kind": "export"})
+
 PER_DEMO_JOBS = (calibration_job, human_demo_job, robot_demo_job)
-ALL_JOBS = (*PER_DEMO_JOBS, training_job, evaluation_job, report_job)
+ALL_JOBS = (*PER_DEMO_JOBS, training_job, evaluation_job, report_job, export_job)

@@ -144,3 +144,32 @@ def test_paired_comparisons_pair_by_start_and_find_the_best_baseline():
     assert out["best_baseline"] == "naive" and abs(out["margin_over_best"]["average_points"] - 30) < 1e-9
     lo, hi = out["margin_over_best"]["average_ci_points"]
     assert 0 < lo < 30 < hi
+
+
+def test_lerobot_export_asset_writes_the_trained_on_demos(smoke, tmp_path):
+    """The lerobot_dataset asset on a materialized graph: exactly the demos training_chunks kept."""
+    import dagster as dg
+    import pyarrow.parquet as pq
+
+    from assets_defs.run import materialize_all
+    from assets_defs.stages.export import lerobot_dataset
+    from pipeline.interop.lerobot_dataset import LeRobotDatasetFiles
+
+    cfg, _, root = smoke
+    raw, out = root / "cache" / "push_plate" / "gen" / "raw", tmp_path / "out"
+    materialize_all(raw, out, tmp_path / "home", mode="in_process", preset=cfg.preset,
+                    overrides={**cfg.overrides, "quality.min_classifier_accuracy": 0.0}, log=lambda _: None)
+    kept = set(pq.read_table(out / "training_chunks" / "push_plate.parquet", columns=["demo"]).column("demo").to_pylist())
+    with dg.DagsterInstance.from_config(str(tmp_path / "home")) as instance:
+        from assets_defs.definitions import ASSETS
+        from assets_defs.raw import raw_source_specs
+
+        from assets_defs.resources import resources
+
+        result = dg.materialize([*raw_source_specs, *ASSETS], partition_key="push_plate", instance=instance,
+                                resources=resources(str(raw), str(out)), selection=[lerobot_dataset])
+    assert result.success
+    meta = result.asset_materializations_for_node("lerobot_dataset")[0].metadata
+    assert meta["episodes"].value == len(kept)
+    dataset = LeRobotDatasetFiles(out / "lerobot_dataset" / "push_plate")
+    assert len(dataset.episodes) == dataset.info["total_episodes"] == len(kept)
