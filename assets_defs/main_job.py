@@ -64,7 +64,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--preset", default=PRESET, help=f"pipeline.config preset (default {PRESET})")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="config override, e.g. --set policy.num_steps=500 (repeatable)")
-    parser.add_argument("--mode", default="multiprocess", choices=("multiprocess", "pool", "in_process"))
+    # pool: CPU-count runs at once, each run's steps in its process (no per-step process start-up, and no step
+    # subprocess printing Dagster events to the console); multiprocess: a process per step (the UI's default).
+    parser.add_argument("--mode", default="pool", choices=("multiprocess", "pool", "in_process"))
     args = parser.parse_args(argv)
     data = args.data.resolve()
 

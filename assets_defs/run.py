@@ -137,6 +137,18 @@ def stale_resolver(instance: dg.DagsterInstance, asset_graph) -> CachingStaleSta
     return CachingStaleStatusResolver(instance=instance, asset_graph=asset_graph, loading_context=view)
 
 
+def with_downstream(asset_graph, job_keys: set, keys: Iterable[dg.AssetKey]) -> list[dg.AssetKey]:
+    """`keys` and everything downstream of them inside the job, sorted by name."""
+    todo, selected = list(keys), set()
+    while todo:
+        key = todo.pop()
+        if key in selected:
+            continue
+        selected.add(key)
+        todo.extend(c for c in asset_graph.get(key).child_keys if c in job_keys)
+    return sorted(selected, key=lambda k: k.to_user_string())
+
+
 def unsynced_plan(instance: dg.DagsterInstance, asset_graph, job_keys: Iterable[dg.AssetKey],
                   partitions: Iterable[str | None]) -> dict[str | None, list[dg.AssetKey]]:
     """Partition -> assets of the job to run there: missing or stale ones and their downstream in the job."""
@@ -144,16 +156,10 @@ def unsynced_plan(instance: dg.DagsterInstance, asset_graph, job_keys: Iterable[
     job_keys = set(job_keys)
     plan = {}
     for partition in partitions:
-        todo = [k for k in job_keys if resolver.get_status(k, partition) != StaleStatus.FRESH]
-        selected = set()
-        while todo:
-            key = todo.pop()
-            if key in selected:
-                continue
-            selected.add(key)
-            todo.extend(c for c in asset_graph.get(key).child_keys if c in job_keys)
+        selected = with_downstream(asset_graph, job_keys,
+                                   [k for k in job_keys if resolver.get_status(k, partition) != StaleStatus.FRESH])
         if selected:
-            plan[partition] = sorted(selected, key=lambda k: k.to_user_string())
+            plan[partition] = selected
     return plan
 
 
@@ -227,15 +233,9 @@ def task_plan(instance: dg.DagsterInstance, asset_graph, job_keys: Iterable[dg.A
             elif status == StaleStatus.STALE and not all(
                     _is_other_tasks_cause(c, task, demo_task) for c in resolver.get_stale_root_causes(key, task)):
                 todo.append(key)
-        selected = set()
-        while todo:
-            key = todo.pop()
-            if key in selected:
-                continue
-            selected.add(key)
-            todo.extend(c for c in asset_graph.get(key).child_keys if c in job_keys)
+        selected = with_downstream(asset_graph, job_keys, todo)
         if selected:
-            plan[task] = sorted(selected, key=lambda k: k.to_user_string())
+            plan[task] = selected
     return plan
 
 
@@ -463,8 +463,8 @@ def _run_phases(instance, defs, asset_graph, base_config, steps_in_process, pool
             if progress is not None:
                 progress(phase, len(outcomes), len(work))
 
-        # Training (in-process executor) and single runs go here; a pool only pays off for several.
-        if pool is None or not KIND_BY_JOB.get(work[0][0]) or len(work) == 1:
+        # Single runs go here; several (per-demo runs, or one training / evaluation run per task) share the pool.
+        if pool is None or len(work) == 1:
             for w in work:
                 finished(_execute(instance, *w))
         else:

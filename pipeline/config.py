@@ -116,16 +116,16 @@ def _paper() -> RunConfig:
 
 
 def _main_job() -> RunConfig:
-    """Sized so the whole main job fits in 15 minutes on 2 cores. 250 policy steps at lr 1e-4 (500-step warm-up)
-    left losses near 1, so the short run uses lr 1e-3 with a 25-step warm-up."""
+    """Sized for the main job on 2 cores (a smoke budget: results are for reading the flow, not for comparing
+    methods). Short runs need lr 1e-3 (250 steps at lr 1e-4 with a 500-step warm-up left losses near 1)."""
     cfg = _paper()
     cfg.classifier = ClassifierConfig(num_steps=400, batch_size=64, hidden_dims=[128, 128], progress=False)
-    cfg.policy = TrainConfig(num_steps=250, batch_size=64, progress=False, unet=UNetConfig(down_dims=[32, 64, 128]),
-                             optim=OptimConfig(lr=1e-3, warmup_steps=25))
+    cfg.policy = TrainConfig(num_steps=150, batch_size=64, progress=False, unet=UNetConfig(down_dims=[32, 64, 128]),
+                             optim=OptimConfig(lr=1e-3, warmup_steps=15))
     cfg.image_policy = ImagePolicyConfig(num_steps=60, batch_size=16)
     # A handful of simulated rollouts of the X-Diffusion policy per task, so the summary shows a success rate.
     cfg.evaluation = EvaluationConfig(rollouts=3, videos=1, methods=["xdiffusion"])
-    cfg.torch_threads = 0
+    cfg.torch_threads = 1  # one thread per run: the main job runs a task's training per core at once
     return cfg
 
 
