@@ -127,14 +127,14 @@ def _draw_samples(stage: _Stage, cfg: TrainConfig, K: int, generator: torch.Gene
 
 
 def _select_training_chunks(chunks: ChunkSet, cfg: TrainConfig, kstar, feasible_demos
-                            ) -> tuple[dict[str, tuple[ChunkSet, Optional[torch.Tensor]]], ChunkSet]:
-    """Method -> {stage name: (chunks, k* or None)} and the mix the normalizer is fitted on."""
+                            ) -> dict[str, tuple[ChunkSet, Optional[torch.Tensor]]]:
+    """Method -> {stage name: (chunks, k* or None)}."""
     method, K = cfg.method, cfg.diffusion.num_train_timesteps
     robot, human = chunks.robot(), chunks.human()
     if len(robot) == 0:
         raise DataError("no robot chunks in the training data", field="embodiment")
     if method == "robot_only":
-        return {"policy": (robot, None)}, robot
+        return {"policy": (robot, None)}
     if method in ("naive", "pointpolicy", "motiontracks", "xdiffusion", "demodiffusion") and len(human) == 0:
         raise DataError(f"method {method} needs human chunks", field="embodiment")
     if method == "pointpolicy" and not any(c.startswith("kp_") for c in chunks.state_columns):
@@ -149,7 +149,7 @@ def _select_training_chunks(chunks: ChunkSet, cfg: TrainConfig, kstar, feasible_
         if len(chunks.obs_shape) != 3:
             raise DataError(f"motiontracks needs image observations (C, H, W); got {chunks.obs_shape}", field="obs")
     if method in ("naive", "pointpolicy", "motiontracks"):
-        return {"policy": (chunks, None)}, chunks
+        return {"policy": (chunks, None)}
     if method == "filtered":
         if feasible_demos is None:
             raise ValueError("filtered needs feasible_demos (the human demo ids the feasibility replay kept)")
@@ -160,7 +160,7 @@ def _select_training_chunks(chunks: ChunkSet, cfg: TrainConfig, kstar, feasible_
                             field="feasible_demos")
         keep = chunks.is_robot.numpy() | np.isin(chunks.demo, np.asarray(sorted(feasible), dtype=object))
         mix = chunks.subset(keep)
-        return {"policy": (mix, None)}, mix
+        return {"policy": (mix, None)}
     if method == "xdiffusion":
         if kstar is None:
             raise ValueError("xdiffusion needs kstar: one value per chunk (robot chunks are ignored)")
@@ -170,9 +170,9 @@ def _select_training_chunks(chunks: ChunkSet, cfg: TrainConfig, kstar, feasible_
         if (ks < 0).any() or (ks > K).any():
             raise DataError(f"kstar must lie in [0, {K}]", field="kstar")
         ks = torch.where(chunks.is_robot, torch.zeros_like(ks), ks)  # robot samples always count
-        return {"policy": (chunks, ks)}, chunks
+        return {"policy": (chunks, ks)}
     if method == "demodiffusion":
-        return {"human": (human, None), "robot": (robot, None)}, chunks
+        return {"human": (human, None), "robot": (robot, None)}
     raise ValueError(f"unknown method {method!r}")
 
 
@@ -237,7 +237,7 @@ def build_stages(chunks: ChunkSet, cfg: TrainConfig, kstar=None, feasible_demos=
                  ) -> tuple[list[_Stage], ChunkNormalizer, torch.Generator]:
     """The denoisers of `cfg.method` with their normalized samples, the normalizer and the seeded generator, in the
     one order that makes runs repeatable (train_policy and every rank of the torchrun path build them here)."""
-    stage_data, _ = _select_training_chunks(chunks, cfg, kstar, feasible_demos)
+    stage_data = _select_training_chunks(chunks, cfg, kstar, feasible_demos)
     # One normalizer rule for every method: fitted on all of the task's chunks (both embodiments), so no method's
     # outputs are clipped to the box of the data it happens to train on (DDIM clips x0 to [-1, 1]).
     normalizer = ChunkNormalizer.fit(chunks.obs, chunks.actions, lowdim_obs=len(chunks.obs_shape) == 1)
