@@ -19,34 +19,65 @@ def test_wilson_and_auroc():
     assert auroc([1, 1], [True, False]) == 0.5
 
 
-def test_target_check_needs_best_on_every_task_and_margin():
-    res = {"tasks": {t: {"methods": {m: {"0": {"successes": s, "rollouts": 10, "outcomes": []}}
-                                     for m, s in (("robot_only", 2), ("naive", 3), ("xdiffusion", x))}}
-                     for t, x in (("a", 6), ("b", 5))}}
-    check = target_check(summarize(res), ["robot_only", "naive", "xdiffusion"])
+def _entry(success: list, collision: list | None = None) -> dict:
+    """One (method, seed) result over starts 0..n-1 with the given per-start success (and table contact)."""
+    collision = collision or [False] * len(success)
+    return {"successes": int(sum(success)), "rollouts": len(success),
+            "outcomes": [{"rollout": r, "success": bool(s), "failure_mode": None if s else "timeout",
+                          "collision": bool(c), "joint_limit_steps": 0, "frames": 100}
+                         for r, (s, c) in enumerate(zip(success, collision))]}
+
+
+def _first(n: int, k: int) -> list:
+    return [True] * k + [False] * (n - k)
+
+
+def test_target_check_needs_best_below_the_ceiling_and_a_paired_margin():
+    # X-Diffusion succeeds on a superset of naive's starts: a paired margin of +25 points whose CI excludes 0.
+    res = {"tasks": {t: {"methods": {"robot_only": {"0": _entry(_first(40, 8))}, "naive": {"0": _entry(_first(40, 12))},
+                                     "xdiffusion": {"0": _entry(_first(40, x))}},
+                         "calibration": {"expert": _entry(_first(40, 40))}}
+                     for t, x in (("a", 24), ("b", 20))}}
+    check = target_check(summarize(res), ["robot_only", "naive", "xdiffusion"], res)
     assert check["best_on_every_task"] and check["best_baseline"] == "naive"
-    assert abs(check["margin_points"] - 25.0) < 1e-9 and check["met"]
+    assert abs(check["margin_points"] - 25.0) < 1e-9 and check["ci_excludes_zero"] and check["met"]
+    assert check["margin_ci_points"][0] > 10 and not any(check["at_ceiling"].values())
+    # Task b at the ceiling (expert 50 %, X-Diffusion 50 %) no longer needs X-Diffusion to be best there.
+    res["tasks"]["b"]["methods"]["naive"]["0"] = _entry(_first(40, 22))
+    res["tasks"]["b"]["calibration"]["expert"] = _entry(_first(40, 20))
+    check = target_check(summarize(res), ["robot_only", "naive", "xdiffusion"], res)
+    assert check["at_ceiling"]["b"] and not check["best_on_every_task"] and check["best_below_ceiling"]
 
 
-def test_claims_check_judges_each_claim_and_whether_the_bench_resolves_it():
-    rates = {"a": {"robot_only": 2, "naive": 3, "filtered": 14, "xdiffusion": 6},
-             "b": {"robot_only": 5, "naive": 4, "filtered": 4, "xdiffusion": 3}}
-    usable = {"a": np.linspace(0.2, 1.0, 100), "b": np.linspace(0.1, 0.4, 100)}
-    res = {"tasks": {t: {"methods": {m: {"0": {"successes": s, "rollouts": 20, "outcomes": []}} for m, s in r.items()},
-                         "classifier": {"0": {"usable_fraction": usable[t].tolist()}}} for t, r in rates.items()}}
+def test_claims_check_judges_each_claim_on_paired_outcomes():
+    n = 40
+    coll_naive = _first(n, 16)  # naive hits the table on 16 of 40 starts, X-Diffusion on 2 of them
+    res = {"tasks": {}}
+    for t, (ro, nv, fi, xd, used) in {"a": (4, 8, 20, 24, 0.6), "b": (6, 8, 8, 10, 0.3), "c": (2, 4, 5, 12, 0.5)}.items():
+        res["tasks"][t] = {
+            "methods": {"robot_only": {"0": _entry(_first(n, ro))}, "naive": {"0": _entry(_first(n, nv), coll_naive)},
+                        "filtered": {"0": _entry(_first(n, fi))},
+                        "xdiffusion": {"0": _entry(_first(n, xd), _first(n, 2))}},
+            "classifier": {"0": {"usable_fraction": [used] * 100, "auroc_kstar_chunk": 0.8, "auroc_kstar_demo": 0.9,
+                                 "auroc_kstar_demo_lo": 0.7 if t != "b" else 0.45, "auroc_kstar_demo_hi": 0.97}}}
+    # b: X-Diffusion succeeds on starts 4..13, robot-only on 0..5 (10 vs 6, discordant 8 vs 4): not resolved.
+    res["tasks"]["b"]["methods"]["xdiffusion"]["0"] = _entry([4 <= r < 14 for r in range(n)], _first(n, 2))
     summary = summarize(res)
-    claims = claims_check(res, summary, list(rates["a"]))
+    claims = claims_check(res, summary, ["robot_only", "naive", "filtered", "xdiffusion"])
+    c2 = claims["naive_executes_infeasible_motion"]
+    assert c2["holds"] and abs(c2["average_diff_points"] - 35.0) < 1e-9 and c2["average_ci_points"][0] > 0
+    assert abs(c2["rates"]["a"]["naive"] - 0.4) < 1e-9
     fvn = claims["filtered_beats_naive"]
-    assert fvn["holds"] and fvn["per_task"]["a"]["separated"] and not fvn["per_task"]["b"]["holds"]
-    assert abs(fvn["average_diff_points"] - 27.5) < 1e-9
+    assert fvn["per_task"]["a"]["separated"] and not fvn["per_task"]["b"]["separated"]
+    assert abs(fvn["average_diff_points"] - 100 * (12 + 0 + 1) / 3 / n) < 1e-9
     pos = claims["positive_transfer_every_task"]
-    assert not pos["holds"] and pos["per_task"]["a"]["holds"] and not pos["per_task"]["b"]["holds"]
-    use = claims["usage_rises_with_k_and_varies_by_task"]
-    assert use["holds"] and abs(use["spread"] - 0.35) < 1e-6
-    assert not claims["xdiffusion_best_by_16_points"]["met"]
-    usable["b"] = usable["b"][::-1]  # falling with k: the claim no longer holds
-    res["tasks"]["b"]["classifier"]["0"]["usable_fraction"] = usable["b"].tolist()
-    assert not claims_check(res, summary, list(rates["a"]))["usage_rises_with_k_and_varies_by_task"]["holds"]
+    assert not pos["holds"] and pos["per_task"]["a"]["separated"] and not pos["per_task"]["b"]["separated"]
+    use = claims["gain_tracks_usage"]  # gains 50, 10, 25 points against usage 0.6, 0.3, 0.5: rho = 1
+    assert use["holds"] and abs(use["spearman_rho"] - 1.0) < 1e-9 and abs(use["spread"] - 0.3) < 1e-9
+    assert not claims["feasible_chunks_get_lower_kstar"]["holds"]  # b's CI reaches below 0.5
+    res["tasks"]["b"]["classifier"]["0"]["auroc_kstar_demo_lo"] = 0.6
+    assert claims_check(res, summary, ["robot_only", "naive", "filtered", "xdiffusion"])[
+        "feasible_chunks_get_lower_kstar"]["holds"]
 
 
 @pytest.fixture(scope="module")
@@ -54,6 +85,7 @@ def smoke(tmp_path_factory):
     root = tmp_path_factory.mktemp("bench")
     cfg = BenchConfig(tasks=["push_plate"], methods=list(METHODS), seeds=1, rollouts=2, robot_demos=1,
                       human_demos=2, workers=1, videos=1, timeout_factor=0.1, cache_dir=str(root / "cache"),
+                      ledger_dir=str(root / "ledger"),
                       progress=False, preset="ci", oracle_demos=1,
                       overrides={"policy.num_steps": 3, "classifier.num_steps": 3, "policy.batch_size": 8,
                                  "policy.optim.warmup_steps": 1, "policy.diffusion.num_inference_steps": 2,
@@ -83,8 +115,9 @@ def test_smoke_bench_end_to_end(smoke):
     assert "Paired comparisons" in md and "outcomes" in json.loads(paths["json"].read_text())["tasks"]["push_plate"]
     data = json.loads(paths["json"].read_text())
     assert data["tasks"]["push_plate"]["methods"]["xdiffusion"]["0"]["rollouts"] == 2
-    assert set(data["claims"]) == {"xdiffusion_best_by_16_points", "filtered_beats_naive",
-                                   "positive_transfer_every_task", "usage_rises_with_k_and_varies_by_task"}
+    assert set(data["claims"]) == {"xdiffusion_best_by_16_points", "naive_executes_infeasible_motion",
+                                   "filtered_beats_naive", "positive_transfer_every_task", "gain_tracks_usage",
+                                   "feasible_chunks_get_lower_kstar"}
     for key in ("table", "bars", "usable", "gain", "classifier"):
         assert paths[key].is_file() and paths[key].stat().st_size > 1000
     assert (root / "docs" / "results_rollouts_push_plate.png").is_file()
@@ -96,6 +129,26 @@ def test_smoke_bench_resumes_from_cache(smoke):
     for method, seeds in again["tasks"]["push_plate"]["methods"].items():
         assert seeds["0"].get("cached")
         assert seeds["0"]["successes"] == results["tasks"]["push_plate"]["methods"][method]["0"]["successes"]
+
+
+def test_smoke_bench_resumes_from_the_committed_ledger_alone(smoke, monkeypatch):
+    """A fresh clone has the ledger but no data cache: the report comes back without generating any data."""
+    import dataclasses
+
+    from pipeline.eval import bench
+
+    cfg, results, root = smoke
+    fresh = dataclasses.replace(cfg, cache_dir=str(root / "empty-cache"))
+    monkeypatch.setattr(bench, "_task_data", lambda *a, **k: (_ for _ in ()).throw(AssertionError("data generated")))
+    again = run_paper_bench(fresh, command="pytest smoke", log=lambda m: None)
+    task, before = again["tasks"]["push_plate"], results["tasks"]["push_plate"]
+    for method, seeds in task["methods"].items():
+        assert [o["success"] for o in seeds["0"]["outcomes"]] == \
+            [o["success"] for o in before["methods"][method]["0"]["outcomes"]]
+    assert task["data"] == before["data"]
+    assert task["calibration"]["expert"]["successes"] == before["calibration"]["expert"]["successes"]
+    assert task["classifier"]["0"]["usable_fraction"] == before["classifier"]["0"]["usable_fraction"]
+    assert not (root / "empty-cache").exists()
 
 
 def test_bench_table_is_the_asset_graphs_table_on_the_same_raw_data(smoke, tmp_path):

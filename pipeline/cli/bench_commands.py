@@ -32,11 +32,14 @@ def _csv(value: str | None) -> list[str] | None:
 @click.option("--threads", default=1, show_default=True, type=int, help="torch threads")
 @click.option("--cache", "cache_dir", default="data/bench", show_default=True,
               help="data, policies and per-(task, method, seed) results; a rerun resumes from it")
+@click.option("--ledger", "ledger_dir", default="docs/bench", show_default=True,
+              help="committed per-job outcomes and summaries (small JSON); a rerun on a fresh clone resumes from "
+                   "them; '' to switch off")
 @click.option("--out", "out_dir", default="docs", show_default=True, help="where results.md/.json/.png go")
 @click.option("--notes", default=None, type=click.Path(exists=True, dir_okay=False),
               help="markdown file appended to results.md as its analysis section")
 def paper_command(tasks, methods, seeds, rollouts, robot_demos, human_demos, preset, overrides, split, calibration,
-                  workers, jobs, threads, cache_dir, out_dir, notes) -> None:
+                  workers, jobs, threads, cache_dir, ledger_dir, out_dir, notes) -> None:
     """Train and evaluate every method on every task; write docs/results.md, .json and figures."""
     from pathlib import Path
 
@@ -44,7 +47,8 @@ def paper_command(tasks, methods, seeds, rollouts, robot_demos, human_demos, pre
     from pipeline.eval.report import write_report
 
     cfg = BenchConfig(seeds=seeds, rollouts=rollouts, robot_demos=robot_demos, human_demos=human_demos,
-                      workers=workers, jobs=jobs, num_threads=threads, cache_dir=cache_dir, preset=preset,
+                      workers=workers, jobs=jobs, num_threads=threads, cache_dir=cache_dir, ledger_dir=ledger_dir,
+                      preset=preset,
                       overrides=parse_overrides(overrides), split=split, calibration=calibration)
     if tasks:
         cfg.tasks = _csv(tasks)

@@ -32,6 +32,7 @@ from pipeline.learning.kstar import KStarResult
 from pipeline.learning.methods import METHOD_TABLE, METHODS
 from pipeline.learning.training import train_method
 from pipeline.eval.bench_data import TaskData, per_demo_version, prepare_task_data
+from pipeline.eval.ledger import Ledger
 from pipeline.eval.rollout import RolloutConfig, initial_state
 
 PAPER_TASKS = ("push_plate", "pan_on_plate", "close_drawer", "mug_on_rack", "bottle_upright")
@@ -70,6 +71,7 @@ class BenchConfig:
     jobs: int = 1  # (task, method, seed) jobs trained and evaluated in parallel processes
     videos: int = 2  # rollouts per (task, method, seed 0) saved as video + frame strip
     cache_dir: str = "data/bench"
+    ledger_dir: str = ""  # committed per-job outcomes and summaries (pipeline.eval.ledger); "" = off
     timeout_factor: float = 1.4
     progress: bool = True
 
@@ -90,6 +92,8 @@ class BenchConfig:
         run = self.run_config()
         data = [self.robot_demos, self.human_demos, self.data_seed, per_demo_version(run),
                 stage_version("training_chunks", run)]
+        if what == "data":
+            return config_hash(data)
         if what == "classifier":
             return config_hash(data, stage_version("embodiment_classifier", run), stage_version("kstar_annotations", run),
                                run.policy.diffusion)
@@ -119,6 +123,22 @@ def auroc(scores: np.ndarray, labels: np.ndarray) -> float:
     return float((diff > 0).mean() + 0.5 * (diff == 0).mean())
 
 
+def auroc_interval(scores: np.ndarray, labels: np.ndarray, *, n_boot: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """Percentile 95 % CI of `auroc` from resampling the items (demos) with replacement."""
+    scores, labels = np.asarray(scores, float), np.asarray(labels, bool)
+    rng = np.random.default_rng(seed)
+    draws = []
+    for _ in range(n_boot):
+        idx = rng.integers(0, len(scores), len(scores))
+        if labels[idx].all() or not labels[idx].any():
+            continue
+        draws.append(auroc(scores[idx], labels[idx]))
+    if not draws:
+        return float("nan"), float("nan")
+    lo, hi = np.percentile(draws, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
 def state_kind(method: str) -> str:
     return METHOD_TABLE[method].state_kind
 
@@ -131,7 +151,9 @@ def _classifier(data: TaskData, chunks: ChunkSet, cfg: BenchConfig, seed: int, l
     fp = cfg.fingerprint(what="classifier")
     table, js = folder / f"kstar-seed{seed}-{fp}.parquet", folder / f"summary-seed{seed}-{fp}.json"
     if table.is_file() and js.is_file():
-        return KStarResult.from_frame(pd.read_parquet(table)), json.loads(js.read_text())
+        summary = json.loads(js.read_text())
+        Ledger(cfg.ledger_dir).put(data.task, f"classifier-seed{seed}-{fp}", summary)
+        return KStarResult.from_frame(pd.read_parquet(table)), summary
     run = cfg.run_config()
     log(f"[{data.task}] classifier seed {seed} ({run.classifier.num_steps} steps)")
     t0 = time.time()
@@ -152,6 +174,8 @@ def _classifier(data: TaskData, chunks: ChunkSet, cfg: BenchConfig, seed: int, l
         "curve_infeasible_q": np.percentile(ks.curves[~truth], [25, 75], axis=0).tolist() if (~truth).any() else None,
         "auroc_kstar_chunk": auroc(ks.kstar, ~truth),
         "auroc_kstar_demo": auroc(demo_k, demo_infeasible),
+        "auroc_kstar_demo_lo": auroc_interval(demo_k, demo_infeasible)[0],
+        "auroc_kstar_demo_hi": auroc_interval(demo_k, demo_infeasible)[1],
         "median_kstar_feasible": float(np.median(ks.kstar[truth])) if truth.any() else None,
         "median_kstar_infeasible": float(np.median(ks.kstar[~truth])) if (~truth).any() else None,
         "never_fraction": float(np.mean(ks.kstar >= clf.diffusion.num_train_timesteps)),
@@ -161,6 +185,7 @@ def _classifier(data: TaskData, chunks: ChunkSet, cfg: BenchConfig, seed: int, l
     folder.mkdir(parents=True, exist_ok=True)
     atomic.write_parquet(table, ks.to_frame())
     atomic.write_json(js, summary)
+    Ledger(cfg.ledger_dir).put(data.task, f"classifier-seed{seed}-{fp}", summary)
     return ks, summary
 
 
@@ -255,10 +280,12 @@ def calibration_points(cfg: BenchConfig, data: TaskData, log=print) -> dict:
     """Expert on the evaluation starts (ceiling), robot-only (seed 0) on its own narrow starts, and an oracle
     Diffusion Policy trained on cfg.oracle_demos wide robot demos, evaluated on the evaluation starts; cached."""
     task = data.task
-    path = data.folder / "calibration" / f"points-{cfg.fingerprint(what='policy', method='robot_only')}-" \
-                                         f"{cfg.rollouts}-{cfg.oracle_demos}.json"
+    key = _calibration_key(cfg)
+    path = data.folder / "calibration" / f"{key}.json"
     if path.is_file():
-        return json.loads(path.read_text())
+        out = json.loads(path.read_text())
+        Ledger(cfg.ledger_dir).put(task, key, out)
+        return out
     out = {"expert": expert_ceiling(task, cfg)}
     log(f"[{task}] expert ceiling {out['expert']['successes']}/{cfg.rollouts}")
     from pipeline.learning.policy import DiffusionPolicy
@@ -278,7 +305,19 @@ def calibration_points(cfg: BenchConfig, data: TaskData, log=print) -> dict:
     log(f"[{task}] robot-only narrow {out['robot_only_narrow']['successes']}/{cfg.rollouts}, "
         f"oracle {out['oracle']['successes']}/{cfg.rollouts}")
     atomic.write_json(path, out)
+    Ledger(cfg.ledger_dir).put(task, key, _without_videos(out))
     return out
+
+
+def _calibration_key(cfg: BenchConfig) -> str:
+    return f"calibration-{cfg.fingerprint(what='policy', method='robot_only')}-{cfg.rollouts}-{cfg.oracle_demos}"
+
+
+def _without_videos(entry: dict) -> dict:
+    """The ledger's copy: outcomes and figures only (videos stay in the local cache)."""
+    if not isinstance(entry, dict):
+        return entry
+    return {k: _without_videos(v) for k, v in entry.items() if k != "videos"}
 
 
 def _task_data(cfg: BenchConfig, task: str, log=print) -> TaskData:
@@ -291,8 +330,18 @@ def _result_path(data: TaskData, cfg: BenchConfig, method: str, seed: int) -> Pa
     return data.folder / "results" / f"{method}-seed{seed}-{cfg.fingerprint(what='policy', method=method)}.json"
 
 
-def _cached_entry(path: Path, cfg: BenchConfig) -> Optional[dict]:
-    cached = json.loads(path.read_text()) if path.is_file() else None
+def _job_key(cfg: BenchConfig, method: str, seed: int) -> str:
+    return f"{method}-seed{seed}-{cfg.fingerprint(what='policy', method=method)}"
+
+
+def _cached_entry(path: Optional[Path], cfg: BenchConfig, task: str = "", method: str = "", seed: int = 0
+                  ) -> Optional[dict]:
+    """A finished job from the local cache (path) or, failing that, from the committed ledger."""
+    cached = json.loads(path.read_text()) if path is not None and path.is_file() else None
+    if not cached and task:
+        cached = Ledger(cfg.ledger_dir).get(task, _job_key(cfg, method, seed))
+        if cached:
+            cached.setdefault("videos", [])
     if not cached or cached["rollouts"] < cfg.rollouts:
         return None
     entry = dict(cached)
@@ -306,9 +355,12 @@ def _cached_entry(path: Path, cfg: BenchConfig) -> Optional[dict]:
 def train_and_evaluate(cfg: BenchConfig, task: str, method: str, seed: int, log=print) -> dict:
     """One (task, method, seed): train (k* first for xdiffusion), roll out, cache the result JSON."""
     torch.set_num_threads(max(1, int(cfg.num_threads)))
+    cached = _cached_entry(None, cfg, task, method, seed)
+    if cached:
+        return cached
     data = _task_data(cfg, task, log)
     out_path = _result_path(data, cfg, method, seed)
-    cached = _cached_entry(out_path, cfg)
+    cached = _cached_entry(out_path, cfg, task, method, seed)
     if cached:
         return cached
     chunks = data.chunks(state_kind(method), int(cfg.image_size))
@@ -329,6 +381,7 @@ def train_and_evaluate(cfg: BenchConfig, task: str, method: str, seed: int, log=
              "final_loss": {k: float(np.mean(v[-50:])) for k, v in run.losses.items() if v},
              "counted_fraction": run.counted_fraction, "fingerprint": fp}
     atomic.write_json(out_path, entry)
+    Ledger(cfg.ledger_dir).put(task, _job_key(cfg, method, seed), _without_videos(entry))
     log(f"[{task}] {method} seed {seed}: {entry['successes']}/{cfg.rollouts} "
         f"(train {train_s:.0f} s, eval {entry['eval_seconds']:.0f} s)")
     return entry
@@ -340,8 +393,22 @@ def _job(args: tuple) -> tuple[str, str, int, dict]:
     return task, method, seed, train_and_evaluate(cfg, task, method, seed, log=lambda m: print(m, flush=True))
 
 
+def _data_summary(data: TaskData) -> dict:
+    humans = [d for d, v in data.demos.items() if v["embodiment"] == "human"]
+    return {"robot_demos": sum(v["embodiment"] == "robot" for v in data.demos.values()),
+            "human_demos": len(humans),
+            "human_demos_trained": len(data.chunks("lowdim").demos("human")),
+            "human_feasible_true": int(sum(data.demos[d]["feasible_true"] for d in humans)),
+            "human_feasible_pred": int(sum(data.feasible.values())),
+            "excluded": dict(data.excluded),
+            "replay_agreement": float(np.mean([data.demos[d]["feasible_true"] == data.demos[d]["feasible_pred"]
+                                               for d in humans])) if humans else None}
+
+
 def run_paper_bench(cfg: BenchConfig, *, command: str = "", log: Callable[[str], None] = print) -> dict:
-    """Train and evaluate every (task, method, seed); cached results are reused (resume).
+    """Train and evaluate every (task, method, seed); finished jobs are reused (resume) from the local cache or
+    the committed ledger (cfg.ledger_dir). A task whose jobs, classifier summaries, calibration points and data
+    summary are all in the ledger is reported without generating its data.
 
     cfg.jobs > 1 runs that many (task, method, seed) jobs in parallel processes (each with
     cfg.num_threads torch threads); results are the same as sequentially: every job is seeded.
@@ -350,25 +417,41 @@ def run_paper_bench(cfg: BenchConfig, *, command: str = "", log: Callable[[str],
 
     t_start = time.time()
     torch.set_num_threads(max(1, int(cfg.num_threads)))
+    ledger = Ledger(cfg.ledger_dir)
     results: dict = {"command": command or " ".join(sys.argv), "revision": git_revision(),
                      "config": asdict(cfg), "tasks": {}, "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-    datas = {task: _task_data(cfg, task, log) for task in cfg.tasks}
-    t_data = time.time() - t_start
+    datas: dict[str, TaskData] = {}
+
+    def data_of(task: str) -> TaskData:
+        if task not in datas:
+            datas[task] = _task_data(cfg, task, log)
+            ledger.put(task, f"data-{cfg.fingerprint(what='data')}", _data_summary(datas[task]))
+        return datas[task]
+
+    clf_fp = cfg.fingerprint(what="classifier")
     todo, entries = [], {}
     for task in cfg.tasks:
         for seed in range(cfg.seeds):
             for method in cfg.methods:
-                cached = _cached_entry(_result_path(datas[task], cfg, method, seed), cfg)
+                cached = _cached_entry(None, cfg, task, method, seed)
+                if cached is None:
+                    cached = _cached_entry(_result_path(data_of(task), cfg, method, seed), cfg, task, method, seed)
                 if cached:
                     entries[(task, method, seed)] = cached
                     log(f"[{task}] {method} seed {seed}: cached {cached['successes']}/{cached['rollouts']}")
                 else:
                     todo.append((task, method, seed))
     # Classifiers first (xdiffusion needs k*; the report needs every seed's summary), in this process.
+    summaries: dict = {}
     for task in cfg.tasks:
         if "xdiffusion" in cfg.methods:
             for seed in range(cfg.seeds):
-                _classifier(datas[task], datas[task].chunks("lowdim"), cfg, seed, log)
+                summary = ledger.get(task, f"classifier-seed{seed}-{clf_fp}")
+                needs_table = any(j[0] == task and j[1] == "xdiffusion" and j[2] == seed for j in todo)
+                if summary is None or needs_table:
+                    summary = _classifier(data_of(task), data_of(task).chunks("lowdim"), cfg, seed, log)[1]
+                summaries[(task, seed)] = summary
+    t_data = time.time() - t_start
     # Slow jobs first so the pool's tail is short.
     cost = {"motiontracks": 4, "demodiffusion": 2}
     todo.sort(key=lambda j: -cost.get(j[1], 1))
@@ -388,28 +471,20 @@ def run_paper_bench(cfg: BenchConfig, *, command: str = "", log: Callable[[str],
             bar.update()
     bar.close()
     for task in cfg.tasks:
-        data = datas[task]
-        humans = [d for d, v in data.demos.items() if v["embodiment"] == "human"]
-        task_out = {"data": {"robot_demos": sum(v["embodiment"] == "robot" for v in data.demos.values()),
-                             "human_demos": len(humans),
-                             "human_demos_trained": len(data.chunks("lowdim").demos("human")),
-                             "human_feasible_true": int(sum(data.demos[d]["feasible_true"] for d in humans)),
-                             "human_feasible_pred": int(sum(data.feasible.values())),
-                             "excluded": dict(data.excluded),
-                             "replay_agreement": float(np.mean([data.demos[d]["feasible_true"] ==
-                                                                data.demos[d]["feasible_pred"] for d in humans]))
-                             if humans else None},
-                    "methods": {}, "classifier": {}}
+        data_summary = ledger.get(task, f"data-{cfg.fingerprint(what='data')}")
+        if data_summary is None:
+            data_summary = _data_summary(data_of(task))
+        task_out = {"data": data_summary, "methods": {}, "classifier": {}}
         for seed in range(cfg.seeds):
             for method in cfg.methods:
                 task_out["methods"].setdefault(method, {})[str(seed)] = entries[(task, method, seed)]
-            if "xdiffusion" in cfg.methods:
-                _, summary = _classifier(data, data.chunks("lowdim"), cfg, seed, log)
-                task_out["classifier"][str(seed)] = summary
+            if (task, seed) in summaries:
+                task_out["classifier"][str(seed)] = summaries[(task, seed)]
         task_out["seconds"] = sum(e.get("train_seconds", 0) + e.get("eval_seconds", 0)
                                   for m in task_out["methods"].values() for e in m.values() if not e.get("cached"))
         if cfg.calibration:
-            task_out["calibration"] = calibration_points(cfg, data, log)
+            calib = ledger.get(task, _calibration_key(cfg))
+            task_out["calibration"] = calib if calib is not None else calibration_points(cfg, data_of(task), log)
         results["tasks"][task] = task_out
     results["data_seconds"] = t_data
     results["wall_seconds"] = time.time() - t_start

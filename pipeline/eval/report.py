@@ -58,60 +58,139 @@ def averages(summary: dict, methods: list[str]) -> dict[str, float]:
     return {m: float(np.mean([summary[t][m]["rate"] for t in summary if m in summary[t]])) for m in methods}
 
 
-def target_check(summary: dict, methods: list[str]) -> dict:
+def target_check(summary: dict, methods: list[str], results: Optional[dict] = None) -> dict:
+    """The issue's target: X-Diffusion is the best method on every task that is not at the ceiling (X-Diffusion
+    within CEILING_MARGIN of the expert on the same starts), and its paired average margin over the best baseline
+    is >= TARGET_MARGIN points with a 95 % CI that excludes 0."""
     avg = averages(summary, methods)
     base = [m for m in methods if m != "xdiffusion"]
     if "xdiffusion" not in methods or not base:
         return {"evaluated": False}
     best_base = max(base, key=lambda m: avg[m])
-    per_task = {}
+    per_task, at_ceiling = {}, {}
     for t, row in summary.items():
         others = [row[m]["rate"] for m in base if m in row]
+        calib = ((results or {}).get("tasks", {}).get(t, {}).get("calibration") or {}).get("expert")
+        expert = calib["successes"] / max(len(calib["outcomes"]), 1) if calib else None
+        at_ceiling[t] = bool(expert is not None and "xdiffusion" in row
+                             and row["xdiffusion"]["rate"] >= expert - CEILING_MARGIN)
         per_task[t] = bool("xdiffusion" in row and others and row["xdiffusion"]["rate"] > max(others))
     margin = 100 * (avg["xdiffusion"] - avg[best_base])
+    ci = None
+    if results is not None:
+        paired = _paired_claim(results, "xdiffusion", best_base)
+        ci = paired.get("average_ci_points")
+    best_where_it_counts = all(v for t, v in per_task.items() if not at_ceiling[t])
+    ci_ok = ci is not None and ci[0] > 0
     return {"evaluated": True, "best_on_every_task": all(per_task.values()), "best_per_task": per_task,
-            "best_baseline": best_base, "margin_points": margin, "margin_met": margin >= TARGET_MARGIN,
-            "met": all(per_task.values()) and margin >= TARGET_MARGIN}
+            "at_ceiling": at_ceiling, "best_below_ceiling": best_where_it_counts,
+            "best_baseline": best_base, "margin_points": margin, "margin_ci_points": ci,
+            "margin_met": margin >= TARGET_MARGIN, "ci_excludes_zero": ci_ok,
+            "met": best_where_it_counts and margin >= TARGET_MARGIN and ci_ok}
 
 
 USAGE_SPREAD = 0.05  # "varies by task": mean usage differs by at least this much between two tasks
+CEILING_MARGIN = 0.05  # a task is "at the ceiling" when X-Diffusion is within this of the expert
 
 
-def _compare(summary: dict, better: str, worse: str) -> dict:
-    """Per task: is `better`'s rate above `worse`'s, and do their 95% intervals separate."""
-    rows = {t: row for t, row in summary.items() if better in row and worse in row}
-    per_task = {t: {"diff_points": 100 * (r[better]["rate"] - r[worse]["rate"]),
-                    "holds": bool(r[better]["rate"] > r[worse]["rate"]),
-                    "separated": bool(r[better]["lo"] > r[worse]["hi"])} for t, r in rows.items()}
-    avg = (100 * float(np.mean([r[better]["rate"] - r[worse]["rate"] for r in rows.values()]))) if rows else None
-    return {"per_task": per_task, "average_diff_points": avg}
+def infeasible_motion(outcome: dict) -> bool:
+    """The executed motion left the robot's collision-free or joint-limit-free set (claim 2's measure): a
+    robot-table contact, or the joint-limit clamp active on more than the rollout's joint-limit share of the
+    controller steps (success or not)."""
+    from pipeline.eval.rollout import STEPS_PER_FRAME, RolloutConfig
+
+    steps = max(int(outcome.get("frames", 0)) * STEPS_PER_FRAME, 1)
+    return bool(outcome.get("collision")) or \
+        int(outcome.get("joint_limit_steps", 0)) > RolloutConfig.joint_limit_fraction * steps
+
+
+def _outcome_matrix_of(seeds: dict, value=lambda o: float(bool(o["success"]))) -> np.ndarray:
+    """(starts, seeds) matrix of value(outcome) for one method on one task, starts in rollout order."""
+    cols = []
+    for _, entry in sorted(seeds.items()):
+        by_start = {int(o["rollout"]): float(value(o)) for o in entry["outcomes"]}
+        cols.append([by_start[r] for r in sorted(by_start)])
+    n = min(len(c) for c in cols)
+    return np.array([c[:n] for c in cols], dtype=float).T
+
+
+def _paired_claim(results: dict, a_method: str, b_method: str, value=None, need_all: bool = False) -> dict:
+    """a - b per task (paired bootstrap CI, McNemar on seed 0) and averaged over tasks with its CI, in points.
+    holds: the average CI lies above 0 (or, with need_all, every task's does)."""
+    from pipeline.eval import statistics as st
+
+    per_task, pairs = {}, {}
+    for t, task in results["tasks"].items():
+        if a_method not in task["methods"] or b_method not in task["methods"]:
+            continue
+        kw = {} if value is None else {"value": value}
+        a, b = _outcome_matrix_of(task["methods"][a_method], **kw), _outcome_matrix_of(task["methods"][b_method], **kw)
+        n, k = min(len(a), len(b)), min(a.shape[1], b.shape[1])
+        a, b = a[:n, :k], b[:n, :k]
+        diff = st.paired_bootstrap_diff(a, b)
+        mc = st.mcnemar_exact(a[:, 0], b[:, 0])
+        per_task[t] = {"diff_points": 100 * diff.estimate, "ci_points": [100 * diff.lo, 100 * diff.hi],
+                       "mcnemar_p": mc.p_value, "separated": diff.lo > 0, "a_rate": float(a.mean()),
+                       "b_rate": float(b.mean())}
+        pairs[t] = (a, b)
+    if not pairs:
+        return {"evaluated": False, "per_task": {}, "holds": False, "average_diff_points": None}
+    m = st.average_margin(pairs).margin
+    holds = all(v["separated"] for v in per_task.values()) if need_all else m.lo > 0
+    return {"evaluated": True, "per_task": per_task, "average_diff_points": 100 * m.estimate,
+            "average_ci_points": [100 * m.lo, 100 * m.hi], "holds": bool(holds)}
+
+
+def _spearman(x, y) -> Optional[float]:
+    from scipy import stats
+
+    if len(x) < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
+        return None
+    return float(stats.spearmanr(x, y).statistic)
 
 
 def claims_check(results: dict, summary: dict, methods: list[str]) -> dict:
-    """The paper's four claims, each judged on this bench's numbers.
+    """The paper's claims, each judged on this bench's paired numbers (pipeline.eval.statistics).
 
-    holds: the point estimates go the paper's way; separated (per task): the two Wilson 95%
-    intervals do not overlap, i.e. the bench resolves the difference.
+    1. X-Diffusion is best on every task below the ceiling and +16 points over the best baseline on average.
+    2. Naive co-training executes infeasible motion: its rollouts leave the collision-free / joint-limit set more
+       often than X-Diffusion's (`infeasible_motion`), paired by start.
+    3. Filtered co-training beats naive; positive transfer (X-Diffusion > robot-only) on every task.
+    4. The gain over robot-only grows with the share of human data used (Spearman's rho over tasks).
+    5. Feasible human chunks get a lower k* (AUROC of k* against the simulator's replay truth, with its CI).
     """
-    out = {"xdiffusion_best_by_16_points": target_check(summary, methods)}
-    fvn = _compare(summary, "filtered", "naive")
-    fvn["holds"] = bool(fvn["per_task"]) and fvn["average_diff_points"] > 0
-    out["filtered_beats_naive"] = fvn
-    pos = _compare(summary, "xdiffusion", "robot_only")
-    pos["holds"] = bool(pos["per_task"]) and all(v["holds"] for v in pos["per_task"].values())
-    out["positive_transfer_every_task"] = pos
-    usage = {}
+    out = {"xdiffusion_best_by_16_points": target_check(summary, methods, results)}
+    if "naive" in methods and "xdiffusion" in methods:
+        c2 = _paired_claim(results, "naive", "xdiffusion", value=infeasible_motion)
+        c2["rates"] = {t: {m: float(np.mean([infeasible_motion(o) for e in results["tasks"][t]["methods"][m].values()
+                                             for o in e["outcomes"]]))
+                           for m in methods if m in results["tasks"][t]["methods"]} for t in results["tasks"]}
+        out["naive_executes_infeasible_motion"] = c2
+    out["filtered_beats_naive"] = _paired_claim(results, "filtered", "naive")
+    out["positive_transfer_every_task"] = _paired_claim(results, "xdiffusion", "robot_only", need_all=True)
+    usage, gain = {}, {}
     for task, t in results["tasks"].items():
-        curves = [np.asarray(c["usable_fraction"]) for c in _classifier_summaries(t)]
-        if curves:
-            c = np.mean(curves, axis=0)
-            usage[task] = {"mean": float(c.mean()), "at_k0": float(c[0]), "at_kmax": float(c[-1]),
-                           "rises": bool(c[-1] > c[0] and np.all(np.diff(c) >= -1e-9))}
-    spread = (max(u["mean"] for u in usage.values()) - min(u["mean"] for u in usage.values())) if usage else None
-    out["usage_rises_with_k_and_varies_by_task"] = {
-        "per_task": usage, "spread": spread,
-        "holds": bool(usage) and all(u["rises"] for u in usage.values())
-        and (len(usage) < 2 or spread >= USAGE_SPREAD)}
+        u = usage_fraction(t)
+        row = summary[task]
+        if u is not None and "xdiffusion" in row and "robot_only" in row:
+            usage[task], gain[task] = u, 100 * (row["xdiffusion"]["rate"] - row["robot_only"]["rate"])
+    tasks = sorted(usage)
+    rho = _spearman([usage[t] for t in tasks], [gain[t] for t in tasks])
+    spread = (max(usage.values()) - min(usage.values())) if usage else None
+    out["gain_tracks_usage"] = {"usage": usage, "gain_points": gain, "spearman_rho": rho, "spread": spread,
+                                "tasks": len(tasks),
+                                "holds": bool(rho is not None and rho > 0 and spread >= USAGE_SPREAD)}
+    per_task = {}
+    for task, t in results["tasks"].items():
+        cs = _classifier_summaries(t)
+        if cs:
+            per_task[task] = {k: float(np.nanmean([c.get(k, np.nan) for c in cs]))
+                              for k in ("auroc_kstar_chunk", "auroc_kstar_demo", "auroc_kstar_demo_lo",
+                                        "auroc_kstar_demo_hi")}
+    out["feasible_chunks_get_lower_kstar"] = {
+        "per_task": per_task,
+        "holds": bool(per_task) and all(np.isfinite(v["auroc_kstar_demo_lo"]) and v["auroc_kstar_demo_lo"] > 0.5
+                                        for v in per_task.values())}
     return out
 
 
@@ -292,10 +371,13 @@ def results_json(results: dict, claims: dict) -> dict:
         # Every rollout's outcome, so the statistics can be recomputed from this file alone.
         out["tasks"][task]["outcomes"] = [
             {"start": int(o["rollout"]), "method": method, "seed": int(s), "success": bool(o["success"]),
-             "failure_mode": o.get("failure_mode")}
+             "failure_mode": o.get("failure_mode"), "collision": bool(o.get("collision")),
+             "joint_limit_steps": int(o.get("joint_limit_steps", 0)), "frames": int(o.get("frames", 0)),
+             "infeasible_motion": infeasible_motion(o)}
             for method, seeds in t["methods"].items() for s, e in seeds.items() for o in e["outcomes"]]
         out["tasks"][task]["classifier"] = {
-            s: {k: v[k] for k in ("auroc_kstar_demo", "auroc_kstar_chunk", "median_kstar_feasible",
+            s: {k: v.get(k) for k in ("auroc_kstar_demo", "auroc_kstar_demo_lo", "auroc_kstar_demo_hi",
+                                       "auroc_kstar_chunk", "median_kstar_feasible",
                                    "median_kstar_infeasible", "never_fraction", "human_chunks",
                                    "human_chunks_feasible", "usable_fraction")}
             for s, v in t.get("classifier", {}).items()}
@@ -304,12 +386,7 @@ def results_json(results: dict, claims: dict) -> dict:
 
 def _outcome_matrix(seeds: dict) -> np.ndarray:
     """(starts, seeds) 0/1 success of one method on one task, starts in rollout order (every method shares them)."""
-    cols = []
-    for _, entry in sorted(seeds.items()):
-        by_start = {int(o["rollout"]): float(bool(o["success"])) for o in entry["outcomes"]}
-        cols.append([by_start[r] for r in sorted(by_start)])
-    n = min(len(c) for c in cols)
-    return np.array([c[:n] for c in cols], dtype=float).T
+    return _outcome_matrix_of(seeds)
 
 
 def paired_comparisons(results: dict, methods: list[str], reference: str = "xdiffusion") -> dict:
@@ -485,24 +562,43 @@ def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str,
                   f"95% CI [{mb['average_ci_points'][0]:+.1f}, {mb['average_ci_points'][1]:+.1f}] "
                   f"({'excludes' if mb['average_ci_points'][0] > 0 or mb['average_ci_points'][1] < 0 else 'includes'} 0)."]
     L += ["", "## The paper's claims on this bench", "",
-          "\"holds\": the point estimates go the paper's way; \"separated\": the two 95% intervals do not "
-          "overlap (the bench resolves the difference).", "",
+          "Each claim is judged on paired numbers (same starts and sampling noise): a difference in points with "
+          "its paired-bootstrap 95% CI; \"holds\" needs the CI to exclude 0 in the paper's direction.", "",
           "| claim | verdict | per task |", "|---|---|---|"]
-    L.append(f"| X-Diffusion best on every task, +{TARGET_MARGIN:.0f} points on average | "
-             f"{'holds' if check.get('met') else 'does not hold'} | "
-             f"margin {_fmt(check.get('margin_points'), 1)} points over {check.get('best_baseline')} |")
-    for key, label in (("filtered_beats_naive", "Filtered beats naive co-training"),
-                       ("positive_transfer_every_task", "Positive transfer (X-Diffusion > robot only) on every task")):
-        c = claims[key]
-        cells = "; ".join(f"{t}: {v['diff_points']:+.0f}{' (separated)' if v['separated'] else ''}"
+    ci = check.get("margin_ci_points")
+    ceiling = [t for t, v in check.get("at_ceiling", {}).items() if v]
+    L.append(f"| 1. X-Diffusion best on every task below the ceiling, +{TARGET_MARGIN:.0f} points on average "
+             f"(CI excludes 0) | {'holds' if check.get('met') else 'does not hold'} | "
+             f"margin {_fmt(check.get('margin_points'), 1)} points over {check.get('best_baseline')}"
+             + (f", CI [{ci[0]:+.1f}, {ci[1]:+.1f}]" if ci else "")
+             + f"; at the ceiling: {', '.join(ceiling) or 'none'} |")
+
+    def paired_row(label: str, c: dict, what: str = "points") -> str:
+        if not c or not c.get("evaluated"):
+            return f"| {label} | not evaluated | |"
+        cells = "; ".join(f"{t}: {v['diff_points']:+.0f} [{v['ci_points'][0]:+.0f}, {v['ci_points'][1]:+.0f}]"
                           for t, v in c["per_task"].items())
-        L.append(f"| {label} | {'holds' if c['holds'] else 'does not hold'} "
-                 f"(average {_fmt(c['average_diff_points'], 1)} points) | {cells} |")
-    u = claims["usage_rises_with_k_and_varies_by_task"]
-    cells = "; ".join(f"{t}: {v['at_k0']:.2f} at k=0 to {v['at_kmax']:.2f} at k=K-1, mean {v['mean']:.2f}"
-                      for t, v in u["per_task"].items())
-    L.append(f"| Human data used rises with k and varies by task | {'holds' if u['holds'] else 'does not hold'} "
-             f"(spread of the means {_fmt(u['spread'])}) | {cells} |")
+        a = c["average_ci_points"]
+        return (f"| {label} | {'holds' if c['holds'] else 'does not hold'} (average {c['average_diff_points']:+.1f} "
+                f"{what} [{a[0]:+.1f}, {a[1]:+.1f}]) | {cells} |")
+
+    L.append(paired_row("2. Naive co-training executes infeasible motion (share of rollouts with a table contact or "
+                        "joint-limit saturation, naive minus X-Diffusion)",
+                        claims.get("naive_executes_infeasible_motion", {}), "points of rollouts"))
+    L.append(paired_row("3a. Filtered beats naive co-training", claims["filtered_beats_naive"]))
+    L.append(paired_row("3b. Positive transfer (X-Diffusion > robot only) on every task",
+                        claims["positive_transfer_every_task"]))
+    g = claims["gain_tracks_usage"]
+    cells = "; ".join(f"{t}: used {g['usage'][t]:.2f}, gain {g['gain_points'][t]:+.0f}" for t in sorted(g["usage"]))
+    L.append(f"| 4. Tasks that use more human data gain more over robot-only (Spearman rho over {g['tasks']} tasks) "
+             f"| {'holds' if g['holds'] else 'does not hold'} (rho {_fmt(g['spearman_rho'])}, spread of usage "
+             f"{_fmt(g['spread'])}) | {cells} |")
+    k = claims["feasible_chunks_get_lower_kstar"]
+    cells = "; ".join(f"{t}: {v['auroc_kstar_demo']:.2f} [{v['auroc_kstar_demo_lo']:.2f}, {v['auroc_kstar_demo_hi']:.2f}]"
+                      for t, v in k["per_task"].items())
+    L.append(f"| 5. Feasible human demos get a lower k* (AUROC of the demo's mean k* for infeasible vs feasible, "
+             f"simulator replay truth, bootstrap CI over demos; holds if every CI is above 0.5) | "
+             f"{'holds' if k['holds'] else 'does not hold'} | {cells} |")
     if strips:
         L += ["", "## Rollout frames (seed 0, rollout 0, camera 0)", ""] + [f"![{s}]({s})" for s in strips]
     if notes:
