@@ -42,6 +42,7 @@ from pipeline.sim.tasks import TASK_NAMES
 from pipeline.eval.observe import (Perceiver, keypoint_state_writable, q_to_pose, quat_wxyz, rig_at_resolution,
                                    robot_q)
 from pipeline.geometry.retarget import matrix_from_rot6d, rot6d_from_matrix
+from pipeline.learning.points import pose_from_keypoint_action, pose_from_track_action
 from pipeline.schema import EE_POS, EE_ROT6D, EE_ROTVEC, GRIPPER, Q_COLUMNS
 
 FAILURE_MODES = ("collision", "joint_limit", "dropped_object", "timeout")
@@ -119,6 +120,11 @@ class PolicyObserver:
                  state_kind: str, *, segmenter=None) -> None:
         self.policy, self.world, self.renderer, self.cfg = policy, world, renderer, cfg
         self.state_kind = state_kind
+        # The calibrated rig at its own resolution: track actions and 2D-point proprioception are in its pixels.
+        self.rig = rig
+        from pipeline.perception.image_chunks import PROPRIO_TRACKS
+
+        self.track_proprio = state_kind == "image" and PROPRIO_TRACKS in getattr(policy, "state_columns", [])
         rig = rig_at_resolution(rig, renderer.width, renderer.height)
         if segmenter is None and not cfg.restore_chroma:
             segmenter = make_segmenter_for(world.task.name, cfg)
@@ -141,7 +147,12 @@ class PolicyObserver:
                                          want_image=self.state_kind == "image")
         first = frames[self.perceiver.cameras[0]]
         if self.state_kind == "image":
-            return image.astype(np.float32) / 255.0, first
+            obs = image.astype(np.float32) / 255.0
+            if self.track_proprio:  # Motion Tracks: proprioception as the gripper points' 2D positions
+                from pipeline.perception.image_chunks import track_proprio, with_proprio_plane
+
+                obs = with_proprio_plane(obs, track_proprio(tcp[None], [1.0 if gripper_closed else 0.0], self.rig)[0])
+            return obs, first
         q = robot_q(tcp, gripper_closed)
         row = dict(zip(Q_COLUMNS, (float(v) for v in q)))
         row.update(zip(EE_ROT6D, (float(v) for v in rot6d_from_matrix(tcp[:3, :3]))))
@@ -155,10 +166,18 @@ class PolicyObserver:
         return np.array([row[c] for c in self.policy.state_columns], dtype=np.float32), first
 
 
-def action_to_pose(action: np.ndarray, columns: list[str]) -> tuple[np.ndarray, bool]:
-    """A policy action (named by the policy's action columns: rotvec or 6D rotation) -> (TCP target, closed)."""
+def action_to_pose(action: np.ndarray, columns: list[str], rig=None) -> tuple[np.ndarray, bool]:
+    """A policy action (named by the policy's action columns) -> (TCP target, closed).
+
+    Pose actions (rotvec or 6D rotation) directly; Point Policy's gripper keypoints (kp_*) by the Kabsch fit;
+    Motion Tracks' pixel tracks (trk_*) triangulated with `rig` (the calibrated rig, native resolution), then
+    the Kabsch fit (pipeline.learning.points)."""
     if not columns:
         return q_to_pose(action)
+    if columns[0].startswith("kp_"):
+        return pose_from_keypoint_action(action, columns)
+    if columns[0].startswith("trk_"):
+        return pose_from_track_action(action, columns, rig)
     idx = {c: i for i, c in enumerate(columns)}
     T = np.eye(4)
     T[:3, 3] = action[[idx[c] for c in EE_POS]]
@@ -246,7 +265,8 @@ class _Episode:
     def step(self) -> bool:
         """Execute the next action of the chunk; True if the frame after it must be observed."""
         action = self.queue[self.a_idx]
-        new_target, closed = action_to_pose(np.asarray(action, dtype=float), self.policy.action_columns)
+        new_target, closed = action_to_pose(np.asarray(action, dtype=float), self.policy.action_columns,
+                                            self.observer.rig)
         world, cfg = self.world, self.cfg
         for T in _interpolate(self.target, new_target, STEPS_PER_FRAME):
             self.controller.step(T, closed)

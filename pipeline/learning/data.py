@@ -6,6 +6,9 @@ A chunk, as in Diffusion Policy, is a window of H frames starting at `idx`:
 Episodes are padded by repeating their first state (n_obs_steps - 1 frames before) and last
 state (n_action_steps - 1 frames after), exactly like Diffusion Policy's SequenceSampler.
 The last frame's action repeats its own q (the arm holds still after the demo ends).
+Keypoint chunks (ChunkConfig(state_kind="keypoints"), Point Policy): the state is end-effector and object
+points, and the action a_t is the three gripper points of q_{t+1} plus its gripper (pipeline.learning.points;
+executed through a Kabsch fit back to a TCP pose).
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import torch
 
 from pipeline.errors import DataError
 from pipeline.learning.learning_config import ChunkConfig
+from pipeline.learning.points import KEYPOINT_COLUMNS
 from pipeline.schema import EE_POS, EE_ROT6D, EE_ROTVEC, GRIPPER, Q_COLUMNS
 
 OBJECT_COLUMN = re.compile(r"^obj_(.+)_(x|y|z)$")
@@ -197,6 +201,14 @@ def keypoint_state(frame: pd.DataFrame) -> tuple[np.ndarray, list[str]]:
     return values, names
 
 
+def keypoint_actions(q: np.ndarray, columns: Sequence[str]) -> np.ndarray:
+    """(T, D) pose + gripper rows named by `columns` -> (T, 10) Point Policy actions: the three gripper points of
+    each pose (pipeline.learning.points: fixed geometry, so a Kabsch fit recovers the pose) and the gripper."""
+    from pipeline.learning.points import keypoint_rows, poses_from_columns
+
+    return keypoint_rows(poses_from_columns(q, columns), q[:, list(columns).index(GRIPPER)])
+
+
 def with_rot6d(frame: pd.DataFrame) -> pd.DataFrame:
     """`frame` with the 6D rotation columns derived from the axis-angle ones where they are missing."""
     if all(c in frame.columns for c in EE_ROT6D) or not all(c in frame.columns for c in EE_ROTVEC):
@@ -233,6 +245,7 @@ def build_chunks(frame: pd.DataFrame, cfg: Optional[ChunkConfig] = None, *,
     if cfg.state_kind == "image":
         raise DataError("image states are not built from tables; pass an image ChunkSet", field="state_kind")
     action_cols = resolve_action_columns(cfg)
+    out_action_cols = [*KEYPOINT_COLUMNS, GRIPPER] if cfg.state_kind == "keypoints" else action_cols
     frame = with_rot6d(frame)
     _check_columns(frame, ["demo", "embodiment", "frame", *action_cols], source)
     if cfg.state_kind == "lowdim":
@@ -264,7 +277,9 @@ def build_chunks(frame: pd.DataFrame, cfg: Optional[ChunkConfig] = None, *,
         else:
             states, names = keypoint_state(episode)
         q = episode[action_cols].to_numpy(np.float64)
-        for values, cols in ((states, names), (q, action_cols)):
+        if cfg.state_kind == "keypoints":  # Point Policy: the actions are future gripper points too
+            q = keypoint_actions(q, action_cols)
+        for values, cols in ((states, names), (q, out_action_cols)):
             bad = ~np.isfinite(values)
             if bad.any():
                 col = cols[int(np.nonzero(bad.any(axis=0))[0][0])]
@@ -286,7 +301,7 @@ def build_chunks(frame: pd.DataFrame, cfg: Optional[ChunkConfig] = None, *,
         demo=np.concatenate(demo_parts),
         frame=np.concatenate(frame_parts).astype(np.int64),
         state_columns=list(names),
-        action_columns=action_cols,
+        action_columns=list(out_action_cols),
     )
 
 

@@ -205,14 +205,40 @@ def stored_images(store, chunks: ChunkSet, size: int) -> tuple[dict[str, np.ndar
     return images, missing
 
 
-def image_state_chunks(store, chunks: ChunkSet, size: int) -> tuple[Optional[ChunkSet], dict[str, str]]:
+def image_state_chunks(store, chunks: ChunkSet, size: int, *, tracks: bool = True, rig=None
+                       ) -> tuple[Optional[ChunkSet], dict[str, str]]:
     """The image-state ChunkSet of the image method: `chunks`' rows with their state swapped for the stored masked
     images (every camera stacked, resized to `size`); None when no robot *and* human demo has images. Also
-    demo -> why it has none."""
+    demo -> why it has none.
+
+    tracks (Motion Tracks, the default): the actions become the gripper points' pixel tracks in every camera of the
+    calibrated rig, plus the 2D-point proprioception plane (pipeline.perception.image_chunks); rig: default the
+    store's one camera_rig session (`store_rig`)."""
     from pipeline.perception.image_chunks import image_chunks_like
 
     images, missing = stored_images(store, chunks, size)
     usable = chunks.select_demos(images)
     if len(usable.robot()) == 0 or len(usable.human()) == 0:
         return None, missing
-    return image_chunks_like(usable, images), missing
+    if tracks and rig is None:
+        rig = store_rig(store)
+    return image_chunks_like(usable, images, rig if tracks else None), missing
+
+
+RIG_ASSET = "camera_rig"
+
+
+def store_rig(store):
+    """The calibrated rig of the store's one calibration session (camera_rig/<session>.json). Image-space tracks
+    are pixels of one fixed rig, so a store with several sessions is refused."""
+    from pipeline.errors import DataError
+    from pipeline.geometry.rig import rig_from_json
+
+    folder = store.folder(RIG_ASSET)
+    sessions = sorted(p.name[: -len(".json")] for p in folder.iterdir() if p.name.endswith(".json")) \
+        if folder.exists() else []
+    if len(sessions) != 1:
+        raise DataError(f"track actions need exactly one calibration session in the store, found {sessions}",
+                        path=str(folder), field=RIG_ASSET)
+    path = store.asset_path(RIG_ASSET, sessions[0], ".json")
+    return rig_from_json(store.read_json(RIG_ASSET, sessions[0]), str(path))

@@ -1,11 +1,15 @@
 """The method table: one row per policy-training method. Training, the bench, the `policy_<method>` assets
 and the report all read it, so a method exists everywhere or nowhere.
 
-state_kind  the observation the policy sees: "lowdim" (q_t + object points), "keypoints" (end-effector and
-            object points), "image" (masked images of every camera).
+state_kind  the observation the policy sees, and with it the action space: "lowdim" (q_t + object points; TCP pose
+            actions), "keypoints" (end-effector and object points; future gripper-point actions), "image" (masked
+            images of every camera + the gripper points in 2D; pixel-track actions in every camera).
 data        which chunks train it: "robot", "robot+human" or "robot+feasible_human" (the feasibility replay's D_H+).
 needs_kstar X-Diffusion's per-chunk k* from the embodiment classifier.
 stages      the denoiser nets; DemoDiffusion runs "human" for the first part of the reverse steps, then "robot".
+
+DERIVED_METHODS: evaluation-time methods that run another row's trained policy (demodiffusion_sdedit runs
+robot_only's); REPORT_METHODS lists both, in report order.
 """
 
 from __future__ import annotations
@@ -33,16 +37,46 @@ class MethodSpec:
 
 
 METHOD_TABLE: dict[str, MethodSpec] = {m.name: m for m in (
-    MethodSpec("robot_only", "Diffusion Policy on the robot demos only", data="robot"),
+    MethodSpec("robot_only", "Diffusion Policy (Chi et al.) on the robot demos only; differences: a 1D U-Net on "
+               "a low-dim state (TCP pose + triangulated object points) instead of images", data="robot"),
     MethodSpec("naive", "co-training on robot and every retargeted human chunk, at every k"),
     MethodSpec("filtered", "co-training on robot chunks and the human demos whose IK replay succeeded",
                data="robot+feasible_human"),
     MethodSpec("xdiffusion", "X-Diffusion: human chunks train only at diffusion steps k >= k*", needs_kstar=True),
-    MethodSpec("demodiffusion", "a human-data denoiser for the first 60 % of the reverse steps, then a robot one",
+    MethodSpec("demodiffusion", "DemoDiffusion as the X-Diffusion paper describes it: a human-data denoiser for "
+               "the first 60 % of the reverse steps, then a robot one; differs from the DemoDiffusion paper, which "
+               "noises one retargeted human demo of the test scene (demodiffusion_sdedit)",
                stages=("human", "robot")),
-    MethodSpec("pointpolicy", "naive co-training on a keypoint state (Point Policy-style state)",
+    MethodSpec("pointpolicy", "Point Policy (Haldar et al.): state = gripper points + gripper + perception object "
+               "points, actions = future gripper points (Kabsch-fit to the TCP pose), naive co-training; "
+               "differences: a 1D U-Net, not its transformer; object points are mask centroids (+ one part point "
+               "for oriented objects), not DIFT/Co-Tracker tracks; the gripper is its own action dimension",
                state_kind="keypoints"),
-    MethodSpec("motiontracks", "naive co-training on masked images of every camera (Motion Tracks-style state)",
+    MethodSpec("motiontracks", "Motion Tracks (Ren et al.): actions = the gripper points' pixel tracks in each "
+               "calibrated camera, triangulated to 3D and Kabsch-fit at execution; masked images + 2D-point "
+               "proprioception; co-training on human and robot tracks; differences: a small GroupNorm CNN + 1D "
+               "U-Net, not its ResNet/transformer; three gripper points, not the hand's 21 keypoints",
                state_kind="image"),
 )}
 METHODS = tuple(METHOD_TABLE)
+
+
+@dataclass(frozen=True)
+class DerivedMethod:
+    """An evaluation-time method that trains nothing of its own: it runs another method's policy differently."""
+    name: str
+    description: str
+    policy_of: str  # whose trained policy (same task and seed) it runs
+    evaluate: str  # "module:function" the bench calls per (task, seed) instead of evaluate_policy
+
+
+# DemoDiffusion in the form of its own paper (pipeline.eval.sdedit). It reuses robot_only's policy, so it has no
+# policy_<method> asset and no row in METHOD_TABLE (whose rows are trained by train_method).
+DERIVED_METHODS: dict[str, DerivedMethod] = {m.name: m for m in (
+    DerivedMethod("demodiffusion_sdedit", "DemoDiffusion (Park et al.): per test start the simulated human performs "
+                  "the task once, keypoints -> 3D -> retarget, the retargeted chunk is noised to s* = 0.6 K and the "
+                  "robot-only policy denoises it (DDIM), re-planned every chunk; differences: the robot policy is "
+                  "this bench's low-dim Diffusion Policy, and the human demo is simulated",
+                  policy_of="robot_only", evaluate="pipeline.eval.sdedit:evaluate_sdedit"),
+)}
+REPORT_METHODS = (*METHODS, *DERIVED_METHODS)

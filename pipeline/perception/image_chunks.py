@@ -1,4 +1,11 @@
-"""Image ChunkSets for the learning core: the masked image (and optionally q_t) as the state."""
+"""Image ChunkSets for the learning core: the masked image (and optionally q_t) as the state.
+
+Motion Tracks (`image_chunks_like(..., rig=)`): the actions become the gripper points' pixel tracks in every
+calibrated camera (pipeline.learning.points.track_rows: trk_<camera>_<point>_<u|v> + gripper), and the state
+gets one more plane whose first entries hold the proprioception as 2D points: the current gripper points in
+every camera in [-1, 1] image coordinates, then the gripper (`track_proprio`, read by the
+`masked_image_proprio_cnn` encoder with proprio_dim = track_proprio_dim(cameras)).
+"""
 
 from __future__ import annotations
 
@@ -11,7 +18,35 @@ import torch
 from pipeline.errors import DataError
 from pipeline.learning.learning_config import ChunkConfig
 from pipeline.learning.data import ChunkSet, build_chunks
-from pipeline.schema import Q_COLUMNS
+from pipeline.schema import EE_POS as EE_POS_COLS, GRIPPER, Q_COLUMNS
+
+PROPRIO_TRACKS = "proprio_tracks"  # state-column marker: the last obs plane holds track_proprio values
+
+
+def track_proprio_dim(n_cameras: int) -> int:
+    """Entries of the 2D-point proprioception: 3 gripper points x 2 pixel coordinates per camera, + gripper."""
+    return 6 * int(n_cameras) + 1
+
+
+def track_proprio(T: np.ndarray, gripper: np.ndarray, rig) -> np.ndarray:
+    """(N, 4, 4) TCP poses + (N,) gripper -> (N, track_proprio_dim): the gripper points projected into every
+    camera (sorted), in [-1, 1] image coordinates, then the gripper."""
+    from pipeline.learning.points import gripper_points, normalized_pixels, project_tracks
+
+    uv = normalized_pixels(project_tracks(gripper_points(T), rig), rig)
+    return np.concatenate([uv.reshape(len(T), -1), np.asarray(gripper, np.float64).reshape(-1, 1)], axis=1)
+
+
+def with_proprio_plane(obs: np.ndarray, proprio: np.ndarray) -> np.ndarray:
+    """(..., C, S, S) float images + (..., P) values -> (..., C + 1, S, S): one more plane holding the values
+    row-major in its first P entries (the layout MaskedImageEncoder reads), zeros after."""
+    obs = np.asarray(obs, np.float32)
+    *lead, C, H, W = obs.shape
+    if proprio.shape[-1] > H * W:
+        raise ValueError(f"{proprio.shape[-1]} proprio values do not fit a {H}x{W} plane")
+    plane = np.zeros((*lead, H * W), np.float32)
+    plane[..., :proprio.shape[-1]] = proprio
+    return np.concatenate([obs, plane.reshape(*lead, 1, H, W)], axis=-3)
 
 
 def pack_proprio(images: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -92,12 +127,14 @@ def stack_cameras(observations: pd.DataFrame, size: Optional[int] = None) -> np.
     return np.ascontiguousarray(np.concatenate(planes, axis=1))
 
 
-def image_chunks_like(chunks: ChunkSet, images: Mapping[str, np.ndarray]) -> ChunkSet:
-    """The image-state ChunkSet aligned row for row with a low-dim one (same actions, demos, frames, order).
+def image_chunks_like(chunks: ChunkSet, images: Mapping[str, np.ndarray], rig=None) -> ChunkSet:
+    """The image-state ChunkSet aligned row for row with a low-dim one (same demos, frames, order).
 
     images: {demo: (T, C, H, W) uint8}, frame n at index n (see stack_cameras). A chunk whose current
     step is frame f gets the images of frames f - n_obs_steps + 1 .. f, clamped to the demo's first
     chunk frame (build_chunks pads the start of each demo, or of its gap-free run, the same way).
+    rig: None keeps the low-dim chunks' pose actions; the calibrated rig makes Motion Tracks chunks (module
+    docstring): track actions and the 2D-point proprioception plane, both from the chunks' own poses.
     """
     if len(chunks) == 0:
         raise DataError("no chunks", field="demo")
@@ -116,5 +153,36 @@ def image_chunks_like(chunks: ChunkSet, images: Mapping[str, np.ndarray]) -> Chu
         if obs is None:
             obs = np.empty((len(chunks), n, *imgs.shape[1:]), dtype=np.float32)
         obs[i] = imgs[window].astype(np.float32) / 255.0
-    return ChunkSet(torch.from_numpy(obs), chunks.actions.clone(), chunks.is_robot.clone(), chunks.demo.copy(),
-                    chunks.frame.copy(), ["masked_image"], list(chunks.action_columns))
+    if rig is None:
+        return ChunkSet(torch.from_numpy(obs), chunks.actions.clone(), chunks.is_robot.clone(), chunks.demo.copy(),
+                        chunks.frame.copy(), ["masked_image"], list(chunks.action_columns))
+    actions, action_columns = track_actions(chunks, rig)
+    state = chunks.obs.numpy().reshape(-1, chunks.obs.shape[-1])
+    poses, grip = _poses(state, chunks.state_columns)
+    proprio = track_proprio(poses, grip, rig).reshape(len(chunks), n, -1)
+    from pipeline.learning.points import track_columns
+
+    names = [f"proprio_{c}" for c in track_columns(rig.cameras)] + [f"proprio_{GRIPPER}"]
+    return ChunkSet(torch.from_numpy(with_proprio_plane(obs, proprio)), actions, chunks.is_robot.clone(),
+                    chunks.demo.copy(), chunks.frame.copy(), ["masked_image", PROPRIO_TRACKS, *names],
+                    action_columns)
+
+
+def _poses(rows: np.ndarray, columns) -> tuple[np.ndarray, np.ndarray]:
+    from pipeline.learning.points import poses_from_columns
+
+    columns = list(columns)
+    for col in (*EE_POS_COLS, GRIPPER):
+        if col not in columns:
+            raise DataError("the low-dim chunks have no TCP pose to derive tracks from", field=col)
+    return poses_from_columns(rows, columns), np.asarray(rows[:, columns.index(GRIPPER)], np.float64)
+
+
+def track_actions(chunks: ChunkSet, rig) -> tuple[torch.Tensor, list[str]]:
+    """Pose-action chunks -> (N, H, 6 * cameras + 1) track actions and their columns (module docstring)."""
+    from pipeline.learning.points import track_columns, track_rows
+
+    flat = chunks.actions.numpy().reshape(-1, chunks.action_dim).astype(np.float64)
+    poses, grip = _poses(flat, chunks.action_columns)
+    tracks = track_rows(poses, grip, rig).reshape(len(chunks), chunks.horizon, -1)
+    return torch.from_numpy(tracks.astype(np.float32)), [*track_columns(rig.cameras), GRIPPER]

@@ -1,0 +1,232 @@
+"""DemoDiffusion in the form of its own paper (Park et al.): one human demonstration of the test scene, noised and
+denoised by the robot policy (SDEdit), re-planned every chunk.
+
+For each evaluation start (task, rollout r):
+1. the simulated human performs the task once from that start (`simulate_human_demo`): strategy, path and
+   keypoint-detector noise from a seed derived from (starts seed, task, r) only -- never from the rollout's
+   own noise stream or outcome;
+2. that demo goes through the pipeline's per-demo path (pipeline.process: 2D keypoints -> 3D -> retarget)
+   with the bench's calibrated rig (`retargeted_reference`), giving a TCP-pose trajectory in the policy's action
+   columns (a_t = q_{t+1}, as training chunks);
+3. at every re-plan at frame t the reference chunk starting at t (`reference_chunk`, the training chunks'
+   window and padding) is normalized, noised with the scheduler's `add_noise` to the DDIM timestep
+   s* - 1 (s* = 0.6 K noising steps; K = 100 and 10 trailing DDIM steps: timestep 59, on the grid), and the
+   robot-only policy runs the remaining DDIM steps (59, 49, ..., 9) on it (`sdedit_chunk`); s* = 0 returns the
+   reference chunk itself.
+
+The bench reuses the robot_only policy of the same task and seed (see `evaluate_sdedit`).
+"""
+
+from __future__ import annotations
+
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+import pandas as pd
+import torch
+
+from pipeline.eval.rollout import (PolicyObserver, RolloutConfig, _Episode, make_renderer)
+
+S_STAR_FRACTION = 0.6  # DemoDiffusion's s* / K
+_HUMAN_STREAM = 0x5EDE  # separates the human-demo seed from every other stream derived from the starts seed
+
+
+@dataclass
+class HumanReference:
+    """The retargeted human demo of one start: actions (T, D) in the policy's action columns, or why none."""
+    actions: Optional[np.ndarray]
+    strategy: Optional[str] = None
+    error: Optional[str] = None
+    attempts: int = 0
+
+
+def human_demo_seed(starts_seed: int, task_name: str, rollout: int) -> list[int]:
+    """The seed words of start `rollout`'s human demo: (starts seed, task, rollout) and a stream tag only."""
+    from pipeline.sim.tasks import TASK_NAMES
+
+    return [int(starts_seed), TASK_NAMES.index(task_name), int(rollout), _HUMAN_STREAM]
+
+
+def simulate_human_demo(task_name: str, state: dict, raw_root: Path, seed_words: Sequence[int], *,
+                        demo_id: str = "sdedit-human-0000", max_attempts: int = 6) -> tuple[str, str, int]:
+    """The simulated human performs `task_name` from `state`; its HaMeR-style 2D keypoints and meta.json are written
+    under raw_root/human/<demo_id> in the user format (no video). Returns (demo id, strategy, attempts).
+
+    The strategy is drawn with the task's weights; a failed execution is redrawn (the scene is the test start and
+    stays), as the generator does. Raises GenerationError when the human fails max_attempts times."""
+    from pipeline.io import atomic
+    from pipeline.io.layout import FORMAT_VERSION, demo_dir
+    from pipeline.sim.episodes import human_path, run_human
+    from pipeline.sim.generate import GenerationError, _meta, _Recorder, _write_keypoints
+    from pipeline.sim.scene import SimWorld
+    from pipeline.sim.sensors import KeypointNoise
+    from pipeline.sim.tasks import get_task
+
+    task = get_task(task_name)
+    world = SimWorld(task)
+    rng = np.random.default_rng([*seed_words, 0])
+    weights = np.array([s.weight for s in task.strategies])
+    strategy = task.strategies[rng.choice(len(weights), p=weights / weights.sum())]
+    for attempt in range(max_attempts):
+        path = human_path(world, state, strategy.name, rng)
+        if run_human(world, state, path, hand_contacts=strategy.hand_contacts).success:
+            break
+    else:
+        raise GenerationError(f"{demo_id}: the simulated human failed {max_attempts} times from this start")
+    recorder = _Recorder(world, np.random.default_rng([*seed_words, 1]), True, render_video=False, truth_masks=False)
+    log = run_human(world, state, path, on_frame=recorder, hand_contacts=strategy.hand_contacts)
+    recorder.close()
+    ddir = demo_dir(raw_root, "human", demo_id)
+    noise = KeypointNoise()
+    for ci, cam in enumerate(world.cameras):
+        _write_keypoints(ddir / cam.name, ci, np.asarray(log.timestamps), recorder.detections[cam.name],
+                         np.random.default_rng([*seed_words, 2, ci]), noise, use_parquet=False)
+    atomic.write_json(ddir / "meta.json", {"format_version": FORMAT_VERSION,
+                                           **_meta(demo_id, "human", task_name, world, log.num_frames, state)})
+    return demo_id, strategy.name, attempt + 1
+
+
+def retargeted_reference(raw_root: Path, demo_id: str, rig, run_cfg, action_columns: Sequence[str]) -> np.ndarray:
+    """pipeline.process's per-demo path (ingest 2D keypoints -> triangulate -> retarget) -> (T, D) actions
+    a_t = q_{t+1} in `action_columns` (the last frame holds); frames without a hand pose hold the last one."""
+    from pipeline import process
+    from pipeline.eval.observe import backfill
+    from pipeline.io.layout import read_meta
+    from pipeline.learning.data import with_rot6d
+
+    meta = read_meta(raw_root, "human", demo_id)
+    keypoints, _ = process.ingest_keypoints(raw_root, meta, rig, run_cfg)
+    points = process.triangulate_keypoints(keypoints, meta, rig, run_cfg)
+    trajectory, _ = process.retarget(points, meta, run_cfg)
+    trajectory = with_rot6d(trajectory.sort_values("frame"))
+    q = backfill(np.array(trajectory[list(action_columns)].to_numpy(np.float64)))
+    return np.concatenate([q[1:], q[-1:]], axis=0)
+
+
+def human_reference(task_name: str, state: dict, rollout: int, starts_seed: int, rig, run_cfg,
+                    action_columns: Sequence[str]) -> HumanReference:
+    """Steps 1-2 of the module docstring for one start; a start whose human demo fails is reported, not raised."""
+    from pipeline.errors import DataError
+    from pipeline.sim.generate import GenerationError
+
+    with tempfile.TemporaryDirectory(prefix="sdedit-") as tmp:
+        try:
+            demo, strategy, attempts = simulate_human_demo(task_name, state, Path(tmp),
+                                                           human_demo_seed(starts_seed, task_name, rollout))
+        except GenerationError as exc:
+            return HumanReference(None, error=str(exc))
+        try:
+            actions = retargeted_reference(Path(tmp), demo, rig, run_cfg, action_columns)
+        except DataError as exc:
+            return HumanReference(None, strategy=strategy, error=str(exc), attempts=attempts)
+    if not np.isfinite(actions).all():
+        return HumanReference(None, strategy=strategy, error="the retargeted demo has no finite pose",
+                              attempts=attempts)
+    return HumanReference(actions, strategy=strategy, attempts=attempts)
+
+
+def reference_chunk(actions: np.ndarray, t: int, n_obs_steps: int, horizon: int) -> np.ndarray:
+    """The (H, D) chunk of reference actions whose current step is frame t: rows t - n_obs + 1 .. t - n_obs + H,
+    clamped to the demo (build_chunks' window and padding)."""
+    index = np.clip(int(t) - (n_obs_steps - 1) + np.arange(horizon), 0, len(actions) - 1)
+    return np.asarray(actions, np.float64)[index]
+
+
+def sdedit_timesteps(policy, s_star: int) -> list[tuple]:
+    """The policy's DDIM steps (its `_ddim_coefficients` rows) that denoise a chunk noised by s* forward steps:
+    every grid timestep <= s* - 1 (diffusers' timestep t is t + 1 noising steps). Empty for s* = 0."""
+    return [c for c in policy._ddim_coefficients() if c[0] <= int(s_star) - 1]
+
+
+@torch.inference_mode()
+def sdedit_chunk(policy, obs_history, reference: np.ndarray, s_star: int, generator: torch.Generator) -> np.ndarray:
+    """(H, D) chunk: `reference` (raw units) normalized, noised with the scheduler's add_noise to the first of
+    `sdedit_timesteps`, then denoised by the policy's DDIM update over them (its net for the current
+    observation). s* = 0 (or below the grid's last step) returns the reference unchanged."""
+    steps = sdedit_timesteps(policy, s_star)
+    if not steps:
+        return np.array(reference, dtype=np.float64)
+    ref = torch.as_tensor(np.asarray(reference), dtype=torch.float32)[None]
+    obs_n = policy._prepare_obs(obs_history)
+    x0 = policy.normalizer.action.normalize(ref)
+    noise = torch.randn(x0.shape, generator=generator)
+    x = policy.scheduler.add_noise(x0, noise, torch.tensor([steps[0][0]], dtype=torch.long))
+    all_steps = policy._ddim_coefficients()
+    features = {name: net.encoder(obs_n) for name, net in policy.nets.items()}
+    for coef in steps:
+        name = policy._stage_for_step(all_steps.index(coef), len(all_steps))
+        t = torch.full((1,), coef[0], dtype=torch.long)
+        eps = policy._unet(name, 1, x, t, features[name])
+        x = policy._ddim_update(eps, x, coef)
+    return policy.normalizer.action.unnormalize(x)[0].numpy()
+
+
+def s_star_of(policy, fraction: float = S_STAR_FRACTION) -> int:
+    return int(round(float(fraction) * policy.cfg.diffusion.num_train_timesteps))
+
+
+def run_sdedit_rollout(policy, world, renderer, rig, state: dict, reference: Optional[np.ndarray], *, rollout: int,
+                       seed: int, s_star: int, cfg: RolloutConfig = RolloutConfig(), record: bool = False):
+    """One closed-loop episode (the same `_Episode` steps as pipeline.eval.rollout.run_rollout) whose every plan is
+    `sdedit_chunk` of the reference chunk at the current frame; without a reference the policy samples from
+    noise as usual. Noise seeds as run_rollout's (rollout seed, re-plan)."""
+    observer = PolicyObserver(policy, world, renderer, rig, cfg, "lowdim")
+    ep = _Episode(policy, world, observer, state, rollout=rollout, seed=seed, cfg=cfg, record=record)
+    start, n_exec = policy.n_obs_steps - 1, policy.cfg.chunk.n_action_steps
+    while not ep.done:
+        ep.add_observation(observer.render())
+        if reference is None:
+            plan = policy.predict_action(ep.observation_history(), seed=ep.next_noise_seed())
+        else:
+            chunk = sdedit_chunk(policy, ep.observation_history(),
+                                 reference_chunk(reference, ep.frame, policy.n_obs_steps, policy.cfg.chunk.horizon),
+                                 s_star, torch.Generator().manual_seed(ep.next_noise_seed()))
+            plan = chunk[start:start + n_exec]
+        ep.set_plan(plan)
+        while not ep.chunk_over:
+            if ep.step():
+                ep.add_observation(observer.render())
+        ep.end_chunk()
+    return ep.result()
+
+
+def evaluate_sdedit(robot_policy, task_name: str, rig, states: Sequence[dict], cfg, *,
+                    rollouts: Optional[Sequence[int]] = None, s_star_fraction: float = S_STAR_FRACTION,
+                    log=print) -> list[dict]:
+    """demodiffusion_sdedit's outcomes for one (task, seed): one dict per start, evaluate_policy's outcome format
+    (RolloutResult.to_dict()) plus `reference_strategy`, `reference_frames` and `reference_error` (a start whose
+    human demo failed is rolled out from noise with the same policy, and says why).
+
+    robot_policy: the robot_only policy of the same task and seed (lowdim state, pose actions).
+    cfg: the BenchConfig (starts_seed, timeout_factor, image_size, run_config()); states[i] is start rollouts[i]
+    (default i), seeded as evaluate_policy seeds it."""
+    from pipeline.sim.scene import SimWorld
+    from pipeline.sim.tasks import get_task
+
+    rollouts = list(range(len(states))) if rollouts is None else [int(r) for r in rollouts]
+    if len(rollouts) != len(states):
+        raise ValueError("states and rollouts must have the same length")
+    if any(c.startswith(("kp_", "trk_")) for c in robot_policy.action_columns):
+        raise ValueError("SDEdit needs a pose-action (robot_only) policy")
+    run_cfg = cfg.run_config()
+    rcfg = RolloutConfig(timeout_factor=cfg.timeout_factor, image_size=int(cfg.image_size))
+    s_star = s_star_of(robot_policy, s_star_fraction)
+    world = SimWorld(get_task(task_name))
+    renderer = make_renderer(world, rcfg)
+    outcomes = []
+    try:
+        for r, state in zip(rollouts, states):
+            ref = human_reference(task_name, state, r, cfg.starts_seed, rig, run_cfg, robot_policy.action_columns)
+            if ref.error:
+                log(f"[{task_name}] sdedit rollout {r}: no human reference ({ref.error}); sampling from noise")
+            res = run_sdedit_rollout(robot_policy, world, renderer, rig, state, ref.actions, rollout=r, seed=r,
+                                     s_star=s_star, cfg=rcfg)
+            outcomes.append({**res.to_dict(), "reference_strategy": ref.strategy,
+                             "reference_frames": None if ref.actions is None else int(len(ref.actions)),
+                             "reference_error": ref.error})
+    finally:
+        renderer.close()
+    return outcomes

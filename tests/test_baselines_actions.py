@@ -1,0 +1,191 @@
+"""Point Policy and Motion Tracks baselines: their actions round-trip to executable TCP poses against the
+simulator's ground truth (Kabsch fit for points, triangulation for tracks), and a CI-sized smoke run of each
+(train a few steps on a tiny generated task, then short closed-loop rollouts, batched equal to sequential)."""
+
+import dataclasses
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from pipeline.eval.observe import robot_q
+from pipeline.eval.rollout import (RolloutConfig, action_to_pose, initial_state, make_renderer, run_rollout,
+                                   run_rollouts_batched)
+from pipeline.geometry.rig import rig_from_json
+from pipeline.learning import ChunkConfig, TrainConfig, UNetConfig, build_chunks, train_policy
+from pipeline.learning import points as P
+from pipeline.learning.learning_config import DiffusionConfig, EncoderConfig, OptimConfig
+from pipeline.perception.image_chunks import PROPRIO_TRACKS, image_chunks_like, track_proprio_dim
+from pipeline.schema import Q_COLUMNS
+from pipeline.sim.episodes import run_robot_expert
+from pipeline.sim.generate import rig_truth
+from pipeline.sim.robot_model import HOME_Q
+from pipeline.sim.scene import SimWorld
+from pipeline.sim.tasks import get_task
+
+TASK = "push_plate"
+# Distortion like a real calibration's (the simulator's cameras have none): the lift must undistort.
+DISTORTION = np.array([-0.12, 0.05, 0.0015, -0.001, 0.0])
+
+
+def _rotation_deg(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
+    return np.degrees(Rotation.from_matrix(np.swapaxes(Ra, -1, -2) @ Rb).magnitude())
+
+
+@pytest.fixture(scope="module")
+def episodes():
+    """Two scripted-expert episodes (ground-truth TCP poses) as a unified table, robot and human copies, and a rig
+    with distortion."""
+    torch.set_num_threads(1)
+    task = get_task(TASK)
+    world = SimWorld(task)
+    rows, poses = [], []
+    for d in range(2):
+        rng = np.random.default_rng([41, d])
+        log = run_robot_expert(world, task.sample_state(rng, "wide"), rng)
+        for f in range(log.num_frames):
+            row = {"demo": f"{TASK}-robot-{d:04d}", "embodiment": "robot", "task": TASK, "frame": f,
+                   **dict(zip(Q_COLUMNS, robot_q(log.ee_poses[f], bool(log.gripper_closed[f]))))}
+            for o, pose in log.object_poses[f].items():
+                row.update({f"obj_{o}_{a}": float(pose[k, 3]) for k, a in enumerate("xyz")})
+            rows.append(row)
+            poses.append(log.ee_poses[f])
+    robot = pd.DataFrame(rows)
+    human = robot.assign(embodiment="human", demo=robot["demo"].str.replace("robot", "human"))
+    world.reset(HOME_Q, 0.08)
+    rig = rig_from_json(rig_truth(world, "calib_000"))
+    rig = dataclasses.replace(rig, cameras={n: dataclasses.replace(c, dist=DISTORTION) for n, c in rig.cameras.items()})
+    return pd.concat([robot, human], ignore_index=True), np.stack(poses), rig, world
+
+
+def _true_next_poses(table: pd.DataFrame, chunks) -> np.ndarray:
+    """(N, H, 4, 4) the ground-truth pose of every chunk action (a_t = q_{t+1}, clamped like build_chunks)."""
+    out = np.empty((len(chunks), chunks.horizon, 4, 4))
+    n_obs = chunks.obs.shape[1]
+    for demo, ep in table.groupby("demo"):
+        ep = ep.sort_values("frame")
+        T = P.poses_from_columns(ep[Q_COLUMNS].to_numpy(), Q_COLUMNS)
+        for i in np.nonzero(chunks.demo == demo)[0]:
+            window = np.clip(chunks.frame[i] - (n_obs - 1) + np.arange(chunks.horizon), 0, len(ep) - 1)
+            out[i] = T[np.minimum(window + 1, len(ep) - 1)]
+    return out
+
+
+def test_kabsch_recovers_rotations_and_refuses_reflections():
+    rng = np.random.default_rng(0)
+    R = Rotation.random(20, random_state=3).as_matrix()
+    t = rng.normal(size=(20, 3))
+    model = rng.normal(size=(6, 3))
+    for Ri, ti in zip(R, t):
+        Rf, tf = P.kabsch(model, model @ Ri.T + ti)
+        assert np.allclose(Rf, Ri, atol=1e-10) and np.allclose(tf, ti, atol=1e-10)
+    mirrored = model * np.array([1.0, 1.0, -1.0])  # a reflection of the model: the best *rotation* is returned
+    Rf, _ = P.kabsch(model, mirrored)
+    assert np.isclose(np.linalg.det(Rf), 1.0)
+
+
+def test_point_actions_round_trip_to_the_true_tcp_poses(episodes):
+    """Kabsch fit of the chunk's gripper-point actions -> the ground-truth TCP pose of each action: within 20 um and
+    0.01 deg (float32 chunks); with 2 mm of noise on every coordinate, RMS within 3 mm and 3 deg."""
+    table, _, _, _ = episodes
+    ch = build_chunks(table, ChunkConfig(state_kind="keypoints"))
+    assert ch.action_columns == [*P.KEYPOINT_COLUMNS, "gripper"] and ch.action_dim == 10
+    truth = _true_next_poses(table, ch)
+    actions = ch.actions.numpy().astype(np.float64).reshape(-1, 10)
+    got = np.stack([action_to_pose(a, ch.action_columns)[0] for a in actions]).reshape(truth.shape)
+    assert np.abs(got[..., :3, 3] - truth[..., :3, 3]).max() < 2e-5
+    assert _rotation_deg(got[..., :3, :3], truth[..., :3, :3]).max() < 0.01
+    rng = np.random.default_rng(1)
+    noisy = actions.copy()
+    noisy[:, :9] += rng.normal(0, 0.002, noisy[:, :9].shape)
+    fit = np.stack([P.pose_from_keypoint_action(a, ch.action_columns)[0] for a in noisy]).reshape(truth.shape)
+    err = np.linalg.norm(fit[..., :3, 3] - truth[..., :3, 3], axis=-1)
+    assert np.sqrt(np.mean(err ** 2)) < 0.003 and err.max() < 0.01
+    assert np.sqrt(np.mean(_rotation_deg(fit[..., :3, :3], truth[..., :3, :3]) ** 2)) < 3.0
+    # The gripper command is its own dimension; the state still shows the fingertips one opening apart.
+    closed = np.array([action_to_pose(a, ch.action_columns)[1] for a in actions])
+    assert closed.any() and not closed.all()
+    assert [c for c in ch.state_columns if c.startswith("kp_")] == P.KEYPOINT_COLUMNS
+
+
+def test_track_actions_round_trip_to_the_true_tcp_poses(episodes):
+    """Pixel tracks (cv2.projectPoints through a distorted rig) triangulated back (cv2.triangulatePoints) and
+    Kabsch-fit -> the ground-truth pose within 0.1 mm and 0.05 deg; with 0.5 px of pixel noise, RMS within 5 mm and
+    5 deg."""
+    table, _, rig, _ = episodes
+    low = build_chunks(table)
+    images = {d: np.zeros((int((table["demo"] == d).sum()), 6, 8, 8), np.uint8) for d in low.demos()}
+    ch = image_chunks_like(low, images, rig)
+    assert ch.action_columns == [*P.track_columns(["cam0", "cam1"]), "gripper"] and ch.action_dim == 13
+    assert torch.equal(ch.actions[..., -1], low.actions[..., -1])  # gripper unchanged
+    truth = _true_next_poses(table, ch)
+    actions = ch.actions.numpy().astype(np.float64).reshape(-1, ch.action_dim)
+    got = np.stack([action_to_pose(a, ch.action_columns, rig)[0] for a in actions]).reshape(truth.shape)
+    assert np.abs(got[..., :3, 3] - truth[..., :3, 3]).max() < 1e-4
+    assert _rotation_deg(got[..., :3, :3], truth[..., :3, :3]).max() < 0.05
+    # The tracks are the distorted projections: without the rig's distortion the lift would be off.
+    flat_rig = dataclasses.replace(rig, cameras={n: dataclasses.replace(c, dist=np.zeros(5))
+                                                 for n, c in rig.cameras.items()})
+    off = np.stack([action_to_pose(a, ch.action_columns, flat_rig)[0] for a in actions[:50]])
+    assert np.abs(off[:, :3, 3] - truth.reshape(-1, 4, 4)[:50, :3, 3]).max() > 1e-3
+    rng = np.random.default_rng(2)
+    noisy = actions + np.concatenate([rng.normal(0, 0.5, (len(actions), 12)), np.zeros((len(actions), 1))], axis=1)
+    fit = np.stack([P.pose_from_track_action(a, ch.action_columns, rig)[0] for a in noisy]).reshape(truth.shape)
+    err = np.linalg.norm(fit[..., :3, 3] - truth[..., :3, 3], axis=-1)
+    assert np.sqrt(np.mean(err ** 2)) < 0.005 and err.max() < 0.03
+    assert np.sqrt(np.mean(_rotation_deg(fit[..., :3, :3], truth[..., :3, :3]) ** 2)) < 5.0
+    # Proprioception: the current gripper points in [-1, 1] image coordinates, in one extra plane.
+    assert ch.obs.shape[2] == 7 and PROPRIO_TRACKS in ch.state_columns
+    plane = ch.obs[:, :, 6].flatten(2)
+    dim = track_proprio_dim(2)
+    assert plane[..., :dim - 1].abs().max() <= 1.0 and torch.all(plane[..., dim:] == 0)
+    with pytest.raises(Exception, match="rig"):
+        action_to_pose(actions[0], ch.action_columns)
+
+
+def _train(chunks, method: str, **kw):
+    cfg = TrainConfig(method=method, num_steps=3, batch_size=8, progress=False, unet=UNetConfig(down_dims=[16, 32]),
+                      optim=OptimConfig(warmup_steps=1, lr=1e-3), diffusion=DiffusionConfig(num_inference_steps=3),
+                      chunk=ChunkConfig(state_kind=kw.pop("state_kind", "lowdim")), **kw)
+    return train_policy(chunks, cfg).policy
+
+
+def _rollouts_equal(policy, rig, state_kind: str, n: int = 2):
+    cfg = RolloutConfig(timeout_factor=0.12, render_scale=0.5, render_samples=0, restore_chroma=False)
+    states = [initial_state(TASK, r, 7) for r in range(n)]
+    world = SimWorld(get_task(TASK))
+    renderer = make_renderer(world, cfg)
+    try:
+        seq = [run_rollout(policy, world, renderer, rig, s, rollout=r, seed=r, state_kind=state_kind, cfg=cfg)
+               for r, s in enumerate(states)]
+    finally:
+        renderer.close()
+    bat = run_rollouts_batched(policy, TASK, rig, states, state_kind=state_kind, cfg=cfg)
+    assert [a.to_dict() for a in seq] == [b.to_dict() for b in bat]
+    assert all(b.frames > 0 and (b.success or b.failure_mode) for b in bat)
+    return bat
+
+
+def test_pointpolicy_smoke_trains_and_rolls_out(episodes):
+    table, _, rig, _ = episodes
+    chunks = build_chunks(table, ChunkConfig(state_kind="keypoints"))
+    policy = _train(chunks, "pointpolicy", state_kind="keypoints")
+    assert policy.action_columns[:9] == P.KEYPOINT_COLUMNS
+    _rollouts_equal(policy, rig, "keypoints")
+
+
+def test_motiontracks_smoke_trains_and_rolls_out(episodes):
+    """Track actions, masked images + 2D-point proprioception (the proprio encoder), rolled out with the rig."""
+    table, _, rig, _ = episodes
+    low = build_chunks(table)
+    rng = np.random.default_rng(5)
+    images = {d: rng.integers(0, 255, (int((table["demo"] == d).sum()), 6, 48, 48), dtype=np.uint8)
+              for d in low.demos()}
+    chunks = image_chunks_like(low, images, rig)
+    encoder = EncoderConfig(name="masked_image_proprio_cnn", output_dim=16,
+                            kwargs={"widths": [4, 8], "proprio_dim": track_proprio_dim(2)})
+    policy = _train(chunks, "motiontracks", state_kind="image", encoder=encoder)
+    assert policy.obs_shape == (7, 48, 48) and policy.action_columns[0].startswith("trk_cam0_")
+    _rollouts_equal(policy, rig, "image", n=2)
