@@ -189,3 +189,40 @@ def test_motiontracks_smoke_trains_and_rolls_out(episodes):
     policy = _train(chunks, "motiontracks", state_kind="image", encoder=encoder)
     assert policy.obs_shape == (7, 48, 48) and policy.action_columns[0].startswith("trk_cam0_")
     _rollouts_equal(policy, rig, "image", n=2)
+
+
+def test_fan_in_image_chunks_with_the_store_rig_have_track_actions(tmp_path, episodes):
+    """image_state_chunks(store, ..., rig=store_rig(store)): the asset graph's path to Motion Tracks chunks."""
+    import json
+
+    from pipeline.errors import DataError
+    from pipeline.io.store import OutputStore
+    from pipeline.learning.dataset import image_state_chunks, observations_asset, store_rig
+    from pipeline.perception.observation_store import observation_rows
+
+    table, _, rig, world = episodes
+    store = OutputStore(tmp_path)
+    with pytest.raises(DataError, match="calibration session"):
+        store_rig(store)
+    store.write_json("camera_rig", "calib_000", rig.to_json())
+    low = build_chunks(table)
+    rng = np.random.default_rng(0)
+    for demo in low.demos():
+        kind = "robot" if "robot" in demo else "human"
+        n = int((table["demo"] == demo).sum())
+        obs = pd.concat([observation_rows(demo, cam, rng.integers(0, 255, (n, 24, 24, 3), dtype=np.uint8),
+                                          np.zeros((n, 0), bool), ()) for cam in ("cam1", "cam0")])
+        store.write_table(observations_asset(kind), demo, obs)
+    loaded = store_rig(store)
+    assert np.allclose(loaded.cameras["cam1"].dist, DISTORTION)
+    chunks, missing = image_state_chunks(store, low, 16, rig=loaded)
+    assert not missing and chunks.obs.shape[2:] == (7, 16, 16)
+    assert chunks.action_columns == [*P.track_columns(["cam0", "cam1"]), "gripper"]
+    direct = image_chunks_like(low, {d: np.zeros((int((table["demo"] == d).sum()), 6, 16, 16), np.uint8)
+                                     for d in low.demos()}, rig)
+    assert torch.equal(chunks.actions, direct.actions)
+    plain, _ = image_state_chunks(store, low, 16)  # no rig: the pose actions and the images only
+    assert plain.action_columns == low.action_columns and plain.obs.shape[2] == 6
+    store.write_json("camera_rig", "calib_001", json.loads(json.dumps(rig.to_json())))
+    with pytest.raises(DataError, match="exactly one"):
+        store_rig(store)

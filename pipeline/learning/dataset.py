@@ -205,24 +205,21 @@ def stored_images(store, chunks: ChunkSet, size: int) -> tuple[dict[str, np.ndar
     return images, missing
 
 
-def image_state_chunks(store, chunks: ChunkSet, size: int, *, tracks: bool = True, rig=None
-                       ) -> tuple[Optional[ChunkSet], dict[str, str]]:
+def image_state_chunks(store, chunks: ChunkSet, size: int, *, rig=None) -> tuple[Optional[ChunkSet], dict[str, str]]:
     """The image-state ChunkSet of the image method: `chunks`' rows with their state swapped for the stored masked
     images (every camera stacked, resized to `size`); None when no robot *and* human demo has images. Also
     demo -> why it has none.
 
-    tracks (Motion Tracks, the default): the actions become the gripper points' pixel tracks in every camera of the
-    calibrated rig, plus the 2D-point proprioception plane (pipeline.perception.image_chunks); rig: default the
-    store's one camera_rig session (`store_rig`)."""
+    rig (Motion Tracks; e.g. `store_rig(store)`): the actions become the gripper points' pixel tracks in every
+    camera of the calibrated rig and the state gets the 2D-point proprioception plane
+    (pipeline.perception.image_chunks); None keeps the pose actions."""
     from pipeline.perception.image_chunks import image_chunks_like
 
     images, missing = stored_images(store, chunks, size)
     usable = chunks.select_demos(images)
     if len(usable.robot()) == 0 or len(usable.human()) == 0:
         return None, missing
-    if tracks and rig is None:
-        rig = store_rig(store)
-    return image_chunks_like(usable, images, rig if tracks else None), missing
+    return image_chunks_like(usable, images, rig), missing
 
 
 RIG_ASSET = "camera_rig"
