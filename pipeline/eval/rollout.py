@@ -3,8 +3,9 @@
 Per re-planning step: render both cameras, segment and triangulate with `pipeline.perception`, and
 build the observation exactly as the training table was built (`pipeline.eval.observe.Perceiver`;
 the frame before each re-planning step is observed too, for the n_obs_steps = 2 history), sample an action chunk with DDIM, execute its first
-n_action_steps actions. Each action (a q_t target at the 10 Hz frame rate) is interpolated over the
-frame's 50 Hz control steps; every control step goes through `ArmController` (Pinocchio IK with
+n_action_steps actions. Each action (a q_t target at the 10 Hz frame rate; Point Policy's gripper points
+are Kabsch-fit and Motion Tracks' pixel tracks triangulated with the calibrated rig first, `action_to_pose`)
+is interpolated over the frame's 50 Hz control steps; every control step goes through `ArmController` (Pinocchio IK with
 joint position and velocity limits) and MuJoCo physics. The task's predicate decides success.
 Only the frames the policy observes are rendered and segmented.
 

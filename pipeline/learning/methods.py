@@ -49,13 +49,14 @@ METHOD_TABLE: dict[str, MethodSpec] = {m.name: m for m in (
                stages=("human", "robot")),
     MethodSpec("pointpolicy", "Point Policy (Haldar et al.): state = gripper points + gripper + perception object "
                "points, actions = future gripper points (Kabsch-fit to the TCP pose), naive co-training; "
-               "differences: a 1D U-Net, not its transformer; object points are mask centroids (+ one part point "
-               "for oriented objects), not DIFT/Co-Tracker tracks; the gripper is its own action dimension",
+               "differences: a diffusion 1D U-Net, not its transformer with a regression head; object points are "
+               "mask centroids (+ a part point for pan, mug and bottle; one point for the other objects), not "
+               "DIFT/Co-Tracker tracks; the gripper is its own action dimension",
                state_kind="keypoints"),
     MethodSpec("motiontracks", "Motion Tracks (Ren et al.): actions = the gripper points' pixel tracks in each "
                "calibrated camera, triangulated to 3D and Kabsch-fit at execution; masked images + 2D-point "
-               "proprioception; co-training on human and robot tracks; differences: a small GroupNorm CNN + 1D "
-               "U-Net, not its ResNet/transformer; three gripper points, not the hand's 21 keypoints",
+               "proprioception; co-training on human and robot tracks; differences: a small GroupNorm CNN, not "
+               "ResNet-18; the human tracks are projected from the retargeted pose, not detected hand keypoints",
                state_kind="image"),
 )}
 METHODS = tuple(METHOD_TABLE)
