@@ -7,7 +7,9 @@ per camera (`make_segmenter(task)`), then the mask centroids triangulated with t
 (`Perceiver` is stateful per episode); frames before the first estimate take the first one
 (training tables; in a rollout the very first frame falls back to 0, then holds). Image state
 (motiontracks): `perception.masked_image` of every camera (objects in fixed colours, end-effector
-skeleton on top), stacked along channels. Ground-truth object poses never feed the policy.
+skeleton on top), stacked along channels; Motion Tracks policies (state columns with
+`image_chunks.PROPRIO_TRACKS`) get one more plane with the gripper points in 2D (`PolicyObserver`).
+Ground-truth object poses never feed the policy.
 """
 
 from __future__ import annotations

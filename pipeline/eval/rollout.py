@@ -267,7 +267,7 @@ class _Episode:
         """Execute the next action of the chunk; True if the frame after it must be observed."""
         action = self.queue[self.a_idx]
         new_target, closed = action_to_pose(np.asarray(action, dtype=float), self.policy.action_columns,
-                                            self.observer.rig)
+                                            getattr(self.observer, "rig", None))
         world, cfg = self.world, self.cfg
         for T in _interpolate(self.target, new_target, STEPS_PER_FRAME):
             self.controller.step(T, closed)
