@@ -81,3 +81,9 @@ DERIVED_METHODS: dict[str, DerivedMethod] = {m.name: m for m in (
                   policy_of="robot_only", evaluate="pipeline.eval.sdedit:evaluate_sdedit"),
 )}
 REPORT_METHODS = (*METHODS, *DERIVED_METHODS)
+
+
+def method_descriptions() -> dict[str, str]:
+    """method -> its one-line description (what it is, and what still differs from its paper), in report order."""
+    return {**{m: s.description for m, s in METHOD_TABLE.items()},
+            **{m: d.description for m, d in DERIVED_METHODS.items()}}

@@ -47,14 +47,6 @@ def track_cameras(columns: Sequence[str]) -> list[str]:
     return out
 
 
-def is_keypoint_action(columns: Sequence[str]) -> bool:
-    return len(columns) > 0 and all(c in columns for c in KEYPOINT_COLUMNS)
-
-
-def is_track_action(columns: Sequence[str]) -> bool:
-    return any(str(c).startswith("trk_") for c in columns)
-
-
 # --- points <-> poses -------------------------------------------------------------------------------------------
 
 def gripper_points(T: np.ndarray) -> np.ndarray:
