@@ -95,11 +95,13 @@ class RunConfig:
             cfg.seed = int(seed)
         if spec.state_kind == "image":
             from pipeline.learning.learning_config import EncoderConfig
-            from pipeline.learning.encoders import MASKED_IMAGE_ENCODER
+            from pipeline.perception.image_chunks import track_proprio_dim
 
+            # Motion Tracks: masked images + the gripper points in 2D per camera (one extra plane).
             cfg.num_steps, cfg.batch_size = self.image_policy.num_steps, self.image_policy.batch_size
-            cfg.encoder = EncoderConfig(name=MASKED_IMAGE_ENCODER, output_dim=64,
-                                        kwargs={"widths": list(self.image_policy.encoder_widths)})
+            cfg.encoder = EncoderConfig(name="masked_image_proprio_cnn", output_dim=64,
+                                        kwargs={"widths": list(self.image_policy.encoder_widths),
+                                                "proprio_dim": track_proprio_dim(2)})
         return cfg
 
 
@@ -173,8 +175,8 @@ def as_dict(cfg: Any) -> Any:
 # Bump a stage's revision when its *code* changes what it outputs (config changes are hashed).
 CODE_REVISIONS = {
     "camera_rig": 1, "keypoints_2d": 1, "keypoints_3d": 1, "retargeted_trajectory": 2, "feasibility_replay": 1,
-    "robot_trajectory": 1, "object_state": 1, "demo_verdict": 1, "training_chunks": 3, "embodiment_classifier": 2,
-    "kstar_annotations": 1, "policy": 3, "evaluation": 1, "report": 1,
+    "robot_trajectory": 1, "object_state": 1, "demo_verdict": 1, "training_chunks": 4, "embodiment_classifier": 2,
+    "kstar_annotations": 1, "policy": 4, "evaluation": 1, "report": 1,
 }
 # The sub-configs each stage reads (policy_<method> assets read the method's TrainConfig too).
 STAGE_CONFIG = {

@@ -15,7 +15,7 @@ from pipeline import figures
 from pipeline.learning.classifier import ClassifierResult, train_classifier
 from pipeline.learning.data import ChunkSet, feasible_demos_of
 from pipeline.learning.dataset import (FEASIBILITY_ASSET, OBJECT_STATE_ASSET, TRAJECTORY_ASSET, VERDICT_ASSET,
-                                       image_state_chunks, task_chunks_from_store)
+                                       image_state_chunks, store_rig, task_chunks_from_store)
 from pipeline.learning.kstar import KStarResult, annotate_kstar
 from pipeline.learning.methods import METHOD_TABLE
 from pipeline.learning.policy import UntrainedPolicy
@@ -137,7 +137,8 @@ def _train(context, store: Store, settings: Settings, method: str, kstar_frame: 
     metadata = {}
     if spec.state_kind == "image":
         with data_errors_as_failures():
-            chunks, missing = image_state_chunks(store.get(), chunks, cfg.perception.policy_image_size)
+            chunks, missing = image_state_chunks(store.get(), chunks, cfg.perception.policy_image_size,
+                                                 rig=store_rig(store.get()))
         metadata["demos_without_images"] = dg.MetadataValue.json(missing)
         if chunks is None:
             reason = f"no robot and human demos with stored masked images ({len(missing)} demo(s) without)"

@@ -29,7 +29,7 @@ from pipeline.io import atomic
 from pipeline.config import RunConfig, config_hash, load_config, stage_version
 from pipeline.learning import ChunkSet, annotate_kstar, train_classifier
 from pipeline.learning.kstar import KStarResult
-from pipeline.learning.methods import METHOD_TABLE, METHODS
+from pipeline.learning.methods import DERIVED_METHODS, METHOD_TABLE, METHODS
 from pipeline.learning.training import train_method
 from pipeline.eval.bench_data import TaskData, per_demo_version, prepare_task_data
 from pipeline.eval.ledger import Ledger
@@ -89,7 +89,14 @@ class BenchConfig:
         """Cache key of a classifier or a policy result: the data (sizes, seed, per-demo stage versions), the
         stage's own version (code revision + config, pipeline.config.stage_version) and the bench settings the
         result depends on (not tasks/methods/seeds/rollouts)."""
+        from pipeline.learning.methods import DERIVED_METHODS
+
         run = self.run_config()
+        if what == "policy" and method in DERIVED_METHODS:  # evaluation-time methods reuse another row's policy
+            from pipeline.eval.sdedit import S_STAR_FRACTION
+
+            return config_hash(self.fingerprint(what="policy", method=DERIVED_METHODS[method].policy_of), method,
+                               S_STAR_FRACTION, per_demo_version(run))
         data = [self.robot_demos, self.human_demos, self.data_seed, per_demo_version(run),
                 stage_version("training_chunks", run)]
         if what == "data":
@@ -140,6 +147,8 @@ def auroc_interval(scores: np.ndarray, labels: np.ndarray, *, n_boot: int = 2000
 
 
 def state_kind(method: str) -> str:
+    if method in DERIVED_METHODS:
+        return METHOD_TABLE[DERIVED_METHODS[method].policy_of].state_kind
     return METHOD_TABLE[method].state_kind
 
 
@@ -363,6 +372,8 @@ def train_and_evaluate(cfg: BenchConfig, task: str, method: str, seed: int, log=
     cached = _cached_entry(out_path, cfg, task, method, seed)
     if cached:
         return cached
+    if method in DERIVED_METHODS:
+        return _evaluate_derived(cfg, data, method, seed, out_path, log)
     chunks = data.chunks(state_kind(method), int(cfg.image_size))
     kstar = _classifier(data, data.chunks("lowdim"), cfg, seed, log)[0] if METHOD_TABLE[method].needs_kstar else None
     fp = cfg.fingerprint(what="policy", method=method)
@@ -384,6 +395,31 @@ def train_and_evaluate(cfg: BenchConfig, task: str, method: str, seed: int, log=
     Ledger(cfg.ledger_dir).put(task, _job_key(cfg, method, seed), _without_videos(entry))
     log(f"[{task}] {method} seed {seed}: {entry['successes']}/{cfg.rollouts} "
         f"(train {train_s:.0f} s, eval {entry['eval_seconds']:.0f} s)")
+    return entry
+
+
+def _evaluate_derived(cfg: BenchConfig, data: TaskData, method: str, seed: int, out_path: Path, log) -> dict:
+    """DemoDiffusion (SDEdit form): the base row's policy of the same seed (trained here if not cached) denoises
+    each start's own retargeted human demo from s* (pipeline.eval.sdedit)."""
+    from pipeline.eval.sdedit import evaluate_sdedit
+    from pipeline.learning.policy import DiffusionPolicy
+    from pipeline.sim.tasks import get_task
+
+    task = data.task
+    base = DERIVED_METHODS[method].policy_of
+    saved = data.folder / "policies" / f"{base}-seed{seed}-{cfg.fingerprint(what='policy', method=base)}"
+    policy = DiffusionPolicy.load(saved) if (saved / "model.pt").is_file() else \
+        train_method(data.chunks(state_kind(base)), _train_cfg(cfg, base, seed)).policy
+    states = [initial_state(task, r, cfg.starts_seed, get_task(task)) for r in range(cfg.rollouts)]
+    t1 = time.time()
+    outcomes = evaluate_sdedit(policy, task, data.rig, states, cfg, log=log)
+    entry = {"task": task, "method": method, "seed": seed, "rollouts": cfg.rollouts,
+             "successes": int(sum(o["success"] for o in outcomes)), "outcomes": outcomes, "videos": [],
+             "train_seconds": 0.0, "eval_seconds": time.time() - t1, "final_loss": {}, "counted_fraction": {},
+             "policy_of": base, "fingerprint": cfg.fingerprint(what="policy", method=method)}
+    atomic.write_json(out_path, entry)
+    Ledger(cfg.ledger_dir).put(task, _job_key(cfg, method, seed), _without_videos(entry))
+    log(f"[{task}] {method} seed {seed}: {entry['successes']}/{cfg.rollouts} (eval {entry['eval_seconds']:.0f} s)")
     return entry
 
 

@@ -71,7 +71,7 @@ class TaskData:
 
         low = self.task_chunks("lowdim").chunks
         images, _ = stored_images(self.store, low, image_size)
-        return image_chunks_like(low.select_demos(images), images)
+        return image_chunks_like(low.select_demos(images), images, self.rig)
 
     @property
     def feasible(self) -> dict[str, bool]:

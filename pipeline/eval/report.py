@@ -12,8 +12,9 @@ import numpy as np
 from pipeline.io import atomic
 
 METHOD_LABELS = {"robot_only": "Robot only (DP)", "naive": "Naive", "filtered": "Filtered", "xdiffusion": "X-Diffusion",
-                 "demodiffusion": "DemoDiffusion", "pointpolicy": "Point Policy", "motiontracks": "Motion Tracks"}
-BASELINES = ("robot_only", "naive", "filtered", "demodiffusion", "pointpolicy", "motiontracks")
+                 "demodiffusion": "DemoDiffusion", "pointpolicy": "Point Policy", "motiontracks": "Motion Tracks",
+                 "demodiffusion_sdedit": "DemoDiffusion (SDEdit)"}
+BASELINES = ("robot_only", "naive", "filtered", "demodiffusion", "demodiffusion_sdedit", "pointpolicy", "motiontracks")
 TARGET_MARGIN = 16.0  # points above the best baseline, on average
 
 
@@ -50,7 +51,8 @@ def _methods(results: dict) -> list[str]:
         for m in t["methods"]:
             if m not in seen:
                 seen.append(m)
-    order = ["robot_only", "naive", "filtered", "demodiffusion", "pointpolicy", "motiontracks", "xdiffusion"]
+    order = ["robot_only", "naive", "filtered", "demodiffusion", "demodiffusion_sdedit", "pointpolicy",
+             "motiontracks", "xdiffusion"]
     return [m for m in order if m in seen] + [m for m in seen if m not in order]
 
 
@@ -427,6 +429,14 @@ def paired_comparisons(results: dict, methods: list[str], reference: str = "xdif
     return out
 
 
+def _method_lines(methods: list[str]) -> list[str]:
+    """One line per method: what it is, and what still differs from its paper (pipeline.learning.methods)."""
+    from pipeline.learning.methods import method_descriptions
+
+    described = method_descriptions()
+    return [f"- **{METHOD_LABELS.get(m, m)}** (`{m}`): {described.get(m, 'no description')}" for m in methods]
+
+
 def _fmt(x, nd=2) -> str:
     return "n/a" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.{nd}f}"
 
@@ -474,6 +484,7 @@ def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str,
          f"{cfg.get('seeds')} training seed(s), {cfg.get('rollouts')} rollouts per task/method/seed from the wide "
          f"distribution ({cfg.get('split', 'dev')} starts); config preset `{cfg.get('preset')}` with overrides "
          f"`{cfg.get('overrides', {})}` (pipeline.config)", "",
+         "## Methods", "", *_method_lines(methods), "",
          "## 1. Success rate (%), mean [95% Wilson CI] over rollouts and seeds", "",
          "| task | " + " | ".join(METHOD_LABELS.get(m, m) for m in methods) + " |",
          "|---|" + "---|" * len(methods)]

@@ -319,7 +319,7 @@ class PolicySession:
         actions = np.asarray(policy.predict_action(np.stack(self.history), seed=seed), dtype=np.float32)
         t2 = time.perf_counter()
         self.plans = replan + 1
-        poses = [action_to_pose(np.asarray(a, dtype=float), policy.action_columns) for a in actions]
+        poses = [action_to_pose(np.asarray(a, dtype=float), policy.action_columns, self.service.rig) for a in actions]
         return {"actions": actions, "action_columns": list(policy.action_columns),
                 "tcp_targets": np.stack([T for T, _ in poses]),
                 "gripper_closed": np.array([c for _, c in poses], dtype=bool),
