@@ -130,9 +130,9 @@ def test_reduced_resolution_rig_and_renderer(setup):
     # A base-frame point lands on the same spot of the view: u' = (u + 0.5) / 2 - 0.5.
     p = np.array([[0.5, 0.05, 0.1]])
     assert np.allclose((cam.project(p) + 0.5) / 2 - 0.5, cam2.project(p), atol=1e-9)
-    r = make_renderer(world, RolloutConfig(render_scale=0.5, render_samples=0))
+    r = make_renderer(world, RolloutConfig(render_scale=0.5, render_samples=2))
     try:
-        assert r.rgb("cam0").shape == (240, 320, 3) and r.samples == 0
-        assert world.model.vis.quality.offsamples == 4 and world.model.vis.global_.offwidth == 640
+        assert r.rgb("cam0").shape == (240, 320, 3) and r.samples == 2
+        assert world.model.vis.quality.offsamples == 0 and world.model.vis.global_.offwidth == 640
     finally:
         r.close()

@@ -31,7 +31,7 @@ from pipeline.learning import ChunkSet, annotate_kstar, train_classifier
 from pipeline.learning.kstar import KStarResult
 from pipeline.learning.methods import DERIVED_METHODS, METHOD_TABLE, METHODS
 from pipeline.learning.training import train_method
-from pipeline.eval.bench_data import TaskData, per_demo_version, prepare_task_data
+from pipeline.eval.bench_data import SIM_VERSION, TaskData, per_demo_version, prepare_task_data
 from pipeline.eval.ledger import Ledger
 from pipeline.eval.rollout import RolloutConfig, initial_state
 
@@ -97,7 +97,7 @@ class BenchConfig:
 
             return config_hash(self.fingerprint(what="policy", method=DERIVED_METHODS[method].policy_of), method,
                                S_STAR_FRACTION, per_demo_version(run))
-        data = [self.robot_demos, self.human_demos, self.data_seed, per_demo_version(run),
+        data = [self.robot_demos, self.human_demos, self.data_seed, SIM_VERSION, per_demo_version(run),
                 stage_version("training_chunks", run)]
         if what == "data":
             return config_hash(data)

@@ -33,7 +33,7 @@ from pipeline.learning.dataset import (FEASIBILITY_ASSET, OBJECT_STATE_ASSET, TR
                                        TaskChunks, observations_asset, stored_images, task_chunks_from_store)
 
 CALIBRATION_SESSION = "calib_000"
-SIM_VERSION = 3  # 3: pan and mug handles got colours of their own (object orientation); bump when the simulator's demos change (the generated cache is then rebuilt)
+SIM_VERSION = 4  # 4: no MSAA in the rendered videos; 3: pan and mug handles got colours of their own (object orientation); bump when the simulator's demos change (the generated cache is then rebuilt)
 PER_DEMO_STAGES = ("keypoints_2d", "keypoints_3d", "retargeted_trajectory", "feasibility_replay", "robot_trajectory",
                    "object_state", "demo_verdict")
 

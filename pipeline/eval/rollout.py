@@ -57,7 +57,7 @@ class RolloutConfig:
     lift_m: float = 0.03
     image_size: int = 48  # masked-image side (pixels), as in the training table
     # Renderers made by `make_renderer` (batched rollouts): image scale against the cameras' own
-    # 640x480, and MSAA samples (None: the model's 4, as the demo videos were rendered).
+    # 640x480, and MSAA samples (None: the model's, pipeline.sim.scene.RENDER_SAMPLES, as the demo videos were rendered).
     render_scale: float = 1.0
     render_samples: Optional[int] = None
     # The segmenter's chroma restoration (undoes MP4 4:2:0 colour bleed in the demo videos);

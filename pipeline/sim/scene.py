@@ -32,6 +32,9 @@ if TYPE_CHECKING:
 KNOWN_HARMLESS_MUJOCO_WARNINGS = ("Attaching a spec with an empty prefix",)
 
 
+RENDER_SAMPLES = 0  # MSAA samples of the offscreen buffer (demo videos and rollouts alike)
+
+
 def _mujoco_warning(message: str) -> None:
     if any(text in message for text in KNOWN_HARMLESS_MUJOCO_WARNINGS):
         return
@@ -150,7 +153,9 @@ def build_spec(task: "Task | None", cameras: tuple[CameraSpec, ...] = DEFAULT_CA
     spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_FILTERPARENT
     spec.visual.global_.offwidth = 640
     spec.visual.global_.offheight = 480
-    spec.visual.quality.offsamples = 4
+    # No MSAA: with llvmpipe 4x MSAA was most of a frame's cost (generation 1.56x faster without it) and the
+    # segmentation is no worse without it (pan_on_plate IoU 0.967/0.959 -> 0.979/0.975, docs/perception.md).
+    spec.visual.quality.offsamples = RENDER_SAMPLES
     spec.visual.headlight.ambient = [0.4, 0.4, 0.4]
     spec.visual.headlight.diffuse = [0.35, 0.35, 0.35]
     spec.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, pos=[0, 0, -0.75], size=[3, 3, 0.1],
