@@ -9,8 +9,8 @@ import pytest
 from pipeline.geometry.retarget import panda_fk, unified_table
 from pipeline.geometry.rig import Rig
 from pipeline.geometry.synthetic_rig import hand_track, hand_keypoints, two_camera_rig
-from pipeline.interop.rerun_view import (DemoView, RolloutStep, entity_paths, write_demo_recording,
-                                         write_rollout_recording)
+from pipeline.interop.rerun_view import DemoView, RolloutStep, entity_paths, write_demo_recording
+from pipeline.interop.rerun_view import write_rollout_recording
 from pipeline.perception.segmentation import Segmentation
 
 pytest.importorskip("rerun")
@@ -70,12 +70,139 @@ def test_demo_recording_has_every_layer(tmp_path):
 
 def test_rollout_recording(tmp_path):
     rig = Rig("calib_000", two_camera_rig())
-    steps = [RolloutStep(np.array([0.5, 0.0, 0.3 - 0.01 * t]), np.array([0.0, 1.0, 0.0, 0.0]), 0.08,
-                         np.tile([0.5, 0.0, 0.2, 0.0, 0.0, 0.0, float(t > 3)], (4, 1)),
-                         {"cam0": np.zeros((240, 320, 3), np.uint8)}) for t in range(6)]
+    steps = [RolloutStep(t, np.array([0.5, 0.0, 0.3 - 0.01 * t]), np.array([0.0, 1.0, 0.0, 0.0]), 0.08,
+                         target_pos=np.array([0.5, 0.0, 0.29 - 0.01 * t]), gripper_closed=t > 3,
+                         plan=np.tile([0.5, 0.0, 0.2], (4, 1)) if t % 3 == 0 else None,
+                         plan_closed=np.array([False, False, True, True]) if t % 3 == 0 else None,
+                         images={"cam0": np.zeros((240, 320, 3), np.uint8)},
+                         objects={"plate": np.array([0.5, 0.1, 0.02])},
+                         objects_true={"plate": np.array([0.51, 0.1, 0.01])}) for t in range(6)]
     out = tmp_path / "rollout.rrd"
-    counts = write_rollout_recording(steps, out, fps=10, rig=rig, success=True)
-    assert counts == {"steps": 6, "images": 6}
+    counts = log_counts = write_rollout_recording(steps, out, fps=10, rig=rig, objects=("plate",), outcome="success")
+    assert log_counts == {"steps": 6, "images": 6, "plans": 2, "objects": 6}, counts
     paths = entity_paths(out)
-    assert "frame" in paths["/world/action"] and "frame" in paths["/world/cameras/cam0/image"]
-    assert "frame" in paths["/plots/action/6"]
+    for entity in ("world/plan", "world/plan/points", "world/tcp", "world/target", "world/objects",
+                   "world/objects_true", "world/cameras/cam0/image", "plots/gripper/width", "plots/object_error_m"):
+        assert "frame" in paths[f"/rollout/{entity}"], entity
+    assert "/rollout/world/tcp_path" in paths and "/rollout/outcome" in paths
+
+
+# --- `xdiff view --rollout`: a stored policy rolled out in the simulator ----------------------------------
+
+ROLLOUT_TASK = "push_plate"
+
+
+@pytest.fixture(scope="module")
+def tiny_policy(tmp_path_factory):
+    """A 2-step robot-only policy saved as an artifact (what `DiffusionPolicy.load(dir)` reads)."""
+    from pipeline.eval.observe import robot_q
+    from pipeline.learning import TrainConfig, UNetConfig, build_chunks, train_policy
+    from pipeline.learning.learning_config import OptimConfig
+    from pipeline.schema import Q_COLUMNS
+    from pipeline.sim.robot_model import HOME_Q
+    from pipeline.sim.scene import SimWorld
+    from pipeline.sim.tasks import get_task
+
+    folder = tmp_path_factory.mktemp("rollout_view") / "policy"
+    world = SimWorld(get_task(ROLLOUT_TASK))
+    world.reset(HOME_Q, 0.08)
+    q0 = robot_q(world.tcp_pose(), False)
+    rows = []
+    for d in range(2):
+        for f in range(20):
+            row = {"demo": f"{ROLLOUT_TASK}-robot-{d:04d}", "embodiment": "robot", "task": ROLLOUT_TASK, "frame": f,
+                   **dict(zip(Q_COLUMNS, q0 + np.array([0.005 * f, 0.002 * d, -0.002 * f, 0, 0, 0, float(f > 10)])))}
+            for o in world.task.objects:
+                row.update({f"obj_{o}_x": 0.5 + 0.01 * f, f"obj_{o}_y": 0.0, f"obj_{o}_z": 0.02})
+            rows.append(row)
+    cfg = TrainConfig(method="robot_only", num_steps=2, batch_size=8, progress=False,
+                      unet=UNetConfig(down_dims=[16, 32]), optim=OptimConfig(warmup_steps=1))
+    train_policy(build_chunks(pd.DataFrame(rows)), cfg).policy.save(folder)
+    return folder
+
+
+def test_recorded_rollout_is_the_rollout(tiny_policy):
+    """The viewer's frame-by-frame driver gives run_rollout's outcome, plans and final pose."""
+    from pipeline.eval.rollout import RolloutConfig, action_to_pose, initial_state, run_rollout
+    from pipeline.interop.rerun_view import record_rollout
+    from pipeline.learning.policy import DiffusionPolicy
+    from pipeline.sim.generate import rig_truth
+    from pipeline.geometry.rig import rig_from_json
+    from pipeline.sim.render import CameraRenderer
+    from pipeline.sim.robot_model import HOME_Q
+    from pipeline.sim.scene import SimWorld
+    from pipeline.sim.tasks import get_task
+
+    class Recording:
+        def __init__(self, policy):
+            self.policy, self.actions = policy, []
+
+        def __getattr__(self, name):
+            return getattr(self.policy, name)
+
+        def predict_action(self, obs, **kwargs):
+            self.actions.append(self.policy.predict_action(obs, **kwargs))
+            return self.actions[-1]
+
+    world = SimWorld(get_task(ROLLOUT_TASK))
+    world.reset(HOME_Q, 0.08)
+    rig = rig_from_json(rig_truth(world, "calib_000"))
+    renderer = CameraRenderer(world)
+    try:
+        state, cfg = initial_state(ROLLOUT_TASK, 1, 7), RolloutConfig(timeout_factor=0.2)
+        local = Recording(DiffusionPolicy.load(tiny_policy))
+        expected = run_rollout(local, world, renderer, rig, state, rollout=1, seed=3, cfg=cfg)
+        tcp_expected = world.tcp_pose().copy()
+        got = record_rollout(DiffusionPolicy.load(tiny_policy), world, renderer, rig, state, rollout=1, seed=3,
+                             cfg=cfg, every_frame=True)
+    finally:
+        renderer.close()
+    assert got.result.to_dict() == expected.to_dict()
+    assert np.array_equal(world.tcp_pose(), tcp_expected)
+    assert [s.frame for s in got.steps] == list(range(expected.frames + 1))
+    planned = [s for s in got.steps if s.plan is not None]
+    assert len(planned) == len(local.actions) >= 2
+    for step, actions in zip(planned, local.actions):
+        want = np.array([action_to_pose(np.asarray(a, float), local.action_columns)[0][:3, 3] for a in actions])
+        assert np.array_equal(step.plan, want) and step.observed and set(step.images) == {"cam0", "cam1"}
+    assert all(s.images for s in got.steps[1:])  # every frame rendered for the viewer
+    assert set(got.steps[-1].objects_true) == set(world.task.objects)
+    assert np.array_equal(got.steps[-1].tcp_pos, tcp_expected[:3, 3])  # the executed path is the measured TCP
+
+
+def test_view_rollout_command_writes_the_rollouts(tiny_policy, tmp_path):
+    from click.testing import CliRunner
+    import cv2
+
+    from pipeline.cli.interop_commands import view_command
+
+    out, png = tmp_path / "rollouts.rrd", tmp_path / "rollouts.png"
+    result = CliRunner().invoke(view_command, ["--rollout", str(tiny_policy), "--starts", "2", "--first-start", "3",
+                                               "--timeout-factor", "0.2", "--out", str(out), "--png", str(png)])
+    assert result.exit_code == 0, result.output
+    assert "start 3:" in result.output and "start 4:" in result.output and "successes" in result.output
+    paths = entity_paths(out)
+    assert "/summary" in paths
+    for start in ("start_003", "start_004"):
+        p = f"/rollouts/{start}"
+        assert f"{p}/outcome" in paths and f"{p}/world/tcp_path" in paths
+        assert f"{p}/world/cameras/cam0" in paths and f"{p}/world/cameras/cam1" in paths  # pinholes (static)
+        for entity in ("world/cameras/cam0/image", "world/cameras/cam1/image", "world/plan", "world/plan/points",
+                       "world/tcp", "world/target", "world/objects_true", "plots/gripper/width"):
+            assert {"frame", "time"} <= paths[f"{p}/{entity}"], entity
+    picture = cv2.imread(str(png))
+    assert picture is not None and picture.shape[0] > 200 and picture.shape[1] > 800
+
+
+def test_view_rollout_command_bad_input(tiny_policy, tmp_path):
+    from click.testing import CliRunner
+
+    from pipeline.cli.interop_commands import view_command
+
+    missing = CliRunner().invoke(view_command, ["--rollout", str(tmp_path / "nope"), "--out", str(tmp_path / "x.rrd")])
+    assert missing.exit_code != 0 and "nope" in missing.output and "Traceback" not in missing.output
+    both = CliRunner().invoke(view_command, ["some-demo", "--rollout", str(tiny_policy)])
+    assert both.exit_code == 2 and "either DEMO or --rollout" in both.output
+    task = CliRunner().invoke(view_command, ["--rollout", str(tiny_policy), "--task", "fly_away",
+                                             "--out", str(tmp_path / "y.rrd")])
+    assert task.exit_code != 0 and "fly_away" in task.output and not (tmp_path / "y.rrd").exists()

@@ -94,28 +94,85 @@ def import_lerobot_command(dataset: Path, out: Path, calibration, task, joints, 
 
 
 @click.command("view")
-@click.argument("demo")
+@click.argument("demo", required=False)
 @click.option("--raw", type=click.Path(file_okay=False, path_type=Path),
               default=lambda: _default("XDIFF_RAW_ROOT", "data/raw"), show_default="data/raw")
 @click.option("--outputs", type=click.Path(file_okay=False, path_type=Path),
               default=lambda: _default("XDIFF_OUTPUTS_ROOT", "data/outputs"), show_default="data/outputs")
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Recording to write (default: DEMO.rrd); open it with `rerun FILE`.")
+              help="Recording to write (default: DEMO.rrd, or rollout-<task>.rrd); open it with `rerun FILE`.")
 @click.option("--no-masks", is_flag=True, help="Skip segmentation (masks and recomputed object points).")
 @click.option("--spawn", is_flag=True, help="Also open the Rerun viewer on the file.")
-def view_command(demo: str, raw: Path, outputs: Path, out: Path | None, no_masks: bool, spawn: bool) -> None:
-    """Write a Rerun recording of DEMO: cameras, keypoints, 3D hand, TCP path, gripper, objects, k*."""
-    from pipeline.interop.rerun_view import demo_view_from_raw, write_demo_recording
+@click.option("--rollout", "policy_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Instead of a demo: roll out this stored policy (a DiffusionPolicy folder) in simulation.")
+@click.option("--task", default=None, help="--rollout: the task (default: from the policy's state columns).")
+@click.option("--starts", default=3, show_default=True, type=click.IntRange(1, 100),
+              help="--rollout: how many seeded starts (the bench's starts 0..N-1).")
+@click.option("--first-start", default=0, show_default=True, type=click.IntRange(0), help="--rollout: first start.")
+@click.option("--bench-seed", default=7, show_default=True, help="--rollout: seed of the starts (7: the dev split).")
+@click.option("--seed", default=0, show_default=True, help="--rollout: the policy's sampling seed.")
+@click.option("--rig", "rig_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="--rollout: calibrated rig JSON for perception (default: the simulator's true cameras).")
+@click.option("--timeout-factor", default=1.4, show_default=True, type=float,
+              help="--rollout: rollout length as a multiple of the task's episode time.")
+@click.option("--observed-only", is_flag=True, help="--rollout: images only of the frames the policy observed.")
+@click.option("--png", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="--rollout: also write a still picture of the recording (cameras with the plans, paths).")
+def view_command(demo: str | None, raw: Path, outputs: Path, out: Path | None, no_masks: bool, spawn: bool,
+                 policy_dir: Path | None, task: str | None, starts: int, first_start: int, bench_seed: int, seed: int,
+                 rig_path: Path | None, timeout_factor: float, observed_only: bool, png: Path | None) -> None:
+    """Write a Rerun recording of DEMO (cameras, keypoints, 3D hand, TCP path, gripper, objects, k*), or with
+    --rollout POLICY_DIR of simulated rollouts (cameras, planned chunks, executed TCP path, objects, outcome)."""
+    if (demo is None) == (policy_dir is None):
+        raise click.UsageError("give either DEMO or --rollout POLICY_DIR")
+    if policy_dir is not None:
+        out = _view_rollouts(policy_dir, out, task=task, starts=range(first_start, first_start + starts),
+                       bench_seed=bench_seed, seed=seed, rig_path=rig_path, timeout_factor=timeout_factor,
+                       every_frame=not observed_only, png=png)
+    else:
+        if png is not None:
+            raise click.UsageError("--png is for --rollout")
+        from pipeline.interop.rerun_view import demo_view_from_raw, write_demo_recording
 
-    out = out or Path(f"{demo}.rrd")
-    try:
-        view = demo_view_from_raw(raw, demo, outputs if outputs.is_dir() else None, segment=not no_masks)
-        counts = write_demo_recording(view, out)
-    except DataError as exc:
-        raise click.ClickException(str(exc)) from exc
-    click.echo(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB): " + ", ".join(f"{k}={v}" for k, v in counts.items()))
+        out = out or Path(f"{demo}.rrd")
+        try:
+            view = demo_view_from_raw(raw, demo, outputs if outputs.is_dir() else None, segment=not no_masks)
+            counts = write_demo_recording(view, out)
+        except DataError as exc:
+            raise click.ClickException(str(exc)) from exc
+        click.echo(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB): "
+                   + ", ".join(f"{k}={v}" for k, v in counts.items()))
     if spawn:
         import subprocess
         import sys
 
         subprocess.Popen([sys.executable, "-m", "rerun", str(out)])
+
+
+def _view_rollouts(policy_dir: Path, out: Path | None, *, task, starts, bench_seed, seed, rig_path, timeout_factor,
+                   every_frame, png) -> Path:
+    from pipeline.eval.rollout import FRAME_RATE
+    from pipeline.interop.rerun_view import rollout_starts, write_rollouts_recording
+
+    try:
+        rig = None
+        if rig_path is not None:
+            from pipeline.geometry.rig import load_rig
+
+            rig = load_rig(rig_path)
+        rollouts, rig, objects = rollout_starts(policy_dir, task=task, starts=list(starts), bench_seed=bench_seed,
+                                                seed=seed, rig=rig, timeout_factor=timeout_factor,
+                                                every_frame=every_frame, log=click.echo)
+        out = out or Path(f"rollout-{rollouts[0].task}.rrd")
+        counts = write_rollouts_recording(rollouts, out, fps=FRAME_RATE, rig=rig, objects=objects,
+                                          name=f"{rollouts[0].method}-{rollouts[0].task}")
+        if png is not None:
+            from pipeline.interop.rollout_picture import write_rollout_picture
+
+            write_rollout_picture(rollouts, rig, png)
+    except (DataError, FileNotFoundError) as exc:
+        raise click.ClickException(str(exc)) from None
+    wins = sum(r.result.success for r in rollouts)
+    click.echo(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB): {wins}/{len(rollouts)} successes; "
+               + ", ".join(f"{k}={v}" for k, v in counts.items()) + (f"; picture {png}" if png else ""))
+    return out

@@ -56,17 +56,6 @@ class DemoView:
     jpeg_quality: int = 85
 
 
-@dataclass
-class RolloutStep:
-    """One control step of a simulated rollout."""
-
-    tcp_pos: np.ndarray  # (3,) base frame
-    tcp_quat_wxyz: np.ndarray  # (4,)
-    gripper_width: float
-    action: np.ndarray  # (7,) commanded q (pos, rotvec, gripper) or (H, 7) the predicted chunk
-    images: Mapping[str, np.ndarray] = field(default_factory=dict)  # camera -> RGB
-
-
 def _rr():
     import rerun as rr
 
@@ -318,49 +307,274 @@ def _embodiment_of(raw: str | Path, demo: str) -> str:
 
 # --- Simulated rollouts -------------------------------------------------------------------------------
 
+@dataclass
+class RolloutStep:
+    """One frame of a simulated rollout (after the frame's action was executed; frame 0: the start)."""
+
+    frame: int
+    tcp_pos: np.ndarray  # (3,) base frame, measured
+    tcp_quat_wxyz: np.ndarray  # (4,)
+    gripper_width: float
+    target_pos: Optional[np.ndarray] = None  # (3,) the TCP target commanded for this frame
+    gripper_closed: Optional[bool] = None  # the gripper command for this frame
+    plan: Optional[np.ndarray] = None  # (H, 3) TCP positions of the chunk planned at this frame (re-plans only)
+    plan_closed: Optional[np.ndarray] = None  # (H,) gripper commands of that chunk
+    images: Mapping[str, np.ndarray] = field(default_factory=dict)  # camera -> RGB
+    objects: Mapping[str, np.ndarray] = field(default_factory=dict)  # perceived object points (hold-last), (3,)
+    objects_true: Mapping[str, np.ndarray] = field(default_factory=dict)  # simulator truth (body origins), (3,)
+    observed: bool = False  # the policy observed this frame
+
+
+@dataclass
+class RecordedRollout:
+    """A rollout's per-frame record and its outcome (`pipeline.eval.rollout.RolloutResult`)."""
+
+    start: int
+    steps: list[RolloutStep]
+    result: object
+    task: str
+    method: str
+
+    @property
+    def outcome(self) -> str:
+        return "success" if self.result.success else f"failed: {self.result.failure_mode}"
+
+
+def record_rollout(policy, world, renderer, rig, state: dict, *, rollout: int = 0, seed: int = 0,
+                   state_kind: str = "lowdim", cfg=None, every_frame: bool = True) -> RecordedRollout:
+    """`run_rollout`, frame by frame, keeping what the viewer shows.
+
+    It steps the rollout's own per-episode state machine (`pipeline.eval.rollout._Episode`) in the
+    order `run_rollout` does and passes the policy the same frames and noise seeds, so the outcome
+    is the same (tested). every_frame: also render the frames the policy does not observe (images
+    only; rendering does not touch the physics).
+    """
+    from pipeline.eval.observe import quat_wxyz
+    from pipeline.eval.rollout import PolicyObserver, RolloutConfig, _Episode, action_to_pose
+
+    cfg = cfg or RolloutConfig()
+    observer = PolicyObserver(policy, world, renderer, rig, cfg, state_kind)
+    ep = _Episode(policy, world, observer, state, rollout=rollout, seed=seed, cfg=cfg, record=False)
+    task = world.task
+    steps: list[RolloutStep] = []
+
+    def snapshot(frames: Mapping[str, np.ndarray], observed: bool) -> RolloutStep:
+        tcp = world.tcp_pose()
+        step = RolloutStep(frame=ep.frame, tcp_pos=tcp[:3, 3].copy(), tcp_quat_wxyz=np.asarray(quat_wxyz(tcp[:3, :3])),
+                           gripper_width=float(world.gripper_width()), target_pos=ep.target[:3, 3].copy(),
+                           gripper_closed=bool(ep.gripper_closed), images=dict(frames),
+                           objects={k: v.copy() for k, v in observer.perceiver.last.items()},
+                           objects_true={o: T[:3, 3].copy() for o, T in task.object_poses(world).items()},
+                           observed=observed)
+        steps.append(step)
+        return step
+
+    snapshot({}, False)  # frame 0 is a re-plan frame: its images come with the plan
+    while not ep.done:
+        frames = observer.render()
+        ep.add_observation(frames)
+        actions = policy.predict_action(ep.observation_history(), seed=ep.next_noise_seed())
+        ep.set_plan(actions)
+        poses = [action_to_pose(np.asarray(a, dtype=float), policy.action_columns) for a in actions]
+        step = steps[-1]  # the frame the plan starts from
+        step.images, step.observed = dict(frames), True
+        step.objects = {k: v.copy() for k, v in observer.perceiver.last.items()}
+        step.plan = np.array([T[:3, 3] for T, _ in poses], float)
+        step.plan_closed = np.array([c for _, c in poses], bool)
+        while not ep.chunk_over:
+            if ep.step():
+                frames = observer.render()
+                ep.add_observation(frames)
+                snapshot(frames, True)
+            else:
+                snapshot(observer.render() if every_frame else {}, False)
+        ep.end_chunk()
+    return RecordedRollout(start=int(rollout), steps=steps, result=ep.result(), task=task.name,
+                           method=str(getattr(getattr(policy, "cfg", None), "method", "policy")))
+
+
+def rollout_prefix(start: int) -> str:
+    return f"rollouts/start_{int(start):03d}"
+
+
 def log_rollout(rec, steps: Sequence[RolloutStep], *, fps: float, rig: Optional[Rig] = None,
-                name: str = "rollout", success: Optional[bool] = None) -> dict[str, int]:
-    """Log a rollout: TCP pose per step, the commanded action (point or predicted chunk), images."""
+                prefix: str = "rollout", objects: Sequence[str] = (), outcome: Optional[str] = None,
+                title: str = "rollout") -> dict[str, int]:
+    """Log one rollout under `prefix`: cameras, the measured TCP and its path, the commanded target,
+    each planned chunk, perceived and true object points, gripper plots and the outcome."""
     rr = _rr()
-    counts = {"steps": 0, "images": 0}
-    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    text = f"{name}: {len(steps)} steps at {fps:g} Hz" + ("" if success is None else f", success={success}")
-    rec.log("info", rr.TextDocument(text), static=True)
+    counts = {"steps": 0, "images": 0, "plans": 0, "objects": 0}
+    world = f"{prefix}/world"
+    rec.log(world, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    text = f"{title}: {len(steps)} frames at {fps:g} Hz" + ("" if outcome is None else f"; {outcome}")
+    rec.log(f"{prefix}/outcome", rr.TextDocument(text), static=True)
     if rig is not None:
         cams = sorted({c for s in steps for c in s.images}) or None
-        log_rig(rec, rig, cams)
+        for name in cams or list(rig.cameras):
+            cam = rig.cameras[name]
+            rec.log(f"{world}/cameras/{name}", rr.Transform3D(translation=cam.center_base, mat3x3=cam.R.T),
+                    rr.Pinhole(image_from_camera=cam.K, resolution=[cam.width, cam.height],
+                               camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.1), static=True)
     path = np.array([s.tcp_pos for s in steps], float).reshape(-1, 3)
     if len(path) > 1:
-        rec.log("world/tcp_path", rr.LineStrips3D([path], radii=0.002, colors=[(90, 140, 255)]), static=True)
-    for t, step in enumerate(steps):
-        _set_time(rec, t, fps)
-        action = np.atleast_2d(np.asarray(step.action, float))
-        _log_tcp(rec, "world/tcp", np.asarray(step.tcp_pos, float), np.asarray(step.tcp_quat_wxyz, float),
-                 float(step.gripper_width), float(action[0, -1]) if action.shape[1] >= 7 else None)
-        if action.shape[1] >= 3:
-            rec.log("world/action", rr.LineStrips3D([action[:, :3]], radii=0.003, colors=[(255, 140, 0)])
-                    if len(action) > 1 else rr.Points3D(action[:, :3], radii=0.008, colors=[(255, 140, 0)]))
-        for d, value in enumerate(action[0]):
-            rec.log(f"plots/action/{d}", rr.Scalars(float(value)))
+        rec.log(f"{world}/tcp_path", rr.LineStrips3D([path], radii=0.002, colors=[(90, 140, 255)]), static=True)
+    rec.log(f"{prefix}/plots/gripper/width", rr.SeriesLines(names="width (m)"), static=True)
+    rec.log(f"{prefix}/plots/gripper/command", rr.SeriesLines(names="closed command"), static=True)
+    rec.log(f"{prefix}/plots/object_error_m", rr.SeriesLines(names="perceived - true (m)"), static=True)
+    class_of = {n: i for i, n in enumerate(objects, start=1)}
+    for step in steps:
+        _set_time(rec, step.frame, fps)
+        _log_tcp(rec, f"{world}/tcp", np.asarray(step.tcp_pos, float), np.asarray(step.tcp_quat_wxyz, float),
+                 float(step.gripper_width), None if step.gripper_closed is None else float(step.gripper_closed))
+        rec.log(f"{prefix}/plots/gripper/width", rr.Scalars(float(step.gripper_width)))
+        if step.gripper_closed is not None:
+            rec.log(f"{prefix}/plots/gripper/command", rr.Scalars(float(step.gripper_closed)))
+        if step.target_pos is not None:
+            rec.log(f"{world}/target", rr.Points3D([step.target_pos], radii=0.006, colors=[(255, 140, 0)]))
+        if step.plan is not None and len(step.plan):
+            closed = np.asarray(step.plan_closed if step.plan_closed is not None else np.zeros(len(step.plan)), bool)
+            colors = np.where(closed[:, None], [[230, 60, 60]], [[60, 200, 90]]).astype(np.uint8)
+            rec.log(f"{world}/plan", rr.LineStrips3D([step.plan], radii=0.0025, colors=[(255, 140, 0)]))
+            rec.log(f"{world}/plan/points", rr.Points3D(step.plan, radii=0.005, colors=colors))
+            counts["plans"] += 1
+        names = [n for n, p in step.objects.items() if np.isfinite(p).all()]
+        if names:
+            rec.log(f"{world}/objects", rr.Points3D(np.array([step.objects[n] for n in names]), labels=names,
+                                                    class_ids=[class_of.get(n.split("_")[0], 0) for n in names],
+                                                    radii=0.012))
+            counts["objects"] += 1
+        if step.objects_true:
+            true_names = list(step.objects_true)
+            rec.log(f"{world}/objects_true", rr.Points3D(np.array([step.objects_true[n] for n in true_names]),
+                                                         labels=[f"{n} (true)" for n in true_names], radii=0.006,
+                                                         colors=[(255, 255, 255)]))
+            errors = [np.linalg.norm(step.objects[n] - step.objects_true[n]) for n in true_names
+                      if n in step.objects and np.isfinite(step.objects[n]).all()]
+            if errors:
+                rec.log(f"{prefix}/plots/object_error_m", rr.Scalars(float(np.mean(errors))))
         for cam, rgb in step.images.items():
-            rec.log(f"world/cameras/{cam}/image", rr.Image(rgb).compress(jpeg_quality=85))
+            rec.log(f"{world}/cameras/{cam}/image", rr.Image(rgb).compress(jpeg_quality=85))
             counts["images"] += 1
         counts["steps"] += 1
     return counts
 
 
-def write_rollout_recording(steps: Sequence[RolloutStep], out: str | Path, *, fps: float,
-                            rig: Optional[Rig] = None, name: str = "rollout",
-                            success: Optional[bool] = None) -> dict[str, int]:
+def write_rollout_recording(steps: Sequence[RolloutStep], out: str | Path, *, fps: float, rig: Optional[Rig] = None,
+                            objects: Sequence[str] = (), outcome: Optional[str] = None,
+                            prefix: str = "rollout") -> dict[str, int]:
+    """One rollout's steps as an .rrd file (atomically), under `prefix`."""
     from pipeline.io import atomic
 
-    rec = new_recording(name)
+    rec = new_recording(prefix)
     with atomic.atomic_path(Path(out)) as tmp:
         rec.save(str(tmp))
-        counts = log_rollout(rec, steps, fps=fps, rig=rig, name=name, success=success)
+        rec.log("/", _annotations(tuple(objects)), static=True)
+        counts = log_rollout(rec, steps, fps=fps, rig=rig, prefix=prefix, objects=objects, outcome=outcome)
         rec.flush()
         rec.disconnect()
     return counts
+
+
+def _rollout_blueprint(rollouts: Sequence[RecordedRollout], cameras: Sequence[str]):
+    """One tab per start: the 3D scene, the cameras, the plots and the outcome."""
+    import rerun.blueprint as rrb
+
+    tabs = []
+    for r in rollouts:
+        p = rollout_prefix(r.start)
+        tabs.append(rrb.Horizontal(
+            rrb.Spatial3DView(origin=f"{p}/world", name="scene"),
+            rrb.Vertical(*[rrb.Spatial2DView(origin=f"{p}/world/cameras/{c}/image", name=c) for c in cameras],
+                         rrb.TimeSeriesView(origin=f"{p}/plots", name="gripper / objects"),
+                         rrb.TextDocumentView(origin=f"{p}/outcome", name="outcome")),
+            column_shares=[3, 2], name=f"start {r.start}: {r.outcome}"))
+    return rrb.Blueprint(rrb.Tabs(*tabs), collapse_panels=True)
+
+
+def rollout_summary_markdown(rollouts: Sequence[RecordedRollout]) -> str:
+    lines = ["| start | outcome | frames | re-plans | collision | joint-limit steps |", "|---|---|---|---|---|---|"]
+    for r in rollouts:
+        res = r.result
+        plans = sum(s.plan is not None for s in r.steps)
+        lines.append(f"| {r.start} | {r.outcome} | {res.frames} | {plans} | {res.collision} | {res.joint_limit_steps} |")
+    return "\n".join(lines)
+
+
+def write_rollouts_recording(rollouts: Sequence[RecordedRollout], out: str | Path, *, fps: float,
+                             rig: Optional[Rig] = None, objects: Sequence[str] = (),
+                             name: str = "rollouts") -> dict[str, int]:
+    """Write the rollouts (one entity subtree and one blueprint tab per start) as an .rrd file, atomically."""
+    from pipeline.io import atomic
+
+    rr = _rr()
+    rec = new_recording(name)
+    cameras = sorted({c for r in rollouts for s in r.steps for c in s.images})
+    totals: dict[str, int] = {}
+    with atomic.atomic_path(Path(out)) as tmp:
+        rec.save(str(tmp), default_blueprint=_rollout_blueprint(rollouts, cameras))
+        rec.log("/", _annotations(tuple(objects)), static=True)
+        first = rollouts[0] if rollouts else None
+        title = f"{first.method} policy on {first.task}" if first else name
+        rec.log("summary", rr.TextDocument(f"# {title}\n\n" + rollout_summary_markdown(rollouts),
+                                           media_type=rr.MediaType.MARKDOWN), static=True)
+        for r in rollouts:
+            counts = log_rollout(rec, r.steps, fps=fps, rig=rig, prefix=rollout_prefix(r.start), objects=objects,
+                                 outcome=r.outcome, title=f"{r.method} on {r.task}, start {r.start}")
+            for k, v in counts.items():
+                totals[k] = totals.get(k, 0) + v
+        rec.flush()
+        rec.disconnect()
+    return totals
+
+
+def rollout_starts(policy_dir: str | Path, *, task: Optional[str] = None, starts: Sequence[int] = (0,),
+                   bench_seed: int = 7, seed: int = 0, rig: Optional[Rig] = None, timeout_factor: float = 1.4,
+                   every_frame: bool = True, log: Callable[[str], None] = lambda _: None
+                   ) -> tuple[list[RecordedRollout], Rig, tuple[str, ...]]:
+    """Load a stored policy and roll it out from the bench's seeded starts (`initial_state(task, r, bench_seed)`).
+
+    rig: the cameras the policy's perception uses (default: the simulator's true rig). Returns the
+    recorded rollouts, the rig and the task's objects."""
+    from pipeline.eval.rollout import RolloutConfig, initial_state
+    from pipeline.geometry.rig import rig_from_json
+    from pipeline.learning.methods import METHOD_TABLE
+    from pipeline.learning.policy import DiffusionPolicy
+    from pipeline.serve.server import infer_task
+    from pipeline.sim.generate import rig_truth
+    from pipeline.sim.render import CameraRenderer
+    from pipeline.sim.robot_model import HOME_Q
+    from pipeline.sim.scene import SimWorld
+    from pipeline.sim.tasks import TASK_NAMES, get_task
+
+    policy = DiffusionPolicy.load(policy_dir)
+    task = task or infer_task(policy)
+    if task not in TASK_NAMES:
+        raise DataError(f"unknown task {task!r} (known: {', '.join(TASK_NAMES)})", path=policy_dir, field="task")
+    method = policy.cfg.method
+    if method not in METHOD_TABLE:
+        raise DataError(f"unknown method {method!r}", path=policy_dir, field="train.method")
+    kind = METHOD_TABLE[method].state_kind
+    world = SimWorld(get_task(task))
+    if rig is None:
+        world.reset(HOME_Q, 0.08)
+        rig = rig_from_json(rig_truth(world, "sim_truth"))
+    missing = [c.name for c in world.cameras if c.name not in rig.cameras]
+    if missing:
+        raise DataError(f"the rig has no camera {', '.join(missing)}", field="cameras")
+    image_size = int(policy.obs_shape[-1]) if kind == "image" else RolloutConfig.image_size
+    cfg = RolloutConfig(timeout_factor=float(timeout_factor), image_size=image_size)
+    renderer = CameraRenderer(world)
+    out = []
+    try:
+        for r in starts:
+            state = initial_state(task, int(r), int(bench_seed), world.task)
+            rec = record_rollout(policy, world, renderer, rig, state, rollout=int(r), seed=int(seed), state_kind=kind,
+                                 cfg=cfg, every_frame=every_frame)
+            log(f"start {r}: {rec.outcome} after {rec.result.frames} frames")
+            out.append(rec)
+    finally:
+        renderer.close()
+    return out, rig, tuple(world.task.objects)
 
 
 def entity_paths(rrd: str | Path) -> dict[str, set[str]]:
