@@ -42,10 +42,27 @@ def data_errors_as_failures() -> Iterator[None]:
         raise dg.Failure(description=str(exc), metadata=meta, allow_retries=False) from None
 
 
-def check_spec(stage: str, name: str, description: str, blocking: bool = False) -> dg.AssetCheckSpec:
+def _partitions_of(stage: str):
+    """The partition set of a checked asset (the same object its @asset names), so each check result is stored
+    for its partition and the UI's Checks tab shows every demo's latest result."""
+    from assets_defs import partitions as p
+
+    table = {"camera_rig": p.calibration_sessions, "keypoints_2d": p.human_demos,
+             "retargeted_trajectory": p.human_demos, "object_state": p.human_demos, "robot_trajectory": p.robot_demos,
+             "robot_object_state": p.robot_demos, "training_chunks": p.tasks, "embodiment_classifier": p.tasks,
+             "kstar_annotations": p.tasks}
+    return table.get(stage)
+
+
+def check_spec(stage: str, name: str, description: str, blocking: bool = False,
+               partitions_def: dg.PartitionsDefinition | None = None) -> dg.AssetCheckSpec:
     """Per-demo checks do not block: a failed one is data (the demo's verdict row keeps it out of training) and
-    the run stays green. Only a bad camera rig, which would corrupt every demo of its session, blocks."""
-    return dg.AssetCheckSpec(name, asset=stage, blocking=blocking, description=description)
+    the run stays green. Only a bad camera rig, which would corrupt every demo of its session, blocks.
+    partitions_def: the asset's (default: looked up by stage name); Dagster requires the check's to equal it."""
+    with warnings.catch_warnings():  # partitioned checks are a "preview" in Dagster 1.13
+        warnings.simplefilter("ignore")
+        return dg.AssetCheckSpec(name, asset=stage, blocking=blocking, description=description,
+                                 partitions_def=partitions_def or _partitions_of(stage))
 
 
 def check_result(check: Check, partition: str | None = None) -> dg.AssetCheckResult:
