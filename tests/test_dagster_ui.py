@@ -1,0 +1,264 @@
+"""The Dagster UI in a real browser: `dagster-webserver` on a loopback port over a CI-sized instance (the main job
+with evaluation and report), driven by Playwright with the system's Chromium (no browser download).
+
+Checks: the lineage pages show every asset under its full name; an asset page renders a plot image from its
+metadata; the Checks tab shows a per-partition result; the `report` asset shows the results table. Screenshots go
+to $XDIFF_UI_ARTIFACTS or a pytest temp folder (their paths are printed; run with -s to see them).
+
+Skipped when no Chromium binary or no `playwright` package is installed (`.ci/run` installs Debian's chromium).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+import pytest  # noqa: E402
+
+sync_api = pytest.importorskip("playwright.sync_api")
+
+
+def _chromium() -> str | None:
+    """The Chromium binary itself (Debian's /usr/bin/chromium is a shell wrapper around it)."""
+    for candidate in (os.environ.get("XDIFF_CHROMIUM"), "/usr/lib/chromium/chromium", shutil.which("chromium"),
+                      shutil.which("chromium-browser")):
+        if candidate and Path(candidate).is_file() and os.access(candidate, os.X_OK):
+            return candidate
+    return None
+
+
+CHROMIUM = _chromium()
+pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="no chromium binary (apt-get install chromium)")
+
+REPO = Path(__file__).resolve().parent.parent
+LOCATION = "assets_defs.definitions"
+TINY = {"classifier.num_steps": 40, "policy.num_steps": 2, "policy.optim.warmup_steps": 1,
+        "quality.min_classifier_accuracy": 0.0, "torch_threads": 1, "evaluation.timeout_factor": 0.2}
+WEB_START_TIMEOUT_S = 180
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _graphql(port: int, query: str) -> dict:
+    request = urllib.request.Request(f"http://127.0.0.1:{port}/graphql", data=json.dumps({"query": query}).encode(),
+                                     headers={"Content-Type": "application/json"})
+    with urllib.request.urlopen(request, timeout=10) as reply:
+        return json.loads(reply.read())
+
+
+def _wait_until_loaded(port: int, proc: subprocess.Popen, log: Path) -> None:
+    """Until the webserver answers and its code location has loaded (or fail with the server's log)."""
+    query = "{ workspaceOrError { ... on Workspace { locationEntries { name loadStatus } } } }"
+    deadline = time.monotonic() + WEB_START_TIMEOUT_S
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            pytest.fail(f"dagster-webserver exited with {proc.returncode}:\n{log.read_text()[-3000:]}")
+        try:
+            entries = _graphql(port, query)["data"]["workspaceOrError"]["locationEntries"]
+            if entries and all(e["loadStatus"] == "LOADED" for e in entries):
+                return
+        except (OSError, KeyError, TypeError, ValueError):
+            pass
+        time.sleep(0.5)
+    pytest.fail(f"dagster-webserver not ready after {WEB_START_TIMEOUT_S} s:\n{log.read_text()[-3000:]}")
+
+
+@pytest.fixture(scope="module")
+def instance_world(tmp_path_factory):
+    """A CI-sized main job (2 human + 2 robot demos, evaluation and report) into a temp DAGSTER_HOME
+    (`$XDIFF_UI_INSTANCE`: a folder with raw/, out/ and home/ from an earlier build instead)."""
+    from assets_defs import sample
+    from assets_defs.run import materialize_all
+
+    if os.environ.get("XDIFF_UI_INSTANCE"):  # reuse one built by an earlier run (when iterating on the UI checks)
+        return Path(os.environ["XDIFF_UI_INSTANCE"])
+    world = tmp_path_factory.mktemp("ui_world")
+    sample.write_tiny_raw(world / "raw", human=2, robot=2, seed=1)
+    summary = materialize_all(world / "raw", world / "out", world / "home", mode="in_process", preset="ci",
+                              overrides=TINY, log=lambda _: None, evaluate=True, console_log_level="CRITICAL")
+    assert not summary.failures, summary.table()
+    return world
+
+
+@pytest.fixture(scope="module")
+def webserver(instance_world, tmp_path_factory):
+    """`dagster-webserver` on 127.0.0.1:<free port>; stopped (its whole process group) at the end, even on failure."""
+    exe = Path(sys.executable).with_name("dagster-webserver")
+    if not exe.is_file():
+        pytest.skip("dagster-webserver is not installed next to this Python")
+    port = _free_port()
+    log = tmp_path_factory.mktemp("ui_server") / "webserver.log"
+    env = {**os.environ, "DAGSTER_HOME": str(instance_world / "home"), "PYTHONPATH": str(REPO),
+           "XDIFF_RAW_ROOT": str(instance_world / "raw"), "XDIFF_OUTPUTS_ROOT": str(instance_world / "out")}
+    with open(log, "wb") as out:
+        proc = subprocess.Popen([str(exe), "-m", LOCATION, "-h", "127.0.0.1", "-p", str(port)], cwd=REPO, env=env,
+                                stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        _wait_until_loaded(port, proc, log)
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGTERM)
+            try:
+                proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(timeout=10)
+
+
+@pytest.fixture(scope="module")
+def artifacts(tmp_path_factory) -> Path:
+    folder = Path(os.environ["XDIFF_UI_ARTIFACTS"]) if os.environ.get("XDIFF_UI_ARTIFACTS") else \
+        tmp_path_factory.mktemp("ui_screenshots")
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with sync_api.sync_playwright() as pw:
+        chromium = pw.chromium.launch(executable_path=CHROMIUM,
+                                      args=["--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage"])
+        try:
+            yield chromium
+        finally:
+            chromium.close()
+
+
+@pytest.fixture
+def page(browser, webserver):
+    context = browser.new_context(viewport={"width": 1920, "height": 1200}, base_url=webserver)
+    page = context.new_page()
+    page.set_default_timeout(60_000)
+    # Dagster's "Join the community" dialog opens over any page; dismiss it whenever it shows.
+    page.add_locator_handler(page.get_by_role("button", name="Skip"), lambda skip: skip.click())
+    try:
+        yield page
+    finally:
+        context.close()
+
+
+def _shot(page, artifacts: Path, name: str, target=None) -> Path:
+    path = artifacts / f"{name}.png"
+    (target or page).screenshot(path=str(path))
+    print(f"screenshot: {path}")
+    return path
+
+
+def _asset_groups() -> dict[str, list[str]]:
+    from assets_defs.definitions import defs
+
+    graph = defs.resolve_asset_graph()
+    groups: dict[str, list[str]] = {}
+    for key in graph.get_all_asset_keys():
+        groups.setdefault(graph.get(key).group_name, []).append(key.to_user_string())
+    return groups
+
+
+def _plot_row(page, *parts: str):
+    """The metadata table row of an inline plot (not its `_path` row)."""
+    rows = page.locator("tr").filter(has_text="Show Markdown").filter(has_not_text="_path")
+    for part in parts:
+        rows = rows.filter(has_text=part)
+    return rows.first
+
+
+def _image_loaded(img) -> bool:
+    return bool(img.evaluate("el => el.complete && el.naturalWidth > 50 && el.naturalHeight > 50"))
+
+
+def test_catalog_and_lineage_list_every_asset_by_its_full_name(page, artifacts):
+    groups = _asset_groups()
+    assert {"human", "robot", "training", "evaluation"} <= set(groups)
+    every = sorted(a for names in groups.values() for a in names)
+    page.set_viewport_size({"width": 1920, "height": 60 * len(every) + 600})  # the catalog draws visible rows only
+    page.goto("/assets")
+    for asset in every:
+        page.get_by_text(asset, exact=True).first.wait_for()
+    _shot(page, artifacts, "catalog")
+    page.set_viewport_size({"width": 1920, "height": 1200})
+    for group, assets in sorted(groups.items()):
+        page.goto(f"/locations/{LOCATION}/asset-groups/{group}/lineage")
+        # The graph draws the nodes in view; at 1920x1200 they are full nodes (a smaller window zooms out to
+        # name-only nodes, which cut names over ~18 characters in the middle: "retarg…_trajectory").
+        drawn = page.get_by_text(__import__("re").compile("^(" + "|".join(assets) + ")$"))
+        drawn.first.wait_for()
+        labels = [t.strip() for t in drawn.all_inner_texts()]
+        assert labels and set(labels) <= set(assets), (group, labels)
+        cut = page.get_by_text("…_").all_inner_texts()
+        assert not cut, (group, cut)
+        _shot(page, artifacts, f"lineage-{group}")
+
+
+def test_asset_page_renders_a_plot_from_its_metadata(page, artifacts):
+    page.goto("/assets/retargeted_trajectory")
+    key = page.get_by_text("plot/retargeted_trajectory/", exact=False).first
+    key.wait_for()
+    row = _plot_row(page, "plot/retargeted_trajectory/")
+    row.get_by_text("Show Markdown").click()
+    dialog = page.get_by_role("dialog")
+    img = dialog.locator("img[src^='data:image/png']").first
+    img.wait_for()
+    page.wait_for_function("el => el.complete && el.naturalWidth > 0", arg=img.element_handle())
+    assert _image_loaded(img)
+    _shot(page, artifacts, "asset-plot")
+    page.keyboard.press("Escape")
+    # Curves are plots, not long lists: k*'s usable fraction over the diffusion steps.
+    page.goto("/assets/kstar_annotations")
+    row = _plot_row(page, "plot/kstar_annotations/", "_usable_fraction")
+    row.get_by_text("Show Markdown").click()
+    curve = page.get_by_role("dialog").locator("img[src^='data:image/png']").first
+    curve.wait_for()
+    page.wait_for_function("el => el.complete && el.naturalWidth > 0", arg=curve.element_handle())
+    assert _image_loaded(curve)
+    _shot(page, artifacts, "kstar-usable-fraction")
+
+
+def test_checks_tab_shows_a_per_partition_result(page, artifacts):
+    from assets_defs import sample
+
+    page.goto("/assets/retargeted_trajectory?view=checks")
+    page.get_by_text("trajectory_jumps").first.wait_for()
+    page.get_by_text("Latest execution").first.wait_for()
+    details = page.locator("main") if page.locator("main").count() else page.locator("body")
+    partition = page.get_by_text("Partition", exact=True).first
+    partition.wait_for()
+    # The latest result names its demo partition (not "—").
+    demos = [sample.human_id(i) for i in range(2)]
+    import re
+
+    latest = re.search(r"\nPartition\n([^\n]*)\n", details.inner_text())
+    assert latest and latest.group(1).strip() in demos, latest and latest.group(0)
+    _shot(page, artifacts, "checks-tab")
+    page.get_by_text("Execution history").first.click()
+    for demo in demos:  # every demo's evaluation is listed with its partition
+        page.get_by_text(demo).first.wait_for()
+    _shot(page, artifacts, "checks-history")
+
+
+def test_report_asset_shows_the_results_table(page, artifacts):
+    page.goto("/assets/report")
+    row = page.locator("tr", has=page.get_by_text("report", exact=True)).first
+    row.get_by_text("Show Markdown").click()
+    dialog = page.get_by_role("dialog")
+    table = dialog.locator("table").first
+    table.wait_for()
+    text = table.inner_text()
+    assert "xdiffusion" in text.lower() or "x-diffusion" in text.lower(), text[:500]
+    assert "push_plate" in dialog.inner_text()
+    _shot(page, artifacts, "report-table")
