@@ -56,13 +56,15 @@ def _png_md(path: Path) -> dg.MetadataValue:
 
 @dg.asset(deps=[dg.AssetDep("evaluation", partition_mapping=dg.AllPartitionMapping())], group_name="evaluation",
           code_version=code_version("report"), kinds={"markdown"})
-def report(context: dg.AssetExecutionContext, store: Store) -> dg.Output:
+def report(context: dg.AssetExecutionContext, store: Store, settings: Settings) -> dg.Output:
     """results.md + figures over every evaluated task; the Markdown is this asset's metadata."""
     evaluated = {t: store.get().read_json("evaluation", t) for t in sorted(context.instance.get_dynamic_partitions(
         tasks.name)) if store.get().exists("evaluation", t, ".json")}
     if not evaluated:
         raise dg.Failure(description="no task has a stored evaluation [field=evaluation]")
-    results = {"command": "dagster: materialize report", "config": {**next(iter(evaluated.values()))["config"], "seeds": 1},
+    config = {**next(iter(evaluated.values()))["config"], "seeds": 1, "preset": settings.preset,
+              "overrides": settings.overrides or {}, "split": "dev"}
+    results = {"command": "dagster: materialize report", "config": config,
                "tasks": {t: {"methods": ev["methods"], "classifier": {}, "data": {}} for t, ev in evaluated.items()}}
     with data_errors_as_failures():
         paths = write_report(results, Path(store.get().root.joinpath("artifacts", "report").path))
