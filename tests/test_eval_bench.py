@@ -197,6 +197,12 @@ def test_paired_comparisons_pair_by_start_and_find_the_best_baseline():
     assert out["best_baseline"] == "naive" and abs(out["margin_over_best"]["average_points"] - 30) < 1e-9
     lo, hi = out["margin_over_best"]["average_ci_points"]
     assert 0 < lo < 30 < hi
+    # Power: task a has 6/10 X-Diffusion-only starts, b none; n = z^2 (Var_a + Var_b) / (T^2 h^2).
+    power = out["power"]
+    assert power["baseline"] == "naive" and power["discordance"]["a"] == (0.6, 0.0)
+    var_a = 0.6 - 0.6 ** 2
+    assert power["rollouts_here"] == int(np.ceil(1.959964 ** 2 * var_a / (4 * 0.06 ** 2) - 1e-6))
+    assert power["rollouts_planned"] == int(np.ceil(1.959964 ** 2 * 5 * (0.3 - 0.09) / (25 * 0.06 ** 2) - 1e-6))
 
 
 def test_lerobot_export_asset_writes_the_trained_on_demos(smoke, tmp_path):

@@ -426,7 +426,34 @@ def paired_comparisons(results: dict, methods: list[str], reference: str = "xdif
         best = st.best_baseline(rates, baselines)
         out["best_baseline"] = best
         out["margin_over_best"] = out["per_method"].get(best)
+        out["power"] = rollout_power(results, reference, best)
     return out
+
+
+POWER_HALF_WIDTH = 0.06  # the issue's target: the average margin's 95 % CI half-width <= 6 points
+
+
+def rollout_power(results: dict, reference: str, baseline: str, tasks_planned: int = 5) -> dict:
+    """How many paired rollouts per task the average margin reference - baseline needs for a CI half-width of
+    POWER_HALF_WIDTH, from the discordance rates observed here (statistics.rollouts_for_margin); also for
+    `tasks_planned` tasks, assuming each has the mean of the observed tasks' discordance."""
+    from pipeline.eval import statistics as st
+
+    rates = {}
+    for t, task in results["tasks"].items():
+        if reference in task["methods"] and baseline in task["methods"]:
+            a, b = _outcome_matrix(task["methods"][reference]), _outcome_matrix(task["methods"][baseline])
+            n, k = min(len(a), len(b)), min(a.shape[1], b.shape[1])
+            rates[t] = st.discordance_rates(a[:n, :k].mean(1), b[:n, :k].mean(1))
+    if not rates:
+        return {}
+    mean = (float(np.mean([p for p, _ in rates.values()])), float(np.mean([q for _, q in rates.values()])))
+    if sum(mean) == 0:
+        mean = (0.5 / max(len(rates), 1), 0.0)  # no discordant start seen: a floor, not an estimate
+    return {"baseline": baseline, "half_width": POWER_HALF_WIDTH, "discordance": rates,
+            "rollouts_here": st.rollouts_for_margin(POWER_HALF_WIDTH, list(rates.values())),
+            "tasks_planned": tasks_planned,
+            "rollouts_planned": st.rollouts_for_margin(POWER_HALF_WIDTH, [mean] * tasks_planned)}
 
 
 def git_revision_of_this_checkout() -> str:
@@ -582,6 +609,15 @@ def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str,
             L += ["", f"Margin over the best baseline ({paired['best_baseline']}): {mb['average_points']:+.1f} points, "
                   f"95% CI [{mb['average_ci_points'][0]:+.1f}, {mb['average_ci_points'][1]:+.1f}] "
                   f"({'excludes' if mb['average_ci_points'][0] > 0 or mb['average_ci_points'][1] < 0 else 'includes'} 0)."]
+        pw = paired.get("power") or {}
+        if pw:
+            rates = ", ".join(f"{t}: {p:.2f} / {q:.2f}" for t, (p, q) in pw["discordance"].items())
+            L += ["", f"Rollouts for a ±{100 * pw['half_width']:.0f}-point CI of that margin "
+                  f"(`statistics.rollouts_for_margin`, normal approximation, from the discordance observed here: "
+                  f"P({paired['reference']} only) / P({pw['baseline']} only) = {rates}): {pw['rollouts_here']} per task "
+                  f"for these {len(pw['discordance'])} task(s); {pw['rollouts_planned']} per task for "
+                  f"{pw['tasks_planned']} tasks with the mean discordance. More training seeds do not replace "
+                  "rollouts: a seed effect is not reduced by more rollouts, so this is a lower bound."]
     L += ["", "## The paper's claims on this bench", "",
           "Each claim is judged on paired numbers (same starts and sampling noise): a difference in points with "
           "its paired-bootstrap 95% CI; \"holds\" needs the CI to exclude 0 in the paper's direction.", "",
