@@ -6,8 +6,9 @@ import pytest
 import torch
 
 from pipeline.eval.observe import rig_at_resolution, robot_q
-from pipeline.eval.rollout import (RolloutConfig, initial_state, make_renderer, run_rollout, run_rollouts_batched,
-                                   sample_actions_batched)
+import pipeline.eval.rollout as rollout_module
+from pipeline.eval.rollout import (RolloutConfig, initial_state, make_renderer, plan_actions, run_rollout,
+                                   run_rollouts_batched, sample_actions_batched)
 from pipeline.geometry.rig import rig_from_json
 from pipeline.learning import TrainConfig, UNetConfig, build_chunks, train_policy
 from pipeline.learning.learning_config import DiffusionConfig, OptimConfig
@@ -136,3 +137,89 @@ def test_reduced_resolution_rig_and_renderer(setup):
         assert world.model.vis.quality.offsamples == 0 and world.model.vis.global_.offwidth == 640
     finally:
         r.close()
+
+
+@pytest.fixture(scope="module")
+def real_dims_policy(setup):
+    """The bench's policy shape: U-Net 32-64-128, 10 DDIM steps, the real push_plate obs/action columns;
+    trained briefly (its actions depend on the state, not only on the noise)."""
+    cfg = TrainConfig(method="robot_only", num_steps=40, batch_size=16, progress=False,
+                      unet=UNetConfig(down_dims=[32, 64, 128]), optim=OptimConfig(warmup_steps=5, lr=1e-3),
+                      diffusion=DiffusionConfig(num_inference_steps=10))
+    return train_policy(build_chunks(setup[3]), cfg).policy
+
+
+class _Threads:
+    def __init__(self, n):
+        self.n = n
+
+    def __enter__(self):
+        self.saved = torch.get_num_threads()
+        torch.set_num_threads(self.n)
+
+    def __exit__(self, *exc):
+        torch.set_num_threads(self.saved)
+
+
+def test_policy_calls_do_not_depend_on_torch_threads(real_dims_policy):
+    """A batch-1 GEMM split over 2 threads sums in another order: every policy call of a rollout runs at 1."""
+    policy = real_dims_policy
+    rng = np.random.default_rng(3)
+    obs = rng.uniform(-1, 1, (3, 2, policy.obs_shape[0])).astype(np.float32)
+    gens = lambda: [torch.Generator().manual_seed(s) for s in (5, 6, 7)]  # noqa: E731
+    want = sample_actions_batched(policy, obs, gens())
+    with _Threads(2):
+        assert torch.get_num_threads() == 2
+        for i in range(3):
+            assert np.array_equal(plan_actions(policy, obs[i], 5 + i), want[i])
+            assert np.array_equal(sample_actions_batched(policy, obs[i:i + 1], gens()[i:i + 1])[0], want[i])
+        assert np.array_equal(sample_actions_batched(policy, obs, gens()), want)
+        assert torch.get_num_threads() == 2  # restored
+    # state-dependent: same noise, another observation, another chunk
+    assert not np.allclose(plan_actions(policy, obs[0], 5), plan_actions(policy, obs[1], 5), atol=1e-3)
+
+
+def test_batched_rollouts_equal_sequential_per_replan_real_dims(setup, real_dims_policy, monkeypatch):
+    """Per rollout and re-plan: noise seed, observation history, chunk and executed targets; then outcomes.
+    Default seeds on both drivers (rollout r is seeded r), torch at 2 threads."""
+    world, rig, _, _ = setup
+    policy = real_dims_policy
+    trace: dict[int, list] = {}
+    set_plan, step = rollout_module._Episode.set_plan, rollout_module._Episode.step
+
+    def traced_set_plan(ep, actions):
+        trace.setdefault(ep.rollout, []).append(
+            ("plan", ep.replan, ep.next_noise_seed(), ep.observation_history().copy(), np.array(actions)))
+        set_plan(ep, actions)
+
+    def traced_step(ep):
+        out = step(ep)
+        trace[ep.rollout].append(("target", ep.frame, ep.target.copy(), ep.gripper_closed))
+        return out
+
+    monkeypatch.setattr(rollout_module._Episode, "set_plan", traced_set_plan)
+    monkeypatch.setattr(rollout_module._Episode, "step", traced_step)
+    task = get_task(TASK)
+    cfg = RolloutConfig(timeout_factor=0.35, render_scale=0.5, render_samples=0, restore_chroma=False)  # 4 re-plans
+    states = [initial_state(TASK, r, 7) for r in range(3)]
+    with _Threads(2):
+        renderer = make_renderer(world, cfg)
+        try:
+            seq = [run_rollout(policy, world, renderer, rig, s, rollout=r, cfg=cfg) for r, s in enumerate(states)]
+        finally:
+            renderer.close()
+        seq_trace, trace = trace, {}
+        bat = run_rollouts_batched(policy, task, rig, states, cfg=cfg)
+    for r in range(3):
+        a, b = seq_trace[r], trace[r]
+        plans = [e for e in a if e[0] == "plan"]
+        assert len(plans) == 4 and len(a) == len(b)
+        for x, y in zip(a, b):
+            assert x[:3] == y[:3] if x[0] == "plan" else x[1] == y[1], (r, x[:2], y[:2])
+            for u, v in zip(x[2:], y[2:]):
+                assert np.array_equal(u, v), f"rollout {r}, {x[0]} {x[1]}: {np.abs(np.asarray(u) - v).max()}"
+        assert [p[2] for p in plans] == [rollout_module.noise_seed(r, k) for k in range(4)]
+        assert len({p[3].tobytes() for p in plans}) == 4  # the arm moves: every re-plan sees a new state
+    assert len({seq_trace[r][0][4].tobytes() for r in range(3)}) == 3
+    for a, b in zip(seq, bat):
+        assert a.to_dict() == b.to_dict()

@@ -19,13 +19,22 @@ Two drivers share one per-episode state machine (`_Episode`), so they execute th
 episodes of a job in lockstep, each with its own SimWorld and perception state, one renderer
 context, and one policy call per re-plan for every episode that needs one, through
 `sample_actions_batched`). Each episode keeps its own seeded noise stream; the batched sampler's
-arithmetic is batch-invariant, so both drivers give the same outcomes bit for bit (tested).
+arithmetic is batch-invariant, so both drivers give the same outcomes bit for bit (tested, at real
+U-Net dims and at more than one torch thread).
+
+Both drivers seed rollout r with r unless told otherwise (the bench's convention; `noise_seed`).
+Every policy call here runs at one intra-op torch thread (`one_torch_thread`): a multi-threaded
+GEMM of a batch-1 product splits its reduction across threads, so a B = 1 chunk at 2 threads differs
+from the same chunk at 1 thread (~2e-6, enough to change an outcome), while a batched product is
+split by sample. Other callers of the policy (the policy server, `xdiff view --rollout`) get the
+same actions through `plan_actions`.
 """
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
-from typing import Callable, Optional, Sequence
+from typing import Callable, Iterator, Optional, Sequence
 
 import numpy as np
 import pandas as pd
@@ -108,6 +117,29 @@ def initial_state(task_name: str, rollout: int, bench_seed: int, task=None, dist
 def noise_seed(seed: int, replan: int) -> int:
     """The policy's sampling seed at re-plan `replan` of the rollout seeded `seed`."""
     return int(seed) * 100003 + int(replan)
+
+
+@contextmanager
+def one_torch_thread() -> Iterator[None]:
+    """Run the block at one intra-op torch thread (restored after): policy sampling is then the
+    same computation whatever torch.get_num_threads() is (see the module docstring)."""
+    n = torch.get_num_threads()
+    if n == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
+
+
+def plan_actions(policy, history: np.ndarray, seed: int) -> np.ndarray:
+    """The n_action_steps actions for one observation history, sampled with noise seed `seed`:
+    `policy.predict_action` at one torch thread, so equal bit for bit to row i of
+    `sample_actions_batched` (the bench's path) at any torch thread count."""
+    with one_torch_thread():
+        return policy.predict_action(history, seed=seed)
 
 
 class PolicyObserver:
@@ -328,14 +360,18 @@ class _Episode:
 
 
 def run_rollout(policy, world: SimWorld, renderer: CameraRenderer, rig, state: dict, *, rollout: int = 0,
-                seed: int = 0, state_kind: str = "lowdim", cfg: RolloutConfig = RolloutConfig(),
+                seed: Optional[int] = None, state_kind: str = "lowdim", cfg: RolloutConfig = RolloutConfig(),
                 record: bool = False, observer: Optional[PolicyObserver] = None) -> RolloutResult:
-    """One closed-loop episode from `state`. Deterministic given (policy, state, seed)."""
+    """One closed-loop episode from `state`. Deterministic given (policy, state, seed).
+
+    seed: the noise seed of the rollout (default: `rollout`, as `run_rollouts_batched` and the bench
+    seed rollout r)."""
+    seed = rollout if seed is None else seed
     observer = observer or PolicyObserver(policy, world, renderer, rig, cfg, state_kind)
     ep = _Episode(policy, world, observer, state, rollout=rollout, seed=seed, cfg=cfg, record=record)
     while not ep.done:
         ep.add_observation(observer.render())
-        ep.set_plan(policy.predict_action(ep.observation_history(), seed=ep.next_noise_seed()))
+        ep.set_plan(plan_actions(policy, ep.observation_history(), ep.next_noise_seed()))
         while not ep.chunk_over:
             if ep.step():
                 ep.add_observation(observer.render())
@@ -457,8 +493,13 @@ def sample_chunks_batched(policy, obs_batch, generators: Sequence[torch.Generato
     The same DDIM loop as DiffusionPolicy.predict_chunk (its coefficients, update and stage
     choice), with each row's initial noise drawn from its own generator, the observation encoder
     run per row, and the U-Net run once per DDIM step on the whole batch under
-    BatchInvariantMatmuls.
+    BatchInvariantMatmuls, at one torch thread (`one_torch_thread`).
     """
+    with one_torch_thread():
+        return _sample_chunks_batched(policy, obs_batch, generators)
+
+
+def _sample_chunks_batched(policy, obs_batch, generators: Sequence[torch.Generator]) -> np.ndarray:
     obs_n = policy._prepare_obs(obs_batch)
     batch = obs_n.shape[0]
     if len(generators) != batch:
