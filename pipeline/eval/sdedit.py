@@ -179,7 +179,7 @@ def run_sdedit_rollout(policy, world, renderer, rig, state: dict, reference: Opt
     while not ep.done:
         ep.add_observation(observer.render())
         if reference is None:
-            plan = policy.predict_action(ep.observation_history(), seed=ep.next_noise_seed())
+            plan = plan_actions(policy, ep.observation_history(), ep.next_noise_seed())
         else:
             chunk = sdedit_chunk(policy, ep.observation_history(),
                                  reference_chunk(reference, ep.frame, policy.n_obs_steps, policy.cfg.chunk.horizon),

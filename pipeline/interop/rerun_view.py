@@ -373,7 +373,7 @@ def record_rollout(policy, world, renderer, rig, state: dict, *, rollout: int = 
     while not ep.done:
         frames = observer.render()
         ep.add_observation(frames)
-        actions = policy.predict_action(ep.observation_history(), seed=ep.next_noise_seed())
+        actions = plan_actions(policy, ep.observation_history(), ep.next_noise_seed())
         ep.set_plan(actions)
         poses = [action_to_pose(np.asarray(a, dtype=float), policy.action_columns) for a in actions]
         step = steps[-1]  # the frame the plan starts from
@@ -568,7 +568,7 @@ def rollout_starts(policy_dir: str | Path, *, task: Optional[str] = None, starts
     try:
         for r in starts:
             state = initial_state(task, int(r), int(bench_seed), world.task)
-            rec = record_rollout(policy, world, renderer, rig, state, rollout=int(r), seed=int(seed), state_kind=kind,
+            rec = record_rollout(policy, world, renderer, rig, state, rollout=int(r), seed=int(seed) + int(r), state_kind=kind,
                                  cfg=cfg, every_frame=every_frame)
             log(f"start {r}: {rec.outcome} after {rec.result.frames} frames")
             out.append(rec)

@@ -316,7 +316,9 @@ class PolicySession:
                     "timing_ms": {"perception": (t1 - t0) * 1e3, "policy": 0.0}}
         replan = self.plans if req.replan is None else req.replan
         seed = noise_seed(req.seed, replan)
-        actions = np.asarray(policy.predict_action(np.stack(self.history), seed=seed), dtype=np.float32)
+        from pipeline.eval.rollout import plan_actions
+
+        actions = np.asarray(plan_actions(policy, np.stack(self.history), seed), dtype=np.float32)
         t2 = time.perf_counter()
         self.plans = replan + 1
         poses = [action_to_pose(np.asarray(a, dtype=float), policy.action_columns, self.service.rig) for a in actions]
