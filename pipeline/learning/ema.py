@@ -22,14 +22,17 @@ class EMA:
 
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
+        """ema = d * ema + (1 - d) * param over all parameters in two foreach kernels; buffers are copied."""
         self.step += 1
         d = self.decay()
-        ema_params = [p for p in self.model.parameters()]
-        params = [p.detach() for p in model.parameters()]
+        ema_params, params = list(self.model.parameters()), [p.detach() for p in model.parameters()]
+        if len(params) != len(ema_params):
+            raise ValueError(f"EMA holds {len(ema_params)} parameters, the model has {len(params)}")
         torch._foreach_mul_(ema_params, d)
         torch._foreach_add_(ema_params, params, alpha=1.0 - d)
-        for b_ema, b in zip(self.model.buffers(), model.buffers()):
-            b_ema.copy_(b)
+        buffers = list(model.buffers())
+        if buffers:
+            torch._foreach_copy_(list(self.model.buffers()), buffers)
 
     def state_dict(self) -> dict:
         return {"model": self.model.state_dict(), "step": torch.tensor(self.step)}

@@ -51,6 +51,36 @@ class _Stage:
     net: DenoiserNet
     ema: EMA
     optimizer: torch.optim.Optimizer
+    sampler: Optional["_BatchSampler"] = None  # built on first draw from the fields above
+
+
+@dataclass
+class _BatchSampler:
+    """The per-stage tensors `_draw_samples` needs, computed once (index lists, human k*, pair weights)."""
+    key: tuple  # (kstar, is_robot) held by reference, then the config values they were built for
+    robot: torch.Tensor
+    human: torch.Tensor
+    h_kstar: Optional[torch.Tensor]
+    pooled_weights: Optional[torch.Tensor]  # valid-pair weights over all samples (None: uniform draws)
+    human_weights: Optional[torch.Tensor]  # the same over the human samples
+    no_human_pair: bool  # valid_pairs and every human chunk has k* = K: robot-only batches
+
+
+def _sampler_for(stage: _Stage, cfg: TrainConfig, K: int) -> _BatchSampler:
+    key = (stage.kstar, stage.is_robot, stage.actions.shape[0], cfg.kstar_sampling, cfg.robot_fraction, K)
+    old = stage.sampler
+    if old is not None and all(a is b if isinstance(a, torch.Tensor) or a is None else a == b
+                               for a, b in zip(old.key, key)):
+        return old
+    robot = torch.nonzero(stage.is_robot).flatten()
+    human = torch.nonzero(~stage.is_robot).flatten()
+    h_kstar = None if stage.kstar is None else stage.kstar[human]
+    pairs = stage.kstar is not None and cfg.kstar_sampling == "valid_pairs"
+    pooled = _valid_pair_counts(stage.kstar, K).double() if pairs else None
+    human_w = _valid_pair_counts(h_kstar, K).double() if pairs else None
+    stage.sampler = _BatchSampler(key, robot, human, h_kstar, pooled, human_w,
+                                  pairs and int(human_w.sum()) == 0)
+    return stage.sampler
 
 
 @dataclass
@@ -62,6 +92,7 @@ class TrainResult:
     # xdiffusion: share of (sample, k) pairs the loss counts (masked: of the draws; valid_pairs: of all pairs)
     counted_fraction: dict[str, float] = field(default_factory=dict)
     step_seconds: list[float] = field(default_factory=list)  # wall time of each step of this run
+    step_cpu_seconds: list[float] = field(default_factory=list)  # CPU time (all threads) of each step of this run
 
 
 def lr_at(step: int, cfg: TrainConfig) -> float:
@@ -90,14 +121,16 @@ def _valid_pair_counts(kstar: torch.Tensor, K: int) -> torch.Tensor:
 
 
 def _draw_from(n: int, kstar: Optional[torch.Tensor], cfg: TrainConfig, K: int, batch: int,
-               generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+               generator: torch.Generator, weights: Optional[torch.Tensor] = None
+               ) -> tuple[torch.Tensor, torch.Tensor]:
     """`batch` (sample index in [0, n), k) draws: uniform over samples and k, or, with k* and
     kstar_sampling="valid_pairs", uniform over the (sample, k) pairs with k >= k* (sample i drawn with weight
     K - k*_i, then k uniform in [k*_i, K)): the distribution the masked mean sees after masking, without the
-    draws it throws away."""
+    draws it throws away. weights: those K - k*_i, precomputed (else computed here)."""
     if kstar is None or cfg.kstar_sampling == "masked":
         return torch.randint(n, (batch,), generator=generator), torch.randint(K, (batch,), generator=generator)
-    weights = _valid_pair_counts(kstar, K).double()
+    if weights is None:
+        weights = _valid_pair_counts(kstar, K).double()
     if float(weights.sum()) <= 0:
         raise DataError("no (chunk, k) pair is usable: every chunk has k* = K", field="kstar")
     idx = torch.multinomial(weights, batch, replacement=True, generator=generator)
@@ -110,19 +143,19 @@ def _draw_samples(stage: _Stage, cfg: TrainConfig, K: int, generator: torch.Gene
                   ) -> tuple[torch.Tensor, torch.Tensor]:
     """(sample indices, diffusion steps) of one batch. With cfg.robot_fraction and both embodiments in the
     stage, that share of the batch comes from the robot samples (every k) and the rest from the human ones
-    (X-Diffusion: from their valid (chunk, k >= k*) pairs); else from the pooled samples."""
+    (X-Diffusion: from their valid (chunk, k >= k*) pairs); else from the pooled samples. Whole-batch tensor
+    ops only; the index lists and pair weights are computed once per stage (`_sampler_for`)."""
     n, batch = stage.actions.shape[0], cfg.batch_size
-    robot = torch.nonzero(stage.is_robot).flatten()
-    human = torch.nonzero(~stage.is_robot).flatten()
+    sm = _sampler_for(stage, cfg, K)
+    robot, human = sm.robot, sm.human
     if cfg.robot_fraction is None or len(robot) == 0 or len(human) == 0:
-        return _draw_from(n, stage.kstar, cfg, K, batch, generator)
-    h_kstar = None if stage.kstar is None else stage.kstar[human]
-    if h_kstar is not None and cfg.kstar_sampling == "valid_pairs" and int(_valid_pair_counts(h_kstar, K).sum()) == 0:
+        return _draw_from(n, stage.kstar, cfg, K, batch, generator, sm.pooled_weights)
+    if sm.no_human_pair:
         r_idx, r_k = _draw_from(len(robot), None, cfg, K, batch, generator)  # no human pair is usable
         return robot[r_idx], r_k
     n_robot = min(max(int(round(batch * cfg.robot_fraction)), 1), batch - 1)
     r_idx, r_k = _draw_from(len(robot), None, cfg, K, n_robot, generator)
-    h_idx, h_k = _draw_from(len(human), h_kstar, cfg, K, batch - n_robot, generator)
+    h_idx, h_k = _draw_from(len(human), sm.h_kstar, cfg, K, batch - n_robot, generator, sm.human_weights)
     return torch.cat([robot[r_idx], human[h_idx]]), torch.cat([r_k, h_k])
 
 
@@ -254,6 +287,28 @@ def build_stages(chunks: ChunkSet, cfg: TrainConfig, kstar=None, feasible_demos=
     return stages, normalizer, generator
 
 
+def train_step(s: _Stage, cfg: TrainConfig, scheduler, lr: float, generator: torch.Generator
+               ) -> tuple[float, torch.Tensor]:
+    """One optimizer step of one stage: draw a batch (indices into the stage's normalized tensors), noise it,
+    masked denoising loss, backward, clip, fused AdamW, foreach EMA. Returns (loss, counted mask)."""
+    K = cfg.diffusion.num_train_timesteps
+    idx, k = _draw_samples(s, cfg, K, generator)
+    clean = s.actions[idx]
+    eps = torch.randn(clean.shape, generator=generator)
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
+        pred = s.net(noise_chunks(scheduler, clean, k, eps), k, s.obs[idx])
+    pred = pred.float()
+    loss, counted = masked_denoising_loss(pred, eps, k, None if s.kstar is None else s.kstar[idx])
+    for group in s.optimizer.param_groups:
+        group["lr"] = lr
+    s.optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(s.net.parameters(), cfg.optim.grad_clip_norm, foreach=True)
+    s.optimizer.step()
+    s.ema.update(s.net)
+    return float(loss.detach()), counted
+
+
 def train_method(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible: Optional[dict] = None) -> TrainResult:
     """Train one method of the method table from a task's chunks: the one call the `policy_<method>` assets and
     the bench make. kstar: a KStarResult (needed by methods with needs_kstar); feasible: human demo -> the
@@ -296,28 +351,17 @@ def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_dem
     bar = tqdm(range(start, cfg.num_steps), disable=not cfg.progress, desc=f"train {cfg.method}",
                initial=start, total=cfg.num_steps)
     step_seconds: list[float] = []
+    step_cpu_seconds: list[float] = []
     for step in bar:
-        tic = time.perf_counter()
+        tic, cpu_tic = time.perf_counter(), time.process_time()
         lr = lr_at(step, cfg)
         for s in stages:
-            idx, k = _draw_samples(s, cfg, K, generator)
-            clean = s.actions[idx]
-            eps = torch.randn(clean.shape, generator=generator)
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
-                pred = s.net(noise_chunks(scheduler, clean, k, eps), k, s.obs[idx])
-            pred = pred.float()
-            loss, counted = masked_denoising_loss(pred, eps, k, None if s.kstar is None else s.kstar[idx])
-            for group in s.optimizer.param_groups:
-                group["lr"] = lr
-            s.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(s.net.parameters(), cfg.optim.grad_clip_norm)
-            s.optimizer.step()
-            s.ema.update(s.net)
-            losses[s.name].append(float(loss.detach()))
+            loss, counted = train_step(s, cfg, scheduler, lr, generator)
+            losses[s.name].append(loss)
             counted_total[s.name] += int(counted.sum())
             seen_total[s.name] += cfg.batch_size
         step_seconds.append(time.perf_counter() - tic)
+        step_cpu_seconds.append(time.process_time() - cpu_tic)
         if cfg.progress and (step % max(cfg.log_every, 1) == 0):
             bar.set_postfix(loss=f"{np.mean([v[-1] for v in losses.values()]):.4f}", lr=f"{lr:.2e}")
         if checkpoint_path is not None and cfg.checkpoint_every and (step + 1) % cfg.checkpoint_every == 0 \
@@ -335,7 +379,7 @@ def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_dem
     for s in stages:
         if s.kstar is not None and cfg.kstar_sampling == "valid_pairs":
             counted[s.name] = float(_valid_pair_counts(s.kstar, K).sum()) / (K * len(s.kstar))
-    return TrainResult(policy, losses, cfg.num_steps, saved, counted, step_seconds)
+    return TrainResult(policy, losses, cfg.num_steps, saved, counted, step_seconds, step_cpu_seconds)
 
 
 def _restore(path, cfg: TrainConfig, stages: list[_Stage], generator: torch.Generator,

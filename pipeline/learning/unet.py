@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import torch
@@ -11,6 +12,32 @@ from torch import nn
 # At or below this batch size, inference convolutions run as one GEMM over unfolded windows: for
 # T <= 16 that is several times faster than oneDNN/THNN's small-batch paths (see docs/learning.md).
 SMALL_BATCH_GEMM = 8
+
+# Training (grad enabled) runs Mish as x * tanh(softplus(x)): three vectorized kernels and their autograd, about
+# 1.5x faster forward + backward than aten::mish here, equal to it within 2 ulp (bench/train_throughput.py).
+# Inference keeps F.mish, so rollouts and their batch-invariance are unchanged. `reference_kernels()` turns
+# the training path off (the bench's plain loop and tests/test_train_step.py).
+_FAST_TRAIN_KERNELS = True
+
+
+@contextlib.contextmanager
+def reference_kernels():
+    """Inside: the U-Net runs stock PyTorch ops (F.mish) with grad enabled too."""
+    global _FAST_TRAIN_KERNELS
+    saved, _FAST_TRAIN_KERNELS = _FAST_TRAIN_KERNELS, False
+    try:
+        yield
+    finally:
+        _FAST_TRAIN_KERNELS = saved
+
+
+class Mish(nn.Mish):
+    """nn.Mish with the faster composed form while training."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if _FAST_TRAIN_KERNELS and torch.is_grad_enabled():
+            return x * torch.tanh(F.softplus(x))
+        return F.mish(x)
 
 
 class Conv1d(nn.Conv1d):
@@ -63,7 +90,7 @@ class SinusoidalStepEmbedding(nn.Module):
 
 class Conv1dBlock(nn.Sequential):
     def __init__(self, c_in: int, c_out: int, kernel: int, groups: int) -> None:
-        super().__init__(Conv1d(c_in, c_out, kernel, padding=kernel // 2), nn.GroupNorm(groups, c_out), nn.Mish())
+        super().__init__(Conv1d(c_in, c_out, kernel, padding=kernel // 2), nn.GroupNorm(groups, c_out), Mish())
 
 
 class FiLMResidualBlock1D(nn.Module):
@@ -73,7 +100,7 @@ class FiLMResidualBlock1D(nn.Module):
         super().__init__()
         self.block1 = Conv1dBlock(c_in, c_out, kernel, groups)
         self.block2 = Conv1dBlock(c_out, c_out, kernel, groups)
-        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
+        self.film = nn.Sequential(Mish(), nn.Linear(cond_dim, 2 * c_out))
         self.residual = Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
         self.c_out = c_out
 
@@ -90,7 +117,7 @@ class ConditionalUnet1D(nn.Module):
                  n_groups: int = 8, step_embed_dim: int = 128) -> None:
         super().__init__()
         self.step_encoder = nn.Sequential(SinusoidalStepEmbedding(step_embed_dim),
-                                          nn.Linear(step_embed_dim, 4 * step_embed_dim), nn.Mish(),
+                                          nn.Linear(step_embed_dim, 4 * step_embed_dim), Mish(),
                                           nn.Linear(4 * step_embed_dim, step_embed_dim))
         cond_dim = step_embed_dim + global_cond_dim
         dims = [action_dim, *down_dims]
