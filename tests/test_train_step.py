@@ -20,8 +20,8 @@ from pipeline.learning.unet import reference_kernels
 
 torch.set_num_threads(1)
 
-# Per-step loss of train_policy vs the plain loop, relative (measured: <= 2.2e-7 over 20 steps). They differ in rounding only: composed Mish vs
-# aten::mish (<= 2 ulp), fused vs per-parameter AdamW, foreach vs per-tensor gradient norms.
+# Per-step loss of train_policy vs the plain loop, relative (measured: <= 2.2e-7 over 20 steps). They differ in
+# rounding only: composed Mish vs aten::mish (<= 2 ulp), fused vs per-parameter AdamW, foreach gradient norms.
 LOSS_RTOL = 1e-5
 # bf16 autocast of the forward vs fp32, relative per-step loss over the first steps (measured: <= 3.3e-4).
 BF16_LOSS_RTOL = 5e-3
