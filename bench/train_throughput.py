@@ -6,6 +6,7 @@ plain PyTorch loop in the same run. Defaults: the `paper` preset's policy recipe
     ... --mode procs      # 2 processes x 1 thread vs 1 process x 2 threads (aggregate samples/s of train_policy)
     ... --mode flops      # FLOPs per sample; the step's GFLOP/s vs a big matmul's; the convolutions' share
     ... --mode compile    # torch.compile of the forward + loss: compile seconds and samples/s vs eager
+    ... --mode curves --steps 500   # loss curves, fp32 vs bf16, same seed (numerics, not speed)
 
 Step mode interleaves, `--reps` times: the plain loop (fp32, stock PyTorch kernels via unet.reference_kernels(),
 unfused AdamW, EMA parameter by parameter in Python, per-step uniform draws) and the library's train_policy in
@@ -220,9 +221,28 @@ def compile_mode(args, chunks) -> None:
           f"{statistics.median(ratios):.2f}x (per rep {[f'{r:.2f}' for r in ratios]})")
 
 
+def curves_mode(args, chunks) -> None:
+    """Training loss of the same seed in fp32 and bf16: means over windows of 50 steps, and their difference."""
+    runs = {}
+    for p in ("fp32", "bf16"):
+        cfg = make_cfg(args, p, steps=args.steps)
+        runs[p] = torch.tensor(train_policy(chunks, cfg).losses["policy"])
+    window = 50
+    cfg = make_cfg(args)
+    print(f"dims={cfg.unet.down_dims} batch={cfg.batch_size} steps={args.steps} (paper recipe: lr {cfg.optim.lr}, "
+          f"warm-up {cfg.optim.warmup_steps}); mean training loss per {window} steps")
+    print("  steps        fp32      bf16   bf16/fp32")
+    for start in range(0, args.steps, window):
+        a, b = runs["fp32"][start:start + window].mean(), runs["bf16"][start:start + window].mean()
+        print(f"  {start:4d}-{start + window - 1:<4d} {a:9.4f} {b:9.4f}   {b / a:8.3f}")
+    tail = max(args.steps // 5, 1)
+    a, b = runs["fp32"][-tail:].mean(), runs["bf16"][-tail:].mean()
+    print(f"  last {tail} steps: fp32 {a:.4f}, bf16 {b:.4f} ({100 * (b / a - 1):+.1f}%)")
+
+
 def parse(argv):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--mode", choices=("step", "procs", "flops", "compile"), default="step")
+    parser.add_argument("--mode", choices=("step", "procs", "flops", "compile", "curves"), default="step")
     parser.add_argument("--dims", default="", help="U-Net down dims, e.g. 32,64,128 (default: the paper preset's)")
     parser.add_argument("--batch", type=int, default=0, help="default: the paper preset's")
     parser.add_argument("--precision", default="fp32,bf16")
@@ -241,7 +261,7 @@ def main() -> None:
         procs_mode(args, argv)
         return
     chunks, _ = make_study_data()
-    {"step": step_mode, "flops": flops_mode, "compile": compile_mode}[args.mode](args, chunks)
+    {"step": step_mode, "flops": flops_mode, "compile": compile_mode, "curves": curves_mode}[args.mode](args, chunks)
 
 
 if __name__ == "__main__":
