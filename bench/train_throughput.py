@@ -166,6 +166,8 @@ def flops_mode(args, chunks) -> None:
         pred = s.net(x, k, obs)
         masked_denoising_loss(pred, x, k, None)[0].backward()
     per_sample = counter.get_total_flops() / cfg.batch_size
+    conv_per_sample = sum(n for op, n in counter.get_flop_counts()["Global"].items()
+                          if "conv" in str(op)) / cfg.batch_size
     for _ in range(args.warmup):
         train_step(s, cfg, sched, lr_at(0, cfg), gen)
     with profile(activities=[ProfilerActivity.CPU]) as prof:
@@ -188,8 +190,13 @@ def flops_mode(args, chunks) -> None:
     print(f"  train_policy fp32: {statistics.median(rates):.0f} samples/s = {step_gf:.1f} GFLOP/s")
     print(f"  2048^3 matmul: fp32 {statistics.median(fp32):.0f} GFLOP/s, bf16 {statistics.median(bf16):.0f} GFLOP/s"
           f"  -> the step runs at {100 * step_gf / statistics.median(fp32):.0f}% of the fp32 matmul rate")
+    conv_gf = conv_per_sample * cfg.batch_size * args.steps / (conv / 1e6) / 1e9
     print(f"  convolution kernels (forward + backward): {100 * conv / total:.0f}% of the step's CPU time; "
           f"with everything else free the step would be at most {total / conv:.2f}x faster")
+    print(f"  convolutions: {conv_per_sample / 1e6:.1f} M of the FLOPs per sample, {conv_gf:.1f} GFLOP/s while they run"
+          f" ({100 * conv_gf / statistics.median(fp32):.0f}% of the fp32 matmul rate); the other "
+          f"{100 - 100 * conv / total:.0f}% of the time is element-wise, normalization and optimizer kernels on "
+          f"activations of B x C x T = {cfg.batch_size * cfg.unet.down_dims[0] * cfg.chunk.horizon} floats")
 
 
 def compile_mode(args, chunks) -> None:
