@@ -175,6 +175,9 @@ def flops_mode(args, chunks) -> None:
             train_step(s, cfg, sched, lr_at(0, cfg), gen)
     events = prof.key_averages()
     total = sum(e.self_cpu_time_total for e in events)
+    with profile(activities=[ProfilerActivity.CPU]) as plain_prof:
+        plain_loop_step_seconds(chunks, make_cfg(args, steps=args.steps))
+    plain_total = sum(e.self_cpu_time_total for e in plain_prof.key_averages())
     conv = sum(e.self_cpu_time_total for e in events if e.key in ("aten::mkldnn_convolution",
                "aten::convolution_backward", "aten::slow_conv_transpose2d", "aten::_slow_conv2d_forward",
                "aten::_slow_conv2d_backward"))
@@ -190,6 +193,8 @@ def flops_mode(args, chunks) -> None:
     print(f"  train_policy fp32: {statistics.median(rates):.0f} samples/s = {step_gf:.1f} GFLOP/s")
     print(f"  2048^3 matmul: fp32 {statistics.median(fp32):.0f} GFLOP/s, bf16 {statistics.median(bf16):.0f} GFLOP/s"
           f"  -> the step runs at {100 * step_gf / statistics.median(fp32):.0f}% of the fp32 matmul rate")
+    print(f"  profiled CPU time of {args.steps} steps: plain loop {plain_total / 1e6:.2f} s, train_step "
+          f"{total / 1e6:.2f} s ({plain_total / total:.2f}x)")
     conv_gf = conv_per_sample * cfg.batch_size * args.steps / (conv / 1e6) / 1e9
     print(f"  convolution kernels (forward + backward): {100 * conv / total:.0f}% of the step's CPU time; "
           f"with everything else free the step would be at most {total / conv:.2f}x faster")
