@@ -176,7 +176,7 @@ def as_dict(cfg: Any) -> Any:
 CODE_REVISIONS = {
     "camera_rig": 1, "keypoints_2d": 1, "keypoints_3d": 1, "retargeted_trajectory": 2, "feasibility_replay": 1,
     "robot_trajectory": 1, "object_state": 1, "demo_verdict": 1, "training_chunks": 4, "embodiment_classifier": 2,
-    "kstar_annotations": 1, "policy": 4, "evaluation": 1, "report": 1,
+    "kstar_annotations": 1, "policy": 5, "evaluation": 1, "report": 1,
 }
 # The sub-configs each stage reads (policy_<method> assets read the method's TrainConfig too).
 STAGE_CONFIG = {
