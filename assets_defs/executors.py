@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 
 import dagster as dg
@@ -27,9 +28,106 @@ def per_demo_execution(in_process: bool = False) -> dict:
 training_executor = dg.in_process_executor
 
 
-# --- Dask distributed (dagster-dask): the per-demo jobs with one Dask task per step --------------------------
+# --- Dask distributed: the per-demo jobs with one Dask task per step -----------------------------------------
 # The run config names the cluster: {"execution": {"config": {"cluster": {"existing": {"address": ...}}}}}
-# for a running scheduler, or {"slurm": {...}} for dask-jobqueue on a SLURM cluster (docs/deploy.md).
+# for a running scheduler, {"local": {...}} for a LocalCluster, or {"slurm": {...}} (dask-jobqueue) for a SLURM
+# cluster (deploy/dask-slurm.yaml, docs/deploy.md).
+#
+# Why not dagster_dask.dask_executor itself: it passes the DagsterRun (a NamedTuple) to client.submit, and
+# dask >= 2025's `dask._task_spec.parse_input` walks every tuple argument looking for futures; the run's
+# `KeyRangesPartitionsSubset` is a dagster @record, which raises on iteration ("Iteration is not allowed on
+# `@record` KeyRangesPartitionsSubset"). This executor keeps dagster-dask's config and worker function
+# (`query_on_dask_worker`) and hands Dask the step's arguments inside one opaque object, so the parser sees
+# only the dependency futures.
+
+_CLUSTER_CLASSES = {  # cluster type -> (module, class); each takes the section's keys as keyword arguments
+    "local": ("distributed", "LocalCluster"), "ssh": ("distributed", "SSHCluster"),
+    "slurm": ("dask_jobqueue", "SLURMCluster"), "pbs": ("dask_jobqueue", "PBSCluster"),
+    "sge": ("dask_jobqueue", "SGECluster"), "lsf": ("dask_jobqueue", "LSFCluster"),
+    "moab": ("dask_jobqueue", "MoabCluster"), "oar": ("dask_jobqueue", "OARCluster"),
+    "yarn": ("dask_yarn", "YarnCluster"), "kube": ("dask_kubernetes", "KubeCluster"),
+}
+_JOB_NAMED_CLUSTERS = {"slurm", "pbs", "sge", "lsf", "moab", "oar", "yarn", "kube"}
+
+
+class _Opaque:
+    """Carries Python objects through client.submit without Dask looking inside (not a tuple/list/dict)."""
+
+    def __init__(self, value) -> None:
+        self.value = value
+
+    def __sizeof__(self) -> int:  # dask.sizeof would otherwise iterate the events and warn
+        return 1024
+
+
+def _step_on_worker(dependencies: list, step: _Opaque) -> _Opaque:
+    """Runs in a Dask worker: `dependencies` are the upstream steps' results (only there to order the tasks)."""
+    from dagster_dask.executor import query_on_dask_worker
+
+    return _Opaque(list(query_on_dask_worker(None, *step.value)))
+
+
+def _dask_cluster(cluster_type: str, config: dict, job_name: str):
+    """A Client target: the scheduler address for "existing", else a cluster object built from the config."""
+    if cluster_type == "existing":
+        return config["address"]
+    import importlib
+
+    module, cls = _CLUSTER_CLASSES[cluster_type]
+    kwargs = {"name": job_name, **config} if cluster_type in _JOB_NAMED_CLUSTERS else dict(config)
+    return getattr(importlib.import_module(module), cls)(**kwargs)
+
+
+class StepDaskExecutor(dg.Executor):
+    def __init__(self, cluster_type: str, cluster_config: dict) -> None:
+        self.cluster_type, self.cluster_config = cluster_type, dict(cluster_config or {})
+
+    @property
+    def retries(self):
+        from dagster._core.execution.retries import RetryMode
+
+        return RetryMode.DISABLED  # Dask itself reruns a step whose worker died (scheduler allowed-failures)
+
+    def execute(self, plan_context, execution_plan):
+        import distributed
+        from dagster._core.errors import raise_execution_interrupts
+        from dagster._utils import iterate_with_context
+        from dagster_dask.executor import get_dask_resource_requirements
+
+        if not plan_context.instance.is_persistent:
+            raise dg.DagsterInvariantViolationError("Dask steps need a persistent Dagster instance")
+        job_name, instance_ref = plan_context.job_name, plan_context.instance.get_ref()
+        target = _dask_cluster(self.cluster_type, self.cluster_config, job_name)
+        with distributed.Client(target) as client:
+            futures: dict[str, distributed.Future] = {}
+            for level in execution_plan.get_steps_to_execute_by_level():
+                for step in level:
+                    upstream = [futures[key] for step_input in step.step_inputs
+                                for key in step_input.dependency_keys]
+                    payload = _Opaque((plan_context.reconstructable_job, plan_context.dagster_run,
+                                       plan_context.run_config, [step.key], instance_ref,
+                                       execution_plan.known_state))
+                    futures[step.key] = client.submit(_step_on_worker, upstream, payload,
+                                                      key=f"{job_name}.{step.key}.{plan_context.run_id}",
+                                                      resources=get_dask_resource_requirements(step.tags))
+            done = distributed.as_completed(list(futures.values()), with_results=True)
+            for _future, events in iterate_with_context(raise_execution_interrupts, done):
+                yield from events.value
+
+
+@functools.cache
+def step_dask_executor() -> dg.ExecutorDefinition:
+    """The executor definition, built on first use (dagster_dask imports distributed, which is slow to import)."""
+    from dagster_dask import dask_executor
+
+    @dg.executor(name="dask", config_schema=dask_executor.config_schema,
+                 requirements=dg.multiple_process_executor_requirements())
+    def dask_steps(init_context) -> StepDaskExecutor:
+        ((cluster_type, cluster_config),) = init_context.executor_config["cluster"].items()
+        return StepDaskExecutor(cluster_type, cluster_config)
+
+    return dask_steps
+
 
 _DASK_GROUPS = {"calibration_job": "calibration", "human_demo_job": "human", "robot_demo_job": "robot"}
 
@@ -39,14 +137,12 @@ def dask_execution(scheduler_address: str) -> dict:
 
 
 def _dask_job(name: str) -> dg.JobDefinition:
-    from dagster_dask import dask_executor
-
     from assets_defs.definitions import ASSETS
     from assets_defs.raw import raw_source_specs
     from assets_defs.resources import resources
 
     job = dg.define_asset_job(f"{name}_dask", selection=dg.AssetSelection.groups(_DASK_GROUPS[name]),
-                              executor_def=dask_executor, tags={"xdiff/kind": "per_demo"})
+                              executor_def=step_dask_executor(), tags={"xdiff/kind": "per_demo"})
     return dg.Definitions(assets=[*raw_source_specs, *ASSETS], jobs=[job],
                           resources=resources()).resolve_job_def(job.name)
 

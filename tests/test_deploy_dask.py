@@ -95,7 +95,7 @@ def test_per_demo_steps_run_on_dask_workers_with_equal_outputs(dask_cluster, tmp
     (home / "dagster.yaml").write_text("telemetry:\n  enabled: false\n")
     demo = sample.human_id(0)
     with dg.DagsterInstance.from_config(str(home)) as instance:
-        register_raw(instance, scan_raw(raw), raw)
+        register_raw(instance, scan_raw(raw).folders)
         local, remote = tmp_path / "out_local", tmp_path / "out_dask"
         _run(run_module.calibration_job, instance, raw, local, sample.SESSION, executors.per_demo_execution(True))
         shutil.copytree(local, remote)
