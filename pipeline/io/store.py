@@ -6,12 +6,14 @@
     <root>/artifacts/...                            plots and report pages
 
 The asset graph's IO managers and the bench write through this class, so the bench's per-demo cache *is*
-an output store: the fan-in reads both the same way. Every write goes to a hidden temp file in the same
-folder and is renamed into place; pyarrow datasets skip the hidden names.
+an output store: the fan-in reads both the same way. Every write is atomic (`atomic_write`): on a local
+folder a hidden temp file renamed into place (pyarrow datasets skip the hidden names), on an object store one
+whole-object upload.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import uuid
@@ -34,17 +36,26 @@ def is_local(path: UPath) -> bool:
 
 
 def atomic_write(path: UPath | Path, write: Callable[[Any], None]) -> None:
-    """Call `write(fh)` on a temp file next to `path`, then rename it onto `path`."""
+    """Call `write(fh)` and make the result appear at `path` whole or not at all.
+
+    Local folders: write a hidden temp file next to `path`, then rename it over `path` (POSIX rename is atomic).
+    Object stores: write into memory, then upload the whole object in one request (`fs.pipe_file`: one PUT, or
+    one multipart upload for a big object, which S3 makes visible only when it completes), so a reader gets
+    the old object or the new one, and a writer that fails or is killed leaves neither a partial object nor
+    a temp object behind. Objects are held in memory once while they are written.
+    """
     path = UPath(path)
+    if not is_local(path):
+        buffer = io.BytesIO()
+        write(buffer)
+        path.fs.pipe_file(path.path, buffer.getvalue())
+        return
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
     try:
         with tmp.open("wb") as fh:
             write(fh)
-        if is_local(path):
-            os.replace(tmp.path, path.path)
-        else:  # object stores: copy-then-delete is the best rename they offer
-            tmp.rename(path)
+        os.replace(tmp.path, path.path)
     finally:
         if tmp.exists():
             tmp.unlink()
