@@ -54,7 +54,8 @@ def _stop(procs: list[subprocess.Popen]) -> None:
 @pytest.fixture(scope="module")
 def dask_cluster(tmp_path_factory):
     """`dask scheduler` + two one-thread `dask worker` processes (each under its nanny, which restarts a killed
-    worker) on loopback. The workers preload the definitions so a step does not pay the imports."""
+    worker) on loopback. The workers preload the definitions so a step does not pay the imports. Yields a
+    function that waits for the workers and returns (scheduler address, worker pids)."""
     folder = tmp_path_factory.mktemp("dask")
     port = _free_port()
     address = f"tcp://127.0.0.1:{port}"
@@ -71,10 +72,17 @@ def dask_cluster(tmp_path_factory):
                  "--nthreads", "1", "--nworkers", "1", "--no-dashboard", "--name", f"w{i}",
                  "--preload", "assets_defs.definitions", "--local-directory", str(folder / f"w{i}")],
                 env=env, cwd=folder, stdout=log, stderr=subprocess.STDOUT))
-        with distributed.Client(address, timeout=60) as client:
-            client.wait_for_workers(2, timeout=180)
-            worker_pids = set(client.run(os.getpid).values())
-        yield address, worker_pids
+        started = {}
+
+        def ready() -> tuple[str, set[int]]:
+            """Wait for both workers (their imports overlap the `world` fixture's reference runs)."""
+            if not started:
+                with distributed.Client(address, timeout=60) as client:
+                    client.wait_for_workers(2, timeout=240)
+                    started["pids"] = set(client.run(os.getpid).values())
+            return address, started["pids"]
+
+        yield ready
     finally:
         _stop(procs)
         log.close()
@@ -138,7 +146,7 @@ def _temp_files(root: Path) -> list[Path]:
 
 
 def test_per_demo_steps_run_on_dask_workers_with_equal_outputs(dask_cluster, world, tmp_path):
-    address, worker_pids = dask_cluster
+    address, worker_pids = dask_cluster()
     remote = tmp_path / "out_dask"
     shutil.copytree(world["calibrated"], remote)
     with dg.DagsterInstance.from_config(str(world["home"])) as instance:
@@ -170,7 +178,7 @@ def _kill_worker_in_step(home: Path, step_key: str, worker_pids: set[int], kille
 
 
 def test_killed_worker_reruns_only_its_step_and_leaves_no_partial_output(dask_cluster, world, tmp_path):
-    address, worker_pids = dask_cluster
+    address, worker_pids = dask_cluster()
     remote = tmp_path / "out_dask_killed"
     shutil.copytree(world["calibrated"], remote)
     killed: dict = {}

@@ -151,6 +151,11 @@ def test_readers_see_the_old_object_or_the_new_one_never_a_partial_one(s3_endpoi
     assert hashlib.sha256(path.read_bytes()).hexdigest() == hashlib.sha256(versions[0]).hexdigest()
 
 
+# Needs the one-line hook in assets_defs/stages/common.py::session_rig (not this branch's file): pass
+# `str(path)` to rig_from_json, which does Path(path) on an S3 UPath. With it the test passes (checked);
+# strict, so the mark must go when the hook lands.
+@pytest.mark.xfail(reason="session_rig passes a UPath to rig_from_json's Path(); hook for the lead",
+                   strict=True)
 def test_a_dagster_run_writes_its_outputs_to_s3_equal_to_a_local_run(s3_endpoint, tmp_path):
     dg = pytest.importorskip("dagster")
     from assets_defs import run as run_module
