@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 
@@ -35,8 +36,8 @@ training_executor = dg.in_process_executor
 #
 # Why not dagster_dask.dask_executor itself: it passes the DagsterRun (a NamedTuple) to client.submit, and
 # dask >= 2025's `dask._task_spec.parse_input` walks every tuple argument looking for futures; the run's
-# `KeyRangesPartitionsSubset` is a dagster @record, which raises on iteration ("Iteration is not allowed on
-# `@record` KeyRangesPartitionsSubset"). This executor keeps dagster-dask's config and worker function
+# `partitions_subset` (a KeyRangesPartitionsSubset) is a dagster @record, which raises on iteration
+# ("Iteration is not allowed on `@record` KeyRangesPartitionsSubset"). This executor keeps dagster-dask's config and worker function
 # (`query_on_dask_worker`) and hands Dask the step's arguments inside one opaque object, so the parser sees
 # only the dependency futures.
 
@@ -90,15 +91,24 @@ class StepDaskExecutor(dg.Executor):
 
     def execute(self, plan_context, execution_plan):
         import distributed
+
+        if not plan_context.instance.is_persistent:
+            raise dg.DagsterInvariantViolationError("Dask steps need a persistent Dagster instance")
+        job_name = plan_context.job_name
+        target = _dask_cluster(self.cluster_type, self.cluster_config, job_name)
+        with contextlib.ExitStack() as owned:
+            if not isinstance(target, str):
+                owned.enter_context(target)  # a cluster this run started (local, SLURM jobs...) ends with it
+            yield from self._execute_on(distributed.Client(target), plan_context, execution_plan)
+
+    def _execute_on(self, client, plan_context, execution_plan):
+        import distributed
         from dagster._core.errors import raise_execution_interrupts
         from dagster._utils import iterate_with_context
         from dagster_dask.executor import get_dask_resource_requirements
 
-        if not plan_context.instance.is_persistent:
-            raise dg.DagsterInvariantViolationError("Dask steps need a persistent Dagster instance")
         job_name, instance_ref = plan_context.job_name, plan_context.instance.get_ref()
-        target = _dask_cluster(self.cluster_type, self.cluster_config, job_name)
-        with distributed.Client(target) as client:
+        with client:
             futures: dict[str, distributed.Future] = {}
             for level in execution_plan.get_steps_to_execute_by_level():
                 for step in level:
@@ -136,13 +146,22 @@ def dask_execution(scheduler_address: str) -> dict:
     return {"execution": {"config": {"cluster": {"existing": {"address": scheduler_address}}}}}
 
 
+def dask_asset_job(name: str) -> dg.UnresolvedAssetJobDefinition:
+    """`<name>_dask`: the per-demo job `name` with one Dask task per step. To offer these jobs in the UI and to
+    the daemon, add `[dask_asset_job(n) for n in DASK_JOBS]` to the Definitions' jobs."""
+    return dg.define_asset_job(f"{name}_dask", selection=dg.AssetSelection.groups(_DASK_GROUPS[name]),
+                               executor_def=step_dask_executor(), tags={"xdiff/kind": "per_demo"})
+
+
+DASK_JOBS = tuple(_DASK_GROUPS)
+
+
 def _dask_job(name: str) -> dg.JobDefinition:
     from assets_defs.definitions import ASSETS
     from assets_defs.raw import raw_source_specs
     from assets_defs.resources import resources
 
-    job = dg.define_asset_job(f"{name}_dask", selection=dg.AssetSelection.groups(_DASK_GROUPS[name]),
-                              executor_def=step_dask_executor(), tags={"xdiff/kind": "per_demo"})
+    job = dask_asset_job(name)
     return dg.Definitions(assets=[*raw_source_specs, *ASSETS], jobs=[job],
                           resources=resources()).resolve_job_def(job.name)
 

@@ -1,8 +1,10 @@
 # Values for the official Dagster Helm chart (helm repo add dagster https://dagster-io.github.io/helm;
-# helm upgrade --install dagster dagster/dagster -f deploy/helm-values.yaml). NOT exercised by a test here
-# (no Kubernetes cluster on the build machine); the storage/coordinator part mirrors deploy/dagster.yaml.
+# helm upgrade --install dagster dagster/dagster --version <dagster version> -f deploy/helm-values.yaml).
+# NOT exercised by a test here (no Kubernetes cluster on the build machine). The storage, queue, monitoring
+# and retry parts mirror deploy/dagster.yaml, which tests/test_deploy_postgres.py runs with a real daemon.
 global:
-  postgresqlSecretName: dagster-postgresql-secret   # key postgresql-password
+  postgresqlSecretName: dagster-postgresql-secret   # key postgresql-password, created by the lab
+generatePostgresqlPasswordSecret: false
 postgresql:
   enabled: false                                    # the lab's own Postgres (the test runs PostgreSQL 15)
   postgresqlHost: postgres.lab.internal
@@ -19,8 +21,10 @@ dagster-user-deployments:
       port: 3030
       env:
         - { name: XDIFF_RAW_ROOT, value: /data/raw }             # POSIX: a shared volume (docs/deploy.md)
-        - { name: XDIFF_OUTPUTS_ROOT, value: /data/outputs }
+        - { name: XDIFF_OUTPUTS_ROOT, value: /data/outputs }     # or s3://bucket/outputs (needs s3fs, AWS_*)
         - { name: MUJOCO_GL, value: egl }
+      includeConfigInLaunchedRuns:
+        enabled: true                                            # run pods get this env and these volumes
       volumes:
         - { name: lab-data, persistentVolumeClaim: { claimName: xdiff-data } }
       volumeMounts:

@@ -1,16 +1,21 @@
 """deploy/dagster.yaml against a real PostgreSQL server started by the test (initdb + pg_ctl on 127.0.0.1):
-sensor ticks -> per-demo runs -> the task's fan-in, event log and data versions in Postgres, and a second
-instance (another webserver/daemon) on the same database sees the same runs."""
+sensor ticks -> queued per-demo runs, dequeued and launched by a real `dagster-daemon run` process (the
+QueuedRunCoordinator, DefaultRunLauncher, a `dagster code-server` on loopback) -> the task's fan-in, event log
+and data versions in Postgres, and a second instance (another webserver/daemon) on the same database sees
+the same runs. Every server is started and stopped by the test."""
 
 from __future__ import annotations
 
 import json
 import os
 import pwd
+import re
 import shutil
 import socket
 import subprocess
+import sys
 import tempfile
+import time
 from pathlib import Path
 
 import pytest
@@ -93,22 +98,113 @@ def _tick(instance, raw: Path, cursor):
     return result
 
 
-def _launch(instance, request, raw: Path, out: Path):
-    """Execute one requested run in this process (the daemon would hand it to the run launcher)."""
-    config = {**run_config_for(raw, out, "ci", TINY), **request.run_config, **per_demo_execution(in_process=True)}
-    tags = {**request.tags, "dagster/partition": request.partition_key, "dagster/run_key": request.run_key}
-    builder = getattr(run_module, request.job_name)
-    with dg.execute_job(dg.reconstructable(builder), instance=instance, run_config=config, tags=tags) as result:
-        assert result.success, request.job_name
-        return result.run_id
+def _stop(procs: list[subprocess.Popen]) -> None:
+    for proc in procs:
+        if proc.poll() is None:
+            proc.terminate()
+    for proc in procs:
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
 
 
-def test_postgres_instance_runs_the_pipeline_and_is_shared(postgres, tmp_path, monkeypatch):
+@pytest.fixture
+def daemon(postgres, tmp_path, monkeypatch):
+    """`dagster code-server` (the definitions, on a loopback port) and `dagster-daemon run` on the Postgres
+    instance of `<tmp>/home_a`; yields the workspace file. Both are stopped afterwards."""
+    home, port = _home(tmp_path / "home_a", postgres, monkeypatch), _free_port()
+    with dg.DagsterInstance.from_config(str(home)):
+        pass  # creates the schema once, before two more processes connect
+    workspace = tmp_path / "workspace.yaml"
+    workspace.write_text(f"load_from:\n  - grpc_server:\n      host: 127.0.0.1\n      port: {port}\n"
+                         f"      location_name: xdiff\n")
+    env = {**os.environ, **{k: v for k, v in postgres.items() if k.startswith("DAGSTER_PG_")},
+           "DAGSTER_HOME": str(home), "OMP_NUM_THREADS": "1",
+           "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    bin_dir = Path(sys.executable).parent
+    log = open(tmp_path / "servers.log", "wb")
+    procs = [subprocess.Popen([str(bin_dir / "dagster"), "code-server", "start", "-m", "assets_defs.definitions",
+                               "-h", "127.0.0.1", "-p", str(port)], env=env, cwd=REPO, stdout=log,
+                              stderr=subprocess.STDOUT)]
+    try:
+        from dagster._core.workspace.context import WorkspaceProcessContext
+        from dagster._core.workspace.load_target import WorkspaceFileTarget
+
+        _wait_for_code_server(port, procs[0])
+        with dg.DagsterInstance.from_config(str(home)) as instance, \
+                WorkspaceProcessContext(instance, WorkspaceFileTarget([str(workspace)])) as process_context:
+            assert process_context.create_request_context().has_code_location("xdiff")
+            # The daemon starts once the code server serves the definitions (it would otherwise skip the
+            # location until its next workspace refresh).
+            procs.append(subprocess.Popen([str(bin_dir / "dagster-daemon"), "run", "-w", str(workspace)],
+                                          env=env, cwd=REPO, stdout=log, stderr=subprocess.STDOUT))
+            yield process_context, procs, tmp_path / "servers.log"
+    finally:
+        _stop(procs)
+        log.close()
+    assert all(proc.poll() is not None for proc in procs)
+
+
+def _wait_for_code_server(port: int, proc: subprocess.Popen, timeout_s: float = 240) -> None:
+    """Until the code server answers list_repositories (it serves errors while the definitions import)."""
+    from dagster._api.list_repositories import sync_list_repositories_grpc
+    from dagster._grpc.client import DagsterGrpcClient
+
+    client, deadline = DagsterGrpcClient(port=port, host="127.0.0.1"), time.monotonic() + timeout_s
+    while True:
+        try:
+            sync_list_repositories_grpc(client)
+            return
+        except Exception:  # noqa: BLE001 - not up yet (connection refused) or still loading
+            assert proc.poll() is None and time.monotonic() < deadline, "the code server did not start"
+            time.sleep(1.0)
+
+
+def _submit(instance, process_context, requests, raw: Path, out: Path) -> list[str]:
+    """Queue the sensor's run requests the way the sensor daemon does (a run with the code location's origin,
+    submitted to the QueuedRunCoordinator); the `dagster-daemon` process dequeues and launches them."""
+    from dagster._cli.job import _create_run
+
+    run_ids = []
+    context = process_context.create_request_context()
+    location = context.get_code_location("xdiff")
+    repo = location.get_repository("__repository__")
+    for request in requests:
+        config = {**run_config_for(raw, out, "ci", TINY), **request.run_config, **per_demo_execution(in_process=True)}
+        tags = {**request.tags, "dagster/partition": request.partition_key, "dagster/run_key": request.run_key}
+        run = _create_run(instance=instance, code_location=location, remote_repo=repo,
+                          remote_job=repo.get_full_job(request.job_name), run_config=config, tags=tags,
+                          op_selection=None, run_id=None)
+        assert instance.submit_run(run.run_id, context).status == dg.DagsterRunStatus.QUEUED
+        run_ids.append(run.run_id)
+    return run_ids
+
+
+def _wait_for(instance, run_ids: list[str], timeout_s: float = 300) -> None:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        runs = [instance.get_run_by_id(run_id) for run_id in run_ids]
+        if all(run.is_finished for run in runs):
+            break
+        assert time.monotonic() < deadline, {r.run_id: r.status for r in runs}
+        time.sleep(1.0)
+    assert all(r.status == dg.DagsterRunStatus.SUCCESS for r in runs), {r.job_name: r.status for r in runs}
+    for run_id in run_ids:  # queued by the test, launched by the daemon (the test never calls launch_run)
+        assert instance.get_records_for_run(run_id, of_type=dg.DagsterEventType.RUN_ENQUEUED).records
+        assert instance.get_records_for_run(run_id, of_type=dg.DagsterEventType.RUN_STARTING).records
+        start = instance.get_records_for_run(run_id, of_type=dg.DagsterEventType.RUN_START).records
+        assert start and start[0].event_log_entry.dagster_event.pid != os.getpid()
+
+
+def test_postgres_instance_runs_the_pipeline_and_is_shared(postgres, daemon, tmp_path, monkeypatch):
     from dagster._core.run_coordinator import QueuedRunCoordinator
     from dagster_postgres import PostgresEventLogStorage, PostgresRunStorage, PostgresScheduleStorage
 
     raw, out = tmp_path / "raw", tmp_path / "out"
-    sample.write_tiny_raw(raw, human=2, robot=2, seed=1)
+    workspace, servers, server_log = daemon
+    sample.write_tiny_raw(raw, human=2, robot=2, seed=1)  # the classifier check needs 2 a side
     home_a = _home(tmp_path / "home_a", postgres, monkeypatch)
     with dg.DagsterInstance.from_config(str(home_a)) as instance:
         assert isinstance(instance.run_storage, PostgresRunStorage)
@@ -122,12 +218,17 @@ def test_postgres_instance_runs_the_pipeline_and_is_shared(postgres, tmp_path, m
         # Tick 1: only the calibration session can run (demos wait for their camera rig).
         first = _tick(instance, raw, None)
         assert [r.job_name for r in first.run_requests] == ["calibration_job"]
-        calibration_runs = [_launch(instance, r, raw, out) for r in first.run_requests]
+        calibration_runs = _submit(instance, workspace, first.run_requests, raw, out)
+        _wait_for(instance, calibration_runs)
         # Tick 2: the rig exists, so both demos are requested; tick 3 (same content) requests nothing.
         second = _tick(instance, raw, first.cursor)
         assert sorted(r.job_name for r in second.run_requests) == ["human_demo_job"] * 2 + ["robot_demo_job"] * 2
         assert len({r.run_key for r in second.run_requests}) == 4
-        demo_runs = [_launch(instance, r, raw, out) for r in second.run_requests]
+        demo_runs = _submit(instance, workspace, second.run_requests, raw, out)
+        _wait_for(instance, demo_runs)
+        assert all(p.poll() is None for p in servers)  # the daemon and the code server are still up
+        launched = [int(n) for n in re.findall(r"QueuedRunCoordinatorDaemon.*Launched (\d+) run", server_log.read_text())]
+        assert sum(launched) == len(calibration_runs) + len(demo_runs)  # the daemon's own log
         third = _tick(instance, raw, second.cursor)
         assert third.run_requests == []
 
