@@ -37,9 +37,9 @@ training_executor = dg.in_process_executor
 # Why not dagster_dask.dask_executor itself: it passes the DagsterRun (a NamedTuple) to client.submit, and
 # dask >= 2025's `dask._task_spec.parse_input` walks every tuple argument looking for futures; the run's
 # `partitions_subset` (a KeyRangesPartitionsSubset) is a dagster @record, which raises on iteration
-# ("Iteration is not allowed on `@record` KeyRangesPartitionsSubset"). This executor keeps dagster-dask's config and worker function
-# (`query_on_dask_worker`) and hands Dask the step's arguments inside one opaque object, so the parser sees
-# only the dependency futures.
+# ("Iteration is not allowed on `@record` KeyRangesPartitionsSubset"). This executor keeps dagster-dask's
+# config and worker function (`query_on_dask_worker`), hands Dask the step's arguments inside one opaque
+# object, and submits a step only when its upstream steps are done (see StepDaskExecutor._execute_on).
 
 _CLUSTER_CLASSES = {  # cluster type -> (module, class); each takes the section's keys as keyword arguments
     "local": ("distributed", "LocalCluster"), "ssh": ("distributed", "SSHCluster"),
@@ -61,8 +61,8 @@ class _Opaque:
         return 1024
 
 
-def _step_on_worker(dependencies: list, step: _Opaque) -> _Opaque:
-    """Runs in a Dask worker: `dependencies` are the upstream steps' results (only there to order the tasks)."""
+def _step_on_worker(step: _Opaque) -> _Opaque:
+    """Runs in a Dask worker: one step of the run, its events returned to the run's process."""
     from dagster_dask.executor import query_on_dask_worker
 
     return _Opaque(list(query_on_dask_worker(None, *step.value)))
@@ -102,27 +102,44 @@ class StepDaskExecutor(dg.Executor):
             yield from self._execute_on(distributed.Client(target), plan_context, execution_plan)
 
     def _execute_on(self, client, plan_context, execution_plan):
+        """Submit each step once its upstream steps have succeeded, and release every finished task at once.
+
+        Dask task dependencies are not used: a dependency's result stays in its worker's memory, and when that
+        worker dies Dask recomputes it, i.e. reruns finished Dagster steps. Here a dead worker costs only the
+        step it was running (Dask resubmits it; scheduler `allowed-failures`)."""
         import distributed
         from dagster._core.errors import raise_execution_interrupts
         from dagster._utils import iterate_with_context
         from dagster_dask.executor import get_dask_resource_requirements
 
         job_name, instance_ref = plan_context.job_name, plan_context.instance.get_ref()
+        steps = {step.key: step for level in execution_plan.get_steps_to_execute_by_level() for step in level}
+        upstream = {key: {dep for step_input in step.step_inputs for dep in step_input.dependency_keys} & set(steps)
+                    for key, step in steps.items()}
+        succeeded: set[str] = set()
+        submitted: dict[distributed.Future, str] = {}
         with client:
-            futures: dict[str, distributed.Future] = {}
-            for level in execution_plan.get_steps_to_execute_by_level():
-                for step in level:
-                    upstream = [futures[key] for step_input in step.step_inputs
-                                for key in step_input.dependency_keys]
-                    payload = _Opaque((plan_context.reconstructable_job, plan_context.dagster_run,
-                                       plan_context.run_config, [step.key], instance_ref,
-                                       execution_plan.known_state))
-                    futures[step.key] = client.submit(_step_on_worker, upstream, payload,
-                                                      key=f"{job_name}.{step.key}.{plan_context.run_id}",
-                                                      resources=get_dask_resource_requirements(step.tags))
-            done = distributed.as_completed(list(futures.values()), with_results=True)
-            for _future, events in iterate_with_context(raise_execution_interrupts, done):
+            running = distributed.as_completed(with_results=True)
+
+            def submit_ready() -> None:
+                for key, step in steps.items():
+                    if key not in submitted.values() and key not in succeeded and upstream[key] <= succeeded:
+                        payload = _Opaque((plan_context.reconstructable_job, plan_context.dagster_run,
+                                           plan_context.run_config, [key], instance_ref,
+                                           execution_plan.known_state))
+                        future = client.submit(_step_on_worker, payload, key=f"{job_name}.{key}.{plan_context.run_id}",
+                                               resources=get_dask_resource_requirements(step.tags))
+                        submitted[future] = key
+                        running.add(future)
+
+            submit_ready()
+            for future, events in iterate_with_context(raise_execution_interrupts, running):
+                key = submitted[future]
+                future.release()
                 yield from events.value
+                if any(e.step_key == key and e.is_step_success for e in events.value):
+                    succeeded.add(key)
+                    submit_ready()  # a failed step's downstream steps are never submitted
 
 
 @functools.cache

@@ -227,7 +227,8 @@ def test_postgres_instance_runs_the_pipeline_and_is_shared(postgres, daemon, tmp
         demo_runs = _submit(instance, workspace, second.run_requests, raw, out)
         _wait_for(instance, demo_runs)
         assert all(p.poll() is None for p in servers)  # the daemon and the code server are still up
-        launched = [int(n) for n in re.findall(r"QueuedRunCoordinatorDaemon.*Launched (\d+) run", server_log.read_text())]
+        log = server_log.read_text()
+        launched = [int(n) for n in re.findall(r"QueuedRunCoordinatorDaemon.*Launched (\d+) run", log)]
         assert sum(launched) == len(calibration_runs) + len(demo_runs)  # the daemon's own log
         third = _tick(instance, raw, second.cursor)
         assert third.run_requests == []
