@@ -91,7 +91,7 @@ def session_rig(store, session: str):
         raise dg.Failure(description=f"camera_rig for calibration session {session!r} is not materialized "
                                      f"[field=calibration]")
     with data_errors_as_failures():
-        return rig_from_json(store.read_json("camera_rig", session), path), hashlib.sha256(path.read_bytes()).hexdigest()
+        return rig_from_json(store.read_json("camera_rig", session), str(path)), hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def figure_metadata(fig, name: str, store=None) -> dict[str, dg.MetadataValue]:
