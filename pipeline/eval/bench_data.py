@@ -110,6 +110,20 @@ def _store_demo(store: OutputStore, result) -> None:
     store.write_table(VERDICT_ASSET[kind], demo, result.verdict)
 
 
+def mp_daemon() -> bool:
+    """True inside a daemonic pool worker (a bench job), which may not start processes of its own."""
+    import multiprocessing as mp
+
+    return bool(mp.current_process().daemon)
+
+
+def _up_to_date(store: OutputStore, raw, kind: str, demo: str, stamp: str) -> tuple[bool, dict]:
+    """Whether the demo's stored outputs are from these raw bytes and these per-demo stage versions."""
+    want = {"raw_hash": content_hash(demo_dir(raw, kind, demo)), "version": stamp}
+    stamp_path = store.asset_path("bench_stamps", demo, ".json")
+    return stamp_path.exists() and json.loads(stamp_path.read_text()) == want, want
+
+
 def _process_demo(job: tuple) -> tuple[str, Optional[str]]:
     """One demo through pipeline.process into the store (a pool worker): (demo, error or None)."""
     from pipeline import process
@@ -117,11 +131,10 @@ def _process_demo(job: tuple) -> tuple[str, Optional[str]]:
     raw, store_root, kind, demo, rig_json, cfg, stamp = job
     store = OutputStore(store_root)
     rig = rig_from_json(rig_json)
-    raw_hash = content_hash(demo_dir(raw, kind, demo))
-    stamp_path = store.asset_path("bench_stamps", demo, ".json")
-    want = {"raw_hash": raw_hash, "version": stamp}
-    if stamp_path.exists() and json.loads(stamp_path.read_text()) == want:
+    fresh, want = _up_to_date(store, raw, kind, demo, stamp)
+    if fresh:
         return demo, None
+    raw_hash = want["raw_hash"]
     try:
         fn = process.process_human_demo if kind == "human" else process.process_robot_demo
         _store_demo(store, fn(raw, demo, rig, cfg, raw_hash=raw_hash))
@@ -157,8 +170,9 @@ def prepare_task_data(task: str, cache_dir, cfg: RunConfig, *, robot_demos: int 
     stamp = per_demo_version(cfg)
     jobs = [(raw, str(store.root), kind, demo, rig.to_json(), cfg, stamp)
             for kind in ("robot", "human") for demo in list_demos(raw, kind) if demo in wanted]
-    n_workers = min(int(workers) or min(os.cpu_count() or 1, 4), len(jobs))
-    if n_workers <= 1:
+    stale = [job for job in jobs if not _up_to_date(store, raw, job[2], job[3], stamp)[0]]
+    n_workers = min(int(workers) or min(os.cpu_count() or 1, 4), len(stale))
+    if n_workers <= 1 or mp_daemon():
         outputs = [_process_demo(job) for job in jobs]
     else:
         import multiprocessing as mp
