@@ -76,11 +76,14 @@ def test_report_from_stored_evaluations(tmp_path):
     instance = dg.DagsterInstance.ephemeral()
     instance.add_dynamic_partitions("tasks", [TASK])
     result = dg.materialize([report], instance=instance,
-                            resources={"store": Store(base_path=str(out)),
+                            resources={"store": Store(base_path=str(out)), "settings": Settings(preset="ci"),
                                        "io_manager": ParquetJsonIOManager(base_path=str(out))})
     assert result.success
     meta = result.asset_materializations_for_node("report")[0].metadata
     assert "| task |" in meta["report"].value and any(k.startswith("plot/") for k in meta)
+    md = meta["report"].value
+    assert "git revision: `None`" not in md and "nan" not in md and "None robot demos" not in md
+    assert "config preset `ci`" in md
     stored = json.loads((out / "report.json").read_text())
     assert stored["summary"][TASK]["xdiffusion"]["successes"] == 2
 
