@@ -167,6 +167,11 @@ def test_policy_motiontracks_trains_on_stored_masked_images(tmp_path):
     import pyarrow.parquet as pq
 
     pq.write_table(chunks.to_arrow({}), out / "training_chunks" / f"{TASK}.parquet")
+    from pipeline.geometry.rig import Rig
+    from pipeline.geometry.synthetic_rig import two_camera_rig
+
+    (out / "camera_rig").mkdir(parents=True)  # Motion Tracks' actions are pixels of the store's one calibrated rig
+    (out / "camera_rig" / "calib_000.json").write_text(json.dumps(Rig("calib_000", two_camera_rig()).to_json()))
     for demo, asset in (("r-0", "robot_object_state"), ("h-0", "object_state")):  # h-1: no video, no images
         table = pd.concat([observation_rows(demo, cam, rng.integers(0, 255, (frames, 24, 24, 3), dtype=np.uint8),
                                             np.zeros((frames, 0), bool), ()) for cam in ("cam1", "cam0")])
@@ -187,11 +192,14 @@ def test_policy_motiontracks_trains_on_stored_masked_images(tmp_path):
     assert list(meta["demos_without_images"].value) == ["h-1"]
     assert meta["chunks"].value == sum(chunks.demo != "h-1")
     config = json.loads((out / "policy_motiontracks" / TASK / "config.json").read_text())
-    assert config["train"]["encoder"]["name"] == "masked_image_cnn" and config["obs_shape"] == [6, 16, 16]
-    assert config["action_columns"] == q_columns("rot6d") and config["state_columns"] == ["masked_image"]
+    # Masked images of both cameras + one plane of the gripper points in 2D; actions: pixel tracks per camera.
+    assert config["train"]["encoder"]["name"] == "masked_image_proprio_cnn" and config["obs_shape"] == [7, 16, 16]
+    assert config["state_columns"][:2] == ["masked_image", "proprio_tracks"]
+    assert all(c.startswith("trk_") or c == "gripper" for c in config["action_columns"]), config["action_columns"]
+    assert len(config["action_columns"]) == 13 and q_columns("rot6d")[0] not in config["action_columns"]
     policy = DiffusionPolicy.load(models.folder("policy_motiontracks", TASK))
-    chunk = policy.predict_chunk(np.zeros((2, 6, 16, 16), np.float32))
-    assert chunk.shape == (16, 10) and np.isfinite(chunk).all()
+    chunk = policy.predict_chunk(np.zeros((2, 7, 16, 16), np.float32))
+    assert chunk.shape == (16, 13) and np.isfinite(chunk).all()
 
 
 def test_image_chunks_like_keeps_rows_and_windows():
