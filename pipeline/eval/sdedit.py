@@ -25,10 +25,9 @@ from pathlib import Path
 from typing import Optional, Sequence
 
 import numpy as np
-import pandas as pd
 import torch
 
-from pipeline.eval.rollout import (PolicyObserver, RolloutConfig, _Episode, make_renderer)
+from pipeline.eval.rollout import PolicyObserver, RolloutConfig, _Episode, make_renderer, plan_actions
 
 S_STAR_FRACTION = 0.6  # DemoDiffusion's s* / K
 _HUMAN_STREAM = 0x5EDE  # separates the human-demo seed from every other stream derived from the starts seed

@@ -350,7 +350,7 @@ def record_rollout(policy, world, renderer, rig, state: dict, *, rollout: int = 
     only; rendering does not touch the physics).
     """
     from pipeline.eval.observe import quat_wxyz
-    from pipeline.eval.rollout import PolicyObserver, RolloutConfig, _Episode, action_to_pose
+    from pipeline.eval.rollout import PolicyObserver, RolloutConfig, _Episode, action_to_pose, plan_actions
 
     cfg = cfg or RolloutConfig()
     observer = PolicyObserver(policy, world, renderer, rig, cfg, state_kind)
