@@ -213,11 +213,19 @@ def test_serve_command_serves_a_request_from_a_subprocess(setup):
                 port = int(m.group(1))
                 break
         assert port is not None, "server did not start"
+        import threading
+
+        # Keep reading the server's log so a full pipe never blocks it (it would then not see SIGTERM either).
+        threading.Thread(target=lambda: [None for _ in proc.stderr], daemon=True).start()
         with PolicyClient("127.0.0.1", port) as client:
             got = client.infer(good)
     finally:
         proc.terminate()
-        proc.wait(timeout=30)
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:  # a loaded machine: never leave the server running
+            proc.kill()
+            proc.wait()
     with PolicyClient("127.0.0.1", server.port) as client:
         expected = client.infer(good)
     assert np.array_equal(got["actions"], expected["actions"])
