@@ -183,8 +183,7 @@ def _classifier(data: TaskData, chunks: ChunkSet, cfg: BenchConfig, seed: int, l
         "curve_infeasible_q": np.percentile(ks.curves[~truth], [25, 75], axis=0).tolist() if (~truth).any() else None,
         "auroc_kstar_chunk": auroc(ks.kstar, ~truth),
         "auroc_kstar_demo": auroc(demo_k, demo_infeasible),
-        "auroc_kstar_demo_lo": auroc_interval(demo_k, demo_infeasible)[0],
-        "auroc_kstar_demo_hi": auroc_interval(demo_k, demo_infeasible)[1],
+        **dict(zip(("auroc_kstar_demo_lo", "auroc_kstar_demo_hi"), auroc_interval(demo_k, demo_infeasible))),
         "median_kstar_feasible": float(np.median(ks.kstar[truth])) if truth.any() else None,
         "median_kstar_infeasible": float(np.median(ks.kstar[~truth])) if (~truth).any() else None,
         "never_fraction": float(np.mean(ks.kstar >= clf.diffusion.num_train_timesteps)),
@@ -335,18 +334,19 @@ def _task_data(cfg: BenchConfig, task: str, log=print) -> TaskData:
                              progress=cfg.progress, log=log)
 
 
-def _result_path(data: TaskData, cfg: BenchConfig, method: str, seed: int) -> Path:
-    return data.folder / "results" / f"{method}-seed{seed}-{cfg.fingerprint(what='policy', method=method)}.json"
+def _result_path(cfg: BenchConfig, task: str, method: str, seed: int) -> Path:
+    """The job's result JSON in the local cache (the task's data folder is cache_dir/<task>)."""
+    return Path(cfg.cache_dir) / task / "results" / f"{_job_key(cfg, method, seed)}.json"
 
 
 def _job_key(cfg: BenchConfig, method: str, seed: int) -> str:
     return f"{method}-seed{seed}-{cfg.fingerprint(what='policy', method=method)}"
 
 
-def _cached_entry(path: Optional[Path], cfg: BenchConfig, task: str = "", method: str = "", seed: int = 0
+def _cached_entry(path: Path, cfg: BenchConfig, task: str = "", method: str = "", seed: int = 0
                   ) -> Optional[dict]:
     """A finished job from the local cache (path) or, failing that, from the committed ledger."""
-    cached = json.loads(path.read_text()) if path is not None and path.is_file() else None
+    cached = json.loads(path.read_text()) if path.is_file() else None
     if not cached and task:
         cached = Ledger(cfg.ledger_dir).get(task, _job_key(cfg, method, seed))
         if cached:
@@ -364,14 +364,11 @@ def _cached_entry(path: Optional[Path], cfg: BenchConfig, task: str = "", method
 def train_and_evaluate(cfg: BenchConfig, task: str, method: str, seed: int, log=print) -> dict:
     """One (task, method, seed): train (k* first for xdiffusion), roll out, cache the result JSON."""
     torch.set_num_threads(max(1, int(cfg.num_threads)))
-    cached = _cached_entry(None, cfg, task, method, seed)
-    if cached:
-        return cached
-    data = _task_data(cfg, task, log)
-    out_path = _result_path(data, cfg, method, seed)
+    out_path = _result_path(cfg, task, method, seed)
     cached = _cached_entry(out_path, cfg, task, method, seed)
     if cached:
         return cached
+    data = _task_data(cfg, task, log)
     if method in DERIVED_METHODS:
         return _evaluate_derived(cfg, data, method, seed, out_path, log)
     chunks = data.chunks(state_kind(method), int(cfg.image_size))
@@ -469,9 +466,7 @@ def run_paper_bench(cfg: BenchConfig, *, command: str = "", log: Callable[[str],
     for task in cfg.tasks:
         for seed in range(cfg.seeds):
             for method in cfg.methods:
-                cached = _cached_entry(None, cfg, task, method, seed)
-                if cached is None:
-                    cached = _cached_entry(_result_path(data_of(task), cfg, method, seed), cfg, task, method, seed)
+                cached = _cached_entry(_result_path(cfg, task, method, seed), cfg, task, method, seed)
                 if cached:
                     entries[(task, method, seed)] = cached
                     log(f"[{task}] {method} seed {seed}: cached {cached['successes']}/{cached['rollouts']}")

@@ -106,7 +106,7 @@ def infeasible_motion(outcome: dict) -> bool:
         int(outcome.get("joint_limit_steps", 0)) > RolloutConfig.joint_limit_fraction * steps
 
 
-def _outcome_matrix_of(seeds: dict, value=lambda o: float(bool(o["success"]))) -> np.ndarray:
+def _outcome_matrix(seeds: dict, value=lambda o: float(bool(o["success"]))) -> np.ndarray:
     """(starts, seeds) matrix of value(outcome) for one method on one task, starts in rollout order."""
     cols = []
     for _, entry in sorted(seeds.items()):
@@ -126,7 +126,7 @@ def _paired_claim(results: dict, a_method: str, b_method: str, value=None, need_
         if a_method not in task["methods"] or b_method not in task["methods"]:
             continue
         kw = {} if value is None else {"value": value}
-        a, b = _outcome_matrix_of(task["methods"][a_method], **kw), _outcome_matrix_of(task["methods"][b_method], **kw)
+        a, b = _outcome_matrix(task["methods"][a_method], **kw), _outcome_matrix(task["methods"][b_method], **kw)
         n, k = min(len(a), len(b)), min(a.shape[1], b.shape[1])
         a, b = a[:n, :k], b[:n, :k]
         diff = st.paired_bootstrap_diff(a, b)
@@ -384,11 +384,6 @@ def results_json(results: dict, claims: dict) -> dict:
                                    "human_chunks_feasible", "usable_fraction")}
             for s, v in t.get("classifier", {}).items()}
     return out
-
-
-def _outcome_matrix(seeds: dict) -> np.ndarray:
-    """(starts, seeds) 0/1 success of one method on one task, starts in rollout order (every method shares them)."""
-    return _outcome_matrix_of(seeds)
 
 
 def paired_comparisons(results: dict, methods: list[str], reference: str = "xdiffusion") -> dict:
