@@ -232,3 +232,25 @@ def test_lerobot_export_asset_writes_the_trained_on_demos(smoke, tmp_path):
     assert meta["episodes"].value == len(kept)
     dataset = LeRobotDatasetFiles(out / "lerobot_dataset" / "push_plate")
     assert len(dataset.episodes) == dataset.info["total_episodes"] == len(kept)
+
+
+def test_learning_curve_ends_at_the_bench_job_and_refuses_test_starts(smoke, tmp_path):
+    """The curve's last snapshot is the bench's own job (same data, config, seed and starts): same outcomes."""
+    import dataclasses
+
+    from pipeline.eval.curves import learning_curve, run_learning_curves, write_curve_report
+
+    cfg, results, root = smoke
+    curves = run_learning_curves(dataclasses.replace(cfg, methods=["naive", "xdiffusion"]), steps=[1, 2],
+                                 log=lambda m: None)
+    for entry in curves["curves"]:
+        assert entry["steps"] == [1, 2, 3] and [p["step"] for p in entry["points"]] == [1, 2, 3]
+        bench = results["tasks"]["push_plate"]["methods"][entry["method"]]["0"]["outcomes"]
+        assert [o["success"] for o in entry["points"][-1]["outcomes"]] == [o["success"] for o in bench]
+        assert [o["frames"] for o in entry["points"][-1]["outcomes"]] == [o["frames"] for o in bench]
+    again = learning_curve(cfg, "push_plate", "naive", 0, [1, 2], log=lambda m: None)  # from the ledger
+    assert again["points"] == curves["curves"][0]["points"]
+    paths = write_curve_report(curves, tmp_path)
+    assert "| Naive | 0 |" in paths["md"].read_text() and paths["png"].stat().st_size > 1000
+    with pytest.raises(ValueError, match="dev starts only"):
+        learning_curve(dataclasses.replace(cfg, split="test"), "push_plate", "naive", 0, [1], log=lambda m: None)

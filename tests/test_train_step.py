@@ -171,3 +171,15 @@ def test_fast_mish_equals_stock_mish_within_two_ulp():
     assert ((fast - stock).abs() <= 2 * ulp + 1e-38).all()
     with torch.no_grad():  # inference: the stock kernel itself
         assert torch.equal(Mish()(x), stock)
+
+
+def test_snapshots_leave_the_run_unchanged_and_the_last_equals_the_final_policy(chunks):
+    cfg = small_cfg("naive", steps=4)
+    plain, snap = train_policy(chunks, cfg), train_policy(chunks, cfg, snapshot_steps=[2, 4])
+    assert plain.losses == snap.losses and sorted(snap.snapshots) == [2, 4]
+    final = plain.policy.nets["policy"].state_dict()
+    last, early = snap.snapshots[4].nets["policy"].state_dict(), snap.snapshots[2].nets["policy"].state_dict()
+    assert all(torch.equal(final[n], last[n]) for n in final)
+    assert not all(torch.equal(final[n], early[n]) for n in final)  # the step-2 copy was not overwritten later
+    with pytest.raises(ValueError, match="snapshot_steps"):
+        train_policy(chunks, cfg, snapshot_steps=[5])

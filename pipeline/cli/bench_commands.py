@@ -77,5 +77,36 @@ def parse_overrides(pairs) -> dict:
     return out
 
 
+@click.command("curve")
+@click.option("--tasks", required=True, help="comma-separated tasks")
+@click.option("--methods", required=True, help="comma-separated methods that train a policy")
+@click.option("--steps", default="1500,3000,4500", show_default=True,
+              help="snapshot steps below the preset's budget (the budget itself is always the last point)")
+@click.option("--seeds", default=1, show_default=True, type=int, help="training seeds 0..N-1")
+@click.option("--rollouts", default=40, show_default=True, type=int, help="dev rollouts per snapshot")
+@click.option("--preset", default="paper", show_default=True, help="pipeline.config preset")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="dotted config override (JSON value)")
+@click.option("--workers", default=0, type=int, help="sim generation processes (0: up to 4)")
+@click.option("--jobs", default=1, show_default=True, type=int, help="curves trained in parallel processes")
+@click.option("--cache", "cache_dir", default="data/bench", show_default=True)
+@click.option("--ledger", "ledger_dir", default="docs/bench", show_default=True)
+@click.option("--out", "out_dir", default="docs/dev", show_default=True, help="where curves.md/.json/.png go")
+def curve_command(tasks, methods, steps, seeds, rollouts, preset, overrides, workers, jobs, cache_dir, ledger_dir,
+                  out_dir) -> None:
+    """Learning curves on the dev starts: one training run per (task, method, seed) with EMA snapshots, each
+    snapshot rolled out from the same dev starts as the bench (never the test starts)."""
+    from pipeline.eval.bench import BenchConfig
+    from pipeline.eval.curves import run_learning_curves, write_curve_report
+
+    cfg = BenchConfig(tasks=_csv(tasks), methods=_csv(methods), seeds=seeds, rollouts=rollouts, preset=preset,
+                      overrides=parse_overrides(overrides), workers=workers, jobs=jobs, cache_dir=cache_dir,
+                      ledger_dir=ledger_dir, split="dev")
+    command = "xdiff " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    results = run_learning_curves(cfg, [int(s) for s in _csv(steps)], log=lambda m: click.echo(m, err=True))
+    paths = write_curve_report(results, out_dir, command=command)
+    click.echo(f"wrote {paths['md']}")
+
+
 def register(main: click.Group) -> None:
     main.commands["bench"].add_command(paper_command)
+    main.commands["bench"].add_command(curve_command)

@@ -18,6 +18,7 @@ counted samples (see docs/learning.md for why). By default batches are drawn fro
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from dataclasses import dataclass, field
@@ -93,6 +94,8 @@ class TrainResult:
     counted_fraction: dict[str, float] = field(default_factory=dict)
     step_seconds: list[float] = field(default_factory=list)  # wall time of each step of this run
     step_cpu_seconds: list[float] = field(default_factory=list)  # CPU time (all threads) of each step of this run
+    # step -> the EMA policy as it was after that many steps (train_policy's snapshot_steps), for learning curves
+    snapshots: dict[int, DiffusionPolicy] = field(default_factory=dict)
 
 
 def lr_at(step: int, cfg: TrainConfig) -> float:
@@ -309,10 +312,12 @@ def train_step(s: _Stage, cfg: TrainConfig, scheduler, lr: float, generator: tor
     return float(loss.detach()), counted
 
 
-def train_method(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible: Optional[dict] = None) -> TrainResult:
+def train_method(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible: Optional[dict] = None,
+                 snapshot_steps: Iterable[int] = ()) -> TrainResult:
     """Train one method of the method table from a task's chunks: the one call the `policy_<method>` assets and
     the bench make. kstar: a KStarResult (needed by methods with needs_kstar); feasible: human demo -> the
-    feasibility replay's verdict (methods that train on feasible human demos only)."""
+    feasibility replay's verdict (methods that train on feasible human demos only); snapshot_steps: see
+    train_policy."""
     from pipeline.learning.methods import METHOD_TABLE
 
     spec = METHOD_TABLE[cfg.method]
@@ -321,11 +326,11 @@ def train_method(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible: Op
     human = set(chunks.demos("human"))
     return train_policy(chunks, cfg, kstar=kstar.kstar_for(chunks) if spec.needs_kstar else None,
                         feasible_demos=sorted(d for d, ok in (feasible or {}).items() if ok and d in human)
-                        if spec.needs_feasible else None)
+                        if spec.needs_feasible else None, snapshot_steps=snapshot_steps)
 
 
 def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_demos: Optional[Iterable[str]] = None,
-                 checkpoint_path=None, resume_from=None) -> TrainResult:
+                 checkpoint_path=None, resume_from=None, snapshot_steps: Iterable[int] = ()) -> TrainResult:
     """Train `cfg.method` on `chunks` (robot and human chunks together).
 
     kstar: xdiffusion only, one k* per chunk of `chunks` (e.g. KStarResult.kstar_for(chunks)).
@@ -334,8 +339,14 @@ def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_dem
     resume_from: a checkpoint of the same method/config; training continues to cfg.num_steps with
         the saved weights, optimizer, EMA, step and random state, so the result equals an
         uninterrupted run.
+    snapshot_steps: after each of these step counts, keep a copy of the EMA weights as a policy
+        (TrainResult.snapshots): the points of a learning curve along this one schedule. Copying draws no random
+        numbers, so the final policy is the same with or without snapshots.
     """
     cfg.validate()
+    snapshot_at = {int(s) for s in snapshot_steps}
+    if any(s < 1 or s > cfg.num_steps for s in snapshot_at):
+        raise ValueError(f"snapshot_steps must lie in [1, num_steps={cfg.num_steps}], got {sorted(snapshot_at)}")
     if cfg.num_threads:
         torch.set_num_threads(int(cfg.num_threads))
     stages, normalizer, generator = build_stages(chunks, cfg, kstar, feasible_demos)
@@ -352,6 +363,7 @@ def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_dem
                initial=start, total=cfg.num_steps)
     step_seconds: list[float] = []
     step_cpu_seconds: list[float] = []
+    snapshots: dict[int, DiffusionPolicy] = {}
     for step in bar:
         tic, cpu_tic = time.perf_counter(), time.process_time()
         lr = lr_at(step, cfg)
@@ -362,6 +374,10 @@ def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_dem
             seen_total[s.name] += cfg.batch_size
         step_seconds.append(time.perf_counter() - tic)
         step_cpu_seconds.append(time.process_time() - cpu_tic)
+        if step + 1 in snapshot_at:
+            snapshots[step + 1] = DiffusionPolicy({s.name: copy.deepcopy(s.ema.model) for s in stages}, normalizer,
+                                                  cfg, chunks.obs_shape, state_columns=chunks.state_columns,
+                                                  action_columns=chunks.action_columns)
         if cfg.progress and (step % max(cfg.log_every, 1) == 0):
             bar.set_postfix(loss=f"{np.mean([v[-1] for v in losses.values()]):.4f}", lr=f"{lr:.2e}")
         if checkpoint_path is not None and cfg.checkpoint_every and (step + 1) % cfg.checkpoint_every == 0 \
@@ -379,7 +395,7 @@ def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_dem
     for s in stages:
         if s.kstar is not None and cfg.kstar_sampling == "valid_pairs":
             counted[s.name] = float(_valid_pair_counts(s.kstar, K).sum()) / (K * len(s.kstar))
-    return TrainResult(policy, losses, cfg.num_steps, saved, counted, step_seconds, step_cpu_seconds)
+    return TrainResult(policy, losses, cfg.num_steps, saved, counted, step_seconds, step_cpu_seconds, snapshots)
 
 
 def _restore(path, cfg: TrainConfig, stages: list[_Stage], generator: torch.Generator,
