@@ -31,7 +31,7 @@ from pipeline.learning import ChunkSet, annotate_kstar, train_classifier
 from pipeline.learning.kstar import KStarResult
 from pipeline.learning.methods import DERIVED_METHODS, METHOD_TABLE, METHODS
 from pipeline.learning.training import train_method
-from pipeline.eval.bench_data import SIM_VERSION, TaskData, per_demo_version, prepare_task_data
+from pipeline.eval.bench_data import SIM_VERSION, TaskData, mp_daemon, per_demo_version, prepare_task_data
 from pipeline.eval.ledger import Ledger
 from pipeline.eval.rollout import RolloutConfig, initial_state
 
@@ -304,16 +304,35 @@ def calibration_points(cfg: BenchConfig, data: TaskData, log=print) -> dict:
     ev = evaluate_policy(robot, task, data.rig, data.folder, cfg, "robot_only", 1, log=log, distribution="narrow",
                          label="robot_only_narrow")
     out["robot_only_narrow"] = {"successes": int(sum(o["success"] for o in ev["outcomes"])), **ev}
-    oracle_data = prepare_task_data(task, Path(cfg.cache_dir) / "oracle", cfg.run_config(),
-                                    robot_demos=cfg.oracle_demos, human_demos=0, seed=cfg.data_seed,
-                                    workers=cfg.workers, progress=cfg.progress, log=log, robot_distribution="wide")
-    oracle = train_method(oracle_data.chunks("lowdim"), _train_cfg(cfg, "robot_only", 0)).policy
-    ev = evaluate_policy(oracle, task, data.rig, data.folder, cfg, "robot_only", 1, log=log, label="oracle")
-    out["oracle"] = {"successes": int(sum(o["success"] for o in ev["outcomes"])), **ev}
+    out["oracle"] = oracle_point(cfg, task, log)
     log(f"[{task}] robot-only narrow {out['robot_only_narrow']['successes']}/{cfg.rollouts}, "
         f"oracle {out['oracle']['successes']}/{cfg.rollouts}")
     atomic.write_json(path, out)
     Ledger(cfg.ledger_dir).put(task, key, _without_videos(out))
+    return out
+
+
+ORACLE_JOB = "oracle"  # the job pool's name for the oracle's (data, training, rollouts) job
+
+
+def oracle_point(cfg: BenchConfig, task: str, log=print) -> dict:
+    """The oracle calibration point: a Diffusion Policy trained on cfg.oracle_demos wide robot demos, rolled out
+    from the evaluation starts; cached on its own so the bench runs it as a pool job beside the methods."""
+    path = Path(cfg.cache_dir) / task / "calibration" / f"oracle-{_calibration_key(cfg)}.json"
+    if path.is_file():
+        return json.loads(path.read_text())
+    data = _task_data(cfg, task, log)
+    oracle_data = prepare_task_data(task, Path(cfg.cache_dir) / "oracle", cfg.run_config(),
+                                    robot_demos=cfg.oracle_demos, human_demos=0, seed=cfg.data_seed,
+                                    workers=1 if mp_daemon() else cfg.workers, progress=cfg.progress, log=log,
+                                    robot_distribution="wide")
+    t0 = time.time()
+    oracle = train_method(oracle_data.chunks("lowdim"), _train_cfg(cfg, "robot_only", 0)).policy
+    train_s, t1 = time.time() - t0, time.time()
+    ev = evaluate_policy(oracle, task, data.rig, data.folder, cfg, "robot_only", 1, log=log, label="oracle")
+    out = {"successes": int(sum(o["success"] for o in ev["outcomes"])), **ev, "train_seconds": train_s,
+           "eval_seconds": time.time() - t1}
+    atomic.write_json(path, out)
     return out
 
 
@@ -423,7 +442,10 @@ def _evaluate_derived(cfg: BenchConfig, data: TaskData, method: str, seed: int, 
 def _job(args: tuple) -> tuple[str, str, int, dict]:
     cfg_dict, task, method, seed = args
     cfg = BenchConfig(**cfg_dict)
-    return task, method, seed, train_and_evaluate(cfg, task, method, seed, log=lambda m: print(m, flush=True))
+    log = lambda m: print(m, flush=True)  # noqa: E731
+    if method == ORACLE_JOB:
+        return task, method, seed, oracle_point(cfg, task, log)
+    return task, method, seed, train_and_evaluate(cfg, task, method, seed, log=log)
 
 
 def _data_summary(data: TaskData) -> dict:
@@ -482,9 +504,15 @@ def run_paper_bench(cfg: BenchConfig, *, command: str = "", log: Callable[[str],
                 if summary is None or needs_table:
                     summary = _classifier(data_of(task), data_of(task).chunks("lowdim"), cfg, seed, log)[1]
                 summaries[(task, seed)] = summary
+    for task in dict.fromkeys(j[0] for j in todo):  # every job's data, once, here: pool jobs only read it
+        data_of(task)
     t_data = time.time() - t_start
+    # The oracle (its own data, a training run and rollouts) is a pool job too, so it runs beside the methods.
+    if cfg.calibration:
+        todo += [(task, ORACLE_JOB, 0) for task in cfg.tasks if ledger.get(task, _calibration_key(cfg)) is None
+                 and not (Path(cfg.cache_dir) / task / "calibration" / f"{_calibration_key(cfg)}.json").is_file()]
     # Slow jobs first so the pool's tail is short.
-    cost = {"motiontracks": 4, "demodiffusion": 2}
+    cost = {"motiontracks": 4, "demodiffusion": 2, ORACLE_JOB: 1.5}
     todo.sort(key=lambda j: -cost.get(j[1], 1))
     bar = tqdm(total=len(todo), desc="bench jobs", disable=not cfg.progress)
     if int(cfg.jobs) > 1 and len(todo) > 1:
@@ -498,7 +526,8 @@ def run_paper_bench(cfg: BenchConfig, *, command: str = "", log: Callable[[str],
                 bar.update()
     else:
         for task, method, seed in todo:
-            entries[(task, method, seed)] = train_and_evaluate(cfg, task, method, seed, log)
+            entries[(task, method, seed)] = oracle_point(cfg, task, log) if method == ORACLE_JOB else \
+                train_and_evaluate(cfg, task, method, seed, log)
             bar.update()
     bar.close()
     for task in cfg.tasks:
