@@ -134,11 +134,15 @@ def test_evaluation_rolls_out_a_stored_policy(tmp_path):
         "io_manager": ParquetJsonIOManager(base_path=str(out)), "model_io_manager": models,
         "settings": Settings(preset="ci", overrides={"evaluation.rollouts": 1, "evaluation.videos": 0,
                                                      "evaluation.timeout_factor": 0.05, "torch_threads": 1,
-                                                     "evaluation.methods": ["robot_only"]})})
+                                                     "evaluation.methods": ["robot_only",
+                                                                            "demodiffusion_sdedit"]})})
     assert result.success
     stored = json.loads((out / "evaluation" / f"{TASK}.json").read_text())
     entry = stored["methods"]["robot_only"]["0"]
     assert entry["rollouts"] == 1 and len(entry["outcomes"]) == 1
+    sdedit = stored["methods"]["demodiffusion_sdedit"]["0"]  # robot_only's policy denoising the start's human demo
+    assert sdedit["policy_of"] == "robot_only" and len(sdedit["outcomes"]) == 1
+    assert "reference_strategy" in sdedit["outcomes"][0]
 
 
 def test_policy_motiontracks_trains_on_stored_masked_images(tmp_path):

@@ -13,7 +13,7 @@ from assets_defs.stages.common import code_version, data_errors_as_failures, ses
 from pipeline.eval import BenchConfig, summarize, write_report
 from pipeline.eval.bench import evaluate_stored_policies
 from pipeline.learning.dataset import VERDICT_ASSET
-from pipeline.learning.methods import METHOD_TABLE
+from pipeline.learning.methods import DERIVED_METHODS, METHOD_TABLE
 
 
 def _task_session(context, raw: RawData, store: Store, task: str) -> str:
@@ -33,17 +33,19 @@ def _task_session(context, raw: RawData, store: Store, task: str) -> str:
           code_version=code_version("evaluation"), kinds={"mujoco", "json"})
 def evaluation(context: dg.AssetExecutionContext, raw: RawData, store: Store, settings: Settings,
                model_io_manager: dg.ResourceParam[ModelIOManager]) -> dg.Output:
-    """Success rate and failure modes of every trained policy over seeded closed-loop rollouts."""
+    """Success rate and failure modes of every trained policy over seeded closed-loop rollouts, and of DemoDiffusion's
+    SDEdit form (robot-only's policy denoising each start's own retargeted human demo)."""
     task, ev_cfg = context.partition_key, settings.config().evaluation
     rig, _ = session_rig(store.get(), _task_session(context, raw, store, task))
     bench = BenchConfig(tasks=[task], seeds=1, rollouts=ev_cfg.rollouts, videos=ev_cfg.videos,
                         timeout_factor=ev_cfg.timeout_factor, bench_seed=ev_cfg.bench_seed, progress=False,
-                        image_size=settings.config().perception.policy_image_size)
+                        image_size=settings.config().perception.policy_image_size, preset=settings.preset,
+                        overrides=dict(settings.overrides or {}))
     torch.set_num_threads(settings.config().torch_threads or torch.get_num_threads())
     folder = Path(store.get().folder("evaluation", task).path)
     with data_errors_as_failures():
         out, rates, skipped = evaluate_stored_policies(lambda m: model_io_manager.folder(f"policy_{m}", task),
-                                                       ev_cfg.methods or list(METHOD_TABLE), task, rig, folder, bench,
+                                                       ev_cfg.methods or [*METHOD_TABLE, *DERIVED_METHODS], task, rig, folder, bench,
                                                        log=context.log.info)
     return dg.Output({"task": task, "methods": out, "config": {"rollouts": bench.rollouts, "bench_seed": bench.bench_seed}},
                      metadata={"success_rate": dg.MetadataValue.json(rates), "rollouts": bench.rollouts,

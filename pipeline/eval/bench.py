@@ -251,17 +251,27 @@ def evaluate_policy(policy, task_name: str, rig, folder: Path, cfg: BenchConfig,
 def evaluate_stored_policies(policy_folder, methods, task_name: str, rig, folder: Path, cfg: BenchConfig,
                              log=print) -> tuple[dict, dict, dict]:
     """Roll out each method's stored policy artifact (`policy_folder(method)`): (results per method in the report's
-    {"0": entry} form, success rate per method, method -> why skipped)."""
+    {"0": entry} form, success rate per method, method -> why skipped). A derived method (DemoDiffusion's SDEdit
+    form) rolls out its base method's stored policy the way the bench does (pipeline.eval.sdedit)."""
     from pipeline.learning.policy import DiffusionPolicy, policy_trained
+    from pipeline.sim.tasks import get_task
 
     out, rates, skipped = {}, {}, {}
     for method in methods:
-        trained, reason = policy_trained(policy_folder(method))
+        base = DERIVED_METHODS[method].policy_of if method in DERIVED_METHODS else method
+        trained, reason = policy_trained(policy_folder(base))
         if not trained:
-            skipped[method] = reason
+            skipped[method] = reason if base == method else f"{base} (its policy): {reason}"
             continue
-        ev = evaluate_policy(DiffusionPolicy.load(policy_folder(method)), task_name, rig, folder, cfg, method, 0,
-                             log=log)
+        policy = DiffusionPolicy.load(policy_folder(base))
+        if method in DERIVED_METHODS:
+            from pipeline.eval.sdedit import evaluate_sdedit
+
+            states = [initial_state(task_name, r, cfg.starts_seed, get_task(task_name)) for r in range(cfg.rollouts)]
+            ev = {"outcomes": evaluate_sdedit(policy, task_name, rig, states, cfg, log=log), "videos": [],
+                  "policy_of": base}
+        else:
+            ev = evaluate_policy(policy, task_name, rig, folder, cfg, method, 0, log=log)
         successes = int(sum(o["success"] for o in ev["outcomes"]))
         out[method] = {"0": {"successes": successes, "rollouts": len(ev["outcomes"]), **ev}}
         rates[method] = successes / max(len(ev["outcomes"]), 1)
