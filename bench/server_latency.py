@@ -30,7 +30,6 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
-import pandas as pd  # noqa: E402
 import torch  # noqa: E402
 
 TASK = "push_plate"
@@ -41,28 +40,9 @@ def stats(times_s: list[float]) -> tuple[float, float]:
 
 
 def make_policy(folder: Path, dims: list[int], steps: int):
-    from pipeline.eval.observe import robot_q
-    from pipeline.learning import DiffusionConfig, TrainConfig, UNetConfig, build_chunks, train_policy
-    from pipeline.learning.learning_config import OptimConfig
-    from pipeline.schema import Q_COLUMNS
-    from pipeline.sim.robot_model import HOME_Q
-    from pipeline.sim.scene import SimWorld
-    from pipeline.sim.tasks import get_task
+    from pipeline.eval.synthetic_policy import few_step_policy
 
-    world = SimWorld(get_task(TASK))
-    world.reset(HOME_Q, 0.08)
-    q0 = robot_q(world.tcp_pose(), False)
-    rows = []
-    for d in range(2):
-        for f in range(24):
-            row = {"demo": f"{TASK}-robot-{d:04d}", "embodiment": "robot", "task": TASK, "frame": f,
-                   **dict(zip(Q_COLUMNS, q0 + np.array([0.005 * f, 0.002 * d, -0.002 * f, 0, 0, 0, 0])))}
-            for o in world.task.objects:
-                row.update({f"obj_{o}_x": 0.5 + 0.01 * f, f"obj_{o}_y": 0.0, f"obj_{o}_z": 0.02})
-            rows.append(row)
-    cfg = TrainConfig(method="robot_only", num_steps=2, batch_size=8, progress=False, unet=UNetConfig(down_dims=dims),
-                      optim=OptimConfig(warmup_steps=1), diffusion=DiffusionConfig(num_inference_steps=steps))
-    train_policy(build_chunks(pd.DataFrame(rows)), cfg).policy.save(folder / "policy")
+    few_step_policy(TASK, frames=24, down_dims=dims, inference_steps=steps).save(folder / "policy")
 
 
 def start_server(folder: Path, threads: int) -> tuple[subprocess.Popen, int]:

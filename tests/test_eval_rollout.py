@@ -1,15 +1,12 @@
 """Closed-loop rollouts: deterministic under a seed; observations built like the training table."""
 
 import numpy as np
-import pandas as pd
 import pytest
 
 from pipeline.eval.observe import q_to_pose, robot_q
 from pipeline.eval.rollout import RolloutConfig, initial_state, run_rollout
+from pipeline.eval.synthetic_policy import few_step_policy
 from pipeline.geometry.rig import rig_from_json
-from pipeline.learning import TrainConfig, UNetConfig, build_chunks, train_policy
-from pipeline.learning.learning_config import OptimConfig
-from pipeline.schema import Q_COLUMNS
 from pipeline.sim.generate import rig_truth
 from pipeline.sim.render import CameraRenderer
 from pipeline.sim.robot_model import HOME_Q
@@ -24,20 +21,7 @@ def setup():
     world = SimWorld(get_task(TASK))
     world.reset(HOME_Q, 0.08)
     rig = rig_from_json(rig_truth(world, "calib_000"))
-    q0 = robot_q(world.tcp_pose(), False)
-    rows = []
-    for d in range(2):
-        for f in range(20):
-            q = q0 + np.array([0.005 * f, 0.002 * d, -0.002 * f, 0, 0, 0, 0])
-            row = {"demo": f"{TASK}-robot-{d:04d}", "embodiment": "robot", "task": TASK, "frame": f,
-                   **dict(zip(Q_COLUMNS, q))}
-            for o in world.task.objects:
-                row.update({f"obj_{o}_x": 0.5, f"obj_{o}_y": 0.0, f"obj_{o}_z": 0.02})
-            rows.append(row)
-    chunks = build_chunks(pd.DataFrame(rows))
-    cfg = TrainConfig(method="robot_only", num_steps=2, batch_size=8, progress=False,
-                      unet=UNetConfig(down_dims=[16, 32]), optim=OptimConfig(warmup_steps=1))
-    policy = train_policy(chunks, cfg).policy
+    policy = few_step_policy(TASK, moving_objects=False)
     renderer = CameraRenderer(world)
     yield world, renderer, rig, policy
     renderer.close()

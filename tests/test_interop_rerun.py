@@ -95,29 +95,10 @@ ROLLOUT_TASK = "push_plate"
 @pytest.fixture(scope="module")
 def tiny_policy(tmp_path_factory):
     """A 2-step robot-only policy saved as an artifact (what `DiffusionPolicy.load(dir)` reads)."""
-    from pipeline.eval.observe import robot_q
-    from pipeline.learning import TrainConfig, UNetConfig, build_chunks, train_policy
-    from pipeline.learning.learning_config import OptimConfig
-    from pipeline.schema import Q_COLUMNS
-    from pipeline.sim.robot_model import HOME_Q
-    from pipeline.sim.scene import SimWorld
-    from pipeline.sim.tasks import get_task
+    from pipeline.eval.synthetic_policy import few_step_policy
 
     folder = tmp_path_factory.mktemp("rollout_view") / "policy"
-    world = SimWorld(get_task(ROLLOUT_TASK))
-    world.reset(HOME_Q, 0.08)
-    q0 = robot_q(world.tcp_pose(), False)
-    rows = []
-    for d in range(2):
-        for f in range(20):
-            row = {"demo": f"{ROLLOUT_TASK}-robot-{d:04d}", "embodiment": "robot", "task": ROLLOUT_TASK, "frame": f,
-                   **dict(zip(Q_COLUMNS, q0 + np.array([0.005 * f, 0.002 * d, -0.002 * f, 0, 0, 0, float(f > 10)])))}
-            for o in world.task.objects:
-                row.update({f"obj_{o}_x": 0.5 + 0.01 * f, f"obj_{o}_y": 0.0, f"obj_{o}_z": 0.02})
-            rows.append(row)
-    cfg = TrainConfig(method="robot_only", num_steps=2, batch_size=8, progress=False,
-                      unet=UNetConfig(down_dims=[16, 32]), optim=OptimConfig(warmup_steps=1))
-    train_policy(build_chunks(pd.DataFrame(rows)), cfg).policy.save(folder)
+    few_step_policy(ROLLOUT_TASK, close_gripper_after=10).save(folder)
     return folder
 
 

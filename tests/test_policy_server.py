@@ -1,18 +1,15 @@
 """The websocket policy server: same actions as the in-process rollout, clear errors for bad input."""
 
 import numpy as np
-import pandas as pd
 import pytest
 import torch
 
 from pipeline.errors import DataError
-from pipeline.eval.observe import quat_wxyz, robot_q
+from pipeline.eval.observe import quat_wxyz
 from pipeline.eval.rollout import RolloutConfig, initial_state, run_rollout
+from pipeline.eval.synthetic_policy import few_step_policy
 from pipeline.geometry.rig import rig_from_json, write_rig
-from pipeline.learning import TrainConfig, UNetConfig, build_chunks, train_policy
-from pipeline.learning.learning_config import OptimConfig
 from pipeline.learning.policy import DiffusionPolicy
-from pipeline.schema import Q_COLUMNS
 from pipeline.serve import PolicyClient, PolicyServer, ServerError, pack, run_rollout_via_server, unpack
 from pipeline.serve.client import robot_state
 from pipeline.serve.server import PolicyService
@@ -32,18 +29,7 @@ def setup(tmp_path_factory):
     world = SimWorld(get_task(TASK))
     world.reset(HOME_Q, 0.08)
     rig = rig_from_json(rig_truth(world, "calib_000"))
-    q0 = robot_q(world.tcp_pose(), False)
-    rows = []
-    for d in range(2):
-        for f in range(20):
-            row = {"demo": f"{TASK}-robot-{d:04d}", "embodiment": "robot", "task": TASK, "frame": f,
-                   **dict(zip(Q_COLUMNS, q0 + np.array([0.005 * f, 0.002 * d, -0.002 * f, 0, 0, 0, 0])))}
-            for o in world.task.objects:
-                row.update({f"obj_{o}_x": 0.5 + 0.01 * f, f"obj_{o}_y": 0.0, f"obj_{o}_z": 0.02})
-            rows.append(row)
-    cfg = TrainConfig(method="robot_only", num_steps=2, batch_size=8, progress=False,
-                      unet=UNetConfig(down_dims=[16, 32]), optim=OptimConfig(warmup_steps=1))
-    train_policy(build_chunks(pd.DataFrame(rows)), cfg).policy.save(folder / "policy")
+    few_step_policy(TASK).save(folder / "policy")
     write_rig(folder / "rig.json", rig)
     service = PolicyService.from_paths(folder / "policy", folder / "rig.json")  # task from the state columns
     renderer = CameraRenderer(world)
