@@ -8,9 +8,10 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
+
+from pipeline.eval.synthetic_policy import expert_frames
 from scipy.spatial.transform import Rotation
 
-from pipeline.eval.observe import robot_q
 from pipeline.eval.rollout import (RolloutConfig, action_to_pose, initial_state, make_renderer, run_rollout,
                                    run_rollouts_batched)
 from pipeline.geometry.rig import rig_from_json
@@ -19,7 +20,6 @@ from pipeline.learning import points as P
 from pipeline.learning.learning_config import DiffusionConfig, EncoderConfig, OptimConfig
 from pipeline.perception.image_chunks import PROPRIO_TRACKS, image_chunks_like, track_proprio_dim
 from pipeline.schema import Q_COLUMNS
-from pipeline.sim.episodes import run_robot_expert
 from pipeline.sim.generate import rig_truth
 from pipeline.sim.robot_model import HOME_Q
 from pipeline.sim.scene import SimWorld
@@ -39,25 +39,13 @@ def episodes():
     """Two scripted-expert episodes (ground-truth TCP poses) as a unified table, robot and human copies, and a rig
     with distortion."""
     torch.set_num_threads(1)
-    task = get_task(TASK)
-    world = SimWorld(task)
-    rows, poses = [], []
-    for d in range(2):
-        rng = np.random.default_rng([41, d])
-        log = run_robot_expert(world, task.sample_state(rng, "wide"), rng)
-        for f in range(log.num_frames):
-            row = {"demo": f"{TASK}-robot-{d:04d}", "embodiment": "robot", "task": TASK, "frame": f,
-                   **dict(zip(Q_COLUMNS, robot_q(log.ee_poses[f], bool(log.gripper_closed[f]))))}
-            for o, pose in log.object_poses[f].items():
-                row.update({f"obj_{o}_{a}": float(pose[k, 3]) for k, a in enumerate("xyz")})
-            rows.append(row)
-            poses.append(log.ee_poses[f])
-    robot = pd.DataFrame(rows)
+    world = SimWorld(get_task(TASK))
+    robot, poses = expert_frames(TASK, 2, seed=41)
     human = robot.assign(embodiment="human", demo=robot["demo"].str.replace("robot", "human"))
     world.reset(HOME_Q, 0.08)
     rig = rig_from_json(rig_truth(world, "calib_000"))
     rig = dataclasses.replace(rig, cameras={n: dataclasses.replace(c, dist=DISTORTION) for n, c in rig.cameras.items()})
-    return pd.concat([robot, human], ignore_index=True), np.stack(poses), rig, world
+    return pd.concat([robot, human], ignore_index=True), poses, rig, world
 
 
 def _true_next_poses(table: pd.DataFrame, chunks) -> np.ndarray:

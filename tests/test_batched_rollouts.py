@@ -5,15 +5,14 @@ import pandas as pd
 import pytest
 import torch
 
-from pipeline.eval.observe import rig_at_resolution, robot_q
+from pipeline.eval.observe import rig_at_resolution
 import pipeline.eval.rollout as rollout_module
+from pipeline.eval.synthetic_policy import expert_frames
 from pipeline.eval.rollout import (RolloutConfig, initial_state, make_renderer, plan_actions, run_rollout,
                                    run_rollouts_batched, sample_actions_batched)
 from pipeline.geometry.rig import rig_from_json
 from pipeline.learning import TrainConfig, UNetConfig, build_chunks, train_policy
 from pipeline.learning.learning_config import DiffusionConfig, OptimConfig
-from pipeline.schema import Q_COLUMNS
-from pipeline.sim.episodes import run_robot_expert
 from pipeline.sim.generate import rig_truth
 from pipeline.sim.robot_model import HOME_Q
 from pipeline.sim.scene import SimWorld
@@ -36,22 +35,11 @@ def _quick_success_task():
 @pytest.fixture(scope="module")
 def setup():
     torch.set_num_threads(1)
-    task = get_task(TASK)
-    world = SimWorld(task)
-    rows = []
-    for d in range(2):  # expert episodes: the policy moves the arm over the objects
-        rng = np.random.default_rng([99, d])
-        log = run_robot_expert(world, task.sample_state(rng, "wide"), rng)
-        for f in range(log.num_frames):
-            row = {"demo": f"{TASK}-robot-{d:04d}", "embodiment": "robot", "task": TASK, "frame": f,
-                   **dict(zip(Q_COLUMNS, robot_q(log.ee_poses[f], bool(log.gripper_closed[f]))))}
-            for o, pose in log.object_poses[f].items():
-                row.update({f"obj_{o}_{a}": float(pose[k, 3]) for k, a in enumerate("xyz")})
-            rows.append(row)
+    world = SimWorld(get_task(TASK))
+    table = expert_frames(TASK, 2, seed=99)[0]  # expert episodes: the policy moves the arm over the objects
     cfg = TrainConfig(method="robot_only", num_steps=30, batch_size=16, progress=False,
                       unet=UNetConfig(down_dims=[16, 32]), optim=OptimConfig(warmup_steps=5, lr=1e-3),
                       diffusion=DiffusionConfig(num_inference_steps=4))
-    table = pd.DataFrame(rows)
     policy = train_policy(build_chunks(table), cfg).policy
     world.reset(HOME_Q, 0.08)
     rig = rig_from_json(rig_truth(world, "calib_000"))

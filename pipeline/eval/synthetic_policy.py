@@ -1,6 +1,6 @@
 """A few-step robot-only policy trained on straight-line synthetic robot frames, for tests and latency benchmarks
 where a policy's outputs matter only in shape, columns and determinism, never in quality (bench/_small_policy.py
-trains one that can act)."""
+trains one that can act), and scripted-expert frames to train such policies on."""
 
 from __future__ import annotations
 
@@ -35,6 +35,32 @@ def straight_line_frames(task_name: str = "push_plate", *, demos: int = 2, frame
                             f"obj_{o}_z": 0.02})
             rows.append(row)
     return pd.DataFrame(rows)
+
+
+def expert_frames(task_name: str, demos: int, seed: int = 1000) -> tuple[pd.DataFrame, np.ndarray]:
+    """Scripted-expert robot episodes run straight in the simulator (no rendering), as unified robot frames (q_t from
+    the true TCP pose, object columns from the true object positions), and every frame's true TCP pose (N, 4, 4).
+    Episode d starts from the wide distribution with rng [seed, d]."""
+    from pipeline.eval.observe import robot_q
+    from pipeline.schema import Q_COLUMNS
+    from pipeline.sim.episodes import run_robot_expert
+    from pipeline.sim.scene import SimWorld
+    from pipeline.sim.tasks import get_task
+
+    task = get_task(task_name)
+    world = SimWorld(task)
+    rows, poses = [], []
+    for d in range(demos):
+        rng = np.random.default_rng([seed, d])
+        log = run_robot_expert(world, task.sample_state(rng, "wide"), rng)
+        for f in range(log.num_frames):
+            row = {"demo": f"{task_name}-robot-{d:04d}", "embodiment": "robot", "task": task_name, "frame": f,
+                   **dict(zip(Q_COLUMNS, (float(v) for v in robot_q(log.ee_poses[f], bool(log.gripper_closed[f])))))}
+            for o, pose in log.object_poses[f].items():
+                row.update({f"obj_{o}_{a}": float(pose[k, 3]) for k, a in enumerate("xyz")})
+            rows.append(row)
+            poses.append(log.ee_poses[f])
+    return pd.DataFrame(rows), np.stack(poses)
 
 
 def few_step_policy(task_name: str = "push_plate", *, steps: int = 2, down_dims: Sequence[int] = (16, 32),
