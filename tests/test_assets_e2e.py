@@ -14,47 +14,16 @@ import pytest  # noqa: E402
 from assets_defs import sample  # noqa: E402
 from assets_defs import jobs  # noqa: E402
 from assets_defs.definitions import ASSETS, defs  # noqa: E402
-from assets_defs.run import materialize_all, unsynced_plan  # noqa: E402
-from pipeline.learning.methods import METHOD_TABLE  # noqa: E402
+from assets_defs.run import unsynced_plan  # noqa: E402
+from instance_helpers import FAN_IN, HUMAN_CHAIN, TINY, last_event_id, materialized_since, run_main_job  # noqa: E402,E501
 from pipeline.learning.policy import DiffusionPolicy  # noqa: E402
 
-TINY = {"classifier.num_steps": 40, "policy.num_steps": 2, "policy.optim.warmup_steps": 1,
-        "quality.min_classifier_accuracy": 0.0, "torch_threads": 1}
-HUMAN_CHAIN = ["keypoints_2d", "keypoints_3d", "retargeted_trajectory", "feasibility_replay", "object_state",
-               "human_verdict"]
 ROBOT_CHAIN = ["robot_trajectory", "robot_object_state", "robot_verdict"]
-# Every row of the method table is an asset; no filtered list.
-FAN_IN = ["training_chunks", "embodiment_classifier", "kstar_annotations", "training_chunks_keypoints",
-          *(f"policy_{m}" for m in METHOD_TABLE)]
-ALL_KEYS = sorted(defs.resolve_asset_graph().materializable_asset_keys, key=lambda k: k.to_user_string())
-
-
-def _run(world, **kw):
-    return materialize_all(world / "raw", world / "out", world / "home", mode="in_process", preset="ci", overrides=TINY,
-                           log=lambda _: None, **kw)
-
-
-def _materialized_since(world, after_id):
-    """{(asset, partition)} materialized after event-log storage id `after_id`, read from the event log."""
-    out = set()
-    with dg.DagsterInstance.from_config(str(world / "home")) as instance:
-        for key in ALL_KEYS:
-            records = instance.fetch_materializations(
-                dg.AssetRecordsFilter(asset_key=key, after_storage_id=after_id), limit=1000).records
-            out |= {(key.to_user_string(), r.partition_key) for r in records}
-    return out
-
-
-def _last_id(world):
-    with dg.DagsterInstance.from_config(str(world / "home")) as instance:
-        return instance.event_log_storage.get_maximum_record_id() or 0
-
-
 @pytest.fixture(scope="module")
 def baseline(tmp_path_factory):
     world = tmp_path_factory.mktemp("baseline")
     sample.write_tiny_raw(world / "raw", human=2, robot=2, seed=1)
-    summary = _run(world)
+    summary = run_main_job(world)
     return world, summary
 
 
@@ -68,7 +37,7 @@ def world(baseline, tmp_path):
 def test_whole_graph_materializes_with_metadata(baseline):
     world, summary = baseline
     assert not summary.failures, summary.table()
-    done = _materialized_since(world, 0)
+    done = materialized_since(world, 0)
     humans, robots = [sample.human_id(i) for i in range(2)], [sample.robot_id(i) for i in range(2)]
     expected = {("camera_rig", sample.SESSION)} | {(a, h) for a in HUMAN_CHAIN for h in humans} | \
         {(a, r) for a in ROBOT_CHAIN for r in robots} | {(a, sample.TASK) for a in FAN_IN}
@@ -111,33 +80,33 @@ def test_whole_graph_materializes_with_metadata(baseline):
 
 
 def test_second_run_without_changes_does_nothing(world):
-    before = _last_id(world)
-    summary = _run(world)
+    before = last_event_id(world)
+    summary = run_main_job(world)
     assert summary.runs == []
-    assert _materialized_since(world, before) == set()
+    assert materialized_since(world, before) == set()
 
 
 def test_adding_one_demo_reruns_only_its_partitions_and_the_fan_in(world):
     from pipeline.geometry import synthetic_rig as syn
 
-    before = _last_id(world)
+    before = last_event_id(world)
     new = sample.human_id(7)
     sample.write_human(world / "raw", new, syn.two_camera_rig(), seed=77)
-    summary = _run(world)
+    summary = run_main_job(world)
     assert not summary.failures, summary.table()
-    assert _materialized_since(world, before) == {(a, new) for a in HUMAN_CHAIN} | {(a, sample.TASK) for a in FAN_IN}
+    assert materialized_since(world, before) == {(a, new) for a in HUMAN_CHAIN} | {(a, sample.TASK) for a in FAN_IN}
 
 
 def test_changing_one_robot_demo_reruns_only_that_partition_and_the_fan_in(world):
-    before = _last_id(world)
+    before = last_event_id(world)
     demo = sample.robot_id(1)
     episode_path = world / "raw" / "robot" / demo / "episode.parquet"
     episode = pd.read_parquet(episode_path)
     episode["ee_pos_z"] += 0.01
     episode.to_parquet(episode_path)
-    summary = _run(world)
+    summary = run_main_job(world)
     assert not summary.failures, summary.table()
-    assert _materialized_since(world, before) == {(a, demo) for a in ROBOT_CHAIN} | {(a, sample.TASK) for a in FAN_IN}
+    assert materialized_since(world, before) == {(a, demo) for a in ROBOT_CHAIN} | {(a, sample.TASK) for a in FAN_IN}
 
 
 def test_new_retargeting_code_version_stales_only_retargeting_and_downstream(world):
@@ -167,7 +136,7 @@ def test_new_retargeting_code_version_stales_only_retargeting_and_downstream(wor
 def test_malformed_demo_fails_only_its_partition(world):
     from pipeline.geometry import synthetic_rig as syn
 
-    before = _last_id(world)
+    before = last_event_id(world)
     good, bad = sample.human_id(8), sample.human_id(9)
     sample.write_human(world / "raw", good, syn.two_camera_rig(), seed=88)
     sample.write_human(world / "raw", bad, syn.two_camera_rig(), seed=99)
@@ -178,12 +147,12 @@ def test_malformed_demo_fails_only_its_partition(world):
     lines[5] = json.dumps(record)
     keypoints.write_text("\n".join(lines) + "\n")
 
-    summary = _run(world)
+    summary = run_main_job(world)
     failed = summary.failures
     assert [(r.job, r.partition) for r in failed] == [("human_demo_job", bad)]
     message = " ".join(failed[0].errors)
     assert f"file={keypoints}" in message and "field=timestamp" in message
-    done = _materialized_since(world, before)
+    done = materialized_since(world, before)
     assert {(a, good) for a in HUMAN_CHAIN} <= done
     assert not any(p == bad for _, p in done)
     assert ("training_chunks", sample.TASK) in done
@@ -213,7 +182,7 @@ def test_demo_failing_a_quality_check_is_green_data_and_stays_out_of_training(wo
             record["hands"] = []
     path.write_text("".join(json.dumps(r) + "\n" for r in records))
 
-    first = _run(world)
+    first = run_main_job(world)
     assert not first.failures, first.table()
     verdict = pd.read_parquet(world / "out" / "human_verdict" / f"{bad}.parquet")
     assert not verdict["usable"].iloc[0] and "keypoint_coverage" in verdict["reason"].iloc[0]
@@ -227,11 +196,11 @@ def test_demo_failing_a_quality_check_is_green_data_and_stays_out_of_training(wo
     assert "keypoint_coverage" in excluded[bad]
     demos = set(pd.read_parquet(world / "out" / "training_chunks" / f"{sample.TASK}.parquet", columns=["demo"])["demo"])
     assert bad not in demos and {sample.human_id(0), sample.human_id(1)} <= demos
-    assert _run(world).runs == []  # a stable state: the blocked demo is not rescheduled
+    assert run_main_job(world).runs == []  # a stable state: the blocked demo is not rescheduled
 
     # Fixing the raw data re-runs its chain; the check passes and the demo is trained on again.
     path.write_text(original)
-    third = _run(world)
+    third = run_main_job(world)
     assert not third.failures, third.table()
     assert bad not in _latest_metadata(world, "training_chunks", sample.TASK)["excluded_demos"].value
 
@@ -239,7 +208,7 @@ def test_demo_failing_a_quality_check_is_green_data_and_stays_out_of_training(wo
 def test_fan_in_is_partitioned_by_task(world):
     other = "stack_blocks"
     sample.write_robot(world / "raw", f"{other}-robot-0000", seed=5, task=other)
-    summary = _run(world)
+    summary = run_main_job(world)
     with dg.DagsterInstance.from_config(str(world / "home")) as instance:
         assert sorted(instance.get_dynamic_partitions("tasks")) == sorted([sample.TASK, other])
 

@@ -20,20 +20,13 @@ import pytest  # noqa: E402
 from assets_defs import automation, sample  # noqa: E402
 from assets_defs.definitions import defs  # noqa: E402
 from assets_defs.raw import RAW_KINDS  # noqa: E402
-from assets_defs.run import REPOSITORY_LABEL, materialize_all  # noqa: E402
+from assets_defs.run import REPOSITORY_LABEL  # noqa: E402
 from pipeline.io import layout  # noqa: E402
-from pipeline.learning.methods import METHOD_TABLE  # noqa: E402
+from instance_helpers import FAN_IN, HUMAN_CHAIN, TINY, last_event_id, materialized_since, run_main_job  # noqa: E402,E501
 
 REPO = Path(__file__).resolve().parent.parent
-TINY = {"classifier.num_steps": 40, "policy.num_steps": 2, "policy.optim.warmup_steps": 1,
-        "quality.min_classifier_accuracy": 0.0, "torch_threads": 1}
 OTHER = "pan_on_plate"
 OTHER_SCENE = {"pan_xy": [0.5, 0.0], "pan_yaw": 0.0}
-HUMAN_CHAIN = ["keypoints_2d", "keypoints_3d", "retargeted_trajectory", "feasibility_replay", "object_state",
-               "human_verdict"]
-FAN_IN = ["training_chunks", "embodiment_classifier", "kstar_annotations", "training_chunks_keypoints",
-          *(f"policy_{m}" for m in METHOD_TABLE)]
-ALL_KEYS = sorted(defs.resolve_asset_graph().materializable_asset_keys, key=lambda k: k.to_user_string())
 JOBS = [k.job_name for k in RAW_KINDS]
 
 
@@ -64,25 +57,6 @@ def _bad_folders(raw):
             "push_plate-robot-0092": "dangling", "push plate robot": "name rule"}
 
 
-def _run(world, **kw):
-    return materialize_all(world / "raw", world / "out", world / "home", mode="in_process", preset="ci",
-                           overrides=TINY, log=lambda _: None, **kw)
-
-
-def _materialized_since(world, after_id):
-    out = set()
-    with dg.DagsterInstance.from_config(str(world / "home")) as instance:
-        for key in ALL_KEYS:
-            records = instance.fetch_materializations(
-                dg.AssetRecordsFilter(asset_key=key, after_storage_id=after_id), limit=1000).records
-            out |= {(key.to_user_string(), r.partition_key) for r in records}
-    return out
-
-
-def _last_id(world):
-    with dg.DagsterInstance.from_config(str(world / "home")) as instance:
-        return instance.event_log_storage.get_maximum_record_id() or 0
-
 
 def _sensor(instance, world, cursor=None, log=None):
     """One evaluation of the raw sensor, and what the daemon does with its partitions and observations."""
@@ -102,7 +76,7 @@ def baseline(tmp_path_factory):
         sample.write_robot(raw, f"{OTHER}-robot-{i:04d}", seed=5 + i, task=OTHER)
         _human(raw, f"{OTHER}-human-{i:04d}", seed=6 + i, task=OTHER, scene=OTHER_SCENE)
     bad = _bad_folders(raw)
-    return world, _run(world), bad
+    return world, run_main_job(world), bad
 
 
 @pytest.fixture
@@ -125,7 +99,7 @@ def test_bad_folders_are_reported_per_folder_and_never_stop_the_others(baseline,
         lines = [p for p in summary.problems if ascii(name) in p]
         assert len(lines) == 1 and reason in lines[0], (name, summary.problems)
         assert "REFUSED" in summary.table() and ascii(name) in summary.table()
-    done = _materialized_since(baseline[0], 0)
+    done = materialized_since(baseline[0], 0)
     for task in (sample.TASK, OTHER):
         assert {(a, task) for a in FAN_IN} <= done
     assert not any(p in bad for _, p in done)
@@ -163,13 +137,13 @@ def test_sensor_after_the_main_job_requests_nothing_then_exactly_one_run_for_a_n
 
 
 def test_a_new_demo_of_one_task_retrains_only_that_task(world):
-    before = _last_id(world)
+    before = last_event_id(world)
     new = sample.human_id(7)
     _human(world / "raw", new, seed=77)
-    summary = _run(world)
+    summary = run_main_job(world)
     assert not summary.failures, summary.table()
     assert [(r.job, r.partition) for r in summary.runs if r.job == "training_job"] == [("training_job", sample.TASK)]
-    assert _materialized_since(world, before) == {(a, new) for a in HUMAN_CHAIN} | {(a, sample.TASK) for a in FAN_IN}
+    assert materialized_since(world, before) == {(a, new) for a in HUMAN_CHAIN} | {(a, sample.TASK) for a in FAN_IN}
     with dg.DagsterInstance.from_config(str(world / "home")) as instance:
         assert automation.retrain_requests(instance, world / "raw") == []
         # A new demo of the other task, processed by its per-demo job (as the sensor would launch it): the
@@ -220,7 +194,7 @@ def test_kill_minus_9_mid_materialization_leaves_no_started_run_and_no_temp_file
     finally:
         if proc.poll() is None:
             proc.kill()
-    summary = _run(world)
+    summary = run_main_job(world)
     assert not summary.failures, summary.table()
     assert killed in summary.swept_runs and str(stale_temp) in summary.swept_temp_files
     assert not list((world / "out").rglob(".*.tmp"))
@@ -231,7 +205,7 @@ def test_kill_minus_9_mid_materialization_leaves_no_started_run_and_no_temp_file
                                                                   dg.DagsterRunStatus.NOT_STARTED]))
         assert active == []
     assert {("human_verdict", sample.human_id(7)), ("human_verdict", sample.human_id(8))} <= \
-        _materialized_since(world, 0)
+        materialized_since(world, 0)
 
 
 def test_main_job_console_names_a_blocked_demo_in_one_line_without_a_stack_trace(world):
