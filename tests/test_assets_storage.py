@@ -163,3 +163,17 @@ def test_content_hash_tracks_bytes_and_ignores_temp_files(tmp_path):
     assert content_hash(tmp_path) != first
     (tmp_path / "cam0" / "k.jsonl").write_text("a")
     assert content_hash(tmp_path) == first
+
+
+def test_atomic_writes_get_the_mode_a_plain_open_gives(tmp_path):
+    """mkstemp's 0600 must not leak into outputs other users (a webserver, a lab-mate) read."""
+    import os
+    import stat
+
+    from pipeline.io import atomic
+
+    atomic.write_json(tmp_path / "a.json", {"x": 1})
+    with open(tmp_path / "b.json", "w") as f:
+        f.write("{}")
+    mode = lambda p: stat.S_IMODE(os.stat(p).st_mode)  # noqa: E731
+    assert mode(tmp_path / "a.json") == mode(tmp_path / "b.json") == atomic.FILE_MODE
