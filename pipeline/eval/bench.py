@@ -299,7 +299,7 @@ def calibration_points(cfg: BenchConfig, data: TaskData, log=print) -> dict:
     Diffusion Policy trained on cfg.oracle_demos wide robot demos, evaluated on the evaluation starts; cached."""
     task = data.task
     key = _calibration_key(cfg)
-    path = data.folder / "calibration" / f"{key}.json"
+    path = _calibration_path(cfg, task)
     if path.is_file():
         out = json.loads(path.read_text())
         Ledger(cfg.ledger_dir).put(task, key, out)
@@ -328,7 +328,7 @@ ORACLE_JOB = "oracle"  # the job pool's name for the oracle's (data, training, r
 def oracle_point(cfg: BenchConfig, task: str, log=print) -> dict:
     """The oracle calibration point: a Diffusion Policy trained on cfg.oracle_demos wide robot demos, rolled out
     from the evaluation starts; cached on its own so the bench runs it as a pool job beside the methods."""
-    path = Path(cfg.cache_dir) / task / "calibration" / f"oracle-{_calibration_key(cfg)}.json"
+    path = _calibration_path(cfg, task, "oracle-")
     if path.is_file():
         return json.loads(path.read_text())
     data = _task_data(cfg, task, log)
@@ -344,6 +344,11 @@ def oracle_point(cfg: BenchConfig, task: str, log=print) -> dict:
            "eval_seconds": time.time() - t1}
     atomic.write_json(path, out)
     return out
+
+
+def _calibration_path(cfg: BenchConfig, task: str, prefix: str = "") -> Path:
+    """The calibration points' JSON in the local cache (prefix "oracle-": the oracle's part alone)."""
+    return Path(cfg.cache_dir) / task / "calibration" / f"{prefix}{_calibration_key(cfg)}.json"
 
 
 def _calibration_key(cfg: BenchConfig) -> str:
@@ -452,10 +457,14 @@ def _evaluate_derived(cfg: BenchConfig, data: TaskData, method: str, seed: int, 
 def _job(args: tuple) -> tuple[str, str, int, dict]:
     cfg_dict, task, method, seed = args
     cfg = BenchConfig(**cfg_dict)
-    log = lambda m: print(m, flush=True)  # noqa: E731
+    return task, method, seed, _run_job(cfg, task, method, seed, log=lambda m: print(m, flush=True))
+
+
+def _run_job(cfg: BenchConfig, task: str, method: str, seed: int, log) -> dict:
+    """One entry of the job list: the oracle calibration point or a (task, method, seed) job."""
     if method == ORACLE_JOB:
-        return task, method, seed, oracle_point(cfg, task, log)
-    return task, method, seed, train_and_evaluate(cfg, task, method, seed, log=log)
+        return oracle_point(cfg, task, log)
+    return train_and_evaluate(cfg, task, method, seed, log=log)
 
 
 def _data_summary(data: TaskData) -> dict:
@@ -520,7 +529,7 @@ def run_paper_bench(cfg: BenchConfig, *, command: str = "", log: Callable[[str],
     # The oracle (its own data, a training run and rollouts) is a pool job too, so it runs beside the methods.
     if cfg.calibration:
         todo += [(task, ORACLE_JOB, 0) for task in cfg.tasks if ledger.get(task, _calibration_key(cfg)) is None
-                 and not (Path(cfg.cache_dir) / task / "calibration" / f"{_calibration_key(cfg)}.json").is_file()]
+                 and not _calibration_path(cfg, task).is_file()]
     # Slow jobs first so the pool's tail is short.
     cost = {"motiontracks": 4, "demodiffusion": 2, ORACLE_JOB: 1.5}
     todo.sort(key=lambda j: -cost.get(j[1], 1))
@@ -536,8 +545,7 @@ def run_paper_bench(cfg: BenchConfig, *, command: str = "", log: Callable[[str],
                 bar.update()
     else:
         for task, method, seed in todo:
-            entries[(task, method, seed)] = oracle_point(cfg, task, log) if method == ORACLE_JOB else \
-                train_and_evaluate(cfg, task, method, seed, log)
+            entries[(task, method, seed)] = _run_job(cfg, task, method, seed, log)
             bar.update()
     bar.close()
     for task in cfg.tasks:
