@@ -1,9 +1,14 @@
 # $DAGSTER_HOME/dagster.yaml for a lab deployment: every storage in one Postgres database.
 # Exercised by tests/test_deploy_postgres.py (a throwaway PostgreSQL 15 started by the test).
 # Needs `dagster-postgres` (same release line as dagster: dagster 1.13.x <-> dagster-postgres 0.29.x).
-storage:
-  postgres:
-    postgres_db:
+# The event log is dagster-postgres' own with one fix
+# (assets_defs/postgres_storage.py): concurrent per-demo runs could move an asset's "latest
+# materialization" backwards, and the downstream assets of that run then stayed unsynced.
+run_storage:
+  module: dagster_postgres.run_storage
+  class: PostgresRunStorage
+  config:
+    postgres_db: &xdiff_postgres_db
       hostname: { env: DAGSTER_PG_HOST }
       port: { env: DAGSTER_PG_PORT }
       username: { env: DAGSTER_PG_USER }
@@ -11,6 +16,16 @@ storage:
       db_name: { env: DAGSTER_PG_DB }
       # dagster-postgres talks psycopg2; SQLAlchemy 2.1 maps a bare "postgresql" to psycopg 3.
       scheme: postgresql+psycopg2
+event_log_storage:
+  module: assets_defs.postgres_storage
+  class: OrderedPostgresEventLogStorage
+  config:
+    postgres_db: *xdiff_postgres_db
+schedule_storage:
+  module: dagster_postgres.schedule_storage
+  class: PostgresScheduleStorage
+  config:
+    postgres_db: *xdiff_postgres_db
 
 # Every run request (sensor, schedule, UI backfill) is queued; the daemon starts at most
 # max_concurrent_runs, and the per-kind limits keep training to one run while demos stream in.

@@ -2,6 +2,9 @@
 # helm upgrade --install dagster dagster/dagster --version <dagster version> -f deploy/helm-values.yaml).
 # NOT exercised by a test here (no Kubernetes cluster on the build machine). The storage, queue, monitoring
 # and retry parts mirror deploy/dagster.yaml, which tests/test_deploy_postgres.py runs with a real daemon.
+# Known gap: the chart writes dagster-postgres' stock event-log storage into the instance, without the
+# ordering fix of deploy/dagster.yaml (assets_defs/postgres_storage.py, docs/deploy.md section 1); concurrent
+# per-demo runs can then leave a downstream asset spuriously unsynced (a re-run of that step fixes it).
 global:
   postgresqlSecretName: dagster-postgresql-secret   # key postgresql-password, created by the lab
 generatePostgresqlPasswordSecret: false

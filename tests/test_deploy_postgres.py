@@ -281,3 +281,47 @@ def test_postgres_instance_runs_the_pipeline_and_is_shared(postgres, daemon, tmp
     finally:
         conn.close()
     assert json.loads(third.cursor)  # the cursor records every raw folder
+
+
+def test_concurrent_materializations_never_move_the_latest_record_backwards(postgres, tmp_path, monkeypatch):
+    """The race of two per-demo runs, replayed in order: run A's event gets the older storage id but upserts the
+    asset's row last. dagster-postgres' own storage then points `last_materialization` at A (older), which made
+    downstream steps record a stale input cursor; deploy/dagster.yaml's storage keeps the newer one."""
+    from dagster_postgres import PostgresEventLogStorage
+
+    from assets_defs.postgres_storage import OrderedPostgresEventLogStorage
+
+    conn = psycopg2.connect(host="127.0.0.1", port=postgres["port"], user="postgres", dbname="postgres")
+    conn.autocommit = True
+    conn.cursor().execute("CREATE DATABASE ordering")
+    conn.close()
+    env = {**postgres, "DAGSTER_PG_DB": "ordering"}
+    key = dg.AssetKey("robot_object_state")
+
+    def latest_after_race(instance) -> tuple[int, int]:
+        """(newest storage id, the row's last materialization id after A's late upsert)."""
+        instance.report_runless_asset_event(dg.AssetMaterialization(key, partition="robot-a"))
+        instance.report_runless_asset_event(dg.AssetMaterialization(key, partition="robot-b"))
+        older, newer = sorted(instance.fetch_materializations(key, limit=2).records, key=lambda r: r.storage_id)
+        storage = instance.event_log_storage
+        with storage.index_transaction() as index_conn:
+            storage._store_asset_event(index_conn, older.event_log_entry, older.storage_id)
+        row = instance.get_asset_records([key])[0].asset_entry.last_materialization_record
+        return newer.storage_id, row.storage_id
+
+    with dg.DagsterInstance.from_config(str(_home(tmp_path / "ordered", env, monkeypatch))) as instance:
+        assert type(instance.event_log_storage) is OrderedPostgresEventLogStorage
+        newest, row = latest_after_race(instance)
+        assert row == newest
+        instance.wipe_assets([key])
+    # The stock storage on the same database regresses (if a Dagster release fixes this, drop the subclass).
+    stock_home = tmp_path / "stock"
+    stock_home.mkdir()
+    (stock_home / "dagster.yaml").write_text(
+        (tmp_path / "ordered" / "dagster.yaml").read_text()
+        .replace("module: assets_defs.postgres_storage", "module: dagster_postgres.event_log")
+        .replace("class: OrderedPostgresEventLogStorage", "class: PostgresEventLogStorage"))
+    with dg.DagsterInstance.from_config(str(stock_home)) as instance:
+        assert type(instance.event_log_storage) is PostgresEventLogStorage
+        newest, row = latest_after_race(instance)
+        assert row < newest
