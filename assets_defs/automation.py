@@ -147,8 +147,11 @@ RETRAIN_LEAVES = [dg.AssetKey("human_verdict"), dg.AssetKey("robot_verdict")]
 
 
 def retrain_requests(instance: dg.DagsterInstance, raw_root=None) -> list[dg.RunRequest]:
-    """One training run per task whose own demos got new verdicts since that task's last fan-in."""
+    """One training run per task whose own demos got new verdicts since that task's last fan-in; for every other
+    task whose manifest (task_demos) predates some demo's new verdict, a run of that manifest alone (a second,
+    no data is read but verdict rows and digests), which leaves its data version, and so its fan-in, as it was."""
     by_task = demos_by_task(instance, raw_root)
+    manifest = dg.AssetKey("task_demos")
     requests = []
     for task in instance.get_dynamic_partitions(tasks.name):
         count, newest = per_demo_updates_since(instance, RETRAIN_LEAVES, dg.AssetKey("training_chunks"), task,
@@ -156,6 +159,11 @@ def retrain_requests(instance: dg.DagsterInstance, raw_root=None) -> list[dg.Run
         if count:
             requests.append(dg.RunRequest(partition_key=task, run_key=f"retrain-{task}-after-{newest}",
                                           tags={"xdiff/new_demo_outputs": str(count)}))
+            continue
+        others, newest = per_demo_updates_since(instance, RETRAIN_LEAVES, manifest, task)
+        if others:
+            requests.append(dg.RunRequest(partition_key=task, run_key=f"manifest-{task}-after-{newest}",
+                                          asset_selection=[manifest], tags={"xdiff/new_demo_outputs": "0"}))
     return requests
 
 

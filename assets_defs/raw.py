@@ -83,10 +83,6 @@ class RawTree:
     def problem_lines(self, include_pending: bool = False) -> list[str]:
         return [p.message for p in self.problems if include_pending or not p.pending]
 
-    def demo_tasks(self) -> dict[str, str]:
-        """Demo id -> task, for every registered demo."""
-        return {f.key: f.task for f in self.folders if f.task}
-
 
 def scan_raw(raw_root: str | Path, known: dict[str, list[str]] | None = None,
              settle_seconds: float = 0.0) -> RawTree:

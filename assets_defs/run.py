@@ -74,9 +74,10 @@ _BUILDERS = {f.__name__: f for f in (calibration_job, human_demo_job, robot_demo
                                      report_job)}
 _JOB_PARTITIONS = {"calibration_job": "calibration_sessions", "human_demo_job": "human_demos",
                    "robot_demo_job": "robot_demos", "training_job": "tasks", "evaluation_job": "tasks"}
-# Calibration first (human demos need the rig), then every demo, then the fan-in training chain.
+# Calibration first (human demos need the rig), then every demo, then each task's demo manifest (task_demos,
+# a training_job run of that one asset), then the rest of the fan-in where the manifest changed.
 PHASES = (("calibration", ("calibration_job",)), ("demos", ("robot_demo_job", "human_demo_job")),
-          ("training", ("training_job",)))
+          ("manifests", ("training_job",)), ("training", ("training_job",)))
 # With evaluate=True (the main job): a handful of simulated rollouts per task (the preset's evaluation.*), then
 # the report over every task.
 EVALUATION_PHASES = (("evaluation", ("evaluation_job",)), ("report", ("report_job",)))
@@ -197,45 +198,22 @@ def _outcome(instance: dg.DagsterInstance, job: str, partition: str | None, asse
 
 
 
-def _is_other_tasks_cause(cause, task: str, demo_task: dict[str, str]) -> bool:
-    """Whether a stale cause comes from a demo partition that belongs to another task."""
-    for part in (cause.key, cause.dependency):
-        if part is not None and part.partition_key in demo_task and demo_task[part.partition_key] != task:
-            return True
-    return False
+MANIFEST_KEY = dg.AssetKey("task_demos")
 
 
-def task_plan(instance: dg.DagsterInstance, asset_graph, job_keys: Iterable[dg.AssetKey], task_partitions: Iterable[str],
-              demo_task: dict[str, str]) -> dict[str, list[dg.AssetKey]]:
-    """Task -> fan-in assets to run: those missing, stale by code or by a demo of *that* task, and their downstream.
-
-    The fan-in depends on every demo partition (AllPartitionMapping: Dagster 1.13 has no partition mapping from
-    dynamic demo partitions to the task each demo names), so Dagster marks every task's fan-in stale after any new
-    demo. This keeps the causes that come from the task's own demos and drops the others. It also counts the task's
-    own verdict materializations since its last fan-in, which Dagster skips above 100 upstream partitions.
-    """
+def manifest_plan(instance: dg.DagsterInstance, asset_graph, task_partitions: Iterable[str]) -> dict[str, list[dg.AssetKey]]:
+    """Task -> [task_demos] where the task's manifest is missing or unsynced, or any demo got a new verdict since
+    it was made (Dagster stops tracking AllPartitionMapping dependencies above 100 upstream partitions, so the
+    verdicts are counted too). Refreshing a manifest is cheap; its data version changes only with the task's own
+    demos, so Dagster's staleness of everything below it is then exact per task."""
     from assets_defs.automation import RETRAIN_LEAVES, per_demo_updates_since
 
     resolver = stale_resolver(instance, asset_graph)
-    job_keys = set(job_keys)
-    by_task: dict[str, list[str]] = defaultdict(list)
-    for demo, demo_of in demo_task.items():
-        by_task[demo_of].append(demo)
     plan = {}
     for task in task_partitions:
-        new_demo_outputs, _ = per_demo_updates_since(instance, RETRAIN_LEAVES, dg.AssetKey("training_chunks"), task,
-                                                     sorted(by_task.get(task, [])))
-        todo = []
-        for key in job_keys:
-            status = resolver.get_status(key, task)
-            if status == StaleStatus.MISSING or (new_demo_outputs and key == dg.AssetKey("training_chunks")):
-                todo.append(key)
-            elif status == StaleStatus.STALE and not all(
-                    _is_other_tasks_cause(c, task, demo_task) for c in resolver.get_stale_root_causes(key, task)):
-                todo.append(key)
-        selected = with_downstream(asset_graph, job_keys, todo)
-        if selected:
-            plan[task] = selected
+        if resolver.get_status(MANIFEST_KEY, task) != StaleStatus.FRESH or \
+                per_demo_updates_since(instance, RETRAIN_LEAVES, MANIFEST_KEY, task)[0]:
+            plan[task] = [MANIFEST_KEY]
     return plan
 
 
@@ -428,7 +406,6 @@ def logging_level_name(level: int) -> str:
 def _run_phases(instance, defs, asset_graph, base_config, steps_in_process, pool, summary, log, tree, progress,
                 log_fh, phases=PHASES) -> None:
     folders = {(f.kind.name, f.key): f for f in tree.folders}
-    demo_task = tree.demo_tasks()
     for phase, job_names in phases:
         phase_start = time.perf_counter()
         work = []
@@ -440,8 +417,10 @@ def _run_phases(instance, defs, asset_graph, base_config, steps_in_process, pool
             config = {**base_config, **(per_demo_execution(steps_in_process) if kind else {})}
             if partitions == [None]:  # the unpartitioned report
                 plan = unsynced_plan(instance, asset_graph, job_keys, partitions)
-            elif kind is None:
-                plan = task_plan(instance, asset_graph, job_keys, partitions, demo_task)
+            elif phase == "manifests":
+                plan = manifest_plan(instance, asset_graph, partitions)
+            elif kind is None:  # the rest of the fan-in (and evaluation), per task: Dagster's own staleness
+                plan = unsynced_plan(instance, asset_graph, job_keys, partitions)
             else:  # only folders that passed registration this time
                 plan = unsynced_plan(instance, asset_graph, job_keys,
                                      [p for p in partitions if (kind.name, p) in folders])

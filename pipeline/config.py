@@ -175,14 +175,14 @@ def as_dict(cfg: Any) -> Any:
 # Bump a stage's revision when its *code* changes what it outputs (config changes are hashed).
 CODE_REVISIONS = {
     "camera_rig": 1, "keypoints_2d": 1, "keypoints_3d": 1, "retargeted_trajectory": 2, "feasibility_replay": 1,
-    "robot_trajectory": 1, "object_state": 1, "demo_verdict": 1, "training_chunks": 4, "embodiment_classifier": 2,
+    "robot_trajectory": 1, "object_state": 1, "demo_verdict": 1, "task_demos": 1, "training_chunks": 4, "embodiment_classifier": 2,
     "kstar_annotations": 1, "policy": 5, "evaluation": 1, "report": 1,
 }
 # The sub-configs each stage reads (policy_<method> assets read the method's TrainConfig too).
 STAGE_CONFIG = {
     "camera_rig": ("calibration",), "keypoints_2d": ("ingest", "quality"), "keypoints_3d": ("triangulation",),
     "retargeted_trajectory": ("retarget", "quality"), "feasibility_replay": ("feasibility",),
-    "robot_trajectory": ("robot", "quality"), "object_state": ("perception", "quality"), "demo_verdict": ("quality",),
+    "robot_trajectory": ("robot", "quality"), "object_state": ("perception", "quality"), "demo_verdict": ("quality",), "task_demos": (),
     "training_chunks": ("chunk", "quality"), "embodiment_classifier": ("classifier", "quality"),
     "kstar_annotations": ("kstar",), "policy": ("image_policy",), "evaluation": ("evaluation",), "report": (),
 }

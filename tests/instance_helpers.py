@@ -12,7 +12,7 @@ TINY = {"classifier.num_steps": 40, "policy.num_steps": 2, "policy.optim.warmup_
 HUMAN_CHAIN = ["keypoints_2d", "keypoints_3d", "retargeted_trajectory", "feasibility_replay", "object_state",
                "human_verdict"]
 # Every row of the method table is an asset; no filtered list.
-FAN_IN = ["training_chunks", "embodiment_classifier", "kstar_annotations", "training_chunks_keypoints",
+FAN_IN = ["task_demos", "training_chunks", "embodiment_classifier", "kstar_annotations", "training_chunks_keypoints",
           *(f"policy_{m}" for m in METHOD_TABLE)]
 ALL_KEYS = sorted(defs.resolve_asset_graph().materializable_asset_keys, key=lambda k: k.to_user_string())
 

@@ -18,7 +18,7 @@ PER_DEMO = {"camera_rig": "calibration_sessions", "keypoints_2d": "human_demos",
             "human_verdict": "human_demos", "robot_trajectory": "robot_demos", "object_state": "human_demos",
             "robot_object_state": "robot_demos", "robot_verdict": "robot_demos"}
 # Every asset the method table implies, with no filtering.
-FAN_IN = ["training_chunks", "embodiment_classifier", "kstar_annotations", "training_chunks_keypoints",
+FAN_IN = ["task_demos", "training_chunks", "embodiment_classifier", "kstar_annotations", "training_chunks_keypoints",
           *(f"policy_{m}" for m in METHOD_TABLE), "evaluation"]
 
 
@@ -74,9 +74,9 @@ def test_lineage_human_chain_and_fan_in():
     assert parents("object_state") == {"raw_human_demo", "camera_rig", "retargeted_trajectory"}
     assert parents("robot_object_state") == {"raw_robot_demo", "camera_rig", "robot_trajectory"}
     assert parents("human_verdict") == {"keypoints_2d", "retargeted_trajectory", "feasibility_replay", "object_state"}
-    assert parents("training_chunks") == {"human_verdict", "robot_verdict", "retargeted_trajectory",
-                                          "feasibility_replay", "robot_trajectory", "object_state",
-                                          "robot_object_state"}
+    assert parents("task_demos") == {"human_verdict", "robot_verdict", "retargeted_trajectory",
+                                     "feasibility_replay", "robot_trajectory", "object_state", "robot_object_state"}
+    assert parents("training_chunks") == parents("training_chunks_keypoints") == {"task_demos"}
     assert parents("policy_xdiffusion") == {"training_chunks", "kstar_annotations"}
     assert parents("policy_pointpolicy") == {"training_chunks_keypoints"}
     assert parents("policy_motiontracks") == {"training_chunks"}
@@ -197,18 +197,31 @@ def test_retrain_schedule_retrains_only_tasks_whose_own_demos_changed(tmp_path):
         def verdict(demo, asset="robot_verdict"):
             instance.report_runless_asset_event(dg.AssetMaterialization(asset, partition=demo))
 
+        def trained(task):  # what a training_job run of the task leaves: its manifest and fan-in
+            for asset in ("task_demos", "training_chunks"):
+                instance.report_runless_asset_event(dg.AssetMaterialization(asset, partition=task))
+
+        def split(requests):
+            """(training runs as (task, new outputs), manifest-only runs as tasks)."""
+            manifest_only = [r for r in requests if r.asset_selection == [dg.AssetKey("task_demos")]]
+            return ([(r.partition_key, r.tags["xdiff/new_demo_outputs"]) for r in requests if r not in manifest_only],
+                    [r.partition_key for r in manifest_only])
+
         assert evaluate().skip_message and not evaluate().run_requests
         verdict("r-0")
         fired = evaluate().run_requests
-        assert [(r.partition_key, r.tags["xdiff/new_demo_outputs"]) for r in fired] == [("push_plate", "1")]
-        instance.report_runless_asset_event(dg.AssetMaterialization("training_chunks", partition="push_plate"))
-        assert not evaluate().run_requests  # trained since: nothing new
+        # push_plate retrains; stack_cups only refreshes its manifest (its data version will not change).
+        assert split(fired) == ([("push_plate", "1")], ["stack_cups"])
+        trained("push_plate")
+        assert split(evaluate().run_requests) == ([], ["stack_cups"])
+        instance.report_runless_asset_event(dg.AssetMaterialization("task_demos", partition="stack_cups"))
+        assert not evaluate().run_requests  # trained or refreshed since: nothing new
         verdict("h-0", "human_verdict")
         verdict("r-1")
         verdict("r-2")
-        second = sorted((r.partition_key, r.tags["xdiff/new_demo_outputs"]) for r in evaluate().run_requests)
-        assert second == [("push_plate", "1"), ("stack_cups", "2")]
-        instance.report_runless_asset_event(dg.AssetMaterialization("training_chunks", partition="stack_cups"))
+        second = split(evaluate().run_requests)
+        assert sorted(second[0]) == [("push_plate", "1"), ("stack_cups", "2")] and second[1] == []
+        trained("stack_cups")
         third = evaluate().run_requests
         assert [r.partition_key for r in third] == ["push_plate"]
         assert third[0].run_key != fired[0].run_key

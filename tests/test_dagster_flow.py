@@ -137,30 +137,53 @@ def test_sensor_after_the_main_job_requests_nothing_then_exactly_one_run_for_a_n
 
 
 def test_a_new_demo_of_one_task_retrains_only_that_task(world):
+    from dagster._core.definitions.data_version import StaleStatus
+
+    from assets_defs.executors import per_demo_execution
+    from assets_defs.run import run_config_for, stale_resolver
+
     before = last_event_id(world)
     new = sample.human_id(7)
     _human(world / "raw", new, seed=77)
     summary = run_main_job(world)
     assert not summary.failures, summary.table()
-    assert [(r.job, r.partition) for r in summary.runs if r.job == "training_job"] == [("training_job", sample.TASK)]
-    assert materialized_since(world, before) == {(a, new) for a in HUMAN_CHAIN} | {(a, sample.TASK) for a in FAN_IN}
+    assert sorted((r.partition, r.assets) for r in summary.runs if r.job == "training_job") == [
+        (OTHER, ["task_demos"]), (sample.TASK, sorted(a for a in FAN_IN if a != "task_demos")),
+        (sample.TASK, ["task_demos"])]
+    # The other task's manifest was refreshed (same content, same data version), nothing below it ran.
+    assert materialized_since(world, before) == ({(a, new) for a in HUMAN_CHAIN} | {(a, sample.TASK) for a in FAN_IN}
+                                                 | {("task_demos", OTHER)})
+    graph = defs.resolve_asset_graph()
+    fan_in_keys = [dg.AssetKey(a) for a in FAN_IN]
     with dg.DagsterInstance.from_config(str(world / "home")) as instance:
         assert automation.retrain_requests(instance, world / "raw") == []
+        resolver = stale_resolver(instance, graph)
+        assert all(resolver.get_status(k, t) == StaleStatus.FRESH for k in fan_in_keys for t in (sample.TASK, OTHER))
         # A new demo of the other task, processed by its per-demo job (as the sensor would launch it): the
-        # schedule asks to retrain that task alone.
+        # schedule asks to retrain that task, and to refresh the first task's manifest alone.
         other = f"{OTHER}-robot-0005"
         sample.write_robot(world / "raw", other, seed=55, task=OTHER)
         result = _sensor(instance, world)
         assert [r.partition_key for r in result.run_requests] == [other]
-    from assets_defs.run import run_config_for
-    from assets_defs.executors import per_demo_execution
-
-    with dg.DagsterInstance.from_config(str(world / "home")) as instance:
         config = {**run_config_for(world / "raw", world / "out", "ci", TINY), **per_demo_execution(True)}
-        job = defs.resolve_job_def("robot_demo_job")
-        assert job.execute_in_process(run_config=config, instance=instance, partition_key=other).success
+        assert defs.resolve_job_def("robot_demo_job").execute_in_process(
+            run_config=config, instance=instance, partition_key=other).success
         requests = automation.retrain_requests(instance, world / "raw")
-        assert [(r.partition_key, r.tags["xdiff/new_demo_outputs"]) for r in requests] == [(OTHER, "1")]
+        assert sorted((r.partition_key, r.tags["xdiff/new_demo_outputs"], r.asset_selection or []) for r in requests) \
+            == [(OTHER, "1", []), (sample.TASK, "0", [dg.AssetKey("task_demos")])]
+        # Run the manifests as those requests would: Dagster's own stale resolver (what the UI shows) then marks
+        # the other task's fan-in unsynced and leaves the first task's fresh.
+        training = defs.resolve_job_def("training_job")
+        for task in (sample.TASK, OTHER):
+            assert training.execute_in_process(run_config=run_config_for(world / "raw", world / "out", "ci", TINY),
+                                               instance=instance, partition_key=task,
+                                               asset_selection=[dg.AssetKey("task_demos")]).success
+        resolver = stale_resolver(instance, graph)
+        assert resolver.get_status(dg.AssetKey("training_chunks"), OTHER) == StaleStatus.STALE
+        assert [c.dependency.asset_key for c in resolver.get_stale_causes(dg.AssetKey("training_chunks"), OTHER)] \
+            == [dg.AssetKey("task_demos")]
+        assert all(resolver.get_status(k, sample.TASK) == StaleStatus.FRESH for k in fan_in_keys)
+        assert resolver.get_status(dg.AssetKey("task_demos"), OTHER) == StaleStatus.FRESH
 
 
 def test_kill_minus_9_mid_materialization_leaves_no_started_run_and_no_temp_file(world):

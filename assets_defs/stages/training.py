@@ -1,5 +1,6 @@
-"""Fan-in assets, one partition per task: training_chunks (+ the keypoint-state table) -> embodiment_classifier ->
-kstar_annotations -> policy_<method>, one asset per row of the method table (pipeline.learning.methods)."""
+"""Fan-in assets, one partition per task: task_demos (the task's demo manifest) -> training_chunks (+ the
+keypoint-state table) -> embodiment_classifier -> kstar_annotations -> policy_<method>, one asset per row of the
+method table (pipeline.learning.methods)."""
 
 import dataclasses
 
@@ -15,7 +16,8 @@ from pipeline import figures
 from pipeline.learning.classifier import ClassifierResult, train_classifier
 from pipeline.learning.data import ChunkSet, feasible_demos_of
 from pipeline.learning.dataset import (FEASIBILITY_ASSET, OBJECT_STATE_ASSET, TRAJECTORY_ASSET, VERDICT_ASSET,
-                                       image_state_chunks, store_rig, task_chunks_from_store)
+                                       image_state_chunks, manifest_version, store_rig, task_chunks_from_store,
+                                       task_manifest)
 from pipeline.learning.kstar import KStarResult, annotate_kstar
 from pipeline.learning.methods import METHOD_TABLE
 from pipeline.learning.policy import UntrainedPolicy
@@ -23,9 +25,29 @@ from pipeline.learning.distributed import train_method_ddp
 from pipeline.learning.training import train_method
 from pipeline.quality import Check
 
-# Every demo partition feeds every task partition; a task keeps its own demos (the verdict rows' `task`).
+# Every demo partition feeds every task's manifest (Dagster 1.13 has no partition mapping from a dynamic demo
+# partition to the task it names); the manifest's data version changes only with the task's own demos, and the
+# rest of the fan-in hangs off it, one task partition to one.
 _PER_DEMO = [*VERDICT_ASSET.values(), *TRAJECTORY_ASSET.values(), *OBJECT_STATE_ASSET.values(), FEASIBILITY_ASSET]
-FAN_IN_DEPS = [dg.AssetDep(k, partition_mapping=dg.AllPartitionMapping()) for k in _PER_DEMO]
+MANIFEST_DEPS = [dg.AssetDep(k, partition_mapping=dg.AllPartitionMapping()) for k in _PER_DEMO]
+
+
+@dg.asset(deps=MANIFEST_DEPS, partitions_def=tasks, group_name="training", code_version=code_version("task_demos"),
+          kinds={"pandas", "parquet"})
+def task_demos(context: dg.AssetExecutionContext, store: Store) -> dg.Output:
+    """The task's demos: verdict, reason and a digest of each one's stored outputs. Its data version is that
+    content's hash, so a new or changed demo marks only its own task's fan-in unsynced."""
+    manifest = task_manifest(store.get(), context.partition_key,
+                             context.instance.get_dynamic_partitions(human_demos.name),
+                             context.instance.get_dynamic_partitions(robot_demos.name))
+    version = manifest_version(manifest, context.assets_def.code_versions_by_key[context.asset_key] or "")
+    counts = manifest.groupby("embodiment")["usable"].agg(["size", "sum"])
+    metadata = {f"{e}_demos": int(counts.loc[e, "size"]) if e in counts.index else 0 for e in ("robot", "human")}
+    metadata.update({f"usable_{e}_demos": int(counts.loc[e, "sum"]) if e in counts.index else 0
+                     for e in ("robot", "human")})
+    metadata["refused"] = dg.MetadataValue.md(
+        "\n".join(f"- `{r.demo}`: {r.reason}" for r in manifest.itertuples() if not r.usable) or "none")
+    return dg.Output(manifest, data_version=dg.DataVersion(version), metadata=metadata)
 
 
 def _threads(settings: Settings) -> None:
@@ -52,8 +74,8 @@ def _chunk_table(context: dg.AssetExecutionContext, raw: RawData, store: Store, 
     return task, dg.Output(task.to_arrow(), metadata=metadata)
 
 
-@dg.asset(deps=FAN_IN_DEPS, partitions_def=tasks, group_name="training", code_version=code_version("training_chunks"),
-          kinds={"pyarrow", "parquet"},
+@dg.asset(deps=[task_demos], partitions_def=tasks, group_name="training",
+          code_version=code_version("training_chunks"), kinds={"pyarrow", "parquet"},
           check_specs=[check_spec("training_chunks", "feasibility_rate", "enough human demos replay feasibly")])
 def training_chunks(context: dg.AssetExecutionContext, raw: RawData, store: Store, settings: Settings):
     """(obs, action-chunk) samples, low-dimensional state, from every usable demo of the task."""
@@ -66,7 +88,7 @@ def training_chunks(context: dg.AssetExecutionContext, raw: RawData, store: Stor
                              "warn", {"feasible_rate": rate, "replayed_demos": len(task.feasible)}))
 
 
-@dg.asset(deps=FAN_IN_DEPS, partitions_def=tasks, group_name="training",
+@dg.asset(deps=[task_demos], partitions_def=tasks, group_name="training",
           code_version=code_version("training_chunks"), kinds={"pyarrow", "parquet"})
 def training_chunks_keypoints(context: dg.AssetExecutionContext, raw: RawData, store: Store,
                               settings: Settings) -> dg.Output:

@@ -178,6 +178,45 @@ def raw_hashes(raw_root, demos: Iterable[DemoOutputs]) -> dict[str, str]:
     return out
 
 
+def task_manifest(store, task: str, human_ids: Iterable[str], robot_ids: Iterable[str]) -> pd.DataFrame:
+    """One row per demo of `task` among the given ids: its verdict and a sha256 over the stored bytes of every
+    per-demo output the fan-in reads (verdict, trajectory, object state and masked images, feasibility replay).
+
+    Its content changes when, and only when, one of *this task's* demos changes (or joins, or leaves), so the
+    fan-in's lineage can hang off it instead of off every demo of every task."""
+    import hashlib
+
+    import pyarrow.dataset as pads
+
+    rows = []
+    for embodiment, ids in (("robot", robot_ids), ("human", human_ids)):
+        verdicts = store.dataset(VERDICT_ASSET[embodiment], ids)
+        if verdicts is None:
+            continue
+        outputs = [VERDICT_ASSET[embodiment], TRAJECTORY_ASSET[embodiment], OBJECT_STATE_ASSET[embodiment],
+                   observations_asset(embodiment)] + ([FEASIBILITY_ASSET] if embodiment == "human" else [])
+        for row in verdicts.to_table(filter=pads.field("task") == task,
+                                     columns=["demo", "usable", "reason"]).to_pylist():
+            digest = hashlib.sha256()
+            for asset in outputs:
+                if store.exists(asset, row["demo"]):
+                    digest.update(f"{asset}\0".encode())
+                    digest.update(store.asset_path(asset, row["demo"]).read_bytes())
+            rows.append({"demo": row["demo"], "embodiment": embodiment, "usable": bool(row["usable"]),
+                         "reason": str(row["reason"] or ""), "outputs_sha256": digest.hexdigest()})
+    columns = ["demo", "embodiment", "usable", "reason", "outputs_sha256"]
+    table = pd.DataFrame(rows, columns=columns).sort_values(["embodiment", "demo"], kind="stable")
+    return table.reset_index(drop=True)
+
+
+def manifest_version(manifest: pd.DataFrame, code_version: str = "") -> str:
+    """A short content hash of a task manifest (its data version in the asset graph)."""
+    import hashlib
+
+    text = manifest[["demo", "embodiment", "usable", "reason", "outputs_sha256"]].to_csv(index=False)
+    return hashlib.sha256(f"{code_version}\0{text}".encode()).hexdigest()[:32]
+
+
 def task_chunks_from_store(store, raw_root, task: str, human_ids: Iterable[str], robot_ids: Iterable[str],
                            cfg: ChunkConfig) -> TaskChunks:
     """The fan-in as the asset graph and the bench run it: stored per-demo outputs -> the task's chunks."""
