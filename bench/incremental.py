@@ -77,7 +77,7 @@ def main() -> None:
         full = run(f"full run, {args.demos} demos")
         add_one()
         rerun = run("rerun after adding one human demo")
-    per_demo = lambda s: sum(v for k, v in s.phase_seconds.items() if k != "training")  # noqa: E731
+    per_demo = lambda s: sum(v for k, v in s.phase_seconds.items() if k not in ("manifests", "training"))  # noqa: E731
     print("\nresult")
     print(f"  full run:       {full.total_seconds:8.1f} s  ({len(full.runs)} runs, per-demo phases "
           f"{per_demo(full):.1f} s, training {full.phase_seconds.get('training', 0):.1f} s)")
