@@ -72,6 +72,18 @@ def test_sstar_picks_the_remaining_ddim_steps_and_full_noise_is_plain_sampling(s
     assert np.allclose(full, plain, atol=2e-2)
 
 
+def test_batched_sdedit_rows_equal_single_calls(setup):
+    policy, chunks, _, _ = setup
+    rows = [3, 20, 41]
+    obs = np.stack([chunks.obs[i].numpy() for i in rows])
+    refs = np.stack([chunks.actions[i].numpy() for i in rows])
+    batched = sdedit.sdedit_chunks_batched(policy, obs, refs, 60, [torch.Generator().manual_seed(10 + i) for i in rows])
+    for k, i in enumerate(rows):
+        single = sdedit.sdedit_chunk(policy, obs[k], refs[k], 60, torch.Generator().manual_seed(10 + i))
+        assert np.array_equal(batched[k], single)
+    assert not np.allclose(batched[0], batched[1])
+
+
 def test_reference_chunk_is_the_training_chunk_window(setup):
     _, chunks, table, _ = setup
     q = build_chunks(table).actions  # the same table: a_t = q_{t+1} in the policy's action columns
@@ -110,3 +122,30 @@ def test_evaluate_sdedit_smoke_outcomes_in_the_bench_format(setup):
     assert fields <= set(o) and o["frames"] > 0 and (o["success"] or o["failure_mode"])
     assert o["reference_error"] is None and o["reference_frames"] > 0
     assert DERIVED_METHODS["demodiffusion_sdedit"].policy_of in METHOD_TABLE
+
+
+def test_batched_sdedit_equals_the_sequential_rollout_per_start(setup):
+    """evaluate_sdedit runs every start in lockstep (one batched U-Net call per DDIM step); each episode's
+    outcome equals `run_sdedit_rollout` of that start alone, a start without a reference sampling from noise."""
+    from pipeline.eval.rollout import RolloutConfig, make_renderer
+    from pipeline.sim.scene import SimWorld
+
+    policy, _, _, rig = setup
+    cfg = BenchConfig(preset="ci", timeout_factor=0.12, rollouts=3)
+    states = [initial_state(TASK, r, cfg.starts_seed) for r in range(3)]
+    references = {r: sdedit.human_reference(TASK, s, r, cfg.starts_seed, rig, cfg.run_config(), policy.action_columns)
+                  for r, s in enumerate(states)}
+    references[1] = sdedit.HumanReference(None, references[1].strategy, "dropped by the test")
+    batched = sdedit.run_rollouts_batched(policy, TASK, rig, states, state_kind="lowdim",
+                                          cfg=RolloutConfig(timeout_factor=0.12, image_size=int(cfg.image_size)),
+                                          planner=sdedit.sdedit_planner(policy, references, 60))
+    rcfg = RolloutConfig(timeout_factor=0.12, image_size=int(cfg.image_size))
+    world = SimWorld(get_task(TASK))
+    renderer = make_renderer(world, rcfg)
+    try:
+        sequential = [sdedit.run_sdedit_rollout(policy, world, renderer, rig, s, references[r].actions, rollout=r,
+                                                seed=r, s_star=60, cfg=rcfg) for r, s in enumerate(states)]
+    finally:
+        renderer.close()
+    for a, b in zip(batched, sequential):
+        assert a.to_dict() == b.to_dict()

@@ -501,17 +501,25 @@ def sample_chunks_batched(policy, obs_batch, generators: Sequence[torch.Generato
 
 def _sample_chunks_batched(policy, obs_batch, generators: Sequence[torch.Generator]) -> np.ndarray:
     obs_n = policy._prepare_obs(obs_batch)
-    batch = obs_n.shape[0]
-    if len(generators) != batch:
-        raise ValueError(f"{len(generators)} generators for a batch of {batch}")
+    if len(generators) != obs_n.shape[0]:
+        raise ValueError(f"{len(generators)} generators for a batch of {obs_n.shape[0]}")
     shape = (1, policy.cfg.chunk.horizon, policy._action_dim)
     x = torch.cat([torch.randn(shape, generator=g) for g in generators])
+    return denoise_batched(policy, obs_n, x, first_step=0)
+
+
+def denoise_batched(policy, obs_n: torch.Tensor, x: torch.Tensor, first_step: int) -> np.ndarray:
+    """(B, H, action_dim) raw-unit chunks: the policy's DDIM steps first_step.. of its grid run on the normalized
+    noisy chunks `x` for the normalized observations `obs_n` (per-row encoder, one batched U-Net call per step
+    under BatchInvariantMatmuls). first_step = 0 is sampling from noise; SDEdit starts later (eval.sdedit)."""
+    batch = obs_n.shape[0]
     features = {name: torch.cat([net.encoder(obs_n[i:i + 1]) for i in range(batch)])
                 for name, net in policy.nets.items()}
     coefficients = policy._ddim_coefficients()
     fast = policy.scheduler.config.prediction_type == "epsilon"
     with BatchInvariantMatmuls():
-        for i, coef in enumerate(coefficients):
+        for i in range(first_step, len(coefficients)):
+            coef = coefficients[i]
             name = policy._stage_for_step(i, len(coefficients))
             t = torch.full((batch,), coef[0], dtype=torch.long)
             eps = policy.nets[name].unet(x, t, features[name])
@@ -532,7 +540,8 @@ def sample_actions_batched(policy, obs_batch, generators: Sequence[torch.Generat
 def run_rollouts_batched(policy, task, rig, states: Sequence[dict], *, rollouts: Optional[Sequence[int]] = None,
                          seeds: Optional[Sequence[int]] = None, state_kind: str = "lowdim",
                          cfg: RolloutConfig = RolloutConfig(), record: Callable[[int], bool] = lambda r: False,
-                         renderer: Optional[CameraRenderer] = None) -> list[RolloutResult]:
+                         renderer: Optional[CameraRenderer] = None, planner: Optional[Callable] = None
+                         ) -> list[RolloutResult]:
     """All episodes in lockstep in this process: results equal `run_rollout` per episode.
 
     task: a Task or task name. states[i] starts episode i, labelled rollouts[i] (default i) and
@@ -540,6 +549,8 @@ def run_rollouts_batched(policy, task, rig, states: Sequence[dict], *, rollouts:
     its own SimWorld and perception state; all share one renderer context and one segmenter.
     At each frame, every episode whose action queue is empty is observed and planned in one
     batched policy call; finished episodes drop out.
+    planner(episodes, histories, generators) -> (B, n_action_steps, D) replaces that call
+    (default `sample_actions_batched`; DemoDiffusion's SDEdit form passes its own, eval.sdedit).
     """
     from pipeline.sim.tasks import get_task
 
@@ -566,8 +577,9 @@ def run_rollouts_batched(policy, task, rig, states: Sequence[dict], *, rollouts:
                 for ep in planning:
                     ep.add_observation(ep.observer.render())
                 gens = [torch.Generator().manual_seed(ep.next_noise_seed()) for ep in planning]
-                actions = sample_actions_batched(policy, np.stack([ep.observation_history() for ep in planning]),
-                                                 gens)
+                histories = np.stack([ep.observation_history() for ep in planning])
+                actions = (sample_actions_batched(policy, histories, gens) if planner is None
+                           else planner(planning, histories, gens))
                 for ep, a in zip(planning, actions):
                     ep.set_plan(a)
             for ep in active:

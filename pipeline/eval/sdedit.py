@@ -27,7 +27,8 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
-from pipeline.eval.rollout import PolicyObserver, RolloutConfig, _Episode, make_renderer, plan_actions
+from pipeline.eval.rollout import (PolicyObserver, RolloutConfig, _Episode, plan_actions, run_rollouts_batched,
+                                   sample_actions_batched)
 
 S_STAR_FRACTION = 0.6  # DemoDiffusion's s* / K
 _HUMAN_STREAM = 0x5EDE  # separates the human-demo seed from every other stream derived from the starts seed
@@ -141,26 +142,31 @@ def sdedit_timesteps(policy, s_star: int) -> list[tuple]:
 
 
 @torch.inference_mode()
-def sdedit_chunk(policy, obs_history, reference: np.ndarray, s_star: int, generator: torch.Generator) -> np.ndarray:
-    """(H, D) chunk: `reference` (raw units) normalized, noised with the scheduler's add_noise to the first of
-    `sdedit_timesteps`, then denoised by the policy's DDIM update over them (its net for the current
-    observation). s* = 0 (or below the grid's last step) returns the reference unchanged."""
+def sdedit_chunks_batched(policy, histories, references, s_star: int,
+                          generators: Sequence[torch.Generator]) -> np.ndarray:
+    """(B, H, D) chunks: row i is `references[i]` (raw units) normalized, noised with generators[i]'s draw by the
+    scheduler's add_noise to the first of `sdedit_timesteps`, then denoised by the policy's DDIM update over them
+    for observation history histories[i] (rollout.denoise_batched: one batched U-Net call per step). s* = 0 (or
+    below the grid's last step) returns the references unchanged."""
+    from pipeline.eval.rollout import denoise_batched, one_torch_thread
+
+    refs = np.asarray(references, dtype=np.float64)
     steps = sdedit_timesteps(policy, s_star)
     if not steps:
-        return np.array(reference, dtype=np.float64)
-    ref = torch.as_tensor(np.asarray(reference), dtype=torch.float32)[None]
-    obs_n = policy._prepare_obs(obs_history)
-    x0 = policy.normalizer.action.normalize(ref)
-    noise = torch.randn(x0.shape, generator=generator)
-    x = policy.scheduler.add_noise(x0, noise, torch.tensor([steps[0][0]], dtype=torch.long))
-    all_steps = policy._ddim_coefficients()
-    features = {name: net.encoder(obs_n) for name, net in policy.nets.items()}
-    for coef in steps:
-        name = policy._stage_for_step(all_steps.index(coef), len(all_steps))
-        t = torch.full((1,), coef[0], dtype=torch.long)
-        eps = policy._unet(name, 1, x, t, features[name])
-        x = policy._ddim_update(eps, x, coef)
-    return policy.normalizer.action.unnormalize(x)[0].numpy()
+        return refs.copy()
+    with one_torch_thread():
+        obs_n = policy._prepare_obs(np.asarray(histories))
+        x0 = policy.normalizer.action.normalize(torch.as_tensor(refs, dtype=torch.float32))
+        noise = torch.cat([torch.randn((1, *x0.shape[1:]), generator=g) for g in generators])
+        t0 = torch.full((len(generators),), steps[0][0], dtype=torch.long)
+        x = policy.scheduler.add_noise(x0, noise, t0)
+        return denoise_batched(policy, obs_n, x, first_step=policy._ddim_coefficients().index(steps[0]))
+
+
+def sdedit_chunk(policy, obs_history, reference: np.ndarray, s_star: int, generator: torch.Generator) -> np.ndarray:
+    """(H, D): `sdedit_chunks_batched` for one observation history and reference."""
+    return sdedit_chunks_batched(policy, np.asarray(obs_history)[None], np.asarray(reference)[None], s_star,
+                                 [generator])[0]
 
 
 def s_star_of(policy, fraction: float = S_STAR_FRACTION) -> int:
@@ -201,10 +207,7 @@ def evaluate_sdedit(robot_policy, task_name: str, rig, states: Sequence[dict], c
 
     robot_policy: the robot_only policy of the same task and seed (lowdim state, pose actions).
     cfg: the BenchConfig (starts_seed, timeout_factor, image_size, run_config()); states[i] is start rollouts[i]
-    (default i), seeded as evaluate_policy seeds it."""
-    from pipeline.sim.scene import SimWorld
-    from pipeline.sim.tasks import get_task
-
+    (default i), seeded as evaluate_policy seeds it. All starts roll out in lockstep (run_rollouts_batched)."""
     rollouts = list(range(len(states))) if rollouts is None else [int(r) for r in rollouts]
     if len(rollouts) != len(states):
         raise ValueError("states and rollouts must have the same length")
@@ -213,19 +216,36 @@ def evaluate_sdedit(robot_policy, task_name: str, rig, states: Sequence[dict], c
     run_cfg = cfg.run_config()
     rcfg = RolloutConfig(timeout_factor=cfg.timeout_factor, image_size=int(cfg.image_size))
     s_star = s_star_of(robot_policy, s_star_fraction)
-    world = SimWorld(get_task(task_name))
-    renderer = make_renderer(world, rcfg)
-    outcomes = []
-    try:
-        for r, state in zip(rollouts, states):
-            ref = human_reference(task_name, state, r, cfg.starts_seed, rig, run_cfg, robot_policy.action_columns)
-            if ref.error:
-                log(f"[{task_name}] sdedit rollout {r}: no human reference ({ref.error}); sampling from noise")
-            res = run_sdedit_rollout(robot_policy, world, renderer, rig, state, ref.actions, rollout=r, seed=r,
-                                     s_star=s_star, cfg=rcfg)
-            outcomes.append({**res.to_dict(), "reference_strategy": ref.strategy,
-                             "reference_frames": None if ref.actions is None else int(len(ref.actions)),
-                             "reference_error": ref.error})
-    finally:
-        renderer.close()
-    return outcomes
+    references = {}
+    for r, state in zip(rollouts, states):
+        references[r] = human_reference(task_name, state, r, cfg.starts_seed, rig, run_cfg,
+                                        robot_policy.action_columns)
+        if references[r].error:
+            log(f"[{task_name}] sdedit rollout {r}: no human reference ({references[r].error}); sampling from noise")
+    results = run_rollouts_batched(robot_policy, task_name, rig, states, rollouts=rollouts, state_kind="lowdim",
+                                   cfg=rcfg, planner=sdedit_planner(robot_policy, references, s_star))
+    return [{**res.to_dict(), "reference_strategy": references[r].strategy,
+             "reference_frames": None if references[r].actions is None else int(len(references[r].actions)),
+             "reference_error": references[r].error} for r, res in zip(rollouts, results)]
+
+
+def sdedit_planner(policy, references: dict, s_star: int):
+    """The batched driver's planner (rollout.run_rollouts_batched): episodes with a reference get
+    `sdedit_chunks_batched` of the reference chunk at their frame, the others sample from noise; the same noise
+    seeds as `run_sdedit_rollout`, so outcomes equal it per episode."""
+    start, n_exec = policy.n_obs_steps - 1, policy.cfg.chunk.n_action_steps
+
+    def plan(episodes, histories, generators) -> np.ndarray:
+        out = np.empty((len(episodes), n_exec, len(policy.action_columns)), dtype=np.float32)
+        edited = [i for i, ep in enumerate(episodes) if references[ep.rollout].actions is not None]
+        sampled = [i for i in range(len(episodes)) if i not in edited]
+        if edited:
+            chunks = [reference_chunk(references[episodes[i].rollout].actions, episodes[i].frame,
+                                      policy.n_obs_steps, policy.cfg.chunk.horizon) for i in edited]
+            out[edited] = sdedit_chunks_batched(policy, histories[edited], chunks, s_star,
+                                                [generators[i] for i in edited])[:, start:start + n_exec]
+        if sampled:
+            out[sampled] = sample_actions_batched(policy, histories[sampled], [generators[i] for i in sampled])
+        return out
+
+    return plan
