@@ -222,6 +222,14 @@ def _save_video(path: Path, frames: list[np.ndarray], fps: float = 5.0) -> None:
     writer.release()
 
 
+def bench_starts(cfg: BenchConfig, task_name: str, distribution: str = "wide", task=None) -> list[dict]:
+    """Start states 0..cfg.rollouts-1 of the bench's split (cfg.starts_seed): the same for every method."""
+    from pipeline.sim.tasks import get_task
+
+    task = task or get_task(task_name)
+    return [initial_state(task_name, r, cfg.starts_seed, task, distribution) for r in range(cfg.rollouts)]
+
+
 def evaluate_policy(policy, task_name: str, rig, folder: Path, cfg: BenchConfig, method: str, seed: int, *,
                     renderer=None, log=print, distribution: str = "wide", label: Optional[str] = None) -> dict:
     """Rollouts 0..cfg.rollouts-1 from the bench's seeded initial states, all in lockstep with one batched policy
@@ -232,7 +240,7 @@ def evaluate_policy(policy, task_name: str, rig, folder: Path, cfg: BenchConfig,
 
     task = get_task(task_name)
     rcfg = RolloutConfig(timeout_factor=cfg.timeout_factor, image_size=int(cfg.image_size))
-    states = [initial_state(task_name, r, cfg.starts_seed, task, distribution) for r in range(cfg.rollouts)]
+    states = bench_starts(cfg, task_name, distribution, task)
     recorded = lambda r: seed == 0 and r < cfg.videos  # noqa: E731
     results = run_rollouts_batched(policy, task, rig, states, state_kind=state_kind(method), cfg=rcfg,
                                    record=recorded, renderer=renderer)
@@ -254,7 +262,6 @@ def evaluate_stored_policies(policy_folder, methods, task_name: str, rig, folder
     {"0": entry} form, success rate per method, method -> why skipped). A derived method (DemoDiffusion's SDEdit
     form) rolls out its base method's stored policy the way the bench does (pipeline.eval.sdedit)."""
     from pipeline.learning.policy import DiffusionPolicy, policy_trained
-    from pipeline.sim.tasks import get_task
 
     out, rates, skipped = {}, {}, {}
     for method in methods:
@@ -267,8 +274,8 @@ def evaluate_stored_policies(policy_folder, methods, task_name: str, rig, folder
         if method in DERIVED_METHODS:
             from pipeline.eval.sdedit import evaluate_sdedit
 
-            states = [initial_state(task_name, r, cfg.starts_seed, get_task(task_name)) for r in range(cfg.rollouts)]
-            ev = {"outcomes": evaluate_sdedit(policy, task_name, rig, states, cfg, log=log), "videos": [],
+            ev = {"outcomes": evaluate_sdedit(policy, task_name, rig, bench_starts(cfg, task_name), cfg, log=log),
+                  "videos": [],
                   "policy_of": base}
         else:
             ev = evaluate_policy(policy, task_name, rig, folder, cfg, method, 0, log=log)
@@ -395,6 +402,19 @@ def _cached_entry(path: Path, cfg: BenchConfig, task: str = "", method: str = ""
     return entry
 
 
+def train_job(cfg: BenchConfig, data: TaskData, method: str, seed: int, log=print, snapshot_steps=None):
+    """(TrainResult, seconds): the method's chunks of the task (k* first where the method needs it) trained with
+    the bench's TrainConfig for this seed; EMA snapshots at `snapshot_steps` (learning curves)."""
+    chunks = data.chunks(state_kind(method), int(cfg.image_size))
+    kstar = _classifier(data, data.chunks("lowdim"), cfg, seed, log)[0] if METHOD_TABLE[method].needs_kstar else None
+    tc = _train_cfg(cfg, method, seed)
+    log(f"[{data.task}] train {method} seed {seed} ({tc.num_steps} steps, {len(chunks)} chunks"
+        + (f", snapshots at {list(snapshot_steps)})" if snapshot_steps else ")"))
+    t0 = time.time()
+    run = train_method(chunks, tc, kstar=kstar, feasible=data.feasible, snapshot_steps=snapshot_steps or ())
+    return run, time.time() - t0
+
+
 def train_and_evaluate(cfg: BenchConfig, task: str, method: str, seed: int, log=print) -> dict:
     """One (task, method, seed): train (k* first for xdiffusion), roll out, cache the result JSON."""
     torch.set_num_threads(max(1, int(cfg.num_threads)))
@@ -405,15 +425,9 @@ def train_and_evaluate(cfg: BenchConfig, task: str, method: str, seed: int, log=
     data = _task_data(cfg, task, log)
     if method in DERIVED_METHODS:
         return _evaluate_derived(cfg, data, method, seed, out_path, log)
-    chunks = data.chunks(state_kind(method), int(cfg.image_size))
-    kstar = _classifier(data, data.chunks("lowdim"), cfg, seed, log)[0] if METHOD_TABLE[method].needs_kstar else None
     fp = cfg.fingerprint(what="policy", method=method)
-    tc = _train_cfg(cfg, method, seed)
-    t0 = time.time()
-    log(f"[{task}] train {method} seed {seed} ({tc.num_steps} steps, {len(chunks)} chunks)")
-    run = train_method(chunks, tc, kstar=kstar, feasible=data.feasible)
+    run, train_s = train_job(cfg, data, method, seed, log)
     run.policy.save(data.folder / "policies" / f"{method}-seed{seed}-{fp}")
-    train_s = time.time() - t0
     t1 = time.time()
     ev = evaluate_policy(run.policy, task, data.rig, data.folder, cfg, method, seed, log=log)
     entry = {"task": task, "method": method, "seed": seed, "rollouts": cfg.rollouts,
@@ -434,16 +448,14 @@ def _evaluate_derived(cfg: BenchConfig, data: TaskData, method: str, seed: int, 
     each start's own retargeted human demo from s* (pipeline.eval.sdedit)."""
     from pipeline.eval.sdedit import evaluate_sdedit
     from pipeline.learning.policy import DiffusionPolicy
-    from pipeline.sim.tasks import get_task
 
     task = data.task
     base = DERIVED_METHODS[method].policy_of
     saved = data.folder / "policies" / f"{base}-seed{seed}-{cfg.fingerprint(what='policy', method=base)}"
     policy = DiffusionPolicy.load(saved) if (saved / "model.pt").is_file() else \
         train_method(data.chunks(state_kind(base)), _train_cfg(cfg, base, seed)).policy
-    states = [initial_state(task, r, cfg.starts_seed, get_task(task)) for r in range(cfg.rollouts)]
     t1 = time.time()
-    outcomes = evaluate_sdedit(policy, task, data.rig, states, cfg, log=log)
+    outcomes = evaluate_sdedit(policy, task, data.rig, bench_starts(cfg, task), cfg, log=log)
     entry = {"task": task, "method": method, "seed": seed, "rollouts": cfg.rollouts,
              "successes": int(sum(o["success"] for o in outcomes)), "outcomes": outcomes, "videos": [],
              "train_seconds": 0.0, "eval_seconds": time.time() - t1, "final_loss": {}, "counted_fraction": {},

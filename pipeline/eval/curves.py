@@ -21,12 +21,11 @@ import numpy as np
 import torch
 
 from pipeline.config import config_hash
-from pipeline.eval.bench import (BenchConfig, _classifier, _task_data, _train_cfg, evaluate_policy, state_kind)
+from pipeline.eval.bench import BenchConfig, _classifier, _task_data, _train_cfg, evaluate_policy, train_job
 from pipeline.eval.ledger import Ledger
 from pipeline.eval.statistics import paired_bootstrap_diff, wilson
 from pipeline.io import atomic
 from pipeline.learning.methods import DERIVED_METHODS, METHOD_TABLE
-from pipeline.learning.training import train_method
 
 
 def curve_steps(cfg: BenchConfig, method: str, steps: Sequence[int]) -> list[int]:
@@ -54,21 +53,16 @@ def learning_curve(cfg: BenchConfig, task: str, method: str, seed: int, steps: S
     key = curve_key(cfg, method, seed, steps)
     ledger = Ledger(cfg.ledger_dir)
     path = Path(cfg.cache_dir) / task / "curves" / f"{key}.json"
-    cached = ledger.get(task, key)
-    if cached is None and path.is_file():
+    if path.is_file():  # the local cache first, then the committed ledger (as the bench looks them up)
         import json
 
         cached = json.loads(path.read_text())
+    else:
+        cached = ledger.get(task, key)
     if cached is not None:
         return cached
     data = _task_data(cfg, task, log)
-    chunks = data.chunks(state_kind(method), int(cfg.image_size))
-    kstar = _classifier(data, data.chunks("lowdim"), cfg, seed, log)[0] if METHOD_TABLE[method].needs_kstar else None
-    tc = _train_cfg(cfg, method, seed)
-    log(f"[{task}] curve {method} seed {seed}: {tc.num_steps} steps, snapshots at {steps}")
-    t0 = time.time()
-    run = train_method(chunks, tc, kstar=kstar, feasible=data.feasible, snapshot_steps=steps)
-    train_s = time.time() - t0
+    run, train_s = train_job(cfg, data, method, seed, log, snapshot_steps=steps)
     no_videos = BenchConfig(**{**asdict(cfg), "videos": 0})
     points = []
     for step in steps:
