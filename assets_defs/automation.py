@@ -144,6 +144,8 @@ def demos_by_task(instance: dg.DagsterInstance, raw_root=None) -> dict[str, list
 
 # Per-demo outputs whose new materializations mean a task has new training data.
 RETRAIN_LEAVES = [dg.AssetKey("human_verdict"), dg.AssetKey("robot_verdict")]
+# Each task's demo manifest, the root of its fan-in (assets_defs/stages/training.py).
+MANIFEST_KEY = dg.AssetKey("task_demos")
 
 
 def retrain_requests(instance: dg.DagsterInstance, raw_root=None) -> list[dg.RunRequest]:
@@ -151,7 +153,6 @@ def retrain_requests(instance: dg.DagsterInstance, raw_root=None) -> list[dg.Run
     task whose manifest (task_demos) predates some demo's new verdict, a run of that manifest alone (a second,
     no data is read but verdict rows and digests), which leaves its data version, and so its fan-in, as it was."""
     by_task = demos_by_task(instance, raw_root)
-    manifest = dg.AssetKey("task_demos")
     requests = []
     for task in instance.get_dynamic_partitions(tasks.name):
         count, newest = per_demo_updates_since(instance, RETRAIN_LEAVES, dg.AssetKey("training_chunks"), task,
@@ -160,10 +161,10 @@ def retrain_requests(instance: dg.DagsterInstance, raw_root=None) -> list[dg.Run
             requests.append(dg.RunRequest(partition_key=task, run_key=f"retrain-{task}-after-{newest}",
                                           tags={"xdiff/new_demo_outputs": str(count)}))
             continue
-        others, newest = per_demo_updates_since(instance, RETRAIN_LEAVES, manifest, task)
+        others, newest = per_demo_updates_since(instance, RETRAIN_LEAVES, MANIFEST_KEY, task)
         if others:
             requests.append(dg.RunRequest(partition_key=task, run_key=f"manifest-{task}-after-{newest}",
-                                          asset_selection=[manifest], tags={"xdiff/new_demo_outputs": "0"}))
+                                          asset_selection=[MANIFEST_KEY], tags={"xdiff/new_demo_outputs": "0"}))
     return requests
 
 

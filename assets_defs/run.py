@@ -26,7 +26,7 @@ from dagster._core.definitions.data_version import CachingStaleStatusResolver, S
 from dagster._core.events import DagsterEventType
 from dagster._time import get_current_datetime
 
-from assets_defs.automation import RAW_HASH_TAG, RUN_KEY_TAG
+from assets_defs.automation import MANIFEST_KEY, RAW_HASH_TAG, RETRAIN_LEAVES, RUN_KEY_TAG, per_demo_updates_since
 from assets_defs.executors import CPU_COUNT, per_demo_execution
 from assets_defs.resources import run_config_for
 from assets_defs.raw import KIND_BY_JOB, RawFolder, register_raw, scan_raw
@@ -198,16 +198,11 @@ def _outcome(instance: dg.DagsterInstance, job: str, partition: str | None, asse
 
 
 
-MANIFEST_KEY = dg.AssetKey("task_demos")
-
-
 def manifest_plan(instance: dg.DagsterInstance, asset_graph, task_partitions: Iterable[str]) -> dict[str, list[dg.AssetKey]]:
     """Task -> [task_demos] where the task's manifest is missing or unsynced, or any demo got a new verdict since
     it was made (Dagster stops tracking AllPartitionMapping dependencies above 100 upstream partitions, so the
     verdicts are counted too). Refreshing a manifest is cheap; its data version changes only with the task's own
     demos, so Dagster's staleness of everything below it is then exact per task."""
-    from assets_defs.automation import RETRAIN_LEAVES, per_demo_updates_since
-
     resolver = stale_resolver(instance, asset_graph)
     plan = {}
     for task in task_partitions:

@@ -453,7 +453,7 @@ def _evaluate_derived(cfg: BenchConfig, data: TaskData, method: str, seed: int, 
     base = DERIVED_METHODS[method].policy_of
     saved = data.folder / "policies" / f"{base}-seed{seed}-{cfg.fingerprint(what='policy', method=base)}"
     policy = DiffusionPolicy.load(saved) if (saved / "model.pt").is_file() else \
-        train_method(data.chunks(state_kind(base)), _train_cfg(cfg, base, seed)).policy
+        train_job(cfg, data, base, seed, log)[0].policy
     t1 = time.time()
     outcomes = evaluate_sdedit(policy, task, data.rig, bench_starts(cfg, task), cfg, log=log)
     entry = {"task": task, "method": method, "seed": seed, "rollouts": cfg.rollouts,

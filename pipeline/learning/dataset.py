@@ -146,18 +146,23 @@ def assemble_task_chunks(task: str, demos: Iterable[DemoOutputs], cfg: ChunkConf
     return out
 
 
+def task_verdict_rows(store, task: str, embodiment: str, ids: Iterable[str],
+                      columns: Optional[list[str]] = None) -> list[dict]:
+    """The stored verdict rows of `task`'s demos among `ids` (one embodiment), read as one filtered dataset."""
+    import pyarrow.dataset as pads
+
+    verdicts = store.dataset(VERDICT_ASSET[embodiment], ids)
+    if verdicts is None:
+        return []
+    return verdicts.to_table(filter=pads.field("task") == task, columns=columns).to_pylist()
+
+
 def load_task_demos(store, task: str, human_ids: Iterable[str], robot_ids: Iterable[str]) -> Iterator[DemoOutputs]:
     """The stored per-demo outputs of `task`'s demos among the given ids (an OutputStore, pipeline.io.store).
 
     Only the small verdict rows are read for every demo; trajectories and object state only for the task's."""
     for embodiment, ids in (("robot", robot_ids), ("human", human_ids)):
-        verdicts = store.dataset(VERDICT_ASSET[embodiment], ids)
-        if verdicts is None:
-            continue
-        import pyarrow.dataset as pads
-
-        rows = verdicts.to_table(filter=pads.field("task") == task).to_pylist()
-        for row in rows:
+        for row in task_verdict_rows(store, task, embodiment, ids):
             demo = row["demo"]
             traj_asset, obj_asset = TRAJECTORY_ASSET[embodiment], OBJECT_STATE_ASSET[embodiment]
             trajectory = store.read_frame(traj_asset, demo) if store.exists(traj_asset, demo) else None
@@ -178,6 +183,9 @@ def raw_hashes(raw_root, demos: Iterable[DemoOutputs]) -> dict[str, str]:
     return out
 
 
+MANIFEST_COLUMNS = ["demo", "embodiment", "usable", "reason", "outputs_sha256"]
+
+
 def task_manifest(store, task: str, human_ids: Iterable[str], robot_ids: Iterable[str]) -> pd.DataFrame:
     """One row per demo of `task` among the given ids: its verdict and a sha256 over the stored bytes of every
     per-demo output the fan-in reads (verdict, trajectory, object state and masked images, feasibility replay).
@@ -186,17 +194,11 @@ def task_manifest(store, task: str, human_ids: Iterable[str], robot_ids: Iterabl
     fan-in's lineage can hang off it instead of off every demo of every task."""
     import hashlib
 
-    import pyarrow.dataset as pads
-
     rows = []
     for embodiment, ids in (("robot", robot_ids), ("human", human_ids)):
-        verdicts = store.dataset(VERDICT_ASSET[embodiment], ids)
-        if verdicts is None:
-            continue
         outputs = [VERDICT_ASSET[embodiment], TRAJECTORY_ASSET[embodiment], OBJECT_STATE_ASSET[embodiment],
                    observations_asset(embodiment)] + ([FEASIBILITY_ASSET] if embodiment == "human" else [])
-        for row in verdicts.to_table(filter=pads.field("task") == task,
-                                     columns=["demo", "usable", "reason"]).to_pylist():
+        for row in task_verdict_rows(store, task, embodiment, ids, columns=["demo", "usable", "reason"]):
             digest = hashlib.sha256()
             for asset in outputs:
                 if store.exists(asset, row["demo"]):
@@ -204,8 +206,7 @@ def task_manifest(store, task: str, human_ids: Iterable[str], robot_ids: Iterabl
                     digest.update(store.asset_path(asset, row["demo"]).read_bytes())
             rows.append({"demo": row["demo"], "embodiment": embodiment, "usable": bool(row["usable"]),
                          "reason": str(row["reason"] or ""), "outputs_sha256": digest.hexdigest()})
-    columns = ["demo", "embodiment", "usable", "reason", "outputs_sha256"]
-    table = pd.DataFrame(rows, columns=columns).sort_values(["embodiment", "demo"], kind="stable")
+    table = pd.DataFrame(rows, columns=MANIFEST_COLUMNS).sort_values(["embodiment", "demo"], kind="stable")
     return table.reset_index(drop=True)
 
 
@@ -213,7 +214,7 @@ def manifest_version(manifest: pd.DataFrame, code_version: str = "") -> str:
     """A short content hash of a task manifest (its data version in the asset graph)."""
     import hashlib
 
-    text = manifest[["demo", "embodiment", "usable", "reason", "outputs_sha256"]].to_csv(index=False)
+    text = manifest[MANIFEST_COLUMNS].to_csv(index=False)
     return hashlib.sha256(f"{code_version}\0{text}".encode()).hexdigest()[:32]
 
 
