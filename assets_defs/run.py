@@ -10,6 +10,7 @@ them; so a second call with unchanged inputs runs nothing.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 import time
@@ -22,7 +23,8 @@ from typing import Callable, Iterable
 
 import dagster as dg
 from dagster._core.asset_graph_view.asset_graph_view import AssetGraphView, TemporalContext
-from dagster._core.definitions.data_version import CachingStaleStatusResolver, StaleStatus
+from dagster._core.definitions.data_version import (DATA_VERSION_TAG, CachingStaleStatusResolver, StaleStatus,
+                                                    get_input_data_version_tag)
 from dagster._core.events import DagsterEventType
 from dagster._time import get_current_datetime
 
@@ -150,15 +152,57 @@ def with_downstream(asset_graph, job_keys: set, keys: Iterable[dg.AssetKey]) -> 
     return sorted(selected, key=lambda k: k.to_user_string())
 
 
+NEW_INPUT_REASONS = ("has a new dependency materialization", "has a new dependency data version")
+
+
+def _latest_record(instance: dg.DagsterInstance, key: dg.AssetKey, partition: str | None):
+    records = instance.fetch_materializations(
+        dg.AssetRecordsFilter(asset_key=key, asset_partitions=[partition] if partition else None), limit=1).records
+    return records[0] if records else None
+
+
+def inputs_unchanged(instance: dg.DagsterInstance, resolver: CachingStaleStatusResolver, key: dg.AssetKey,
+                     partition: str | None) -> bool:
+    """Whether a partition Dagster calls stale only has "new dependency materialization" causes on same-partition
+    inputs whose data version is still the one it recorded as its input.
+
+    Dagster decides a partitioned input's news by a storage-id cursor that is the input asset's latest record over
+    all partitions at read time; with per-demo runs landing at once (the Postgres deployment's daemon) it has
+    flagged a verdict whose inputs had not changed (CI, session 7), though the latest-record race itself is fixed
+    (assets_defs/postgres_storage.py). The data versions decide here: a rerun would reproduce the same output."""
+    causes = resolver.get_stale_causes(key, partition)
+    if not causes or resolver.get_status(key, partition) != StaleStatus.STALE:
+        return False
+    record = _latest_record(instance, key, partition)
+    if record is None:
+        return False
+    tags = record.event_log_entry.tags or {}
+    for cause in causes:
+        dep = cause.dependency
+        if cause.reason not in NEW_INPUT_REASONS or dep is None or dep.partition_key != partition:
+            return False
+        recorded = tags.get(get_input_data_version_tag(dep.asset_key))
+        current = _latest_record(instance, dep.asset_key, partition)
+        current_version = (current.event_log_entry.tags or {}).get(DATA_VERSION_TAG) if current else None
+        # An input's recorded version is the sha256 of its partitions' versions joined (one partition here); a
+        # `deps=` dependency records the version itself.
+        if recorded is None or current_version is None or \
+                recorded not in (current_version, hashlib.sha256(current_version.encode()).hexdigest()):
+            return False
+    return True
+
+
 def unsynced_plan(instance: dg.DagsterInstance, asset_graph, job_keys: Iterable[dg.AssetKey],
                   partitions: Iterable[str | None]) -> dict[str | None, list[dg.AssetKey]]:
-    """Partition -> assets of the job to run there: missing or stale ones and their downstream in the job."""
+    """Partition -> assets of the job to run there: missing or stale ones and their downstream in the job.
+    A partition whose same-partition inputs kept their recorded data versions is in sync (`inputs_unchanged`)."""
     resolver = stale_resolver(instance, asset_graph)
     job_keys = set(job_keys)
     plan = {}
     for partition in partitions:
         selected = with_downstream(asset_graph, job_keys,
-                                   [k for k in job_keys if resolver.get_status(k, partition) != StaleStatus.FRESH])
+                                   [k for k in job_keys if resolver.get_status(k, partition) != StaleStatus.FRESH
+                                    and not inputs_unchanged(instance, resolver, k, partition)])
         if selected:
             plan[partition] = selected
     return plan

@@ -182,6 +182,27 @@ def _submit(instance, process_context, requests, raw: Path, out: Path) -> list[s
     return run_ids
 
 
+def _stale_per_demo_causes(instance) -> dict:
+    """(asset, partition) -> Dagster's stale causes, for every per-demo asset that is neither FRESH nor has its
+    inputs' recorded data versions (`run.inputs_unchanged`, the main job's own test)."""
+    from dagster._core.definitions.data_version import StaleStatus
+
+    graph = defs.resolve_asset_graph()
+    resolver = run_module.stale_resolver(instance, graph)
+    causes = {}
+    for kind in RAW_KINDS:
+        for partition in instance.get_dynamic_partitions(kind.partitions_def.name):
+            for key in defs.resolve_job_def(kind.job_name).asset_layer.selected_asset_keys:
+                if key == kind.source_key:
+                    continue
+                if resolver.get_status(key, partition) != StaleStatus.FRESH and \
+                        not run_module.inputs_unchanged(instance, resolver, key, partition):
+                    causes[(key.to_user_string(), partition)] = [
+                        f"{c.key.asset_key.to_user_string()}[{c.key.partition_key}]: {c.reason}"
+                        for c in resolver.get_stale_causes(key, partition)]
+    return causes
+
+
 def _wait_for(instance, run_ids: list[str], timeout_s: float = 300) -> None:
     deadline = time.monotonic() + timeout_s
     while True:
@@ -232,6 +253,10 @@ def test_postgres_instance_runs_the_pipeline_and_is_shared(postgres, daemon, tmp
         assert sum(launched) == len(calibration_runs) + len(demo_runs)  # the daemon's own log
         third = _tick(instance, raw, second.cursor)
         assert third.run_requests == []
+        # Every per-demo asset the daemon's runs made is in sync (fresh to Dagster's resolver, or its inputs keep
+        # the data versions it recorded), so the fan-in below has nothing per-demo to redo; on failure, the
+        # causes say which input moved.
+        assert _stale_per_demo_causes(instance) == {}
 
         # The task's fan-in (training group) on the same instance: nothing per-demo is left to run.
         summary = run_module.materialize_all(raw, out, instance=instance, mode="in_process", preset="ci",
