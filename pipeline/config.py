@@ -188,8 +188,22 @@ STAGE_CONFIG = {
 }
 
 
+# Options added after results were recorded under the old hashes: at these values they are left out of the hash,
+# so a config that does not use the option keeps its key (bench cache, ledger, Dagster code versions).
+HASH_NEUTRAL_OPTIONS = {"action_frame": "absolute"}
+
+
+def _without_neutral_options(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _without_neutral_options(v) for k, v in value.items()
+                if not (k in HASH_NEUTRAL_OPTIONS and v == HASH_NEUTRAL_OPTIONS[k])}
+    if isinstance(value, list):
+        return [_without_neutral_options(v) for v in value]
+    return value
+
+
 def config_hash(*parts: Any) -> str:
-    blob = json.dumps([as_dict(p) for p in parts], sort_keys=True, default=str)
+    blob = json.dumps([_without_neutral_options(as_dict(p)) for p in parts], sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:10]
 
 

@@ -135,3 +135,36 @@ def test_xdiffusion_keeps_sampled_actions_closer_to_a_than_naive(study):
     naive, xdiff = result["naive"], result["xdiffusion"]
     assert xdiff["dist_to_a"] < naive["dist_to_a"] - 0.05, result
     assert xdiff["fraction_b_like"] < naive["fraction_b_like"] - 0.3, result
+
+
+def test_chunk_relative_classifier_ignores_where_a_chunk_lies(study, tmp_path):
+    """action_frame="chunk_relative": shifting a chunk's TCP positions leaves the logit unchanged (absolute does
+    not), orientation still counts, and the frame survives save/load."""
+    from pipeline.learning.classifier import ClassifierResult, EmbodimentClassifier, position_dims
+
+    chunks, _, clf, _ = study
+    dims = position_dims(chunks.action_columns)
+    assert len(dims) == 3
+    torch.manual_seed(0)
+    noisy = torch.randn(8, chunks.horizon, chunks.action_dim)
+    shifted = noisy.clone()
+    shifted[..., dims] += torch.tensor([0.7, -0.4, 0.2])
+    turned = noisy.clone()
+    turned[..., [d for d in range(chunks.action_dim) if d not in dims][0]] += 0.5
+    obs, k = chunks.obs[:8], torch.full((8,), 10)
+    cfg = ClassifierConfig(hidden_dims=[32, 32], action_frame="chunk_relative", progress=False)
+    relative = EmbodimentClassifier(chunks.horizon, chunks.action_dim, chunks.obs_shape, chunks.obs.shape[1], cfg,
+                                    100, dims).eval()
+    with torch.no_grad():
+        assert torch.allclose(relative(k, noisy, obs), relative(k, shifted, obs), atol=1e-5)
+        assert not torch.allclose(relative(k, noisy, obs), relative(k, turned, obs), atol=1e-3)
+        assert not torch.allclose(clf.model(k, noisy, obs), clf.model(k, shifted, obs), atol=1e-3)
+    with pytest.raises(DataError, match="position"):
+        EmbodimentClassifier(chunks.horizon, chunks.action_dim, chunks.obs_shape, chunks.obs.shape[1], cfg, 100, ())
+    trained = train_classifier(chunks, ClassifierConfig(num_steps=50, hidden_dims=[32, 32], progress=False,
+                                                        action_frame="chunk_relative"), evaluate=False)
+    trained.save(tmp_path / "clf")
+    loaded = ClassifierResult.load(tmp_path / "clf")
+    assert loaded.model.action_frame == "chunk_relative" and loaded.model.position_dims == dims
+    with torch.no_grad():
+        assert torch.allclose(loaded.model(k, shifted, obs), trained.model(k, noisy, obs), atol=1e-5)

@@ -13,7 +13,7 @@ Variants (ClassifierConfig.variant):
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Iterator, Optional
+from typing import Iterator, Optional, Sequence
 
 import numpy as np
 import torch
@@ -24,6 +24,7 @@ from tqdm.auto import tqdm
 from pipeline.errors import DataError
 from pipeline.learning.learning_config import ClassifierConfig, DiffusionConfig, from_dict, to_dict
 from pipeline.learning.data import ChunkSet
+from pipeline.schema import EE_POS
 from pipeline.learning.encoders import build_encoder
 from pipeline.learning.noise import make_train_scheduler, noise_chunks
 from pipeline.learning.normalizer import ChunkNormalizer
@@ -47,9 +48,13 @@ class EmbodimentClassifier(nn.Module):
     """
 
     def __init__(self, horizon: int, action_dim: int, obs_shape: tuple[int, ...], n_obs_steps: int,
-                 cfg: ClassifierConfig, num_train_timesteps: int) -> None:
+                 cfg: ClassifierConfig, num_train_timesteps: int, position_dims: Sequence[int] = ()) -> None:
         super().__init__()
         cfg.validate()
+        self.action_frame, self.position_dims = cfg.action_frame, [int(d) for d in position_dims]
+        if self.action_frame == "chunk_relative" and not self.position_dims:
+            raise DataError("classifier action_frame 'chunk_relative' needs the chunk's TCP position columns "
+                            f"({', '.join(EE_POS)}) among its action columns", field="classifier.action_frame")
         self.variant, self.prior_reference, self.K = cfg.variant, cfg.prior_reference, num_train_timesteps
         self.horizon, self.action_dim, self.obs_shape, self.n_obs_steps = (int(horizon), int(action_dim),
                                                                             tuple(obs_shape), int(n_obs_steps))
@@ -78,8 +83,17 @@ class EmbodimentClassifier(nn.Module):
     def k_term(self, k: torch.Tensor) -> torch.Tensor:
         return self.in_k(self.k_embed(k))
 
+    def action_features(self, noisy: torch.Tensor) -> torch.Tensor:
+        """(..., H, A) noised chunks as the classifier reads them (see ClassifierConfig.action_frame)."""
+        if self.action_frame == "absolute":
+            return noisy
+        dims = self.position_dims
+        relative = noisy.clone()
+        relative[..., dims] = noisy[..., dims] - noisy[..., :1, dims]
+        return relative
+
     def forward(self, k: torch.Tensor, noisy: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
-        h = self.in_action(noisy.flatten(1)) + self.k_term(k)
+        h = self.in_action(self.action_features(noisy).flatten(1)) + self.k_term(k)
         if self.uses_state:
             h = h + self.state_term(obs)
         return self.trunk(h).squeeze(-1)
@@ -94,7 +108,7 @@ class EmbodimentClassifier(nn.Module):
 
         noisy: (C, nK, D, H, A) noised chunks; k_values: (nK,); obs: (C, n_obs, ...). -> (C, nK, D)
         """
-        h = self.in_action(noisy.flatten(3))  # (C, nK, D, hidden)
+        h = self.in_action(self.action_features(noisy).flatten(3))  # (C, nK, D, hidden)
         h = h + self.k_term(k_values)[None, :, None, :]
         if self.uses_state:
             h = h + self.state_term(obs)[:, None, None, :]
@@ -119,7 +133,8 @@ class ClassifierResult:
         m = self.model
         config = {"format": CLASSIFIER_FORMAT, "classifier": to_dict(self.config), "diffusion": to_dict(self.diffusion),
                   "horizon": m.horizon, "action_dim": m.action_dim, "obs_shape": list(m.obs_shape),
-                  "n_obs_steps": m.n_obs_steps, "train_demos": self.train_demos, "val_demos": self.val_demos,
+                  "n_obs_steps": m.n_obs_steps, "position_dims": list(m.position_dims),
+                  "train_demos": self.train_demos, "val_demos": self.val_demos,
                   "losses": list(self.losses),
                   "val_accuracy": {k: np.asarray(v).tolist() for k, v in (self.val_accuracy or {}).items()},
                   "metrics": dict(metrics if metrics is not None else getattr(self, "metrics", {})), **(extra or {})}
@@ -132,7 +147,8 @@ class ClassifierResult:
         config, tensors = load_artifact(folder, CLASSIFIER_FORMAT)
         cfg, diffusion = from_dict(ClassifierConfig, config["classifier"]), from_dict(DiffusionConfig, config["diffusion"])
         model = EmbodimentClassifier(config["horizon"], config["action_dim"], tuple(config["obs_shape"]),
-                                     config["n_obs_steps"], cfg, diffusion.num_train_timesteps)
+                                     config["n_obs_steps"], cfg, diffusion.num_train_timesteps,
+                                     config.get("position_dims", ()))
         model.load_state_dict(module_state(tensors, "model"))
         model.eval().requires_grad_(False)
         accuracy = {k: np.asarray(v) for k, v in config.get("val_accuracy", {}).items()} or None
@@ -141,6 +157,12 @@ class ClassifierResult:
 
 
 CLASSIFIER_FORMAT = "xdiff-classifier-1"
+
+
+def position_dims(action_columns: Sequence[str]) -> list[int]:
+    """Indices of the TCP position columns (x, y, z) among a chunk's action columns; [] if absent."""
+    columns = list(action_columns)
+    return [columns.index(c) for c in EE_POS] if all(c in columns for c in EE_POS) else []
 
 
 def split_demos(chunks: ChunkSet, val_fraction: float, seed: int) -> tuple[list[str], list[str]]:
@@ -184,7 +206,8 @@ def train_classifier(chunks: ChunkSet, cfg: Optional[ClassifierConfig] = None,
     torch.manual_seed(cfg.seed)
     generator = torch.Generator().manual_seed(cfg.seed)
     K = diffusion.num_train_timesteps
-    model = EmbodimentClassifier(chunks.horizon, chunks.action_dim, chunks.obs_shape, chunks.obs.shape[1], cfg, K)
+    model = EmbodimentClassifier(chunks.horizon, chunks.action_dim, chunks.obs_shape, chunks.obs.shape[1], cfg, K,
+                                 position_dims(chunks.action_columns))
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.num_steps, 1))
     scheduler = make_train_scheduler(diffusion)

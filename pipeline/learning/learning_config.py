@@ -9,6 +9,7 @@ from typing import Any, Optional
 
 from pipeline.learning.methods import METHODS  # noqa: E402  (the method table is the one list)
 CLASSIFIER_VARIANTS = ("action_only", "state_conditioned", "state_prior_removed")
+CLASSIFIER_ACTION_FRAMES = ("absolute", "chunk_relative")
 
 
 @dataclass
@@ -127,6 +128,11 @@ class ClassifierConfig:
     prior_reference: str = "pure_noise"
     hidden_dims: list[int] = field(default_factory=lambda: [256, 256, 256])
     state_steps: int = 1  # the classifier sees s_t only (the paper's c(k, A^k, s_t)), not the whole history
+    # How the classifier reads the noised chunk's TCP positions. "absolute": as the policy does. "chunk_relative":
+    # relative to the chunk's first action (orientation and gripper unchanged), so where in the workspace a chunk
+    # lies cannot tell the embodiments apart -- only how it moves and how the hand or gripper is held. Robot demos
+    # from a narrow start region against human demos from a wide one otherwise give "human" away by position.
+    action_frame: str = "absolute"
     k_embed_dim: int = 32
     num_steps: int = 3000
     batch_size: int = 256
@@ -142,6 +148,8 @@ class ClassifierConfig:
             raise ValueError(f"unknown classifier variant {self.variant!r}; expected {CLASSIFIER_VARIANTS}")
         if self.prior_reference not in ("pure_noise", "state_only"):
             raise ValueError(f"unknown prior_reference {self.prior_reference!r}")
+        if self.action_frame not in CLASSIFIER_ACTION_FRAMES:
+            raise ValueError(f"unknown classifier action_frame {self.action_frame!r}; expected {CLASSIFIER_ACTION_FRAMES}")
 
 
 @dataclass
