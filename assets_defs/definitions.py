@@ -10,15 +10,15 @@ from assets_defs.resources import resources
 from assets_defs.stages.calibration import camera_rig
 from assets_defs.stages.evaluation import evaluation, report
 from assets_defs.stages.export import lerobot_dataset
-from assets_defs.stages.human import feasibility_replay, human_verdict, keypoints_2d, keypoints_3d, retargeted_trajectory
+from assets_defs.stages.human import feasibility_replay, human_verdict, keypoints_2d, keypoints_3d, human_trajectory
 from assets_defs.stages.perception import object_state, robot_object_state
 from assets_defs.stages.robot import robot_trajectory, robot_verdict
-from assets_defs.stages.training import (POLICY_ASSETS, embodiment_classifier, kstar_annotations, task_demos,
-                                         training_chunks, training_chunks_keypoints)
+from assets_defs.stages.training import (POLICY_ASSETS, kstar_classifier, kstar_annotations, task_demos,
+                                         training_chunks, keypoint_chunks)
 
-ASSETS = [camera_rig, keypoints_2d, keypoints_3d, retargeted_trajectory, feasibility_replay, object_state,
+ASSETS = [camera_rig, keypoints_2d, keypoints_3d, human_trajectory, feasibility_replay, object_state,
           human_verdict, robot_trajectory, robot_object_state, robot_verdict, task_demos,
-          training_chunks, training_chunks_keypoints, embodiment_classifier, kstar_annotations, *POLICY_ASSETS, evaluation, report, lerobot_dataset]
+          training_chunks, keypoint_chunks, kstar_classifier, kstar_annotations, *POLICY_ASSETS, evaluation, report, lerobot_dataset]
 
 defs = dg.Definitions(assets=[*raw_source_specs, *ASSETS], jobs=list(jobs.ALL_JOBS), sensors=[raw_data_sensor],
                       schedules=[retrain_schedule], resources=resources())

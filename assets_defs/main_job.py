@@ -175,7 +175,7 @@ def task_report(dagster_home: Path, outputs: Path) -> str:
                 lines.append("  k* median: " + ", ".join(f"{label} {value:.0f}" for label, value in medians.items()))
             losses = []
             for method in METHOD_TABLE:
-                meta = _latest(instance, f"policy_{method}", task)
+                meta = _latest(instance, METHOD_TABLE[method].asset, task)
                 if meta is None:
                     losses.append(f"{method} missing")
                 elif meta.get("trained") is False:

@@ -109,7 +109,7 @@ class ModelIOManager(dg.ConfigurableIOManager):
         from pipeline.learning.policy import DiffusionPolicy
 
         folder = self.folder(context.asset_key.to_user_string(), _partition(context))
-        cls = ClassifierResult if context.asset_key.to_user_string() == "embodiment_classifier" else DiffusionPolicy
+        cls = ClassifierResult if context.asset_key.to_user_string() == "kstar_classifier" else DiffusionPolicy
         return cls.load(folder)
 
 

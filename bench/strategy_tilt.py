@@ -34,7 +34,7 @@ def demo_tilts(cache: Path, task: str) -> pd.DataFrame:
     from scipy.spatial.transform import Rotation
 
     rows = []
-    for path in sorted((cache / task / "outputs" / "retargeted_trajectory").glob("*.parquet")):
+    for path in sorted((cache / task / "outputs" / "human_trajectory").glob("*.parquet")):
         table = pd.read_parquet(path).dropna(subset=["ee_quat_w"])
         if table.empty:
             continue

@@ -174,16 +174,19 @@ def as_dict(cfg: Any) -> Any:
 
 # Bump a stage's revision when its *code* changes what it outputs (config changes are hashed).
 CODE_REVISIONS = {
-    "camera_rig": 1, "keypoints_2d": 1, "keypoints_3d": 1, "retargeted_trajectory": 2, "feasibility_replay": 1,
-    "robot_trajectory": 1, "object_state": 1, "demo_verdict": 1, "task_demos": 1, "training_chunks": 4, "embodiment_classifier": 2,
+    "camera_rig": 1, "keypoints_2d": 1, "keypoints_3d": 1, "human_trajectory": 2, "feasibility_replay": 1,
+    "robot_trajectory": 1, "object_state": 1, "demo_verdict": 1, "task_demos": 1, "training_chunks": 4, "kstar_classifier": 2,
     "kstar_annotations": 1, "policy": 5, "evaluation": 1, "report": 1,
 }
+# Stages renamed so their names fit the Dagster lineage graph's nodes; their versions keep the old names, so the
+# bench cache, the ledger and Dagster's code versions keep their keys.
+STAGE_VERSION_NAMES = {"human_trajectory": "retargeted_trajectory", "kstar_classifier": "embodiment_classifier"}
 # The sub-configs each stage reads (policy_<method> assets read the method's TrainConfig too).
 STAGE_CONFIG = {
     "camera_rig": ("calibration",), "keypoints_2d": ("ingest", "quality"), "keypoints_3d": ("triangulation",),
-    "retargeted_trajectory": ("retarget", "quality"), "feasibility_replay": ("feasibility",),
+    "human_trajectory": ("retarget", "quality"), "feasibility_replay": ("feasibility",),
     "robot_trajectory": ("robot", "quality"), "object_state": ("perception", "quality"), "demo_verdict": ("quality",), "task_demos": (),
-    "training_chunks": ("chunk", "quality"), "embodiment_classifier": ("classifier", "quality"),
+    "training_chunks": ("chunk", "quality"), "kstar_classifier": ("classifier", "quality"),
     "kstar_annotations": ("kstar",), "policy": ("image_policy",), "evaluation": ("evaluation",), "report": (),
 }
 
@@ -215,4 +218,4 @@ def stage_version(stage: str, cfg: RunConfig, method: str | None = None) -> str:
         for key in ("progress", "log_every", "checkpoint_every", "num_threads", "seed"):
             train.pop(key)
         parts.append(train)
-    return f"{stage}-r{CODE_REVISIONS[stage]}-{config_hash(*parts)}"
+    return f"{STAGE_VERSION_NAMES.get(stage, stage)}-r{CODE_REVISIONS[stage]}-{config_hash(*parts)}"

@@ -71,7 +71,7 @@ def retarget(points: pd.DataFrame, meta: DemoMeta, cfg: RunConfig) -> tuple[pd.D
 
     trajectory = retarget_hand(points, demo=meta.demo_id, task=meta.task, config=cfg.retarget)
     q = cfg.quality
-    return trajectory, trajectory_check(trajectory, "retargeted_trajectory", meta.fps, q.max_non_finite,
+    return trajectory, trajectory_check(trajectory, "human_trajectory", meta.fps, q.max_non_finite,
                                         q.max_ee_speed_m_s, what="hand pose")
 
 
@@ -139,7 +139,7 @@ def human_checks(meta: DemoMeta, keypoints: pd.DataFrame, trajectory: pd.DataFra
     """Every check of a human demo, from its stored stage outputs (what the verdict asset recomputes)."""
     q = cfg.quality
     return [keypoint_check(keypoints, meta.cameras, meta.num_frames, q.min_keypoint_coverage),
-            trajectory_check(trajectory, "retargeted_trajectory", meta.fps, q.max_non_finite, q.max_ee_speed_m_s,
+            trajectory_check(trajectory, "human_trajectory", meta.fps, q.max_non_finite, q.max_ee_speed_m_s,
                              what="hand pose"),
             object_check(object_state, "object_state", q.min_object_visibility)]
 

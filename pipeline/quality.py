@@ -22,7 +22,7 @@ ERROR, WARN = "error", "warn"  # an error check keeps the demo out of training; 
 @dataclass(frozen=True)
 class Check:
     name: str  # e.g. "trajectory_jumps"
-    stage: str  # the per-demo stage whose output it judges, e.g. "retargeted_trajectory"
+    stage: str  # the per-demo stage whose output it judges, e.g. "human_trajectory"
     passed: bool
     reason: str  # in words, for a person: "44 % of frames without a hand pose (limit 25 %)"
     severity: str = ERROR

@@ -9,11 +9,11 @@ from pipeline.learning.methods import METHOD_TABLE
 
 TINY = {"classifier.num_steps": 40, "policy.num_steps": 2, "policy.optim.warmup_steps": 1,
         "quality.min_classifier_accuracy": 0.0, "torch_threads": 1}
-HUMAN_CHAIN = ["keypoints_2d", "keypoints_3d", "retargeted_trajectory", "feasibility_replay", "object_state",
+HUMAN_CHAIN = ["keypoints_2d", "keypoints_3d", "human_trajectory", "feasibility_replay", "object_state",
                "human_verdict"]
 # Every row of the method table is an asset; no filtered list.
-FAN_IN = ["task_demos", "training_chunks", "embodiment_classifier", "kstar_annotations", "training_chunks_keypoints",
-          *(f"policy_{m}" for m in METHOD_TABLE)]
+FAN_IN = ["task_demos", "training_chunks", "kstar_classifier", "kstar_annotations", "keypoint_chunks",
+          *(spec.asset for spec in METHOD_TABLE.values())]
 ALL_KEYS = sorted(defs.resolve_asset_graph().materializable_asset_keys, key=lambda k: k.to_user_string())
 
 

@@ -65,13 +65,13 @@ def test_whole_graph_materializes_with_metadata(baseline):
     assert config["action_columns"] == q_columns("rot6d") == config["state_columns"][:10]
     assert config["train"]["chunk"]["rotation"] == "rot6d"
     assert config["train"]["optim"]["warmup_steps"] == TINY["policy.optim.warmup_steps"]
-    classifier = json.loads((world / "out" / "embodiment_classifier" / sample.TASK / "config.json").read_text())
+    classifier = json.loads((world / "out" / "kstar_classifier" / sample.TASK / "config.json").read_text())
     assert classifier["action_dim"] == len(q_columns("rot6d"))
     policy = DiffusionPolicy.load(policy_dir)
     chunk = policy.predict_chunk(np.zeros((2, len(config["state_columns"]))))
     assert chunk.shape == (16, 10) and np.isfinite(chunk).all()
-    # The sample demos have no video: policy_motiontracks is materialized untrained, saying why.
-    mt = json.loads((world / "out" / "policy_motiontracks" / sample.TASK / "config.json").read_text())
+    # The sample demos have no video: policy_tracks is materialized untrained, saying why.
+    mt = json.loads((world / "out" / "policy_tracks" / sample.TASK / "config.json").read_text())
     assert mt["trained"] is False and "masked images" in mt["reason"]
     kstar = pd.read_parquet(world / "out" / "kstar_annotations" / f"{sample.TASK}.parquet")
     assert {"demo", "frame", "kstar", "p_000", "p_099"} <= set(kstar.columns)
@@ -112,7 +112,7 @@ def test_changing_one_robot_demo_reruns_only_that_partition_and_the_fan_in(world
 def test_new_retargeting_code_version_stales_only_retargeting_and_downstream(world):
     bumped = dg.map_asset_specs(
         lambda spec: spec.replace_attributes(code_version=f"{spec.code_version}-bumped")
-        if spec.key == dg.AssetKey("retargeted_trajectory") else spec, ASSETS)
+        if spec.key == dg.AssetKey("human_trajectory") else spec, ASSETS)
     from assets_defs.raw import raw_source_specs
 
     asset_graph = dg.Definitions(assets=[*raw_source_specs, *bumped], resources=defs.resources).resolve_asset_graph()
@@ -124,7 +124,7 @@ def test_new_retargeting_code_version_stales_only_retargeting_and_downstream(wor
                     for p, v in unsynced_plan(instance, asset_graph, keys, partitions).items()}
 
         assert plan("human_demo_job", humans) == {h: ["feasibility_replay", "human_verdict", "object_state",
-                                                      "retargeted_trajectory"] for h in humans}
+                                                      "human_trajectory"] for h in humans}
         assert plan("calibration_job", [sample.SESSION]) == {}
         assert plan("robot_demo_job", [sample.robot_id(i) for i in range(2)]) == {}
         # The unchanged definitions see nothing to do.

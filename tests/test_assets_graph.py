@@ -14,12 +14,12 @@ from assets_defs.resources import RawData
 from pipeline.learning.methods import METHOD_TABLE
 
 PER_DEMO = {"camera_rig": "calibration_sessions", "keypoints_2d": "human_demos", "keypoints_3d": "human_demos",
-            "retargeted_trajectory": "human_demos", "feasibility_replay": "human_demos",
+            "human_trajectory": "human_demos", "feasibility_replay": "human_demos",
             "human_verdict": "human_demos", "robot_trajectory": "robot_demos", "object_state": "human_demos",
             "robot_object_state": "robot_demos", "robot_verdict": "robot_demos"}
 # Every asset the method table implies, with no filtering.
-FAN_IN = ["task_demos", "training_chunks", "embodiment_classifier", "kstar_annotations", "training_chunks_keypoints",
-          *(f"policy_{m}" for m in METHOD_TABLE), "evaluation"]
+FAN_IN = ["task_demos", "training_chunks", "kstar_classifier", "kstar_annotations", "keypoint_chunks",
+          *(spec.asset for spec in METHOD_TABLE.values()), "evaluation"]
 
 
 def test_definitions_load_with_partitions_code_versions_and_checks():
@@ -34,13 +34,15 @@ def test_definitions_load_with_partitions_code_versions_and_checks():
         assert partitions.name == PER_DEMO.get(name, "tasks"), name  # fan-in: one partition per task
     checks = {(c.asset_key.to_user_string(), c.name): c for a in ASSETS for c in a.check_specs}
     # A bad rig or classifier stops its task; a per-demo check is data (the demo's verdict row), never a red run.
-    for asset, check in [("camera_rig", "calibration_error"), ("embodiment_classifier", "classifier_heldout_accuracy"),
+    for asset, check in [("camera_rig", "calibration_error"), ("kstar_classifier", "classifier_heldout_accuracy"),
                          ("kstar_annotations", "kstar_distribution")]:
         assert checks[(asset, check)].blocking, (asset, check)
-    for asset, check in [("keypoints_2d", "keypoint_coverage"), ("retargeted_trajectory", "trajectory_jumps"),
+    for asset, check in [("keypoints_2d", "keypoint_coverage"), ("human_trajectory", "trajectory_jumps"),
                          ("robot_trajectory", "trajectory_jumps"), ("training_chunks", "feasibility_rate"),
                          ("object_state", "object_visibility"), ("robot_object_state", "object_visibility")]:
         assert not checks[(asset, check)].blocking, (asset, check)
+    # The lineage graph's zoomed-out nodes cut names over 18 characters in the middle ("retarg…_trajectory").
+    assert max(keys, key=len) and all(len(k) <= 18 for k in keys), sorted(k for k in keys if len(k) > 18)
     for job in ("calibration_job", "human_demo_job", "robot_demo_job", "training_job", "evaluation_job", "report_job"):
         defs.resolve_job_def(job)
     assert defs.resolve_sensor_def("raw_data_sensor")
@@ -52,13 +54,13 @@ def test_code_versions_follow_the_config_hash():
 
     main, paper = load_config("main_job"), load_config("paper")
     # Per-demo stages read the same sub-configs in both presets; the policies' budgets differ.
-    assert stage_version("retargeted_trajectory", main) == stage_version("retargeted_trajectory", paper)
+    assert stage_version("human_trajectory", main) == stage_version("human_trajectory", paper)
     assert stage_version("policy", main, "naive") != stage_version("policy", paper, "naive")
     changed = load_config("main_job", {"retarget.close_below_m": 0.06})
-    assert stage_version("retargeted_trajectory", changed) != stage_version("retargeted_trajectory", main)
+    assert stage_version("human_trajectory", changed) != stage_version("human_trajectory", main)
     assert stage_version("keypoints_3d", changed) == stage_version("keypoints_3d", main)
-    node = defs.resolve_asset_graph().get(dg.AssetKey("retargeted_trajectory"))
-    assert node.code_version == stage_version("retargeted_trajectory", main)  # the definitions' preset
+    node = defs.resolve_asset_graph().get(dg.AssetKey("human_trajectory"))
+    assert node.code_version == stage_version("human_trajectory", main)  # the definitions' preset
     with pytest.raises(ValueError, match="no field"):
         load_config("main_job", {"policy.no_such_field": 1})
 
@@ -68,18 +70,18 @@ def test_lineage_human_chain_and_fan_in():
     parents = lambda name: {k.to_user_string() for k in asset_graph.get(dg.AssetKey(name)).parent_keys}  # noqa
     assert parents("keypoints_2d") == {"raw_human_demo", "camera_rig"}
     assert parents("keypoints_3d") == {"keypoints_2d", "camera_rig"}
-    assert parents("retargeted_trajectory") == {"keypoints_3d"}
-    assert parents("feasibility_replay") == {"retargeted_trajectory"}
+    assert parents("human_trajectory") == {"keypoints_3d"}
+    assert parents("feasibility_replay") == {"human_trajectory"}
     assert parents("robot_trajectory") == {"raw_robot_demo"}
-    assert parents("object_state") == {"raw_human_demo", "camera_rig", "retargeted_trajectory"}
+    assert parents("object_state") == {"raw_human_demo", "camera_rig", "human_trajectory"}
     assert parents("robot_object_state") == {"raw_robot_demo", "camera_rig", "robot_trajectory"}
-    assert parents("human_verdict") == {"keypoints_2d", "retargeted_trajectory", "feasibility_replay", "object_state"}
-    assert parents("task_demos") == {"human_verdict", "robot_verdict", "retargeted_trajectory",
+    assert parents("human_verdict") == {"keypoints_2d", "human_trajectory", "feasibility_replay", "object_state"}
+    assert parents("task_demos") == {"human_verdict", "robot_verdict", "human_trajectory",
                                      "feasibility_replay", "robot_trajectory", "object_state", "robot_object_state"}
-    assert parents("training_chunks") == parents("training_chunks_keypoints") == {"task_demos"}
+    assert parents("training_chunks") == parents("keypoint_chunks") == {"task_demos"}
     assert parents("policy_xdiffusion") == {"training_chunks", "kstar_annotations"}
-    assert parents("policy_pointpolicy") == {"training_chunks_keypoints"}
-    assert parents("policy_motiontracks") == {"training_chunks"}
+    assert parents("policy_pointpolicy") == {"keypoint_chunks"}
+    assert parents("policy_tracks") == {"training_chunks"}
 
 
 def test_pipeline_library_imports_no_dagster():

@@ -145,8 +145,8 @@ def test_evaluation_rolls_out_a_stored_policy(tmp_path):
     assert "reference_strategy" in sdedit["outcomes"][0]
 
 
-def test_policy_motiontracks_trains_on_stored_masked_images(tmp_path):
-    """policy_motiontracks: training_chunks' rows with the stored masked images (every camera stacked) as the
+def test_policy_tracks_trains_on_stored_masked_images(tmp_path):
+    """policy_tracks: training_chunks' rows with the stored masked images (every camera stacked) as the
     state, the registered image encoder; a demo without stored images is left out and reported."""
     import json
 
@@ -187,21 +187,21 @@ def test_policy_motiontracks_trains_on_stored_masked_images(tmp_path):
     settings = Settings(preset="ci", overrides={"image_policy.num_steps": 2, "image_policy.batch_size": 4,
                                                 "perception.policy_image_size": 16, "image_policy.encoder_widths": [8, 16],
                                                 "torch_threads": 1})
-    (policy_motiontracks,) = [a for a in POLICY_ASSETS if a.key == dg.AssetKey("policy_motiontracks")]
-    result = dg.materialize([policy_motiontracks], partition_key=TASK, instance=instance, resources={
+    (policy_tracks,) = [a for a in POLICY_ASSETS if a.key == dg.AssetKey("policy_tracks")]
+    result = dg.materialize([policy_tracks], partition_key=TASK, instance=instance, resources={
         "store": Store(base_path=str(out)), "model_io_manager": models, "settings": settings})
     assert result.success
-    meta = result.asset_materializations_for_node("policy_motiontracks")[0].metadata
+    meta = result.asset_materializations_for_node("policy_tracks")[0].metadata
     assert meta["trained"].value is True
     assert list(meta["demos_without_images"].value) == ["h-1"]
     assert meta["chunks"].value == sum(chunks.demo != "h-1")
-    config = json.loads((out / "policy_motiontracks" / TASK / "config.json").read_text())
+    config = json.loads((out / "policy_tracks" / TASK / "config.json").read_text())
     # Masked images of both cameras + one plane of the gripper points in 2D; actions: pixel tracks per camera.
     assert config["train"]["encoder"]["name"] == "masked_image_proprio_cnn" and config["obs_shape"] == [7, 16, 16]
     assert config["state_columns"][:2] == ["masked_image", "proprio_tracks"]
     assert all(c.startswith("trk_") or c == "gripper" for c in config["action_columns"]), config["action_columns"]
     assert len(config["action_columns"]) == 13 and q_columns("rot6d")[0] not in config["action_columns"]
-    policy = DiffusionPolicy.load(models.folder("policy_motiontracks", TASK))
+    policy = DiffusionPolicy.load(models.folder("policy_tracks", TASK))
     chunk = policy.predict_chunk(np.zeros((2, 7, 16, 16), np.float32))
     assert chunk.shape == (16, 13) and np.isfinite(chunk).all()
 

@@ -195,7 +195,8 @@ def test_catalog_and_lineage_list_every_asset_by_its_full_name(page, artifacts):
     for group, assets in sorted(groups.items()):
         page.goto(f"/locations/{LOCATION}/asset-groups/{group}/lineage")
         # The graph draws the nodes in view; at 1920x1200 they are full nodes (a smaller window zooms out to
-        # name-only nodes, which cut names over ~18 characters in the middle: "retarg…_trajectory").
+        # name-only nodes, which cut names over 18 characters in the middle, as "retarg…_trajectory" was; every
+        # asset name is kept to 18, tests/test_assets_graph.py).
         drawn = page.get_by_text(__import__("re").compile("^(" + "|".join(assets) + ")$"))
         drawn.first.wait_for()
         labels = [t.strip() for t in drawn.all_inner_texts()]
@@ -206,10 +207,10 @@ def test_catalog_and_lineage_list_every_asset_by_its_full_name(page, artifacts):
 
 
 def test_asset_page_renders_a_plot_from_its_metadata(page, artifacts):
-    page.goto("/assets/retargeted_trajectory")
-    key = page.get_by_text("plot/retargeted_trajectory/", exact=False).first
+    page.goto("/assets/human_trajectory")
+    key = page.get_by_text("plot/human_trajectory/", exact=False).first
     key.wait_for()
-    row = _plot_row(page, "plot/retargeted_trajectory/")
+    row = _plot_row(page, "plot/human_trajectory/")
     row.get_by_text("Show Markdown").click()
     dialog = page.get_by_role("dialog")
     img = dialog.locator("img[src^='data:image/png']").first
@@ -232,7 +233,7 @@ def test_asset_page_renders_a_plot_from_its_metadata(page, artifacts):
 def test_checks_tab_shows_a_per_partition_result(page, artifacts):
     from assets_defs import sample
 
-    page.goto("/assets/retargeted_trajectory?view=checks")
+    page.goto("/assets/human_trajectory?view=checks")
     page.get_by_text("trajectory_jumps").first.wait_for()
     page.get_by_text("Latest execution").first.wait_for()
     details = page.locator("main") if page.locator("main").count() else page.locator("body")

@@ -28,7 +28,7 @@ from assets_defs.resources import run_config_for  # noqa: E402
 from pipeline.io.store import OutputStore  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-HUMAN_CHAIN = ["keypoints_2d", "keypoints_3d", "retargeted_trajectory", "feasibility_replay", "object_state",
+HUMAN_CHAIN = ["keypoints_2d", "keypoints_3d", "human_trajectory", "feasibility_replay", "object_state",
                "human_verdict"]
 KILLED_STEP = "feasibility_replay"  # the chain's longest step (~1.5 s on the tiny demo)
 

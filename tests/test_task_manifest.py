@@ -13,7 +13,7 @@ def _verdict(store, embodiment, demo, task, usable=True, reason=""):
 
 
 def _trajectory(store, embodiment, demo, x):
-    asset = "retargeted_trajectory" if embodiment == "human" else "robot_trajectory"
+    asset = "human_trajectory" if embodiment == "human" else "robot_trajectory"
     store.write_table(asset, demo, pd.DataFrame({"demo": [demo] * 3, "frame": [0, 1, 2], "x": [x, x, x]}))
 
 

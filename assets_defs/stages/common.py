@@ -48,8 +48,8 @@ def _partitions_of(stage: str):
     from assets_defs import partitions as p
 
     table = {"camera_rig": p.calibration_sessions, "keypoints_2d": p.human_demos,
-             "retargeted_trajectory": p.human_demos, "object_state": p.human_demos, "robot_trajectory": p.robot_demos,
-             "robot_object_state": p.robot_demos, "training_chunks": p.tasks, "embodiment_classifier": p.tasks,
+             "human_trajectory": p.human_demos, "object_state": p.human_demos, "robot_trajectory": p.robot_demos,
+             "robot_object_state": p.robot_demos, "training_chunks": p.tasks, "kstar_classifier": p.tasks,
              "kstar_annotations": p.tasks}
     return table.get(stage)
 

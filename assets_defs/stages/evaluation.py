@@ -29,7 +29,7 @@ def _task_session(context, raw: RawData, store: Store, task: str) -> str:
     raise dg.Failure(description=f"no processed demo of task {task!r} names a calibration session [field=calibration]")
 
 
-@dg.asset(deps=[f"policy_{m}" for m in METHOD_TABLE], partitions_def=tasks, group_name="evaluation",
+@dg.asset(deps=[spec.asset for spec in METHOD_TABLE.values()], partitions_def=tasks, group_name="evaluation",
           code_version=code_version("evaluation"), kinds={"mujoco", "json"})
 def evaluation(context: dg.AssetExecutionContext, raw: RawData, store: Store, settings: Settings,
                model_io_manager: dg.ResourceParam[ModelIOManager]) -> dg.Output:
@@ -44,7 +44,7 @@ def evaluation(context: dg.AssetExecutionContext, raw: RawData, store: Store, se
     torch.set_num_threads(settings.config().torch_threads or torch.get_num_threads())
     folder = Path(store.get().folder("evaluation", task).path)
     with data_errors_as_failures():
-        out, rates, skipped = evaluate_stored_policies(lambda m: model_io_manager.folder(f"policy_{m}", task),
+        out, rates, skipped = evaluate_stored_policies(lambda m: model_io_manager.folder(METHOD_TABLE[m].asset, task),
                                                        ev_cfg.methods or [*METHOD_TABLE, *DERIVED_METHODS], task, rig, folder, bench,
                                                        log=context.log.info)
     return dg.Output({"task": task, "methods": out, "config": {"rollouts": bench.rollouts, "bench_seed": bench.bench_seed}},

@@ -1,4 +1,4 @@
-"""Per human demo: keypoints_2d -> keypoints_3d -> retargeted_trajectory -> feasibility_replay, and human_verdict
+"""Per human demo: keypoints_2d -> keypoints_3d -> human_trajectory -> feasibility_replay, and human_verdict
 (after object_state, in perception.py). Each asset is one pipeline.process stage."""
 
 import dagster as dg
@@ -51,11 +51,11 @@ def keypoints_3d(context: dg.AssetExecutionContext, keypoints_2d: pd.DataFrame, 
                                                          f"keypoints_3d/{meta.demo_id}", store.get())})
 
 
-@dg.asset(partitions_def=human_demos, group_name="human", code_version=code_version("retargeted_trajectory"),
+@dg.asset(partitions_def=human_demos, group_name="human", code_version=code_version("human_trajectory"),
           kinds={"pandas", "parquet"},
-          check_specs=[check_spec("retargeted_trajectory", "trajectory_jumps", "few frames without a hand pose, "
+          check_specs=[check_spec("human_trajectory", "trajectory_jumps", "few frames without a hand pose, "
                                   "TCP speed within a Panda's")])
-def retargeted_trajectory(context: dg.AssetExecutionContext, keypoints_3d: pd.DataFrame, raw: RawData, store: Store,
+def human_trajectory(context: dg.AssetExecutionContext, keypoints_3d: pd.DataFrame, raw: RawData, store: Store,
                           settings: Settings):
     """Human hand -> Panda TCP pose + gripper, in the unified trajectory schema."""
     meta = _meta(raw, context.partition_key)
@@ -64,31 +64,31 @@ def retargeted_trajectory(context: dg.AssetExecutionContext, keypoints_3d: pd.Da
     yield dg.Output(trajectory, metadata={"gripper_closed_fraction": float(trajectory["gripper"].mean()),
                                           "non_finite_fraction": check.figures["non_finite_fraction"],
                                           **figure_metadata(figures.trajectory_3d(trajectory),
-                                                            f"retargeted_trajectory/{meta.demo_id}", store.get())})
+                                                            f"human_trajectory/{meta.demo_id}", store.get())})
     yield check_result(check, meta.demo_id)
 
 
 @dg.asset(partitions_def=human_demos, group_name="human", code_version=code_version("feasibility_replay"),
           kinds={"mujoco", "parquet"})
-def feasibility_replay(context: dg.AssetExecutionContext, retargeted_trajectory: pd.DataFrame, raw: RawData,
+def feasibility_replay(context: dg.AssetExecutionContext, human_trajectory: pd.DataFrame, raw: RawData,
                        settings: Settings) -> dg.Output:
     """Replay of the retargeted trajectory on the simulated Panda: feasible or not, and why."""
     meta = _meta(raw, context.partition_key)
     with data_errors_as_failures():
-        row = process.replay_feasibility(retargeted_trajectory, meta, settings.config())
+        row = process.replay_feasibility(human_trajectory, meta, settings.config())
     return dg.Output(row, metadata={"feasible": str(row["feasible"].iloc[0]),
                                     "failure_reason": str(row["failure_reason"].iloc[0])})
 
 
 @dg.asset(partitions_def=human_demos, group_name="human", code_version=code_version("demo_verdict"),
           kinds={"pandas", "parquet"})
-def human_verdict(context: dg.AssetExecutionContext, keypoints_2d: pd.DataFrame, retargeted_trajectory: pd.DataFrame,
+def human_verdict(context: dg.AssetExecutionContext, keypoints_2d: pd.DataFrame, human_trajectory: pd.DataFrame,
                   feasibility_replay: pd.DataFrame, object_state: pd.DataFrame, raw: RawData,
                   settings: Settings) -> dg.Output:
     """The demo's verdict row: usable for training or not, why, and the raw content it was made from."""
     meta = _meta(raw, context.partition_key)
     state = object_state if not object_state.empty else None
-    checks = process.human_checks(meta, keypoints_2d, retargeted_trajectory, state, settings.config())
+    checks = process.human_checks(meta, keypoints_2d, human_trajectory, state, settings.config())
     row = process.demo_verdict(meta, content_hash(demo_dir(raw.path(), "human", meta.demo_id)), checks,
                                feasibility_replay, state)
     return dg.Output(row, metadata={"usable": bool(row["usable"].iloc[0]), "reason": str(row["reason"].iloc[0])})

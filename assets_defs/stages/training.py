@@ -1,5 +1,5 @@
 """Fan-in assets, one partition per task: task_demos (the task's demo manifest) -> training_chunks (+ the
-keypoint-state table) -> embodiment_classifier -> kstar_annotations -> policy_<method>, one asset per row of the
+keypoint-state table) -> kstar_classifier -> kstar_annotations -> policy_<method>, one asset per row of the
 method table (pipeline.learning.methods)."""
 
 import dataclasses
@@ -90,7 +90,7 @@ def training_chunks(context: dg.AssetExecutionContext, raw: RawData, store: Stor
 
 @dg.asset(deps=[task_demos], partitions_def=tasks, group_name="training",
           code_version=code_version("training_chunks"), kinds={"pyarrow", "parquet"})
-def training_chunks_keypoints(context: dg.AssetExecutionContext, raw: RawData, store: Store,
+def keypoint_chunks(context: dg.AssetExecutionContext, raw: RawData, store: Store,
                               settings: Settings) -> dg.Output:
     """The same samples with the keypoint state (end-effector and object points)."""
     return _chunk_table(context, raw, store, settings, "keypoints")[1]
@@ -102,10 +102,10 @@ def _chunks(store: Store, asset: str, task: str) -> tuple[ChunkSet, dict[str, bo
 
 
 @dg.asset(deps=["training_chunks"], partitions_def=tasks, group_name="training",
-          code_version=code_version("embodiment_classifier"), io_manager_key="model_io_manager", kinds={"pytorch"},
-          check_specs=[check_spec("embodiment_classifier", "classifier_heldout_accuracy",
+          code_version=code_version("kstar_classifier"), io_manager_key="model_io_manager", kinds={"pytorch"},
+          check_specs=[check_spec("kstar_classifier", "classifier_heldout_accuracy",
                                   "held-out balanced accuracy over the low-noise quarter of k", blocking=True)])
-def embodiment_classifier(context: dg.AssetExecutionContext, store: Store, settings: Settings):
+def kstar_classifier(context: dg.AssetExecutionContext, store: Store, settings: Settings):
     """Embodiment classifier c(k, A^k, s), trained with whole demos held out."""
     cfg, (chunks, _) = settings.config(), _chunks(store, "training_chunks", context.partition_key)
     _threads(settings)
@@ -116,14 +116,14 @@ def embodiment_classifier(context: dg.AssetExecutionContext, store: Store, setti
     low_k = float(curve[: max(1, len(curve) // 4)].mean())
     result.metrics = {"heldout_low_k_accuracy": low_k, "final_loss": float(np.mean(result.losses[-50:]))}
     plots = figure_metadata(figures.curves(np.arange(len(result.losses)), {"loss": result.losses}, "step", "BCE"),
-                            f"embodiment_classifier/{context.partition_key}_loss", store.get())
+                            f"kstar_classifier/{context.partition_key}_loss", store.get())
     if acc:
         plots.update(figure_metadata(figures.curves(np.arange(len(curve)), {"held-out": curve}, "k",
                                                     "balanced accuracy", hline=0.5),
-                                     f"embodiment_classifier/{context.partition_key}_accuracy_vs_k", store.get()))
+                                     f"kstar_classifier/{context.partition_key}_accuracy_vs_k", store.get()))
     yield dg.Output(result, metadata={"val_demos": len(result.val_demos), **result.metrics, **plots})
     limit = cfg.quality.min_classifier_accuracy
-    yield check_result(Check("classifier_heldout_accuracy", "embodiment_classifier", low_k >= limit,
+    yield check_result(Check("classifier_heldout_accuracy", "kstar_classifier", low_k >= limit,
                              f"held-out balanced accuracy {low_k:.2f} over the low-noise quarter of k (limit {limit})",
                              figures={"heldout_low_k_accuracy": low_k, "threshold": limit}))
 
@@ -132,13 +132,13 @@ def embodiment_classifier(context: dg.AssetExecutionContext, store: Store, setti
           code_version=code_version("kstar_annotations"), kinds={"pytorch", "parquet"},
           check_specs=[check_spec("kstar_annotations", "kstar_distribution", "some human chunks are usable at some k",
                                   blocking=True)])
-def kstar_annotations(context: dg.AssetExecutionContext, embodiment_classifier: ClassifierResult, store: Store,
+def kstar_annotations(context: dg.AssetExecutionContext, kstar_classifier: ClassifierResult, store: Store,
                       settings: Settings):
     """k* per human chunk (the lowest noise level where it passes as robot), with the per-k curves."""
     chunks, _ = _chunks(store, "training_chunks", context.partition_key)
     _threads(settings)
     with data_errors_as_failures():
-        ks = annotate_kstar(embodiment_classifier, chunks, settings.config().kstar)
+        ks = annotate_kstar(kstar_classifier, chunks, settings.config().kstar)
     K, never = ks.num_train_timesteps, float(np.mean(ks.kstar >= ks.num_train_timesteps)) if len(ks.kstar) else 1.0
     yield dg.Output(ks.to_frame(), metadata={
         "kstar_median": float(np.median(ks.kstar)) if len(ks.kstar) else float("nan"), "never_usable_fraction": never,
@@ -178,12 +178,12 @@ def _train(context, store: Store, settings: Settings, method: str, kstar_frame: 
     return dg.Output(result.policy, metadata={
         "chunks": len(chunks), "trained": True, **result.policy.metrics, **metadata,
         **figure_metadata(figures.curves(steps, result.losses, "step", "loss"),
-                          f"policy_{method}/{context.partition_key}_loss", store.get())})
+                          f"{METHOD_TABLE[method].asset}/{context.partition_key}_loss", store.get())})
 
 
 def _policy_asset(method: str):
     spec = METHOD_TABLE[method]
-    kwargs = dict(name=f"policy_{method}", deps=[spec.chunk_table], partitions_def=tasks, group_name="training",
+    kwargs = dict(name=spec.asset, deps=[spec.chunk_table], partitions_def=tasks, group_name="training",
                   code_version=code_version("policy", method), io_manager_key="model_io_manager", kinds={"pytorch"},
                   description=f"Diffusion Policy, {method}: {spec.description}.")
     if spec.needs_kstar:

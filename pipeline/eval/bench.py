@@ -102,7 +102,7 @@ class BenchConfig:
         if what == "data":
             return config_hash(data)
         if what == "classifier":
-            return config_hash(data, stage_version("embodiment_classifier", run), stage_version("kstar_annotations", run),
+            return config_hash(data, stage_version("kstar_classifier", run), stage_version("kstar_annotations", run),
                                run.policy.diffusion)
         return config_hash(data, stage_version("policy", run, method), self.starts_seed, self.timeout_factor,
                            self.image_size, self.fingerprint(what="classifier") if METHOD_TABLE[method].needs_kstar

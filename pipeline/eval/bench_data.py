@@ -3,7 +3,7 @@ into an output store with the asset graph's layout, then the fan-in (pipeline.le
 
 Cache layout (BenchConfig.cache_dir / <task>):
     gen/raw, gen/truth, gen/DONE.json   pipeline.sim.generate output (robot demos narrow, human demos wide)
-    outputs/                            an OutputStore: camera_rig/, retargeted_trajectory/, robot_trajectory/,
+    outputs/                            an OutputStore: camera_rig/, human_trajectory/, robot_trajectory/,
                                         object_state/, observations/, feasibility_replay/, human_verdict/, ...
     outputs/bench_stamps/<demo>.json    raw content hash + per-demo stage versions of the stored outputs
 
@@ -34,7 +34,7 @@ from pipeline.learning.dataset import (FEASIBILITY_ASSET, OBJECT_STATE_ASSET, TR
 
 CALIBRATION_SESSION = "calib_000"
 SIM_VERSION = 4  # 4: no MSAA in the rendered videos; 3: pan and mug handles got colours of their own (object orientation); bump when the simulator's demos change (the generated cache is then rebuilt)
-PER_DEMO_STAGES = ("keypoints_2d", "keypoints_3d", "retargeted_trajectory", "feasibility_replay", "robot_trajectory",
+PER_DEMO_STAGES = ("keypoints_2d", "keypoints_3d", "human_trajectory", "feasibility_replay", "robot_trajectory",
                    "object_state", "demo_verdict")
 
 

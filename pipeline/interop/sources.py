@@ -20,7 +20,7 @@ from pipeline.geometry.rig import Rig, load_rig
 from pipeline.io import layout
 from pipeline.io.names import check_name, child
 
-TRAJECTORY_ASSETS = {"human": "retargeted_trajectory", "robot": "robot_trajectory"}
+TRAJECTORY_ASSETS = {"human": "human_trajectory", "robot": "robot_trajectory"}
 OBJECT_STATE_ASSETS = {"human": "object_state", "robot": "robot_object_state"}
 
 _RIG_CACHE: dict[tuple[str, str, str], Rig] = {}

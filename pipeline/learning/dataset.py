@@ -32,7 +32,7 @@ from pipeline.quality import longest_finite_run
 from pipeline.schema import Q_COLUMNS
 
 # The output-store layout the per-demo stages write (asset names of the Dagster graph).
-TRAJECTORY_ASSET = {"human": "retargeted_trajectory", "robot": "robot_trajectory"}
+TRAJECTORY_ASSET = {"human": "human_trajectory", "robot": "robot_trajectory"}
 OBJECT_STATE_ASSET = {"human": "object_state", "robot": "robot_object_state"}
 VERDICT_ASSET = {"human": "human_verdict", "robot": "robot_verdict"}
 FEASIBILITY_ASSET = "feasibility_replay"

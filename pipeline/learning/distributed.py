@@ -299,8 +299,8 @@ def train_method_ddp(chunks: ChunkSet, cfg: TrainConfig, nproc: int, *, kstar=No
 
 def train_method_from_store(store, run_cfg, method: str, task: str, *, nproc: int = 1, seed: Optional[int] = None,
                             **kwargs) -> TrainResult:
-    """Train one method on one task from the output store's fan-in tables (what the policy_<method> asset reads):
-    `training_chunks[_keypoints]/<task>.parquet` and, for methods that need k*, `kstar_annotations/<task>`.
+    """Train one method on one task from the output store's fan-in tables (what its policy asset reads):
+    `training_chunks/<task>.parquet` (`keypoint_chunks` for point states) and, for methods that need k*, `kstar_annotations/<task>`.
     nproc == 1 trains in this process (training.train_method); more go through torchrun."""
     from pipeline.learning.data import feasible_demos_of
     from pipeline.learning.kstar import KStarResult
@@ -311,7 +311,7 @@ def train_method_from_store(store, run_cfg, method: str, task: str, *, nproc: in
         raise ValueError(f"unknown method {method!r}; one of {sorted(METHOD_TABLE)}")
     spec = METHOD_TABLE[method]
     if spec.state_kind == "image":
-        raise ValueError(f"{method} trains on stored masked images; train it through the policy_{method} asset")
+        raise ValueError(f"{method} trains on stored masked images; train it through the {spec.asset} asset")
     for asset in (spec.chunk_table, *(["kstar_annotations"] if spec.needs_kstar else [])):
         if not store.exists(asset, task):
             raise DataError(f"{asset} of task {task!r} is not in the store (materialize the training group first)",

@@ -1,4 +1,4 @@
-"""The method table: one row per policy-training method. Training, the bench, the `policy_<method>` assets
+"""The method table: one row per policy-training method. Training, the bench, the policy assets (`MethodSpec.asset`)
 and the report all read it, so a method exists everywhere or nowhere.
 
 state_kind  the observation the policy sees, and with it the action space: "lowdim" (q_t + object points; TCP pose
@@ -25,6 +25,13 @@ class MethodSpec:
     data: str = "robot+human"
     needs_kstar: bool = False
     stages: tuple[str, ...] = ("policy",)
+    asset_suffix: str = ""  # the policy asset's name after "policy_" when the method name is too long for the UI
+
+    @property
+    def asset(self) -> str:
+        """The Dagster asset (and output-store folder) of its trained policy: policy_<method>, short enough for a
+        lineage-graph node (18 characters)."""
+        return f"policy_{self.asset_suffix or self.name}"
 
     @property
     def needs_feasible(self) -> bool:
@@ -33,7 +40,7 @@ class MethodSpec:
     @property
     def chunk_table(self) -> str:
         """The fan-in table it trains from (the image method swaps the low-dim state for stored images)."""
-        return "training_chunks_keypoints" if self.state_kind == "keypoints" else "training_chunks"
+        return "keypoint_chunks" if self.state_kind == "keypoints" else "training_chunks"
 
 
 METHOD_TABLE: dict[str, MethodSpec] = {m.name: m for m in (
@@ -46,7 +53,7 @@ METHOD_TABLE: dict[str, MethodSpec] = {m.name: m for m in (
     MethodSpec("demodiffusion", "DemoDiffusion as the X-Diffusion paper describes it: a human-data denoiser for "
                "the first 60 % of the reverse steps, then a robot one; differs from the DemoDiffusion paper, which "
                "noises one retargeted human demo of the test scene (demodiffusion_sdedit)",
-               stages=("human", "robot")),
+               stages=("human", "robot"), asset_suffix="demodiff"),
     MethodSpec("pointpolicy", "Point Policy (Haldar et al.): state = gripper points + gripper + perception object "
                "points, actions = future gripper points (Kabsch-fit to the TCP pose), naive co-training; "
                "differences: a diffusion 1D U-Net, not its transformer with a regression head; object points are "
@@ -57,7 +64,7 @@ METHOD_TABLE: dict[str, MethodSpec] = {m.name: m for m in (
                "calibrated camera, triangulated to 3D and Kabsch-fit at execution; masked images + 2D-point "
                "proprioception; co-training on human and robot tracks; differences: a small GroupNorm CNN, not "
                "ResNet-18; the human tracks are projected from the retargeted pose, not detected hand keypoints",
-               state_kind="image"),
+               state_kind="image", asset_suffix="tracks"),
 )}
 METHODS = tuple(METHOD_TABLE)
 
