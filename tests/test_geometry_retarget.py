@@ -189,3 +189,27 @@ def test_weighted_palm_fit_trusts_confident_joints_over_low_confidence_ones():
     after = np.linalg.norm(fitted[10:25, low] - kp3[10:25, low], axis=-1)
     assert np.median(after) < 0.5 * np.median(before)
     np.testing.assert_allclose(fitted[10:25, [rt.WRIST, rt.INDEX_MCP]], kp3[10:25, [rt.WRIST, rt.INDEX_MCP]])
+
+
+def test_pose_smoothing_takes_out_jitter_and_keeps_smooth_motion():
+    """RetargetConfig position/rotation_smooth_window: frame-to-frame noise on a smooth hand track shrinks toward the
+    truth, a quadratic track passes unchanged (order-2 Savitzky-Golay), and untracked frames stay untracked."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(0)
+    t = np.linspace(0.0, 4.0, 41)
+    true_pos = np.stack([0.4 + 0.05 * t, 0.1 * t ** 2 / 16, 0.3 - 0.02 * t], axis=1)
+    true_rot = Rotation.from_rotvec(np.stack([np.pi * np.ones_like(t), 0.1 * t, 0.05 * t], axis=1)).as_matrix()
+    noisy_pos = true_pos + rng.normal(0, 0.003, true_pos.shape)
+    noisy_rot = Rotation.from_rotvec(rng.normal(0, 0.04, (len(t), 3))).as_matrix() @ true_rot
+    noisy_pos[20] = np.nan  # a frame without a pose splits the track in two runs
+    pos, rot = rt.smooth_pose(noisy_pos, noisy_rot, 7, 15)
+    assert np.isnan(pos[20]).all()
+    ok = np.isfinite(noisy_pos).all(axis=1)
+    err = lambda p: np.linalg.norm(p[ok] - true_pos[ok], axis=1).mean()  # noqa: E731
+    assert err(pos) < 0.7 * err(noisy_pos)
+    assert rotation_angle_deg(rot[ok], true_rot[ok]).mean() < 0.6 * rotation_angle_deg(noisy_rot[ok], true_rot[ok]).mean()
+    clean_pos, clean_rot = rt.smooth_pose(true_pos, true_rot, 7, 1)
+    assert np.allclose(clean_pos, true_pos, atol=1e-9) and np.allclose(clean_rot, true_rot)
+    off_pos, off_rot = rt.smooth_pose(noisy_pos, noisy_rot, 0, 0)
+    assert np.array_equal(off_pos, noisy_pos, equal_nan=True) and np.array_equal(off_rot, noisy_rot)

@@ -59,6 +59,11 @@ class RetargetConfig:
     # Frames whose palm is fitted (hidden or low-confidence palm joints): Savitzky-Golay window (frames)
     # over the fitted palm orientation; 0 or 1 turns it off.
     palm_smooth_window: int = 15
+    # Savitzky-Golay windows (frames, order 2) over the whole retargeted TCP position and orientation, on each run
+    # of tracked frames; 0 or 1 turns one off. Triangulated keypoints make the pose jitter frame to frame while a
+    # hand moves smoothly, and a robot's logged TCP has no such jitter (bench/retarget_smoothing.py).
+    position_smooth_window: int = 0
+    rotation_smooth_window: int = 0
 
 
 # --- Rotation forms ----------------------------------------------------------------------------
@@ -218,6 +223,27 @@ def _smooth_rotation_runs(rots: np.ndarray, mask: np.ndarray, window: int, order
     return out
 
 
+def smooth_pose(pos: np.ndarray, rots: np.ndarray, position_window: int, rotation_window: int, order: int = 2
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Savitzky-Golay smoothing of a (F, 3) position and a (F, 3, 3) rotation track over each run of frames where
+    both are finite (rotations as in `_smooth_rotation_runs`); a window <= order + 1 (or a shorter run) leaves
+    that part as it is. Even windows are rounded up to odd."""
+    from scipy.signal import savgol_filter
+
+    from pipeline.geometry.triangulation import true_runs
+
+    finite = np.isfinite(pos).all(axis=1) & np.isfinite(rots).all(axis=(1, 2))
+    position_window, rotation_window = (w + 1 - w % 2 if w > 1 else w for w in (position_window, rotation_window))
+    out = pos.copy()
+    for a, b in true_runs(finite):
+        n = b - a
+        win = min(position_window, n if n % 2 else n - 1)
+        if win > order + 1:
+            out[a:b] = savgol_filter(pos[a:b], win, order, axis=0, mode="interp")
+    return out, (_smooth_rotation_runs(rots, finite, rotation_window, order) if rotation_window > order + 1
+                 else rots.copy())
+
+
 def fill_occluded_fingertips(keypoints: np.ndarray, timestamps: np.ndarray, max_gap_s: float,
                              joints: tuple[int, ...] = (THUMB_TIP, INDEX_TIP)) -> tuple[np.ndarray, np.ndarray]:
     """Fill fingertips that are missing while the palm (wrist and MCPs) is tracked.
@@ -309,6 +335,8 @@ def retarget_hand(points: pd.DataFrame, *, demo: str, task: str, config: Retarge
     R_E = R_L @ np.asarray(config.hand_to_ee_rotation, dtype=float)
     grasp = (kp[:, THUMB_TIP] + kp[:, INDEX_TIP]) / 2
     pos = grasp + np.einsum("fij,j->fi", R_E, np.asarray(config.grasp_offset_ee_m, dtype=float))
+    if config.position_smooth_window > 1 or config.rotation_smooth_window > 1:
+        pos, R_E = smooth_pose(pos, R_E, config.position_smooth_window, config.rotation_smooth_window)
     distance = np.linalg.norm(kp[:, THUMB_TIP] - kp[:, INDEX_TIP], axis=-1)
     width = np.clip(distance, 0.0, config.max_width_m)
     closed = gripper_hysteresis(distance, config.close_below_m, config.open_above_m)
