@@ -204,6 +204,17 @@ def test_catalog_and_lineage_list_every_asset_by_its_full_name(page, artifacts):
         cut = page.get_by_text("…_").all_inner_texts()
         assert not cut, (group, cut)
         _shot(page, artifacts, f"lineage-{group}")
+    # A small window zooms the graph out to name-only nodes, where a name over 18 characters is cut in the
+    # middle: every name must still be drawn whole (the only "…" left is the Materialize button's).
+    page.set_viewport_size({"width": 800, "height": 500})
+    for group, assets in sorted(groups.items()):
+        page.goto(f"/locations/{LOCATION}/asset-groups/{group}/lineage")
+        page.get_by_text(assets[0], exact=True).first.wait_for()
+        texts = {t.strip() for t in page.locator("body").inner_text().split("\n")}
+        assert set(assets) <= texts, (group, sorted(set(assets) - texts))
+        cut = sorted(t for t in texts if "…" in t and not t.startswith("Materialize"))
+        assert not cut, (group, cut)
+        _shot(page, artifacts, f"lineage-{group}-zoomed-out")
 
 
 def test_asset_page_renders_a_plot_from_its_metadata(page, artifacts):
