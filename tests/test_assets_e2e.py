@@ -123,8 +123,8 @@ def test_new_retargeting_code_version_stales_only_retargeting_and_downstream(wor
             return {p: sorted(k.to_user_string() for k in v)
                     for p, v in unsynced_plan(instance, asset_graph, keys, partitions).items()}
 
-        assert plan("human_demo_job", humans) == {h: ["feasibility_replay", "human_verdict", "object_state",
-                                                      "human_trajectory"] for h in humans}
+        assert plan("human_demo_job", humans) == {h: ["feasibility_replay", "human_trajectory", "human_verdict",
+                                                      "object_state"] for h in humans}
         assert plan("calibration_job", [sample.SESSION]) == {}
         assert plan("robot_demo_job", [sample.robot_id(i) for i in range(2)]) == {}
         # The unchanged definitions see nothing to do.
