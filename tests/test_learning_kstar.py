@@ -168,3 +168,38 @@ def test_chunk_relative_classifier_ignores_where_a_chunk_lies(study, tmp_path):
     assert loaded.model.action_frame == "chunk_relative" and loaded.model.position_dims == dims
     with torch.no_grad():
         assert torch.allclose(loaded.model(k, shifted, obs), trained.model(k, noisy, obs), atol=1e-5)
+
+
+def test_yaw_aligned_classifier_ignores_heading_and_place_but_sees_tilt():
+    """action_frame="yaw_aligned": a chunk turned about the vertical and moved reads the same; tilted, it does not."""
+    from scipy.spatial.transform import Rotation
+
+    from pipeline.learning.classifier import EmbodimentClassifier, position_dims, rotation_dims
+    from pipeline.learning.data import q_columns
+    from pipeline.learning.normalizer import LimitsNormalizer
+
+    columns, H = q_columns("rot6d"), 16
+    t = np.linspace(0, 1, H)
+    pos = np.stack([0.5 + 0.1 * t, 0.05 * t ** 2, 0.2 - 0.1 * t], axis=1)
+    rots = Rotation.from_euler("xyz", np.stack([np.pi + 0.2 * t, 0.1 * t, 0.3 + 0.4 * t], axis=1)).as_matrix()
+
+    def chunk(positions, rotations):
+        return np.concatenate([positions, rotations[:, :, 0], rotations[:, :, 1], np.ones((H, 1))], axis=1)
+
+    turn = Rotation.from_euler("z", 1.1).as_matrix()
+    tilt = Rotation.from_euler("x", 0.4).as_matrix()
+    base = chunk(pos, rots)
+    turned = chunk(pos @ turn.T + [0.1, -0.2, 0.05], turn @ rots)
+    tilted = chunk(pos, tilt @ rots)
+    limits = LimitsNormalizer.fit(torch.tensor(np.stack([base, turned, tilted]), dtype=torch.float32))
+    cfg = ClassifierConfig(hidden_dims=[32, 32], action_frame="yaw_aligned", progress=False)
+    model = EmbodimentClassifier(H, len(columns), (4,), 2, cfg, 100, position_dims(columns),
+                                 rotation_dims(columns)).eval()
+    model.set_action_limits(limits.scale, limits.offset)
+    rows = limits.normalize(torch.tensor(np.stack([base, turned, tilted]), dtype=torch.float32))
+    with torch.no_grad():
+        logits = model(torch.zeros(3, dtype=torch.long), rows, torch.zeros(3, 2, 4))
+    assert torch.allclose(logits[0], logits[1], atol=1e-4)
+    assert not torch.allclose(logits[0], logits[2], atol=1e-3)
+    with pytest.raises(DataError, match="6D rotation"):
+        EmbodimentClassifier(H, len(columns), (4,), 2, cfg, 100, position_dims(columns), ())

@@ -24,7 +24,7 @@ from tqdm.auto import tqdm
 from pipeline.errors import DataError
 from pipeline.learning.learning_config import ClassifierConfig, DiffusionConfig, from_dict, to_dict
 from pipeline.learning.data import ChunkSet
-from pipeline.schema import EE_POS
+from pipeline.schema import EE_POS, EE_ROT6D
 from pipeline.learning.encoders import build_encoder
 from pipeline.learning.noise import make_train_scheduler, noise_chunks
 from pipeline.learning.normalizer import ChunkNormalizer
@@ -48,13 +48,22 @@ class EmbodimentClassifier(nn.Module):
     """
 
     def __init__(self, horizon: int, action_dim: int, obs_shape: tuple[int, ...], n_obs_steps: int,
-                 cfg: ClassifierConfig, num_train_timesteps: int, position_dims: Sequence[int] = ()) -> None:
+                 cfg: ClassifierConfig, num_train_timesteps: int, position_dims: Sequence[int] = (),
+                 rotation_dims: Sequence[int] = ()) -> None:
         super().__init__()
         cfg.validate()
         self.action_frame, self.position_dims = cfg.action_frame, [int(d) for d in position_dims]
-        if self.action_frame == "chunk_relative" and not self.position_dims:
-            raise DataError("classifier action_frame 'chunk_relative' needs the chunk's TCP position columns "
+        self.rotation_dims = [int(d) for d in rotation_dims]
+        if self.action_frame != "absolute" and not self.position_dims:
+            raise DataError(f"classifier action_frame {self.action_frame!r} needs the chunk's TCP position columns "
                             f"({', '.join(EE_POS)}) among its action columns", field="classifier.action_frame")
+        if self.action_frame == "yaw_aligned":
+            if len(self.rotation_dims) != 6:
+                raise DataError("classifier action_frame 'yaw_aligned' needs the chunk's 6D rotation columns "
+                                f"({', '.join(EE_ROT6D)}) among its action columns", field="classifier.action_frame")
+            # The action normalizer's affine map, to turn the heading in metric space (set by `set_action_limits`).
+            self.register_buffer("action_scale", torch.ones(action_dim))
+            self.register_buffer("action_offset", torch.zeros(action_dim))
         self.variant, self.prior_reference, self.K = cfg.variant, cfg.prior_reference, num_train_timesteps
         self.horizon, self.action_dim, self.obs_shape, self.n_obs_steps = (int(horizon), int(action_dim),
                                                                             tuple(obs_shape), int(n_obs_steps))
@@ -83,13 +92,32 @@ class EmbodimentClassifier(nn.Module):
     def k_term(self, k: torch.Tensor) -> torch.Tensor:
         return self.in_k(self.k_embed(k))
 
+    def set_action_limits(self, scale: torch.Tensor, offset: torch.Tensor) -> None:
+        if self.action_frame == "yaw_aligned":
+            self.action_scale.copy_(scale)
+            self.action_offset.copy_(offset)
+
     def action_features(self, noisy: torch.Tensor) -> torch.Tensor:
         """(..., H, A) noised chunks as the classifier reads them (see ClassifierConfig.action_frame)."""
         if self.action_frame == "absolute":
             return noisy
         dims = self.position_dims
         relative = noisy.clone()
-        relative[..., dims] = noisy[..., dims] - noisy[..., :1, dims]
+        if self.action_frame == "chunk_relative":
+            relative[..., dims] = noisy[..., dims] - noisy[..., :1, dims]
+            return relative
+        metric = (noisy - self.action_offset) / self.action_scale
+        x_axis, y_axis = metric[..., self.rotation_dims[:3]], metric[..., self.rotation_dims[3:]]
+        heading = torch.atan2(x_axis[..., :1, 1], x_axis[..., :1, 0])  # (..., 1): the first action's tool x axis
+        cos, sin = torch.cos(heading), torch.sin(heading)
+
+        def unturn(v: torch.Tensor) -> torch.Tensor:  # rotate (..., H, 3) vectors by -heading about z
+            return torch.stack([cos * v[..., 0] + sin * v[..., 1], -sin * v[..., 0] + cos * v[..., 1], v[..., 2]], -1)
+
+        position = metric[..., dims]
+        relative[..., dims] = unturn(position - position[..., :1, :]) * self.action_scale[dims]
+        relative[..., self.rotation_dims[:3]] = unturn(x_axis)
+        relative[..., self.rotation_dims[3:]] = unturn(y_axis)
         return relative
 
     def forward(self, k: torch.Tensor, noisy: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
@@ -134,6 +162,7 @@ class ClassifierResult:
         config = {"format": CLASSIFIER_FORMAT, "classifier": to_dict(self.config), "diffusion": to_dict(self.diffusion),
                   "horizon": m.horizon, "action_dim": m.action_dim, "obs_shape": list(m.obs_shape),
                   "n_obs_steps": m.n_obs_steps, "position_dims": list(m.position_dims),
+                  "rotation_dims": list(m.rotation_dims),
                   "train_demos": self.train_demos, "val_demos": self.val_demos,
                   "losses": list(self.losses),
                   "val_accuracy": {k: np.asarray(v).tolist() for k, v in (self.val_accuracy or {}).items()},
@@ -148,7 +177,7 @@ class ClassifierResult:
         cfg, diffusion = from_dict(ClassifierConfig, config["classifier"]), from_dict(DiffusionConfig, config["diffusion"])
         model = EmbodimentClassifier(config["horizon"], config["action_dim"], tuple(config["obs_shape"]),
                                      config["n_obs_steps"], cfg, diffusion.num_train_timesteps,
-                                     config.get("position_dims", ()))
+                                     config.get("position_dims", ()), config.get("rotation_dims", ()))
         model.load_state_dict(module_state(tensors, "model"))
         model.eval().requires_grad_(False)
         accuracy = {k: np.asarray(v) for k, v in config.get("val_accuracy", {}).items()} or None
@@ -163,6 +192,12 @@ def position_dims(action_columns: Sequence[str]) -> list[int]:
     """Indices of the TCP position columns (x, y, z) among a chunk's action columns; [] if absent."""
     columns = list(action_columns)
     return [columns.index(c) for c in EE_POS] if all(c in columns for c in EE_POS) else []
+
+
+def rotation_dims(action_columns: Sequence[str]) -> list[int]:
+    """Indices of the 6D rotation columns (tool x axis, then y axis) among a chunk's action columns; [] if absent."""
+    columns = list(action_columns)
+    return [columns.index(c) for c in EE_ROT6D] if all(c in columns for c in EE_ROT6D) else []
 
 
 def split_demos(chunks: ChunkSet, val_fraction: float, seed: int) -> tuple[list[str], list[str]]:
@@ -207,7 +242,8 @@ def train_classifier(chunks: ChunkSet, cfg: Optional[ClassifierConfig] = None,
     generator = torch.Generator().manual_seed(cfg.seed)
     K = diffusion.num_train_timesteps
     model = EmbodimentClassifier(chunks.horizon, chunks.action_dim, chunks.obs_shape, chunks.obs.shape[1], cfg, K,
-                                 position_dims(chunks.action_columns))
+                                 position_dims(chunks.action_columns), rotation_dims(chunks.action_columns))
+    model.set_action_limits(normalizer.action.scale, normalizer.action.offset)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.num_steps, 1))
     scheduler = make_train_scheduler(diffusion)

@@ -9,7 +9,7 @@ from typing import Any, Optional
 
 from pipeline.learning.methods import METHODS  # noqa: E402  (the method table is the one list)
 CLASSIFIER_VARIANTS = ("action_only", "state_conditioned", "state_prior_removed")
-CLASSIFIER_ACTION_FRAMES = ("absolute", "chunk_relative")
+CLASSIFIER_ACTION_FRAMES = ("absolute", "chunk_relative", "yaw_aligned")
 
 
 @dataclass
@@ -132,6 +132,8 @@ class ClassifierConfig:
     # relative to the chunk's first action (orientation and gripper unchanged), so where in the workspace a chunk
     # lies cannot tell the embodiments apart -- only how it moves and how the hand or gripper is held. Robot demos
     # from a narrow start region against human demos from a wide one otherwise give "human" away by position.
+    # "yaw_aligned": also turned about the vertical so the first action's tool x axis points along +x: the chunk's
+    # heading (which follows the object's yaw) is gone too, its tilt from vertical and its motion stay.
     action_frame: str = "absolute"
     k_embed_dim: int = 32
     num_steps: int = 3000
