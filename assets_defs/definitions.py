@@ -10,11 +10,11 @@ from assets_defs.resources import resources
 from assets_defs.stages.calibration import camera_rig
 from assets_defs.stages.evaluation import evaluation, report
 from assets_defs.stages.export import lerobot_dataset
-from assets_defs.stages.human import feasibility_replay, human_verdict, keypoints_2d, keypoints_3d, human_trajectory
+from assets_defs.stages.human import feasibility_replay, human_trajectory, human_verdict, keypoints_2d, keypoints_3d
 from assets_defs.stages.perception import object_state, robot_object_state
 from assets_defs.stages.robot import robot_trajectory, robot_verdict
-from assets_defs.stages.training import (POLICY_ASSETS, kstar_classifier, kstar_annotations, task_demos,
-                                         training_chunks, keypoint_chunks)
+from assets_defs.stages.training import (POLICY_ASSETS, keypoint_chunks, kstar_annotations, kstar_classifier,
+                                         task_demos, training_chunks)
 
 ASSETS = [camera_rig, keypoints_2d, keypoints_3d, human_trajectory, feasibility_replay, object_state,
           human_verdict, robot_trajectory, robot_object_state, robot_verdict, task_demos,

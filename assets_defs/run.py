@@ -23,8 +23,9 @@ from typing import Callable, Iterable
 
 import dagster as dg
 from dagster._core.asset_graph_view.asset_graph_view import AssetGraphView, TemporalContext
-from dagster._core.definitions.data_version import (DATA_VERSION_TAG, CachingStaleStatusResolver, StaleStatus,
-                                                    get_input_data_version_tag)
+from dagster._core.definitions.data_version import (CachingStaleStatusResolver, StaleStatus,
+                                                    extract_data_provenance_from_entry,
+                                                    extract_data_version_from_entry)
 from dagster._core.events import DagsterEventType
 from dagster._time import get_current_datetime
 
@@ -155,12 +156,6 @@ def with_downstream(asset_graph, job_keys: set, keys: Iterable[dg.AssetKey]) -> 
 NEW_INPUT_REASONS = ("has a new dependency materialization", "has a new dependency data version")
 
 
-def _latest_record(instance: dg.DagsterInstance, key: dg.AssetKey, partition: str | None):
-    records = instance.fetch_materializations(
-        dg.AssetRecordsFilter(asset_key=key, asset_partitions=[partition] if partition else None), limit=1).records
-    return records[0] if records else None
-
-
 def inputs_unchanged(instance: dg.DagsterInstance, resolver: CachingStaleStatusResolver, key: dg.AssetKey,
                      partition: str | None) -> bool:
     """Whether a partition Dagster calls stale only has "new dependency materialization" causes on same-partition
@@ -173,21 +168,21 @@ def inputs_unchanged(instance: dg.DagsterInstance, resolver: CachingStaleStatusR
     causes = resolver.get_stale_causes(key, partition)
     if not causes or resolver.get_status(key, partition) != StaleStatus.STALE:
         return False
-    record = _latest_record(instance, key, partition)
-    if record is None:
+    record = instance.get_latest_data_version_record(key, False, partition)
+    provenance = extract_data_provenance_from_entry(record.event_log_entry) if record else None
+    if provenance is None:
         return False
-    tags = record.event_log_entry.tags or {}
     for cause in causes:
         dep = cause.dependency
         if cause.reason not in NEW_INPUT_REASONS or dep is None or dep.partition_key != partition:
             return False
-        recorded = tags.get(get_input_data_version_tag(dep.asset_key))
-        current = _latest_record(instance, dep.asset_key, partition)
-        current_version = (current.event_log_entry.tags or {}).get(DATA_VERSION_TAG) if current else None
+        recorded = provenance.input_data_versions.get(dep.asset_key)
+        current = instance.get_latest_data_version_record(dep.asset_key, False, partition)
+        current_version = extract_data_version_from_entry(current.event_log_entry) if current else None
         # An input's recorded version is the sha256 of its partitions' versions joined (one partition here); a
         # `deps=` dependency records the version itself.
-        if recorded is None or current_version is None or \
-                recorded not in (current_version, hashlib.sha256(current_version.encode()).hexdigest()):
+        if recorded is None or current_version is None or recorded.value not in \
+                (current_version.value, hashlib.sha256(current_version.value.encode()).hexdigest()):
             return False
     return True
 

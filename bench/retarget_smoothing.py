@@ -1,5 +1,6 @@
-"""Smoothing the retargeted TCP pose (RetargetConfig.position_smooth_window, rotation_smooth_window), against the simulator's truth: TCP
-position and orientation error, and frame-to-frame jitter next to the robot demos' and the true hand motion's.
+"""Smoothing the retargeted TCP pose (RetargetConfig.position_smooth_window, rotation_smooth_window), against
+the simulator's truth: TCP position and orientation error, and frame-to-frame jitter next to the robot demos'
+and the true hand motion's.
 
 A robot's logged TCP moves smoothly; a pose retargeted from triangulated keypoints jitters. The embodiment
 classifier can then tell a feasible human chunk from a robot one at low noise by the jitter alone, which puts
@@ -79,7 +80,8 @@ def main() -> None:
             pos_err = 1000 * np.linalg.norm(est[EE_POS].to_numpy()[ok] - true[EE_POS].to_numpy()[ok], axis=1)
             rot_err = rotation_angle_deg(matrix_from_rot6d(est[EE_ROT6D].to_numpy()[ok]), true_rot6d[ok])
             jp, jr = jitter(traj)
-            rows.append({"demo": demo, "window": f"{window[0]}/{window[1]}", "pos_err_mm": pos_err, "rot_err_deg": rot_err,
+            rows.append({"demo": demo, "window": f"{window[0]}/{window[1]}", "pos_err_mm": pos_err,
+                         "rot_err_deg": rot_err,
                          "jitter_pos_mm": jp, "jitter_rot6d_x1000": jr, "seconds": seconds})
     robot = [jitter(store.read_table("robot_trajectory", demo).to_pandas())
              for demo in list_demos(raw, "robot") if store.exists("robot_trajectory", demo)]

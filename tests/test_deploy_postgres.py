@@ -183,23 +183,20 @@ def _submit(instance, process_context, requests, raw: Path, out: Path) -> list[s
 
 
 def _stale_per_demo_causes(instance) -> dict:
-    """(asset, partition) -> Dagster's stale causes, for every per-demo asset that is neither FRESH nor has its
-    inputs' recorded data versions (`run.inputs_unchanged`, the main job's own test)."""
-    from dagster._core.definitions.data_version import StaleStatus
-
+    """(asset, partition) -> Dagster's stale causes, for every per-demo asset the main job would run again
+    (`run.unsynced_plan`: not fresh, and its inputs do not keep their recorded data versions)."""
     graph = defs.resolve_asset_graph()
     resolver = run_module.stale_resolver(instance, graph)
     causes = {}
     for kind in RAW_KINDS:
-        for partition in instance.get_dynamic_partitions(kind.partitions_def.name):
-            for key in defs.resolve_job_def(kind.job_name).asset_layer.selected_asset_keys:
-                if key == kind.source_key:
-                    continue
-                if resolver.get_status(key, partition) != StaleStatus.FRESH and \
-                        not run_module.inputs_unchanged(instance, resolver, key, partition):
-                    causes[(key.to_user_string(), partition)] = [
-                        f"{c.key.asset_key.to_user_string()}[{c.key.partition_key}]: {c.reason}"
-                        for c in resolver.get_stale_causes(key, partition)]
+        job_keys = defs.resolve_job_def(kind.job_name).asset_layer.selected_asset_keys
+        partitions = instance.get_dynamic_partitions(kind.partitions_def.name)
+        plan = run_module.unsynced_plan(instance, graph, [k for k in job_keys if k != kind.source_key], partitions)
+        for partition, planned in plan.items():
+            for key in planned:
+                causes[(key.to_user_string(), partition)] = [
+                    f"{c.key.asset_key.to_user_string()}[{c.key.partition_key}]: {c.reason}"
+                    for c in resolver.get_stale_causes(key, partition)]
     return causes
 
 

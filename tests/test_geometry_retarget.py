@@ -208,7 +208,8 @@ def test_pose_smoothing_takes_out_jitter_and_keeps_smooth_motion():
     ok = np.isfinite(noisy_pos).all(axis=1)
     err = lambda p: np.linalg.norm(p[ok] - true_pos[ok], axis=1).mean()  # noqa: E731
     assert err(pos) < 0.7 * err(noisy_pos)
-    assert rotation_angle_deg(rot[ok], true_rot[ok]).mean() < 0.6 * rotation_angle_deg(noisy_rot[ok], true_rot[ok]).mean()
+    noisy_angle = rotation_angle_deg(noisy_rot[ok], true_rot[ok]).mean()
+    assert rotation_angle_deg(rot[ok], true_rot[ok]).mean() < 0.6 * noisy_angle
     clean_pos, clean_rot = rt.smooth_pose(true_pos, true_rot, 7, 1)
     assert np.allclose(clean_pos, true_pos, atol=1e-9) and np.allclose(clean_rot, true_rot)
     off_pos, off_rot = rt.smooth_pose(noisy_pos, noisy_rot, 0, 0)

@@ -56,7 +56,7 @@ def keypoints_3d(context: dg.AssetExecutionContext, keypoints_2d: pd.DataFrame, 
           check_specs=[check_spec("human_trajectory", "trajectory_jumps", "few frames without a hand pose, "
                                   "TCP speed within a Panda's")])
 def human_trajectory(context: dg.AssetExecutionContext, keypoints_3d: pd.DataFrame, raw: RawData, store: Store,
-                          settings: Settings):
+                     settings: Settings):
     """Human hand -> Panda TCP pose + gripper, in the unified trajectory schema."""
     meta = _meta(raw, context.partition_key)
     with data_errors_as_failures():

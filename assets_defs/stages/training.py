@@ -91,7 +91,7 @@ def training_chunks(context: dg.AssetExecutionContext, raw: RawData, store: Stor
 @dg.asset(deps=[task_demos], partitions_def=tasks, group_name="training",
           code_version=code_version("training_chunks"), kinds={"pyarrow", "parquet"})
 def keypoint_chunks(context: dg.AssetExecutionContext, raw: RawData, store: Store,
-                              settings: Settings) -> dg.Output:
+                    settings: Settings) -> dg.Output:
     """The same samples with the keypoint state (end-effector and object points)."""
     return _chunk_table(context, raw, store, settings, "keypoints")[1]
 

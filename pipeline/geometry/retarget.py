@@ -228,20 +228,12 @@ def smooth_pose(pos: np.ndarray, rots: np.ndarray, position_window: int, rotatio
     """Savitzky-Golay smoothing of a (F, 3) position and a (F, 3, 3) rotation track over each run of frames where
     both are finite (rotations as in `_smooth_rotation_runs`); a window <= order + 1 (or a shorter run) leaves
     that part as it is. Even windows are rounded up to odd."""
-    from scipy.signal import savgol_filter
-
-    from pipeline.geometry.triangulation import true_runs
+    from pipeline.geometry.triangulation import savgol_runs
 
     finite = np.isfinite(pos).all(axis=1) & np.isfinite(rots).all(axis=(1, 2))
     position_window, rotation_window = (w + 1 - w % 2 if w > 1 else w for w in (position_window, rotation_window))
-    out = pos.copy()
-    for a, b in true_runs(finite):
-        n = b - a
-        win = min(position_window, n if n % 2 else n - 1)
-        if win > order + 1:
-            out[a:b] = savgol_filter(pos[a:b], win, order, axis=0, mode="interp")
-    return out, (_smooth_rotation_runs(rots, finite, rotation_window, order) if rotation_window > order + 1
-                 else rots.copy())
+    return (savgol_runs(pos, finite, position_window, order),
+            _smooth_rotation_runs(rots, finite, rotation_window, order))
 
 
 def fill_occluded_fingertips(keypoints: np.ndarray, timestamps: np.ndarray, max_gap_s: float,

@@ -195,12 +195,20 @@ def _fill_and_smooth(series: np.ndarray, valid: np.ndarray, config: Triangulatio
         _fill_short_gaps(out, status, config.max_fill_gap)  # e.g. a one-frame detector miss inside a hidden run
     window = config.smooth_window
     if window and window > 1:
-        for a, b in true_runs(np.isfinite(out).all(axis=1)):
-            n = b - a
-            win = min(window, n if n % 2 else n - 1)
-            if win > config.smooth_order + 1:
-                out[a:b] = savgol_filter(out[a:b], win, config.smooth_order, axis=0, mode="interp")
+        out = savgol_runs(out, np.isfinite(out).all(axis=1), window, config.smooth_order)
     return out, status
+
+
+def savgol_runs(values: np.ndarray, mask: np.ndarray, window: int, order: int) -> np.ndarray:
+    """Savitzky-Golay smoothing of (F, ...) values along frames, over each run of `mask` frames on its own, the
+    window cut to the run's odd length; runs too short for `order` (and frames outside `mask`) stay as they are."""
+    out = values.copy()
+    for a, b in true_runs(mask):
+        n = b - a
+        win = min(window, n if n % 2 else n - 1)
+        if win > order + 1:
+            out[a:b] = savgol_filter(values[a:b], win, order, axis=0, mode="interp")
+    return out
 
 
 def true_runs(mask: np.ndarray) -> list[tuple[int, int]]:

@@ -188,16 +188,19 @@ class ClassifierResult:
 CLASSIFIER_FORMAT = "xdiff-classifier-1"
 
 
+def _column_indices(action_columns: Sequence[str], wanted: Sequence[str]) -> list[int]:
+    columns = list(action_columns)
+    return [columns.index(c) for c in wanted] if all(c in columns for c in wanted) else []
+
+
 def position_dims(action_columns: Sequence[str]) -> list[int]:
     """Indices of the TCP position columns (x, y, z) among a chunk's action columns; [] if absent."""
-    columns = list(action_columns)
-    return [columns.index(c) for c in EE_POS] if all(c in columns for c in EE_POS) else []
+    return _column_indices(action_columns, EE_POS)
 
 
 def rotation_dims(action_columns: Sequence[str]) -> list[int]:
     """Indices of the 6D rotation columns (tool x axis, then y axis) among a chunk's action columns; [] if absent."""
-    columns = list(action_columns)
-    return [columns.index(c) for c in EE_ROT6D] if all(c in columns for c in EE_ROT6D) else []
+    return _column_indices(action_columns, EE_ROT6D)
 
 
 def split_demos(chunks: ChunkSet, val_fraction: float, seed: int) -> tuple[list[str], list[str]]:

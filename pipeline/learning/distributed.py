@@ -300,7 +300,8 @@ def train_method_ddp(chunks: ChunkSet, cfg: TrainConfig, nproc: int, *, kstar=No
 def train_method_from_store(store, run_cfg, method: str, task: str, *, nproc: int = 1, seed: Optional[int] = None,
                             **kwargs) -> TrainResult:
     """Train one method on one task from the output store's fan-in tables (what its policy asset reads):
-    `training_chunks/<task>.parquet` (`keypoint_chunks` for point states) and, for methods that need k*, `kstar_annotations/<task>`.
+    `training_chunks/<task>.parquet` (`keypoint_chunks` for point states) and, for methods that need k*,
+    `kstar_annotations/<task>`.
     nproc == 1 trains in this process (training.train_method); more go through torchrun."""
     from pipeline.learning.data import feasible_demos_of
     from pipeline.learning.kstar import KStarResult

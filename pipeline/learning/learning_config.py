@@ -151,7 +151,8 @@ class ClassifierConfig:
         if self.prior_reference not in ("pure_noise", "state_only"):
             raise ValueError(f"unknown prior_reference {self.prior_reference!r}")
         if self.action_frame not in CLASSIFIER_ACTION_FRAMES:
-            raise ValueError(f"unknown classifier action_frame {self.action_frame!r}; expected {CLASSIFIER_ACTION_FRAMES}")
+            raise ValueError(f"unknown classifier action_frame {self.action_frame!r}; "
+                             f"expected {CLASSIFIER_ACTION_FRAMES}")
 
 
 @dataclass
