@@ -254,3 +254,28 @@ def test_learning_curve_ends_at_the_bench_job_and_refuses_test_starts(smoke, tmp
     assert "| Naive | 0 |" in paths["md"].read_text() and paths["png"].stat().st_size > 1000
     with pytest.raises(ValueError, match="dev starts only"):
         learning_curve(dataclasses.replace(cfg, split="test"), "push_plate", "naive", 0, [1], log=lambda m: None)
+
+
+def test_the_test_split_evaluates_the_dev_runs_checkpoints_without_retraining(smoke, monkeypatch):
+    """Training reads no start: the held-out split rolls out the very policies the dev run trained (and saved)."""
+    import dataclasses
+
+    from pipeline.eval import bench
+    from pipeline.learning.methods import DERIVED_METHODS
+
+    cfg, results, root = smoke
+    test_cfg = dataclasses.replace(cfg, split="test", ledger_dir=str(root / "ledger-test"))
+    assert repr(bench.bench_starts(cfg, "push_plate")) != repr(bench.bench_starts(test_cfg, "push_plate"))
+    assert test_cfg.fingerprint(what="training", method="naive") == cfg.fingerprint(what="training", method="naive")
+    assert test_cfg.fingerprint(what="policy", method="naive") != cfg.fingerprint(what="policy", method="naive")
+    monkeypatch.setattr(bench, "train_method", lambda *a, **k: (_ for _ in ()).throw(AssertionError("retrained")))
+    again = run_paper_bench(test_cfg, command="pytest smoke test split", log=lambda m: None)
+    task, dev = again["tasks"]["push_plate"], results["tasks"]["push_plate"]
+    for method, seeds in task["methods"].items():
+        entry = seeds["0"]
+        assert not entry.get("cached") and entry["rollouts"] == 2
+        if method not in DERIVED_METHODS:
+            assert entry["policy_reused"] is True
+            assert entry["train_seconds"] == dev["methods"][method]["0"]["train_seconds"]
+            assert entry["final_loss"] == dev["methods"][method]["0"]["final_loss"]
+    assert task["calibration"]["oracle"]["train_seconds"] == dev["calibration"]["oracle"]["train_seconds"]

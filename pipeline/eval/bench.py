@@ -104,9 +104,11 @@ class BenchConfig:
         if what == "classifier":
             return config_hash(data, stage_version("kstar_classifier", run), stage_version("kstar_annotations", run),
                                run.policy.diffusion)
+        classifier = self.fingerprint(what="classifier") if METHOD_TABLE[method].needs_kstar else None
+        if what == "training":  # the trained policy alone: no evaluation setting, so every split reuses it
+            return config_hash(data, stage_version("policy", run, method), self.image_size, classifier)
         return config_hash(data, stage_version("policy", run, method), self.starts_seed, self.timeout_factor,
-                           self.image_size, self.fingerprint(what="classifier") if METHOD_TABLE[method].needs_kstar
-                           else None)
+                           self.image_size, classifier)
 
 
 def git_revision(root: Path | None = None) -> str:
@@ -313,11 +315,7 @@ def calibration_points(cfg: BenchConfig, data: TaskData, log=print) -> dict:
         return out
     out = {"expert": expert_ceiling(task, cfg)}
     log(f"[{task}] expert ceiling {out['expert']['successes']}/{cfg.rollouts}")
-    from pipeline.learning.policy import DiffusionPolicy
-
-    saved = data.folder / "policies" / f"robot_only-seed0-{cfg.fingerprint(what='policy', method='robot_only')}"
-    robot = DiffusionPolicy.load(saved) if (saved / "model.pt").is_file() else \
-        train_method(data.chunks("lowdim"), _train_cfg(cfg, "robot_only", 0)).policy
+    robot = trained_policy(cfg, data, "robot_only", 0, log)[0]
     ev = evaluate_policy(robot, task, data.rig, data.folder, cfg, "robot_only", 1, log=log, distribution="narrow",
                          label="robot_only_narrow")
     out["robot_only_narrow"] = {"successes": int(sum(o["success"] for o in ev["outcomes"])), **ev}
@@ -343,9 +341,15 @@ def oracle_point(cfg: BenchConfig, task: str, log=print) -> dict:
                                     robot_demos=cfg.oracle_demos, human_demos=0, seed=cfg.data_seed,
                                     workers=1 if mp_daemon() else cfg.workers, progress=cfg.progress, log=log,
                                     robot_distribution="wide")
-    t0 = time.time()
-    oracle = train_method(oracle_data.chunks("lowdim"), _train_cfg(cfg, "robot_only", 0)).policy
-    train_s, t1 = time.time() - t0, time.time()
+    folder = oracle_data.folder / "policies" / \
+        f"oracle-seed0-{config_hash(cfg.fingerprint(what='training', method='robot_only'), cfg.oracle_demos)}"
+    oracle, info = _saved_policy(folder)
+    if oracle is None:
+        t0 = time.time()
+        oracle = train_method(oracle_data.chunks("lowdim"), _train_cfg(cfg, "robot_only", 0)).policy
+        info = {"train_seconds": time.time() - t0}
+        oracle.save(folder, metrics=info)
+    train_s, t1 = info["train_seconds"], time.time()
     ev = evaluate_policy(oracle, task, data.rig, data.folder, cfg, "robot_only", 1, log=log, label="oracle")
     out = {"successes": int(sum(o["success"] for o in ev["outcomes"])), **ev, "train_seconds": train_s,
            "eval_seconds": time.time() - t1}
@@ -415,6 +419,38 @@ def train_job(cfg: BenchConfig, data: TaskData, method: str, seed: int, log=prin
     return run, time.time() - t0
 
 
+def policy_folder(cfg: BenchConfig, data: TaskData, method: str, seed: int) -> Path:
+    """Where the bench keeps a trained (task, method, seed) policy: keyed by what training reads only, so the
+    dev and test splits (and a rerun with more rollouts) evaluate one checkpoint."""
+    return data.folder / "policies" / f"{method}-seed{seed}-{cfg.fingerprint(what='training', method=method)}"
+
+
+def _saved_policy(folder: Path):
+    """(policy, its training metrics) from a bench checkpoint folder, or (None, None) when there is none."""
+    from pipeline.learning.policy import DiffusionPolicy
+
+    if not (folder / "model.pt").is_file() or not (folder / "config.json").is_file():
+        return None, None
+    policy = DiffusionPolicy.load(folder)
+    return policy, dict(policy.artifact_config.get("metrics") or {})
+
+
+def trained_policy(cfg: BenchConfig, data: TaskData, method: str, seed: int, log=print):
+    """(policy, metrics): the saved checkpoint of (task, method, seed) when there is one, else trained and saved.
+    metrics: train_seconds, final_loss, counted_fraction of the training that made it, and reused."""
+    folder = policy_folder(cfg, data, method, seed)
+    policy, metrics = _saved_policy(folder)
+    if policy is not None:
+        log(f"[{data.task}] {method} seed {seed}: trained policy reused from {folder.name}")
+        return policy, {**metrics, "reused": True}
+    run, train_s = train_job(cfg, data, method, seed, log)
+    metrics = {"train_seconds": train_s,
+               "final_loss": {k: float(np.mean(v[-50:])) for k, v in run.losses.items() if v},
+               "counted_fraction": run.counted_fraction}
+    run.policy.save(folder, metrics=metrics)
+    return run.policy, {**metrics, "reused": False}
+
+
 def train_and_evaluate(cfg: BenchConfig, task: str, method: str, seed: int, log=print) -> dict:
     """One (task, method, seed): train (k* first for xdiffusion), roll out, cache the result JSON."""
     torch.set_num_threads(max(1, int(cfg.num_threads)))
@@ -426,16 +462,16 @@ def train_and_evaluate(cfg: BenchConfig, task: str, method: str, seed: int, log=
     if method in DERIVED_METHODS:
         return _evaluate_derived(cfg, data, method, seed, out_path, log)
     fp = cfg.fingerprint(what="policy", method=method)
-    run, train_s = train_job(cfg, data, method, seed, log)
-    run.policy.save(data.folder / "policies" / f"{method}-seed{seed}-{fp}")
+    policy, trained = trained_policy(cfg, data, method, seed, log)
     t1 = time.time()
-    ev = evaluate_policy(run.policy, task, data.rig, data.folder, cfg, method, seed, log=log)
+    ev = evaluate_policy(policy, task, data.rig, data.folder, cfg, method, seed, log=log)
+    train_s = trained["train_seconds"]
     entry = {"task": task, "method": method, "seed": seed, "rollouts": cfg.rollouts,
              "successes": int(sum(o["success"] for o in ev["outcomes"])),
              "outcomes": ev["outcomes"], "videos": ev["videos"],
              "train_seconds": train_s, "eval_seconds": time.time() - t1,
-             "final_loss": {k: float(np.mean(v[-50:])) for k, v in run.losses.items() if v},
-             "counted_fraction": run.counted_fraction, "fingerprint": fp}
+             "final_loss": trained["final_loss"], "counted_fraction": trained["counted_fraction"],
+             "policy_reused": trained["reused"], "fingerprint": fp}
     atomic.write_json(out_path, entry)
     Ledger(cfg.ledger_dir).put(task, _job_key(cfg, method, seed), _without_videos(entry))
     log(f"[{task}] {method} seed {seed}: {entry['successes']}/{cfg.rollouts} "
@@ -447,13 +483,10 @@ def _evaluate_derived(cfg: BenchConfig, data: TaskData, method: str, seed: int, 
     """DemoDiffusion (SDEdit form): the base row's policy of the same seed (trained here if not cached) denoises
     each start's own retargeted human demo from s* (pipeline.eval.sdedit)."""
     from pipeline.eval.sdedit import evaluate_sdedit
-    from pipeline.learning.policy import DiffusionPolicy
 
     task = data.task
     base = DERIVED_METHODS[method].policy_of
-    saved = data.folder / "policies" / f"{base}-seed{seed}-{cfg.fingerprint(what='policy', method=base)}"
-    policy = DiffusionPolicy.load(saved) if (saved / "model.pt").is_file() else \
-        train_job(cfg, data, base, seed, log)[0].policy
+    policy = trained_policy(cfg, data, base, seed, log)[0]
     t1 = time.time()
     outcomes = evaluate_sdedit(policy, task, data.rig, bench_starts(cfg, task), cfg, log=log)
     entry = {"task": task, "method": method, "seed": seed, "rollouts": cfg.rollouts,
