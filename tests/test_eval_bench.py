@@ -279,3 +279,26 @@ def test_the_test_split_evaluates_the_dev_runs_checkpoints_without_retraining(sm
             assert entry["train_seconds"] == dev["methods"][method]["0"]["train_seconds"]
             assert entry["final_loss"] == dev["methods"][method]["0"]["final_loss"]
     assert task["calibration"]["oracle"]["train_seconds"] == dev["calibration"]["oracle"]["train_seconds"]
+
+
+def test_a_stamped_demo_whose_stored_output_is_gone_is_processed_again(smoke):
+    """The bench's stamp says "these raw bytes, these stage versions"; an output stored under an asset name that
+    has since changed (or deleted) must not pass as fresh, or the task trains without that demo."""
+    import pyarrow.parquet as pq
+
+    from pipeline.eval.bench_data import prepare_task_data
+    from pipeline.io.store import OutputStore
+    from pipeline.sim.generate import demo_name
+
+    cfg, _, root = smoke
+    store = OutputStore(root / "cache" / "push_plate" / "outputs")
+    demo = demo_name("push_plate", "human", 0)
+    path = store.asset_path("human_trajectory", demo)
+    before = pq.read_table(path)
+    moved = path.parent.parent / "retargeted_trajectory_old" / path.name
+    moved.parent.mkdir(parents=True, exist_ok=True)
+    path.rename(moved)
+    data = prepare_task_data("push_plate", root / "cache", cfg.run_config(), robot_demos=1, human_demos=2, workers=1,
+                             progress=False, log=lambda _: None)
+    assert path.exists() and pq.read_table(path).equals(before)
+    assert demo in set(data.task_chunks("lowdim").to_arrow().column("demo").to_pylist())

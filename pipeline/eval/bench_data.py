@@ -118,10 +118,13 @@ def mp_daemon() -> bool:
 
 
 def _up_to_date(store: OutputStore, raw, kind: str, demo: str, stamp: str) -> tuple[bool, dict]:
-    """Whether the demo's stored outputs are from these raw bytes and these per-demo stage versions."""
+    """Whether the demo's stored outputs are from these raw bytes and these per-demo stage versions, and are where
+    the chunk builder reads them (an asset renamed since the stamp was written makes the demo stale)."""
     want = {"raw_hash": content_hash(demo_dir(raw, kind, demo)), "version": stamp}
     stamp_path = store.asset_path("bench_stamps", demo, ".json")
-    return stamp_path.exists() and json.loads(stamp_path.read_text()) == want, want
+    if not stamp_path.exists() or json.loads(stamp_path.read_text()) != want:
+        return False, want
+    return all(store.exists(asset, demo) for asset in (TRAJECTORY_ASSET[kind], VERDICT_ASSET[kind])), want
 
 
 def _process_demo(job: tuple) -> tuple[str, Optional[str]]:
