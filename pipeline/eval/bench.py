@@ -343,12 +343,13 @@ def oracle_point(cfg: BenchConfig, task: str, log=print) -> dict:
                                     robot_distribution="wide")
     folder = oracle_data.folder / "policies" / \
         f"oracle-seed0-{config_hash(cfg.fingerprint(what='training', method='robot_only'), cfg.oracle_demos)}"
-    oracle, info = _saved_policy(folder)
-    if oracle is None:
+
+    def train():
         t0 = time.time()
-        oracle = train_method(oracle_data.chunks("lowdim"), _train_cfg(cfg, "robot_only", 0)).policy
-        info = {"train_seconds": time.time() - t0}
-        oracle.save(folder, metrics=info)
+        run = train_method(oracle_data.chunks("lowdim"), _train_cfg(cfg, "robot_only", 0))
+        return run, time.time() - t0
+
+    oracle, info = _load_or_train(folder, train, f"[{task}] oracle", log)
     train_s, t1 = info["train_seconds"], time.time()
     ev = evaluate_policy(oracle, task, data.rig, data.folder, cfg, "robot_only", 1, log=log, label="oracle")
     out = {"successes": int(sum(o["success"] for o in ev["outcomes"])), **ev, "train_seconds": train_s,
@@ -425,25 +426,23 @@ def policy_folder(cfg: BenchConfig, data: TaskData, method: str, seed: int) -> P
     return data.folder / "policies" / f"{method}-seed{seed}-{cfg.fingerprint(what='training', method=method)}"
 
 
-def _saved_policy(folder: Path):
-    """(policy, its training metrics) from a bench checkpoint folder, or (None, None) when there is none."""
-    from pipeline.learning.policy import DiffusionPolicy
-
-    if not (folder / "model.pt").is_file() or not (folder / "config.json").is_file():
-        return None, None
-    policy = DiffusionPolicy.load(folder)
-    return policy, dict(policy.artifact_config.get("metrics") or {})
-
-
 def trained_policy(cfg: BenchConfig, data: TaskData, method: str, seed: int, log=print):
     """(policy, metrics): the saved checkpoint of (task, method, seed) when there is one, else trained and saved.
     metrics: train_seconds, final_loss, counted_fraction of the training that made it, and reused."""
-    folder = policy_folder(cfg, data, method, seed)
-    policy, metrics = _saved_policy(folder)
-    if policy is not None:
-        log(f"[{data.task}] {method} seed {seed}: trained policy reused from {folder.name}")
-        return policy, {**metrics, "reused": True}
-    run, train_s = train_job(cfg, data, method, seed, log)
+    return _load_or_train(policy_folder(cfg, data, method, seed), lambda: train_job(cfg, data, method, seed, log),
+                          f"[{data.task}] {method} seed {seed}", log)
+
+
+def _load_or_train(folder: Path, train: Callable, label: str, log=print):
+    """(policy, metrics) from the checkpoint folder if it holds one, else from train() -> (TrainResult, seconds),
+    saved there with its metrics (train_seconds, final_loss, counted_fraction) for the next reuse."""
+    from pipeline.learning.policy import DiffusionPolicy
+
+    if (folder / "model.pt").is_file() and (folder / "config.json").is_file():
+        policy = DiffusionPolicy.load(folder)
+        log(f"{label}: trained policy reused from {folder.name}")
+        return policy, {**(policy.artifact_config.get("metrics") or {}), "reused": True}
+    run, train_s = train()
     metrics = {"train_seconds": train_s,
                "final_loss": {k: float(np.mean(v[-50:])) for k, v in run.losses.items() if v},
                "counted_fraction": run.counted_fraction}
