@@ -302,3 +302,24 @@ def test_a_stamped_demo_whose_stored_output_is_gone_is_processed_again(smoke):
                              progress=False, log=lambda _: None)
     assert path.exists() and pq.read_table(path).equals(before)
     assert demo in set(data.task_chunks("lowdim").to_arrow().column("demo").to_pylist())
+
+
+def test_a_stamped_demo_missing_its_object_state_is_processed_again(smoke):
+    """The optional tables (object state, observations: written only for demos with objects) count too: a demo
+    whose stamp lists them but whose object state is gone must not pass as fresh."""
+    import json
+
+    from pipeline.eval.bench_data import prepare_task_data
+    from pipeline.io.store import OutputStore
+    from pipeline.learning.dataset import OBJECT_STATE_ASSET
+    from pipeline.sim.generate import demo_name
+
+    cfg, _, root = smoke
+    store = OutputStore(root / "cache" / "push_plate" / "outputs")
+    demo = demo_name("push_plate", "human", 1)
+    assert OBJECT_STATE_ASSET["human"] in json.loads(store.asset_path("bench_stamps", demo, ".json").read_text())["assets"]
+    path = store.asset_path(OBJECT_STATE_ASSET["human"], demo)
+    path.unlink()
+    prepare_task_data("push_plate", root / "cache", cfg.run_config(), robot_demos=1, human_demos=2, workers=1,
+                      progress=False, log=lambda _: None)
+    assert path.exists()

@@ -5,7 +5,7 @@ Cache layout (BenchConfig.cache_dir / <task>):
     gen/raw, gen/truth, gen/DONE.json   pipeline.sim.generate output (robot demos narrow, human demos wide)
     outputs/                            an OutputStore: camera_rig/, human_trajectory/, robot_trajectory/,
                                         object_state/, observations/, feasibility_replay/, human_verdict/, ...
-    outputs/bench_stamps/<demo>.json    raw content hash + per-demo stage versions of the stored outputs
+    outputs/bench_stamps/<demo>.json    raw content hash + per-demo stage versions + the assets it wrote
 
 A demo is reprocessed only when its raw bytes or a per-demo stage's version (code revision + config) change,
 so the bench shares the asset graph's per-demo caching rule. From truth/ only feasibility.json is read, and
@@ -98,16 +98,18 @@ def _generate(task: str, folder: Path, robot_demos: int, human_demos: int, seed:
     atomic.write_json(marker, want)
 
 
-def _store_demo(store: OutputStore, result) -> None:
-    """Write one DemoResult in the asset graph's layout."""
+def _store_demo(store: OutputStore, result) -> list[str]:
+    """Write one DemoResult in the asset graph's layout; returns the assets written."""
     demo, kind = result.meta.demo_id, result.meta.embodiment
-    store.write_table(TRAJECTORY_ASSET[kind], demo, result.trajectory)
+    tables = [(TRAJECTORY_ASSET[kind], result.trajectory)]
     if result.object_state is not None:
-        store.write_table(OBJECT_STATE_ASSET[kind], demo, result.object_state)
-        store.write_table(observations_asset(kind), demo, result.observations)
+        tables += [(OBJECT_STATE_ASSET[kind], result.object_state), (observations_asset(kind), result.observations)]
     if result.feasibility is not None:
-        store.write_table(FEASIBILITY_ASSET, demo, result.feasibility)
-    store.write_table(VERDICT_ASSET[kind], demo, result.verdict)
+        tables.append((FEASIBILITY_ASSET, result.feasibility))
+    tables.append((VERDICT_ASSET[kind], result.verdict))
+    for asset, table in tables:
+        store.write_table(asset, demo, table)
+    return [asset for asset, _ in tables]
 
 
 def mp_daemon() -> bool:
@@ -118,13 +120,18 @@ def mp_daemon() -> bool:
 
 
 def _up_to_date(store: OutputStore, raw, kind: str, demo: str, stamp: str) -> tuple[bool, dict]:
-    """Whether the demo's stored outputs are from these raw bytes and these per-demo stage versions, and are where
-    the chunk builder reads them (an asset renamed since the stamp was written makes the demo stale)."""
+    """Whether the demo's stored outputs are from these raw bytes and these per-demo stage versions, and every asset
+    the stamp lists is still where the chunk builder reads it (a renamed or deleted one makes the demo stale).
+    Stamps from before the list was recorded name the trajectory and the verdict."""
     want = {"raw_hash": content_hash(demo_dir(raw, kind, demo)), "version": stamp}
     stamp_path = store.asset_path("bench_stamps", demo, ".json")
-    if not stamp_path.exists() or json.loads(stamp_path.read_text()) != want:
+    if not stamp_path.exists():
         return False, want
-    return all(store.exists(asset, demo) for asset in (TRAJECTORY_ASSET[kind], VERDICT_ASSET[kind])), want
+    stamped = json.loads(stamp_path.read_text())
+    if {key: stamped.get(key) for key in want} != want:
+        return False, want
+    assets = stamped.get("assets") or [TRAJECTORY_ASSET[kind], VERDICT_ASSET[kind]]
+    return all(store.exists(asset, demo) for asset in assets), want
 
 
 def _process_demo(job: tuple) -> tuple[str, Optional[str]]:
@@ -140,10 +147,10 @@ def _process_demo(job: tuple) -> tuple[str, Optional[str]]:
     raw_hash = want["raw_hash"]
     try:
         fn = process.process_human_demo if kind == "human" else process.process_robot_demo
-        _store_demo(store, fn(raw, demo, rig, cfg, raw_hash=raw_hash))
+        assets = _store_demo(store, fn(raw, demo, rig, cfg, raw_hash=raw_hash))
     except DataError as exc:  # the asset graph's step would fail the same way: the demo has no verdict
         return demo, str(exc)
-    store.write_json("bench_stamps", demo, want)
+    store.write_json("bench_stamps", demo, {**want, "assets": assets})
     return demo, None
 
 
