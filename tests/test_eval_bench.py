@@ -323,3 +323,24 @@ def test_a_stamped_demo_missing_its_object_state_is_processed_again(smoke):
     prepare_task_data("push_plate", root / "cache", cfg.run_config(), robot_demos=1, human_demos=2, workers=1,
                       progress=False, log=lambda _: None)
     assert path.exists()
+
+
+def test_a_method_can_run_fewer_training_seeds_and_is_compared_on_the_seeds_both_have(smoke, tmp_path):
+    """method_seeds: the secondary baselines at one seed beside core methods at two (issue 13 item 11)."""
+    import dataclasses
+
+    from pipeline.eval.report import paired_comparisons
+
+    cfg, results, _ = smoke
+    two = dataclasses.replace(cfg, methods=["robot_only", "naive", "xdiffusion"], seeds=2,
+                              method_seeds={"naive": 1}, calibration=False)
+    out = run_paper_bench(two, command="pytest smoke method seeds", log=lambda m: None)
+    task = out["tasks"]["push_plate"]
+    assert set(task["methods"]["naive"]) == {"0"} and set(task["methods"]["robot_only"]) == {"0", "1"}
+    assert set(task["methods"]["xdiffusion"]) == {"0", "1"} and set(task["classifier"]) == {"0", "1"}
+    assert task["methods"]["naive"]["0"]["outcomes"] == results["tasks"]["push_plate"]["methods"]["naive"]["0"]["outcomes"]
+    seed0 = [o["success"] for o in task["methods"]["xdiffusion"]["0"]["outcomes"]]
+    naive0 = [o["success"] for o in task["methods"]["naive"]["0"]["outcomes"]]
+    diff = paired_comparisons(out, ["naive", "xdiffusion"])["per_method"]["naive"]["per_task"]["push_plate"]
+    assert abs(diff["diff_points"] - 100 * (np.mean(seed0) - np.mean(naive0))) < 1e-9  # seed 0 only
+    assert "naive: 1" in write_report(out, tmp_path)["md"].read_text()

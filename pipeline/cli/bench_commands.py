@@ -16,6 +16,8 @@ def _csv(value: str | None) -> list[str] | None:
 @click.option("--tasks", default=None, help="comma-separated tasks (default: every implemented paper task)")
 @click.option("--methods", default=None, help="comma-separated methods (default: all seven)")
 @click.option("--seeds", default=3, show_default=True, type=int, help="training seeds 0..N-1")
+@click.option("--method-seeds", default=None, metavar="METHOD=N,...",
+              help="fewer seeds for some methods, e.g. pointpolicy=1,demodiffusion=1 (others get --seeds)")
 @click.option("--rollouts", default=50, show_default=True, type=int, help="rollouts per task, method and seed")
 @click.option("--robot-demos", default=5, show_default=True, type=int)
 @click.option("--human-demos", default=100, show_default=True, type=int)
@@ -38,7 +40,7 @@ def _csv(value: str | None) -> list[str] | None:
 @click.option("--out", "out_dir", default="docs", show_default=True, help="where results.md/.json/.png go")
 @click.option("--notes", default=None, type=click.Path(exists=True, dir_okay=False),
               help="markdown file appended to results.md as its analysis section")
-def paper_command(tasks, methods, seeds, rollouts, robot_demos, human_demos, preset, overrides, split, calibration,
+def paper_command(tasks, methods, seeds, method_seeds, rollouts, robot_demos, human_demos, preset, overrides, split, calibration,
                   workers, jobs, threads, cache_dir, ledger_dir, out_dir, notes) -> None:
     """Train and evaluate every method on every task; write docs/results.md, .json and figures."""
     from pathlib import Path
@@ -46,7 +48,7 @@ def paper_command(tasks, methods, seeds, rollouts, robot_demos, human_demos, pre
     from pipeline.eval.bench import BenchConfig, run_paper_bench
     from pipeline.eval.report import write_report
 
-    cfg = BenchConfig(seeds=seeds, rollouts=rollouts, robot_demos=robot_demos, human_demos=human_demos,
+    cfg = BenchConfig(seeds=seeds, method_seeds=parse_method_seeds(method_seeds), rollouts=rollouts, robot_demos=robot_demos, human_demos=human_demos,
                       workers=workers, jobs=jobs, num_threads=threads, cache_dir=cache_dir, ledger_dir=ledger_dir,
                       preset=preset,
                       overrides=parse_overrides(overrides), split=split, calibration=calibration)
@@ -59,6 +61,17 @@ def paper_command(tasks, methods, seeds, rollouts, robot_demos, human_demos, pre
     paths = write_report(results, out_dir, notes=Path(notes).read_text() if notes else "")
     click.echo(f"wrote {paths['md']} and {paths['json']}")
     click.echo(f"wall_seconds={results['wall_seconds']:.0f}")
+
+
+def parse_method_seeds(value: str | None) -> dict[str, int]:
+    """"pointpolicy=1,demodiffusion=1" -> {"pointpolicy": 1, "demodiffusion": 1}."""
+    out = {}
+    for pair in _csv(value) or []:
+        method, _, n = pair.partition("=")
+        if not n.strip().isdigit() or int(n) < 1:
+            raise click.BadParameter(f"expected METHOD=N with N >= 1, got {pair!r}", param_hint="--method-seeds")
+        out[method.strip()] = int(n)
+    return out
 
 
 def parse_overrides(pairs) -> dict:

@@ -52,6 +52,9 @@ class BenchConfig:
     tasks: list[str] = field(default_factory=default_tasks)
     methods: list[str] = field(default_factory=lambda: list(METHODS))
     seeds: int = 3  # training seeds 0..seeds-1
+    # Fewer seeds for some methods, e.g. {"pointpolicy": 1} (issue 13: the secondary baselines at one seed);
+    # a method not named here gets `seeds`. Paired comparisons use the seeds both methods have.
+    method_seeds: dict = field(default_factory=dict)
     rollouts: int = 50
     robot_demos: int = 5
     human_demos: int = 100
@@ -74,6 +77,10 @@ class BenchConfig:
     ledger_dir: str = ""  # committed per-job outcomes and summaries (pipeline.eval.ledger); "" = off
     timeout_factor: float = 1.4
     progress: bool = True
+
+    def seeds_of(self, method: str) -> int:
+        """Training seeds 0..n-1 that `method` is run with."""
+        return int(self.method_seeds.get(method, self.seeds))
 
     @property
     def starts_seed(self) -> int:
@@ -550,7 +557,7 @@ def run_paper_bench(cfg: BenchConfig, *, command: str = "", log: Callable[[str],
     todo, entries = [], {}
     for task in cfg.tasks:
         for seed in range(cfg.seeds):
-            for method in cfg.methods:
+            for method in (m for m in cfg.methods if seed < cfg.seeds_of(m)):
                 cached = _cached_entry(_result_path(cfg, task, method, seed), cfg, task, method, seed)
                 if cached:
                     entries[(task, method, seed)] = cached
@@ -561,7 +568,7 @@ def run_paper_bench(cfg: BenchConfig, *, command: str = "", log: Callable[[str],
     summaries: dict = {}
     for task in cfg.tasks:
         if "xdiffusion" in cfg.methods:
-            for seed in range(cfg.seeds):
+            for seed in range(cfg.seeds_of("xdiffusion")):
                 summary = ledger.get(task, f"classifier-seed{seed}-{clf_fp}")
                 needs_table = any(j[0] == task and j[1] == "xdiffusion" and j[2] == seed for j in todo)
                 if summary is None or needs_table:
@@ -598,7 +605,7 @@ def run_paper_bench(cfg: BenchConfig, *, command: str = "", log: Callable[[str],
             data_summary = _data_summary(data_of(task))
         task_out = {"data": data_summary, "methods": {}, "classifier": {}}
         for seed in range(cfg.seeds):
-            for method in cfg.methods:
+            for method in (m for m in cfg.methods if seed < cfg.seeds_of(m)):
                 task_out["methods"].setdefault(method, {})[str(seed)] = entries[(task, method, seed)]
             if (task, seed) in summaries:
                 task_out["classifier"][str(seed)] = summaries[(task, seed)]

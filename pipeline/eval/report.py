@@ -511,7 +511,9 @@ def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str,
          "- setting: " + ", ".join(x for x in (
              f"{cfg['robot_demos']} robot demos (narrow)" if cfg.get("robot_demos") is not None else "",
              f"{cfg['human_demos']} human demos (wide)" if cfg.get("human_demos") is not None else "",
-             f"{cfg.get('seeds', 1)} training seed(s)",
+             f"{cfg.get('seeds', 1)} training seed(s)" + (
+                 " (" + ", ".join(f"{m}: {n}" for m, n in cfg["method_seeds"].items()) + "; a paired comparison "
+                 "uses the seeds both methods have)" if cfg.get("method_seeds") else ""),
              f"{cfg.get('rollouts')} rollouts per task/method/seed from the wide distribution "
              f"({cfg.get('split', 'dev')} starts)",
              f"config preset `{cfg['preset']}` with overrides `{cfg.get('overrides', {})}` (pipeline.config)"
