@@ -11,6 +11,15 @@ from pipeline.eval.report import claims_check, summarize, target_check, wilson, 
 from pipeline.learning import METHODS
 
 
+def test_spearman_permutation_p_is_exact():
+    from pipeline.eval.report import spearman_permutation_p
+
+    assert abs(spearman_permutation_p([1, 2, 3, 4, 5], [2, 4, 6, 8, 10]) - 1 / 120) < 1e-12
+    assert spearman_permutation_p([1, 2, 3, 4, 5], [10, 8, 6, 4, 2]) == 1.0
+    # rho 0.9 over 5: the identity and the 4 adjacent swaps reach >= 0.9
+    assert abs(spearman_permutation_p([1, 2, 3, 4, 5], [2, 1, 3, 4, 5]) - 5 / 120) < 1e-12
+
+
 def test_wilson_and_auroc():
     p, lo, hi = wilson(5, 10)
     assert p == 0.5 and 0.18 < lo < 0.25 and 0.75 < hi < 0.82
@@ -73,7 +82,9 @@ def test_claims_check_judges_each_claim_on_paired_outcomes():
     pos = claims["positive_transfer_every_task"]
     assert not pos["holds"] and pos["per_task"]["a"]["separated"] and not pos["per_task"]["b"]["separated"]
     use = claims["gain_tracks_usage"]  # gains 50, 10, 25 points against usage 0.6, 0.3, 0.5: rho = 1
-    assert use["holds"] and abs(use["spearman_rho"] - 1.0) < 1e-9 and abs(use["spread"] - 0.3) < 1e-9
+    assert abs(use["spearman_rho"] - 1.0) < 1e-9 and abs(use["spread"] - 0.3) < 1e-9
+    # ...but with 3 tasks one pairing in 3! = 6 reaches rho = 1 by chance: p = 1/6, not significant.
+    assert abs(use["permutation_p"] - 1 / 6) < 1e-12 and not use["holds"]
     assert not claims["feasible_chunks_get_lower_kstar"]["holds"]  # b's CI reaches below 0.5
     res["tasks"]["b"]["classifier"]["0"]["auroc_kstar_demo_lo"] = 0.6
     assert claims_check(res, summary, ["robot_only", "naive", "filtered", "xdiffusion"])[

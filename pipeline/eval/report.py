@@ -92,6 +92,7 @@ def target_check(summary: dict, methods: list[str], results: Optional[dict] = No
 
 
 USAGE_SPREAD = 0.05  # "varies by task": mean usage differs by at least this much between two tasks
+CLAIM_ALPHA = 0.05  # claim 4 holds only if its exact one-sided permutation p is below this
 CEILING_MARGIN = 0.05  # a task is "at the ceiling" when X-Diffusion is within this of the expert
 
 
@@ -151,6 +152,23 @@ def _spearman(x, y) -> Optional[float]:
     return float(stats.spearmanr(x, y).statistic)
 
 
+def spearman_permutation_p(x, y) -> Optional[float]:
+    """One-sided exact p of Spearman's rho: the share of the n! pairings of x with y whose rho is at least the
+    observed one (n <= 8; ties keep average ranks). With 5 tasks the smallest possible p is 1/120."""
+    import itertools
+
+    from scipy import stats
+
+    if len(x) < 3 or len(x) > 8 or np.ptp(x) == 0 or np.ptp(y) == 0:
+        return None
+    rx, ry = stats.rankdata(x), stats.rankdata(y)
+    rx, ry = (rx - rx.mean()) / np.linalg.norm(rx - rx.mean()), ry - ry.mean()
+    ry = ry / np.linalg.norm(ry)
+    observed = float(rx @ ry)
+    perms = np.array(list(itertools.permutations(ry)))
+    return float(np.mean(perms @ rx >= observed - 1e-12))
+
+
 def claims_check(results: dict, summary: dict, methods: list[str]) -> dict:
     """The paper's claims, each judged on this bench's paired numbers (pipeline.eval.statistics).
 
@@ -178,10 +196,12 @@ def claims_check(results: dict, summary: dict, methods: list[str]) -> dict:
             usage[task], gain[task] = u, 100 * (row["xdiffusion"]["rate"] - row["robot_only"]["rate"])
     tasks = sorted(usage)
     rho = _spearman([usage[t] for t in tasks], [gain[t] for t in tasks])
+    p_rho = spearman_permutation_p([usage[t] for t in tasks], [gain[t] for t in tasks])
     spread = (max(usage.values()) - min(usage.values())) if usage else None
     out["gain_tracks_usage"] = {"usage": usage, "gain_points": gain, "spearman_rho": rho, "spread": spread,
-                                "tasks": len(tasks),
-                                "holds": bool(rho is not None and rho > 0 and spread >= USAGE_SPREAD)}
+                                "tasks": len(tasks), "permutation_p": p_rho,
+                                "holds": bool(rho is not None and rho > 0 and spread >= USAGE_SPREAD
+                                              and p_rho is not None and p_rho < CLAIM_ALPHA)}
     per_task = {}
     for task, t in results["tasks"].items():
         cs = _classifier_summaries(t)
@@ -645,8 +665,9 @@ def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str,
     g = claims["gain_tracks_usage"]
     cells = "; ".join(f"{t}: used {g['usage'][t]:.2f}, gain {g['gain_points'][t]:+.0f}" for t in sorted(g["usage"]))
     L.append(f"| 4. Tasks that use more human data gain more over robot-only (Spearman rho over {g['tasks']} tasks) "
-             f"| {'holds' if g['holds'] else 'does not hold'} (rho {_fmt(g['spearman_rho'])}, spread of usage "
-             f"{_fmt(g['spread'])}) | {cells} |")
+             f"| {'holds' if g['holds'] else 'does not hold'} (rho {_fmt(g['spearman_rho'])}, exact one-sided "
+             f"permutation p {_fmt(g.get('permutation_p'))}, spread of usage {_fmt(g['spread'])}; holds needs "
+             f"rho > 0, p < {CLAIM_ALPHA} and a spread >= {USAGE_SPREAD}) | {cells} |")
     k = claims["feasible_chunks_get_lower_kstar"]
     cells = "; ".join(f"{t}: {v['auroc_kstar_demo']:.2f} [{v['auroc_kstar_demo_lo']:.2f}, {v['auroc_kstar_demo_hi']:.2f}]"
                       for t, v in k["per_task"].items())
