@@ -354,4 +354,7 @@ def test_a_method_can_run_fewer_training_seeds_and_is_compared_on_the_seeds_both
     naive0 = [o["success"] for o in task["methods"]["naive"]["0"]["outcomes"]]
     diff = paired_comparisons(out, ["naive", "xdiffusion"])["per_method"]["naive"]["per_task"]["push_plate"]
     assert abs(diff["diff_points"] - 100 * (np.mean(seed0) - np.mean(naive0))) < 1e-9  # seed 0 only
-    assert "naive: 1" in write_report(out, tmp_path)["md"].read_text()
+    md = write_report(out, tmp_path)["md"].read_text()
+    assert "naive: 1" in md and "Per training seed" in md
+    ro = task["methods"]["robot_only"]
+    assert f"| {ro['0']['successes']} / {ro['1']['successes']} |" in md.split("Per training seed")[1].split("\n")[4]

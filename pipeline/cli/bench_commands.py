@@ -48,8 +48,8 @@ def paper_command(tasks, methods, seeds, method_seeds, rollouts, robot_demos, hu
     from pipeline.eval.bench import BenchConfig, run_paper_bench
     from pipeline.eval.report import write_report
 
-    cfg = BenchConfig(seeds=seeds, method_seeds=parse_method_seeds(method_seeds), rollouts=rollouts, robot_demos=robot_demos, human_demos=human_demos,
-                      workers=workers, jobs=jobs, num_threads=threads, cache_dir=cache_dir, ledger_dir=ledger_dir,
+    cfg = BenchConfig(seeds=seeds, method_seeds=parse_method_seeds(method_seeds), rollouts=rollouts,
+                      robot_demos=robot_demos, human_demos=human_demos, workers=workers, jobs=jobs, num_threads=threads, cache_dir=cache_dir, ledger_dir=ledger_dir,
                       preset=preset,
                       overrides=parse_overrides(overrides), split=split, calibration=calibration)
     if tasks:

@@ -41,6 +41,7 @@ def summarize(results: dict) -> dict:
             fails = Counter(o["failure_mode"] for e in seeds.values() for o in e["outcomes"] if not o["success"])
             out[task][method] = {"successes": s, "rollouts": n, "rate": rate, "lo": lo, "hi": hi,
                                  "per_seed": {k: e["successes"] / max(e["rollouts"], 1) for k, e in seeds.items()},
+                                 "per_seed_successes": {k: int(e["successes"]) for k, e in seeds.items()},
                                  "failures": dict(fails)}
     return out
 
@@ -550,6 +551,15 @@ def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str,
                          f"{e['rollouts']})" if e else "-")
         L.append(f"| {t} | " + " | ".join(cells) + " |")
     L.append("| **average** | " + " | ".join(f"**{100 * avg[m]:.1f}**" for m in methods) + " |")
+    if any(len(summary[t][m]["per_seed"]) > 1 for t in tasks for m in methods if m in summary[t]):
+        L += ["", "Per training seed (successes of each seed's rollouts, seed 0 / seed 1 / ...): how much of the "
+              "spread is the seed's.", "", "| task | " + " | ".join(METHOD_LABELS.get(m, m) for m in methods) + " |",
+              "|---|" + "---|" * len(methods)]
+        for t in tasks:
+            def per_seed(m: str) -> str:
+                counts = summary[t][m]["per_seed_successes"]
+                return " / ".join(str(counts[k]) for k in sorted(counts, key=int))
+            L.append(f"| {t} | " + " | ".join(per_seed(m) if m in summary[t] else "-" for m in methods) + " |")
     L += ["", "![table](results_table.png)", "", "## 2. Success per task and method", "",
           "![bars](results_success_bars.png)", "", "Failure modes of failed rollouts (all seeds):", "",
           "| task | method | " + " | ".join(("collision", "joint_limit", "dropped_object", "timeout")) + " |",
