@@ -40,8 +40,8 @@ def _csv(value: str | None) -> list[str] | None:
 @click.option("--out", "out_dir", default="docs", show_default=True, help="where results.md/.json/.png go")
 @click.option("--notes", default=None, type=click.Path(exists=True, dir_okay=False),
               help="markdown file appended to results.md as its analysis section")
-def paper_command(tasks, methods, seeds, method_seeds, rollouts, robot_demos, human_demos, preset, overrides, split, calibration,
-                  workers, jobs, threads, cache_dir, ledger_dir, out_dir, notes) -> None:
+def paper_command(tasks, methods, seeds, method_seeds, rollouts, robot_demos, human_demos, preset, overrides, split,
+                  calibration, workers, jobs, threads, cache_dir, ledger_dir, out_dir, notes) -> None:
     """Train and evaluate every method on every task; write docs/results.md, .json and figures."""
     from pathlib import Path
 
@@ -49,8 +49,8 @@ def paper_command(tasks, methods, seeds, method_seeds, rollouts, robot_demos, hu
     from pipeline.eval.report import write_report
 
     cfg = BenchConfig(seeds=seeds, method_seeds=parse_method_seeds(method_seeds), rollouts=rollouts,
-                      robot_demos=robot_demos, human_demos=human_demos, workers=workers, jobs=jobs, num_threads=threads, cache_dir=cache_dir, ledger_dir=ledger_dir,
-                      preset=preset,
+                      robot_demos=robot_demos, human_demos=human_demos, workers=workers, jobs=jobs,
+                      num_threads=threads, cache_dir=cache_dir, ledger_dir=ledger_dir, preset=preset,
                       overrides=parse_overrides(overrides), split=split, calibration=calibration)
     if tasks:
         cfg.tasks = _csv(tasks)

@@ -82,6 +82,10 @@ class BenchConfig:
         """Training seeds 0..n-1 that `method` is run with."""
         return int(self.method_seeds.get(method, self.seeds))
 
+    def methods_at(self, seed: int) -> list[str]:
+        """The methods that run training seed `seed`."""
+        return [m for m in self.methods if seed < self.seeds_of(m)]
+
     @property
     def starts_seed(self) -> int:
         if self.split not in ("dev", "test"):
@@ -557,7 +561,7 @@ def run_paper_bench(cfg: BenchConfig, *, command: str = "", log: Callable[[str],
     todo, entries = [], {}
     for task in cfg.tasks:
         for seed in range(cfg.seeds):
-            for method in (m for m in cfg.methods if seed < cfg.seeds_of(m)):
+            for method in cfg.methods_at(seed):
                 cached = _cached_entry(_result_path(cfg, task, method, seed), cfg, task, method, seed)
                 if cached:
                     entries[(task, method, seed)] = cached
@@ -605,7 +609,7 @@ def run_paper_bench(cfg: BenchConfig, *, command: str = "", log: Callable[[str],
             data_summary = _data_summary(data_of(task))
         task_out = {"data": data_summary, "methods": {}, "classifier": {}}
         for seed in range(cfg.seeds):
-            for method in (m for m in cfg.methods if seed < cfg.seeds_of(m)):
+            for method in cfg.methods_at(seed):
                 task_out["methods"].setdefault(method, {})[str(seed)] = entries[(task, method, seed)]
             if (task, seed) in summaries:
                 task_out["classifier"][str(seed)] = summaries[(task, seed)]
