@@ -1,6 +1,7 @@
 """What a training step of each point/track baseline costs, as a ratio to the low-dim Diffusion Policy step.
 
     .venv/bin/python bench/baseline_budget.py --steps 20 --threads 1
+    .venv/bin/python bench/baseline_budget.py --steps 20 --threads 1 --precision fp32,bf16   # AMX bf16 autocast
 
 Synthetic chunks with the paper bench's shapes (horizon 16, 2 observation steps, 2 cameras): robot_only's low-dim
 state + pose actions (the baseline), pointpolicy's point state + 10-D point actions, and motiontracks' 7 x 48 x 48
@@ -34,10 +35,11 @@ def synthetic(n: int, obs_shape: tuple, action_dim: int, seed: int = 0) -> Chunk
                     is_robot, np.array([f"d{i % 8}" for i in range(n)], dtype=object), np.arange(n))
 
 
-def median_step_s(method: str, chunks: ChunkSet, steps: int, warmup: int, threads: int) -> float:
+def median_step_s(method: str, chunks: ChunkSet, steps: int, warmup: int, threads: int,
+                  precision: str = "fp32") -> float:
     run = load_config("paper")
     cfg = run.train_config(method, 0)
-    cfg.num_steps, cfg.progress, cfg.num_threads = warmup + steps, False, threads
+    cfg.num_steps, cfg.progress, cfg.num_threads, cfg.precision = warmup + steps, False, threads, precision
     if method == "motiontracks":
         cfg.encoder = EncoderConfig(name="masked_image_proprio_cnn", output_dim=64,
                                     kwargs={"widths": list(run.image_policy.encoder_widths),
@@ -52,6 +54,7 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--budget", type=int, nargs="*", default=[6000, 12000])
+    ap.add_argument("--precision", default="fp32", help="comma list, e.g. fp32,bf16: each method in each")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     rows = {
@@ -62,10 +65,11 @@ def main() -> None:
     rows["pointpolicy"][1].state_columns = ["kp_tip_a_x"]
     base = None
     for label, (method, chunks) in rows.items():
-        s = median_step_s(method, chunks, args.steps, args.warmup, args.threads)
-        base = base or s
-        cost = ", ".join(f"{b} steps {b * s / 60:.1f} min" for b in args.budget)
-        print(f"{label:24s} {s * 1e3:8.1f} ms/step  ratio {s / base:5.2f}  ({cost})", flush=True)
+        for precision in args.precision.split(","):
+            s = median_step_s(method, chunks, args.steps, args.warmup, args.threads, precision)
+            base = base or s
+            cost = ", ".join(f"{b} steps {b * s / 60:.1f} min" for b in args.budget)
+            print(f"{label:24s} {precision:5s} {s * 1e3:8.1f} ms/step  ratio {s / base:5.2f}  ({cost})", flush=True)
 
 
 if __name__ == "__main__":

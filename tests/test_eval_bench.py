@@ -267,6 +267,29 @@ def test_learning_curve_ends_at_the_bench_job_and_refuses_test_starts(smoke, tmp
         learning_curve(dataclasses.replace(cfg, split="test"), "push_plate", "naive", 0, [1], log=lambda m: None)
 
 
+def test_a_learning_curve_leaves_the_bench_its_full_budget_checkpoint(smoke, monkeypatch):
+    """The curve's full-budget run is the bench's training (same data, config, seed): the bench then rolls it out
+    instead of training the method again (Motion Tracks' encoder costs most of an hour per task)."""
+    import dataclasses
+
+    from pipeline.eval import bench
+    from pipeline.eval.curves import learning_curve
+
+    cfg, _, root = smoke
+    cfg = dataclasses.replace(cfg, seeds=2)  # seed 1 of robot_only: trained by no other test
+    data = bench._task_data(cfg, "push_plate", lambda m: None)
+    folder = bench.policy_folder(cfg, data, "robot_only", 1)
+    assert not (folder / "model.pt").exists()
+    entry = learning_curve(cfg, "push_plate", "robot_only", 1, [1], log=lambda m: None)
+    monkeypatch.setattr(bench, "train_method", lambda *a, **k: (_ for _ in ()).throw(AssertionError("retrained")))
+    policy, metrics = bench.trained_policy(cfg, data, "robot_only", 1, log=lambda m: None)
+    assert metrics["reused"] is True and metrics["train_seconds"] == entry["train_seconds"]
+    ev = bench.evaluate_policy(policy, "push_plate", data.rig, data.folder, dataclasses.replace(cfg, videos=0),
+                               "robot_only", 1, log=lambda m: None)
+    assert [o["success"] for o in ev["outcomes"]] == [o["success"] for o in entry["points"][-1]["outcomes"]]
+    assert [o["frames"] for o in ev["outcomes"]] == [o["frames"] for o in entry["points"][-1]["outcomes"]]
+
+
 def test_the_test_split_evaluates_the_dev_runs_checkpoints_without_retraining(smoke, monkeypatch):
     """Training reads no start: the held-out split rolls out the very policies the dev run trained (and saved)."""
     import dataclasses

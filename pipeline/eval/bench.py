@@ -454,11 +454,17 @@ def _load_or_train(folder: Path, train: Callable, label: str, log=print):
         log(f"{label}: trained policy reused from {folder.name}")
         return policy, {**(policy.artifact_config.get("metrics") or {}), "reused": True}
     run, train_s = train()
+    return run.policy, {**save_trained_policy(folder, run, train_s), "reused": False}
+
+
+def save_trained_policy(folder: Path, run, train_s: float) -> dict:
+    """Save a finished training run's policy in its checkpoint folder with its metrics (train_seconds,
+    final_loss, counted_fraction), which a later _load_or_train returns; the metrics."""
     metrics = {"train_seconds": train_s,
                "final_loss": {k: float(np.mean(v[-50:])) for k, v in run.losses.items() if v},
                "counted_fraction": run.counted_fraction}
     run.policy.save(folder, metrics=metrics)
-    return run.policy, {**metrics, "reused": False}
+    return metrics
 
 
 def train_and_evaluate(cfg: BenchConfig, task: str, method: str, seed: int, log=print) -> dict:
