@@ -141,6 +141,26 @@ def test_xdiffusion_losses_and_pair_draws_match_the_plain_loop(chunks):
             assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1]), (mode, fraction)
 
 
+def test_kstar_by_feasibility_ablations_set_kstar_from_the_replay_verdicts(chunks):
+    """drop_infeasible: an infeasible demo's chunks never train (k* = K); feasible_at_every_k: a feasible demo's chunks
+    train at every k (k* = 0); robot chunks and the other demos keep the classifier's k*."""
+    human_demos = sorted(set(chunks.demos("human")))
+    feasible = human_demos[:2]
+    kstar = np.where(chunks.is_robot.numpy(), 0, 40)
+    is_feasible = np.isin(chunks.demo, feasible) & ~chunks.is_robot.numpy()
+    is_infeasible = ~chunks.is_robot.numpy() & ~is_feasible
+    assert is_feasible.any() and is_infeasible.any()
+    for mode, expect_feasible, expect_infeasible in [("drop_infeasible", 40, 100), ("feasible_at_every_k", 0, 40)]:
+        cfg = small_cfg("xdiffusion", kstar_by_feasibility=mode)
+        ks = build_stages(chunks, cfg, kstar, feasible)[0][0].kstar.numpy()
+        assert (ks[is_feasible] == expect_feasible).all() and (ks[is_infeasible] == expect_infeasible).all(), mode
+        assert (ks[chunks.is_robot.numpy()] == 0).all()
+        with pytest.raises(ValueError, match="needs feasible_demos"):
+            build_stages(chunks, cfg, kstar)
+    with pytest.raises(ValueError, match="unknown kstar_by_feasibility"):
+        small_cfg("xdiffusion", kstar_by_feasibility="oracle").validate()
+
+
 def test_same_seed_same_outputs_and_another_seed_differs(chunks):
     cfg = small_cfg("naive", steps=4)
     a, b = train_policy(chunks, cfg), train_policy(chunks, cfg)

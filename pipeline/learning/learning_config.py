@@ -96,6 +96,10 @@ class TrainConfig:
     # (every draw counts); "masked" draws chunks and k uniformly and masks k < k* (the same
     # objective in expectation, with the masked share of each batch spent on nothing).
     kstar_sampling: str = "valid_pairs"
+    # xdiffusion ablations that take the method apart with the feasibility replay's verdicts (filtered's data):
+    # "" (the method), "drop_infeasible" (infeasible demos' chunks never train: k* = K), "feasible_at_every_k"
+    # (feasible demos' chunks train at every k: k* = 0). Dev diagnostics, not a reported method.
+    kstar_by_feasibility: str = ""
     # Share of each batch drawn from robot chunks, for every method that trains on both embodiments (naive,
     # filtered, xdiffusion, pointpolicy, motiontracks), so the robot data weighs the same for all of them.
     # None: draw uniformly from the pooled chunks (the robot share is then whatever the data mix is).
@@ -113,6 +117,9 @@ class TrainConfig:
             raise ValueError(f"unknown precision {self.precision!r}")
         if self.kstar_sampling not in ("valid_pairs", "masked"):
             raise ValueError(f"unknown kstar_sampling {self.kstar_sampling!r}; expected 'valid_pairs' or 'masked'")
+        if self.kstar_by_feasibility not in ("", "drop_infeasible", "feasible_at_every_k"):
+            raise ValueError(f"unknown kstar_by_feasibility {self.kstar_by_feasibility!r}; expected '', "
+                             "'drop_infeasible' or 'feasible_at_every_k'")
         if self.robot_fraction is not None and not 0.0 < self.robot_fraction < 1.0:
             raise ValueError("robot_fraction must be in (0, 1) or None")
         if not 0.0 <= self.demodiffusion_human_fraction <= 1.0:

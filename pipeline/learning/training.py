@@ -206,6 +206,15 @@ def _select_training_chunks(chunks: ChunkSet, cfg: TrainConfig, kstar, feasible_
         if (ks < 0).any() or (ks > K).any():
             raise DataError(f"kstar must lie in [0, {K}]", field="kstar")
         ks = torch.where(chunks.is_robot, torch.zeros_like(ks), ks)  # robot samples always count
+        if cfg.kstar_by_feasibility:
+            if feasible_demos is None:
+                raise ValueError(f"kstar_by_feasibility={cfg.kstar_by_feasibility!r} needs feasible_demos")
+            feasible = torch.as_tensor(np.isin(chunks.demo, np.asarray(sorted(map(str, feasible_demos)), dtype=object)))
+            human_mask = ~chunks.is_robot
+            if cfg.kstar_by_feasibility == "drop_infeasible":
+                ks = torch.where(human_mask & ~feasible, torch.full_like(ks, K), ks)
+            else:
+                ks = torch.where(human_mask & feasible, torch.zeros_like(ks), ks)
         return {"policy": (chunks, ks)}
     if method == "demodiffusion":
         return {"human": (human, None), "robot": (robot, None)}
@@ -326,7 +335,8 @@ def train_method(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible: Op
     human = set(chunks.demos("human"))
     return train_policy(chunks, cfg, kstar=kstar.kstar_for(chunks) if spec.needs_kstar else None,
                         feasible_demos=sorted(d for d, ok in (feasible or {}).items() if ok and d in human)
-                        if spec.needs_feasible else None, snapshot_steps=snapshot_steps)
+                        if spec.needs_feasible or (spec.needs_kstar and cfg.kstar_by_feasibility) else None,
+                        snapshot_steps=snapshot_steps)
 
 
 def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_demos: Optional[Iterable[str]] = None,
