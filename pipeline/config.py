@@ -194,7 +194,7 @@ STAGE_CONFIG = {
 # Options added after results were recorded under the old hashes: at these values they are left out of the hash,
 # so a config that does not use the option keeps its key (bench cache, ledger, Dagster code versions).
 HASH_NEUTRAL_OPTIONS = {"action_frame": "absolute", "position_smooth_window": 0, "rotation_smooth_window": 0,
-                        "kstar_by_feasibility": ""}
+                        "kstar_by_feasibility": "", "smooth_window": 0}
 
 
 def _without_neutral_options(value: Any) -> Any:

@@ -64,6 +64,7 @@ class EmbodimentClassifier(nn.Module):
             # The action normalizer's affine map, to turn the heading in metric space (set by `set_action_limits`).
             self.register_buffer("action_scale", torch.ones(action_dim))
             self.register_buffer("action_offset", torch.zeros(action_dim))
+        self.smooth_window = int(cfg.smooth_window)
         self.variant, self.prior_reference, self.K = cfg.variant, cfg.prior_reference, num_train_timesteps
         self.horizon, self.action_dim, self.obs_shape, self.n_obs_steps = (int(horizon), int(action_dim),
                                                                             tuple(obs_shape), int(n_obs_steps))
@@ -98,7 +99,19 @@ class EmbodimentClassifier(nn.Module):
             self.action_offset.copy_(offset)
 
     def action_features(self, noisy: torch.Tensor) -> torch.Tensor:
-        """(..., H, A) noised chunks as the classifier reads them (see ClassifierConfig.action_frame)."""
+        """(..., H, A) noised chunks as the classifier reads them (ClassifierConfig.action_frame, then
+        ClassifierConfig.smooth_window)."""
+        framed = self._framed(noisy)
+        if self.smooth_window <= 1:
+            return framed
+        # Centred moving average along the horizon, edges repeated: the chunk's motion below the sensor's jitter.
+        flat = framed.reshape(-1, *framed.shape[-2:]).transpose(1, 2)  # (N, A, H)
+        left = (self.smooth_window - 1) // 2
+        padded = torch.nn.functional.pad(flat, (left, self.smooth_window - 1 - left), mode="replicate")
+        smooth = torch.nn.functional.avg_pool1d(padded, self.smooth_window, stride=1)
+        return smooth.transpose(1, 2).reshape(framed.shape)
+
+    def _framed(self, noisy: torch.Tensor) -> torch.Tensor:
         if self.action_frame == "absolute":
             return noisy
         dims = self.position_dims

@@ -142,6 +142,10 @@ class ClassifierConfig:
     # "yaw_aligned": also turned about the vertical so the first action's tool x axis points along +x: the chunk's
     # heading (which follows the object's yaw) is gone too, its tilt from vertical and its motion stay.
     action_frame: str = "absolute"
+    # > 1: the classifier reads the (framed) noised chunk through a centred moving average of this many steps
+    # along the horizon, so frame-to-frame jitter of the retargeted hand (8x the robot's in rotation,
+    # docs/learning.md) cannot tell the embodiments apart; 0 or 1: as is.
+    smooth_window: int = 0
     k_embed_dim: int = 32
     num_steps: int = 3000
     batch_size: int = 256
@@ -157,6 +161,8 @@ class ClassifierConfig:
             raise ValueError(f"unknown classifier variant {self.variant!r}; expected {CLASSIFIER_VARIANTS}")
         if self.prior_reference not in ("pure_noise", "state_only"):
             raise ValueError(f"unknown prior_reference {self.prior_reference!r}")
+        if self.smooth_window < 0:
+            raise ValueError(f"classifier smooth_window must be >= 0, got {self.smooth_window}")
         if self.action_frame not in CLASSIFIER_ACTION_FRAMES:
             raise ValueError(f"unknown classifier action_frame {self.action_frame!r}; "
                              f"expected {CLASSIFIER_ACTION_FRAMES}")
