@@ -203,3 +203,28 @@ def test_yaw_aligned_classifier_ignores_heading_and_place_but_sees_tilt():
     assert not torch.allclose(logits[0], logits[2], atol=1e-3)
     with pytest.raises(DataError, match="6D rotation"):
         EmbodimentClassifier(H, len(columns), (4,), 2, cfg, 100, position_dims(columns), ())
+
+
+def test_smoothed_classifier_reads_a_jittered_chunk_as_its_smooth_one():
+    """smooth_window: zero-mean jitter that alternates every step (the retargeted hand's tell) averages out, the
+    chunk's slow motion stays, and the grid path reads what forward reads."""
+    from pipeline.learning.classifier import EmbodimentClassifier
+
+    H, A = 16, 4
+    cfg = ClassifierConfig(hidden_dims=[32, 32], smooth_window=2, progress=False)
+    model = EmbodimentClassifier(H, A, (4,), 2, cfg, 100).eval()
+    t = torch.linspace(-1, 1, H)
+    slow = torch.stack([t, t ** 2, 0.5 * t, torch.ones(H)], dim=1)
+    jitter = 0.2 * torch.tensor([(-1) ** i for i in range(H)], dtype=torch.float32)[:, None].expand(H, A)
+    features = model.action_features(torch.stack([slow, slow + jitter]))
+    assert torch.allclose(features[0, :-1], features[1, :-1], atol=1e-6)  # every full window cancels the jitter
+    assert torch.allclose(features[0, :-1], 0.5 * (slow[:-1] + slow[1:]), atol=1e-6)
+    plain = EmbodimentClassifier(H, A, (4,), 2, ClassifierConfig(hidden_dims=[32, 32], progress=False), 100)
+    assert not torch.allclose(plain.action_features(slow + jitter), plain.action_features(slow))
+    noisy = torch.randn(3, 2, 5, H, A)
+    with torch.no_grad():
+        grid = model.grid_logits(noisy, torch.tensor([0, 50]), torch.zeros(3, 2, 4))
+        one = model(torch.full((5,), 50), noisy[1, 1], torch.zeros(5, 2, 4))
+    assert torch.allclose(grid[1, 1], one, atol=1e-5)
+    with pytest.raises(ValueError, match="smooth_window"):
+        ClassifierConfig(smooth_window=-1).validate()
