@@ -111,7 +111,10 @@ def _paper() -> RunConfig:
     """The paper bench's validated CPU budget (docs/evaluation.md "Budget": 1500 policy steps left a robot-only
     push_plate policy at 0/5 on its own training distribution, 6000 steps at 5/6)."""
     return RunConfig(
-        classifier=ClassifierConfig(num_steps=1500, batch_size=256, progress=False),
+        # The classifier reads each chunk turned to its heading and smoothed over 5 steps: chosen on the dev starts
+        # (docs/learning.md, "Taken apart"; +7.5 points [1.5, 13.5] over the absolute frame, five tasks, session 11).
+        classifier=ClassifierConfig(num_steps=1500, batch_size=256, progress=False, action_frame="yaw_aligned",
+                                    smooth_window=5),
         policy=TrainConfig(num_steps=6000, batch_size=64, progress=False, unet=UNetConfig(down_dims=[32, 64, 128]),
                            optim=OptimConfig(lr=1e-3, warmup_steps=200)),
         torch_threads=1)
