@@ -449,12 +449,17 @@ def _load_or_train(folder: Path, train: Callable, label: str, log=print):
     saved there with its metrics (train_seconds, final_loss, counted_fraction) for the next reuse."""
     from pipeline.learning.policy import DiffusionPolicy
 
-    if (folder / "model.pt").is_file() and (folder / "config.json").is_file():
+    if has_saved_policy(folder):
         policy = DiffusionPolicy.load(folder)
         log(f"{label}: trained policy reused from {folder.name}")
         return policy, {**(policy.artifact_config.get("metrics") or {}), "reused": True}
     run, train_s = train()
     return run.policy, {**save_trained_policy(folder, run, train_s), "reused": False}
+
+
+def has_saved_policy(folder: Path) -> bool:
+    """Whether a checkpoint folder holds a saved policy (what _load_or_train reuses)."""
+    return (folder / "model.pt").is_file() and (folder / "config.json").is_file()
 
 
 def save_trained_policy(folder: Path, run, train_s: float) -> dict:

@@ -21,8 +21,8 @@ import numpy as np
 import torch
 
 from pipeline.config import config_hash
-from pipeline.eval.bench import (BenchConfig, _classifier, _task_data, _train_cfg, evaluate_policy, policy_folder,
-                                  save_trained_policy, train_job)
+from pipeline.eval.bench import (BenchConfig, _classifier, _task_data, _train_cfg, evaluate_policy, has_saved_policy,
+                                  policy_folder, save_trained_policy, train_job)
 from pipeline.eval.ledger import Ledger
 from pipeline.eval.statistics import paired_bootstrap_diff, wilson
 from pipeline.io import atomic
@@ -65,7 +65,7 @@ def learning_curve(cfg: BenchConfig, task: str, method: str, seed: int, steps: S
     data = _task_data(cfg, task, log)
     run, train_s = train_job(cfg, data, method, seed, log, snapshot_steps=steps)
     folder = policy_folder(cfg, data, method, seed)
-    if not (folder / "model.pt").is_file():  # the full-budget run is the bench's own training: keep it for the bench
+    if not has_saved_policy(folder):  # the full-budget run is the bench's own training: keep it for the bench
         save_trained_policy(folder, run, train_s)
     no_videos = BenchConfig(**{**asdict(cfg), "videos": 0})
     points = []

@@ -10,6 +10,7 @@ from typing import Any, Optional
 from pipeline.learning.methods import METHODS  # noqa: E402  (the method table is the one list)
 CLASSIFIER_VARIANTS = ("action_only", "state_conditioned", "state_prior_removed")
 CLASSIFIER_ACTION_FRAMES = ("absolute", "chunk_relative", "yaw_aligned")
+KSTAR_BY_FEASIBILITY = ("", "drop_infeasible", "feasible_at_every_k")
 
 
 @dataclass
@@ -117,9 +118,9 @@ class TrainConfig:
             raise ValueError(f"unknown precision {self.precision!r}")
         if self.kstar_sampling not in ("valid_pairs", "masked"):
             raise ValueError(f"unknown kstar_sampling {self.kstar_sampling!r}; expected 'valid_pairs' or 'masked'")
-        if self.kstar_by_feasibility not in ("", "drop_infeasible", "feasible_at_every_k"):
-            raise ValueError(f"unknown kstar_by_feasibility {self.kstar_by_feasibility!r}; expected '', "
-                             "'drop_infeasible' or 'feasible_at_every_k'")
+        if self.kstar_by_feasibility not in KSTAR_BY_FEASIBILITY:
+            raise ValueError(f"unknown kstar_by_feasibility {self.kstar_by_feasibility!r}; "
+                             f"expected {KSTAR_BY_FEASIBILITY}")
         if self.robot_fraction is not None and not 0.0 < self.robot_fraction < 1.0:
             raise ValueError("robot_fraction must be in (0, 1) or None")
         if not 0.0 <= self.demodiffusion_human_fraction <= 1.0:

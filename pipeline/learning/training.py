@@ -189,12 +189,7 @@ def _select_training_chunks(chunks: ChunkSet, cfg: TrainConfig, kstar, feasible_
     if method == "filtered":
         if feasible_demos is None:
             raise ValueError("filtered needs feasible_demos (the human demo ids the feasibility replay kept)")
-        feasible = set(map(str, feasible_demos))
-        unknown = sorted(feasible - set(human.demos()))
-        if unknown:
-            raise DataError("feasible demo is not a human demo of the training data", demo=unknown[0],
-                            field="feasible_demos")
-        keep = chunks.is_robot.numpy() | np.isin(chunks.demo, np.asarray(sorted(feasible), dtype=object))
+        keep = chunks.is_robot.numpy() | _feasible_human(chunks, human, feasible_demos)
         mix = chunks.subset(keep)
         return {"policy": (mix, None)}
     if method == "xdiffusion":
@@ -209,16 +204,25 @@ def _select_training_chunks(chunks: ChunkSet, cfg: TrainConfig, kstar, feasible_
         if cfg.kstar_by_feasibility:
             if feasible_demos is None:
                 raise ValueError(f"kstar_by_feasibility={cfg.kstar_by_feasibility!r} needs feasible_demos")
-            feasible = torch.as_tensor(np.isin(chunks.demo, np.asarray(sorted(map(str, feasible_demos)), dtype=object)))
-            human_mask = ~chunks.is_robot
+            feasible = torch.as_tensor(_feasible_human(chunks, human, feasible_demos))
             if cfg.kstar_by_feasibility == "drop_infeasible":
-                ks = torch.where(human_mask & ~feasible, torch.full_like(ks, K), ks)
+                ks = torch.where(~chunks.is_robot & ~feasible, torch.full_like(ks, K), ks)
             else:
-                ks = torch.where(human_mask & feasible, torch.zeros_like(ks), ks)
+                ks = torch.where(feasible, torch.zeros_like(ks), ks)
         return {"policy": (chunks, ks)}
     if method == "demodiffusion":
         return {"human": (human, None), "robot": (robot, None)}
     raise ValueError(f"unknown method {method!r}")
+
+
+def _feasible_human(chunks: ChunkSet, human: ChunkSet, feasible_demos) -> np.ndarray:
+    """Per chunk: does it belong to one of the feasible human demos (every id must be a human demo of the data)."""
+    feasible = set(map(str, feasible_demos))
+    unknown = sorted(feasible - set(human.demos()))
+    if unknown:
+        raise DataError("feasible demo is not a human demo of the training data", demo=unknown[0],
+                        field="feasible_demos")
+    return np.isin(chunks.demo, np.asarray(sorted(feasible), dtype=object))
 
 
 def _checkpoint_payload(cfg: TrainConfig, stages: list[_Stage], normalizer: ChunkNormalizer, chunks: ChunkSet,
