@@ -214,3 +214,37 @@ def test_fan_in_image_chunks_with_the_store_rig_have_track_actions(tmp_path, epi
     store.write_json("camera_rig", "calib_001", json.loads(json.dumps(rig.to_json())))
     with pytest.raises(DataError, match="exactly one"):
         store_rig(store)
+
+
+def test_a_track_plan_is_lifted_smoothly_without_bending_straight_motion(episodes):
+    """poses_from_track_plan (the rollout's plan_targets for track actions): window 1 equals lifting each action
+    alone; a straight constant-velocity plan passes through the smoothing unchanged (ends included); with 2 px of
+    pixel noise on an 8-action expert plan the smoothed targets are closer to the truth than the per-action ones,
+    in rotation most."""
+    from pipeline.eval.rollout import plan_targets
+
+    table, _, rig, _ = episodes
+    low = build_chunks(table)
+    ch = image_chunks_like(low, {d: np.zeros((int((table["demo"] == d).sum()), 6, 8, 8), np.uint8)
+                                 for d in low.demos()}, rig)
+    truth = _true_next_poses(table, ch)[:, :8]
+    plans = ch.actions.numpy().astype(np.float64)[:, :8]
+    alone = [action_to_pose(a, ch.action_columns, rig) for a in plans[0]]
+    for (T1, c1), (T2, c2) in zip(plan_targets(plans[0], ch.action_columns, rig, 1), alone):
+        assert np.array_equal(T1, T2) and c1 == c2
+    # A straight line at constant velocity, fixed orientation: unchanged by a 5-action window.
+    line = np.repeat(truth[:1, :1], 8, axis=1)[0].copy()
+    line[:, :3, 3] += np.linspace(0, 0.08, 8)[:, None] * np.array([1.0, -0.5, 0.2])
+    tracks = P.track_rows(line, np.zeros(8), rig)
+    cols = [*P.track_columns(sorted(rig.cameras)), "gripper"]
+    for (T, _), want in zip(P.poses_from_track_plan(tracks, cols, rig, 5), line):
+        assert np.abs(T[:3, 3] - want[:3, 3]).max() < 1e-6 and _rotation_deg(T[:3, :3], want[:3, :3]) < 1e-4
+    rng = np.random.default_rng(3)
+    noise = np.concatenate([rng.normal(0, 2.0, plans.shape[:2] + (12,)), np.zeros(plans.shape[:2] + (1,))], axis=2)
+    errors = {}
+    for window in (1, 5):
+        got = np.stack([[T for T, _ in P.poses_from_track_plan(p, ch.action_columns, rig, window)]
+                        for p in plans + noise])
+        errors[window] = (np.median(np.linalg.norm(got[..., :3, 3] - truth[..., :3, 3], axis=-1)),
+                          np.median(_rotation_deg(got[..., :3, :3], truth[..., :3, :3])))
+    assert errors[5][0] < errors[1][0] and errors[5][1] < 0.8 * errors[1][1], errors

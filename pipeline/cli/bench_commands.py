@@ -28,6 +28,9 @@ def _csv(value: str | None) -> list[str] | None:
               help="evaluation starts: dev (every choice is made here) or the held-out test starts (final report)")
 @click.option("--calibration/--no-calibration", default=True, show_default=True,
               help="expert ceiling, robot-only on its narrow starts, oracle on wide robot demos")
+@click.option("--track-smooth-window", default=None, type=int,
+              help="Motion Tracks: actions over which a plan's lifted gripper points are averaged (default: "
+                   "RolloutConfig's; 1 lifts each action alone)")
 @click.option("--workers", default=0, type=int, help="sim generation processes (0: up to 4)")
 @click.option("--jobs", default=1, show_default=True, type=int,
               help="(task, method, seed) jobs trained and evaluated in parallel processes")
@@ -41,7 +44,8 @@ def _csv(value: str | None) -> list[str] | None:
 @click.option("--notes", default=None, type=click.Path(exists=True, dir_okay=False),
               help="markdown file appended to results.md as its analysis section")
 def paper_command(tasks, methods, seeds, method_seeds, rollouts, robot_demos, human_demos, preset, overrides, split,
-                  calibration, workers, jobs, threads, cache_dir, ledger_dir, out_dir, notes) -> None:
+                  calibration, track_smooth_window, workers, jobs, threads, cache_dir, ledger_dir, out_dir,
+                  notes) -> None:
     """Train and evaluate every method on every task; write docs/results.md, .json and figures."""
     from pathlib import Path
 
@@ -52,6 +56,8 @@ def paper_command(tasks, methods, seeds, method_seeds, rollouts, robot_demos, hu
                       robot_demos=robot_demos, human_demos=human_demos, workers=workers, jobs=jobs,
                       num_threads=threads, cache_dir=cache_dir, ledger_dir=ledger_dir, preset=preset,
                       overrides=parse_overrides(overrides), split=split, calibration=calibration)
+    if track_smooth_window is not None:
+        cfg.track_smooth_window = int(track_smooth_window)
     if tasks:
         cfg.tasks = _csv(tasks)
     if methods:

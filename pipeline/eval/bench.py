@@ -76,6 +76,7 @@ class BenchConfig:
     cache_dir: str = "data/bench"
     ledger_dir: str = ""  # committed per-job outcomes and summaries (pipeline.eval.ledger); "" = off
     timeout_factor: float = 1.4
+    track_smooth_window: int = RolloutConfig.track_smooth_window  # Motion Tracks' plan lifting (RolloutConfig)
     progress: bool = True
 
     def seeds_of(self, method: str) -> int:
@@ -118,8 +119,11 @@ class BenchConfig:
         classifier = self.fingerprint(what="classifier") if METHOD_TABLE[method].needs_kstar else None
         if what == "training":  # the trained policy alone: no evaluation setting, so every split reuses it
             return config_hash(data, stage_version("policy", run, method), self.image_size, classifier)
+        # The track-lifting window is an execution setting of the track-action method alone, so the other
+        # methods' keys stay as they were.
+        execution = [self.track_smooth_window] if state_kind(method) == "image" else []
         return config_hash(data, stage_version("policy", run, method), self.starts_seed, self.timeout_factor,
-                           self.image_size, classifier)
+                           self.image_size, classifier, *execution)
 
 
 def git_revision(root: Path | None = None) -> str:
@@ -252,7 +256,8 @@ def evaluate_policy(policy, task_name: str, rig, folder: Path, cfg: BenchConfig,
     from pipeline.sim.tasks import get_task
 
     task = get_task(task_name)
-    rcfg = RolloutConfig(timeout_factor=cfg.timeout_factor, image_size=int(cfg.image_size))
+    rcfg = RolloutConfig(timeout_factor=cfg.timeout_factor, image_size=int(cfg.image_size),
+                         track_smooth_window=int(cfg.track_smooth_window))
     states = bench_starts(cfg, task_name, distribution, task)
     recorded = lambda r: seed == 0 and r < cfg.videos  # noqa: E731
     results = run_rollouts_batched(policy, task, rig, states, state_kind=state_kind(method), cfg=rcfg,

@@ -72,6 +72,10 @@ class RolloutConfig:
     # The segmenter's chroma restoration (undoes MP4 4:2:0 colour bleed in the demo videos);
     # rendered rollout frames are not compressed. Used by `make_segmenter_for`.
     restore_chroma: bool = True
+    # Motion Tracks: the triangulated gripper points of a plan's track actions averaged over this many actions
+    # before the Kabsch fit (points.poses_from_track_plan); 1: each action lifted alone. Chosen on the dev starts
+    # (docs/learning.md, "Motion Tracks"); other action kinds ignore it.
+    track_smooth_window: int = 5
 
 
 def make_renderer(world: SimWorld, cfg: RolloutConfig) -> CameraRenderer:
@@ -221,6 +225,18 @@ def action_to_pose(action: np.ndarray, columns: list[str], rig=None) -> tuple[np
     return T, bool(action[idx[GRIPPER]] > 0.5)
 
 
+def plan_targets(actions: np.ndarray, columns: list[str], rig=None, track_smooth_window: int = 1
+                 ) -> list[tuple[np.ndarray, bool]]:
+    """A plan's actions -> (TCP target, closed) per action, as `action_to_pose` gives them one at a time, except
+    that Motion Tracks' track actions are lifted together (points.poses_from_track_plan with the window)."""
+    actions = np.asarray(actions, dtype=float)
+    if columns and columns[0].startswith("trk_"):
+        from pipeline.learning.points import poses_from_track_plan
+
+        return poses_from_track_plan(actions, columns, rig, track_smooth_window)
+    return [action_to_pose(a, columns, rig) for a in actions]
+
+
 def _interpolate(T0: np.ndarray, T1: np.ndarray, n: int) -> list[np.ndarray]:
     """n poses from T0 (exclusive) to T1 (inclusive): linear position, slerped rotation.
 
@@ -268,6 +284,7 @@ class _Episode:
         self.frame, self.replan = 0, 0
         self.success = False
         self.queue: Optional[np.ndarray] = None  # actions of the current chunk
+        self.targets: list[tuple[np.ndarray, bool]] = []  # their (TCP target, closed), plan_targets
         self.a_idx = 0
         self.done = self.frame >= self.max_frames
         self._result: Optional[RolloutResult] = None
@@ -293,13 +310,13 @@ class _Episode:
 
     def set_plan(self, actions: np.ndarray) -> None:
         self.queue, self.a_idx = actions, 0
+        self.targets = plan_targets(actions, self.policy.action_columns, getattr(self.observer, "rig", None),
+                                    self.cfg.track_smooth_window)
         self.replan += 1
 
     def step(self) -> bool:
         """Execute the next action of the chunk; True if the frame after it must be observed."""
-        action = self.queue[self.a_idx]
-        new_target, closed = action_to_pose(np.asarray(action, dtype=float), self.policy.action_columns,
-                                            getattr(self.observer, "rig", None))
+        new_target, closed = self.targets[self.a_idx]
         world, cfg = self.world, self.cfg
         for T in _interpolate(self.target, new_target, STEPS_PER_FRAME):
             self.controller.step(T, closed)

@@ -350,7 +350,7 @@ def record_rollout(policy, world, renderer, rig, state: dict, *, rollout: int = 
     only; rendering does not touch the physics).
     """
     from pipeline.eval.observe import quat_wxyz
-    from pipeline.eval.rollout import PolicyObserver, RolloutConfig, _Episode, action_to_pose, plan_actions
+    from pipeline.eval.rollout import PolicyObserver, RolloutConfig, _Episode, plan_actions
 
     cfg = cfg or RolloutConfig()
     observer = PolicyObserver(policy, world, renderer, rig, cfg, state_kind)
@@ -375,7 +375,7 @@ def record_rollout(policy, world, renderer, rig, state: dict, *, rollout: int = 
         ep.add_observation(frames)
         actions = plan_actions(policy, ep.observation_history(), ep.next_noise_seed())
         ep.set_plan(actions)
-        poses = [action_to_pose(np.asarray(a, dtype=float), policy.action_columns) for a in actions]
+        poses = ep.targets
         step = steps[-1]  # the frame the plan starts from
         step.images, step.observed = dict(frames), True
         step.objects = {k: v.copy() for k, v in observer.perceiver.last.items()}

@@ -161,11 +161,30 @@ def pose_from_keypoint_action(action: np.ndarray, columns: Sequence[str]) -> tup
 def pose_from_track_action(action: np.ndarray, columns: Sequence[str], rig) -> tuple[np.ndarray, bool]:
     """A track action (pixels of the gripper points in each camera + gripper) -> (TCP target, closed): the points
     triangulated with the rig, then the Kabsch fit."""
+    return poses_from_track_plan(np.asarray(action, np.float64)[None], columns, rig)[0]
+
+
+def poses_from_track_plan(actions: np.ndarray, columns: Sequence[str], rig,
+                          smooth_window: int = 1) -> list[tuple[np.ndarray, bool]]:
+    """A plan of track actions (N, D) -> (TCP target, closed) per action. Every action's gripper points are
+    triangulated; with smooth_window > 1 (odd) each point's path over the plan is then smoothed by a local
+    straight-line fit over that many actions (scipy's Savitzky-Golay filter, order 1: a centred moving average
+    inside the plan, a line fit at its ends, so a motion at constant velocity passes unchanged); then the Kabsch
+    fit per action. The smoothing damps the step-to-step jitter that a few pixels of error give the lifted pose,
+    its rotation most (bench/diagnose_motiontracks.py)."""
     if rig is None:
         from pipeline.errors import DataError
 
         raise DataError("track actions need the calibrated rig to be lifted to 3D", field="rig")
+    actions = np.asarray(actions, np.float64)
     idx = {c: i for i, c in enumerate(columns)}
     cameras = list(dict.fromkeys(track_cameras(columns)))
-    uv = np.asarray(action, np.float64)[[idx[c] for c in track_columns(cameras)]].reshape(len(cameras), 3, 2)
-    return pose_from_points(triangulate_tracks(uv, rig, sorted(cameras))), bool(action[idx[GRIPPER]] > 0.5)
+    uv = actions[:, [idx[c] for c in track_columns(cameras)]].reshape(len(actions), len(cameras), 3, 2)
+    points = triangulate_tracks(uv, rig, sorted(cameras))  # (N, 3 points, xyz)
+    window = min(int(smooth_window) | 1, len(actions) if len(actions) % 2 else len(actions) - 1)  # odd, <= plan
+    if window >= 3:
+        from scipy.signal import savgol_filter
+
+        points = savgol_filter(points, window, polyorder=1, axis=0, mode="interp")
+    return [(pose_from_points(p), bool(a[idx[GRIPPER]] > 0.5)) for p, a in zip(points, actions)]
+

@@ -299,7 +299,7 @@ class PolicySession:
         return reply
 
     def _serve(self, req: Request) -> dict:
-        from pipeline.eval.rollout import action_to_pose, noise_seed
+        from pipeline.eval.rollout import noise_seed, plan_targets
 
         if req.reset or (req.episode is not None and req.episode != self.episode):
             self.reset(req.episode)
@@ -321,7 +321,8 @@ class PolicySession:
         actions = np.asarray(plan_actions(policy, np.stack(self.history), seed), dtype=np.float32)
         t2 = time.perf_counter()
         self.plans = replan + 1
-        poses = [action_to_pose(np.asarray(a, dtype=float), policy.action_columns, self.service.rig) for a in actions]
+        poses = plan_targets(actions, policy.action_columns, self.service.rig,
+                             self.service.cfg.track_smooth_window)
         return {"actions": actions, "action_columns": list(policy.action_columns),
                 "tcp_targets": np.stack([T for T, _ in poses]),
                 "gripper_closed": np.array([c for _, c in poses], dtype=bool),
