@@ -165,3 +165,28 @@ def test_roi_crop_keeps_overlay_registered(push_plate):
     assert img[int(round(cv_)), int(round(cu))].tolist() == [255, 255, 255]
     with pytest.raises(DataError, match="roi"):
         masked_image(masks, ee, 0.04, rig, "cam0", roi=(0, 0, 700, 100))
+
+
+def test_the_rollout_observer_shows_the_image_policy_what_training_showed_it(push_plate):
+    """The same frame and end-effector pose give the image-state policy the same pixels in a rollout (Perceiver,
+    drawn at the stored size, then resized) as in training (stored PNGs resized by stack_cameras); drawing the
+    overlay straight at the policy's size, as the rollout observer did before, does not."""
+    from pipeline.eval.observe import Perceiver
+    from pipeline.perception.image_chunks import stack_cameras
+    from pipeline.perception.observation_store import encode_png
+
+    frame = push_plate.render({"plate_xy": [0.47, -0.08]})
+    tcp, ee = _ee(push_plate.world)
+    seg = ColorSegmenter.for_task("push_plate")
+    cameras = sorted(frame.frames)
+    stored = pd.DataFrame([{"demo": "robot_000", "camera": c, "frame": 0,
+                            "png": encode_png(masked_image(seg.segment(frame.frames[c]), ee, 0.05, frame.rig, c))}
+                           for c in cameras])
+    trained_on = stack_cameras(stored, 48)[0]
+    perceiver = Perceiver("push_plate", frame.rig, tuple(seg.objects), 48, segmenter=seg)
+    _, shown = perceiver.step(frame.frames, ee[0], ee[1], 0.05, want_image=True)
+    assert shown.shape == trained_on.shape == (3 * len(cameras), 48, 48)
+    assert np.array_equal(shown, trained_on)
+    direct = np.concatenate([masked_image(seg.segment(frame.frames[c]), ee, 0.05, frame.rig, c, 48).transpose(2, 0, 1)
+                             for c in cameras])
+    assert (direct != trained_on).sum() > 20

@@ -33,7 +33,7 @@ from pipeline.learning.methods import DERIVED_METHODS, METHOD_TABLE, METHODS
 from pipeline.learning.training import train_method
 from pipeline.eval.bench_data import SIM_VERSION, TaskData, mp_daemon, per_demo_version, prepare_task_data
 from pipeline.eval.ledger import Ledger
-from pipeline.eval.rollout import RolloutConfig, initial_state
+from pipeline.eval.rollout import IMAGE_ROLLOUT_REVISION, RolloutConfig, initial_state
 
 PAPER_TASKS = ("push_plate", "pan_on_plate", "close_drawer", "mug_on_rack", "bottle_upright")
 BENCH_SEED = 7  # dev starts (the seed every earlier result and choice was made on)
@@ -121,7 +121,7 @@ class BenchConfig:
             return config_hash(data, stage_version("policy", run, method), self.image_size, classifier)
         # The track-lifting window is an execution setting of the track-action method alone, so the other
         # methods' keys stay as they were.
-        execution = [self.track_smooth_window] if state_kind(method) == "image" else []
+        execution = [self.track_smooth_window, IMAGE_ROLLOUT_REVISION] if state_kind(method) == "image" else []
         return config_hash(data, stage_version("policy", run, method), self.starts_seed, self.timeout_factor,
                            self.image_size, classifier, *execution)
 

@@ -7,8 +7,9 @@ per camera (`make_segmenter(task)`), then the mask centroids triangulated with t
 (`Perceiver` is stateful per episode); frames before the first estimate take the first one
 (training tables; in a rollout the very first frame falls back to 0, then holds). Image state
 (motiontracks): `perception.masked_image` of every camera (objects in fixed colours, end-effector
-skeleton on top), stacked along channels; Motion Tracks policies (state columns with
-`image_chunks.PROPRIO_TRACKS`) get one more plane with the gripper points in 2D (`PolicyObserver`).
+skeleton on top; drawn at the stored size and resized, as the training fan-in does), stacked along
+channels; Motion Tracks policies (state columns with `image_chunks.PROPRIO_TRACKS`) get one more plane with the
+gripper points in 2D (`PolicyObserver`).
 Ground-truth object poses never feed the policy.
 """
 
@@ -31,13 +32,15 @@ class Perceiver:
     """
 
     def __init__(self, task: str, rig: Rig, objects: tuple[str, ...], image_size: int = 48, *,
-                 segmenter=None) -> None:
-        from pipeline.perception import make_segmenter
+                 segmenter=None, stored_image_size: int | None = None) -> None:
+        from pipeline.perception import IMAGE_SIZE, make_segmenter
 
         self.segmenter = segmenter if segmenter is not None else make_segmenter(task)
         if tuple(self.segmenter.objects) != tuple(objects):
             raise ValueError(f"segmenter objects {self.segmenter.objects} != task objects {objects}")
         self.rig, self.objects, self.image_size = rig, tuple(objects), int(image_size)
+        # Masked images are drawn at the size the per-demo perception stage stores, then resized, as in training.
+        self.stored_image_size = int(IMAGE_SIZE if stored_image_size is None else stored_image_size)
         self.cameras = tuple(sorted(rig.cameras))
         self.last: dict[str, np.ndarray] = {}
 
@@ -47,6 +50,7 @@ class Perceiver:
     def step(self, frames: Mapping[str, np.ndarray], ee_pos=None, ee_quat_wxyz=None, gripper_width: float = 0.0,
              want_image: bool = False) -> tuple[dict[str, np.ndarray], Optional[np.ndarray]]:
         from pipeline.perception import masked_image, object_state, segment
+        from pipeline.perception.observations import resize_for_policy
 
         segs = segment({c: frames[c] for c in self.cameras}, self.segmenter)
         state = object_state(segs, self.rig)
@@ -60,7 +64,9 @@ class Perceiver:
         image = None
         if want_image:
             pose = (np.asarray(ee_pos, float), np.asarray(ee_quat_wxyz, float)) if ee_pos is not None else None
-            planes = [masked_image(segs[c], pose, gripper_width, self.rig, c, self.image_size) for c in self.cameras]
+            size = self.stored_image_size
+            planes = [resize_for_policy(masked_image(segs[c], pose, gripper_width, self.rig, c, size), self.image_size)
+                      for c in self.cameras]
             image = np.concatenate([p.transpose(2, 0, 1) for p in planes], axis=0)  # (3*cams, S, S) uint8
         return out, image
 

@@ -58,6 +58,11 @@ from pipeline.schema import EE_POS, EE_ROT6D, EE_ROTVEC, GRIPPER, Q_COLUMNS
 FAILURE_MODES = ("collision", "joint_limit", "dropped_object", "timeout")
 
 
+# Bump when what an image-state policy is shown or how its actions are executed changes (bench result keys of the
+# image-state method include it). 2: masked images drawn at the stored size, then resized, as in training.
+IMAGE_ROLLOUT_REVISION = 2
+
+
 @dataclass
 class RolloutConfig:
     timeout_factor: float = 1.4  # rollout length = factor x task.episode_seconds

@@ -101,9 +101,8 @@ def stack_cameras(observations: pd.DataFrame, size: Optional[int] = None) -> np.
     """One demo's stored observations (demo, camera, frame, png; pipeline.perception.observation_store) ->
     (T, 3 * cameras, S, S) uint8: every camera's masked image, cameras in sorted order (the rollout
     observer's layout, pipeline.eval.observe), resized to `size` x `size` when given."""
-    import cv2
-
     from pipeline.perception.observation_store import decode_png
+    from pipeline.perception.observations import resize_for_policy
 
     for col in ("demo", "camera", "frame", "png"):
         if col not in observations.columns:
@@ -119,8 +118,7 @@ def stack_cameras(observations: pd.DataFrame, size: Optional[int] = None) -> np.
             raise DataError(f"camera {camera}: frames are not 0..T-1", demo=demo, field="frame")
         imgs = [decode_png(b, demo=demo, frame=int(f)) for b, f in zip(part["png"], part["frame"])]
         if size is not None:
-            imgs = [img if img.shape[:2] == (size, size) else cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
-                    for img in imgs]
+            imgs = [resize_for_policy(img, size) for img in imgs]
         planes.append(np.stack(imgs).transpose(0, 3, 1, 2))
     if len({p.shape for p in planes}) != 1:
         raise DataError("cameras have different frame counts or image sizes", demo=demo, field="png")

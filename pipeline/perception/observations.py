@@ -83,6 +83,15 @@ def masked_image(masks, ee_pose: tuple[np.ndarray, np.ndarray] | None, gripper_w
     return img
 
 
+def resize_for_policy(image: np.ndarray, size: int) -> np.ndarray:
+    """A masked image as stored (S, S, 3) -> the (size, size, 3) one the image-state policy sees (cv2.INTER_AREA).
+    The training fan-in (image_chunks.stack_cameras) and the rollout observer (pipeline.eval.observe) both draw at
+    the stored size and resize here, so the end-effector overlay's lines look the same to the policy in both."""
+    if image.shape[:2] == (size, size):
+        return image
+    return cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
+
+
 def draw_ee_overlay(img: np.ndarray, ee_pose, gripper_width: float, rig: Rig, camera: str,
                     source_size: tuple[int, int], offset: tuple[int, int] = (0, 0)) -> np.ndarray:
     """Draw the end-effector skeleton in place on an image showing the camera region that starts at
