@@ -29,7 +29,7 @@ def _csv(value: str | None) -> list[str] | None:
 @click.option("--calibration/--no-calibration", default=True, show_default=True,
               help="expert ceiling, robot-only on its narrow starts, oracle on wide robot demos")
 @click.option("--track-smooth-window", default=None, type=int,
-              help="Motion Tracks: actions over which a plan's lifted gripper points are averaged (default: "
+              help="Motion Tracks: actions over which a plan's lifted gripper points are smoothed (default: "
                    "RolloutConfig's; 1 lifts each action alone)")
 @click.option("--workers", default=0, type=int, help="sim generation processes (0: up to 4)")
 @click.option("--jobs", default=1, show_default=True, type=int,

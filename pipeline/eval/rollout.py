@@ -77,9 +77,9 @@ class RolloutConfig:
     # The segmenter's chroma restoration (undoes MP4 4:2:0 colour bleed in the demo videos);
     # rendered rollout frames are not compressed. Used by `make_segmenter_for`.
     restore_chroma: bool = True
-    # Motion Tracks: the triangulated gripper points of a plan's track actions averaged over this many actions
-    # before the Kabsch fit (points.poses_from_track_plan); 1: each action lifted alone. Chosen on the dev starts
-    # (docs/learning.md, "Motion Tracks"); other action kinds ignore it.
+    # Motion Tracks: the triangulated gripper points of a plan's track actions smoothed over this many actions
+    # (order-1 Savitzky-Golay) before the Kabsch fit (points.poses_from_track_plan); 1: each action lifted alone.
+    # Chosen on the dev starts (docs/learning.md, "Why it failed, and the two fixes"); other actions ignore it.
     track_smooth_window: int = 5
 
 

@@ -187,4 +187,3 @@ def poses_from_track_plan(actions: np.ndarray, columns: Sequence[str], rig,
 
         points = savgol_filter(points, window, polyorder=1, axis=0, mode="interp")
     return [(pose_from_points(p), bool(a[idx[GRIPPER]] > 0.5)) for p, a in zip(points, actions)]
-
