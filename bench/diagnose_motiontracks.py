@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import os
+from collections import Counter
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -93,14 +94,12 @@ def main() -> None:
 
     if args.rollouts:
         for distribution in ("narrow", "wide"):
-            ev = evaluate_policy(policy, args.task, data.rig, data.folder, cfg, "motiontracks", 1,
+            ev = evaluate_policy(policy, args.task, data.rig, data.folder, cfg, "motiontracks", 0,
                                  distribution=distribution, log=lambda m: None)
-            modes: dict[str, int] = {}
-            for o in ev["outcomes"]:
-                if not o["success"]:
-                    modes[o.get("failure_mode") or "?"] = modes.get(o.get("failure_mode") or "?", 0) + 1
+            modes = Counter(o["failure_mode"] for o in ev["outcomes"] if not o["success"])
             ok = sum(o["success"] for o in ev["outcomes"])
-            print(f"3. rollouts from the {distribution} starts: {ok}/{len(ev['outcomes'])} successes; failures {modes}")
+            print(f"3. rollouts from the {distribution} starts: {ok}/{len(ev['outcomes'])} successes; "
+                  f"failures {dict(modes)}")
 
 
 if __name__ == "__main__":

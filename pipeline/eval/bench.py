@@ -119,8 +119,8 @@ class BenchConfig:
         classifier = self.fingerprint(what="classifier") if METHOD_TABLE[method].needs_kstar else None
         if what == "training":  # the trained policy alone: no evaluation setting, so every split reuses it
             return config_hash(data, stage_version("policy", run, method), self.image_size, classifier)
-        # The track-lifting window is an execution setting of the track-action method alone, so the other
-        # methods' keys stay as they were.
+        # How the image-state method is shown its images and how its track actions are lifted: its settings alone,
+        # so the other methods' keys stay as they were.
         execution = [self.track_smooth_window, IMAGE_ROLLOUT_REVISION] if state_kind(method) == "image" else []
         return config_hash(data, stage_version("policy", run, method), self.starts_seed, self.timeout_factor,
                            self.image_size, classifier, *execution)
@@ -257,6 +257,7 @@ def evaluate_policy(policy, task_name: str, rig, folder: Path, cfg: BenchConfig,
 
     task = get_task(task_name)
     rcfg = RolloutConfig(timeout_factor=cfg.timeout_factor, image_size=int(cfg.image_size),
+                         stored_image_size=int(cfg.run_config().perception.stored_image_size),
                          track_smooth_window=int(cfg.track_smooth_window))
     states = bench_starts(cfg, task_name, distribution, task)
     recorded = lambda r: seed == 0 and r < cfg.videos  # noqa: E731

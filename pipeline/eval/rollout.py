@@ -70,6 +70,9 @@ class RolloutConfig:
     joint_limit_fraction: float = 0.05
     lift_m: float = 0.03
     image_size: int = 48  # masked-image side (pixels), as in the training table
+    # The side the per-demo perception stage stores masked images at (PerceptionConfig.stored_image_size, whose
+    # default this is): the observer draws at this size and resizes to image_size, as the training fan-in does.
+    stored_image_size: int = 96
     # Renderers made by `make_renderer` (batched rollouts): image scale against the cameras' own
     # 640x480, and MSAA samples (None: the model's, pipeline.sim.scene.RENDER_SAMPLES, as the demo videos were rendered).
     render_scale: float = 1.0
@@ -171,7 +174,7 @@ class PolicyObserver:
         if segmenter is None and not cfg.restore_chroma:
             segmenter = make_segmenter_for(world.task.name, cfg)
         self.perceiver = Perceiver(world.task.name, rig, tuple(world.task.objects), int(cfg.image_size),
-                                   segmenter=segmenter)
+                                   segmenter=segmenter, stored_image_size=int(cfg.stored_image_size))
 
     def reset(self) -> None:
         self.perceiver.reset()
