@@ -381,3 +381,56 @@ def test_a_method_can_run_fewer_training_seeds_and_is_compared_on_the_seeds_both
     assert "naive: 1" in md and "Per training seed" in md
     ro = task["methods"]["robot_only"]
     assert f"| {ro['0']['successes']} / {ro['1']['successes']} |" in md.split("Per training seed")[1].split("\n")[4]
+
+
+def test_a_bench_training_stopped_part_way_resumes_from_its_partial_checkpoint(smoke, monkeypatch):
+    """A job killed part-way (a session's end) leaves resume.pt in its policy folder; the rerun continues from it
+    and ends with the weights and losses of an uninterrupted run. An unreadable partial checkpoint is dropped."""
+    import dataclasses
+
+    import torch
+
+    from pipeline.eval import bench
+    from pipeline.learning import training
+
+    class Stopped(Exception):
+        pass
+
+    cfg, _, root = smoke
+    cfg = dataclasses.replace(cfg, checkpoint_every=2, overrides={**cfg.overrides, "policy.num_steps": 6})
+    data = bench._task_data(cfg, "push_plate", lambda m: None)
+    reference, _ = bench.train_job(dataclasses.replace(cfg, checkpoint_every=0), data, "robot_only", 0,
+                                   log=lambda m: None)
+    folder = bench.policy_folder(cfg, data, "robot_only", 0)
+    assert not bench.has_saved_policy(folder)
+
+    real_save = training.save_checkpoint
+
+    def save_then_stop(path, payload):
+        real_save(path, payload)
+        if payload["step"] == 4:
+            raise Stopped()
+
+    monkeypatch.setattr(training, "save_checkpoint", save_then_stop)
+    with pytest.raises(Stopped):
+        bench.trained_policy(cfg, data, "robot_only", 0, log=lambda m: None)
+    monkeypatch.setattr(training, "save_checkpoint", real_save)
+    assert not bench.has_saved_policy(folder)
+    assert training.load_checkpoint(folder / bench.RESUME_FILE)["step"] == 4
+
+    logs: list[str] = []
+    policy, metrics = bench.trained_policy(cfg, data, "robot_only", 0, log=logs.append)
+    assert any("resuming from the partial checkpoint at step 4" in m for m in logs)
+    for name, tensor in reference.policy.nets["policy"].state_dict().items():
+        assert torch.equal(tensor, policy.nets["policy"].state_dict()[name]), name
+    assert metrics["final_loss"]["policy"] == pytest.approx(float(np.mean(reference.losses["policy"][-50:])),
+                                                            abs=1e-7)
+    assert not (folder / bench.RESUME_FILE).exists() and bench.has_saved_policy(folder)
+
+    seed1 = bench.policy_folder(cfg, data, "robot_only", 1)
+    seed1.mkdir(parents=True, exist_ok=True)
+    (seed1 / bench.RESUME_FILE).write_bytes(b"not a checkpoint")
+    logs.clear()
+    bench.trained_policy(cfg, data, "robot_only", 1, log=logs.append)
+    assert any("unusable" in m for m in logs) and bench.has_saved_policy(seed1)
+    assert not (seed1 / bench.RESUME_FILE).exists()

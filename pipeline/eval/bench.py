@@ -25,6 +25,7 @@ from typing import Callable, Optional
 import numpy as np
 import torch
 
+from pipeline.errors import DataError
 from pipeline.io import atomic
 from pipeline.config import RunConfig, config_hash, load_config, stage_version
 from pipeline.learning import ChunkSet, annotate_kstar, train_classifier
@@ -77,6 +78,9 @@ class BenchConfig:
     ledger_dir: str = ""  # committed per-job outcomes and summaries (pipeline.eval.ledger); "" = off
     timeout_factor: float = 1.4
     track_smooth_window: int = RolloutConfig.track_smooth_window  # Motion Tracks' plan lifting (RolloutConfig)
+    # Steps between the partial checkpoints a bench training writes in its policy folder (RESUME_FILE), so a job
+    # killed part-way (a session's end, a crash) resumes there with the same result; 0: none. Not in any key.
+    checkpoint_every: int = 500
     progress: bool = True
 
     def seeds_of(self, method: str) -> int:
@@ -424,17 +428,52 @@ def _cached_entry(path: Path, cfg: BenchConfig, task: str = "", method: str = ""
     return entry
 
 
-def train_job(cfg: BenchConfig, data: TaskData, method: str, seed: int, log=print, snapshot_steps=None):
+RESUME_FILE = "resume.pt"  # a policy folder's partial checkpoint while its training runs (BenchConfig.checkpoint_every)
+
+
+def train_job(cfg: BenchConfig, data: TaskData, method: str, seed: int, log=print, snapshot_steps=None,
+              resume_dir: Optional[Path] = None):
     """(TrainResult, seconds): the method's chunks of the task (k* first where the method needs it) trained with
-    the bench's TrainConfig for this seed; EMA snapshots at `snapshot_steps` (learning curves)."""
+    the bench's TrainConfig for this seed; EMA snapshots at `snapshot_steps` (learning curves).
+
+    resume_dir: the policy folder; with cfg.checkpoint_every the run saves a partial checkpoint there and, when
+    one is there from a run that was stopped, continues from it (train_policy's resume: the same weights as an
+    uninterrupted run). A curve (snapshot_steps) always starts from step 0: its earlier snapshots are not saved.
+    seconds: this run's wall time plus the steps' wall time of the runs it resumed."""
     chunks = data.chunks(state_kind(method), int(cfg.image_size))
     kstar = _classifier(data, data.chunks("lowdim"), cfg, seed, log)[0] if METHOD_TABLE[method].needs_kstar else None
     tc = _train_cfg(cfg, method, seed)
+    partial = resume = None
+    if resume_dir is not None and cfg.checkpoint_every > 0 and not snapshot_steps:
+        tc.checkpoint_every, partial = int(cfg.checkpoint_every), Path(resume_dir) / RESUME_FILE
+        resume = _usable_partial_checkpoint(partial, f"[{data.task}] {method} seed {seed}", log)
     log(f"[{data.task}] train {method} seed {seed} ({tc.num_steps} steps, {len(chunks)} chunks"
         + (f", snapshots at {list(snapshot_steps)})" if snapshot_steps else ")"))
     t0 = time.time()
-    run = train_method(chunks, tc, kstar=kstar, feasible=data.feasible, snapshot_steps=snapshot_steps or ())
-    return run, time.time() - t0
+    run = train_method(chunks, tc, kstar=kstar, feasible=data.feasible, snapshot_steps=snapshot_steps or (),
+                       checkpoint_path=partial, resume_from=resume)
+    return run, time.time() - t0 + run.seconds_before_resume
+
+
+def _usable_partial_checkpoint(path: Path, label: str, log=print) -> Optional[Path]:
+    """The partial checkpoint to resume from, or None (none there, or unreadable: then it is removed)."""
+    from pipeline.learning.training import load_checkpoint
+
+    if not path.is_file():
+        return None
+    try:
+        step = int(load_checkpoint(path)["step"])
+    except DataError as exc:
+        log(f"{label}: partial checkpoint {path} unusable ({exc}); training from step 0")
+        _remove_partial_checkpoint(path)
+        return None
+    log(f"{label}: resuming from the partial checkpoint at step {step}")
+    return path
+
+
+def _remove_partial_checkpoint(path: Path) -> None:
+    for p in (path, path.with_suffix(path.suffix + ".json")):
+        p.unlink(missing_ok=True)
 
 
 def policy_folder(cfg: BenchConfig, data: TaskData, method: str, seed: int) -> Path:
@@ -446,7 +485,8 @@ def policy_folder(cfg: BenchConfig, data: TaskData, method: str, seed: int) -> P
 def trained_policy(cfg: BenchConfig, data: TaskData, method: str, seed: int, log=print):
     """(policy, metrics): the saved checkpoint of (task, method, seed) when there is one, else trained and saved.
     metrics: train_seconds, final_loss, counted_fraction of the training that made it, and reused."""
-    return _load_or_train(policy_folder(cfg, data, method, seed), lambda: train_job(cfg, data, method, seed, log),
+    folder = policy_folder(cfg, data, method, seed)
+    return _load_or_train(folder, lambda: train_job(cfg, data, method, seed, log, resume_dir=folder),
                           f"[{data.task}] {method} seed {seed}", log)
 
 
@@ -475,6 +515,7 @@ def save_trained_policy(folder: Path, run, train_s: float) -> dict:
                "final_loss": {k: float(np.mean(v[-50:])) for k, v in run.losses.items() if v},
                "counted_fraction": run.counted_fraction}
     run.policy.save(folder, metrics=metrics)
+    _remove_partial_checkpoint(Path(folder) / RESUME_FILE)
     return metrics
 
 

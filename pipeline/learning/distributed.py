@@ -118,7 +118,8 @@ def train_rank(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_demos
     # Same order of seeding and construction as train_policy: identical initial weights on every rank.
     stages, normalizer, generator = build_stages(chunks, cfg, kstar, feasible_demos)
     prior: dict[str, list[float]] = {s.name: [] for s in stages}
-    start = _restore(resume_from, cfg, stages, generator, prior) if resume_from is not None else 0
+    start, seconds_before = (_restore(resume_from, cfg, stages, generator, prior) if resume_from is not None
+                             else (0, 0.0))
     for s in stages:  # optimizer state moves with the parameters
         s.net.to(device)
         s.ema.model.to(device)
@@ -174,14 +175,14 @@ def train_rank(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_demos
             losses = global_losses()  # collective: every rank reaches it at the same step
             if rank == 0:
                 save_checkpoint(checkpoint_path, _checkpoint_payload(cfg, stages, normalizer, chunks, step + 1,
-                                                              generator, losses))
+                                                              generator, losses, seconds_before + sum(step_seconds)))
     losses = global_losses()
     if rank != 0:
         return None
     saved = None
     if checkpoint_path is not None:
         saved = save_checkpoint(checkpoint_path, _checkpoint_payload(cfg, stages, normalizer, chunks, cfg.num_steps,
-                                                              generator, losses))
+                                                              generator, losses, seconds_before + sum(step_seconds)))
     policy = DiffusionPolicy({s.name: s.ema.model.cpu() for s in stages}, normalizer, cfg, chunks.obs_shape,
                              state_columns=chunks.state_columns, action_columns=chunks.action_columns)
     steps_run = max(cfg.num_steps - start, 1)
@@ -189,7 +190,8 @@ def train_rank(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_demos
     for s in stages:
         if s.kstar is not None and cfg.kstar_sampling == "valid_pairs":
             counted[s.name] = float(_valid_pair_counts(s.kstar, K).sum()) / (K * len(s.kstar))
-    return TrainResult(policy, losses, cfg.num_steps, saved, counted, step_seconds)
+    return TrainResult(policy, losses, cfg.num_steps, saved, counted, step_seconds,
+                       resumed_at_step=start, seconds_before_resume=seconds_before)
 
 
 # --- entry point of each torchrun process ---------------------------------------------------------------------

@@ -96,6 +96,8 @@ class TrainResult:
     step_cpu_seconds: list[float] = field(default_factory=list)  # CPU time (all threads) of each step of this run
     # step -> the EMA policy as it was after that many steps (train_policy's snapshot_steps), for learning curves
     snapshots: dict[int, DiffusionPolicy] = field(default_factory=dict)
+    resumed_at_step: int = 0  # resume_from's step (0: trained from scratch)
+    seconds_before_resume: float = 0.0  # the steps' wall time of the runs that wrote resume_from
 
 
 def lr_at(step: int, cfg: TrainConfig) -> float:
@@ -226,7 +228,8 @@ def _feasible_human(chunks: ChunkSet, human: ChunkSet, feasible_demos) -> np.nda
 
 
 def _checkpoint_payload(cfg: TrainConfig, stages: list[_Stage], normalizer: ChunkNormalizer, chunks: ChunkSet,
-                        step: int, generator: torch.Generator, losses: dict[str, list[float]]) -> dict:
+                        step: int, generator: torch.Generator, losses: dict[str, list[float]],
+                        train_seconds: float = 0.0) -> dict:
     return {
         "format": CHECKPOINT_FORMAT,
         "config_json": to_json(cfg),
@@ -241,6 +244,7 @@ def _checkpoint_payload(cfg: TrainConfig, stages: list[_Stage], normalizer: Chun
         "step": step,
         "rng": generator.get_state(),
         "losses": {name: torch.tensor(v, dtype=torch.float32) for name, v in losses.items()},
+        "train_seconds": float(train_seconds),  # the steps' wall time so far, over every resumed run
     }
 
 
@@ -326,11 +330,11 @@ def train_step(s: _Stage, cfg: TrainConfig, scheduler, lr: float, generator: tor
 
 
 def train_method(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible: Optional[dict] = None,
-                 snapshot_steps: Iterable[int] = ()) -> TrainResult:
+                 snapshot_steps: Iterable[int] = (), checkpoint_path=None, resume_from=None) -> TrainResult:
     """Train one method of the method table from a task's chunks: the one call the `policy_<method>` assets and
     the bench make. kstar: a KStarResult (needed by methods with needs_kstar); feasible: human demo -> the
-    feasibility replay's verdict (methods that train on feasible human demos only); snapshot_steps: see
-    train_policy."""
+    feasibility replay's verdict (methods that train on feasible human demos only); snapshot_steps,
+    checkpoint_path, resume_from: see train_policy."""
     from pipeline.learning.methods import METHOD_TABLE
 
     spec = METHOD_TABLE[cfg.method]
@@ -340,7 +344,7 @@ def train_method(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible: Op
     return train_policy(chunks, cfg, kstar=kstar.kstar_for(chunks) if spec.needs_kstar else None,
                         feasible_demos=sorted(d for d, ok in (feasible or {}).items() if ok and d in human)
                         if spec.needs_feasible or (spec.needs_kstar and cfg.kstar_by_feasibility) else None,
-                        snapshot_steps=snapshot_steps)
+                        snapshot_steps=snapshot_steps, checkpoint_path=checkpoint_path, resume_from=resume_from)
 
 
 def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_demos: Optional[Iterable[str]] = None,
@@ -365,9 +369,9 @@ def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_dem
         torch.set_num_threads(int(cfg.num_threads))
     stages, normalizer, generator = build_stages(chunks, cfg, kstar, feasible_demos)
     losses: dict[str, list[float]] = {s.name: [] for s in stages}
-    start = 0
+    start, seconds_before = 0, 0.0
     if resume_from is not None:
-        start = _restore(resume_from, cfg, stages, generator, losses)
+        start, seconds_before = _restore(resume_from, cfg, stages, generator, losses)
 
     scheduler = make_train_scheduler(cfg.diffusion)
     K = cfg.diffusion.num_train_timesteps
@@ -397,23 +401,28 @@ def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_dem
         if checkpoint_path is not None and cfg.checkpoint_every and (step + 1) % cfg.checkpoint_every == 0 \
                 and step + 1 < cfg.num_steps:
             save_checkpoint(checkpoint_path,
-                            _checkpoint_payload(cfg, stages, normalizer, chunks, step + 1, generator, losses))
+                            _checkpoint_payload(cfg, stages, normalizer, chunks, step + 1, generator, losses,
+                                                seconds_before + sum(step_seconds)))
     bar.close()
     saved = None
     if checkpoint_path is not None:
         saved = save_checkpoint(checkpoint_path, _checkpoint_payload(cfg, stages, normalizer, chunks,
-                                                                       cfg.num_steps, generator, losses))
+                                                                       cfg.num_steps, generator, losses,
+                                                                       seconds_before + sum(step_seconds)))
     policy = DiffusionPolicy({s.name: s.ema.model for s in stages}, normalizer, cfg, chunks.obs_shape,
                              state_columns=chunks.state_columns, action_columns=chunks.action_columns)
     counted = {n: counted_total[n] / max(seen_total[n], 1) for n in counted_total}
     for s in stages:
         if s.kstar is not None and cfg.kstar_sampling == "valid_pairs":
             counted[s.name] = float(_valid_pair_counts(s.kstar, K).sum()) / (K * len(s.kstar))
-    return TrainResult(policy, losses, cfg.num_steps, saved, counted, step_seconds, step_cpu_seconds, snapshots)
+    return TrainResult(policy, losses, cfg.num_steps, saved, counted, step_seconds, step_cpu_seconds, snapshots,
+                       start, seconds_before)
 
 
 def _restore(path, cfg: TrainConfig, stages: list[_Stage], generator: torch.Generator,
-             losses: dict[str, list[float]]) -> int:
+             losses: dict[str, list[float]]) -> tuple[int, float]:
+    """Load a checkpoint's weights, optimizer, EMA, losses and random state into the stages: (step, the steps'
+    wall seconds so far)."""
     payload = load_checkpoint(path)
     saved = to_dict(from_json(TrainConfig, payload["config_json"]))
     current = to_dict(cfg)
@@ -431,4 +440,4 @@ def _restore(path, cfg: TrainConfig, stages: list[_Stage], generator: torch.Gene
         s.optimizer.load_state_dict(payload["optimizers"][s.name])
         losses[s.name] = payload["losses"][s.name].tolist()
     generator.set_state(payload["rng"])
-    return step
+    return step, float(payload.get("train_seconds", 0.0))
