@@ -124,7 +124,10 @@ def _main_job() -> RunConfig:
     """Sized for the main job on 2 cores (a smoke budget: results are for reading the flow, not for comparing
     methods). Short runs need lr 1e-3 (250 steps at lr 1e-4 with a 500-step warm-up left losses near 1)."""
     cfg = _paper()
-    cfg.classifier = ClassifierConfig(num_steps=400, batch_size=64, hidden_dims=[128, 128], progress=False)
+    # The paper preset's classifier input (yaw_aligned + smooth 5); its held-out accuracy at this budget passes the
+    # quality gate on the sample data (0.69 / 0.70 / 1.00 against 0.6, session 13, docs/learning.md).
+    cfg.classifier = ClassifierConfig(num_steps=400, batch_size=64, hidden_dims=[128, 128], progress=False,
+                                      action_frame="yaw_aligned", smooth_window=5)
     cfg.policy = TrainConfig(num_steps=150, batch_size=64, progress=False, unet=UNetConfig(down_dims=[32, 64, 128]),
                              optim=OptimConfig(lr=1e-3, warmup_steps=15))
     cfg.image_policy = ImagePolicyConfig(num_steps=60, batch_size=16)
@@ -137,7 +140,8 @@ def _main_job() -> RunConfig:
 def _ci() -> RunConfig:
     """Seconds per stage: for tests of the wiring, never for results."""
     cfg = _main_job()
-    cfg.classifier = ClassifierConfig(num_steps=60, batch_size=32, hidden_dims=[32, 32], progress=False)
+    cfg.classifier = ClassifierConfig(num_steps=60, batch_size=32, hidden_dims=[32, 32], progress=False,
+                                      action_frame="yaw_aligned", smooth_window=5)
     cfg.policy = TrainConfig(num_steps=30, batch_size=16, progress=False, unet=UNetConfig(down_dims=[16, 32]),
                              optim=OptimConfig(lr=1e-3, warmup_steps=5))
     cfg.image_policy = ImagePolicyConfig(num_steps=4, batch_size=4, encoder_widths=[4, 8])
