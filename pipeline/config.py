@@ -117,6 +117,9 @@ def _paper() -> RunConfig:
                                     smooth_window=5),
         policy=TrainConfig(num_steps=6000, batch_size=64, progress=False, unet=UNetConfig(down_dims=[32, 64, 128]),
                            optim=OptimConfig(lr=1e-3, warmup_steps=200)),
+        # Motion Tracks' image encoder needs twice the low-dim budget: its dev curve rose to 6000 steps and is flat
+        # from 9000 to 12000 (docs/evaluation.md, "The rule for Motion Tracks' budget", session 13).
+        image_policy=ImagePolicyConfig(num_steps=12000),
         torch_threads=1)
 
 
@@ -222,6 +225,14 @@ def stage_version(stage: str, cfg: RunConfig, method: str | None = None) -> str:
     """`<stage>-r<code revision>-<hash of the sub-configs it reads>`: a Dagster code_version / bench cache key."""
     parts = [getattr(cfg, name) for name in STAGE_CONFIG[stage]]
     if method is not None:
+        from pipeline.learning.methods import METHOD_TABLE
+
+        if stage == "policy" and METHOD_TABLE[method].state_kind != "image":
+            # Only the image-state method reads image_policy (train_config folds it into its TrainConfig). The
+            # others hash the default in its place, so a preset's image budget does not move their keys (it did
+            # not differ from the default while those keys were made).
+            parts = [ImagePolicyConfig() if name == "image_policy" else part
+                     for name, part in zip(STAGE_CONFIG[stage], parts)]
         train = as_dict(cfg.train_config(method))
         for key in ("progress", "log_every", "checkpoint_every", "num_threads", "seed"):
             train.pop(key)

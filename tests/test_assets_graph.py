@@ -56,6 +56,10 @@ def test_code_versions_follow_the_config_hash():
     # Per-demo stages read the same sub-configs in both presets; the policies' budgets differ.
     assert stage_version("human_trajectory", main) == stage_version("human_trajectory", paper)
     assert stage_version("policy", main, "naive") != stage_version("policy", paper, "naive")
+    # The image budget is the image-state method's alone: the other policies' versions do not move with it.
+    longer = load_config("paper", {"image_policy.num_steps": 24000})
+    assert stage_version("policy", longer, "naive") == stage_version("policy", paper, "naive")
+    assert stage_version("policy", longer, "motiontracks") != stage_version("policy", paper, "motiontracks")
     changed = load_config("main_job", {"retarget.close_below_m": 0.06})
     assert stage_version("human_trajectory", changed) != stage_version("human_trajectory", main)
     assert stage_version("keypoints_3d", changed) == stage_version("keypoints_3d", main)
