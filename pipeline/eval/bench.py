@@ -472,7 +472,9 @@ def _usable_partial_checkpoint(path: Path, label: str, log=print) -> Optional[Pa
 
 
 def _remove_partial_checkpoint(path: Path) -> None:
-    for p in (path, path.with_suffix(path.suffix + ".json")):
+    from pipeline.learning.training import checkpoint_sidecar
+
+    for p in (path, checkpoint_sidecar(path)):
         p.unlink(missing_ok=True)
 
 

@@ -191,7 +191,7 @@ def train_rank(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_demos
         if s.kstar is not None and cfg.kstar_sampling == "valid_pairs":
             counted[s.name] = float(_valid_pair_counts(s.kstar, K).sum()) / (K * len(s.kstar))
     return TrainResult(policy, losses, cfg.num_steps, saved, counted, step_seconds,
-                       resumed_at_step=start, seconds_before_resume=seconds_before)
+                       seconds_before_resume=seconds_before)
 
 
 # --- entry point of each torchrun process ---------------------------------------------------------------------

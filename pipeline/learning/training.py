@@ -96,7 +96,6 @@ class TrainResult:
     step_cpu_seconds: list[float] = field(default_factory=list)  # CPU time (all threads) of each step of this run
     # step -> the EMA policy as it was after that many steps (train_policy's snapshot_steps), for learning curves
     snapshots: dict[int, DiffusionPolicy] = field(default_factory=dict)
-    resumed_at_step: int = 0  # resume_from's step (0: trained from scratch)
     seconds_before_resume: float = 0.0  # the steps' wall time of the runs that wrote resume_from
 
 
@@ -253,10 +252,16 @@ def save_checkpoint(path, payload: dict) -> Path:
     path = Path(path)
     with atomic.atomic_path(path) as tmp:
         torch.save(payload, tmp)
-    atomic.write_json(path.with_suffix(path.suffix + ".json"),
+    atomic.write_json(checkpoint_sidecar(path),
                       {"format": payload["format"], "step": payload["step"],
                        "config": to_dict(from_json(TrainConfig, payload["config_json"]))})
     return path
+
+
+def checkpoint_sidecar(path) -> Path:
+    """The readable <path>.json that save_checkpoint writes beside a checkpoint."""
+    path = Path(path)
+    return path.with_suffix(path.suffix + ".json")
 
 
 def load_checkpoint(path) -> dict:
@@ -416,7 +421,7 @@ def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_dem
         if s.kstar is not None and cfg.kstar_sampling == "valid_pairs":
             counted[s.name] = float(_valid_pair_counts(s.kstar, K).sum()) / (K * len(s.kstar))
     return TrainResult(policy, losses, cfg.num_steps, saved, counted, step_seconds, step_cpu_seconds, snapshots,
-                       start, seconds_before)
+                       seconds_before)
 
 
 def _restore(path, cfg: TrainConfig, stages: list[_Stage], generator: torch.Generator,
