@@ -205,6 +205,49 @@ def test_yaw_aligned_classifier_ignores_heading_and_place_but_sees_tilt():
         EmbodimentClassifier(H, len(columns), (4,), 2, cfg, 100, position_dims(columns), ())
 
 
+def test_motion_only_classifier_ignores_how_the_tool_is_held_but_sees_how_it_turns():
+    """action_frame="motion_only": the whole chunk's tool tilted (about the horizontal axis across its first heading)
+    or held turned about its first x axis reads the same, yaw_aligned does not; a chunk that turns differently does."""
+    from scipy.spatial.transform import Rotation
+
+    from pipeline.learning.classifier import EmbodimentClassifier, position_dims, rotation_dims
+    from pipeline.learning.data import q_columns
+    from pipeline.learning.normalizer import LimitsNormalizer
+
+    columns, H = q_columns("rot6d"), 16
+    t = np.linspace(0, 1, H)
+    pos = np.stack([0.5 + 0.1 * t, 0.05 * t ** 2, 0.2 - 0.1 * t], axis=1)
+    rots = Rotation.from_euler("xyz", np.stack([np.pi + 0.2 * t, 0.1 * t, 0.3 + 0.4 * t], axis=1)).as_matrix()
+
+    def chunk(positions, rotations):
+        return np.concatenate([positions, rotations[:, :, 0], rotations[:, :, 1], np.ones((H, 1))], axis=1)
+
+    first_x = rots[0, :, 0]
+    across = np.array([-first_x[1], first_x[0], 0.0])
+    tilt = Rotation.from_rotvec(0.5 * across / np.linalg.norm(across)).as_matrix()  # keeps the first heading
+    about_x = Rotation.from_rotvec(0.7 * first_x).as_matrix()
+    faster = Rotation.from_euler("xyz", np.stack([np.pi + 0.6 * t, 0.1 * t, 0.3 + 0.4 * t], axis=1)).as_matrix()
+    rows_np = np.stack([chunk(pos, rots), chunk(pos, tilt @ rots), chunk(pos, about_x @ rots), chunk(pos, faster)])
+    limits = LimitsNormalizer.fit(torch.tensor(rows_np, dtype=torch.float32))
+    rows = limits.normalize(torch.tensor(rows_np, dtype=torch.float32))
+
+    def features(frame):
+        cfg = ClassifierConfig(hidden_dims=[32, 32], action_frame=frame, progress=False)
+        model = EmbodimentClassifier(H, len(columns), (4,), 2, cfg, 100, position_dims(columns),
+                                     rotation_dims(columns)).eval()
+        model.set_action_limits(limits.scale, limits.offset)
+        with torch.no_grad():
+            return model.action_features(rows)
+
+    motion, yaw = features("motion_only"), features("yaw_aligned")
+    assert torch.allclose(motion[0], motion[1], atol=1e-5) and torch.allclose(motion[0], motion[2], atol=1e-5)
+    assert (motion[0] - motion[3]).abs().max() > 0.1
+    assert (yaw[0] - yaw[1]).abs().max() > 0.1 and (yaw[0] - yaw[2]).abs().max() > 0.1
+    with pytest.raises(DataError, match="6D rotation"):
+        EmbodimentClassifier(H, len(columns), (4,), 2, ClassifierConfig(action_frame="motion_only"), 100,
+                             position_dims(columns), ())
+
+
 def test_smoothed_classifier_reads_a_jittered_chunk_as_its_smooth_one():
     """smooth_window: zero-mean jitter that alternates every step (the retargeted hand's tell) averages out, the
     chunk's slow motion stays, and the grid path reads what forward reads."""

@@ -57,9 +57,9 @@ class EmbodimentClassifier(nn.Module):
         if self.action_frame != "absolute" and not self.position_dims:
             raise DataError(f"classifier action_frame {self.action_frame!r} needs the chunk's TCP position columns "
                             f"({', '.join(EE_POS)}) among its action columns", field="classifier.action_frame")
-        if self.action_frame == "yaw_aligned":
+        if self.action_frame in ("yaw_aligned", "motion_only"):
             if len(self.rotation_dims) != 6:
-                raise DataError("classifier action_frame 'yaw_aligned' needs the chunk's 6D rotation columns "
+                raise DataError(f"classifier action_frame {self.action_frame!r} needs the chunk's 6D rotation columns "
                                 f"({', '.join(EE_ROT6D)}) among its action columns", field="classifier.action_frame")
             # The action normalizer's affine map, to turn the heading in metric space (set by `set_action_limits`).
             self.register_buffer("action_scale", torch.ones(action_dim))
@@ -94,7 +94,7 @@ class EmbodimentClassifier(nn.Module):
         return self.in_k(self.k_embed(k))
 
     def set_action_limits(self, scale: torch.Tensor, offset: torch.Tensor) -> None:
-        if self.action_frame == "yaw_aligned":
+        if self.action_frame in ("yaw_aligned", "motion_only"):
             self.action_scale.copy_(scale)
             self.action_offset.copy_(offset)
 
@@ -129,8 +129,14 @@ class EmbodimentClassifier(nn.Module):
 
         position = metric[..., dims]
         relative[..., dims] = unturn(position - position[..., :1, :]) * self.action_scale[dims]
-        relative[..., self.rotation_dims[:3]] = unturn(x_axis)
-        relative[..., self.rotation_dims[3:]] = unturn(y_axis)
+        if self.action_frame == "yaw_aligned":
+            relative[..., self.rotation_dims[:3]] = unturn(x_axis)
+            relative[..., self.rotation_dims[3:]] = unturn(y_axis)
+            return relative
+        # motion_only: every action's tool axes in the first action's tool frame (R_0^T x_i, R_0^T y_i).
+        first = _orthonormal_frame(x_axis[..., :1, :], y_axis[..., :1, :])  # (..., 1, 3, 3), columns = axes
+        relative[..., self.rotation_dims[:3]] = (x_axis.unsqueeze(-2) @ first).squeeze(-2)
+        relative[..., self.rotation_dims[3:]] = (y_axis.unsqueeze(-2) @ first).squeeze(-2)
         return relative
 
     def forward(self, k: torch.Tensor, noisy: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
@@ -204,6 +210,15 @@ CLASSIFIER_FORMAT = "xdiff-classifier-1"
 def _column_indices(action_columns: Sequence[str], wanted: Sequence[str]) -> list[int]:
     columns = list(action_columns)
     return [columns.index(c) for c in wanted] if all(c in columns for c in wanted) else []
+
+
+def _orthonormal_frame(x_axis: torch.Tensor, y_axis: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+    """Gram-Schmidt of (..., 3) tool x and y axes (noised, so neither unit nor orthogonal) into (..., 3, 3)
+    rotations whose columns are the tool's x, y and z axes."""
+    e1 = x_axis / x_axis.norm(dim=-1, keepdim=True).clamp_min(eps)
+    y = y_axis - (e1 * y_axis).sum(-1, keepdim=True) * e1
+    e2 = y / y.norm(dim=-1, keepdim=True).clamp_min(eps)
+    return torch.stack([e1, e2, torch.linalg.cross(e1, e2)], dim=-1)
 
 
 def position_dims(action_columns: Sequence[str]) -> list[int]:

@@ -9,7 +9,7 @@ from typing import Any, Optional
 
 from pipeline.learning.methods import METHODS  # noqa: E402  (the method table is the one list)
 CLASSIFIER_VARIANTS = ("action_only", "state_conditioned", "state_prior_removed")
-CLASSIFIER_ACTION_FRAMES = ("absolute", "chunk_relative", "yaw_aligned")
+CLASSIFIER_ACTION_FRAMES = ("absolute", "chunk_relative", "yaw_aligned", "motion_only")
 KSTAR_BY_FEASIBILITY = ("", "drop_infeasible", "feasible_at_every_k")
 
 
@@ -142,6 +142,9 @@ class ClassifierConfig:
     # from a narrow start region against human demos from a wide one otherwise give "human" away by position.
     # "yaw_aligned": also turned about the vertical so the first action's tool x axis points along +x: the chunk's
     # heading (which follows the object's yaw) is gone too, its tilt from vertical and its motion stay.
+    # "motion_only": positions as yaw_aligned, and every action's orientation taken relative to the first action's
+    # (its tool axes read in the first action's tool frame): how the tool is held, tilt included, is gone; only how
+    # the chunk moves and turns stays.
     action_frame: str = "absolute"
     # > 1: the classifier reads the (framed) noised chunk through a centred moving average of this many steps
     # along the horizon, so frame-to-frame jitter of the retargeted hand (8x the robot's in rotation,
