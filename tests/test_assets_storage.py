@@ -177,3 +177,21 @@ def test_atomic_writes_get_the_mode_a_plain_open_gives(tmp_path):
         f.write("{}")
     mode = lambda p: stat.S_IMODE(os.stat(p).st_mode)  # noqa: E731
     assert mode(tmp_path / "a.json") == mode(tmp_path / "b.json") == atomic.FILE_MODE
+
+
+def test_an_image_policy_artifact_carries_its_stored_image_size_to_the_rollout_config(tmp_path):
+    """record_image_sizes -> save -> load -> rollout_config_for: a server or viewer draws the masked images at the
+    side training stored them at (not the default), kept on a re-save; artifacts without it get the default."""
+    from pipeline.eval.rollout import RolloutConfig, rollout_config_for
+    from pipeline.learning.policy import DiffusionPolicy, record_image_sizes
+
+    policy = _tiny_policy()
+    record_image_sizes(policy, 64)
+    loaded = DiffusionPolicy.load(policy.save(tmp_path / "a") or tmp_path / "a")
+    cfg = rollout_config_for(loaded, "image", timeout_factor=2.0)
+    assert (cfg.stored_image_size, cfg.image_size, cfg.timeout_factor) == (64, loaded.obs_shape[-1], 2.0)
+    again = DiffusionPolicy.load(loaded.save(tmp_path / "b") or tmp_path / "b")
+    assert rollout_config_for(again, "image").stored_image_size == 64
+    plain = DiffusionPolicy.load(_tiny_policy().save(tmp_path / "c") or tmp_path / "c")
+    assert rollout_config_for(plain, "image").stored_image_size == RolloutConfig.stored_image_size
+    assert rollout_config_for(loaded, "lowdim") == RolloutConfig()

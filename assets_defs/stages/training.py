@@ -20,7 +20,7 @@ from pipeline.learning.dataset import (FEASIBILITY_ASSET, OBJECT_STATE_ASSET, TR
                                        task_manifest)
 from pipeline.learning.kstar import KStarResult, annotate_kstar
 from pipeline.learning.methods import METHOD_TABLE
-from pipeline.learning.policy import UntrainedPolicy
+from pipeline.learning.policy import UntrainedPolicy, record_image_sizes
 from pipeline.learning.distributed import train_method_ddp
 from pipeline.learning.training import train_method
 from pipeline.quality import Check
@@ -174,6 +174,8 @@ def _train(context, store: Store, settings: Settings, method: str, kstar_frame: 
             result = train_method(chunks, train_cfg, kstar=kstar, feasible=feasible)
     final = {stage: float(np.mean(v[-50:])) for stage, v in result.losses.items()}
     result.policy.metrics = {"final_loss": float(np.mean(list(final.values()))), **result.counted_fraction}
+    if spec.state_kind == "image":
+        record_image_sizes(result.policy, cfg.perception.stored_image_size)
     steps = np.arange(len(next(iter(result.losses.values()))))
     return dg.Output(result.policy, metadata={
         "chunks": len(chunks), "trained": True, **result.policy.metrics, **metadata,

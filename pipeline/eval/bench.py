@@ -452,6 +452,10 @@ def train_job(cfg: BenchConfig, data: TaskData, method: str, seed: int, log=prin
     t0 = time.time()
     run = train_method(chunks, tc, kstar=kstar, feasible=data.feasible, snapshot_steps=snapshot_steps or (),
                        checkpoint_path=partial, resume_from=resume)
+    if state_kind(method) == "image":
+        from pipeline.learning.policy import record_image_sizes
+
+        record_image_sizes(run.policy, cfg.run_config().perception.stored_image_size)
     return run, time.time() - t0 + run.seconds_before_resume
 
 

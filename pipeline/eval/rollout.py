@@ -86,6 +86,19 @@ class RolloutConfig:
     track_smooth_window: int = 5
 
 
+def rollout_config_for(policy, state_kind: str, **fields) -> RolloutConfig:
+    """A RolloutConfig that shows `policy` its observations as in training: an image policy's masked-image side
+    from its obs_shape, and the stored side from its artifact (the default for artifacts saved without one)."""
+    if state_kind == "image":
+        fields.setdefault("image_size", int(policy.obs_shape[-1]))
+        from pipeline.learning.policy import STORED_IMAGE_SIZE_KEY
+
+        stored = (getattr(policy, "artifact_config", None) or {}).get(STORED_IMAGE_SIZE_KEY)
+        if stored is not None:
+            fields.setdefault("stored_image_size", int(stored))
+    return RolloutConfig(**fields)
+
+
 def make_renderer(world: SimWorld, cfg: RolloutConfig) -> CameraRenderer:
     cam = world.cameras[0]
     w, h = int(round(cam.width * cfg.render_scale)), int(round(cam.height * cfg.render_scale))

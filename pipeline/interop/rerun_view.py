@@ -535,7 +535,7 @@ def rollout_starts(policy_dir: str | Path, *, task: Optional[str] = None, starts
 
     rig: the cameras the policy's perception uses (default: the simulator's true rig). Returns the
     recorded rollouts, the rig and the task's objects."""
-    from pipeline.eval.rollout import RolloutConfig, initial_state
+    from pipeline.eval.rollout import initial_state, rollout_config_for
     from pipeline.geometry.rig import rig_from_json
     from pipeline.learning.methods import METHOD_TABLE
     from pipeline.learning.policy import DiffusionPolicy
@@ -561,8 +561,7 @@ def rollout_starts(policy_dir: str | Path, *, task: Optional[str] = None, starts
     missing = [c.name for c in world.cameras if c.name not in rig.cameras]
     if missing:
         raise DataError(f"the rig has no camera {', '.join(missing)}", field="cameras")
-    image_size = int(policy.obs_shape[-1]) if kind == "image" else RolloutConfig.image_size
-    cfg = RolloutConfig(timeout_factor=float(timeout_factor), image_size=image_size)
+    cfg = rollout_config_for(policy, kind, timeout_factor=float(timeout_factor))
     renderer = CameraRenderer(world)
     out = []
     try:

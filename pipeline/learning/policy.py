@@ -191,10 +191,19 @@ class DiffusionPolicy:
         policy = cls(nets, ChunkNormalizer.from_state_dict(subtree(tensors, "normalizer")), cfg, obs_shape,
                      state_columns=config["state_columns"], action_columns=config["action_columns"])
         policy.artifact_config = config
+        policy.artifact_extra = {k: config[k] for k in (STORED_IMAGE_SIZE_KEY,) if k in config}  # kept on a re-save
         return policy
 
 
 POLICY_FORMAT = "xdiff-policy-2"
+
+STORED_IMAGE_SIZE_KEY = "stored_image_size"  # an image policy's artifact: the side its training images were stored at
+
+
+def record_image_sizes(policy, stored_image_size: int) -> None:
+    """Note in an image-state policy's artifact (saved with it) the side its training images were stored at, so a
+    server or viewer draws what it trained on (`rollout_config_for`)."""
+    policy.artifact_extra = {**getattr(policy, "artifact_extra", {}), STORED_IMAGE_SIZE_KEY: int(stored_image_size)}
 
 
 class UntrainedPolicy:

@@ -334,7 +334,7 @@ class PolicyService:
     """A loaded policy + rig + task, shared by every session."""
 
     def __init__(self, policy, rig, task: Optional[str] = None, *, image_size: Optional[int] = None) -> None:
-        from pipeline.eval.rollout import RolloutConfig, make_segmenter_for
+        from pipeline.eval.rollout import make_segmenter_for, rollout_config_for
         from pipeline.learning.methods import METHOD_TABLE
         from pipeline.sim.tasks import TASK_NAMES, get_task
 
@@ -347,9 +347,9 @@ class PolicyService:
         if method not in METHOD_TABLE:
             raise DataError(f"unknown method {method!r} in the policy's config", field="train.method")
         self.method, self.state_kind = method, METHOD_TABLE[method].state_kind
-        if image_size is None:  # the masked-image side the image policy was trained on
-            image_size = int(policy.obs_shape[-1]) if self.state_kind == "image" else RolloutConfig.image_size
-        self.cfg = RolloutConfig(image_size=int(image_size))
+        # The masked-image sides the image policy was trained on (an explicit image_size overrides).
+        self.cfg = rollout_config_for(policy, self.state_kind,
+                                      **({} if image_size is None else {"image_size": int(image_size)}))
         self.segmenter = make_segmenter_for(task, self.cfg)
         self.camera_shapes = {name: (cam.height, cam.width, 3) for name, cam in sorted(rig.cameras.items())}
         self.lock = threading.Lock()
