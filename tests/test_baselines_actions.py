@@ -74,6 +74,15 @@ def test_kabsch_recovers_rotations_and_refuses_reflections():
     assert np.isclose(np.linalg.det(Rf), 1.0)
 
 
+def test_action_kind_names_what_each_methods_action_columns_hold():
+    from pipeline.schema import EE_POS, EE_ROTVEC, GRIPPER
+
+    assert P.action_kind(P.KEYPOINT_COLUMNS + [GRIPPER]) == "keypoints"
+    assert P.action_kind(P.track_columns(["top", "front"]) + [GRIPPER]) == "tracks"
+    assert P.action_kind(EE_POS + EE_ROTVEC + [GRIPPER]) == "pose"
+    assert P.action_kind([]) == "pose"
+
+
 def test_point_actions_round_trip_to_the_true_tcp_poses(episodes):
     """Kabsch fit of the chunk's gripper-point actions -> the ground-truth TCP pose of each action: within 20 um and
     0.01 deg (float32 chunks); with 2 mm of noise on every coordinate, RMS within 3 mm and 3 deg."""

@@ -52,7 +52,8 @@ from pipeline.sim.tasks import TASK_NAMES
 from pipeline.eval.observe import (Perceiver, keypoint_state_writable, q_to_pose, quat_wxyz, rig_at_resolution,
                                    robot_q)
 from pipeline.geometry.retarget import matrix_from_rot6d, rot6d_from_matrix
-from pipeline.learning.points import pose_from_keypoint_action, pose_from_track_action
+from pipeline.learning.points import (action_kind, pose_from_keypoint_action, pose_from_track_action,
+                                     poses_from_track_plan)
 from pipeline.schema import EE_POS, EE_ROT6D, EE_ROTVEC, GRIPPER, Q_COLUMNS
 
 FAILURE_MODES = ("collision", "joint_limit", "dropped_object", "timeout")
@@ -232,9 +233,10 @@ def action_to_pose(action: np.ndarray, columns: list[str], rig=None) -> tuple[np
     the Kabsch fit (pipeline.learning.points)."""
     if not columns:
         return q_to_pose(action)
-    if columns[0].startswith("kp_"):
+    kind = action_kind(columns)
+    if kind == "keypoints":
         return pose_from_keypoint_action(action, columns)
-    if columns[0].startswith("trk_"):
+    if kind == "tracks":
         return pose_from_track_action(action, columns, rig)
     idx = {c: i for i, c in enumerate(columns)}
     T = np.eye(4)
@@ -251,9 +253,7 @@ def plan_targets(actions: np.ndarray, columns: list[str], rig=None, track_smooth
     """A plan's actions -> (TCP target, closed) per action, as `action_to_pose` gives them one at a time, except
     that Motion Tracks' track actions are lifted together (points.poses_from_track_plan with the window)."""
     actions = np.asarray(actions, dtype=float)
-    if columns and columns[0].startswith("trk_"):
-        from pipeline.learning.points import poses_from_track_plan
-
+    if action_kind(columns) == "tracks":
         return poses_from_track_plan(actions, columns, rig, track_smooth_window)
     return [action_to_pose(a, columns, rig) for a in actions]
 

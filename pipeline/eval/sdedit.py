@@ -29,6 +29,7 @@ import torch
 
 from pipeline.eval.rollout import (PolicyObserver, RolloutConfig, _Episode, plan_actions, run_rollouts_batched,
                                    sample_actions_batched)
+from pipeline.learning.points import action_kind
 
 S_STAR_FRACTION = 0.6  # DemoDiffusion's s* / K
 _HUMAN_STREAM = 0x5EDE  # separates the human-demo seed from every other stream derived from the starts seed
@@ -211,7 +212,7 @@ def evaluate_sdedit(robot_policy, task_name: str, rig, states: Sequence[dict], c
     rollouts = list(range(len(states))) if rollouts is None else [int(r) for r in rollouts]
     if len(rollouts) != len(states):
         raise ValueError("states and rollouts must have the same length")
-    if any(c.startswith(("kp_", "trk_")) for c in robot_policy.action_columns):
+    if action_kind(robot_policy.action_columns) != "pose":
         raise ValueError("SDEdit needs a pose-action (robot_only) policy")
     run_cfg = cfg.run_config()
     rcfg = RolloutConfig(timeout_factor=cfg.timeout_factor, image_size=int(cfg.image_size))

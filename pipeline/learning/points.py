@@ -31,6 +31,16 @@ GRIPPER_POINTS_LOCAL = np.array([[0.0, FINGER_HALF_SPAN, 0.0], [0.0, -FINGER_HAL
 KEYPOINT_COLUMNS = [f"kp_{p}_{a}" for p in POINT_NAMES for a in "xyz"]
 
 
+def action_kind(columns: Sequence[str]) -> str:
+    """What a policy's action columns hold: "keypoints" (kp_*), "tracks" (trk_*) or "pose" (anything else)."""
+    first = columns[0] if len(columns) else ""
+    if first.startswith("kp_"):
+        return "keypoints"
+    if first.startswith("trk_"):
+        return "tracks"
+    return "pose"
+
+
 def track_columns(cameras: Sequence[str]) -> list[str]:
     return [f"trk_{c}_{p}_{a}" for c in sorted(cameras) for p in POINT_NAMES for a in "uv"]
 
