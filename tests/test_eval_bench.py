@@ -434,3 +434,48 @@ def test_a_bench_training_stopped_part_way_resumes_from_its_partial_checkpoint(s
     bench.trained_policy(cfg, data, "robot_only", 1, log=logs.append)
     assert any("unusable" in m for m in logs) and bench.has_saved_policy(seed1)
     assert not (seed1 / bench.RESUME_FILE).exists()
+
+
+def test_a_learning_curve_stopped_part_way_resumes_from_its_partial_checkpoint(smoke, monkeypatch):
+    """A curve killed part-way keeps its snapshots in its own partial checkpoint; the rerun continues from it, ends
+    with the weights of an uninterrupted run, and removes the partial checkpoint once the curve is written."""
+    import dataclasses
+
+    import torch
+
+    from pipeline.eval import bench
+    from pipeline.eval.curves import learning_curve
+    from pipeline.learning import training
+
+    class Stopped(Exception):
+        pass
+
+    cfg, _, root = smoke
+    cfg = dataclasses.replace(cfg, seeds=3, checkpoint_every=2, overrides={**cfg.overrides, "policy.num_steps": 6})
+    data = bench._task_data(cfg, "push_plate", lambda m: None)
+    reference, _ = bench.train_job(dataclasses.replace(cfg, checkpoint_every=0), data, "robot_only", 2,
+                                   log=lambda m: None)
+    folder = bench.policy_folder(cfg, data, "robot_only", 2)
+    partial = folder / bench.curve_resume_file([2, 4, 6])
+    real_save = training.save_checkpoint
+
+    def save_then_stop(path, payload):
+        real_save(path, payload)
+        if payload["step"] == 4:
+            raise Stopped()
+
+    monkeypatch.setattr(training, "save_checkpoint", save_then_stop)
+    with pytest.raises(Stopped):
+        learning_curve(cfg, "push_plate", "robot_only", 2, [2, 4], log=lambda m: None)
+    monkeypatch.setattr(training, "save_checkpoint", real_save)
+    assert sorted(training.load_checkpoint(partial)["snapshots"]) == [2, 4]
+    assert not (folder / bench.RESUME_FILE).exists()  # the bench's own partial checkpoint is another file
+
+    logs: list[str] = []
+    entry = learning_curve(cfg, "push_plate", "robot_only", 2, [2, 4], log=logs.append)
+    assert any("resuming from the partial checkpoint at step 4" in m for m in logs)
+    assert [p["step"] for p in entry["points"]] == [2, 4, 6] and not partial.exists()
+    policy, metrics = bench.trained_policy(cfg, data, "robot_only", 2, log=lambda m: None)
+    assert metrics["reused"] is True
+    for name, tensor in reference.policy.nets["policy"].state_dict().items():
+        assert torch.equal(tensor, policy.nets["policy"].state_dict()[name]), name

@@ -203,3 +203,35 @@ def test_snapshots_leave_the_run_unchanged_and_the_last_equals_the_final_policy(
     assert not all(torch.equal(final[n], early[n]) for n in final)  # the step-2 copy was not overwritten later
     with pytest.raises(ValueError, match="snapshot_steps"):
         train_policy(chunks, cfg, snapshot_steps=[5])
+
+
+def test_a_curve_stopped_part_way_resumes_with_the_snapshots_it_had_taken(chunks, tmp_path, monkeypatch):
+    """A checkpoint holds the snapshots taken so far: the resumed run returns every snapshot of an uninterrupted
+    one, bit for bit. A checkpoint without a snapshot the run should already hold is refused."""
+    from pipeline.errors import DataError
+    from pipeline.learning import training
+
+    class Stopped(Exception):
+        pass
+
+    cfg = small_cfg("naive", steps=6, checkpoint_every=2)
+    reference = train_policy(chunks, cfg, snapshot_steps=[1, 3, 6])
+    real_save = training.save_checkpoint
+
+    def save_then_stop(path, payload):
+        real_save(path, payload)
+        if payload["step"] == 4:
+            raise Stopped()
+
+    monkeypatch.setattr(training, "save_checkpoint", save_then_stop)
+    with pytest.raises(Stopped):
+        train_policy(chunks, cfg, snapshot_steps=[1, 3, 6], checkpoint_path=tmp_path / "curve.pt")
+    monkeypatch.setattr(training, "save_checkpoint", real_save)
+    assert sorted(training.load_checkpoint(tmp_path / "curve.pt")["snapshots"]) == [1, 3]
+    resumed = train_policy(chunks, cfg, snapshot_steps=[1, 3, 6], resume_from=tmp_path / "curve.pt")
+    assert sorted(resumed.snapshots) == [1, 3, 6] and resumed.losses == reference.losses
+    for step in (1, 3, 6):
+        want, got = reference.snapshots[step].nets["policy"].state_dict(), resumed.snapshots[step].nets["policy"]
+        assert all(torch.equal(want[n], got.state_dict()[n]) for n in want), step
+    with pytest.raises(DataError, match="no snapshot at step 2"):
+        train_policy(chunks, cfg, snapshot_steps=[2, 6], resume_from=tmp_path / "curve.pt")

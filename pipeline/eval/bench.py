@@ -438,14 +438,16 @@ def train_job(cfg: BenchConfig, data: TaskData, method: str, seed: int, log=prin
 
     resume_dir: the policy folder; with cfg.checkpoint_every the run saves a partial checkpoint there and, when
     one is there from a run that was stopped, continues from it (train_policy's resume: the same weights as an
-    uninterrupted run). A curve (snapshot_steps) always starts from step 0: its earlier snapshots are not saved.
+    uninterrupted run). A curve (snapshot_steps) keeps its own partial checkpoint (curve_resume_file), which holds
+    the snapshots taken so far; the curve removes it once its entry is written.
     seconds: this run's wall time plus the steps' wall time of the runs it resumed."""
     chunks = data.chunks(state_kind(method), int(cfg.image_size))
     kstar = _classifier(data, data.chunks("lowdim"), cfg, seed, log)[0] if METHOD_TABLE[method].needs_kstar else None
     tc = _train_cfg(cfg, method, seed)
     partial = resume = None
-    if resume_dir is not None and cfg.checkpoint_every > 0 and not snapshot_steps:
-        tc.checkpoint_every, partial = int(cfg.checkpoint_every), Path(resume_dir) / RESUME_FILE
+    if resume_dir is not None and cfg.checkpoint_every > 0:
+        name = curve_resume_file(snapshot_steps) if snapshot_steps else RESUME_FILE
+        tc.checkpoint_every, partial = int(cfg.checkpoint_every), Path(resume_dir) / name
         resume = _usable_partial_checkpoint(partial, f"[{data.task}] {method} seed {seed}", log)
     log(f"[{data.task}] train {method} seed {seed} ({tc.num_steps} steps, {len(chunks)} chunks"
         + (f", snapshots at {list(snapshot_steps)})" if snapshot_steps else ")"))
@@ -459,6 +461,11 @@ def train_job(cfg: BenchConfig, data: TaskData, method: str, seed: int, log=prin
     return run, time.time() - t0 + run.seconds_before_resume
 
 
+def curve_resume_file(snapshot_steps) -> str:
+    """A learning curve's partial checkpoint in the policy folder: one per set of snapshot steps."""
+    return f"resume-curve-{config_hash(sorted(int(k) for k in snapshot_steps))}.pt"
+
+
 def _usable_partial_checkpoint(path: Path, label: str, log=print) -> Optional[Path]:
     """The partial checkpoint to resume from, or None (none there, or unreadable: then it is removed)."""
     from pipeline.learning.training import load_checkpoint
@@ -469,13 +476,13 @@ def _usable_partial_checkpoint(path: Path, label: str, log=print) -> Optional[Pa
         step = int(load_checkpoint(path)["step"])
     except DataError as exc:
         log(f"{label}: partial checkpoint {path} unusable ({exc}); training from step 0")
-        _remove_partial_checkpoint(path)
+        remove_partial_checkpoint(path)
         return None
     log(f"{label}: resuming from the partial checkpoint at step {step}")
     return path
 
 
-def _remove_partial_checkpoint(path: Path) -> None:
+def remove_partial_checkpoint(path: Path) -> None:
     from pipeline.learning.training import checkpoint_sidecar
 
     for p in (path, checkpoint_sidecar(path)):
@@ -521,7 +528,7 @@ def save_trained_policy(folder: Path, run, train_s: float) -> dict:
                "final_loss": {k: float(np.mean(v[-50:])) for k, v in run.losses.items() if v},
                "counted_fraction": run.counted_fraction}
     run.policy.save(folder, metrics=metrics)
-    _remove_partial_checkpoint(Path(folder) / RESUME_FILE)
+    remove_partial_checkpoint(Path(folder) / RESUME_FILE)
     return metrics
 
 

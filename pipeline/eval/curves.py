@@ -7,7 +7,8 @@ is the bench's own job (same data, config and seed), so it reproduces that job's
     curves = run_learning_curves(BenchConfig(split="dev", ...), steps=[1500, 3000, 4500])
     write_curve_report(curves, "docs/dev")          # curves.md, curves.json, curves.png
 
-Budgets are chosen here, on dev starts only: `learning_curve` refuses the test split.
+Budgets are chosen here, on dev starts only: `learning_curve` refuses the test split. A curve stopped part-way (a
+session's end) resumes from the partial checkpoint in its policy folder, the snapshots taken so far included.
 """
 
 from __future__ import annotations
@@ -21,8 +22,9 @@ import numpy as np
 import torch
 
 from pipeline.config import config_hash
-from pipeline.eval.bench import (BenchConfig, _classifier, _task_data, _train_cfg, evaluate_policy, has_saved_policy,
-                                  policy_folder, save_trained_policy, train_job)
+from pipeline.eval.bench import (BenchConfig, _classifier, _task_data, _train_cfg, curve_resume_file, evaluate_policy,
+                                  has_saved_policy, policy_folder, remove_partial_checkpoint, save_trained_policy,
+                                  train_job)
 from pipeline.eval.ledger import Ledger
 from pipeline.eval.statistics import paired_bootstrap_diff, wilson
 from pipeline.io import atomic
@@ -63,8 +65,9 @@ def learning_curve(cfg: BenchConfig, task: str, method: str, seed: int, steps: S
     if cached is not None:
         return cached
     data = _task_data(cfg, task, log)
-    run, train_s = train_job(cfg, data, method, seed, log, snapshot_steps=steps)
     folder = policy_folder(cfg, data, method, seed)
+    # a stopped curve resumes from its partial checkpoint (snapshots included), kept until the entry is written
+    run, train_s = train_job(cfg, data, method, seed, log, snapshot_steps=steps, resume_dir=folder)
     if not has_saved_policy(folder):  # the full-budget run is the bench's own training: keep it for the bench
         save_trained_policy(folder, run, train_s)
     no_videos = BenchConfig(**{**asdict(cfg), "videos": 0})
@@ -85,6 +88,7 @@ def learning_curve(cfg: BenchConfig, task: str, method: str, seed: int, steps: S
              "starts_seed": cfg.starts_seed}
     atomic.write_json(path, entry)
     ledger.put(task, key, entry)
+    remove_partial_checkpoint(folder / curve_resume_file(steps))
     return entry
 
 

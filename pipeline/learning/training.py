@@ -228,7 +228,7 @@ def _feasible_human(chunks: ChunkSet, human: ChunkSet, feasible_demos) -> np.nda
 
 def _checkpoint_payload(cfg: TrainConfig, stages: list[_Stage], normalizer: ChunkNormalizer, chunks: ChunkSet,
                         step: int, generator: torch.Generator, losses: dict[str, list[float]],
-                        train_seconds: float = 0.0) -> dict:
+                        train_seconds: float = 0.0, snapshots: Optional[dict] = None) -> dict:
     return {
         "format": CHECKPOINT_FORMAT,
         "config_json": to_json(cfg),
@@ -244,6 +244,9 @@ def _checkpoint_payload(cfg: TrainConfig, stages: list[_Stage], normalizer: Chun
         "rng": generator.get_state(),
         "losses": {name: torch.tensor(v, dtype=torch.float32) for name, v in losses.items()},
         "train_seconds": float(train_seconds),  # the steps' wall time so far, over every resumed run
+        # the learning-curve snapshots taken so far (step -> stage -> EMA weights), so a curve resumes too
+        "snapshots": {int(k): {name: net.state_dict() for name, net in p.nets.items()}
+                      for k, p in (snapshots or {}).items()},
     }
 
 
@@ -364,7 +367,8 @@ def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_dem
         uninterrupted run.
     snapshot_steps: after each of these step counts, keep a copy of the EMA weights as a policy
         (TrainResult.snapshots): the points of a learning curve along this one schedule. Copying draws no random
-        numbers, so the final policy is the same with or without snapshots.
+        numbers, so the final policy is the same with or without snapshots. Checkpoints hold the snapshots
+        taken so far, so a resumed run returns them all (DataError if resume_from lacks one it should hold).
     """
     cfg.validate()
     snapshot_at = {int(s) for s in snapshot_steps}
@@ -375,8 +379,22 @@ def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_dem
     stages, normalizer, generator = build_stages(chunks, cfg, kstar, feasible_demos)
     losses: dict[str, list[float]] = {s.name: [] for s in stages}
     start, seconds_before = 0, 0.0
+    snapshots: dict[int, DiffusionPolicy] = {}
+
+    def snapshot_policy() -> DiffusionPolicy:
+        return DiffusionPolicy({s.name: copy.deepcopy(s.ema.model) for s in stages}, normalizer, cfg,
+                               chunks.obs_shape, state_columns=chunks.state_columns,
+                               action_columns=chunks.action_columns)
+
     if resume_from is not None:
-        start, seconds_before = _restore(resume_from, cfg, stages, generator, losses)
+        start, seconds_before, saved_snapshots = _restore(resume_from, cfg, stages, generator, losses)
+        for k in sorted(s for s in snapshot_at if s <= start):
+            if k not in saved_snapshots:
+                raise DataError(f"checkpoint at step {start} holds no snapshot at step {k} (it holds "
+                                f"{sorted(saved_snapshots)})", path=resume_from, field="snapshots")
+            snapshots[k] = snapshot_policy()
+            for name, net in snapshots[k].nets.items():
+                net.load_state_dict(saved_snapshots[k][name])
 
     scheduler = make_train_scheduler(cfg.diffusion)
     K = cfg.diffusion.num_train_timesteps
@@ -386,7 +404,6 @@ def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_dem
                initial=start, total=cfg.num_steps)
     step_seconds: list[float] = []
     step_cpu_seconds: list[float] = []
-    snapshots: dict[int, DiffusionPolicy] = {}
     for step in bar:
         tic, cpu_tic = time.perf_counter(), time.process_time()
         lr = lr_at(step, cfg)
@@ -398,22 +415,21 @@ def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_dem
         step_seconds.append(time.perf_counter() - tic)
         step_cpu_seconds.append(time.process_time() - cpu_tic)
         if step + 1 in snapshot_at:
-            snapshots[step + 1] = DiffusionPolicy({s.name: copy.deepcopy(s.ema.model) for s in stages}, normalizer,
-                                                  cfg, chunks.obs_shape, state_columns=chunks.state_columns,
-                                                  action_columns=chunks.action_columns)
+            snapshots[step + 1] = snapshot_policy()
         if cfg.progress and (step % max(cfg.log_every, 1) == 0):
             bar.set_postfix(loss=f"{np.mean([v[-1] for v in losses.values()]):.4f}", lr=f"{lr:.2e}")
         if checkpoint_path is not None and cfg.checkpoint_every and (step + 1) % cfg.checkpoint_every == 0 \
                 and step + 1 < cfg.num_steps:
             save_checkpoint(checkpoint_path,
                             _checkpoint_payload(cfg, stages, normalizer, chunks, step + 1, generator, losses,
-                                                seconds_before + sum(step_seconds)))
+                                                seconds_before + sum(step_seconds), snapshots))
     bar.close()
     saved = None
     if checkpoint_path is not None:
         saved = save_checkpoint(checkpoint_path, _checkpoint_payload(cfg, stages, normalizer, chunks,
                                                                        cfg.num_steps, generator, losses,
-                                                                       seconds_before + sum(step_seconds)))
+                                                                       seconds_before + sum(step_seconds),
+                                                                       snapshots))
     policy = DiffusionPolicy({s.name: s.ema.model for s in stages}, normalizer, cfg, chunks.obs_shape,
                              state_columns=chunks.state_columns, action_columns=chunks.action_columns)
     counted = {n: counted_total[n] / max(seen_total[n], 1) for n in counted_total}
@@ -425,9 +441,9 @@ def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_dem
 
 
 def _restore(path, cfg: TrainConfig, stages: list[_Stage], generator: torch.Generator,
-             losses: dict[str, list[float]]) -> tuple[int, float]:
+             losses: dict[str, list[float]]) -> tuple[int, float, dict]:
     """Load a checkpoint's weights, optimizer, EMA, losses and random state into the stages: (step, the steps'
-    wall seconds so far)."""
+    wall seconds so far, its snapshots: step -> stage -> EMA state dict)."""
     payload = load_checkpoint(path)
     saved = to_dict(from_json(TrainConfig, payload["config_json"]))
     current = to_dict(cfg)
@@ -445,4 +461,5 @@ def _restore(path, cfg: TrainConfig, stages: list[_Stage], generator: torch.Gene
         s.optimizer.load_state_dict(payload["optimizers"][s.name])
         losses[s.name] = payload["losses"][s.name].tolist()
     generator.set_state(payload["rng"])
-    return step, float(payload.get("train_seconds", 0.0))
+    snapshots = {int(k): v for k, v in (payload.get("snapshots") or {}).items()}
+    return step, float(payload.get("train_seconds", 0.0)), snapshots
