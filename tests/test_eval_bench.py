@@ -9,6 +9,7 @@ import pytest
 from pipeline.eval.bench import BenchConfig, auroc, run_paper_bench
 from pipeline.eval.report import claims_check, summarize, target_check, wilson, write_report
 from pipeline.learning import METHODS
+from training_helpers import TrainingStopped, stopping_after_checkpoint
 
 
 def test_spearman_permutation_p_is_exact():
@@ -393,9 +394,6 @@ def test_a_bench_training_stopped_part_way_resumes_from_its_partial_checkpoint(s
     from pipeline.eval import bench
     from pipeline.learning import training
 
-    class Stopped(Exception):
-        pass
-
     cfg, _, root = smoke
     cfg = dataclasses.replace(cfg, checkpoint_every=2, overrides={**cfg.overrides, "policy.num_steps": 6})
     data = bench._task_data(cfg, "push_plate", lambda m: None)
@@ -404,17 +402,8 @@ def test_a_bench_training_stopped_part_way_resumes_from_its_partial_checkpoint(s
     folder = bench.policy_folder(cfg, data, "robot_only", 0)
     assert not bench.has_saved_policy(folder)
 
-    real_save = training.save_checkpoint
-
-    def save_then_stop(path, payload):
-        real_save(path, payload)
-        if payload["step"] == 4:
-            raise Stopped()
-
-    monkeypatch.setattr(training, "save_checkpoint", save_then_stop)
-    with pytest.raises(Stopped):
+    with pytest.raises(TrainingStopped), stopping_after_checkpoint(monkeypatch, 4):
         bench.trained_policy(cfg, data, "robot_only", 0, log=lambda m: None)
-    monkeypatch.setattr(training, "save_checkpoint", real_save)
     assert not bench.has_saved_policy(folder)
     assert training.load_checkpoint(folder / bench.RESUME_FILE)["step"] == 4
 
@@ -447,9 +436,6 @@ def test_a_learning_curve_stopped_part_way_resumes_from_its_partial_checkpoint(s
     from pipeline.eval.curves import learning_curve
     from pipeline.learning import training
 
-    class Stopped(Exception):
-        pass
-
     cfg, _, root = smoke
     cfg = dataclasses.replace(cfg, seeds=3, checkpoint_every=2, overrides={**cfg.overrides, "policy.num_steps": 6})
     data = bench._task_data(cfg, "push_plate", lambda m: None)
@@ -457,17 +443,8 @@ def test_a_learning_curve_stopped_part_way_resumes_from_its_partial_checkpoint(s
                                    log=lambda m: None)
     folder = bench.policy_folder(cfg, data, "robot_only", 2)
     partial = folder / bench.curve_resume_file([2, 4, 6])
-    real_save = training.save_checkpoint
-
-    def save_then_stop(path, payload):
-        real_save(path, payload)
-        if payload["step"] == 4:
-            raise Stopped()
-
-    monkeypatch.setattr(training, "save_checkpoint", save_then_stop)
-    with pytest.raises(Stopped):
+    with pytest.raises(TrainingStopped), stopping_after_checkpoint(monkeypatch, 4):
         learning_curve(cfg, "push_plate", "robot_only", 2, [2, 4], log=lambda m: None)
-    monkeypatch.setattr(training, "save_checkpoint", real_save)
     assert sorted(training.load_checkpoint(partial)["snapshots"]) == [2, 4]
     assert not (folder / bench.RESUME_FILE).exists()  # the bench's own partial checkpoint is another file
 

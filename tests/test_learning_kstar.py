@@ -170,21 +170,31 @@ def test_chunk_relative_classifier_ignores_where_a_chunk_lies(study, tmp_path):
         assert torch.allclose(loaded.model(k, shifted, obs), trained.model(k, noisy, obs), atol=1e-5)
 
 
-def test_yaw_aligned_classifier_ignores_heading_and_place_but_sees_tilt():
-    """action_frame="yaw_aligned": a chunk turned about the vertical and moved reads the same; tilted, it does not."""
+def _turning_rot6d_chunk(H: int = 16):
+    """(columns, H, t, positions (H, 3), rotations (H, 3, 3), chunk(positions, rotations) -> (H, 10) rot6d rows):
+    a tool moving and turning smoothly along a chunk, for the classifier's action-frame tests."""
     from scipy.spatial.transform import Rotation
 
-    from pipeline.learning.classifier import EmbodimentClassifier, position_dims, rotation_dims
     from pipeline.learning.data import q_columns
-    from pipeline.learning.normalizer import LimitsNormalizer
 
-    columns, H = q_columns("rot6d"), 16
     t = np.linspace(0, 1, H)
     pos = np.stack([0.5 + 0.1 * t, 0.05 * t ** 2, 0.2 - 0.1 * t], axis=1)
     rots = Rotation.from_euler("xyz", np.stack([np.pi + 0.2 * t, 0.1 * t, 0.3 + 0.4 * t], axis=1)).as_matrix()
 
     def chunk(positions, rotations):
         return np.concatenate([positions, rotations[:, :, 0], rotations[:, :, 1], np.ones((H, 1))], axis=1)
+
+    return q_columns("rot6d"), H, t, pos, rots, chunk
+
+
+def test_yaw_aligned_classifier_ignores_heading_and_place_but_sees_tilt():
+    """action_frame="yaw_aligned": a chunk turned about the vertical and moved reads the same; tilted, it does not."""
+    from scipy.spatial.transform import Rotation
+
+    from pipeline.learning.classifier import EmbodimentClassifier, position_dims, rotation_dims
+    from pipeline.learning.normalizer import LimitsNormalizer
+
+    columns, H, t, pos, rots, chunk = _turning_rot6d_chunk()
 
     turn = Rotation.from_euler("z", 1.1).as_matrix()
     tilt = Rotation.from_euler("x", 0.4).as_matrix()
@@ -211,16 +221,9 @@ def test_motion_only_classifier_ignores_how_the_tool_is_held_but_sees_how_it_tur
     from scipy.spatial.transform import Rotation
 
     from pipeline.learning.classifier import EmbodimentClassifier, position_dims, rotation_dims
-    from pipeline.learning.data import q_columns
     from pipeline.learning.normalizer import LimitsNormalizer
 
-    columns, H = q_columns("rot6d"), 16
-    t = np.linspace(0, 1, H)
-    pos = np.stack([0.5 + 0.1 * t, 0.05 * t ** 2, 0.2 - 0.1 * t], axis=1)
-    rots = Rotation.from_euler("xyz", np.stack([np.pi + 0.2 * t, 0.1 * t, 0.3 + 0.4 * t], axis=1)).as_matrix()
-
-    def chunk(positions, rotations):
-        return np.concatenate([positions, rotations[:, :, 0], rotations[:, :, 1], np.ones((H, 1))], axis=1)
+    columns, H, t, pos, rots, chunk = _turning_rot6d_chunk()
 
     first_x = rots[0, :, 0]
     across = np.array([-first_x[1], first_x[0], 0.0])

@@ -17,6 +17,7 @@ from pipeline.learning.policy import DenoiserNet
 from pipeline.learning.synthetic_strategies import SyntheticSpec, make_two_strategy_frame
 from pipeline.learning.training import _draw_samples, build_stages
 from pipeline.learning.unet import reference_kernels
+from training_helpers import TrainingStopped, stopping_after_checkpoint
 
 torch.set_num_threads(1)
 
@@ -211,22 +212,10 @@ def test_a_curve_stopped_part_way_resumes_with_the_snapshots_it_had_taken(chunks
     from pipeline.errors import DataError
     from pipeline.learning import training
 
-    class Stopped(Exception):
-        pass
-
     cfg = small_cfg("naive", steps=6, checkpoint_every=2)
     reference = train_policy(chunks, cfg, snapshot_steps=[1, 3, 6])
-    real_save = training.save_checkpoint
-
-    def save_then_stop(path, payload):
-        real_save(path, payload)
-        if payload["step"] == 4:
-            raise Stopped()
-
-    monkeypatch.setattr(training, "save_checkpoint", save_then_stop)
-    with pytest.raises(Stopped):
+    with pytest.raises(TrainingStopped), stopping_after_checkpoint(monkeypatch, 4):
         train_policy(chunks, cfg, snapshot_steps=[1, 3, 6], checkpoint_path=tmp_path / "curve.pt")
-    monkeypatch.setattr(training, "save_checkpoint", real_save)
     assert sorted(training.load_checkpoint(tmp_path / "curve.pt")["snapshots"]) == [1, 3]
     resumed = train_policy(chunks, cfg, snapshot_steps=[1, 3, 6], resume_from=tmp_path / "curve.pt")
     assert sorted(resumed.snapshots) == [1, 3, 6] and resumed.losses == reference.losses
