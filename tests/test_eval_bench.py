@@ -135,6 +135,33 @@ def test_smoke_bench_end_to_end(smoke):
     assert (root / "docs" / "results_rollouts_push_plate.png").is_file()
 
 
+def test_a_report_from_the_ledger_keeps_the_rollout_figure_it_cannot_redraw(smoke, tmp_path):
+    """Rollout frames live in the local cache only: a report regenerated where some method's frames are missing
+    keeps the figure already there and says so; with every method's frames it draws the figure afresh."""
+    import copy
+
+    import cv2
+
+    _, results, root = smoke
+    drawn = cv2.imread(str(root / "docs" / "results_rollouts_push_plate.png"))
+    partial = copy.deepcopy(results)
+    partial["tasks"]["push_plate"]["methods"]["naive"]["0"].pop("videos")
+    earlier = tmp_path / "results_rollouts_push_plate.png"
+    cv2.imwrite(str(earlier), np.full((40, 60, 3), 7, np.uint8))
+    before = earlier.read_bytes()
+    md = write_report(partial, tmp_path)["md"].read_text()
+    assert earlier.read_bytes() == before
+    assert "Kept from the run that drew them" in md and "push_plate." in md
+    assert "![results_rollouts_push_plate.png](results_rollouts_push_plate.png)" in md
+
+    fresh = tmp_path / "fresh"
+    md = write_report(partial, fresh)["md"].read_text()  # nothing to keep: the rows it has, one fewer
+    assert "Kept from" not in md
+    assert cv2.imread(str(fresh / "results_rollouts_push_plate.png")).shape[0] < drawn.shape[0]
+    md = write_report(results, tmp_path)["md"].read_text()  # every method's frames: drawn afresh
+    assert earlier.read_bytes() != before and "Kept from" not in md
+
+
 def test_smoke_bench_resumes_from_cache(smoke):
     cfg, results, root = smoke
     again = run_paper_bench(cfg, command="pytest smoke", log=lambda m: None)

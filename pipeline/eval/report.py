@@ -349,34 +349,43 @@ def plot_classifier(results: dict, path: Path) -> None:
     _save(fig, path)
 
 
-def _strips(results: dict, out_dir: Path) -> list[str]:
-    """One PNG per task stacking the first recorded rollout of each method (seed 0)."""
+def _strips(results: dict, out_dir: Path) -> tuple[list[str], list[str]]:
+    """One PNG per task stacking the first recorded rollout of each method (seed 0): (figures, kept tasks).
+
+    The frames live in the local cache only (the ledger keeps no videos). A task whose every method has them is
+    drawn afresh; one missing some (a report regenerated on a fresh clone from the ledger) keeps the figure an
+    earlier run drew in out_dir, if there is one, rather than overwrite it with fewer rows; else draws what it has."""
     import cv2
 
-    written = []
+    written, kept = [], []
     for task, t in results["tasks"].items():
-        rows, labels = [], []
+        rows, missing = [], 0
+        name = f"results_rollouts_{task}.png"
         for method, seeds in t["methods"].items():
             e = seeds.get("0")
-            if not e or not e.get("videos"):
+            if not e:
                 continue
-            sp = Path(e["videos"][0]).with_name(Path(e["videos"][0]).stem + "-strip.npz")
-            if not sp.is_file():
+            sp = (Path(e["videos"][0]).with_name(Path(e["videos"][0]).stem + "-strip.npz")
+                  if e.get("videos") else None)
+            if sp is None or not sp.is_file():
+                missing += 1
                 continue
             strip = np.load(sp)["strip"].copy()
             ok = e["outcomes"][0]["success"]
             cv2.putText(strip, f"{method}: {'success' if ok else e['outcomes'][0]['failure_mode']}", (8, 22),
                         cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 2)
             rows.append(strip)
-        if rows:
+        if missing and (out_dir / name).is_file():
+            written.append(name)
+            kept.append(task)
+        elif rows:
             w = max(r.shape[1] for r in rows)
             rows = [np.pad(r, ((0, 0), (0, w - r.shape[1]), (0, 0))) for r in rows]
             img = np.concatenate(rows, axis=0)
             ok, buf = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-            name = f"results_rollouts_{task}.png"
             atomic.write_bytes(out_dir / name, buf.tobytes())
             written.append(name)
-    return written
+    return written, kept
 
 
 def results_json(results: dict, claims: dict) -> dict:
@@ -512,7 +521,7 @@ def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str,
     plot_usable_fraction(results, paths["usable"])
     plot_gain(results, summary, paths["gain"])
     plot_classifier(results, paths["classifier"])
-    strips = _strips(results, out_dir)
+    strips, kept_strips = _strips(results, out_dir)
     claims = claims_check(results, summary, methods)
     paired = paired_comparisons(results, methods)
     atomic.write_json(paths["json"], {**results_json(results, claims), "paired": paired})
@@ -685,7 +694,12 @@ def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str,
              f"simulator replay truth, bootstrap CI over demos; holds if every CI is above 0.5) | "
              f"{'holds' if k['holds'] else 'does not hold'} | {cells} |")
     if strips:
-        L += ["", "## Rollout frames (seed 0, rollout 0, camera 0)", ""] + [f"![{s}]({s})" for s in strips]
+        L += ["", "## Rollout frames (seed 0, rollout 0, camera 0)", ""]
+        if kept_strips:
+            L += [f"Kept from the run that drew them (this run's cache lacks some methods' frames; the ledger holds no "
+                  f"videos), so a row can show a policy trained before its method's current budget: "
+                  f"{', '.join(kept_strips)}.", ""]
+        L += [f"![{s}]({s})" for s in strips]
     if notes:
         L += ["", "## Analysis", "", notes.strip()]
     atomic.write_bytes(paths["md"], ("\n".join(L) + "\n").encode())
