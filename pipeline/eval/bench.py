@@ -31,6 +31,7 @@ from pipeline.config import RunConfig, config_hash, load_config, stage_version
 from pipeline.learning import ChunkSet, annotate_kstar, train_classifier
 from pipeline.learning.kstar import KStarResult
 from pipeline.learning.methods import DERIVED_METHODS, METHOD_TABLE, METHODS
+from pipeline.learning.policy import record_image_sizes
 from pipeline.learning.training import train_method
 from pipeline.eval.bench_data import SIM_VERSION, TaskData, mp_daemon, per_demo_version, prepare_task_data
 from pipeline.eval.ledger import Ledger
@@ -455,8 +456,6 @@ def train_job(cfg: BenchConfig, data: TaskData, method: str, seed: int, log=prin
     run = train_method(chunks, tc, kstar=kstar, feasible=data.feasible, snapshot_steps=snapshot_steps or (),
                        checkpoint_path=partial, resume_from=resume)
     if state_kind(method) == "image":
-        from pipeline.learning.policy import record_image_sizes
-
         record_image_sizes(run.policy, cfg.run_config().perception.stored_image_size)
     return run, time.time() - t0 + run.seconds_before_resume
 

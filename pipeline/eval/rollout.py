@@ -54,6 +54,7 @@ from pipeline.eval.observe import (Perceiver, keypoint_state_writable, q_to_pose
 from pipeline.geometry.retarget import matrix_from_rot6d, rot6d_from_matrix
 from pipeline.learning.points import (action_kind, pose_from_keypoint_action, pose_from_track_action,
                                      poses_from_track_plan)
+from pipeline.learning.policy import STORED_IMAGE_SIZE_KEY
 from pipeline.schema import EE_POS, EE_ROT6D, EE_ROTVEC, GRIPPER, Q_COLUMNS
 
 FAILURE_MODES = ("collision", "joint_limit", "dropped_object", "timeout")
@@ -92,8 +93,6 @@ def rollout_config_for(policy, state_kind: str, **fields) -> RolloutConfig:
     from its obs_shape, and the stored side from its artifact (the default for artifacts saved without one)."""
     if state_kind == "image":
         fields.setdefault("image_size", int(policy.obs_shape[-1]))
-        from pipeline.learning.policy import STORED_IMAGE_SIZE_KEY
-
         stored = (getattr(policy, "artifact_config", None) or {}).get(STORED_IMAGE_SIZE_KEY)
         if stored is not None:
             fields.setdefault("stored_image_size", int(stored))
