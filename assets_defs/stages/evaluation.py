@@ -11,6 +11,7 @@ from assets_defs.partitions import human_demos, robot_demos, tasks
 from assets_defs.resources import ModelIOManager, RawData, Settings, Store
 from assets_defs.stages.common import code_version, data_errors_as_failures, session_rig
 from pipeline.eval import BenchConfig, summarize, write_report
+from pipeline.eval.report import inline_images, stored_task_results
 from pipeline.eval.bench import evaluate_stored_policies
 from pipeline.learning.dataset import VERDICT_ASSET
 from pipeline.learning.methods import DERIVED_METHODS, METHOD_TABLE
@@ -47,7 +48,8 @@ def evaluation(context: dg.AssetExecutionContext, raw: RawData, store: Store, se
         out, rates, skipped = evaluate_stored_policies(lambda m: model_io_manager.folder(METHOD_TABLE[m].asset, task),
                                                        ev_cfg.methods or [*METHOD_TABLE, *DERIVED_METHODS], task, rig, folder, bench,
                                                        log=context.log.info)
-    return dg.Output({"task": task, "methods": out, "config": {"rollouts": bench.rollouts, "bench_seed": bench.bench_seed}},
+    return dg.Output({"task": task, "methods": out, "skipped": skipped,
+                      "config": {"rollouts": bench.rollouts, "bench_seed": bench.bench_seed}},
                      metadata={"success_rate": dg.MetadataValue.json(rates), "rollouts": bench.rollouts,
                                "skipped": dg.MetadataValue.json(skipped)})
 
@@ -56,21 +58,45 @@ def _png_md(path: Path) -> dg.MetadataValue:
     return dg.MetadataValue.md(f"![{path.stem}](data:image/png;base64,{base64.b64encode(path.read_bytes()).decode()})")
 
 
+def _not_evaluated(evaluated: dict) -> dict[str, str]:
+    """Method -> why no task has its rollouts: why the evaluation skipped it, else it is not in the preset's
+    evaluation.methods."""
+    rolled_out = {m for ev in evaluated.values() for m in ev["methods"]}
+    out = {}
+    for m in (m for m in [*METHOD_TABLE, *DERIVED_METHODS] if m not in rolled_out):
+        skipped = sorted({ev.get("skipped", {}).get(m) for ev in evaluated.values()} - {None})
+        out[m] = "; ".join(skipped) if skipped else "not in the preset's evaluation.methods"
+    return out
+
+
 @dg.asset(deps=[dg.AssetDep("evaluation", partition_mapping=dg.AllPartitionMapping())], group_name="evaluation",
           code_version=code_version("report"), kinds={"markdown"})
 def report(context: dg.AssetExecutionContext, store: Store, settings: Settings) -> dg.Output:
-    """results.md + figures over every evaluated task; the Markdown is this asset's metadata."""
-    evaluated = {t: store.get().read_json("evaluation", t) for t in sorted(context.instance.get_dynamic_partitions(
-        tasks.name)) if store.get().exists("evaluation", t, ".json")}
+    """results.md + figures over every evaluated task, from what the main job ran: its rollouts (evaluation), k* and
+    the classifier's accuracy (kstar_annotations, kstar_classifier) with the pipeline's replay labels, and the demo
+    counts (task_demos, training_chunks). The Markdown, figures inline, is this asset's `report` metadata; a section
+    this run could not fill (e.g. a comparison of methods the preset does not roll out) says so."""
+    outputs = store.get()
+    evaluated = {t: outputs.read_json("evaluation", t) for t in sorted(context.instance.get_dynamic_partitions(
+        tasks.name)) if outputs.exists("evaluation", t, ".json")}
     if not evaluated:
         raise dg.Failure(description="no task has a stored evaluation [field=evaluation]")
     config = {**next(iter(evaluated.values()))["config"], "seeds": 1, "preset": settings.preset,
               "overrides": settings.overrides or {}, "split": "dev"}
-    results = {"command": "dagster: materialize report", "config": config,
-               "tasks": {t: {"methods": ev["methods"], "classifier": {}, "data": {}} for t, ev in evaluated.items()}}
     with data_errors_as_failures():
-        paths = write_report(results, Path(store.get().root.joinpath("artifacts", "report").path))
-    metadata = {"report": dg.MetadataValue.md(paths["md"].read_text()), "report_path": dg.MetadataValue.path(str(paths["md"]))}
-    metadata.update({f"plot/{name}": _png_md(Path(p)) for name, p in paths.items()
-                     if Path(p).suffix == ".png" and Path(p).is_file()})
+        results = {"command": "dagster: materialize report (the main job's last step)", "config": config,
+                   "title": "Main job results", "source": "the `report` asset over the main job's stored outputs",
+                   "labels": "pipeline replay",
+                   "not_evaluated": _not_evaluated(evaluated),
+                   "tasks": {t: {"methods": ev["methods"], **stored_task_results(outputs, t)}
+                             for t, ev in evaluated.items()}}
+        folder = Path(outputs.root.joinpath("artifacts", "report").path)
+        paths = write_report(results, folder)
+    markdown = inline_images(paths["md"].read_text(), folder)
+    metadata = {"report": dg.MetadataValue.md(markdown), "report_path": dg.MetadataValue.path(str(paths["md"]))}
+    metadata.update({f"plot/{name}": _png_md(Path(p)) for name, p in paths.items() if Path(p).suffix == ".png"})
+    missing = [name for name in ("usable", "gain", "classifier") if name not in paths]
+    if missing:
+        metadata["plots_not_drawn"] = dg.MetadataValue.md(
+            "Not drawn in this run (the report's sections say why): " + ", ".join(f"`plot/{m}`" for m in missing))
     return dg.Output({"summary": summarize(results), "files": {k: str(v) for k, v in paths.items()}}, metadata=metadata)

@@ -207,14 +207,21 @@ def claims_check(results: dict, summary: dict, methods: list[str]) -> dict:
     for task, t in results["tasks"].items():
         cs = _classifier_summaries(t)
         if cs:
-            per_task[task] = {k: float(np.nanmean([c.get(k, np.nan) for c in cs]))
+            per_task[task] = {k: _nanmean([c.get(k) for c in cs])
                               for k in ("auroc_kstar_chunk", "auroc_kstar_demo", "auroc_kstar_demo_lo",
                                         "auroc_kstar_demo_hi")}
+    # A task whose human demos all carry one label has no AUROC: judged on the tasks that have one.
+    defined = [v for v in per_task.values() if np.isfinite(v["auroc_kstar_demo"])]
     out["feasible_chunks_get_lower_kstar"] = {
         "per_task": per_task,
-        "holds": bool(per_task) and all(np.isfinite(v["auroc_kstar_demo_lo"]) and v["auroc_kstar_demo_lo"] > 0.5
-                                        for v in per_task.values())}
+        "holds": bool(defined) and all(np.isfinite(v["auroc_kstar_demo_lo"]) and v["auroc_kstar_demo_lo"] > 0.5
+                                       for v in defined)}
     return out
+
+
+def _nanmean(values) -> float:
+    finite = [float(v) for v in values if v is not None and np.isfinite(v)]
+    return float(np.mean(finite)) if finite else float("nan")
 
 
 def _plt():
@@ -226,11 +233,19 @@ def _plt():
     return plt
 
 
+MIN_FIGURE_INCHES = 7.0  # with FIGURE_DPI: every report figure is at least 600 px wide after the tight crop
+FIGURE_DPI = 100
+
+
+def _figsize(width: float, height: float) -> tuple[float, float]:
+    return max(float(width), MIN_FIGURE_INCHES), float(height)
+
+
 def _save(fig, path: Path) -> None:
     import io
 
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
+    fig.savefig(buf, format="png", dpi=FIGURE_DPI, bbox_inches="tight")
     atomic.write_bytes(path, buf.getvalue())
     _plt().close(fig)
 
@@ -238,7 +253,7 @@ def _save(fig, path: Path) -> None:
 def plot_bars(summary: dict, methods: list[str], path: Path) -> None:
     plt = _plt()
     tasks = list(summary)
-    fig, ax = plt.subplots(figsize=(max(6, 2.2 * len(tasks) + 2), 3.6))
+    fig, ax = plt.subplots(figsize=_figsize(2.2 * len(tasks) + 2, 3.8))
     width = 0.8 / max(len(methods), 1)
     for j, m in enumerate(methods):
         x = np.arange(len(tasks)) + (j - (len(methods) - 1) / 2) * width
@@ -248,7 +263,8 @@ def plot_bars(summary: dict, methods: list[str], path: Path) -> None:
         ax.bar(x, 100 * r, width, label=METHOD_LABELS.get(m, m),
                yerr=100 * np.stack([r - lo, hi - r]), capsize=2, error_kw={"lw": 0.8})
     ax.set_xticks(np.arange(len(tasks)), tasks)
-    ax.set_ylabel("success (%)")
+    ax.set_xlabel("task")
+    ax.set_ylabel("success (% of rollouts)")
     ax.set_ylim(0, 105)
     ax.legend(fontsize=7, ncol=4, loc="upper center", bbox_to_anchor=(0.5, -0.12))
     ax.set_title("Success per task and method (95% Wilson CI over rollouts x seeds)")
@@ -261,8 +277,9 @@ def plot_table(summary: dict, methods: list[str], path: Path) -> None:
     avg = averages(summary, methods)
     M = np.array([[summary[t].get(m, {}).get("rate", np.nan) for m in methods] for t in tasks] +
                  [[avg[m] for m in methods]])
-    fig, ax = plt.subplots(figsize=(1.3 * len(methods) + 1.5, 0.5 * (len(tasks) + 1) + 1))
-    ax.imshow(M, vmin=0, vmax=1, cmap="Greens", aspect="auto")
+    fig, ax = plt.subplots(figsize=_figsize(1.3 * len(methods) + 1.5, 0.5 * (len(tasks) + 1) + 1.6))
+    image = ax.imshow(M, vmin=0, vmax=1, cmap="Greens", aspect="auto")
+    fig.colorbar(image, ax=ax, label="success rate (fraction of rollouts)", fraction=0.05)
     for i in range(M.shape[0]):
         for j in range(M.shape[1]):
             if i < len(tasks):
@@ -273,7 +290,9 @@ def plot_table(summary: dict, methods: list[str], path: Path) -> None:
             ax.text(j, i, txt, ha="center", va="center", fontsize=7)
     ax.set_xticks(range(len(methods)), [METHOD_LABELS.get(m, m) for m in methods], rotation=30, ha="right", fontsize=8)
     ax.set_yticks(range(len(tasks) + 1), [*tasks, "average"], fontsize=8)
-    ax.set_title("Success (%) [95% CI]")
+    ax.set_xlabel("method")
+    ax.set_ylabel("task")
+    ax.set_title("Success (% of rollouts) [95% Wilson CI]")
     _save(fig, path)
 
 
@@ -281,20 +300,23 @@ def _classifier_summaries(task_out: dict) -> list[dict]:
     return [v for _, v in sorted(task_out.get("classifier", {}).items())]
 
 
-def plot_usable_fraction(results: dict, path: Path) -> None:
+def plot_usable_fraction(results: dict, path: Path) -> bool:
+    """The share of human chunks X-Diffusion uses at each k, per task; False (nothing drawn) without k*."""
+    curves = {task: np.mean([np.asarray(s["usable_fraction"]) for s in _classifier_summaries(t)], axis=0)
+              for task, t in results["tasks"].items() if _classifier_summaries(t)}
+    if not curves:
+        return False
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(5, 3.4))
-    for task, t in results["tasks"].items():
-        curves = [np.asarray(s["usable_fraction"]) for s in _classifier_summaries(t)]
-        if curves:
-            c = np.mean(curves, axis=0)
-            ax.plot(np.arange(len(c)), c, label=task)
-    ax.set_xlabel("diffusion step k")
+    fig, ax = plt.subplots(figsize=_figsize(6, 3.6))
+    for task, c in curves.items():
+        ax.plot(np.arange(len(c)), c, label=task)
+    ax.set_xlabel("diffusion step k (of the noise schedule)")
     ax.set_ylabel("fraction of human chunks used (k* <= k)")
     ax.set_ylim(0, 1.02)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, title="task")
     ax.set_title("Human data used by X-Diffusion vs noise level")
     _save(fig, path)
+    return True
 
 
 def usage_fraction(task_out: dict) -> Optional[float]:
@@ -303,34 +325,49 @@ def usage_fraction(task_out: dict) -> Optional[float]:
     return float(np.mean(curves)) if curves else None
 
 
-def plot_gain(results: dict, summary: dict, path: Path) -> None:
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(5, 3.4))
+def _gain_points(results: dict, summary: dict) -> dict[str, tuple[float, float]]:
+    """task -> (human data used, X-Diffusion minus robot-only in points), for tasks that have all three."""
+    out = {}
     for task, t in results["tasks"].items():
-        row = summary[task]
-        u = usage_fraction(t)
-        if u is None or "xdiffusion" not in row or "robot_only" not in row:
-            continue
-        gain = 100 * (row["xdiffusion"]["rate"] - row["robot_only"]["rate"])
-        ax.scatter([u], [gain])
+        row, u = summary[task], usage_fraction(t)
+        if u is not None and "xdiffusion" in row and "robot_only" in row:
+            out[task] = (u, 100 * (row["xdiffusion"]["rate"] - row["robot_only"]["rate"]))
+    return out
+
+
+def plot_gain(results: dict, summary: dict, path: Path) -> bool:
+    """X-Diffusion's gain over robot-only against the human data it used; False (nothing drawn) when no task has
+    both methods' rollouts and k*."""
+    points = _gain_points(results, summary)
+    if not points:
+        return False
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=_figsize(6, 3.6))
+    for task, (u, gain) in points.items():
+        ax.scatter([u], [gain], label=task)
         ax.annotate(task, (u, gain), fontsize=8, xytext=(3, 3), textcoords="offset points")
     ax.axhline(0, color="grey", lw=0.8)
     ax.set_xlabel("fraction of human data used (mean over k of k* <= k)")
-    ax.set_ylabel("X-Diffusion - robot only (points)")
+    ax.set_ylabel("X-Diffusion - robot only (success points)")
     ax.set_title("Gain over robot-only vs human data used")
+    if len(points) > 1:
+        ax.legend(fontsize=8, title="task")
     _save(fig, path)
+    return True
 
 
-def plot_classifier(results: dict, path: Path) -> None:
+def plot_classifier(results: dict, path: Path) -> bool:
+    """Per task, p(robot) over k of the feasible and infeasible human chunks; False when no task has k*."""
     plt = _plt()
     tasks = [t for t, v in results["tasks"].items() if _classifier_summaries(v)]
     if not tasks:
-        return
-    fig, axes = plt.subplots(1, len(tasks), figsize=(4 * len(tasks), 3.2), squeeze=False)
+        return False
+    labels = _label_source(results)
+    fig, axes = plt.subplots(1, len(tasks), figsize=_figsize(4 * len(tasks), 3.4), squeeze=False)
     for ax, task in zip(axes[0], tasks):
         s = _classifier_summaries(results["tasks"][task])[0]
-        for key, label, color in (("feasible", "feasible (sim truth)", "tab:green"),
-                                  ("infeasible", "infeasible (sim truth)", "tab:red")):
+        for key, label, color in (("feasible", f"feasible ({labels})", "tab:green"),
+                                  ("infeasible", f"infeasible ({labels})", "tab:red")):
             mean = s.get(f"curve_{key}_mean")
             if mean is None:
                 continue
@@ -340,13 +377,15 @@ def plot_classifier(results: dict, path: Path) -> None:
             if q is not None:
                 ax.fill_between(k, q[0], q[1], color=color, alpha=0.2)
         ax.axhline(0.5, color="grey", lw=0.8, ls="--")
-        ax.set_title(f"{task}: AUROC(k*) demo {s['auroc_kstar_demo']:.2f}, chunk {s['auroc_kstar_chunk']:.2f}",
-                     fontsize=8)
-        ax.set_xlabel("k")
-        ax.set_ylabel("classifier p(robot)")
+        ax.set_title(f"{task}: AUROC(k*) demo {_fmt(s.get('auroc_kstar_demo'))}, "
+                     f"chunk {_fmt(s.get('auroc_kstar_chunk'))}", fontsize=8)
+        ax.set_xlabel("diffusion step k")
+        ax.set_ylabel("classifier p(robot) (probability)")
         ax.set_ylim(0, 1)
-        ax.legend(fontsize=7)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
     _save(fig, path)
+    return True
 
 
 def _strips(results: dict, out_dir: Path) -> tuple[list[str], list[str]]:
@@ -495,8 +534,16 @@ def _method_lines(methods: list[str]) -> list[str]:
     return [f"- **{METHOD_LABELS.get(m, m)}** (`{m}`): {described.get(m, 'no description')}" for m in methods]
 
 
+MISSING = "—"  # a table cell with no value (the text around the table says why)
+
+
 def _fmt(x, nd=2) -> str:
-    return "n/a" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.{nd}f}"
+    return MISSING if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.{nd}f}"
+
+
+def _label_source(results: dict) -> str:
+    """Where the feasible / infeasible labels of the human demos come from (the bench: the simulator's truth)."""
+    return results.get("labels", "sim truth")
 
 
 def _job_seconds(results: dict) -> float:
@@ -505,22 +552,150 @@ def _job_seconds(results: dict) -> float:
                      for e in seeds.values()))
 
 
+def _method_names(methods) -> str:
+    names = [METHOD_LABELS.get(m, m) for m in methods]
+    return ", ".join(names[:-1]) + (" and " if len(names) > 1 else "") + names[-1] if names else "none"
+
+
+def _needs(methods: list[str], *needed: str) -> Optional[str]:
+    """None when every needed method was evaluated, else the one sentence saying what is missing."""
+    missing = [m for m in needed if m not in methods]
+    if not missing:
+        return None
+    present = [m for m in needed if m in methods]
+    return (f"Not run here: needs rollouts of {_method_names(missing)}"
+            + (f" beside {_method_names(present)}'s" if present else "")
+            + f"; this run evaluated {_method_names(methods)} (`xdiff bench paper` evaluates every method).")
+
+
+# The data table's columns: (key in results["tasks"][t]["data"], header, format); a column no task has is left out.
+DATA_COLUMNS = (("robot_demos", "robot demos", "int"), ("human_demos", "human demos", "int"),
+                ("human_demos_trained", "human demos trained on", "int"),
+                ("human_feasible_true", "feasible (sim truth)", "int"),
+                ("human_feasible_pred", "feasible (pipeline replay)", "int"),
+                ("replay_agreement", "replay agreement", "float"), ("excluded", "left out (reason)", "excluded"))
+
+
+def _data_cell(value, kind: str) -> str:
+    if value is None:
+        return MISSING
+    if kind == "excluded":
+        return "; ".join(f"{d}: {r}" for d, r in sorted(value.items())).replace("|", "/") or "none"
+    return _fmt(value) if kind == "float" else str(value)
+
+
+def inline_images(markdown: str, folder) -> str:
+    """The Markdown with every relative `![alt](file.png)` replaced by the file as a base64 data URI (what a
+    viewer without the folder, the Dagster UI's metadata, can show); a missing file becomes one sentence."""
+    import base64
+    import re
+
+    folder = Path(folder)
+
+    def embed(match) -> str:
+        alt, target = match.group(1), match.group(2)
+        if re.match(r"^[a-z]+:", target):
+            return match.group(0)
+        path = folder / target
+        if not path.is_file():
+            return f"*(Figure `{target}` was not drawn in this run.)*"
+        return f"![{alt}](data:image/png;base64,{base64.b64encode(path.read_bytes()).decode()})"
+
+    return re.sub(r"!\[([^\]]*)\]\(([^)\s]+)\)", embed, markdown)
+
+
+def classifier_summary(kstar_frame, feasible: dict, val_accuracy: Optional[dict] = None) -> dict:
+    """The report's classifier summary (the keys the bench's classifier summary has) from a stored k* table
+    (KStarResult.to_frame: demo, frame, kstar, p_000...) and each human demo's feasible label (True / False; a
+    demo without one counts toward k* and the usable fraction but not toward the AUROCs)."""
+    from pipeline.eval.bench import auroc, auroc_interval  # these modules import torch
+    from pipeline.learning.kstar import usable_fraction as usable
+
+    curve_cols = sorted(c for c in kstar_frame.columns if c.startswith("p_"))
+    K = len(curve_cols)
+    kstar = kstar_frame["kstar"].to_numpy(np.int64)
+    curves = kstar_frame[curve_cols].to_numpy(float)
+    demos = kstar_frame["demo"].astype(str).to_numpy()
+    label = np.array([feasible.get(d) for d in demos], dtype=object)
+    known = np.array([v is not None for v in label], dtype=bool)
+    truth = np.array([bool(v) for v in label], dtype=bool) & known
+    false = ~truth & known
+    demo_ids = sorted({d for d, k in zip(demos, known) if k})
+    demo_k = np.array([kstar[demos == d].mean() for d in demo_ids])
+    demo_infeasible = np.array([not feasible[d] for d in demo_ids], dtype=bool)
+
+    def median(mask) -> Optional[float]:
+        return float(np.median(kstar[mask])) if mask.any() else None
+
+    lo, hi = auroc_interval(demo_k, demo_infeasible) if len(demo_ids) else (float("nan"), float("nan"))
+    balanced = (val_accuracy or {}).get("balanced")
+    return {"usable_fraction": usable(kstar, K).tolist(),
+            "curve_feasible_mean": curves[truth].mean(0).tolist() if truth.any() else None,
+            "curve_infeasible_mean": curves[false].mean(0).tolist() if false.any() else None,
+            "curve_feasible_q": np.percentile(curves[truth], [25, 75], axis=0).tolist() if truth.any() else None,
+            "curve_infeasible_q": np.percentile(curves[false], [25, 75], axis=0).tolist() if false.any() else None,
+            "auroc_kstar_chunk": auroc(kstar[known], false[known]) if known.any() else float("nan"),
+            "auroc_kstar_demo": auroc(demo_k, demo_infeasible) if len(demo_ids) else float("nan"),
+            "auroc_kstar_demo_lo": lo, "auroc_kstar_demo_hi": hi,
+            "median_kstar_feasible": median(truth), "median_kstar_infeasible": median(false),
+            "never_fraction": float(np.mean(kstar >= K)) if len(kstar) else None,
+            "val_accuracy_balanced": list(map(float, balanced)) if balanced is not None and len(balanced) else None,
+            "human_chunks": int(len(kstar)), "human_chunks_feasible": int(truth.sum())}
+
+
+def stored_task_results(store, task: str) -> dict:
+    """A task's "classifier" and "data" entries of the report's results from what the asset graph stored (the main
+    job's report): k* of its human chunks (kstar_annotations) with the pipeline's own feasibility labels (the
+    feasible column of training_chunks, from the replay), the classifier's held-out accuracy per k
+    (kstar_classifier's config.json) and the demo counts of its manifest (task_demos) and chunks (training_chunks).
+    What is not stored is left out (the report then says the section was not run)."""
+    import json
+
+    out: dict = {"classifier": {}, "data": {}}
+    feasible: dict = {}
+    if store.exists("training_chunks", task):
+        chunks = store.read_frame("training_chunks", task, columns=["demo", "embodiment", "feasible"])
+        human = chunks[chunks["embodiment"] == "human"]
+        feasible = {str(d): bool(f) for d, f in human.groupby("demo")["feasible"].first().items() if f is not None}
+        out["data"]["human_demos_trained"] = int(human["demo"].nunique())
+        out["data"]["human_feasible_pred"] = int(sum(feasible.values()))
+    if store.exists("task_demos", task):
+        manifest = store.read_frame("task_demos", task)
+        out["data"]["robot_demos"] = int((manifest["embodiment"] == "robot").sum())
+        out["data"]["human_demos"] = int((manifest["embodiment"] == "human").sum())
+        out["data"]["excluded"] = {str(r.demo): str(r.reason) for r in manifest.itertuples() if not r.usable}
+    if store.exists("kstar_annotations", task):
+        config = store.folder("kstar_classifier", task) / "config.json"
+        accuracy = json.loads(config.read_text()).get("val_accuracy") if config.exists() else None
+        out["classifier"]["0"] = classifier_summary(store.read_frame("kstar_annotations", task), feasible, accuracy)
+    return out
+
+
 def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str, Path]:
-    """Write results.md, results.json and results_*.png into out_dir; returns the paths."""
+    """Write results.md, results.json and results_*.png into out_dir; returns the paths of what it wrote (a figure
+    it could not draw from these results, e.g. the gain plot without robot-only rollouts, is not in the dict).
+
+    Optional keys of `results` beside the bench's: "title", "source" (what produced the results), "labels" (where
+    the human demos' feasible labels come from, default "sim truth") and "not_evaluated" (method -> why it has no
+    rollouts here)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = summarize(results)
     methods = _methods(results)
     tasks = list(summary)
+    labels = _label_source(results)
     paths = {"md": out_dir / "results.md", "json": out_dir / "results.json",
              "table": out_dir / "results_table.png", "bars": out_dir / "results_success_bars.png",
              "usable": out_dir / "results_usable_fraction.png", "gain": out_dir / "results_gain_vs_usage.png",
              "classifier": out_dir / "results_classifier.png"}
     plot_table(summary, methods, paths["table"])
     plot_bars(summary, methods, paths["bars"])
-    plot_usable_fraction(results, paths["usable"])
-    plot_gain(results, summary, paths["gain"])
-    plot_classifier(results, paths["classifier"])
+    drawn = {"usable": plot_usable_fraction(results, paths["usable"]),
+             "gain": plot_gain(results, summary, paths["gain"]),
+             "classifier": plot_classifier(results, paths["classifier"])}
+    for key, ok in drawn.items():
+        if not ok:
+            paths.pop(key)
     strips, kept_strips = _strips(results, out_dir)
     claims = claims_check(results, summary, methods)
     paired = paired_comparisons(results, methods)
@@ -529,15 +704,20 @@ def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str,
     cfg = results.get("config", {})
     avg = averages(summary, methods)
     check = claims["xdiffusion_best_by_16_points"]
-    L = ["# Paper bench results", "",
-         "Generated by `pipeline.eval.report.write_report` from `xdiff bench paper` (docs/evaluation.md).", "",
+    job_seconds = _job_seconds(results)
+    has_classifier = any(_classifier_summaries(results["tasks"][t]) for t in tasks)
+    no_kstar = ("Not run here: no task has k* annotations (the kstar_annotations of a task, or the bench's "
+                "classifier).")
+    L = [f"# {results.get('title', 'Paper bench results')}", "",
+         f"Generated by `pipeline.eval.report.write_report` from "
+         f"{results.get('source', '`xdiff bench paper` (docs/evaluation.md)')}.", "",
          f"- command: `{results.get('command')}`",
          f"- git revision: `{results.get('revision') or git_revision_of_this_checkout()}`",
          *([f"- wall time: {results['wall_seconds'] / 60:.1f} min (started {results.get('started')},"
             " includes cached steps at their cache-read cost)"] if results.get("wall_seconds") else []),
-         f"- job time: {_job_seconds(results) / 60:.1f} min of training + rollouts summed over the "
-         f"(task, method, seed) jobs as they were computed (cached ones count at their original cost; "
-         f"`--jobs {cfg.get('jobs', 1)}` ran that many at once)",
+         *([f"- job time: {job_seconds / 60:.1f} min of training + rollouts summed over the "
+            f"(task, method, seed) jobs as they were computed (cached ones count at their original cost; "
+            f"`--jobs {cfg.get('jobs', 1)}` ran that many at once)"] if job_seconds > 0 else []),
          "- setting: " + ", ".join(x for x in (
              f"{cfg['robot_demos']} robot demos (narrow)" if cfg.get("robot_demos") is not None else "",
              f"{cfg['human_demos']} human demos (wide)" if cfg.get("human_demos") is not None else "",
@@ -548,18 +728,27 @@ def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str,
              f"({cfg.get('split', 'dev')} starts)",
              f"config preset `{cfg['preset']}` with overrides `{cfg.get('overrides', {})}` (pipeline.config)"
              if cfg.get("preset") else "") if x), "",
-         "## Methods", "", *_method_lines(methods), "",
-         "## 1. Success rate (%), mean [95% Wilson CI] over rollouts and seeds", "",
-         "| task | " + " | ".join(METHOD_LABELS.get(m, m) for m in methods) + " |",
-         "|---|" + "---|" * len(methods)]
+         "## Methods", "", *_method_lines(methods)]
+    not_evaluated = results.get("not_evaluated") or {}
+    if not_evaluated:
+        by_reason: dict[str, list[str]] = {}
+        for m, why in not_evaluated.items():
+            by_reason.setdefault(why, []).append(m)
+        L += ["", "Not rolled out in this run: " + "; ".join(
+            f"{_method_names(ms)} ({why})" for why, ms in by_reason.items()) + "."]
+    L += ["", "## 1. Success rate (%), mean [95% Wilson CI] over rollouts and seeds", "",
+          "| task | " + " | ".join(METHOD_LABELS.get(m, m) for m in methods) + " |",
+          "|---|" + "---|" * len(methods)]
     for t in tasks:
         cells = []
         for m in methods:
             e = summary[t].get(m)
             cells.append(f"{100 * e['rate']:.0f} [{100 * e['lo']:.0f}, {100 * e['hi']:.0f}] ({e['successes']}/"
-                         f"{e['rollouts']})" if e else "-")
+                         f"{e['rollouts']})" if e else MISSING)
         L.append(f"| {t} | " + " | ".join(cells) + " |")
     L.append("| **average** | " + " | ".join(f"**{100 * avg[m]:.1f}**" for m in methods) + " |")
+    if any(e is None for t in tasks for e in (summary[t].get(m) for m in methods)):
+        L += ["", f"{MISSING}: the method has no rollouts of that task in this run."]
     if any(len(summary[t][m]["per_seed"]) > 1 for t in tasks for m in methods if m in summary[t]):
         L += ["", "Per training seed (successes of each seed's rollouts, seed 0 / seed 1 / ...): how much of the "
               "spread is the seed's.", "", "| task | " + " | ".join(METHOD_LABELS.get(m, m) for m in methods) + " |",
@@ -568,43 +757,62 @@ def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str,
             def per_seed(m: str) -> str:
                 counts = summary[t][m]["per_seed_successes"]
                 return " / ".join(str(counts[k]) for k in sorted(counts, key=int))
-            L.append(f"| {t} | " + " | ".join(per_seed(m) if m in summary[t] else "-" for m in methods) + " |")
+            L.append(f"| {t} | " + " | ".join(per_seed(m) if m in summary[t] else MISSING for m in methods) + " |")
     L += ["", "![table](results_table.png)", "", "## 2. Success per task and method", "",
           "![bars](results_success_bars.png)", "", "Failure modes of failed rollouts (all seeds):", "",
           "| task | method | " + " | ".join(("collision", "joint_limit", "dropped_object", "timeout")) + " |",
           "|---|---|---|---|---|---|"]
     for t in tasks:
         for m in methods:
-            f = summary[t].get(m, {}).get("failures", {})
+            if m not in summary[t]:
+                continue
+            f = summary[t][m].get("failures", {})
             L.append(f"| {t} | {m} | " + " | ".join(str(f.get(k, 0)) for k in
                                                    ("collision", "joint_limit", "dropped_object", "timeout")) + " |")
-    L += ["", "## 3. Fraction of human chunks used vs diffusion step", "", "![usable](results_usable_fraction.png)", "",
-          "## 4. X-Diffusion's gain over robot-only vs human data used", "", "![gain](results_gain_vs_usage.png)", "",
-          "| task | human data used | gain (points) |", "|---|---|---|"]
-    for t in tasks:
-        u = usage_fraction(results["tasks"][t])
-        row = summary[t]
-        g = (100 * (row["xdiffusion"]["rate"] - row["robot_only"]["rate"])
-             if "xdiffusion" in row and "robot_only" in row else None)
-        L.append(f"| {t} | {_fmt(u)} | {_fmt(g, 1)} |")
-    L += ["", "## 5. Classifier p(robot) vs k, feasible vs infeasible human demos (simulator labels)", "",
-          "![classifier](results_classifier.png)", "",
-          "| task | seed | AUROC k* (per demo) | AUROC k* (per chunk) | median k* feasible | median k* infeasible "
-          "| share k*=K | val. acc. k=0/50/99 |", "|---|---|---|---|---|---|---|---|"]
-    for t in tasks:
-        for s, c in sorted(results["tasks"][t].get("classifier", {}).items()):
-            acc = c.get("val_accuracy_balanced")
-            acc_s = "/".join(f"{acc[k]:.2f}" for k in (0, 50, 99)) if acc and len(acc) >= 100 else "n/a"
-            L.append(f"| {t} | {s} | {_fmt(c['auroc_kstar_demo'])} | {_fmt(c['auroc_kstar_chunk'])} | "
-                     f"{_fmt(c['median_kstar_feasible'], 0)} | {_fmt(c['median_kstar_infeasible'], 0)} | "
-                     f"{_fmt(c['never_fraction'])} | {acc_s} |")
-    L += ["", "## Data and diagnostics", "",
-          "| task | robot demos | human demos | feasible (sim truth) | feasible (pipeline replay) | replay agreement |",
-          "|---|---|---|---|---|---|"]
-    for t in tasks:
-        d = results["tasks"][t].get("data", {})
-        L.append(f"| {t} | {d.get('robot_demos')} | {d.get('human_demos')} | {d.get('human_feasible_true')} | "
-                 f"{d.get('human_feasible_pred')} | {_fmt(d.get('replay_agreement'))} |")
+    L += ["", "## 3. Fraction of human chunks used vs diffusion step", ""]
+    L += ["![usable](results_usable_fraction.png)"] if "usable" in paths else [no_kstar]
+    L += ["", "## 4. X-Diffusion's gain over robot-only vs human data used", ""]
+    gains = _gain_points(results, summary)
+    if "gain" in paths:
+        L += ["![gain](results_gain_vs_usage.png)", "", "| task | human data used | gain (points) |", "|---|---|---|"]
+        L += [f"| {t} | {_fmt(u)} | {_fmt(g, 1)} |" for t, (u, g) in gains.items()]
+    else:
+        L.append(_needs(methods, "robot_only", "xdiffusion") or no_kstar)
+    L += ["", f"## 5. Classifier p(robot) vs k, feasible vs infeasible human demos ({labels} labels)", ""]
+    if has_classifier:
+        L += ["![classifier](results_classifier.png)", "",
+              "| task | seed | AUROC k* (per demo) | AUROC k* (per chunk) | median k* feasible | median k* infeasible "
+              "| share k*=K | val. acc. at k = 0 / K/2 / K-1 |", "|---|---|---|---|---|---|---|---|"]
+        undefined = False
+        for t in tasks:
+            for s, c in sorted(results["tasks"][t].get("classifier", {}).items()):
+                acc = c.get("val_accuracy_balanced")
+                acc_s = "/".join(f"{acc[k]:.2f}" for k in (0, len(acc) // 2, len(acc) - 1)) if acc else MISSING
+                row = [_fmt(c.get("auroc_kstar_demo")), _fmt(c.get("auroc_kstar_chunk")),
+                       _fmt(c.get("median_kstar_feasible"), 0), _fmt(c.get("median_kstar_infeasible"), 0),
+                       _fmt(c.get("never_fraction")), acc_s]
+                undefined |= MISSING in row
+                L.append(f"| {t} | {s} | " + " | ".join(row) + " |")
+        if undefined:
+            L += ["", f"{MISSING}: undefined here: an AUROC or median needs human chunks of both labels (feasible and "
+                  f"infeasible by the {labels}), and the validation accuracy needs two demos of each embodiment "
+                  "held out."]
+    else:
+        L.append(no_kstar)
+    L += ["", "## Data and diagnostics", ""]
+    data = {t: results["tasks"][t].get("data") or {} for t in tasks}
+    columns = [c for c in DATA_COLUMNS if any(d.get(c[0]) is not None for d in data.values())]
+    if columns:
+        L += ["| task | " + " | ".join(h for _, h, _ in columns) + " |", "|---|" + "---|" * len(columns)]
+        L += [f"| {t} | " + " | ".join(_data_cell(d.get(k), kind) for k, _, kind in columns) + " |"
+              for t, d in data.items()]
+        if not any(c[0] == "human_feasible_true" for c in columns):
+            L += ["", "The simulator's truth (feasible by a replay of the true hand path) is not read by the pipeline; "
+                  "`xdiff bench paper` reports it and the replay's agreement with it."]
+        if any(d.get(k) is None for d in data.values() for k, _, _ in columns):
+            L += ["", f"{MISSING}: not recorded for that task."]
+    else:
+        L.append("Not run here: no task's data summary was recorded.")
     L += ["", "## Target", ""]
     if check.get("evaluated"):
         L.append(f"Target: X-Diffusion best on every task and >= {TARGET_MARGIN:.0f} points above the best "
@@ -613,6 +821,9 @@ def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str,
                  f"{check['margin_points']:+.1f} points; best on every task: {check['best_on_every_task']} "
                  f"({', '.join(f'{t}: {v}' for t, v in check['best_per_task'].items())}). "
                  f"**Target {'met' if check['met'] else 'not met'}.**")
+    else:
+        L.append(f"Not run here: the target compares X-Diffusion with the baselines; this run evaluated "
+                 f"{_method_names(methods)} (`xdiff bench paper` evaluates every method).")
     calibrated = {t: results["tasks"][t]["calibration"] for t in tasks if results["tasks"][t].get("calibration")}
     if calibrated:
         L += ["", "## Calibration points (success %, [95% Wilson CI])", "",
@@ -626,9 +837,15 @@ def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str,
                 p, lo, hi = wilson(c[key]["successes"], len(c[key]["outcomes"]))
                 cells.append(f"{100 * p:.0f} [{100 * lo:.0f}, {100 * hi:.0f}]")
             L.append(f"| {t} | " + " | ".join(cells) + " |")
-    L += ["", f"Evaluation starts: split `{cfg.get('split', 'dev')}` (dev seed {cfg.get('bench_seed')}, test seed "
-          f"{cfg.get('test_seed')}). Budgets, samplers and thresholds are chosen on the dev starts only; no choice "
-          "was made on the test starts."]
+    else:
+        L += ["", "Calibration points (the expert's ceiling, robot-only on its own starts, the oracle): not run here; "
+              "`xdiff bench paper` runs them."]
+    seeds_known = [f"{name} seed {cfg[key]}" for name, key in (("dev", "bench_seed"), ("test", "test_seed"))
+                   if cfg.get(key) is not None]
+    L += ["", f"Evaluation starts: split `{cfg.get('split', 'dev')}`" + (f" ({', '.join(seeds_known)})" if seeds_known
+                                                                          else "")
+          + ". Budgets, samplers and thresholds are chosen on the dev starts only; no choice was made on the test "
+          "starts."]
     if paired.get("per_method"):
         L += ["", f"## Paired comparisons: {paired['reference']} minus each method", "",
               "Same starts and sampling noise for every method. Per task: difference in success points with a "
@@ -637,7 +854,7 @@ def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str,
               "| method | " + " | ".join(tasks) + " | average |", "|---|" + "---|" * (len(tasks) + 1)]
         for m, c in paired["per_method"].items():
             cells = [(f"{v['diff_points']:+.0f} [{v['ci_points'][0]:+.0f}, {v['ci_points'][1]:+.0f}] "
-                      f"p={v['mcnemar_p']:.2g}") if (v := c["per_task"].get(t)) else "-" for t in tasks]
+                      f"p={v['mcnemar_p']:.2g}") if (v := c["per_task"].get(t)) else MISSING for t in tasks]
             L.append(f"| {m} | " + " | ".join(cells) + f" | {c['average_points']:+.1f} "
                      f"[{c['average_ci_points'][0]:+.1f}, {c['average_ci_points'][1]:+.1f}] |")
         if paired.get("margin_over_best"):
@@ -654,21 +871,32 @@ def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str,
                   f"for these {len(pw['discordance'])} task(s); {pw['rollouts_planned']} per task for "
                   f"{pw['tasks_planned']} tasks with the mean discordance. More training seeds do not replace "
                   "rollouts: a seed effect is not reduced by more rollouts, so this is a lower bound."]
+    else:
+        L += ["", "Paired comparisons (X-Diffusion minus each other method, by start): not run here; they need "
+              f"X-Diffusion and at least one other method, and this run evaluated {_method_names(methods)}."]
     L += ["", "## The paper's claims on this bench", "",
           "Each claim is judged on paired numbers (same starts and sampling noise): a difference in points with "
           "its paired-bootstrap 95% CI; \"holds\" needs the CI to exclude 0 in the paper's direction.", "",
           "| claim | verdict | per task |", "|---|---|---|"]
+    not_run = "not run here"
     ci = check.get("margin_ci_points")
     ceiling = [t for t, v in check.get("at_ceiling", {}).items() if v]
-    L.append(f"| 1. X-Diffusion best on every task below the ceiling, +{TARGET_MARGIN:.0f} points on average "
-             f"(CI excludes 0) | {'holds' if check.get('met') else 'does not hold'} | "
-             f"margin {_fmt(check.get('margin_points'), 1)} points over {check.get('best_baseline')}"
-             + (f", CI [{ci[0]:+.1f}, {ci[1]:+.1f}]" if ci else "")
-             + f"; at the ceiling: {', '.join(ceiling) or 'none'} |")
+    claim1 = (f"1. X-Diffusion best on every task below the ceiling, +{TARGET_MARGIN:.0f} points on average "
+              "(CI excludes 0)")
+    if check.get("evaluated"):
+        L.append(f"| {claim1} | {'holds' if check.get('met') else 'does not hold'} | "
+                 f"margin {_fmt(check.get('margin_points'), 1)} points over {check.get('best_baseline')}"
+                 + (f", CI [{ci[0]:+.1f}, {ci[1]:+.1f}]" if ci else "")
+                 + f"; at the ceiling: {', '.join(ceiling) or 'none'} |")
+    else:
+        why = _needs(methods, "xdiffusion") or (f"Not run here: needs a baseline's rollouts beside X-Diffusion's; this "
+                                                 f"run evaluated {_method_names(methods)} (`xdiff bench paper` "
+                                                 "evaluates every method).")
+        L.append(f"| {claim1} | {not_run} | {why} |")
 
-    def paired_row(label: str, c: dict, what: str = "points") -> str:
+    def paired_row(label: str, c: dict, needed: tuple[str, str], what: str = "points") -> str:
         if not c or not c.get("evaluated"):
-            return f"| {label} | not evaluated | |"
+            return f"| {label} | {not_run} | {_needs(methods, *needed) or 'No task has rollouts of both.'} |"
         cells = "; ".join(f"{t}: {v['diff_points']:+.0f} [{v['ci_points'][0]:+.0f}, {v['ci_points'][1]:+.0f}]"
                           for t, v in c["per_task"].items())
         a = c["average_ci_points"]
@@ -677,22 +905,37 @@ def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str,
 
     L.append(paired_row("2. Naive co-training executes infeasible motion (share of rollouts with a table contact or "
                         "joint-limit saturation, naive minus X-Diffusion)",
-                        claims.get("naive_executes_infeasible_motion", {}), "points of rollouts"))
-    L.append(paired_row("3a. Filtered beats naive co-training", claims["filtered_beats_naive"]))
+                        claims.get("naive_executes_infeasible_motion", {}), ("naive", "xdiffusion"),
+                        "points of rollouts"))
+    L.append(paired_row("3a. Filtered beats naive co-training", claims["filtered_beats_naive"], ("filtered", "naive")))
     L.append(paired_row("3b. Positive transfer (X-Diffusion > robot only) on every task",
-                        claims["positive_transfer_every_task"]))
+                        claims["positive_transfer_every_task"], ("xdiffusion", "robot_only")))
     g = claims["gain_tracks_usage"]
-    cells = "; ".join(f"{t}: used {g['usage'][t]:.2f}, gain {g['gain_points'][t]:+.0f}" for t in sorted(g["usage"]))
-    L.append(f"| 4. Tasks that use more human data gain more over robot-only (Spearman rho over {g['tasks']} tasks) "
-             f"| {'holds' if g['holds'] else 'does not hold'} (rho {_fmt(g['spearman_rho'])}, exact one-sided "
-             f"permutation p {_fmt(g.get('permutation_p'))}, spread of usage {_fmt(g['spread'])}; holds needs "
-             f"rho > 0, p < {CLAIM_ALPHA} and a spread >= {USAGE_SPREAD}) | {cells} |")
+    claim4 = "4. Tasks that use more human data gain more over robot-only (Spearman rho over tasks)"
+    if g["spearman_rho"] is not None:
+        cells = "; ".join(f"{t}: used {g['usage'][t]:.2f}, gain {g['gain_points'][t]:+.0f}" for t in sorted(g["usage"]))
+        L.append(f"| {claim4} | {'holds' if g['holds'] else 'does not hold'} (rho {_fmt(g['spearman_rho'])}, exact "
+                 f"one-sided permutation p {_fmt(g.get('permutation_p'))}, spread of usage {_fmt(g['spread'])}; holds "
+                 f"needs rho > 0, p < {CLAIM_ALPHA} and a spread >= {USAGE_SPREAD}) | {cells} |")
+    else:
+        why = _needs(methods, "robot_only", "xdiffusion") or (
+            f"Not run here: a rank correlation needs at least 3 tasks whose human data use and gain differ; this run "
+            f"has {g['tasks']}.")
+        L.append(f"| {claim4} | {not_run} | {why} |")
     k = claims["feasible_chunks_get_lower_kstar"]
-    cells = "; ".join(f"{t}: {v['auroc_kstar_demo']:.2f} [{v['auroc_kstar_demo_lo']:.2f}, {v['auroc_kstar_demo_hi']:.2f}]"
-                      for t, v in k["per_task"].items())
-    L.append(f"| 5. Feasible human demos get a lower k* (AUROC of the demo's mean k* for infeasible vs feasible, "
-             f"simulator replay truth, bootstrap CI over demos; holds if every CI is above 0.5) | "
-             f"{'holds' if k['holds'] else 'does not hold'} | {cells} |")
+    claim5 = (f"5. Feasible human demos get a lower k* (AUROC of the demo's mean k* for infeasible vs feasible, "
+              f"{labels} labels, bootstrap CI over demos; holds if every CI is above 0.5)")
+    defined = {t: v for t, v in k["per_task"].items() if np.isfinite(v["auroc_kstar_demo"])}
+    if defined:
+        cells = "; ".join(f"{t}: {v['auroc_kstar_demo']:.2f} [{_fmt(v['auroc_kstar_demo_lo'])}, "
+                          f"{_fmt(v['auroc_kstar_demo_hi'])}]" for t, v in defined.items())
+        undefined = sorted(set(k["per_task"]) - set(defined))
+        cells += f"; undefined (one label only, not judged): {', '.join(undefined)}" if undefined else ""
+        L.append(f"| {claim5} | {'holds' if k['holds'] else 'does not hold'} | {cells} |")
+    else:
+        why = (f"Not run here: no task has human demos of both labels by the {labels}." if has_classifier
+               else no_kstar)
+        L.append(f"| {claim5} | {not_run} | {why} |")
     if strips:
         L += ["", "## Rollout frames (seed 0, rollout 0, camera 0)", ""]
         if kept_strips:
