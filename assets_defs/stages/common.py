@@ -95,13 +95,29 @@ def session_rig(store, session: str):
 
 
 def figure_metadata(fig, name: str, store=None) -> dict[str, dg.MetadataValue]:
-    """`plot/<name>` (an inline PNG in Markdown) and, with a store, `plot/<name>_path` (the PNG under artifacts/)."""
+    """`plot/<name>` (an inline PNG in Markdown) and, with a store, `plot/<name>_path` (the PNG under artifacts/).
+
+    The figure is titled with what it shows ("<asset> · <partition>", above its own title) and rendered at
+    least 640 px wide, whatever its figsize, so it reads in the UI's Markdown view."""
     import matplotlib.pyplot as plt
 
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=80, bbox_inches="tight")
+    min_px, dpi = 640, 100  # min_px: the PNG's width after the tight crop
+    asset, _, partition = name.partition("/")
+    label = f"{asset} · {partition}" if partition else asset
+    own = fig.get_suptitle()
+    fig.suptitle(f"{label}\n{own}" if own else label, fontsize=10)
+    with warnings.catch_warnings():  # 3D axes: tight_layout warns and keeps their layout
+        warnings.simplefilter("ignore")
+        fig.tight_layout()
+    for _ in range(3):
+        buffer = io.BytesIO()
+        fig.savefig(buffer, format="png", dpi=dpi, bbox_inches="tight")
+        png = buffer.getvalue()
+        width = int.from_bytes(png[16:20], "big")  # the PNG header's IHDR width
+        if width >= min_px:
+            break
+        dpi = int(dpi * min_px / max(width, 1)) + 1
     plt.close(fig)
-    png = buffer.getvalue()
     out = {f"plot/{name}": dg.MetadataValue.md(f"![{name}](data:image/png;base64,{base64.b64encode(png).decode()})")}
     if store is not None:
         out[f"plot/{name}_path"] = dg.MetadataValue.path(str(store.write_artifact(f"{name}.png", png)))

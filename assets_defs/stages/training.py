@@ -115,11 +115,13 @@ def kstar_classifier(context: dg.AssetExecutionContext, store: Store, settings: 
     curve = np.asarray(acc.get("balanced_prior_removed", acc.get("balanced", [np.nan])))
     low_k = float(curve[: max(1, len(curve) // 4)].mean())
     result.metrics = {"heldout_low_k_accuracy": low_k, "final_loss": float(np.mean(result.losses[-50:]))}
-    plots = figure_metadata(figures.curves(np.arange(len(result.losses)), {"loss": result.losses}, "step", "BCE"),
+    plots = figure_metadata(figures.curves(np.arange(len(result.losses)), {"loss": result.losses}, "training step",
+                                           "binary cross-entropy (nats)", title="Embodiment classifier training loss"),
                             f"kstar_classifier/{context.partition_key}_loss", store.get())
     if acc:
-        plots.update(figure_metadata(figures.curves(np.arange(len(curve)), {"held-out": curve}, "k",
-                                                    "balanced accuracy", hline=0.5),
+        plots.update(figure_metadata(figures.curves(np.arange(len(curve)), {"held-out demos": curve}, "diffusion step k",
+                                                    "balanced accuracy (fraction)", hline=0.5, hline_label="chance",
+                                                    title="Classifier accuracy on held-out demos per noise level"),
                                      f"kstar_classifier/{context.partition_key}_accuracy_vs_k", store.get()))
     yield dg.Output(result, metadata={"val_demos": len(result.val_demos), **result.metrics, **plots})
     limit = cfg.quality.min_classifier_accuracy
@@ -144,7 +146,9 @@ def kstar_annotations(context: dg.AssetExecutionContext, kstar_classifier: Class
         "kstar_median": float(np.median(ks.kstar)) if len(ks.kstar) else float("nan"), "never_usable_fraction": never,
         **figure_metadata(figures.kstar_histogram(ks.kstar, K), f"kstar_annotations/{context.partition_key}_histogram",
                           store.get()),
-        **figure_metadata(figures.curves(np.arange(K), {"usable": ks.usable_fraction}, "k", "usable fraction"),
+        **figure_metadata(figures.curves(np.arange(K), {"usable": ks.usable_fraction}, "diffusion step k",
+                                         "fraction of human chunks usable (k >= k*)",
+                                         title="Human chunks X-Diffusion trains on, per noise level"),
                           f"kstar_annotations/{context.partition_key}_usable_fraction", store.get())})
     yield check_result(Check("kstar_distribution", "kstar_annotations",
                              len(ks.kstar) > 0 and never < 1.0 and bool(np.isfinite(ks.curves).all()),
@@ -179,7 +183,8 @@ def _train(context, store: Store, settings: Settings, method: str, kstar_frame: 
     steps = np.arange(len(next(iter(result.losses.values()))))
     return dg.Output(result.policy, metadata={
         "chunks": len(chunks), "trained": True, **result.policy.metrics, **metadata,
-        **figure_metadata(figures.curves(steps, result.losses, "step", "loss"),
+        **figure_metadata(figures.curves(steps, result.losses, "training step", "loss (MSE of the denoiser's prediction)",
+                                         title=f"Policy training loss, {method}"),
                           f"{METHOD_TABLE[method].asset}/{context.partition_key}_loss", store.get())})
 
 
