@@ -23,7 +23,9 @@ from tqdm.auto import tqdm
 
 from pipeline.errors import DataError
 from pipeline.learning.learning_config import ClassifierConfig, DiffusionConfig, from_dict, to_dict
-from pipeline.learning.data import ChunkSet
+from pipeline.learning.calibration import cross_checked_coverage, fit_calibration, kstar_of, reliability
+from pipeline.learning.data import ChunkSet, concat_chunks
+from pipeline.learning.symmetry import Mirror, symmetric_copy, task_of_demos, task_symmetry
 from pipeline.schema import EE_POS, EE_ROT6D
 from pipeline.learning.encoders import build_encoder
 from pipeline.learning.noise import make_train_scheduler, noise_chunks
@@ -170,14 +172,55 @@ class ClassifierResult:
     diffusion: DiffusionConfig
     train_demos: list[str]
     val_demos: list[str]
-    losses: list[float] = field(default_factory=list)
-    val_accuracy: Optional[dict[str, np.ndarray]] = None  # from per_k_accuracy on the held-out demos
+    losses: list[float] = field(default_factory=list)  # per step (the folds' mean when cross-fitted)
+    val_accuracy: Optional[dict[str, np.ndarray]] = None  # held-out per-k accuracy (every fold on its held-out chunks)
+    # Cross-fitting: every fold's classifier (fold 0 is `model`) and what each trained on and held out (Fold.describe).
+    fold_models: list[EmbodimentClassifier] = field(default_factory=list)
+    folds: list[dict] = field(default_factory=list)
+    # ClassifierConfig.calibrate: {"a", "b", "platt_b", "offset"} per k; the decision logit z at k reads a[k] z + b[k].
+    calibration: Optional[dict[str, np.ndarray]] = None
+    # Each held-out robot chunk's k* (paper rule, calibrated when calibrating), scored by the one fold that did not
+    # see it, with that fold's index; the reliability-curve data (calibration.reliability); the calibration's
+    # out-of-sample coverage (calibration.cross_checked_coverage, with >= 2 folds).
+    heldout_robot_kstar: Optional[np.ndarray] = None
+    heldout_robot_fold: Optional[np.ndarray] = None
+    reliability: Optional[dict] = None
+    calibration_check: Optional[dict] = None
+    symmetry: str = ""  # the symmetry whose robot copies trained every fold ("" none)
+
+    @property
+    def models(self) -> list[EmbodimentClassifier]:
+        """The folds' classifiers (one without cross-fitting)."""
+        return self.fold_models or [self.model]
+
+    def heldout_summary(self) -> dict:
+        """Held-out robot chunks' k* distribution, overall and per fold, plus the calibration's cross-check."""
+        ks = self.heldout_robot_kstar
+        if ks is None or len(ks) == 0:
+            return {}
+        K = self.diffusion.num_train_timesteps
+        fold = self.heldout_robot_fold if self.heldout_robot_fold is not None else np.zeros(len(ks), np.int64)
+        out = {"folds": len(self.models), "heldout_robot_chunks": int(len(ks)),
+               "heldout_robot_kstar0_share": float(np.mean(ks == 0)),
+               "heldout_robot_kstar_median": float(np.median(ks)),
+               "heldout_robot_kstar_p90": float(np.percentile(ks, 90)),
+               "heldout_robot_never_share": float(np.mean(ks >= K)),
+               "heldout_robot_kstar0_share_per_fold": [float(np.mean(ks[fold == f] == 0)) if (fold == f).any()
+                                                       else None for f in range(len(self.models))],
+               "calibrated": self.calibration is not None, "symmetry": self.symmetry}
+        if self.calibration_check:
+            out["crosschecked_robot_kstar0_share"] = self.calibration_check.get("kstar0_share")
+        return out
 
     def save(self, folder, *, metrics: Optional[dict] = None, extra: Optional[dict] = None):
-        """<folder>/config.json + model.pt (classifier and normalizer in one state dict)."""
+        """<folder>/config.json + model.pt (every fold's classifier and the normalizer in one state dict)."""
         from pipeline.learning.artifact import save_artifact
 
         m = self.model
+
+        def plain(value):
+            return None if value is None else np.asarray(value).tolist()
+
         config = {"format": CLASSIFIER_FORMAT, "classifier": to_dict(self.config), "diffusion": to_dict(self.diffusion),
                   "horizon": m.horizon, "action_dim": m.action_dim, "obs_shape": list(m.obs_shape),
                   "n_obs_steps": m.n_obs_steps, "position_dims": list(m.position_dims),
@@ -185,8 +228,17 @@ class ClassifierResult:
                   "train_demos": self.train_demos, "val_demos": self.val_demos,
                   "losses": list(self.losses),
                   "val_accuracy": {k: np.asarray(v).tolist() for k, v in (self.val_accuracy or {}).items()},
+                  "n_folds": len(self.models), "folds": self.folds,
+                  "calibration": {k: plain(v) for k, v in self.calibration.items()} if self.calibration else None,
+                  "heldout_robot_kstar": plain(self.heldout_robot_kstar),
+                  "heldout_robot_fold": plain(self.heldout_robot_fold),
+                  "reliability": self.reliability, "calibration_check": self.calibration_check,
+                  "symmetry": self.symmetry,
                   "metrics": dict(metrics if metrics is not None else getattr(self, "metrics", {})), **(extra or {})}
-        return save_artifact(folder, config, {"model": m.state_dict(), "normalizer": self.normalizer.state_dict()})
+        tensors = {"model": m.state_dict(), "normalizer": self.normalizer.state_dict()}
+        if len(self.models) > 1:
+            tensors["fold_models"] = {str(i): f.state_dict() for i, f in enumerate(self.models[1:], start=1)}
+        return save_artifact(folder, config, tensors)
 
     @classmethod
     def load(cls, folder) -> "ClassifierResult":
@@ -194,14 +246,30 @@ class ClassifierResult:
 
         config, tensors = load_artifact(folder, CLASSIFIER_FORMAT)
         cfg, diffusion = from_dict(ClassifierConfig, config["classifier"]), from_dict(DiffusionConfig, config["diffusion"])
-        model = EmbodimentClassifier(config["horizon"], config["action_dim"], tuple(config["obs_shape"]),
-                                     config["n_obs_steps"], cfg, diffusion.num_train_timesteps,
-                                     config.get("position_dims", ()), config.get("rotation_dims", ()))
-        model.load_state_dict(module_state(tensors, "model"))
-        model.eval().requires_grad_(False)
+
+        def build(prefix: str) -> EmbodimentClassifier:
+            model = EmbodimentClassifier(config["horizon"], config["action_dim"], tuple(config["obs_shape"]),
+                                         config["n_obs_steps"], cfg, diffusion.num_train_timesteps,
+                                         config.get("position_dims", ()), config.get("rotation_dims", ()))
+            model.load_state_dict(module_state(tensors, prefix))
+            return model.eval().requires_grad_(False)
+
+        model = build("model")
+        n_folds = int(config.get("n_folds", 1))
+        folds = [model, *(build(f"fold_models.{i}") for i in range(1, n_folds))] if n_folds > 1 else []
         accuracy = {k: np.asarray(v) for k, v in config.get("val_accuracy", {}).items()} or None
+
+        def array(name, dtype=np.int64):
+            value = config.get(name)
+            return None if value is None else np.asarray(value, dtype)
+
+        calibration = config.get("calibration")
         return cls(model, ChunkNormalizer.from_state_dict(subtree(tensors, "normalizer")), cfg, diffusion,
-                   config["train_demos"], config["val_demos"], config.get("losses", []), accuracy)
+                   config["train_demos"], config["val_demos"], config.get("losses", []), accuracy, folds,
+                   config.get("folds", []),
+                   {k: np.asarray(v, np.float64) for k, v in calibration.items()} if calibration else None,
+                   array("heldout_robot_kstar"), array("heldout_robot_fold"), config.get("reliability"),
+                   config.get("calibration_check"), config.get("symmetry", ""))
 
 
 CLASSIFIER_FORMAT = "xdiff-classifier-1"
@@ -231,6 +299,7 @@ def rotation_dims(action_columns: Sequence[str]) -> list[int]:
     return _column_indices(action_columns, EE_ROT6D)
 
 
+
 def split_demos(chunks: ChunkSet, val_fraction: float, seed: int) -> tuple[list[str], list[str]]:
     """Hold out whole demos: round(val_fraction * n) per embodiment, at least one when n >= 2."""
     rng = np.random.default_rng(seed)
@@ -248,29 +317,108 @@ def split_demos(chunks: ChunkSet, val_fraction: float, seed: int) -> tuple[list[
     return sorted(train), sorted(val)
 
 
-def train_classifier(chunks: ChunkSet, cfg: Optional[ClassifierConfig] = None,
-                     diffusion: Optional[DiffusionConfig] = None, *, normalizer: Optional[ChunkNormalizer] = None,
-                     evaluate: bool = True, eval_draws: int = 2) -> ClassifierResult:
-    """Train c(k, A^k, s) with BCE on batches drawn half from robot, half from human chunks.
+@dataclass
+class Fold:
+    """One classifier's split of a task's chunks (masks over the ChunkSet)."""
+    train: np.ndarray  # (N,) bool: the chunks it trains on
+    heldout: np.ndarray  # (N,) bool: the chunks it scores for the held-out figures (no other fold scores them)
+    heldout_demos: list[str] = field(default_factory=list)  # demos held out whole
+    heldout_blocks: dict[str, list[int]] = field(default_factory=dict)  # demo -> [first, last] frame held out
 
-    normalizer: the action/obs normalizer whose space A^k lives in. Pass the xdiffusion policy's
-        (fitted on its training mix); by default it is fitted on all of `chunks`, which is the
-        xdiffusion mix, so k* and the policy see the same noise scale.
-    evaluate: compute held-out per-k accuracy (ClassifierResult.val_accuracy).
-    """
-    cfg = cfg or ClassifierConfig()
-    diffusion = diffusion or DiffusionConfig()
-    cfg.validate()
-    train_demos, val_demos = split_demos(chunks, cfg.val_fraction, cfg.seed)
-    train = chunks.select_demos(train_demos)
-    if normalizer is None:
-        normalizer = ChunkNormalizer.fit(chunks.obs, chunks.actions, lowdim_obs=len(chunks.obs_shape) == 1)
+    def describe(self, chunks: ChunkSet) -> dict:
+        robot = chunks.is_robot.numpy()
+        return {"heldout_demos": sorted(self.heldout_demos), "heldout_blocks": dict(sorted(self.heldout_blocks.items())),
+                "train_robot_chunks": int((self.train & robot).sum()), "train_human_chunks": int((self.train & ~robot).sum()),
+                "heldout_robot_chunks": int((self.heldout & robot).sum()),
+                "heldout_human_chunks": int((self.heldout & ~robot).sum())}
+
+
+def time_block(chunks: ChunkSet, demo: str, n_blocks: int, block: int) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """Block `block` of `n_blocks` equal spans of one demo's frames: (held-out mask, mask of the demo's chunks a fold
+    holding it out may train on, [first, last] frame). Chunks within min(horizon, half a block) frames of the block
+    are left out of training too, since neighbouring chunks share most of their actions."""
+    mask = chunks.demo == demo
+    frames = np.asarray(chunks.frame, np.int64)
+    lo, hi = int(frames[mask].min()), int(frames[mask].max()) + 1
+    edges = np.linspace(lo, hi, n_blocks + 1)
+    start, end = edges[block], edges[block + 1]
+    gap = min(chunks.horizon, int((hi - lo) / n_blocks) // 2)
+    held = mask & (frames >= start) & (frames < end)
+    keep = mask & ((frames < start - gap) | (frames >= end + gap))
+    return held, keep, [int(np.ceil(start)), int(np.ceil(end)) - 1]
+
+
+def make_folds(chunks: ChunkSet, cfg: ClassifierConfig) -> list[Fold]:
+    """The classifier's folds (ClassifierConfig.cross_fit_folds; docs/learning.md "Cross-fitted, calibrated k*").
+
+    cross_fit_folds >= 2: F = min(cross_fit_folds, robot demos) folds (cross_fit_folds with one robot demo). Per
+    embodiment, its demos in a seeded order go to the folds in turn, each fold holding out its share; an embodiment
+    with fewer demos than F is cut into F time blocks instead, fold j holding out block j of each of its demos.
+    Otherwise one fold: whole demos held out by `split_demos`, except that an embodiment with a single demo holds
+    out its last time block (1 / val_fraction blocks) rather than nothing."""
+    n = len(chunks)
+    for kind in ("robot", "human"):
+        if not chunks.demos(kind):
+            raise DataError(f"no {kind} demos to train the classifier on", field="embodiment")
+    folds: list[Fold]
+    if cfg.cross_fit_folds >= 2:
+        robot_demos = chunks.demos("robot")
+        n_folds = min(cfg.cross_fit_folds, len(robot_demos)) if len(robot_demos) >= 2 else cfg.cross_fit_folds
+        rng = np.random.default_rng(cfg.seed)
+        folds = [Fold(np.ones(n, bool), np.zeros(n, bool)) for _ in range(n_folds)]
+        for kind in ("robot", "human"):
+            demos = chunks.demos(kind)
+            if len(demos) >= n_folds:
+                for position, i in enumerate(rng.permutation(len(demos))):
+                    fold, mask = folds[position % n_folds], chunks.demo == demos[i]
+                    fold.heldout |= mask
+                    fold.train &= ~mask
+                    fold.heldout_demos.append(demos[i])
+            else:
+                for demo in demos:
+                    mask = chunks.demo == demo
+                    for j, fold in enumerate(folds):
+                        held, keep, span = time_block(chunks, demo, n_folds, j)
+                        fold.heldout |= held
+                        fold.train &= ~mask | keep
+                        fold.heldout_blocks[demo] = span
+    else:
+        _, val = split_demos(chunks, cfg.val_fraction, cfg.seed)
+        single = [chunks.demos(kind)[0] for kind in ("robot", "human") if len(chunks.demos(kind)) == 1]
+        val = [d for d in val if d not in single]
+        heldout = np.isin(chunks.demo, np.asarray(val, dtype=object))
+        fold = Fold(~heldout, heldout, sorted(val))
+        if cfg.val_fraction > 0:
+            blocks = max(2, int(round(1.0 / cfg.val_fraction)))
+            for demo in single:
+                held, keep, span = time_block(chunks, demo, blocks, blocks - 1)
+                fold.heldout |= held
+                fold.train &= (chunks.demo != demo) | keep
+                fold.heldout_blocks[demo] = span
+        folds = [fold]
+    robot = chunks.is_robot.numpy()
+    for j, fold in enumerate(folds):
+        for kind, want in (("robot", robot), ("human", ~robot)):
+            if not (fold.train & want).any():
+                raise DataError(f"classifier fold {j} of {len(folds)} has no {kind} chunks to train on (its "
+                                f"{kind} demos are too short for {len(folds)} time blocks): add {kind} demos or "
+                                f"lower classifier.cross_fit_folds", field="cross_fit_folds")
+    return folds
+
+
+def _fit_fold(train: ChunkSet, chunks: ChunkSet, cfg: ClassifierConfig, diffusion: DiffusionConfig,
+              normalizer: ChunkNormalizer, seed: int, symmetry: Optional[Mirror], label: str
+              ) -> tuple[EmbodimentClassifier, list[float]]:
+    """One classifier on `train` (BCE, batches half robot, half human; robot copies under `symmetry` join the robot
+    side)."""
     robot, human = train.robot(), train.human()
+    if symmetry is not None:
+        robot = concat_chunks([robot, symmetric_copy(robot, symmetry)])
     r_obs, r_act = normalizer.normalize_obs(robot.obs), normalizer.action.normalize(robot.actions)
     h_obs, h_act = normalizer.normalize_obs(human.obs), normalizer.action.normalize(human.actions)
 
-    torch.manual_seed(cfg.seed)
-    generator = torch.Generator().manual_seed(cfg.seed)
+    torch.manual_seed(seed)
+    generator = torch.Generator().manual_seed(seed)
     K = diffusion.num_train_timesteps
     model = EmbodimentClassifier(chunks.horizon, chunks.action_dim, chunks.obs_shape, chunks.obs.shape[1], cfg, K,
                                  position_dims(chunks.action_columns), rotation_dims(chunks.action_columns))
@@ -282,7 +430,7 @@ def train_classifier(chunks: ChunkSet, cfg: Optional[ClassifierConfig] = None,
     labels = torch.cat([torch.ones(half), torch.zeros(half)])
     losses: list[float] = []
     model.train()
-    for _ in tqdm(range(cfg.num_steps), disable=not cfg.progress, desc=f"classifier {cfg.variant}"):
+    for _ in tqdm(range(cfg.num_steps), disable=not cfg.progress, desc=label):
         ri = torch.randint(len(robot), (half,), generator=generator)
         hi = torch.randint(len(human), (half,), generator=generator)
         clean = torch.cat([r_act[ri], h_act[hi]])
@@ -297,27 +445,76 @@ def train_classifier(chunks: ChunkSet, cfg: Optional[ClassifierConfig] = None,
         opt.step()
         sched.step()
         losses.append(float(loss.detach()))
-    model.eval().requires_grad_(False)
-    result = ClassifierResult(model, normalizer, cfg, diffusion, train_demos, val_demos, losses)
-    if evaluate and val_demos:
-        result.val_accuracy = per_k_accuracy(result, chunks.select_demos(val_demos), num_draws=eval_draws,
-                                             seed=cfg.seed + 1)
+    return model.eval().requires_grad_(False), losses
+
+
+def train_classifier(chunks: ChunkSet, cfg: Optional[ClassifierConfig] = None,
+                     diffusion: Optional[DiffusionConfig] = None, *, normalizer: Optional[ChunkNormalizer] = None,
+                     evaluate: bool = True, eval_draws: int = 2, task: Optional[str] = None) -> ClassifierResult:
+    """Train c(k, A^k, s) with BCE on batches drawn half from robot, half from human chunks, one classifier per fold
+    (`make_folds`), and score every held-out chunk with the fold that did not see it.
+
+    normalizer: the action/obs normalizer whose space A^k lives in. Pass the xdiffusion policy's
+        (fitted on its training mix); by default it is fitted on all of `chunks`, which is the
+        xdiffusion mix, so k* and the policy see the same noise scale.
+    evaluate: compute held-out per-k accuracy (ClassifierResult.val_accuracy).
+    task: for ClassifierConfig.symmetric_copies, the task whose symmetry applies (default: the one the demo ids name).
+    Held-out scoring (eval_draws noise draws per chunk and k) feeds the accuracy, the calibration
+    (ClassifierConfig.calibrate), the held-out robot chunks' k* and the reliability curve.
+    """
+    cfg = cfg or ClassifierConfig()
+    diffusion = diffusion or DiffusionConfig()
+    cfg.validate()
+    folds = make_folds(chunks, cfg)
+    if normalizer is None:
+        normalizer = ChunkNormalizer.fit(chunks.obs, chunks.actions, lowdim_obs=len(chunks.obs_shape) == 1)
+    symmetry = task_symmetry(task or task_of_demos(chunks.demos())) if cfg.symmetric_copies else None
+    models, fold_losses = [], []
+    for j, fold in enumerate(folds):
+        label = f"classifier {cfg.variant}" + (f" fold {j + 1}/{len(folds)}" if len(folds) > 1 else "")
+        model, losses = _fit_fold(chunks.subset(fold.train), chunks, cfg, diffusion, normalizer, cfg.seed + j,
+                                  symmetry, label)
+        models.append(model)
+        fold_losses.append(losses)
+    train_demos = sorted(set(np.concatenate([chunks.demo[f.train] for f in folds]).tolist()))
+    val_demos = sorted(set(np.concatenate([chunks.demo[f.heldout] for f in folds]).tolist()))
+    losses = fold_losses[0] if len(folds) == 1 else np.mean(fold_losses, axis=0).tolist()
+    result = ClassifierResult(models[0], normalizer, cfg, diffusion, train_demos, val_demos, losses,
+                              fold_models=models if len(models) > 1 else [],
+                              folds=[f.describe(chunks) for f in folds], symmetry=symmetry.name if symmetry else "")
+    if not val_demos or not (evaluate or cfg.calibrate or len(folds) > 1):
+        if cfg.calibrate:
+            raise DataError("classifier calibration needs held-out chunks: set classifier.val_fraction > 0 or "
+                            "classifier.cross_fit_folds >= 2", field="calibrate")
+        return result
+    index, fold_of, logits = heldout_logits(result, chunks, folds, num_draws=eval_draws, seed=cfg.seed + 1)
+    is_robot = chunks.is_robot.numpy()[index]
+    if evaluate:
+        result.val_accuracy = accuracy_from_logits(logits, is_robot, result.config.variant)
+    decision = logits["decision"].numpy()
+    if cfg.calibrate:
+        result.calibration = fit_calibration(decision, is_robot, cfg.calibration_robot_coverage)
+        if len(folds) > 1:
+            result.calibration_check = cross_checked_coverage(decision, is_robot, fold_of,
+                                                              cfg.calibration_robot_coverage)
+    if is_robot.any() and (~is_robot).any():
+        result.reliability = reliability(decision, is_robot, result.calibration)
+    result.heldout_robot_kstar = kstar_of(decision[is_robot], result.calibration)
+    result.heldout_robot_fold = fold_of[is_robot].astype(np.int64)
     return result
 
 
-def grid_logit_blocks(result: ClassifierResult, chunks: ChunkSet, num_draws: int, seed: int, chunks_per_batch: int
-                 ) -> Iterator[tuple[slice, torch.Tensor, torch.Tensor]]:
-    """Yield (chunk slice, logits (C, K, draws), reference logit z_ref (C,)) block by block.
-
-    z_ref is 0 except for the state_prior_removed variant.
-    """
-    model, K = result.model, result.diffusion.num_train_timesteps
+def _grid_blocks(models: Sequence[EmbodimentClassifier], result: ClassifierResult, chunks: ChunkSet, num_draws: int,
+                 seed: int, chunks_per_batch: int) -> Iterator[tuple[slice, torch.Tensor, torch.Tensor]]:
+    """grid_logit_blocks for several classifiers on the same noised chunks: logits (F, C, K, draws), z_ref (F, C)."""
+    K = result.diffusion.num_train_timesteps
     scheduler = make_train_scheduler(result.diffusion)
     generator = torch.Generator().manual_seed(seed)
     obs_all = result.normalizer.normalize_obs(chunks.obs)
     act_all = result.normalizer.action.normalize(chunks.actions)
     k_values = torch.arange(K)
     horizon, adim = chunks.horizon, chunks.action_dim
+    first = models[0]
     with torch.inference_mode():
         for start in range(0, len(chunks), chunks_per_batch):
             sl = slice(start, min(start + chunks_per_batch, len(chunks)))
@@ -327,47 +524,92 @@ def grid_logit_blocks(result: ClassifierResult, chunks: ChunkSet, num_draws: int
             ks = k_values[None, :, None].expand(c, K, num_draws).reshape(-1)
             noise = torch.randn(rows.shape, generator=generator)
             noisy = noise_chunks(scheduler, rows, ks, noise).view(c, K, num_draws, horizon, adim)
-            logits = model.grid_logits(noisy, k_values, obs)
-            z_ref = torch.zeros(c)
-            if model.variant == "state_prior_removed":
-                if model.prior_reference == "state_only":
-                    z_ref = model.state_only_logit(obs)
+            logits = torch.stack([m.grid_logits(noisy, k_values, obs) for m in models])
+            z_ref = torch.zeros(len(models), c)
+            if first.variant == "state_prior_removed":
+                if first.prior_reference == "state_only":
+                    z_ref = torch.stack([m.state_only_logit(obs) for m in models])
                 else:  # own logit on (almost) pure noise at k = K-1
                     prior_rows = clean[:, None].expand(c, PRIOR_DRAWS, horizon, adim).reshape(-1, horizon, adim)
                     prior_k = torch.full((prior_rows.shape[0],), K - 1, dtype=torch.long)
                     prior_noisy = noise_chunks(scheduler, prior_rows, prior_k,
                                                torch.randn(prior_rows.shape, generator=generator))
-                    z_ref = model.grid_logits(prior_noisy.view(c, 1, PRIOR_DRAWS, horizon, adim),
-                                              k_values[-1:], obs).mean(dim=(1, 2))
+                    z_ref = torch.stack([m.grid_logits(prior_noisy.view(c, 1, PRIOR_DRAWS, horizon, adim),
+                                                       k_values[-1:], obs).mean(dim=(1, 2)) for m in models])
             yield sl, logits, z_ref
+
+
+def grid_logit_blocks(result: ClassifierResult, chunks: ChunkSet, num_draws: int, seed: int, chunks_per_batch: int,
+                      model: Optional[EmbodimentClassifier] = None
+                      ) -> Iterator[tuple[slice, torch.Tensor, torch.Tensor]]:
+    """Yield (chunk slice, logits (C, K, draws), reference logit z_ref (C,)) block by block, for `model` (default:
+    result.model).
+
+    z_ref is 0 except for the state_prior_removed variant.
+    """
+    for sl, logits, z_ref in _grid_blocks([model or result.model], result, chunks, num_draws, seed, chunks_per_batch):
+        yield sl, logits[0], z_ref[0]
+
+
+def fold_grid_logit_blocks(result: ClassifierResult, chunks: ChunkSet, num_draws: int, seed: int,
+                           chunks_per_batch: int) -> Iterator[tuple[slice, torch.Tensor, torch.Tensor]]:
+    """grid_logit_blocks for every fold's classifier on the same noise draws: logits (F, C, K, draws), z_ref (F, C)."""
+    yield from _grid_blocks(result.models, result, chunks, num_draws, seed, chunks_per_batch)
+
+
+def heldout_logits(result: ClassifierResult, chunks: ChunkSet, folds: Sequence[Fold], *, num_draws: int, seed: int,
+                   chunks_per_batch: int = 32) -> tuple[np.ndarray, np.ndarray, dict[str, torch.Tensor]]:
+    """Every held-out chunk scored by the one fold that held it out: (chunk index into `chunks`, fold index,
+    {"raw": z, "decision": z - z_ref, "ref": z_ref}), logits (N_heldout, K, draws)."""
+    index, fold_of, raw, ref = [], [], [], []
+    for j, (fold, model) in enumerate(zip(folds, result.models)):
+        idx = np.nonzero(fold.heldout)[0]
+        if len(idx) == 0:
+            continue
+        held = chunks.subset(idx)
+        for sl, logits, z_ref in grid_logit_blocks(result, held, num_draws, seed, chunks_per_batch, model=model):
+            raw.append(logits)
+            ref.append(z_ref)
+        index.append(idx)
+        fold_of.append(np.full(len(idx), j, np.int64))
+    z, z_ref = torch.cat(raw), torch.cat(ref)
+    return (np.concatenate(index), np.concatenate(fold_of),
+            {"raw": z, "decision": z - z_ref[:, None, None], "ref": z_ref})
+
+
+def accuracy_from_logits(logits: dict[str, torch.Tensor], is_robot: np.ndarray, variant: str) -> dict[str, np.ndarray]:
+    """per_k_accuracy's figures from held-out logits ({"raw": (N, K, D), "ref": (N,)})."""
+    label = torch.as_tensor(np.asarray(is_robot, bool))
+    n_robot, n_human = int(label.sum()), int((~label).sum())
+    if n_robot == 0 or n_human == 0:
+        raise DataError("per-k accuracy needs held-out chunks of both embodiments", field="embodiment")
+    z = logits["raw"]
+    K = z.shape[1]
+    out = {"k": np.arange(K)}
+    for suffix, value in (("", z), ("_adj", z - logits["ref"][:, None, None])):
+        right = (value >= 0) == label[:, None, None]  # (N, K, D)
+        robot_acc = ((right & label[:, None, None]).float().mean(-1).sum(0) / n_robot).numpy()
+        human_acc = ((right & ~label[:, None, None]).float().mean(-1).sum(0) / n_human).numpy()
+        if suffix == "":
+            out["robot"], out["human"] = robot_acc, human_acc
+            out["balanced"] = 0.5 * (robot_acc + human_acc)
+        elif variant == "state_prior_removed":
+            out["balanced_prior_removed"] = 0.5 * (robot_acc + human_acc)
+    return out
 
 
 def per_k_accuracy(result: ClassifierResult, chunks: ChunkSet, *, num_draws: int = 2, seed: int = 1,
                    chunks_per_batch: int = 32) -> dict[str, np.ndarray]:
-    """Held-out accuracy at each k (per draw, threshold 0.5), balanced over embodiments.
+    """Held-out accuracy at each k (per draw, threshold 0.5), balanced over embodiments, of result.model on `chunks`.
 
     Keys: k, robot, human, balanced (the classifier's own logit) and, for state_prior_removed,
     balanced_prior_removed (the decision logit z - z_ref).
     """
-    K = result.diffusion.num_train_timesteps
-    is_robot = chunks.is_robot
-    correct = {name: torch.zeros(K) for name in ("robot", "human", "robot_adj", "human_adj")}
+    raw, ref = [], []
     for sl, logits, z_ref in grid_logit_blocks(result, chunks, num_draws, seed, chunks_per_batch):
-        label = is_robot[sl][:, None, None]
-        for suffix, z in (("", logits), ("_adj", logits - z_ref[:, None, None])):
-            right = (z >= 0) == label  # (C, K, D)
-            correct["robot" + suffix] += (right & label).float().mean(-1).sum(0)
-            correct["human" + suffix] += (right & ~label).float().mean(-1).sum(0)
-    n_robot, n_human = int(is_robot.sum()), int((~is_robot).sum())
-    if n_robot == 0 or n_human == 0:
+        raw.append(logits)
+        ref.append(z_ref)
+    if not raw:
         raise DataError("per-k accuracy needs held-out chunks of both embodiments", field="embodiment")
-    out = {"k": np.arange(K)}
-    for suffix in ("", "_adj"):
-        robot_acc = (correct["robot" + suffix] / n_robot).numpy()
-        human_acc = (correct["human" + suffix] / n_human).numpy()
-        if suffix == "":
-            out["robot"], out["human"] = robot_acc, human_acc
-            out["balanced"] = 0.5 * (robot_acc + human_acc)
-        elif result.config.variant == "state_prior_removed":
-            out["balanced_prior_removed"] = 0.5 * (robot_acc + human_acc)
-    return out
+    return accuracy_from_logits({"raw": torch.cat(raw), "ref": torch.cat(ref)}, chunks.is_robot.numpy(),
+                                result.config.variant)

@@ -11,6 +11,7 @@ from pipeline.learning.methods import METHODS  # noqa: E402  (the method table i
 CLASSIFIER_VARIANTS = ("action_only", "state_conditioned", "state_prior_removed")
 CLASSIFIER_ACTION_FRAMES = ("absolute", "chunk_relative", "yaw_aligned", "motion_only")
 KSTAR_BY_FEASIBILITY = ("", "drop_infeasible", "feasible_at_every_k")
+CLASSIFIER_CALIBRATIONS = ("", "platt")
 
 
 @dataclass
@@ -159,6 +160,19 @@ class ClassifierConfig:
     seed: int = 0
     progress: bool = True
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    # Cross-fitting (docs/learning.md, "Cross-fitted, calibrated k*"). 0 or 1: one classifier, whole demos held out
+    # by `val_fraction` (the paper's form). >= 2: F = min(cross_fit_folds, robot demos) classifiers (F =
+    # cross_fit_folds with a single robot demo); every demo is held out by exactly one fold (an embodiment with
+    # fewer demos than F is cut into F time blocks instead), so every robot demo trains some fold and each held-out
+    # chunk is scored only by the fold that did not see it. A human chunk's p(robot | k) for k* is the folds' mean.
+    cross_fit_folds: int = 0
+    # "" (off) or "platt": a per-k Platt fit on the held-out chunks' logits (robot and human weighed equally), then
+    # a per-k offset so that `calibration_robot_coverage` of the held-out robot chunks pass p >= 0.5 (k* = 0).
+    calibrate: str = ""
+    calibration_robot_coverage: float = 0.98
+    # Train every fold on its robot chunks' symmetric copies too, under the task's registered symmetry
+    # (pipeline.learning.symmetry.TASK_SYMMETRIES); a task without one trains without copies (the result says so).
+    symmetric_copies: bool = False
 
     def validate(self) -> None:
         if self.variant not in CLASSIFIER_VARIANTS:
@@ -170,6 +184,12 @@ class ClassifierConfig:
         if self.action_frame not in CLASSIFIER_ACTION_FRAMES:
             raise ValueError(f"unknown classifier action_frame {self.action_frame!r}; "
                              f"expected {CLASSIFIER_ACTION_FRAMES}")
+        if self.cross_fit_folds < 0:
+            raise ValueError(f"classifier cross_fit_folds must be >= 0, got {self.cross_fit_folds}")
+        if self.calibrate not in CLASSIFIER_CALIBRATIONS:
+            raise ValueError(f"unknown classifier calibrate {self.calibrate!r}; expected {CLASSIFIER_CALIBRATIONS}")
+        if not 0.5 <= self.calibration_robot_coverage <= 1.0:
+            raise ValueError("classifier calibration_robot_coverage must be in [0.5, 1]")
 
 
 @dataclass

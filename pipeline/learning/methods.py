@@ -6,6 +6,8 @@ state_kind  the observation the policy sees, and with it the action space: "lowd
             images of every camera + the gripper points in 2D; pixel-track actions in every camera).
 data        which chunks train it: "robot", "robot+human" or "robot+feasible_human" (the feasibility replay's D_H+).
 needs_kstar X-Diffusion's per-chunk k* from the embodiment classifier.
+kstar_prior "" (k* as the classifier gives it) or "replay": human chunks of the demos the pipeline's own IK replay
+            marked feasible (the feasibility_replay verdicts) get k* = 0, every other human chunk keeps the classifier's.
 stages      the denoiser nets; DemoDiffusion runs "human" for the first part of the reverse steps, then "robot".
 
 DERIVED_METHODS: evaluation-time methods that run another row's trained policy (demodiffusion_sdedit runs
@@ -26,6 +28,7 @@ class MethodSpec:
     needs_kstar: bool = False
     stages: tuple[str, ...] = ("policy",)
     asset_suffix: str = ""  # the policy asset's name after "policy_" when the method name is too long for the UI
+    kstar_prior: str = ""  # "" or "replay" (see the module docstring)
 
     @property
     def asset(self) -> str:
@@ -35,7 +38,8 @@ class MethodSpec:
 
     @property
     def needs_feasible(self) -> bool:
-        return self.data == "robot+feasible_human"
+        """Does training read the feasibility replay's verdicts (its data filter or its k* prior)?"""
+        return self.data == "robot+feasible_human" or self.kstar_prior == "replay"
 
     @property
     def chunk_table(self) -> str:
@@ -50,6 +54,11 @@ METHOD_TABLE: dict[str, MethodSpec] = {m.name: m for m in (
     MethodSpec("filtered", "co-training on robot chunks and the human demos whose IK replay succeeded",
                data="robot+feasible_human"),
     MethodSpec("xdiffusion", "X-Diffusion: human chunks train only at diffusion steps k >= k*", needs_kstar=True),
+    MethodSpec("xdiffusion_replay", "X-Diffusion with the automated feasibility replay as a prior: human chunks of "
+               "demos that pass this pipeline's IK replay train at every k (k* = 0), every other human chunk only at "
+               "k >= the classifier's k*; the paper filtered its human demos by hand, while this pipeline replays "
+               "every demo automatically, so both signals are at hand",
+               needs_kstar=True, kstar_prior="replay", asset_suffix="xd_replay"),
     MethodSpec("demodiffusion", "DemoDiffusion as the X-Diffusion paper describes it: a human-data denoiser for "
                "the first 60 % of the reverse steps, then a robot one; differs from the DemoDiffusion paper, which "
                "noises one retargeted human demo of the test scene (demodiffusion_sdedit)",

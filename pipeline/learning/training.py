@@ -5,6 +5,8 @@ Methods (TrainConfig.method):
   naive          robot + all human chunks, every k.
   filtered       robot + human chunks of `feasible_demos`, every k.
   xdiffusion     robot + all human chunks; a human sample counts only where k >= k*(chunk).
+  xdiffusion_replay  xdiffusion with the feasibility replay as a k* prior: human chunks of `feasible_demos`
+                 count at every k (k* = 0), the others where k >= k*(chunk).
   demodiffusion  two denoisers with one shared normalizer: "human" (human chunks) and "robot"
                  (robot chunks); the policy runs "human" for the first 60% of reverse steps.
   pointpolicy    naive on a keypoint state (chunks built with ChunkConfig(state_kind="keypoints")).
@@ -34,6 +36,7 @@ from pipeline.io import atomic
 from pipeline.learning.learning_config import TrainConfig, from_json, to_dict, to_json
 from pipeline.learning.data import ChunkSet
 from pipeline.learning.ema import EMA
+from pipeline.learning.methods import METHOD_TABLE
 from pipeline.learning.noise import make_train_scheduler, noise_chunks
 from pipeline.learning.normalizer import ChunkNormalizer
 from pipeline.learning.policy import DenoiserNet, DiffusionPolicy
@@ -172,7 +175,9 @@ def _select_training_chunks(chunks: ChunkSet, cfg: TrainConfig, kstar, feasible_
         raise DataError("no robot chunks in the training data", field="embodiment")
     if method == "robot_only":
         return {"policy": (robot, None)}
-    if method in ("naive", "pointpolicy", "motiontracks", "xdiffusion", "demodiffusion") and len(human) == 0:
+    spec = METHOD_TABLE.get(method)
+    if (method in ("naive", "pointpolicy", "motiontracks", "demodiffusion") or (spec and spec.needs_kstar)) \
+            and len(human) == 0:
         raise DataError(f"method {method} needs human chunks", field="embodiment")
     if method == "pointpolicy" and not any(c.startswith("kp_") for c in chunks.state_columns):
         raise DataError("pointpolicy needs a keypoint state: build chunks with ChunkConfig(state_kind='keypoints')",
@@ -193,15 +198,19 @@ def _select_training_chunks(chunks: ChunkSet, cfg: TrainConfig, kstar, feasible_
         keep = chunks.is_robot.numpy() | _feasible_human(chunks, human, feasible_demos)
         mix = chunks.subset(keep)
         return {"policy": (mix, None)}
-    if method == "xdiffusion":
+    if spec is not None and spec.needs_kstar:
         if kstar is None:
-            raise ValueError("xdiffusion needs kstar: one value per chunk (robot chunks are ignored)")
+            raise ValueError(f"{method} needs kstar: one value per chunk (robot chunks are ignored)")
         ks = torch.as_tensor(np.asarray(kstar), dtype=torch.long).flatten()
         if ks.numel() != len(chunks):
             raise DataError(f"kstar has {ks.numel()} values for {len(chunks)} chunks", field="kstar")
         if (ks < 0).any() or (ks > K).any():
             raise DataError(f"kstar must lie in [0, {K}]", field="kstar")
         ks = torch.where(chunks.is_robot, torch.zeros_like(ks), ks)  # robot samples always count
+        if spec.kstar_prior == "replay":  # the replay's feasible demos: every k; the rest keep the classifier's k*
+            if feasible_demos is None:
+                raise ValueError(f"{method} needs feasible_demos (the human demo ids the feasibility replay kept)")
+            ks = torch.where(torch.as_tensor(_feasible_human(chunks, human, feasible_demos)), torch.zeros_like(ks), ks)
         if cfg.kstar_by_feasibility:
             if feasible_demos is None:
                 raise ValueError(f"kstar_by_feasibility={cfg.kstar_by_feasibility!r} needs feasible_demos")
@@ -343,8 +352,6 @@ def train_method(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible: Op
     the bench make. kstar: a KStarResult (needed by methods with needs_kstar); feasible: human demo -> the
     feasibility replay's verdict (methods that train on feasible human demos only); snapshot_steps,
     checkpoint_path, resume_from: see train_policy."""
-    from pipeline.learning.methods import METHOD_TABLE
-
     spec = METHOD_TABLE[cfg.method]
     if spec.needs_kstar and kstar is None:
         raise ValueError(f"{cfg.method} needs k* (a KStarResult from annotate_kstar)")
