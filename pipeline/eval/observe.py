@@ -11,6 +11,12 @@ skeleton on top; drawn at the stored size and resized, as the training fan-in do
 channels; Motion Tracks policies (state columns with `image_chunks.PROPRIO_TRACKS`) get one more plane with the
 gripper points in 2D (`PolicyObserver`).
 Ground-truth object poses never feed the policy.
+
+Measured finger width (bench v5; off by default, so every cached v4 policy sees what it was trained on): the
+unified trajectory already carries `gripper_width` (robot demos: the logged finger width; human demos: the retargeted
+aperture), and a low-dim policy whose state columns include it (`measured_width_state_columns`) is shown the
+simulator's measured width in rollouts (`PolicyObserver` fills the column from `SimWorld.gripper_width()`). The
+binary `gripper` command stays in q_t beside it. `robot_q(..., gripper_width=w)` is q_t with the width appended.
 """
 
 from __future__ import annotations
@@ -22,6 +28,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline.geometry.rig import Rig
+from pipeline.schema import GRIPPER, GRIPPER_WIDTH
+
+MEASURED_WIDTH_COLUMN = GRIPPER_WIDTH  # the state column of the measured finger width (metres)
 
 
 class Perceiver:
@@ -110,10 +119,22 @@ def backfill(values: np.ndarray) -> np.ndarray:
     return out
 
 
-def robot_q(tcp_pose: np.ndarray, gripper_closed: bool) -> np.ndarray:
-    """q_t from the robot's TCP pose and its binary gripper command (schema.Q_COLUMNS order)."""
+def robot_q(tcp_pose: np.ndarray, gripper_closed: bool, gripper_width: Optional[float] = None) -> np.ndarray:
+    """q_t from the robot's TCP pose and its binary gripper command (schema.Q_COLUMNS order); with
+    `gripper_width` (the measured finger width, metres) that value is appended (Q_COLUMNS + [gripper_width])."""
     rotvec = Rotation.from_matrix(tcp_pose[:3, :3]).as_rotvec()
-    return np.concatenate([tcp_pose[:3, 3], rotvec, [1.0 if gripper_closed else 0.0]])
+    q = np.concatenate([tcp_pose[:3, 3], rotvec, [1.0 if gripper_closed else 0.0]])
+    return q if gripper_width is None else np.concatenate([q, [float(gripper_width)]])
+
+
+def measured_width_state_columns(state_columns, measured_width: bool = True) -> list[str]:
+    """Low-dim state columns with the measured finger width right after the binary gripper column (added once;
+    measured_width False: the columns without it, the v4 state)."""
+    cols = [c for c in state_columns if c != MEASURED_WIDTH_COLUMN]
+    if not measured_width:
+        return cols
+    at = cols.index(GRIPPER) + 1 if GRIPPER in cols else len(cols)
+    return [*cols[:at], MEASURED_WIDTH_COLUMN, *cols[at:]]
 
 
 def quat_wxyz(R: np.ndarray) -> np.ndarray:

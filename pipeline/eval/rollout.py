@@ -9,10 +9,19 @@ is interpolated over the frame's 50 Hz control steps; every control step goes th
 joint position and velocity limits) and MuJoCo physics. The task's predicate decides success.
 Only the frames the policy observes are rendered and segmented.
 
-Failure modes (first that applies, for failed rollouts): collision (a robot link into the table by
-more than 2 mm), joint_limit (more than 5% of control steps could not reach the IK target with a
-joint at its limit), dropped_object (a graspable object lifted by more than 3 cm that ends back
-within 1 cm of its start height), timeout (none of these: the predicate never held).
+Failure modes (first that applies, for failed rollouts; `FAILURE_MODES`): collision (a robot link into the
+table by more than 2 mm), joint_limit (more than 5% of control steps could not reach the IK target with a
+joint at its limit); then, for a graspable object lifted by more than 3 cm that ends back within 1 cm of its
+start height (v4 called all three `dropped_object`), what happened, from the last time a two-finger grasp of it
+ended (`_GraspWatch`, checked after every frame): dropped_in_transport (the grasp ended with the object still
+more than 1 cm above its start height: it fell, whether the fingers slipped or the policy opened them),
+released_off_target (the grasp ended with the object back at the table: set down, beside the target or back
+where it was), lifted_without_grasp (no lifted grasp ended: knocked or tipped up, or held by one finger only);
+timeout (none of these: the predicate never held).
+
+Gripper command: an action's gripper value becomes the binary command by `gripper_commands`, with hysteresis
+when RolloutConfig.gripper_close_above > gripper_open_below (v5: 0.6 / 0.4, `V5_GRIPPER_HYSTERESIS`); the
+default 0.5 / 0.5 is v4's stateless `value > 0.5`.
 
 Two drivers share one per-episode state machine (`_Episode`), so they execute the same code:
 `run_rollout` (one episode, `policy.predict_action` per re-plan) and `run_rollouts_batched` (all
@@ -55,9 +64,14 @@ from pipeline.geometry.retarget import matrix_from_rot6d, rot6d_from_matrix
 from pipeline.learning.points import (action_kind, pose_from_keypoint_action, pose_from_track_action,
                                      poses_from_track_plan)
 from pipeline.learning.policy import STORED_IMAGE_SIZE_KEY
-from pipeline.schema import EE_POS, EE_ROT6D, EE_ROTVEC, GRIPPER, Q_COLUMNS
+from pipeline.schema import EE_POS, EE_ROT6D, EE_ROTVEC, GRIPPER, GRIPPER_WIDTH, Q_COLUMNS
 
-FAILURE_MODES = ("collision", "joint_limit", "dropped_object", "timeout")
+FAILURE_MODES = ("collision", "joint_limit", "dropped_in_transport", "released_off_target", "lifted_without_grasp",
+                 "timeout")
+DROP_MODES = ("dropped_in_transport", "released_off_target", "lifted_without_grasp")  # v4: "dropped_object"
+
+# Bench v5's gripper command (docs/evaluation.md, "Gripper command"): close above 0.6, open at 0.4 or below.
+V5_GRIPPER_HYSTERESIS = {"gripper_close_above": 0.6, "gripper_open_below": 0.4}
 
 
 # Bump when what an image-state policy is shown or how its actions are executed changes (bench result keys of the
@@ -86,6 +100,40 @@ class RolloutConfig:
     # (order-1 Savitzky-Golay) before the Kabsch fit (points.poses_from_track_plan); 1: each action lifted alone.
     # Chosen on the dev starts (docs/learning.md, "Why it failed, and the two fixes"); other actions ignore it.
     track_smooth_window: int = 5
+    # The gripper command from an action's gripper value (`gripper_commands`): an open gripper closes when the value
+    # is above gripper_close_above, a closed one opens when it is at or below gripper_open_below, and in between the
+    # command keeps its state. Equal thresholds (the default, 0.5 / 0.5) are the stateless `value > 0.5` every v4
+    # result was rolled out with; v5 uses V5_GRIPPER_HYSTERESIS (0.6 / 0.4).
+    gripper_close_above: float = 0.5
+    gripper_open_below: float = 0.5
+    # A grasp that ends with the object at most this far above its start height set it down (released_off_target);
+    # higher, it fell (dropped_in_transport). The same 1 cm as the "ends back near its start height" rule.
+    set_down_m: float = 0.01
+
+    def __post_init__(self) -> None:
+        if not self.gripper_open_below <= self.gripper_close_above:
+            raise ValueError(f"gripper_open_below {self.gripper_open_below} must be <= gripper_close_above "
+                             f"{self.gripper_close_above}")
+
+
+def gripper_commands(values: Sequence[float], was_closed: bool, close_above: float = 0.5,
+                     open_below: float = 0.5) -> list[bool]:
+    """The binary gripper command per action from its gripper values, starting from the command `was_closed`:
+    open -> closed when a value is > close_above, closed -> open when a value is <= open_below, else unchanged.
+    With close_above == open_below == t this is `value > t` for every action, whatever the state."""
+    if not open_below <= close_above:
+        raise ValueError(f"open_below {open_below} must be <= close_above {close_above}")
+    out, closed = [], bool(was_closed)
+    for v in np.asarray(values, dtype=float).reshape(-1):
+        closed = bool(v > open_below) if closed else bool(v > close_above)
+        out.append(closed)
+    return out
+
+
+def gripper_values(actions: np.ndarray, columns: Sequence[str]) -> np.ndarray:
+    """The gripper value of every action of a plan (the GRIPPER column; q_t's 7th entry for column-less actions)."""
+    actions = np.asarray(actions, dtype=float)
+    return actions[:, list(columns).index(GRIPPER) if columns else 6]
 
 
 def rollout_config_for(policy, state_kind: str, **fields) -> RolloutConfig:
@@ -122,6 +170,11 @@ class RolloutResult:
     collision: bool
     joint_limit_steps: int
     max_lift_m: float
+    # The last time a lifted two-finger grasp ended (`_GraspWatch`), for a failure in DROP_MODES: its frame, the
+    # object's height above its start then, and whether the gripper was commanded closed (slipped) or open (let go).
+    grasp_lost_frame: Optional[int] = None
+    grasp_lost_lift_m: Optional[float] = None
+    grasp_lost_closed: Optional[bool] = None
     video_frames: list = field(default_factory=list, repr=False)
 
     def to_dict(self) -> dict:
@@ -214,6 +267,8 @@ class PolicyObserver:
         q = robot_q(tcp, gripper_closed)
         row = dict(zip(Q_COLUMNS, (float(v) for v in q)))
         row.update(zip(EE_ROT6D, (float(v) for v in rot6d_from_matrix(tcp[:3, :3]))))
+        # The measured finger width (observe.MEASURED_WIDTH_COLUMN), for a policy trained with it in its state.
+        row[GRIPPER_WIDTH] = float(self.world.gripper_width())
         for name, xyz in est.items():  # objects and their parts (the training tables' obj_ columns)
             for k, a in enumerate("xyz"):
                 v = float(xyz[k])
@@ -274,6 +329,55 @@ def _interpolate(T0: np.ndarray, T1: np.ndarray, n: int) -> list[np.ndarray]:
     return out
 
 
+class _GraspWatch:
+    """Which graspable objects both fingers touch, checked after every frame, and the last time a grasp of each
+    ended with the object lifted by more than lift_m during that grasp (what `_finish` names a drop by)."""
+
+    def __init__(self, world: SimWorld, objects: Sequence[str], start_z: dict, lift_m: float) -> None:
+        m = world.model
+        body_of = {n: m.body(n).id for n in ("panda_leftfinger", "panda_rightfinger")}
+        self.fingers = [frozenset(g for g in range(m.ngeom) if m.geom_bodyid[g] == b) for b in body_of.values()]
+        self.object_geoms = {}
+        for o in objects:
+            root = m.body_rootid[m.body(o).id]
+            self.object_geoms[o] = frozenset(g for g in range(m.ngeom) if m.body_rootid[m.geom_bodyid[g]] == root)
+        self.start_z, self.lift_m = start_z, float(lift_m)
+        self.held = {o: False for o in objects}
+        self.peak = {o: 0.0 for o in objects}  # the object's highest lift during its current grasp
+        self.lost: dict[str, tuple[int, float, bool]] = {}  # object -> (frame, lift, commanded closed)
+
+    def touching(self, world: SimWorld) -> dict[str, bool]:
+        """object -> both fingers in contact with it now."""
+        d = world.data
+        hits = {o: [False, False] for o in self.object_geoms}
+        for i in range(d.ncon):
+            pair = (int(d.contact[i].geom1), int(d.contact[i].geom2))
+            for o, geoms in self.object_geoms.items():
+                for a, b in (pair, pair[::-1]):
+                    if a in geoms:
+                        for k, finger in enumerate(self.fingers):
+                            hits[o][k] = hits[o][k] or b in finger
+        return {o: all(h) for o, h in hits.items()}
+
+    def update(self, world: SimWorld, frame: int, closed: bool) -> None:
+        now = self.touching(world)
+        for o, held in now.items():
+            lift = float(world.body_pose(o)[2, 3] - self.start_z[o])
+            if held:
+                self.peak[o] = max(self.peak[o], lift) if self.held[o] else lift
+            elif self.held[o] and self.peak[o] > self.lift_m:
+                self.lost[o] = (int(frame), lift, bool(closed))
+            self.held[o] = held
+
+
+def drop_mode(grasp_lost: Optional[tuple[int, float, bool]], set_down_m: float) -> str:
+    """The failure mode of a lifted object that came back down, from the last lifted grasp of it that ended
+    ((frame, lift then, commanded closed) or None): see the module docstring."""
+    if grasp_lost is None:
+        return "lifted_without_grasp"
+    return "dropped_in_transport" if grasp_lost[1] > set_down_m else "released_off_target"
+
+
 class _Episode:
     """One rollout's state, advanced one action (frame) at a time by either driver.
 
@@ -294,6 +398,8 @@ class _Episode:
         self.controller = ArmController(world)
         self.start_z = {o: world.body_pose(o)[2, 3] for o in task.graspable_objects}
         self.max_lift = 0.0
+        self.lift = {o: 0.0 for o in self.start_z}  # per object, the highest lift so far
+        self.grasps = _GraspWatch(world, tuple(self.start_z), self.start_z, cfg.lift_m) if self.start_z else None
         self.max_frames = int(round(cfg.timeout_factor * task.episode_seconds * FRAME_RATE))
         self.n_obs = policy.n_obs_steps
         self.history: list[np.ndarray] = []
@@ -330,8 +436,11 @@ class _Episode:
 
     def set_plan(self, actions: np.ndarray) -> None:
         self.queue, self.a_idx = actions, 0
-        self.targets = plan_targets(actions, self.policy.action_columns, getattr(self.observer, "rig", None),
-                                    self.cfg.track_smooth_window)
+        columns, cfg = self.policy.action_columns, self.cfg
+        targets = plan_targets(actions, columns, getattr(self.observer, "rig", None), cfg.track_smooth_window)
+        closed = gripper_commands(gripper_values(actions, columns), self.gripper_closed, cfg.gripper_close_above,
+                                  cfg.gripper_open_below)
+        self.targets = [(T, c) for (T, _), c in zip(targets, closed)]
         self.replan += 1
 
     def step(self) -> bool:
@@ -344,7 +453,10 @@ class _Episode:
         self.target, self.gripper_closed = new_target, closed
         self.frame += 1
         for o, z0 in self.start_z.items():
+            self.lift[o] = max(self.lift[o], world.body_pose(o)[2, 3] - z0)
             self.max_lift = max(self.max_lift, world.body_pose(o)[2, 3] - z0)
+        if self.grasps is not None:
+            self.grasps.update(world, self.frame, closed)
         observe = self.n_obs > 1 and self.a_idx == len(self.queue) - 2
         self.a_idx += 1
         return observe
@@ -371,24 +483,29 @@ class _Episode:
         task, world, cfg = self.task, self.world, self.cfg
         self.done = True
         success = self.success or bool(task.success(world, self.state))
-        dropped = False
+        dropped = None  # the object that came back down (v4's test: any object lifted > lift_m, the highest ends low)
         if self.start_z:
-            final_lift = max(world.body_pose(o)[2, 3] - z0 for o, z0 in self.start_z.items())
-            dropped = self.max_lift > cfg.lift_m and final_lift < 0.01
+            final = {o: world.body_pose(o)[2, 3] - z0 for o, z0 in self.start_z.items()}
+            if self.max_lift > cfg.lift_m and max(final.values()) < 0.01:
+                dropped = max((o for o in final if self.lift[o] > cfg.lift_m), key=lambda o: self.lift[o])
         s = self.controller.stats
-        mode = None
+        mode, lost = None, None
         if not success:
             if self.collision:
                 mode = "collision"
             elif s.joint_limit_steps > cfg.joint_limit_fraction * max(s.steps, 1):
                 mode = "joint_limit"
-            elif dropped:
-                mode = "dropped_object"
+            elif dropped is not None:
+                lost = self.grasps.lost.get(dropped)
+                mode = drop_mode(lost, cfg.set_down_m)
             else:
                 mode = "timeout"
         self._result = RolloutResult(rollout=self.rollout, success=success, failure_mode=mode, frames=self.frame,
                                      seconds_simulated=self.frame / FRAME_RATE, collision=bool(self.collision),
                                      joint_limit_steps=int(s.joint_limit_steps), max_lift_m=float(self.max_lift),
+                                     grasp_lost_frame=None if lost is None else lost[0],
+                                     grasp_lost_lift_m=None if lost is None else float(lost[1]),
+                                     grasp_lost_closed=None if lost is None else lost[2],
                                      video_frames=self.video)
 
     def result(self) -> RolloutResult:
