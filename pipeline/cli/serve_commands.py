@@ -17,8 +17,17 @@ import click
 @click.option("--task", default=None, help="the policy's task (default: from the artifact's state columns)")
 @click.option("--threads", default=1, show_default=True, help="torch threads")
 @click.option("--inference-steps", default=None, type=int, help="DDIM steps (default: the artifact's)")
+@click.option("--max-connections", default=8, show_default=True, type=click.IntRange(min=1),
+              help="connections open at once; one more is refused with an error (field 'connection')")
+@click.option("--max-rate", default=100.0, show_default=True, type=click.FloatRange(min=0),
+              help="messages per second per connection (0: no limit); excess ones get an error (field 'rate')")
+@click.option("--max-burst", default=100, show_default=True, type=click.IntRange(min=1),
+              help="messages a connection may send at once before --max-rate applies")
+@click.option("--max-message-bytes", default=None, type=click.IntRange(min=1),
+              help="largest message (default: twice one request's pixels + 1 MiB); larger ones close with 1009")
 def serve_command(policy_dir: Path, rig_path: Path, host: str, port: int, task: Optional[str], threads: int,
-                  inference_steps: Optional[int]) -> None:
+                  inference_steps: Optional[int], max_connections: int, max_rate: float, max_burst: int,
+                  max_message_bytes: Optional[int]) -> None:
     """Serve POLICY for the cameras of RIG: images + robot state in, action chunks out (msgpack-numpy)."""
     import torch
 
@@ -35,7 +44,8 @@ def serve_command(policy_dir: Path, rig_path: Path, host: str, port: int, task: 
     if inference_steps is not None:
         service.policy.set_inference_steps(int(inference_steps))
     try:
-        server = PolicyServer(service, host, port)
+        server = PolicyServer(service, host, port, max_connections=max_connections, max_rate=max_rate or None,
+                              max_burst=max_burst, max_message_bytes=max_message_bytes)
     except OSError as exc:
         raise click.ClickException(f"cannot listen on {host}:{port}: {exc}") from None
     meta = service.metadata()

@@ -1,8 +1,9 @@
 """The policy server's client, and a simulated rollout driven through it.
 
 `PolicyClient(host, port)`: `infer(obs)` sends one request (see pipeline/serve/server.py for the
-fields) and returns the reply; an error reply raises `ServerError` naming the field. `reset()`
-starts a new episode on the server.
+fields) and returns the reply; an error reply raises `ServerError` naming the field (a server at its
+connection limit raises it from the constructor, field "connection"). `reset()` starts a new episode
+on the server.
 
 `run_rollout_via_server`: the simulator renders, the client sends, the server observes and plans.
 It steps the same per-episode state machine as `run_rollout` (`pipeline.eval.rollout._Episode`:
@@ -47,10 +48,22 @@ class PolicyClient:
                     raise
                 time.sleep(0.2)
         self.metadata: dict = unpack(self._ws.recv())
+        if "error" in self.metadata:  # refused on connect (field "connection": the server is at its limit)
+            err = self.metadata["error"]
+            self.close()
+            raise ServerError(f"policy server refused the connection: {err.get('message')}", field=err.get("field"))
+        self.max_message_bytes = int((self.metadata.get("limits") or {}).get("max_message_bytes") or MAX_MESSAGE_BYTES)
 
     def request(self, obs: dict) -> dict:
-        """One request; the reply as the server sent it (error replies included)."""
-        self._ws.send(pack(obs))
+        """One request; the reply as the server sent it (error replies included).
+
+        A request over the server's message limit raises ServerError(field="message") unsent (the
+        server would close the connection with code 1009)."""
+        data = pack(obs)
+        if len(data) > self.max_message_bytes:
+            raise ServerError(f"request of {len(data)} bytes is over the server's limit of {self.max_message_bytes}",
+                              field="message")
+        self._ws.send(data)
         return unpack(self._ws.recv())
 
     def infer(self, obs: dict) -> dict:

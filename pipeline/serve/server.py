@@ -20,6 +20,13 @@ Each connection is one session with its own perception state and observation his
 `pipeline.eval.rollout.PolicyObserver` (segmentation, triangulated object state, the state row)
 exactly as in simulated rollouts. Requests are served one at a time (one lock), so replies do
 not depend on how many clients are connected.
+
+Limits (`PolicyServer`): connections open at once (one more gets ``error`` field ``connection`` as its
+first message, then close code 1013), messages per second per connection (an excess message gets
+``error`` field ``rate`` and is not served), bytes per message (close code 1009, decided from the
+frame header), messages queued per connection, nesting depth (`MAX_DEPTH`), and value ranges
+(positions within `MAX_POSITION_M`, gripper width within `MAX_GRIPPER_WIDTH_M`, seed and replan up
+to `MAX_SEED`).
 """
 
 from __future__ import annotations
@@ -38,11 +45,23 @@ from pipeline.errors import DataError
 log = logging.getLogger(__name__)
 
 PROTOCOL = 1
+# What a client accepts from the server (replies are small; the limit only guards the client's memory).
 MAX_MESSAGE_BYTES = 256 * 1024 * 1024
+# Nesting deeper than this is refused (a request is 4 levels deep: message > state > tcp_pose > row).
+MAX_DEPTH = 32
+# The largest size of one array dimension (numpy refuses sizes over 2**63 - 1 even in an empty array).
+MAX_ARRAY_SIZE = 2**31 - 1
+# Sanity ranges for the robot state (robot base frame, metres): far beyond any arm, far below float32 overflow.
+MAX_POSITION_M = 10.0
+MAX_GRIPPER_WIDTH_M = 1.0
+# seed and replan: below 2**32, so noise_seed(seed, replan) fits torch's 64-bit generator seed.
+MAX_SEED = 2**32 - 1
 
 # --- msgpack-numpy ------------------------------------------------------------------------------------
 
 _ARRAY_KEY, _SCALAR_KEY = "__ndarray__", "__npgeneric__"
+_ARRAY_FIELDS = frozenset([_ARRAY_KEY, "dtype", "shape", "data"])
+_SCALAR_FIELDS = frozenset([_SCALAR_KEY, "dtype", "data"])
 _DTYPES = frozenset("bool uint8 int8 uint16 int16 uint32 int32 uint64 int64 float16 float32 float64".split())
 
 
@@ -59,25 +78,66 @@ def _encode(obj: Any) -> Any:
     raise TypeError(f"cannot send a {type(obj).__name__}")
 
 
-def _decode(obj: dict) -> Any:
-    if obj.get(_ARRAY_KEY) is True or obj.get(_SCALAR_KEY) is True:
-        try:
-            dtype = np.dtype(obj["dtype"])
-            if dtype.name not in _DTYPES:
-                raise ValueError(f"dtype {dtype} not allowed")
-            data = obj["data"]
-            if not isinstance(data, bytes):
-                raise ValueError("data is not bytes")
-            if obj.get(_SCALAR_KEY) is True:
-                if len(data) != dtype.itemsize:
-                    raise ValueError(f"{len(data)} bytes for a {dtype} scalar")
-                return np.frombuffer(data, dtype=dtype)[0]
-            shape = tuple(int(s) for s in obj["shape"])
-            if any(s < 0 for s in shape) or int(np.prod(shape, dtype=np.int64)) * dtype.itemsize != len(data):
-                raise ValueError(f"{len(data)} bytes do not fill shape {shape} of {dtype}")
-            return np.frombuffer(data, dtype=dtype).reshape(shape)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise DataError(f"malformed numpy array in the message: {exc}", field="message") from exc
+def _decode_array(obj: dict, field: str) -> Any:
+    """One msgpack-numpy map -> an array or scalar; a DataError naming `field` for anything malformed.
+
+    Checked before numpy sees it: the exact keys, dtype a string naming one of _DTYPES (no object,
+    structured, sub-array or string dtypes), shape a list of non-negative integers whose product
+    (in Python integers, so no overflow) times the item size is the byte count of `data`."""
+    scalar = obj.get(_SCALAR_KEY) is True
+    kind = "numpy scalar" if scalar else "numpy array"
+
+    def bad(reason: str) -> DataError:
+        return DataError(f"malformed {kind}: {reason}", field=field)
+
+    expected = _SCALAR_FIELDS if scalar else _ARRAY_FIELDS
+    if set(obj) != expected:
+        raise bad(f"keys {sorted(map(str, obj))}, expected {sorted(expected)}")
+    name, data = obj["dtype"], obj["data"]
+    if not isinstance(name, str):
+        raise bad(f"dtype is a {type(name).__name__}, not a string")
+    try:
+        dtype = np.dtype(name)
+    except Exception as exc:  # numpy's dtype parser raises TypeError, ValueError, SyntaxError...
+        raise bad(f"dtype {name[:40]!r} is not a numpy dtype ({type(exc).__name__})") from None
+    if dtype.name not in _DTYPES or dtype.fields is not None or dtype.subdtype is not None:
+        raise bad(f"dtype {dtype} not allowed (only {', '.join(sorted(_DTYPES))})")
+    if not isinstance(data, bytes):
+        raise bad(f"data is a {type(data).__name__}, not bytes")
+    if scalar:
+        if len(data) != dtype.itemsize:
+            raise bad(f"{len(data)} bytes for a {dtype} scalar")
+        return np.frombuffer(data, dtype=dtype)[0]
+    shape = obj["shape"]
+    if not isinstance(shape, list) or len(shape) > MAX_DEPTH:
+        got = f"{len(shape)} sizes" if isinstance(shape, list) else f"a {type(shape).__name__}"
+        raise bad(f"shape must be a list of at most {MAX_DEPTH} sizes, got {got}")
+    if not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s <= MAX_ARRAY_SIZE for s in shape):
+        raise bad(f"shape {shape[:8]} is not a list of integers in [0, {MAX_ARRAY_SIZE}]")
+    count = 1
+    for s in shape:
+        count *= s
+    if count * dtype.itemsize != len(data):
+        raise bad(f"{len(data)} bytes do not fill shape {tuple(shape)} of {dtype}")
+    return np.frombuffer(data, dtype=dtype).reshape(shape)
+
+
+def _key_name(key: Any) -> str:
+    """A map key as an error's field: the string itself, else its repr (so "" and b"x" are visible)."""
+    return key if isinstance(key, str) and key else repr(key)
+
+
+def _decode_tree(obj: Any, field: str, depth: int) -> Any:
+    """Arrays decoded wherever they sit; `field` is the dotted path an error names ("" at the top)."""
+    if depth > MAX_DEPTH:
+        raise DataError(f"nested deeper than {MAX_DEPTH} levels", field=field or "message")
+    if isinstance(obj, dict):
+        if obj.get(_ARRAY_KEY) is True or obj.get(_SCALAR_KEY) is True:
+            return _decode_array(obj, field or "message")
+        return {k: _decode_tree(v, f"{field}.{_key_name(k)}" if field else _key_name(k), depth + 1)
+                for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_decode_tree(v, f"{field}[{i}]", depth + 1) for i, v in enumerate(obj)]
     return obj
 
 
@@ -87,13 +147,17 @@ def pack(obj: Any) -> bytes:
 
 
 def unpack(data: bytes) -> Any:
-    """Inverse of `pack` (arrays come back read-only, sharing the message buffer)."""
+    """Inverse of `pack` (arrays come back read-only, sharing the message buffer).
+
+    Bad bytes raise DataError(field="message"); a malformed array map, or nesting deeper than
+    MAX_DEPTH, a DataError naming where it sits (e.g. ``images.cam0``)."""
     try:
-        return msgpack.unpackb(data, object_hook=_decode, raw=False, strict_map_key=False)
-    except DataError:
-        raise
+        # msgpack >= 1.0 bounds every container's length by the buffer's, so no header can make it over-allocate.
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=False)
     except Exception as exc:  # msgpack raises several unrelated types for bad bytes
-        raise DataError(f"not a msgpack message: {exc}", field="message") from exc
+        detail = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+        raise DataError(f"not a msgpack message ({detail})", field="message") from exc
+    return _decode_tree(obj, "", 0)
 
 
 # --- request checking ------------------------------------------------------------------------------------
@@ -116,27 +180,40 @@ class Request:
 
 
 def _finite_array(value: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
+    """A finite float64 array of `shape` from numbers (a number, nested lists of numbers, or an int/uint/float
+    array); booleans, strings, bytes, None and maps are refused, not coerced."""
     try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise DataError(f"not a numeric array ({exc})", field=name) from exc
+        arr = value if isinstance(value, np.ndarray) else np.asarray(value)
+    except Exception as exc:  # ragged lists, mixed types numpy cannot hold
+        raise DataError(f"not a numeric array ({type(exc).__name__}: {exc})", field=name) from exc
+    if arr.dtype.kind not in "iuf":
+        raise DataError(f"expected numbers, got {type(value).__name__} of {arr.dtype}", field=name)
     if arr.shape != shape:
         raise DataError(f"expected shape {shape}, got {arr.shape}", field=name)
+    arr = arr.astype(np.float64)
     if not np.isfinite(arr).all():
         raise DataError("contains NaN or infinite values", field=name)
     return arr
 
 
 def _int(value: Any, name: str) -> int:
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or int(value) < 0:
-        raise DataError(f"expected a non-negative integer, got {value!r}", field=name)
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise DataError(f"expected an integer in [0, {MAX_SEED}], got {type(value).__name__} {value!r:.60}",
+                        field=name)
+    if not 0 <= int(value) <= MAX_SEED:
+        raise DataError(f"expected an integer in [0, {MAX_SEED}], got {int(value)}", field=name)
     return int(value)
 
 
 def _bool(value: Any, name: str) -> bool:
     if not isinstance(value, (bool, np.bool_)):
-        raise DataError(f"expected true or false, got {value!r}", field=name)
+        raise DataError(f"expected true or false, got {type(value).__name__} {value!r:.60}", field=name)
     return bool(value)
+
+
+def _check_position(p: np.ndarray, name: str) -> None:
+    if np.abs(p).max() > MAX_POSITION_M:
+        raise DataError(f"TCP position {p.tolist()} is over {MAX_POSITION_M:g} m from the robot base", field=name)
 
 
 def _tcp_pose(state: dict) -> np.ndarray:
@@ -151,11 +228,13 @@ def _tcp_pose(state: dict) -> np.ndarray:
         R = T[:3, :3]
         if not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
             raise DataError("rotation block is not a rotation matrix", field="state.tcp_pose")
+        _check_position(T[:3, 3], "state.tcp_pose")
         return np.array(T)
     for name in ("tcp_position", "tcp_quat_wxyz"):
         if name not in state:
             raise DataError("missing (give tcp_pose, or tcp_position + tcp_quat_wxyz)", field=f"state.{name}")
     p = _finite_array(state["tcp_position"], (3,), "state.tcp_position")
+    _check_position(p, "state.tcp_position")
     q = _finite_array(state["tcp_quat_wxyz"], (4,), "state.tcp_quat_wxyz")
     if abs(np.linalg.norm(q) - 1.0) > 1e-3:
         raise DataError(f"quaternion norm is {np.linalg.norm(q):.4f}, not 1", field="state.tcp_quat_wxyz")
@@ -171,13 +250,13 @@ def check_request(msg: Any, cameras: dict[str, tuple[int, int, int]]) -> Request
         raise DataError(f"a request is a map, got {type(msg).__name__}", field="message")
     for key in msg:
         if key not in REQUEST_KEYS:
-            raise DataError(f"unknown key (expected some of {sorted(REQUEST_KEYS)})", field=str(key))
+            raise DataError(f"unknown key (expected some of {sorted(REQUEST_KEYS)})", field=_key_name(key))
     reset = _bool(msg.get("reset", False), "reset")
     plan = _bool(msg.get("plan", True), "plan")
     seed = _int(msg.get("seed", 0), "seed")
     replan = _int(msg["replan"], "replan") if "replan" in msg else None
     episode = msg.get("episode")
-    if episode is not None and not isinstance(episode, (str, int)):
+    if episode is not None and (isinstance(episode, bool) or not isinstance(episode, (str, int))):
         raise DataError(f"expected a string or integer id, got {type(episode).__name__}", field="episode")
     if "images" not in msg and "state" not in msg and reset:
         return Request(None, None, False, 0.0, episode, True, False, seed, replan)
@@ -186,7 +265,7 @@ def check_request(msg: Any, cameras: dict[str, tuple[int, int, int]]) -> Request
         raise DataError("missing or not a map {camera: HxWx3 uint8}", field="images")
     for name in images:
         if name not in cameras:
-            raise DataError(f"unknown camera (this rig has {sorted(cameras)})", field=f"images.{name}")
+            raise DataError(f"unknown camera (this rig has {sorted(cameras)})", field=f"images.{_key_name(name)}")
     frames = {}
     for name, shape in cameras.items():
         if name not in images:
@@ -203,7 +282,7 @@ def check_request(msg: Any, cameras: dict[str, tuple[int, int, int]]) -> Request
         raise DataError("missing or not a map", field="state")
     for key in state:
         if key not in STATE_KEYS:
-            raise DataError(f"unknown key (expected some of {sorted(STATE_KEYS)})", field=f"state.{key}")
+            raise DataError(f"unknown key (expected some of {sorted(STATE_KEYS)})", field=f"state.{_key_name(key)}")
     pose = _tcp_pose(state)
     if "gripper_closed" not in state:
         raise DataError("missing (the last binary gripper command)", field="state.gripper_closed")
@@ -211,8 +290,8 @@ def check_request(msg: Any, cameras: dict[str, tuple[int, int, int]]) -> Request
     if "gripper_width" not in state:
         raise DataError("missing (measured finger opening, m)", field="state.gripper_width")
     width = float(_finite_array(state["gripper_width"], (), "state.gripper_width"))
-    if width < 0:
-        raise DataError(f"negative width {width}", field="state.gripper_width")
+    if not 0 <= width <= MAX_GRIPPER_WIDTH_M:
+        raise DataError(f"width {width} m is outside [0, {MAX_GRIPPER_WIDTH_M:g}] m", field="state.gripper_width")
     return Request(frames, pose, closed, width, episode, reset, plan, seed, replan)
 
 
@@ -287,6 +366,9 @@ class PolicySession:
             t2 = time.perf_counter()
         except DataError as exc:
             return {"error": {"field": exc.field, "message": exc.message}}
+        except Exception as exc:  # a bug in the checks, not bad input: log it, answer, keep serving
+            log.exception("policy server: request check failed")
+            return {"error": {"field": None, "message": f"internal error: {type(exc).__name__}: {exc}"}}
         with self.service.lock:
             try:
                 reply = self._serve(req)
@@ -319,6 +401,8 @@ class PolicySession:
         from pipeline.eval.rollout import plan_actions
 
         actions = np.asarray(plan_actions(policy, np.stack(self.history), seed), dtype=np.float32)
+        if not np.isfinite(actions).all():  # never hand a robot a NaN target
+            raise RuntimeError("the policy returned non-finite actions for this observation")
         t2 = time.perf_counter()
         self.plans = replan + 1
         poses = plan_targets(actions, policy.action_columns, self.service.rig,
@@ -375,34 +459,121 @@ class PolicyService:
 
 # --- the websocket server ----------------------------------------------------------------------------------
 
+DEFAULT_MAX_CONNECTIONS = 8
+DEFAULT_MAX_RATE = 100.0  # messages per second per connection (a 10 Hz robot sends about 20)
+DEFAULT_MAX_BURST = 100
+DEFAULT_MAX_QUEUE = 4  # received messages a connection may have waiting
+
+
+def default_max_message_bytes(camera_shapes: dict[str, tuple[int, int, int]]) -> int:
+    """Twice the pixels of one request (every camera's uint8 image) plus 1 MiB for the rest."""
+    return 2 * sum(int(np.prod(s)) for s in camera_shapes.values()) + 2**20
+
+
+class RateLimit:
+    """A token bucket: `burst` messages at once, `rate` per second on average."""
+
+    def __init__(self, rate: float, burst: int, clock=time.monotonic) -> None:
+        if not rate > 0 or int(burst) < 1:
+            raise ValueError(f"rate limit needs rate > 0 and burst >= 1, got {rate}, {burst}")
+        self.rate, self.burst, self._clock = float(rate), int(burst), clock
+        self._tokens, self._t = float(burst), clock()
+
+    def allow(self) -> bool:
+        now = self._clock()
+        self._tokens = min(float(self.burst), self._tokens + (now - self._t) * self.rate)
+        self._t = now
+        if self._tokens >= 1.0:
+            self._tokens -= 1.0
+            return True
+        return False
+
 
 class PolicyServer:
     """Serves a PolicyService over websockets (one session per connection).
 
     `start()` runs it in a background thread (tests, benches); `serve_forever()` blocks (the CLI).
     port 0 picks a free port; `port` is the bound one.
+
+    Limits (each answered with a clear error, see the module docstring): `max_connections` open at once
+    (one more gets an error reply with field "connection" and close code 1013); `max_rate` messages per
+    second per connection with bursts of `max_burst` (None: no rate limit; an excess message gets an error
+    reply with field "rate" and is not served); `max_message_bytes` per message (default
+    `default_max_message_bytes`; websockets closes with 1009 from the frame header, before reading the
+    payload); `max_queue` received messages buffered per connection. So the server holds at most about
+    max_connections * (max_queue + 2) * max_message_bytes of messages.
     """
 
-    def __init__(self, service: PolicyService, host: str = "127.0.0.1", port: int = 8000) -> None:
+    def __init__(self, service: PolicyService, host: str = "127.0.0.1", port: int = 8000, *,
+                 max_connections: int = DEFAULT_MAX_CONNECTIONS, max_rate: Optional[float] = DEFAULT_MAX_RATE,
+                 max_burst: int = DEFAULT_MAX_BURST, max_message_bytes: Optional[int] = None,
+                 max_queue: int = DEFAULT_MAX_QUEUE, clock=time.monotonic) -> None:
         from websockets.sync.server import serve
 
+        if int(max_connections) < 1 or int(max_queue) < 1:
+            raise ValueError(f"max_connections and max_queue must be >= 1, got {max_connections}, {max_queue}")
+        if max_rate is not None:
+            RateLimit(max_rate, max_burst)  # the same check as each connection's
         self.service = service
-        self._server = serve(self._handler, host, int(port), max_size=MAX_MESSAGE_BYTES, compression=None)
+        self.max_connections, self.max_rate, self.max_burst = int(max_connections), max_rate, int(max_burst)
+        self.max_message_bytes = int(max_message_bytes or default_max_message_bytes(service.camera_shapes))
+        self._clock = clock
+        self._open = 0
+        self._open_lock = threading.Lock()
+        self._server = serve(self._handler, host, int(port), max_size=self.max_message_bytes,
+                             max_queue=int(max_queue), compression=None)
         self.host = host
         self.port = int(self._server.socket.getsockname()[1])
         self._thread: Optional[threading.Thread] = None
 
+    @property
+    def open_connections(self) -> int:
+        return self._open
+
+    def limits(self) -> dict:
+        return {"max_connections": self.max_connections, "max_rate": self.max_rate, "max_burst": self.max_burst,
+                "max_message_bytes": self.max_message_bytes}
+
     def _handler(self, ws) -> None:
+        from websockets.exceptions import ConnectionClosed
+        from websockets.frames import CloseCode
+
+        with self._open_lock:
+            busy = self._open >= self.max_connections
+            if not busy:
+                self._open += 1
+        if busy:
+            message = (f"server busy: {self.max_connections} connections are open, the limit "
+                       f"(max_connections); close one or retry later")
+            try:
+                ws.send(pack({"error": {"field": "connection", "message": message}}))
+                ws.close(CloseCode.TRY_AGAIN_LATER, "too many connections")
+            except ConnectionClosed:
+                pass
+            return
+        try:
+            self._serve_connection(ws)
+        finally:
+            with self._open_lock:
+                self._open -= 1
+
+    def _serve_connection(self, ws) -> None:
         from websockets.exceptions import ConnectionClosed
 
         session = self.service.session()
+        rate = None if self.max_rate is None else RateLimit(self.max_rate, self.max_burst, self._clock)
         try:
-            ws.send(pack(self.service.metadata()))
+            ws.send(pack({**self.service.metadata(), "limits": self.limits()}))
             for raw in ws:
-                if isinstance(raw, str):
-                    ws.send(pack({"error": {"field": "message", "message": "send binary msgpack, not text"}}))
-                    continue
-                ws.send(pack(session.handle(raw)))
+                if rate is not None and not rate.allow():
+                    reply = {"error": {"field": "rate", "message": (
+                        f"over the rate limit of {self.max_rate:g} messages/s (bursts of {self.max_burst}): "
+                        "this message was not served; slow down")}}
+                elif isinstance(raw, str):
+                    reply = {"error": {"field": "message", "message": "send binary msgpack, not text"}}
+                else:
+                    reply = session.handle(raw)
+                ws.send(pack(reply))
         except ConnectionClosed:
             pass
 
