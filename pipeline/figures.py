@@ -102,3 +102,24 @@ def kstar_histogram(kstar: np.ndarray, num_train_timesteps: int):
     ax.set_ylabel("human chunks (count)")
     ax.set_title("k* of the task's human chunks")
     return fig
+
+
+def reliability_curve(reliability: Mapping, title: str = "Classifier reliability on held-out chunks"):
+    """Binned predicted p(robot) against the observed robot share (pipeline.learning.calibration.reliability): one
+    line per group of k, the diagonal where a calibrated classifier lies."""
+    fig, ax = plt.subplots(figsize=(7.5, 5))
+    ax.plot([0, 1], [0, 1], color="grey", ls=":", lw=1, label="perfectly calibrated")
+    for name, group in reliability.get("groups", {}).items():
+        pairs = [(p, o) for p, o in zip(group["predicted"], group["observed"]) if p is not None and o is not None]
+        if not pairs:
+            continue
+        predicted, observed = zip(*pairs)
+        ax.plot(predicted, observed, marker="o", ms=3, lw=1.2 if name.endswith("all k") else 0.8,
+                ls="--" if name.startswith("uncalibrated") else "-", label=name)
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.set_xlabel("predicted p(robot) (probability, bin mean)")
+    ax.set_ylabel("observed robot share (fraction; robot and human weighed equally)")
+    ax.set_title(f"{title} ({reliability.get('robot_chunks', 0)} robot, {reliability.get('human_chunks', 0)} human)")
+    ax.legend(fontsize=8, loc="upper left")
+    return fig

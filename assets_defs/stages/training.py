@@ -34,12 +34,13 @@ MANIFEST_DEPS = [dg.AssetDep(k, partition_mapping=dg.AllPartitionMapping()) for 
 
 @dg.asset(deps=MANIFEST_DEPS, partitions_def=tasks, group_name="training", code_version=code_version("task_demos"),
           kinds={"pandas", "parquet"})
-def task_demos(context: dg.AssetExecutionContext, store: Store) -> dg.Output:
-    """The task's demos: verdict, reason and a digest of each one's stored outputs. Its data version is that
-    content's hash, so a new or changed demo marks only its own task's fan-in unsynced."""
+def task_demos(context: dg.AssetExecutionContext, raw: RawData, store: Store) -> dg.Output:
+    """The task's demos: current verdict (registration now included), reason and a digest of each one's stored
+    outputs. Its data version is that content's hash, so a new, changed or refused demo marks only its own task's
+    fan-in unsynced."""
     manifest = task_manifest(store.get(), context.partition_key,
                              context.instance.get_dynamic_partitions(human_demos.name),
-                             context.instance.get_dynamic_partitions(robot_demos.name))
+                             context.instance.get_dynamic_partitions(robot_demos.name), raw.path())
     version = manifest_version(manifest, context.assets_def.code_versions_by_key[context.asset_key] or "")
     counts = manifest.groupby("embodiment")["usable"].agg(["size", "sum"])
     metadata = {f"{e}_demos": int(counts.loc[e, "size"]) if e in counts.index else 0 for e in ("robot", "human")}
@@ -89,7 +90,7 @@ def training_chunks(context: dg.AssetExecutionContext, raw: RawData, store: Stor
 
 
 @dg.asset(deps=[task_demos], partitions_def=tasks, group_name="training",
-          code_version=code_version("training_chunks"), kinds={"pyarrow", "parquet"})
+          code_version=code_version("keypoint_chunks"), kinds={"pyarrow", "parquet"})
 def keypoint_chunks(context: dg.AssetExecutionContext, raw: RawData, store: Store,
                     settings: Settings) -> dg.Output:
     """The same samples with the keypoint state (end-effector and object points)."""
@@ -106,11 +107,12 @@ def _chunks(store: Store, asset: str, task: str) -> tuple[ChunkSet, dict[str, bo
           check_specs=[check_spec("kstar_classifier", "classifier_heldout_accuracy",
                                   "held-out balanced accuracy over the low-noise quarter of k", blocking=True)])
 def kstar_classifier(context: dg.AssetExecutionContext, store: Store, settings: Settings):
-    """Embodiment classifier c(k, A^k, s), trained with whole demos held out."""
+    """Embodiment classifier c(k, A^k, s), trained with whole demos (or time blocks of a task's only demo) held out;
+    cross-fitted and calibrated as ClassifierConfig says (docs/learning.md, "Cross-fitted, calibrated k*")."""
     cfg, (chunks, _) = settings.config(), _chunks(store, "training_chunks", context.partition_key)
     _threads(settings)
     with data_errors_as_failures():
-        result = train_classifier(chunks, cfg.classifier, cfg.policy.diffusion)
+        result = train_classifier(chunks, cfg.classifier, cfg.policy.diffusion, task=context.partition_key)
     acc = result.val_accuracy or {}
     curve = np.asarray(acc.get("balanced_prior_removed", acc.get("balanced", [np.nan])))
     low_k = float(curve[: max(1, len(curve) // 4)].mean())
@@ -123,7 +125,17 @@ def kstar_classifier(context: dg.AssetExecutionContext, store: Store, settings: 
                                                     "balanced accuracy (fraction)", hline=0.5, hline_label="chance",
                                                     title="Classifier accuracy on held-out demos per noise level"),
                                      f"kstar_classifier/{context.partition_key}_accuracy_vs_k", store.get()))
-    yield dg.Output(result, metadata={"val_demos": len(result.val_demos), **result.metrics, **plots})
+    if result.reliability:
+        plots.update(figure_metadata(figures.reliability_curve(result.reliability),
+                                     f"kstar_classifier/{context.partition_key}_reliability", store.get()))
+    heldout = {k: v if isinstance(v, (int, float, str, bool)) else dg.MetadataValue.json(v)
+               for k, v in result.heldout_summary().items() if v is not None}
+    if result.heldout_robot_kstar is not None:
+        values, counts = np.unique(result.heldout_robot_kstar, return_counts=True)
+        heldout["heldout_robot_kstar_counts"] = dg.MetadataValue.json({str(int(v)): int(c)
+                                                                       for v, c in zip(values, counts)})
+    yield dg.Output(result, metadata={"val_demos": len(result.val_demos), **result.metrics, **heldout,
+                                      "fold_splits": dg.MetadataValue.json(result.folds), **plots})
     limit = cfg.quality.min_classifier_accuracy
     yield check_result(Check("classifier_heldout_accuracy", "kstar_classifier", low_k >= limit,
                              f"held-out balanced accuracy {low_k:.2f} over the low-noise quarter of k (limit {limit})",
@@ -142,11 +154,18 @@ def kstar_annotations(context: dg.AssetExecutionContext, kstar_classifier: Class
     with data_errors_as_failures():
         ks = annotate_kstar(kstar_classifier, chunks, settings.config().kstar)
     K, never = ks.num_train_timesteps, float(np.mean(ks.kstar >= ks.num_train_timesteps)) if len(ks.kstar) else 1.0
+    usable = {"usable (folds' mean curve)" if ks.fold_usable_fraction is not None else "usable": ks.usable_fraction}
+    spread = {}
+    if ks.fold_usable_fraction is not None:  # cross-fitted: each fold's own k*, to show how far the folds agree
+        usable.update({f"fold {i + 1}": f for i, f in enumerate(ks.fold_usable_fraction)})
+        spread = {"kstar_fold_std_median": float(np.median(ks.fold_kstar_std)),
+                  "kstar_fold_std_p90": float(np.percentile(ks.fold_kstar_std, 90))}
     yield dg.Output(ks.to_frame(), metadata={
         "kstar_median": float(np.median(ks.kstar)) if len(ks.kstar) else float("nan"), "never_usable_fraction": never,
+        **spread,
         **figure_metadata(figures.kstar_histogram(ks.kstar, K), f"kstar_annotations/{context.partition_key}_histogram",
                           store.get()),
-        **figure_metadata(figures.curves(np.arange(K), {"usable": ks.usable_fraction}, "diffusion step k",
+        **figure_metadata(figures.curves(np.arange(K), usable, "diffusion step k",
                                          "fraction of human chunks usable (k >= k*)",
                                          title="Human chunks X-Diffusion trains on, per noise level"),
                           f"kstar_annotations/{context.partition_key}_usable_fraction", store.get())})
@@ -191,7 +210,7 @@ def _train(context, store: Store, settings: Settings, method: str, kstar_frame: 
 def _policy_asset(method: str):
     spec = METHOD_TABLE[method]
     kwargs = dict(name=spec.asset, deps=[spec.chunk_table], partitions_def=tasks, group_name="training",
-                  code_version=code_version("policy", method), io_manager_key="model_io_manager", kinds={"pytorch"},
+                  code_version=code_version(spec.asset), io_manager_key="model_io_manager", kinds={"pytorch"},
                   description=f"Diffusion Policy, {method}: {spec.description}.")
     if spec.needs_kstar:
         @dg.asset(**kwargs)

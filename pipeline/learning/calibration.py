@@ -50,13 +50,19 @@ def _check(logits: np.ndarray, is_robot: np.ndarray) -> tuple[np.ndarray, np.nda
 
 def platt_fit(logits: np.ndarray, is_robot: np.ndarray, *, ridge: float = RIDGE) -> tuple[np.ndarray, np.ndarray]:
     """(a, b), each (K,): the class-balanced logistic regression of the labels on the logits, one per k (Newton's
-    method, vectorized over k)."""
+    method with a backtracking line search, vectorized over k)."""
     logits, is_robot = _check(logits, is_robot)
     n, K, D = logits.shape
     z = logits.transpose(1, 0, 2).reshape(K, n * D)
     y = np.repeat(is_robot.astype(np.float64), D)[None, :]
     w = _balanced_weights(is_robot, D)[None, :]
+
+    def loss(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        s = a[:, None] * z + b[:, None]
+        return (w * (np.logaddexp(0.0, s) - y * s)).sum(1) + 0.5 * ridge * ((a - 1.0) ** 2 + b ** 2)
+
     a, b = np.ones(K), np.zeros(K)
+    current = loss(a, b)
     for _ in range(NEWTON_STEPS):
         p = expit(a[:, None] * z + b[:, None])
         r = w * (p - y)
@@ -65,8 +71,20 @@ def platt_fit(logits: np.ndarray, is_robot: np.ndarray, *, ridge: float = RIDGE)
         h_aa, h_ab, h_bb = (h * z * z).sum(1) + ridge, (h * z).sum(1), h.sum(1) + ridge
         det = h_aa * h_bb - h_ab ** 2
         da, db = (h_bb * g_a - h_ab * g_b) / det, (h_aa * g_b - h_ab * g_a) / det
-        scale = np.minimum(1.0, MAX_STEP / np.maximum(np.maximum(np.abs(da), np.abs(db)), 1e-12))
-        a, b = a - scale * da, b - scale * db
+        size = np.maximum(np.abs(da), np.abs(db))
+        if size.max() < 1e-7:  # converged at every k
+            break
+        step = np.minimum(1.0, MAX_STEP / np.maximum(size, 1e-12))
+        trial = loss(a - step * da, b - step * db)
+        for _ in range(30):  # halve the step of each k whose loss rose
+            worse = trial > current
+            if not worse.any():
+                break
+            step = np.where(worse, 0.5 * step, step)
+            trial = np.where(worse, loss(a - step * da, b - step * db), trial)
+        better = trial <= current
+        a, b = np.where(better, a - step * da, a), np.where(better, b - step * db, b)
+        current = np.where(better, trial, current)
     return np.maximum(a, 0.0), b
 
 
