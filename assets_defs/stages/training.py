@@ -34,13 +34,12 @@ MANIFEST_DEPS = [dg.AssetDep(k, partition_mapping=dg.AllPartitionMapping()) for 
 
 @dg.asset(deps=MANIFEST_DEPS, partitions_def=tasks, group_name="training", code_version=code_version("task_demos"),
           kinds={"pandas", "parquet"})
-def task_demos(context: dg.AssetExecutionContext, raw: RawData, store: Store) -> dg.Output:
-    """The task's demos: current verdict (registration now included), reason and a digest of each one's stored
-    outputs. Its data version is that content's hash, so a new, changed or refused demo marks only its own task's
-    fan-in unsynced."""
+def task_demos(context: dg.AssetExecutionContext, store: Store) -> dg.Output:
+    """The task's demos: verdict, reason and a digest of each one's stored outputs. Its data version is that
+    content's hash, so a new or changed demo marks only its own task's fan-in unsynced."""
     manifest = task_manifest(store.get(), context.partition_key,
                              context.instance.get_dynamic_partitions(human_demos.name),
-                             context.instance.get_dynamic_partitions(robot_demos.name), raw.path())
+                             context.instance.get_dynamic_partitions(robot_demos.name))
     version = manifest_version(manifest, context.assets_def.code_versions_by_key[context.asset_key] or "")
     counts = manifest.groupby("embodiment")["usable"].agg(["size", "sum"])
     metadata = {f"{e}_demos": int(counts.loc[e, "size"]) if e in counts.index else 0 for e in ("robot", "human")}
@@ -90,7 +89,7 @@ def training_chunks(context: dg.AssetExecutionContext, raw: RawData, store: Stor
 
 
 @dg.asset(deps=[task_demos], partitions_def=tasks, group_name="training",
-          code_version=code_version("keypoint_chunks"), kinds={"pyarrow", "parquet"})
+          code_version=code_version("training_chunks"), kinds={"pyarrow", "parquet"})
 def keypoint_chunks(context: dg.AssetExecutionContext, raw: RawData, store: Store,
                     settings: Settings) -> dg.Output:
     """The same samples with the keypoint state (end-effector and object points)."""
@@ -210,7 +209,7 @@ def _train(context, store: Store, settings: Settings, method: str, kstar_frame: 
 def _policy_asset(method: str):
     spec = METHOD_TABLE[method]
     kwargs = dict(name=spec.asset, deps=[spec.chunk_table], partitions_def=tasks, group_name="training",
-                  code_version=code_version(spec.asset), io_manager_key="model_io_manager", kinds={"pytorch"},
+                  code_version=code_version("policy", method), io_manager_key="model_io_manager", kinds={"pytorch"},
                   description=f"Diffusion Policy, {method}: {spec.description}.")
     if spec.needs_kstar:
         @dg.asset(**kwargs)
