@@ -20,6 +20,9 @@ SETTLE_SECONDS = 5.0  # a folder must be unchanged this long before it is picked
 RETRAIN_CRON = "0 */6 * * *"
 RUN_KEY_TAG = "dagster/run_key"  # the sensor's run key; the main job tags its per-folder runs with the same key
 RAW_HASH_TAG = "xdiff/raw_hash"
+# What a requested run does, in words ("retrain push_plate", "refresh manifest pan_on_plate", "process human demo
+# push_plate-human-0003"): the tick preview's "Preview run config and tags" and the run's page show it.
+DOES_TAG = "xdiff/does"
 
 
 def _calibration_ready(instance: dg.DagsterInstance, folder: RawFolder) -> bool:
@@ -83,13 +86,19 @@ def evaluate_raw_sensor(instance: dg.DagsterInstance, raw_root, cursor: str | No
                 events.append(observation(folder))
             new_state[folder.cursor_key] = [folder.fingerprint, folder.content_hash]
             if kind.job_name in jobs and not run_exists(instance, folder.run_key):
+                changed = "new" if folder.cursor_key not in known else "changed"
                 runs.append(dg.RunRequest(job_name=kind.job_name, partition_key=folder.key,
                                           run_key=folder.run_key, run_config=per_demo_execution(),
-                                          tags={RAW_HASH_TAG: folder.content_hash}))
+                                          tags={RAW_HASH_TAG: folder.content_hash,
+                                                DOES_TAG: f"process {changed} {_folder_noun(kind.name)} {folder.key}"}))
     if problems_now:
         new_state["!problems"] = sorted(problems_now)
     return dg.SensorResult(run_requests=runs, dynamic_partitions_requests=partition_requests,
                            asset_events=events, cursor=json.dumps(new_state, sort_keys=True))
+
+
+def _folder_noun(kind: str) -> str:
+    return {"calibration": "calibration session", "human": "human demo", "robot": "robot demo"}.get(kind, kind)
 
 
 @dg.sensor(name="raw_data_sensor", jobs=list(PER_DEMO_JOBS), minimum_interval_seconds=SENSOR_INTERVAL_S,
@@ -159,12 +168,16 @@ def retrain_requests(instance: dg.DagsterInstance, raw_root=None) -> list[dg.Run
                                                by_task.get(task, []))
         if count:
             requests.append(dg.RunRequest(partition_key=task, run_key=f"retrain-{task}-after-{newest}",
-                                          tags={"xdiff/new_demo_outputs": str(count)}))
+                                          tags={"xdiff/new_demo_outputs": str(count),
+                                                DOES_TAG: f"retrain {task} ({count} new demo output(s))"}))
             continue
         others, newest = per_demo_updates_since(instance, RETRAIN_LEAVES, MANIFEST_KEY, task)
         if others:
             requests.append(dg.RunRequest(partition_key=task, run_key=f"manifest-{task}-after-{newest}",
-                                          asset_selection=[MANIFEST_KEY], tags={"xdiff/new_demo_outputs": "0"}))
+                                          asset_selection=[MANIFEST_KEY],
+                                          tags={"xdiff/new_demo_outputs": "0",
+                                                DOES_TAG: f"refresh manifest {task} (no new demos of its own; "
+                                                          "its training stays as it is)"}))
     return requests
 
 

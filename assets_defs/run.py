@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 import dagster as dg
+import yaml
 from dagster._core.asset_graph_view.asset_graph_view import AssetGraphView, TemporalContext
 from dagster._core.definitions.data_version import (CachingStaleStatusResolver, StaleStatus,
                                                     extract_data_provenance_from_entry,
@@ -333,6 +334,25 @@ def sweep_temp_files(outputs_root: Path, started_at: float) -> list[str]:
 
 # --- The entry point --------------------------------------------------------------------------------
 
+# Instance settings of the project's dagster.yaml: no telemetry, and no "Join the Dagster community" dialog over the
+# first page of `make ui` (Dagster's `nux` setting; the dialog asks for an e-mail address and is otherwise harmless).
+INSTANCE_SETTINGS = {"telemetry": "telemetry:\n  enabled: false\n", "nux": "nux:\n  enabled: false\n"}
+
+
+def write_instance_settings(config_file: Path) -> None:
+    """Create the instance's dagster.yaml (embedded SQLite storage in its folder) with INSTANCE_SETTINGS, or add
+    those of them an existing file does not set (what it sets is left as it is)."""
+    if not config_file.exists():  # the embedded SQLite instance `make ui` shows; deploy.md for more
+        config_file.write_text("# Embedded SQLite storage in this folder (see docs/deploy.md to scale out).\n"
+                               + "".join(INSTANCE_SETTINGS.values()))
+        return
+    text = config_file.read_text()
+    present = yaml.safe_load(text) or {}
+    missing = [block for key, block in INSTANCE_SETTINGS.items() if key not in present]
+    if missing:
+        config_file.write_text(text + ("" if text.endswith("\n") or not text else "\n") + "".join(missing))
+
+
 Progress = Callable[[str, int, int], None]  # (phase, runs done, runs in the phase)
 
 
@@ -369,10 +389,7 @@ def materialize_all(raw_root: str | Path, outputs_root: str | Path, dagster_home
     if dagster_home is None:
         raise ValueError("pass dagster_home or instance")
     Path(dagster_home).mkdir(parents=True, exist_ok=True)
-    config_file = Path(dagster_home) / "dagster.yaml"
-    if not config_file.exists():  # the embedded SQLite instance `make ui` shows; deploy.md for more
-        config_file.write_text("# Embedded SQLite storage in this folder (see docs/deploy.md to scale out).\n"
-                               "telemetry:\n  enabled: false\n")
+    write_instance_settings(Path(dagster_home) / "dagster.yaml")
     with dg.DagsterInstance.from_config(str(Path(dagster_home).resolve())) as owned:
         return _materialize(owned, raw_root, outputs_root, **options)
 
