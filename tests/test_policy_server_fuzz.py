@@ -130,7 +130,8 @@ def _not_shape(shape) -> st.SearchStrategy:
 
 
 def _wrong_numbers(shape) -> st.SearchStrategy:
-    """Values that are not `shape` finite numbers: NaN/inf, wrong shapes, strings, bools, None, maps, malformed arrays."""
+    """Values that are not `shape` finite numbers: NaN/inf, wrong shapes, strings, bools, None, maps,
+    malformed arrays."""
     return st.one_of(_nan_inf(shape), _not_shape(shape), malformed_arrays(),
                      st.sampled_from(["0.01", b"0.01", True, None, {}, {"x": 1}, [[None]], ["1"] * int(np.prod(shape)),
                                       np.ones(shape, dtype=bool), [[1, 2], [3]]]),

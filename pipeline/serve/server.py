@@ -39,6 +39,9 @@ from typing import Any, Optional
 
 import msgpack
 import numpy as np
+from websockets.exceptions import ConnectionClosed
+from websockets.frames import CloseCode
+from websockets.sync.server import serve
 
 from pipeline.errors import DataError
 
@@ -226,7 +229,8 @@ def _tcp_pose(state: dict) -> np.ndarray:
         if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9):
             raise DataError(f"last row is {T[3].tolist()}, not [0, 0, 0, 1]", field="state.tcp_pose")
         R = T[:3, :3]
-        if not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
+        # (entries over 1 fail first: a rotation's are in [-1, 1], and R.T @ R could overflow)
+        if np.abs(R).max() > 1.0 + 1e-4 or not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
             raise DataError("rotation block is not a rotation matrix", field="state.tcp_pose")
         _check_position(T[:3, 3], "state.tcp_pose")
         return np.array(T)
@@ -236,6 +240,9 @@ def _tcp_pose(state: dict) -> np.ndarray:
     p = _finite_array(state["tcp_position"], (3,), "state.tcp_position")
     _check_position(p, "state.tcp_position")
     q = _finite_array(state["tcp_quat_wxyz"], (4,), "state.tcp_quat_wxyz")
+    if np.abs(q).max() > 1.0 + 1e-3:  # (before the norm, which could overflow)
+        raise DataError(f"quaternion {q.tolist()} has an entry over 1, so its norm is not 1",
+                        field="state.tcp_quat_wxyz")
     if abs(np.linalg.norm(q) - 1.0) > 1e-3:
         raise DataError(f"quaternion norm is {np.linalg.norm(q):.4f}, not 1", field="state.tcp_quat_wxyz")
     T = np.eye(4)
@@ -508,8 +515,6 @@ class PolicyServer:
                  max_connections: int = DEFAULT_MAX_CONNECTIONS, max_rate: Optional[float] = DEFAULT_MAX_RATE,
                  max_burst: int = DEFAULT_MAX_BURST, max_message_bytes: Optional[int] = None,
                  max_queue: int = DEFAULT_MAX_QUEUE, clock=time.monotonic) -> None:
-        from websockets.sync.server import serve
-
         if int(max_connections) < 1 or int(max_queue) < 1:
             raise ValueError(f"max_connections and max_queue must be >= 1, got {max_connections}, {max_queue}")
         if max_rate is not None:
@@ -535,9 +540,6 @@ class PolicyServer:
                 "max_message_bytes": self.max_message_bytes}
 
     def _handler(self, ws) -> None:
-        from websockets.exceptions import ConnectionClosed
-        from websockets.frames import CloseCode
-
         with self._open_lock:
             busy = self._open >= self.max_connections
             if not busy:
@@ -558,8 +560,6 @@ class PolicyServer:
                 self._open -= 1
 
     def _serve_connection(self, ws) -> None:
-        from websockets.exceptions import ConnectionClosed
-
         session = self.service.session()
         rate = None if self.max_rate is None else RateLimit(self.max_rate, self.max_burst, self._clock)
         try:
