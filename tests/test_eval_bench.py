@@ -92,6 +92,26 @@ def test_claims_check_judges_each_claim_on_paired_outcomes():
         "feasible_chunks_get_lower_kstar"]["holds"]
 
 
+def test_expert_replay_succeeds_and_a_constant_pose_fails():
+    """The bench test with a known outcome: the expert's logged actions, replayed through the rollout executor from
+    the bench's dev starts, close the drawer every time; a policy that holds its start pose never does."""
+    from pipeline.eval.bench import BENCH_SEED
+    from pipeline.eval.expert_replay import constant_pose_actions, expert_replay, run_open_loop
+    from pipeline.eval.rollout import RolloutConfig, initial_state
+    from pipeline.sim.scene import SimWorld
+    from pipeline.sim.tasks import get_task
+
+    point = expert_replay("close_drawer", BENCH_SEED, 3)
+    assert point["expert_successes"] == 3 and point["successes"] == 3
+    assert all(o["failure_mode"] is None and o["frames"] < 112 for o in point["outcomes"])  # before the time-out
+    world, cfg = SimWorld(get_task("close_drawer")), RolloutConfig()
+    for r in range(3):
+        state = initial_state("close_drawer", r, BENCH_SEED)
+        res = run_open_loop(world, state, constant_pose_actions("close_drawer", state), cfg=cfg, rollout=r)
+        assert not res.success and res.failure_mode == "timeout" and res.frames == 112  # 1.4 x 8 s at 10 Hz
+        assert not res.collision and res.joint_limit_steps == 0
+
+
 @pytest.fixture(scope="module")
 def smoke(tmp_path_factory):
     root = tmp_path_factory.mktemp("bench")
@@ -108,18 +128,25 @@ def smoke(tmp_path_factory):
     return cfg, results, root
 
 
-def test_smoke_bench_end_to_end(smoke):
+def test_smoke_only_bench_runs_every_stage_end_to_end(smoke):
+    """A smoke test: every stage runs and the report holds what it should. Its policies train for 3 steps and roll
+    out for 0.9 s, so no success rate here says anything about a method (`test_expert_replay_succeeds_and_a_constant
+    _pose_fails` is the bench test whose outcome is known)."""
     cfg, results, root = smoke
     task = results["tasks"]["push_plate"]
     assert set(task["methods"]) == set(METHODS)
+    frames = int(round(cfg.timeout_factor * 9.0 * 10))  # push_plate: 9 s episodes at 10 Hz
     for method, seeds in task["methods"].items():
         entry = seeds["0"]
-        assert entry["rollouts"] == 2 and 0 <= entry["successes"] <= 2
-        assert all(o["success"] or o["failure_mode"] for o in entry["outcomes"])
+        outcomes = entry["outcomes"]
+        assert entry["rollouts"] == 2 and [o["rollout"] for o in outcomes] == [0, 1]
+        assert entry["successes"] == sum(o["success"] for o in outcomes) == 0, method  # 0.9 s: no push ends
+        assert [o["frames"] for o in outcomes] == [frames, frames], method  # ...so each ran to its time-out
     assert "0" in task["classifier"] and len(task["classifier"]["0"]["usable_fraction"]) == 100
     calib = task["calibration"]
     assert {"expert", "robot_only_narrow", "oracle"} <= set(calib)
-    assert calib["expert"]["rollouts"] == 2 and 0 <= calib["oracle"]["successes"] <= 2
+    assert calib["expert"]["rollouts"] == 2 and calib["expert"]["successes"] == 2  # the expert, on dev starts 0, 1
+    assert calib["oracle"]["successes"] == 0 and [o["frames"] for o in calib["oracle"]["outcomes"]] == [frames] * 2
     assert "Calibration points" in write_report(results, root / "calib")["md"].read_text()
     paths = write_report(results, root / "docs")
     md = paths["md"].read_text()

@@ -259,11 +259,17 @@ def test_method_inputs_are_checked(frame):
 
 def test_xdiffusion_counts_fewer_samples_than_naive(frame):
     chunks = build_chunks(frame)
-    kstar = np.where(chunks.is_robot.numpy(), 0, 100)  # no human chunk usable at any k
-    run = train_policy(chunks, tiny_cfg("xdiffusion", steps=4), kstar=kstar)
     share_robot = chunks.is_robot.float().mean().item()
-    assert 0 < run.counted_fraction["policy"] < 1
-    assert abs(run.counted_fraction["policy"] - share_robot) < 0.25
+    naive = train_policy(chunks, tiny_cfg("naive", steps=4))
+    assert naive.counted_fraction["policy"] == 1.0  # naive: every drawn sample is in the loss
+    kstar = np.where(chunks.is_robot.numpy(), 0, 50)  # every human chunk usable from k = 50 on
+    pairs = train_policy(chunks, tiny_cfg("xdiffusion", steps=4), kstar=kstar)
+    # Valid-pair sampling: the share of (chunk, k) pairs with k >= k*: all of the robot's, half of the humans'.
+    assert pairs.counted_fraction["policy"] == pytest.approx(share_robot + 0.5 * (1 - share_robot), abs=1e-6)
+    masked = train_policy(chunks, tiny_cfg("xdiffusion", steps=20, kstar_sampling="masked"), kstar=kstar)
+    # Masked draws: half of each batch robot (always counted), half human with k uniform (counted when k >= 50).
+    assert abs(masked.counted_fraction["policy"] - 0.75) < 0.08
+    assert masked.counted_fraction["policy"] < naive.counted_fraction["policy"]
 
 
 def test_valid_pair_sampling_draws_the_masked_objectives_pairs_and_only_those():

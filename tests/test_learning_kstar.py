@@ -59,11 +59,12 @@ def test_kstar_result_covers_every_human_chunk_with_full_curves(study, tmp_path)
     chunks, _, _, ks = study
     human = chunks.human()
     assert ks.curves.shape == (len(human), 100) and ks.raw_curves.shape == ks.curves.shape
-    assert np.all((ks.kstar >= 0) & (ks.kstar <= 100))
+    assert np.array_equal(ks.kstar, kstar_from_curves(ks.curves))  # the paper rule on the curves it stores
     aligned = ks.kstar_for(chunks)
     assert np.all(aligned[chunks.is_robot.numpy()] == 0)
     assert np.array_equal(aligned[~chunks.is_robot.numpy()], ks.kstar)
-    assert np.all(np.diff(ks.usable_fraction) >= 0)  # usable share can only grow with k
+    # Half the human chunks are A-like (usable by mid k), half B (usable only near pure noise): 0.5 at k = 50.
+    assert abs(ks.usable_fraction[50] - 0.5) < 0.1 and ks.usable_fraction[-1] > 0.9
     saved = pd.read_parquet(ks.save(tmp_path / "kstar.parquet"))
     assert list(saved.columns[:3]) == ["demo", "frame", "kstar"] and saved.shape[1] == 103
     with pytest.raises(DataError, match="no k"):
