@@ -15,7 +15,13 @@ from pipeline.interop.sources import pipeline_episodes
 def lerobot_dataset(context: dg.AssetExecutionContext, raw: RawData, store: Store) -> dg.MaterializeResult:
     """LeRobot v3.0 dataset of the demos training_chunks kept (observation.state = q_t, action, camera videos,
     embodiment, demo id and k* columns; k* = -1 where the task has no stored kstar_annotations), under
-    <outputs>/lerobot_dataset/<task>/."""
+    <outputs>/lerobot_dataset/<task>/.
+
+    On demand only: the main job (`make demo`) does not run it (encoding the videos takes minutes per task), so it
+    shows as never materialized until you ask for it. In the UI: this asset's Materialize button, pick the task
+    partitions (or `export_job` in the Launchpad); from a shell: `xdiff export lerobot --task push_plate --out DIR`
+    (the same export, outside Dagster) or `DAGSTER_HOME=$PWD/data/dagster_home dagster asset materialize -m
+    assets_defs.definitions --select lerobot_dataset --partition push_plate`."""
     task, outputs = context.partition_key, store.get()
     kept = set(outputs.read_frame("training_chunks", task, columns=["demo"])["demo"])
     with data_errors_as_failures():
