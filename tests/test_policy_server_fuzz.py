@@ -264,31 +264,67 @@ def bad_requests(draw):
     return req, "state.gripper_width"
 
 
+class Case:
+    """One frame to send and the field its error must name (None: any field; a valid reset reply allowed).
+
+    Its repr (what Hypothesis prints for a failing case) says what the frame is in a line, not megabytes."""
+
+    def __init__(self, frame, field, what: str) -> None:
+        self.frame, self.field, self.what = frame, field, what
+
+    def __iter__(self):
+        return iter((self.frame, self.field))
+
+    def __repr__(self) -> str:
+        unit = "chars of text" if isinstance(self.frame, str) else "bytes"
+        return f"Case({self.what}; expect field {self.field!r}; {len(self.frame)} {unit})"
+
+
+def _short(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 300 else text[:300] + "..."
+
+
+def _at(req: dict, field: str):
+    """The value at a dotted field of a request ("<absent>" if missing)."""
+    value = req
+    for key in field.split("."):
+        if not isinstance(value, dict) or key not in value:
+            return "<absent>"
+        value = value[key]
+    return value
+
+
 @st.composite
 def frames(draw):
-    """(frame to send, the field the error must name, or None for "any field; a valid reset reply allowed")."""
+    """A Case: a bad request (most), a random msgpack value, random bytes, a text frame, the valid request
+    truncated or with trailing bytes, or a whole-message malformed array."""
     whole = _Request.whole
     kind = draw(st.sampled_from(["request"] * 12 + ["value", "bytes", "text", "truncated", "extra", "array"]))
     if kind == "request":
         req, field = draw(bad_requests())
-        return pack(req), field
+        return Case(pack(req), field, f"valid request but {field} = {_short(_at(req, field))}")
     if kind == "value":  # any msgpack value: a map is a request with (almost surely) unknown keys
         value = draw(msgpack_values)
-        return pack(value), None if isinstance(value, dict) else "message"
+        return Case(pack(value), None if isinstance(value, dict) else "message", f"value {_short(value)}")
     if kind == "bytes":
         data = draw(st.binary(max_size=64))
         try:
             msgpack.unpackb(data, strict_map_key=False)
         except Exception:
-            return data, "message"
-        return data, None  # happens to be msgpack: judged as a value
+            return Case(data, "message", f"bytes {data!r}")
+        return Case(data, None, f"bytes that are msgpack {data!r}")  # judged as a value
     if kind == "text":
-        return draw(st.text(max_size=64) | st.just(whole[:2048].hex())), "message"
+        text = draw(st.text(max_size=64) | st.just(whole[:2048].hex()))
+        return Case(text, "message", f"text frame {_short(text)}")
     if kind == "truncated":
-        return whole[:draw(st.integers(0, len(whole) - 1))], "message"
+        n = draw(st.integers(0, len(whole) - 1))
+        return Case(whole[:n], "message", f"valid request truncated to {n} bytes")
     if kind == "extra":
-        return whole + draw(st.binary(min_size=1, max_size=16)), "message"
-    return pack(draw(malformed_arrays())), "message"  # the whole message a malformed array
+        extra = draw(st.binary(min_size=1, max_size=16))
+        return Case(whole + extra, "message", f"valid request + trailing {extra!r}")
+    array = draw(malformed_arrays())
+    return Case(pack(array), "message", f"whole-message array {_short(array)}")
 
 
 def _check_error(reply: dict, field) -> None:
@@ -306,12 +342,39 @@ def _check_error(reply: dict, field) -> None:
 # --- the fuzz test --------------------------------------------------------------------------------------------
 
 
+def _regressions(good: dict, cam: str) -> list[Case]:
+    """The fuzz's explicit examples: each got a wrong reply before the fix (the plain tests below check the
+    same at the unit level)."""
+    def state(**kw):
+        return {**good, "state": {**good["state"], **kw}}
+
+    def image(array):
+        return {**good, "images": {**good["images"], cam: array}}
+
+    tcp = good["state"]["tcp_pose"]
+    cases = [
+        (pack({**good, "seed": 2**64 - 1}), "seed", "seed overflowed torch's seed: internal error, field null"),
+        (pack({**good, "replan": 2**63}), "replan", "replan overflowed torch's seed"),
+        (pack(state(tcp_pose=_far_pose(tcp))), "state.tcp_pose", "a 1e300 m position gave NaN actions"),
+        (pack(state(tcp_pose=tcp.astype(str).tolist())), "state.tcp_pose", "a pose of strings was coerced"),
+        (pack(state(gripper_width="0.04")), "state.gripper_width", "a string width was coerced"),
+        (pack(state(gripper_width=True)), "state.gripper_width", "a boolean width was coerced"),
+        (pack(state(gripper_width=1e300)), "state.gripper_width", "a 1e300 m width was accepted"),
+        (pack({**good, "episode": True}), "episode", "a boolean episode id was accepted"),
+        (pack(image(_raw("|u1", "12", b"\0\0"))), f"images.{cam}", "a string shape read as (1, 2)"),
+        (pack(image(_raw("|u1", [2.5], b"\0\0"))), f"images.{cam}", "a float size truncated"),
+        (pack(image(_raw(None, [1], b"\0" * 8))), f"images.{cam}", "dtype null read as float64"),
+        (pack(image(_raw("|O", [1], b"\0" * 8))), f"images.{cam}", "a malformed array named field message"),
+        (pack({**good, "": 1}), "''", "an empty key named field ''"),
+        (b"\x91" * 5000 + b"\x00", "message", "nesting deeper than msgpack's stack"),
+    ]
+    return [Case(frame, field, f"regression: {what}") for frame, field, what in cases]
+
+
 def test_fuzzed_messages_get_errors_naming_the_field_and_the_server_stays_up(setup):
     service, good = setup
     cameras = service.camera_shapes
     cam = sorted(cameras)[0]
-    tcp = good["state"]["tcp_pose"]
-    far = _far_pose(tcp)
     _Request.set(good, cameras)
     t0 = time.perf_counter()
     with PolicyServer(service, "127.0.0.1", 0, max_rate=None) as server:  # the rate limit has its own test
@@ -322,20 +385,6 @@ def test_fuzzed_messages_get_errors_naming_the_field_and_the_server_stays_up(set
             rss_before = _rss_mb()
             counts = {"cases": 0}
 
-            # Regressions: each was a defect before the fix (see the plain tests below for the unit-level ones).
-            @example((pack({**good, "seed": 2**64 - 1}), "seed"))  # torch seed overflow -> internal error, field None
-            @example((pack({**good, "replan": 2**63}), "replan"))
-            @example((pack({**good, "state": {**good["state"], "tcp_pose": far}}), "state.tcp_pose"))  # NaN actions
-            @example((pack({**good, "state": {**good["state"], "gripper_width": "0.04"}}), "state.gripper_width"))
-            @example((pack({**good, "state": {**good["state"], "gripper_width": True}}), "state.gripper_width"))
-            @example((pack({**good, "state": {**good["state"], "gripper_width": 1e300}}), "state.gripper_width"))
-            @example((pack({**good, "episode": True}), "episode"))
-            @example((pack({**good, "images": {**good["images"], cam: _raw("|u1", "12", b"\0\0")}}), f"images.{cam}"))
-            @example((pack({**good, "images": {**good["images"], cam: _raw(None, [1], b"\0" * 8)}}), f"images.{cam}"))
-            @example((pack({**good, "images": {**good["images"], cam: _raw("|u1", [2.5], b"\0\0")}}), f"images.{cam}"))
-            @example((pack({**good, "state": {**good["state"], "tcp_pose": tcp.astype(str).tolist()}}),
-                      "state.tcp_pose"))
-            @example((b"\x91" * 5000 + b"\x00", "message"))
             @settings(max_examples=FUZZ_CASES, derandomize=True, database=None, deadline=None,
                       suppress_health_check=list(HealthCheck), print_blob=False)
             @given(frames())
@@ -345,6 +394,8 @@ def test_fuzzed_messages_get_errors_naming_the_field_and_the_server_stays_up(set
                 ws.send(frame)
                 _check_error(unpack(ws.recv(timeout=60)), field)
 
+            for case in _regressions(good, cam):  # each was a defect before the fix
+                one_frame = example(case)(one_frame)
             one_frame()
             rss_after = _rss_mb()
             after_fuzz = client.infer(good)  # the same connection, after every bad message
