@@ -145,3 +145,15 @@ def test_stored_task_results_reads_the_asset_graphs_tables(tmp_path):
     assert c["auroc_kstar_demo"] == pytest.approx(1.0) and c["median_kstar_feasible"] < c["median_kstar_infeasible"]
     assert len(c["usable_fraction"]) == K and c["val_accuracy_balanced"] is None
     assert stored_task_results(store, "close_drawer") == {"classifier": {}, "data": {}}
+
+
+def test_figures_redrawn_from_results_json_match_the_report_figures(tmp_path):
+    from pipeline.eval.report import redraw_figures
+
+    results = _main_job_results(("push_plate",))
+    results["tasks"]["push_plate"]["methods"]["robot_only"] = _entry([False, False, True])
+    paths = write_report(results, tmp_path / "report")
+    redrawn = redraw_figures(paths["json"], tmp_path / "again")
+    assert set(redrawn) == {"table", "bars", "usable", "gain"}
+    for key, path in redrawn.items():
+        assert path.read_bytes() == paths[key].read_bytes(), key

@@ -604,6 +604,44 @@ def inline_images(markdown: str, folder) -> str:
     return re.sub(r"!\[([^\]]*)\]\(([^)\s]+)\)", embed, markdown)
 
 
+def results_from_json(data: dict) -> dict:
+    """The `results` a report was written from, as far as its results.json keeps them (every rollout's outcome, the
+    classifier summaries without their curves, the data summaries): enough to redraw the success table and bars and
+    the usable-fraction and gain figures without the bench's cache (`redraw_figures`)."""
+    tasks = {}
+    for task, t in data["tasks"].items():
+        methods: dict = {}
+        for o in t.get("outcomes", []):
+            entry = methods.setdefault(o["method"], {}).setdefault(str(o["seed"]), {"outcomes": []})
+            entry["outcomes"].append({**o, "rollout": o["start"]})
+        for seeds in methods.values():
+            for e in seeds.values():
+                e["rollouts"], e["successes"] = len(e["outcomes"]), int(sum(o["success"] for o in e["outcomes"]))
+        tasks[task] = {"methods": methods, "classifier": t.get("classifier") or {}, "data": t.get("data") or {}}
+    return {"command": data.get("command"), "revision": data.get("revision"), "config": data.get("config") or {},
+            "tasks": tasks}
+
+
+def redraw_figures(results_json, out_dir=None) -> dict[str, Path]:
+    """Redraw results_table, _success_bars, _usable_fraction and _gain_vs_usage from a results.json (into its
+    folder by default) at the current figure settings; the classifier curves and rollout frames need the bench."""
+    import json
+
+    results_json = Path(results_json)
+    out_dir = Path(out_dir) if out_dir is not None else results_json.parent
+    results = results_from_json(json.loads(results_json.read_text()))
+    summary, methods = summarize(results), _methods(results)
+    paths = {"table": out_dir / "results_table.png", "bars": out_dir / "results_success_bars.png",
+             "usable": out_dir / "results_usable_fraction.png", "gain": out_dir / "results_gain_vs_usage.png"}
+    plot_table(summary, methods, paths["table"])
+    plot_bars(summary, methods, paths["bars"])
+    if not plot_usable_fraction(results, paths["usable"]):
+        paths.pop("usable")
+    if not plot_gain(results, summary, paths["gain"]):
+        paths.pop("gain")
+    return paths
+
+
 def classifier_summary(kstar_frame, feasible: dict, val_accuracy: Optional[dict] = None) -> dict:
     """The report's classifier summary (the keys the bench's classifier summary has) from a stored k* table
     (KStarResult.to_frame: demo, frame, kstar, p_000...) and each human demo's feasible label (True / False; a
