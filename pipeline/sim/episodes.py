@@ -108,13 +108,15 @@ def run_human(world: SimWorld, state: dict, path: TimedPath, on_frame=None, *, h
     events = {}
     for step, kind, obj in path.events:
         events.setdefault(step, []).append((kind, obj))
-    aperture = OPEN_APERTURE
+    open_ap = OPEN_APERTURE if path.open_aperture is None else path.open_aperture
+    pinch_ap = PINCH_APERTURE if path.pinch_aperture is None else path.pinch_aperture
+    aperture = open_ap
     log = EpisodeLog()
     total = len(path.times) + int(task.settle_seconds / CONTROL_DT)
     for step in range(total):
         i = min(step, len(path.times) - 1)
         closed = bool(path.gripper_closed[i])
-        target_ap = PINCH_APERTURE if closed else OPEN_APERTURE
+        target_ap = pinch_ap if closed else open_ap
         aperture += np.clip(target_ap - aperture, -APERTURE_RATE * CONTROL_DT, APERTURE_RATE * CONTROL_DT)
         hand_pose = hand_model.hand_pose_from_ee(path.poses[i])
         world.set_hand(hand_pose)

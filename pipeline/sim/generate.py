@@ -29,10 +29,12 @@ from pipeline.io import atomic
 from pipeline.io.layout import FORMAT_VERSION, demo_dir, list_demos, truth_dir
 from pipeline.sim import hand as hand_model
 from pipeline.sim.episodes import FRAME_RATE, EpisodeLog, human_path, run_human, run_robot_expert
+from pipeline.sim.human_v5 import HUMAN_VERSIONS, KeypointErrorV5, draw_hand_scale, draw_strategy, human_path_v5
 from pipeline.sim.render import CameraRenderer
 from pipeline.sim.replay import replay_ee_path
 from pipeline.sim.scene import ROBOT_PARK_Q, SimWorld
-from pipeline.sim.sensors import KeypointNoise, anchor_pose, board_view_poses, detect_keypoints, shared_board_poses
+from pipeline.sim.sensors import (KeypointNoise, anchor_pose, board_view_poses, detect_keypoints, detect_keypoints_v5,
+                                  shared_board_poses)
 from pipeline.sim.tasks import TASK_NAMES, get_task
 
 CALIBRATION_SESSION = "calib_000"
@@ -57,6 +59,10 @@ class GenerateConfig:
     calibration_views: int = 18
     skip_existing: bool = False  # keep complete demos already in `out` (deterministic per index) and add the rest
     robot_distribution: str = "narrow"  # "wide": robot demos from the evaluation distribution (the bench's oracle)
+    # 4: the v4 human (the sample data, the v4 bench); 5: bench v5's human (pipeline.sim.human_v5,
+    # docs/evaluation.md "Bench v5"): rest pose and reach, human variation, subtle infeasible strategies,
+    # HaMeR-scale keypoint errors, hand scale.
+    human_version: int = 4
 
 
 def demo_name(task_name: str, kind: str, index: int) -> str:
@@ -128,9 +134,11 @@ class _Recorder:
     """Per-frame callback: renders videos and masks and runs the simulated keypoint detector."""
 
     def __init__(self, world: SimWorld, rng: np.random.Generator, human: bool, render_video: bool,
-                 truth_masks: bool = True) -> None:
+                 truth_masks: bool = True, *, hand_scale: float = 1.0, errors: dict | None = None) -> None:
         self.world, self.rng, self.human, self.render_video = world, rng, human, render_video
         self.truth_masks = truth_masks
+        # Human v5: the hand's bone-length scale and each camera's KeypointErrorV5 (None: the v4 detector).
+        self.hand_scale, self.errors = hand_scale, errors
         self.renderer = CameraRenderer(world) if render_video else None
         self.noise = KeypointNoise()
         self.frames = {c.name: [] for c in world.cameras}
@@ -148,10 +156,16 @@ class _Recorder:
                     self.masks[cam.name].append(self.renderer.object_mask(cam.name))
         if self.human:
             aperture = log.apertures[-1]
-            points = hand_model.keypoints_world(world.hand_pose(), aperture)
+            if self.errors is None:
+                points = hand_model.keypoints_world(world.hand_pose(), aperture)
+            else:
+                points = hand_model.keypoints_world_scaled(world.hand_pose(), aperture, self.hand_scale)
             self.keypoints3d.append(points)
             for cam in world.cameras:
-                det = detect_keypoints(world, cam, points, self.rng, self.noise)
+                if self.errors is None:
+                    det = detect_keypoints(world, cam, points, self.rng, self.noise)
+                else:
+                    det = detect_keypoints_v5(world, cam, points, self.rng, self.noise, self.errors[cam.name])
                 self.detections[cam.name].append(det)
                 vis = det[2] if det is not None else np.zeros(len(points), dtype=bool)
                 self.visible[cam.name].append(vis)
@@ -241,23 +255,43 @@ def _meta(demo_id: str, embodiment: str, task: str, world: SimWorld, num_frames:
 
 
 def generate_human_demo(world: SimWorld, raw: Path, truth: Path, task_name: str, index: int, seed: int,
-                        render_video: bool = True, truth_masks: bool = True) -> dict:
+                        render_video: bool = True, truth_masks: bool = True, human_version: int = 4) -> dict:
     task = world.task
     demo_id = demo_name(task_name, "human", index)
+    if human_version not in HUMAN_VERSIONS:
+        raise GenerationError(f"{demo_id}: human_version must be one of {HUMAN_VERSIONS}, got {human_version!r}")
     rng = _rng(seed, task_name, "human", index)
-    weights = np.array([s.weight for s in task.strategies])
     # The strategy is drawn once; only the scene and the execution are redrawn if the human fails,
     # so retries do not bias the strategy mix.
-    strategy = task.strategies[rng.choice(len(weights), p=weights / weights.sum())]
+    if human_version == 4:
+        weights = np.array([s.weight for s in task.strategies])
+        strategy = task.strategies[rng.choice(len(weights), p=weights / weights.sum())]
+    else:
+        strategy = draw_strategy(task, rng)
+    v5_info = None
     for attempt in range(MAX_ATTEMPTS):
         state = task.sample_state(rng, "wide")
-        path = human_path(world, state, strategy.name, rng)
+        if human_version == 4:
+            path = human_path(world, state, strategy.name, rng)
+        else:
+            planned = human_path_v5(world, state, strategy, rng)
+            path, v5_info = planned.path, planned.info
         trial = run_human(world, state, path, hand_contacts=strategy.hand_contacts)
         if trial.success:
             break
     else:
         raise GenerationError(f"{demo_id}: the simulated human failed {MAX_ATTEMPTS} times")
-    recorder = _Recorder(world, _rng(seed, task_name, "human-sensors", index), True, render_video, truth_masks)
+    if human_version == 4:
+        recorder = _Recorder(world, _rng(seed, task_name, "human-sensors", index), True, render_video, truth_masks)
+    else:
+        hand_scale = draw_hand_scale(_rng(seed, task_name, "human-style", index))
+        errors = {cam.name: KeypointErrorV5(_rng(seed, task_name, "human-sensors-v5", index, cam.name))
+                  for cam in world.cameras}
+        recorder = _Recorder(world, _rng(seed, task_name, "human-sensors", index), True, render_video, truth_masks,
+                             hand_scale=hand_scale, errors=errors)
+        v5_info = {**v5_info, "hand_scale": hand_scale,
+                   "keypoint_rms_px": {c: e.rms for c, e in errors.items()},
+                   "outlier_rate": {c: e.outlier_rate for c, e in errors.items()}}
     log = run_human(world, state, path, on_frame=recorder, hand_contacts=strategy.hand_contacts)
     recorder.close()
     replay = replay_ee_path(world, state, np.asarray(log.timestamps), np.stack(log.ee_poses),
@@ -287,6 +321,9 @@ def generate_human_demo(world: SimWorld, raw: Path, truth: Path, task_name: str,
     feas = {"format_version": FORMAT_VERSION, "demo_id": demo_id, "strategy": strategy.name,
             "intended_feasible": strategy.intended_feasible, "feasible": replay.success,
             "failure_reason": replay.failure_reason, "replay": replay.to_dict(), "human_attempts": attempt + 1}
+    if human_version != 4:
+        feas["human_version"] = human_version
+        feas["human_v5"] = v5_info
     atomic.write_json(tdir / "feasibility.json", feas)
     atomic.write_json(tdir / "scene.json", {"format_version": FORMAT_VERSION, "state": state})
     # meta.json last: a demo folder without it is incomplete and ignored by readers.
@@ -347,12 +384,13 @@ _WORLD_CACHE: dict[str, SimWorld] = {}
 
 
 def _job(args: tuple) -> dict:
-    kind, task_name, index, seed, raw, truth, render_video, truth_masks, robot_distribution = args
+    kind, task_name, index, seed, raw, truth, render_video, truth_masks, robot_distribution, human_version = args
     world = _WORLD_CACHE.get(task_name)
     if world is None:
         world = _WORLD_CACHE[task_name] = SimWorld(get_task(task_name))
     if kind == "human":
-        return generate_human_demo(world, Path(raw), Path(truth), task_name, index, seed, render_video, truth_masks)
+        return generate_human_demo(world, Path(raw), Path(truth), task_name, index, seed, render_video, truth_masks,
+                                   human_version)
     return generate_robot_demo(world, Path(raw), Path(truth), task_name, index, seed, render_video, truth_masks,
                                robot_distribution)
 
@@ -384,7 +422,9 @@ def generate(config: GenerateConfig, progress: bool = True) -> pd.DataFrame:
                     shutil.rmtree(truth_dir(truth, kind, d), ignore_errors=True)
     if not (raw / "calibration" / CALIBRATION_SESSION / "session.json").is_file():
         generate_calibration(raw, truth, config.seed, config.calibration_views)
-    media = (config.render_video, config.truth_masks, config.robot_distribution)
+    if config.human_version not in HUMAN_VERSIONS:
+        raise GenerationError(f"human_version must be one of {HUMAN_VERSIONS}, got {config.human_version!r}")
+    media = (config.render_video, config.truth_masks, config.robot_distribution, config.human_version)
     jobs = [("robot", config.task, i, config.seed, str(raw), str(truth), *media) for i in range(config.robot_demos)
             if demo_name(config.task, "robot", i) not in keep]
     jobs += [("human", config.task, i, config.seed, str(raw), str(truth), *media) for i in range(config.human_demos)

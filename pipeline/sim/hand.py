@@ -20,7 +20,8 @@ import numpy as np
 NUM_JOINTS = 21
 HAND_TO_EE_ROTATION = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
 GRASP_POINT_LOCAL = np.array([0.05, 0.0, 0.12])  # G in L
-MIN_APERTURE, MAX_APERTURE = 0.012, 0.09
+# The v4 hand never opens past 0.085 m; v5's wide grasps span up to 0.17 m (0.2 m once divided by a 0.85 scale).
+MIN_APERTURE, MAX_APERTURE = 0.012, 0.22
 
 _MCP_Y = {"index": 0.036, "middle": 0.0, "ring": -0.02, "pinky": -0.038}
 
@@ -55,6 +56,17 @@ def keypoints_world(hand_pose: np.ndarray, aperture: float | np.ndarray) -> np.n
     rot = hand_pose[..., :3, :3]
     trans = hand_pose[..., :3, 3]
     return np.einsum("...ij,...kj->...ki", rot, local) + trans[..., None, :]
+
+
+def keypoints_world_scaled(hand_pose: np.ndarray, aperture: float, scale: float) -> np.ndarray:
+    """(21, 3) keypoints of a hand whose bone lengths are `scale` times the nominal ones (human v5), for the
+    nominal wrist pose `hand_pose` (the mocap body's): the grasp point (mean of thumb and index tips) stays where
+    the nominal hand has it, on the TCP, and the thumb-index distance stays `aperture`."""
+    rot = hand_pose[:3, :3]
+    grasp = hand_pose[:3, 3] + rot @ GRASP_POINT_LOCAL
+    wrist = grasp - rot @ (scale * GRASP_POINT_LOCAL)
+    local = scale * keypoints_local(aperture / scale)
+    return local @ rot.T + wrist
 
 
 def hand_pose_from_ee(ee_pose: np.ndarray) -> np.ndarray:

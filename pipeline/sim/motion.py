@@ -30,6 +30,11 @@ class TimedPath:
     poses: np.ndarray  # (T, 4, 4)
     gripper_closed: np.ndarray  # (T,) bool
     events: list[tuple[int, str, str]] = field(default_factory=list)  # (step, "attach"|"release", object)
+    # Human v5 (pipeline.sim.human_v5): control steps of the reach from rest, and the hand's open / pinch
+    # apertures where they differ from the defaults (None: episodes.OPEN_APERTURE / PINCH_APERTURE).
+    reach_steps: int = 0
+    open_aperture: float | None = None
+    pinch_aperture: float | None = None
 
 
 def pose(position, rotation: np.ndarray) -> np.ndarray:

@@ -32,6 +32,13 @@ class Task:
     episode_seconds: float = 8.0
     settle_seconds: float = 0.6
     strategies: tuple[HumanStrategy, ...] = ()
+    # Human demos v5 (pipeline.sim.human_v5): the v4 feasible strategy whose plan the v5 human varies, the v4
+    # gross infeasible strategies kept, the task's own subtle variants of `human_plan_v5`, and the hand's
+    # aperture for "wide_grasp" (m).
+    v5_feasible: str = ""
+    v5_gross: tuple[str, ...] = ()
+    v5_variants: tuple[str, ...] = ()
+    v5_wide_aperture: float | None = None
 
     def build(self, spec: mujoco.MjSpec) -> None:
         raise NotImplementedError
@@ -47,6 +54,10 @@ class Task:
 
     def expert_plan(self, world, state: dict, rng: np.random.Generator) -> list[Waypoint]:
         raise NotImplementedError
+
+    def human_plan_v5(self, state: dict, rng: np.random.Generator, variant: str) -> list[Waypoint]:
+        """The v5 human's base plan: "feasible" (the human form of the v4 feasible strategy) or a subtle variant."""
+        raise NotImplementedError(f"task {self.name!r} has no v5 human plans")
 
     def strategy(self, name: str) -> HumanStrategy:
         for s in self.strategies:

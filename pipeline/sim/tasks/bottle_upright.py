@@ -47,17 +47,18 @@ def _grasp_frames(state: dict, along: float = 0.0) -> tuple[np.ndarray, np.ndarr
     return grasp_xy, pinch, pinch @ turn
 
 
-def _pinch_and_turn(state: dict, *, along: float = 0.0, lift: float = LIFT_Z, drop: float = 0.004) -> list[Waypoint]:
+def _pinch_and_turn(state: dict, *, along: float = 0.0, lift: float = LIFT_Z, drop: float = 0.004,
+                    grasp_z: float = GRASP_Z) -> list[Waypoint]:
     grasp, pinch, upright = _grasp_frames(state, along)
     # Upright, the grasp point sits BODY_HALF + along above the base, on the bottle's axis.
-    axis_offset = (GRASP_Z - BODY_RADIUS) * upright[:, 2]  # TCP stood this far off the axis along z_E
+    axis_offset = (grasp_z - BODY_RADIUS) * upright[:, 2]  # TCP stood this far off the axis along z_E
     stand_xy = grasp - axis_offset[:2]
     stand_z = BODY_HALF + along + drop
     back = -upright[:, 2]
     return [
-        Waypoint(pose([*grasp, GRASP_Z + 0.13], pinch), 1.8, False),
-        Waypoint(pose([*grasp, GRASP_Z], pinch), 0.9, False, hold=0.1),
-        Waypoint(pose([*grasp, GRASP_Z], pinch), 0.4, True, hold=0.25, attach="bottle"),
+        Waypoint(pose([*grasp, grasp_z + 0.13], pinch), 1.8, False),
+        Waypoint(pose([*grasp, grasp_z], pinch), 0.9, False, hold=0.1),
+        Waypoint(pose([*grasp, grasp_z], pinch), 0.4, True, hold=0.25, attach="bottle"),
         Waypoint(pose([*grasp, lift], pinch), 1.0, True),
         Waypoint(pose([*stand_xy, lift], upright), TURN_SECONDS, True, hold=0.1),
         Waypoint(pose([*stand_xy, stand_z], upright), 1.0, True, hold=0.1),
@@ -98,6 +99,13 @@ def _palm_cradle(task: "BottleUpright", state: dict, rng: np.random.Generator) -
     ]
 
 
+def _human_plan_v5(state: dict, rng: np.random.Generator, variant: str) -> list[Waypoint]:
+    """The v5 human's base plans (pipeline.sim.human_v5): "feasible" or "low_contact"."""
+    along, lift = float(rng.uniform(-0.03, 0.03)), float(rng.uniform(0.18, 0.22))
+    grasp_z = float(rng.uniform(0.0, 0.012)) if variant == "low_contact" else GRASP_Z
+    return _pinch_and_turn(state, along=along, lift=lift, grasp_z=grasp_z)
+
+
 class BottleUpright(Task):
     name = "bottle_upright"
     objects = ("bottle",)
@@ -110,6 +118,14 @@ class BottleUpright(Task):
         HumanStrategy("palm_cradle", False, "scoops the bottle up palm up and tips it upright in the palm",
                       _palm_cradle, hand_contacts=False),
     )
+
+    # v5 human (pipeline.sim.human_v5)
+    v5_feasible = "pinch_and_turn"
+    v5_gross = ("palm_cradle",)
+    v5_variants = ("low_contact",)
+
+    def human_plan_v5(self, state: dict, rng: np.random.Generator, variant: str) -> list[Waypoint]:
+        return _human_plan_v5(state, rng, variant)
 
     def build(self, spec: mujoco.MjSpec) -> None:
         bottle = spec.worldbody.add_body(name="bottle", pos=[0.5, 0.0, BODY_RADIUS])

@@ -53,6 +53,12 @@ def _low_palm_push(task: "CloseDrawer", state: dict, rng: np.random.Generator) -
     return _push(state, rng, z=float(rng.uniform(0.012, 0.025)), lateral=float(rng.uniform(-0.04, 0.04)), rot=rot)
 
 
+def _human_plan_v5(state: dict, rng: np.random.Generator, variant: str) -> list[Waypoint]:
+    """The v5 human's base plans (pipeline.sim.human_v5): "feasible" or "low_contact" (fingertips on the table)."""
+    z = float(rng.uniform(0.0, 0.012)) if variant == "low_contact" else PUSH_Z + float(rng.uniform(-0.03, 0.03))
+    return _push(state, rng, z=z, lateral=float(rng.uniform(-0.08, 0.08)))
+
+
 class CloseDrawer(Task):
     name = "close_drawer"
     objects = ("cabinet", "drawer")
@@ -64,6 +70,14 @@ class CloseDrawer(Task):
         HumanStrategy("low_palm_push", False, "pushes the bottom edge with the palm, hand flat against the table",
                       _low_palm_push),
     )
+
+    # v5 human (pipeline.sim.human_v5)
+    v5_feasible = "fingertip_push"
+    v5_gross = ("low_palm_push",)
+    v5_variants = ("low_contact",)
+
+    def human_plan_v5(self, state: dict, rng: np.random.Generator, variant: str) -> list[Waypoint]:
+        return _human_plan_v5(state, rng, variant)
 
     def build(self, spec: mujoco.MjSpec) -> None:
         cab = spec.worldbody.add_body(name="cabinet", mocap=True, pos=[0.47, 0.0, 0.0], quat=[0.0, 0.0, 0.0, 1.0])

@@ -53,10 +53,15 @@ def _gripper_yaw(state: dict) -> float:
 
 
 def _pinch_body(state: dict, *, carry: float = CARRY_Z, grip_below_rim: float = GRIP_BELOW_RIM,
-                drop: float = 0.004) -> list[Waypoint]:
+                drop: float = 0.004, offset: float = 0.0) -> list[Waypoint]:
+    """The expert's pinch (defaults); `offset` (m along the handle direction, the v5 human's) moves the TCP off
+    the mug's axis at the grasp and by the same vector at the place."""
     rot = top_down(_gripper_yaw(state))
     start = np.asarray(state["mug_xy"])
     place = _place_xy(state)
+    if offset:
+        start = start + offset * _handle_dir(state)
+        place = place + offset * _handle_dir(state)
     z_grip = 2 * MUG_HALF - grip_below_rim
     return [
         Waypoint(pose([*start, z_grip + 0.12], rot), 1.8, False),
@@ -104,6 +109,44 @@ def _handle_pinch_low(task: "MugOnRack", state: dict, rng: np.random.Generator) 
     ]
 
 
+WIDE_GRASP_APERTURE = OPENING_OUTER + 2 * BAR_HALF + MUG_RADIUS + 0.004  # far wall to the handle's outer bar
+
+
+def _wide_grasp(state: dict, rng: np.random.Generator, carry: float) -> list[Waypoint]:
+    """v5, infeasible: thumb on the far wall, index on the handle's outer bar (0.12 m, wider than the Panda's 0.08 m),
+    at the ring's height."""
+    handle = _handle_dir(state)
+    # The opening axis y_E along the handle: top_down(yaw) has y_E at yaw - 90 deg; the choice nearer neutral.
+    yaw = (float(state["mug_yaw"]) + np.pi / 2 + np.pi / 2) % np.pi - np.pi / 2
+    rot = top_down(yaw)
+    mid = (OPENING_OUTER + 2 * BAR_HALF - MUG_RADIUS) / 2
+    start = np.asarray(state["mug_xy"]) + mid * handle
+    place = _place_xy(state) + mid * handle
+    z = MUG_HALF + HANDLE_Z
+    return [
+        Waypoint(pose([*start, z + 0.12], rot), 1.8, False),
+        Waypoint(pose([*start, z], rot), 0.9, False, hold=0.1),
+        Waypoint(pose([*start, z], rot), 0.4, True, hold=0.25, attach="mug"),
+        Waypoint(pose([*start, carry], rot), 1.0, True),
+        Waypoint(pose([*place, carry], rot), 1.5, True, hold=0.1),
+        Waypoint(pose([*place, z + 0.004], rot), 1.1, True, hold=0.1),
+        Waypoint(pose([*place, z + 0.004], rot), 0.4, False, hold=0.2, release="mug"),
+        Waypoint(pose([*place, z + 0.12], rot), 0.8, False),
+    ]
+
+
+def _human_plan_v5(state: dict, rng: np.random.Generator, variant: str) -> list[Waypoint]:
+    """The v5 human's base plans (pipeline.sim.human_v5): "feasible", "low_contact" or "wide_grasp"."""
+    carry = PEG_HEIGHT + float(rng.uniform(0.12, 0.16))
+    if variant == "wide_grasp":
+        return _wide_grasp(state, rng, carry)
+    if variant == "low_contact":
+        grip_below_rim = 2 * MUG_HALF - float(rng.uniform(0.0, 0.012))
+    else:
+        grip_below_rim = float(rng.uniform(0.018, 0.036))
+    return _pinch_body(state, carry=carry, grip_below_rim=grip_below_rim, offset=float(rng.uniform(-0.008, 0.008)))
+
+
 class MugOnRack(Task):
     name = "mug_on_rack"
     objects = ("mug", "rack")
@@ -115,6 +158,15 @@ class MugOnRack(Task):
         HumanStrategy("handle_pinch_low", False, "pinches the handle from the side, low against the table",
                       _handle_pinch_low, hand_contacts=False),
     )
+
+    # v5 human (pipeline.sim.human_v5)
+    v5_feasible = "pinch_body"
+    v5_gross = ("handle_pinch_low",)
+    v5_variants = ("low_contact", "wide_grasp")
+    v5_wide_aperture = WIDE_GRASP_APERTURE
+
+    def human_plan_v5(self, state: dict, rng: np.random.Generator, variant: str) -> list[Waypoint]:
+        return _human_plan_v5(state, rng, variant)
 
     def build(self, spec: mujoco.MjSpec) -> None:
         mug = spec.worldbody.add_body(name="mug", pos=[0.5, -0.1, MUG_HALF])

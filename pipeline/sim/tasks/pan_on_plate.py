@@ -33,13 +33,19 @@ def _gripper_yaw(state: dict) -> float:
     return yaw
 
 
-def _top_down_pick_place(state: dict, rng: np.random.Generator, *, lift: float = 0.15) -> list[Waypoint]:
+def _top_down_pick_place(state: dict, rng: np.random.Generator, *, lift: float = 0.15, along: float | None = None,
+                         z_grasp: float | None = None) -> list[Waypoint]:
+    """The expert's pick and place (defaults); `along` (grasp distance from the pan's centre along the handle) and
+    `z_grasp` (TCP height at the grasp) are the v5 human's variations."""
     rot = top_down(_gripper_yaw(state))
-    grasp = _grasp_xy(state)
-    z_grasp = PAN_HALF_HEIGHT + HANDLE_Z
+    grasp = _grasp_xy(state) if along is None else np.asarray(state["pan_xy"]) + along * _handle_dir(state)
     offset = grasp - np.asarray(state["pan_xy"])
     place = PLATE_XY + offset
-    z_place = 2 * PLATE_HALF_HEIGHT + PAN_HALF_HEIGHT + HANDLE_Z + 0.006
+    if z_grasp is None:
+        z_grasp = PAN_HALF_HEIGHT + HANDLE_Z
+        z_place = 2 * PLATE_HALF_HEIGHT + PAN_HALF_HEIGHT + HANDLE_Z + 0.006
+    else:  # the pan's height relative to the TCP is kept from the grasp to the release
+        z_place = 2 * PLATE_HALF_HEIGHT + z_grasp + 0.006
     return [
         Waypoint(pose([*grasp, z_grasp + 0.12], rot), 1.8, False),
         Waypoint(pose([*grasp, z_grasp], rot), 0.9, False, hold=0.1),
@@ -86,6 +92,37 @@ def _side_grasp_low(task: "PanOnPlate", state: dict, rng: np.random.Generator) -
     ]
 
 
+def _wide_grasp(state: dict, rng: np.random.Generator, lift: float) -> list[Waypoint]:
+    """v5, infeasible: the hand spans the pan's body at its rim (0.15 m, wider than the Panda's 0.08 m opening)."""
+    rot = top_down(_gripper_yaw(state))  # the opening axis across the handle direction
+    centre = np.asarray(state["pan_xy"])
+    z_grip = 2 * PAN_HALF_HEIGHT - 0.005
+    z_place = 2 * PLATE_HALF_HEIGHT + z_grip + 0.006
+    return [
+        Waypoint(pose([*centre, z_grip + 0.12], rot), 1.8, False),
+        Waypoint(pose([*centre, z_grip], rot), 0.9, False, hold=0.1),
+        Waypoint(pose([*centre, z_grip], rot), 0.4, True, hold=0.2, attach="pan"),
+        Waypoint(pose([*centre, lift], rot), 0.9, True),
+        Waypoint(pose([*PLATE_XY, lift], rot), 1.5, True),
+        Waypoint(pose([*PLATE_XY, z_place], rot), 0.9, True, hold=0.1),
+        Waypoint(pose([*PLATE_XY, z_place], rot), 0.4, False, hold=0.2, release="pan"),
+        Waypoint(pose([*PLATE_XY, z_place + 0.12], rot), 0.8, False),
+    ]
+
+
+WIDE_GRASP_APERTURE = 2 * PAN_RADIUS + 0.01
+
+
+def _human_plan_v5(state: dict, rng: np.random.Generator, variant: str) -> list[Waypoint]:
+    """The v5 human's base plans (pipeline.sim.human_v5): "feasible", "low_contact" or "wide_grasp"."""
+    lift = float(rng.uniform(0.13, 0.18))
+    if variant == "wide_grasp":
+        return _wide_grasp(state, rng, lift)
+    along = GRASP_ALONG_HANDLE + float(rng.uniform(-0.025, 0.035))
+    z_grasp = float(rng.uniform(0.0, 0.012)) if variant == "low_contact" else None
+    return _top_down_pick_place(state, rng, lift=lift, along=along, z_grasp=z_grasp)
+
+
 class PanOnPlate(Task):
     name = "pan_on_plate"
     objects = ("pan", "plate")
@@ -97,6 +134,15 @@ class PanOnPlate(Task):
         HumanStrategy("side_grasp_low", False, "grabs the rim from the side, low against the table",
                       _side_grasp_low, hand_contacts=False),
     )
+
+    # v5 human (pipeline.sim.human_v5)
+    v5_feasible = "top_down_handle"
+    v5_gross = ("side_grasp_low",)
+    v5_variants = ("low_contact", "wide_grasp")
+    v5_wide_aperture = WIDE_GRASP_APERTURE
+
+    def human_plan_v5(self, state: dict, rng: np.random.Generator, variant: str) -> list[Waypoint]:
+        return _human_plan_v5(state, rng, variant)
 
     def build(self, spec: mujoco.MjSpec) -> None:
         pan = spec.worldbody.add_body(name="pan", pos=[0.5, -0.1, PAN_HALF_HEIGHT])

@@ -81,6 +81,12 @@ def _scoop_and_carry(task: "PushPlate", state: dict, rng: np.random.Generator) -
     ]
 
 
+def _human_plan_v5(state: dict, rng: np.random.Generator, variant: str) -> list[Waypoint]:
+    """The v5 human's base plans (pipeline.sim.human_v5): "feasible" or "low_contact" (fingertips on the table)."""
+    height = float(rng.uniform(0.0, 0.012)) if variant == "low_contact" else PUSH_HEIGHT
+    return _push_waypoints(state, rng, lateral=float(rng.uniform(-0.03, 0.03)), height=height)
+
+
 class PushPlate(Task):
     name = "push_plate"
     objects = ("plate", "fork", "knife")
@@ -92,6 +98,14 @@ class PushPlate(Task):
         HumanStrategy("scoop_and_carry", False, "slides the fingers under the plate and carries it, palm up",
                       _scoop_and_carry, weight=1.0, hand_contacts=False),
     )
+
+    # v5 human (pipeline.sim.human_v5)
+    v5_feasible = "fingertip_push"
+    v5_gross = ("scoop_and_carry",)
+    v5_variants = ("low_contact",)
+
+    def human_plan_v5(self, state: dict, rng: np.random.Generator, variant: str) -> list[Waypoint]:
+        return _human_plan_v5(state, rng, variant)
 
     def build(self, spec: mujoco.MjSpec) -> None:
         plate = spec.worldbody.add_body(name="plate", pos=[0.5, 0.0, PLATE_HALF_HEIGHT])
