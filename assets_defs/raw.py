@@ -4,8 +4,10 @@ Each raw folder (calibration session, human demo, robot demo) is one partition o
 asset. Its data version is the content hash of the folder, reported as an AssetObservation,
 so Dagster's staleness logic marks exactly the partitions downstream of a changed folder.
 
-Registration is per folder (pipeline.io.registry.scan_raw_tree): a folder that is unsafe or unreadable
-becomes a problem that names it, and never stops the others.
+Registration is per folder (pipeline.io.registry.scan_raw_tree): a folder that is unsafe, unreadable or
+promises what the tree lacks (an unknown task or calibration session, a camera without its files) becomes a
+problem that names it (demo, file, field), and never stops the others. A demo folder refused after it was
+processed keeps its partition; `refused_demo_tasks` names the tasks whose fan-in must leave it out.
 """
 
 from __future__ import annotations
@@ -141,6 +143,22 @@ def observed_demo_tasks(instance: dg.DagsterInstance) -> dict[str, str]:
             if task is not None:
                 out[key] = task.value
     return out
+
+
+def refused_demo_tasks(instance: dg.DagsterInstance, tree: RawTree) -> dict[str, list[str]]:
+    """Task -> its demos that were registered before (they have a partition) and that registration refuses now
+    (an id clash with a later folder, say; pending folders left out). Their stored verdicts still say what they
+    said, so nothing below them is unsynced; the fan-in leaves them out where it reads the verdicts
+    (pipeline.quality.current_verdict), and these are the tasks whose manifest must be refreshed for it to run."""
+    tasks_of = observed_demo_tasks(instance)
+    partitions = {kind.name: set(instance.get_dynamic_partitions(kind.partitions_def.name)) for kind in RAW_KINDS[1:]}
+    out: dict[str, list[str]] = {}
+    for problem in tree.problems:
+        if problem.pending or problem.demo is None or problem.demo not in partitions.get(problem.kind, ()):
+            continue
+        if (task := tasks_of.get(problem.demo)) is not None:
+            out.setdefault(task, []).append(problem.demo)
+    return {task: sorted(set(demos)) for task, demos in sorted(out.items())}
 
 
 def register_raw(instance: dg.DagsterInstance, folders: Iterable[RawFolder]) -> list[RawFolder]:

@@ -11,7 +11,12 @@ the same quality rules. Reading top-down follows one demo:
     trajectory, jumps = retarget(points, meta, cfg)                      # Panda TCP pose + gripper
     feasibility = replay_feasibility(trajectory, meta, cfg)              # IK + MuJoCo replay: feasible?
     observations, visibility = perceive_objects(raw, meta, rig, trajectory, cfg)   # object points, images
-    verdict = demo_verdict(meta, raw_hash, [coverage, jumps, visibility], feasibility, observations)
+    trainable = fan_in_check(raw, meta, trajectory, observations.object_state, cfg)   # what the fan-in needs
+    verdict = demo_verdict(meta, raw_hash, [coverage, jumps, visibility, trainable], feasibility, observations)
+
+Every reason the fan-in (pipeline.learning.dataset) keeps a demo out of training for is a failed error check of the
+verdict; the fan-in only adds what it learns where it reads the verdicts (the folder refused by registration now,
+or the demo without video in a task whose other demos have object state).
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from pipeline.config import RunConfig
 from pipeline.errors import DataError
 from pipeline.geometry.rig import Rig
 from pipeline.io.layout import DemoMeta, camera_dir, demo_dir, read_meta, read_robot_episode
+from pipeline.learning.dataset import VERDICT_ASSET, trainable
 from pipeline.quality import Check, keypoint_check, object_check, trajectory_check, verdict_row
 
 MAX_CALIBRATION_RMS_PX = 1.0
@@ -123,6 +129,15 @@ def perceive_objects(raw: str | Path, meta: DemoMeta, rig: Rig, trajectory: Opti
     return result, object_check(result.object_state, stage, cfg.quality.min_object_visibility)
 
 
+def fan_in_check(raw: Optional[str | Path], meta: DemoMeta, trajectory: pd.DataFrame,
+                 object_state: Optional[pd.DataFrame], cfg: RunConfig) -> Check:
+    """The verdict's `trainable` check: enough gap-free frames for one chunk, every object seen (in a demo with
+    video), under the fan-in's own rule (pipeline.learning.dataset.trainable)."""
+    meta_file = str(demo_dir(raw, meta.embodiment, meta.demo_id) / "meta.json") if raw is not None else None
+    return trainable(VERDICT_ASSET[meta.embodiment], meta.demo_id, meta.task, trajectory, object_state, cfg.chunk,
+                     num_frames=meta.num_frames, meta_file=meta_file)
+
+
 def demo_verdict(meta: DemoMeta, raw_hash: str, checks: list[Check], feasibility: Optional[pd.DataFrame],
                  object_state: Optional[pd.DataFrame]) -> pd.DataFrame:
     """The demo's one-row verdict (pipeline.quality.verdict_row) from its checks and outputs."""
@@ -134,22 +149,24 @@ def demo_verdict(meta: DemoMeta, raw_hash: str, checks: list[Check], feasibility
                        has_object_state=object_state is not None and not object_state.empty)
 
 
-def human_checks(meta: DemoMeta, keypoints: pd.DataFrame, trajectory: pd.DataFrame,
+def human_checks(raw: Optional[str | Path], meta: DemoMeta, keypoints: pd.DataFrame, trajectory: pd.DataFrame,
                  object_state: Optional[pd.DataFrame], cfg: RunConfig) -> list[Check]:
     """Every check of a human demo, from its stored stage outputs (what the verdict asset recomputes)."""
     q = cfg.quality
     return [keypoint_check(keypoints, meta.cameras, meta.num_frames, q.min_keypoint_coverage),
             trajectory_check(trajectory, "human_trajectory", meta.fps, q.max_non_finite, q.max_ee_speed_m_s,
                              what="hand pose"),
-            object_check(object_state, "object_state", q.min_object_visibility)]
+            object_check(object_state, "object_state", q.min_object_visibility),
+            fan_in_check(raw, meta, trajectory, object_state, cfg)]
 
 
-def robot_checks(meta: DemoMeta, trajectory: pd.DataFrame, object_state: Optional[pd.DataFrame],
-                 cfg: RunConfig) -> list[Check]:
+def robot_checks(raw: Optional[str | Path], meta: DemoMeta, trajectory: pd.DataFrame,
+                 object_state: Optional[pd.DataFrame], cfg: RunConfig) -> list[Check]:
     q = cfg.quality
     return [trajectory_check(trajectory, "robot_trajectory", meta.fps, q.max_non_finite, q.max_ee_speed_m_s,
                              what="TCP pose"),
-            object_check(object_state, "robot_object_state", q.min_object_visibility)]
+            object_check(object_state, "robot_object_state", q.min_object_visibility),
+            fan_in_check(raw, meta, trajectory, object_state, cfg)]
 
 
 # --- whole demos (the bench; the asset graph runs the same stages one asset at a time) ------------------------
@@ -173,8 +190,9 @@ def process_human_demo(raw: str | Path, demo: str, rig: Rig, cfg: RunConfig, *, 
     trajectory, jumps = retarget(points, meta, cfg)
     feasibility = replay_feasibility(trajectory, meta, cfg)
     observations, visibility = perceive_objects(raw, meta, rig, trajectory, cfg) if perceive else (None, None)
-    checks = [c for c in (coverage, jumps, visibility) if c is not None]
     state = observations.object_state if observations is not None else None
+    checks = [c for c in (coverage, jumps, visibility, fan_in_check(raw, meta, trajectory, state, cfg))
+              if c is not None]
     return DemoResult(meta, trajectory, demo_verdict(meta, raw_hash, checks, feasibility, state), state,
                       observations.observations if observations is not None else None, feasibility, checks)
 
@@ -185,7 +203,7 @@ def process_robot_demo(raw: str | Path, demo: str, rig: Optional[Rig], cfg: RunC
     trajectory, jumps = unify_robot(raw, meta, cfg)
     observations, visibility = (perceive_objects(raw, meta, rig, trajectory, cfg)
                                 if perceive and rig is not None else (None, None))
-    checks = [c for c in (jumps, visibility) if c is not None]
     state = observations.object_state if observations is not None else None
+    checks = [c for c in (jumps, visibility, fan_in_check(raw, meta, trajectory, state, cfg)) if c is not None]
     return DemoResult(meta, trajectory, demo_verdict(meta, raw_hash, checks, None, state), state,
                       observations.observations if observations is not None else None, None, checks)

@@ -2,7 +2,17 @@
 whether it may train (`usable`) and why not (`reason`, in words).
 
 The per-demo assets report the same `Check`s as Dagster asset checks; the fan-in reads only the
-verdict rows (pipeline.learning.dataset), never a run's history.
+verdict rows (pipeline.learning.dataset), never a run's history, and decides nothing of its own: every reason a
+demo stays out of training is in its verdict row, as a failed `error` check --
+
+* the per-demo checks of its stages (keypoint coverage, pose gaps and jumps);
+* `trainable` (`trainable_check`): at least one chunk's worth of gap-free frames, and a demo with video has
+  every task object triangulated at least once;
+
+-- or is added to the row where the fan-in reads it (`current_verdict`): the demo's raw folder is refused by
+registration now (an id clash, say), changed since the verdict was made, or gone; or the demo has no video while
+other usable demos of its task have object state (`task_verdicts`: a task's objects are never dropped for one
+demo without video). Every reason names demo, file and field through pipeline.errors.refusal.
 """
 
 from __future__ import annotations
@@ -14,6 +24,7 @@ from typing import Iterable, Optional
 import numpy as np
 import pandas as pd
 
+from pipeline.errors import refusal
 from pipeline.schema import EE_POS
 
 ERROR, WARN = "error", "warn"  # an error check keeps the demo out of training; a warning does not
@@ -27,10 +38,18 @@ class Check:
     reason: str  # in words, for a person: "44 % of frames without a hand pose (limit 25 %)"
     severity: str = ERROR
     figures: dict = field(default_factory=dict)
+    demo: Optional[str] = None  # where the problem is, when the check knows it (pipeline.errors.refusal)
+    file: Optional[str] = None
+    field: Optional[str] = None
 
     @property
     def blocks(self) -> bool:
         return not self.passed and self.severity == ERROR
+
+    @property
+    def message(self) -> str:
+        """The reason with the demo, file and field it names (the formatter every refusal shares)."""
+        return refusal(self.reason, demo=self.demo, file=self.file, field=self.field)
 
 
 def keypoint_coverage(keypoints: pd.DataFrame, cameras, num_frames: int) -> dict[str, float]:
@@ -100,6 +119,34 @@ def object_check(object_state: Optional[pd.DataFrame], stage: str, min_visibilit
                  figures={"has_video": True, "visibility": visibility, "worst_object_visibility": worst})
 
 
+TRAINABLE = "trainable"  # the check that says whether the fan-in can cut chunks from the demo
+
+
+def trainable_check(stage: str, demo: str, task: str, *, run_frames: int, horizon: int, num_frames: int,
+                    meta_file: Optional[str], has_video: bool, untriangulated: Iterable[str]) -> Check:
+    """The fan-in's needs of one demo, as an error check of its verdict: `run_frames` (the longest run of frames
+    whose training columns are all finite) holds at least one chunk (`horizon` frames), and a demo with video
+    triangulates every task object at least once. (A demo without video is judged against its task's other demos
+    where the fan-in reads the verdicts: `task_verdicts`.)"""
+    missing = sorted(untriangulated)
+    problems: list[tuple[str, Optional[str], str]] = []  # (reason, file, field)
+    if run_frames < horizon:
+        short = (f"{num_frames} frame{'s' if num_frames != 1 else ''} in the demo"
+                 if num_frames < horizon else f"its longest gap-free run is {run_frames} frames")
+        problems.append((f"too few frames for one chunk: {short} (a chunk needs {horizon})",
+                         meta_file if num_frames < horizon else None, "num_frames" if num_frames < horizon else "frames"))
+    if has_video and missing:
+        problems.append((f"objects of task {task} never triangulated: {', '.join(missing)}", None, "object_state"))
+    figures = {"run_frames": int(run_frames), "horizon": int(horizon), "has_video": bool(has_video),
+               "untriangulated_objects": missing}
+    if not problems:
+        return Check(TRAINABLE, stage, True, f"{run_frames} gap-free frames (a chunk needs {horizon})"
+                     + ("" if has_video else "; no video"), figures=figures, demo=demo)
+    first_file, first_field = problems[0][1], problems[0][2]
+    return Check(TRAINABLE, stage, False, "; ".join(p[0] for p in problems), figures=figures, demo=demo,
+                 file=first_file, field=first_field)
+
+
 VERDICT_COLUMNS = ["demo", "embodiment", "task", "raw_hash", "usable", "reason", "feasible", "has_object_state",
                    "checks"]
 
@@ -109,12 +156,45 @@ def verdict_row(demo: str, embodiment: str, task: str, raw_hash: str, checks: It
     """The one-row verdict table of a demo: usable unless an error check failed; `checks` as JSON."""
     checks = list(checks)
     blocking = [c for c in checks if c.blocks]
-    reason = "; ".join(f"{c.stage}:{c.name}: {c.reason}" for c in blocking)
+    reason = "; ".join(f"{c.stage}:{c.name}: {refusal(c.reason, demo=c.demo or demo, file=c.file, field=c.field)}"
+                       for c in blocking)
     return pd.DataFrame([{
         "demo": demo, "embodiment": embodiment, "task": task, "raw_hash": raw_hash, "usable": not blocking,
         "reason": reason, "feasible": feasible if feasible is not None else embodiment == "robot",
         "has_object_state": bool(has_object_state),
         "checks": json.dumps([asdict(c) for c in checks], sort_keys=True, default=float)}], columns=VERDICT_COLUMNS)
+
+
+def _refused(row: dict, reason: str) -> dict:
+    """`row` as usable=False, `reason` first (a stored verdict that was usable gets this one reason)."""
+    earlier = str(row.get("reason") or "") if not bool(row.get("usable")) else ""
+    return {**row, "usable": False, "reason": "; ".join(r for r in (reason, earlier) if r)}
+
+
+def current_verdict(row: dict, *, current_hash: Optional[str], refused: Optional[str] = None) -> dict:
+    """A stored verdict row as it stands now: refused by registration (`refused`, the registry's message), made from
+    raw bytes other than the folder's `current_hash`, or for a folder that is gone (None) is usable=False and says
+    why, whatever it said when it was made."""
+    demo = str(row.get("demo"))
+    if refused is not None:
+        return _refused(row, f"registration: the raw folder is refused now: {refused}")
+    if current_hash is None:
+        return _refused(row, refusal("registration: the raw folder is gone", demo=demo))
+    if current_hash != row.get("raw_hash"):
+        return _refused(row, refusal("stale: the raw folder changed since the demo was last processed successfully",
+                                     demo=demo, field="raw_hash"))
+    return row
+
+
+def task_verdicts(task: str, rows: Iterable[dict]) -> list[dict]:
+    """A task's verdict rows with the one rule across its demos: where some usable demo has object state, a usable
+    demo without it (no video) is left out -- never the task's objects."""
+    rows = list(rows)
+    if not any(bool(r.get("usable")) and bool(r.get("has_object_state")) for r in rows):
+        return rows
+    return [_refused(r, refusal(f"no object state (no video) while other demos of task {task} have it",
+                                demo=str(r.get("demo")), field="video"))
+            if bool(r.get("usable")) and not bool(r.get("has_object_state")) else r for r in rows]
 
 
 def longest_finite_run(trajectory: pd.DataFrame, columns) -> pd.DataFrame:

@@ -55,7 +55,8 @@ def test_robot_object_state_from_video_and_join(tmp_path):
                                        DemoOutputs("novideo", "robot", usable, traj.assign(demo="novideo"), None)],
                                 ChunkConfig(horizon=2, n_obs_steps=1, n_action_steps=1))
     assert task.object_columns == sorted(f"{b}_{a}" for b in measured for a in "xyz")
-    assert task.excluded == {"novideo": "no object state (no video)"} and task.demos == [demo]
+    assert list(task.excluded) == ["novideo"] and task.demos == [demo]
+    assert task.excluded["novideo"].startswith("no object state (no video) while other demos of task push_plate")
 
 
 def test_report_from_stored_evaluations(tmp_path):

@@ -162,3 +162,73 @@ def test_content_hash_refuses_links_out_of_the_raw_tree(raw_tree):
     os.symlink(raw_tree / "human" / "good-0000" / "cam0" / "keypoints.jsonl", inner)
     files = registry.folder_files(raw_tree / "human" / "good-0001", raw_tree)
     assert inner in files
+
+
+def _meta_edit(raw: Path, kind: str, demo: str, **changes) -> None:
+    path = raw / kind / demo / "meta.json"
+    path.write_text(json.dumps({**json.loads(path.read_text()), **changes}))
+
+
+@pytest.fixture()
+def promise_tree(tmp_path):
+    """Demos whose meta.json promises what the tree does not hold, beside valid ones."""
+    raw = tmp_path / "raw"
+    _session(raw, "calib_000")
+    _session(raw, "calib_reflected", T=np.diag([1.0, 1.0, -1.0, 1.0]))
+    for demo in ("good-0000", "task-0001", "session-0002", "refused-session-0003", "no-cam1-0004",
+                 "no-keypoints-0005", "half-video-0006", "clash-0007"):
+        syn.write_human_demo(raw, demo, _records())
+    _meta_edit(raw, "human", "task-0001", task="stack_towers")
+    _meta_edit(raw, "human", "session-0002", calibration="calib_999")
+    _meta_edit(raw, "human", "refused-session-0003", calibration="calib_reflected")
+    for path in sorted((raw / "human" / "no-cam1-0004" / "cam1").iterdir()):
+        path.unlink()
+    (raw / "human" / "no-cam1-0004" / "cam1").rmdir()
+    (raw / "human" / "no-keypoints-0005" / "cam1" / "keypoints.jsonl").unlink()
+    (raw / "human" / "half-video-0006" / "cam0" / "video.mp4").write_bytes(b"a video in one camera only")
+    _robot(raw, "robot-0000")
+    _robot(raw, "no-episode-0001")
+    (raw / "robot" / "no-episode-0001" / "episode.parquet").unlink()
+    _robot(raw, "clash-0007")
+    return raw
+
+
+PROMISES = {  # (kind, demo): (words of the reason, end of the file, field)
+    ("human", "task-0001"): ("unknown task 'stack_towers'", "task-0001/meta.json", "task"),
+    ("human", "session-0002"): ("unknown calibration session 'calib_999'", "session-0002/meta.json", "calibration"),
+    ("human", "refused-session-0003"): ("calibration session 'calib_reflected' is refused",
+                                        "refused-session-0003/meta.json", "calibration"),
+    ("human", "no-cam1-0004"): ("camera 'cam1' listed in meta.json has no folder", "no-cam1-0004/cam1", "cameras"),
+    ("human", "no-keypoints-0005"): ("neither keypoints.jsonl nor keypoints.parquet",
+                                     "no-keypoints-0005/cam1/keypoints.jsonl", "cameras"),
+    ("human", "half-video-0006"): ("camera 'cam1' has no video.mp4 or frames/ while cam0 has one",
+                                   "half-video-0006/cam1/video.mp4", "cameras"),
+    ("robot", "no-episode-0001"): ("episode.parquet is missing", "no-episode-0001/episode.parquet", "episode"),
+    ("human", "clash-0007"): ("also used by a robot demo", "clash-0007/meta.json", "demo_id"),
+    ("robot", "clash-0007"): ("also used by a human demo", "clash-0007/meta.json", "demo_id"),
+}
+
+
+def test_registration_refuses_what_meta_json_promises_but_the_tree_lacks(promise_tree):
+    """An unknown task, a calibration session without a folder (or a refused one), a camera without its folder,
+    keypoints or video, a robot demo without its episode: each refused with demo, file and field, in the one
+    format every refusal shares; the valid demos beside them are registered."""
+    scan = registry.scan_raw_tree(promise_tree)
+    assert sorted(e.key for e in scan.entries) == ["calibration/calib_000", "human/good-0000", "robot/robot-0000"]
+    problems = {(p.kind, p.demo): p for p in scan.problems if p.demo is not None}
+    assert set(problems) == set(PROMISES)
+    for key, (reason, file_end, field) in PROMISES.items():
+        p = problems[key]
+        assert reason in p.reason and p.file.endswith(file_end) and p.field == field, (key, p)
+        assert f"demo={key[1]}" in p.message and f"file={p.file}" in p.message and f"field={field}" in p.message
+        assert not p.pending
+    # The same rules, asked about a few demos at a time (what the fan-in asks before it trains on a demo).
+    some = registry.scan_demos(promise_tree, [("human", "good-0000"), *PROMISES])
+    assert isinstance(some[("human", "good-0000")], registry.RawEntry)
+    assert {key: (r.reason, r.file, r.field) for key, r in some.items() if key in PROMISES} == \
+        {key: (problems[key].reason, problems[key].file, problems[key].field) for key in PROMISES}
+
+
+def test_a_folder_name_refusal_names_the_folder_as_its_file(raw_tree):
+    problem = next(p for p in registry.scan_raw_tree(raw_tree).problems if p.name == ascii("demo-002\n"))
+    assert problem.field == "demo_id" and problem.file.endswith("human/demo-002\\n") and "\n" not in problem.message

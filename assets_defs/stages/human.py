@@ -1,6 +1,8 @@
 """Per human demo: keypoints_2d -> keypoints_3d -> human_trajectory -> feasibility_replay, and human_verdict
 (after object_state, in perception.py). Each asset is one pipeline.process stage."""
 
+import dataclasses
+
 import dagster as dg
 import numpy as np
 import pandas as pd
@@ -10,8 +12,15 @@ from assets_defs.resources import RawData, Settings, Store
 from assets_defs.stages.common import (RIG_DEP, check_result, check_spec, code_version, data_errors_as_failures,
                                        figure_metadata, raw_data_version, session_rig)
 from pipeline import figures, process
+from pipeline.quality import TRAINABLE, Check
 from pipeline.io.folder_hash import content_hash
 from pipeline.io.layout import demo_dir, read_meta
+
+
+def verdict_check_result(checks: list[Check], demo: str) -> dg.AssetCheckResult:
+    """The verdict's `trainable` check as an asset check, its description naming demo, file and field."""
+    check = next(c for c in checks if c.name == TRAINABLE)
+    return check_result(dataclasses.replace(check, reason=check.message), demo)
 
 
 def _meta(raw: RawData, demo: str):
@@ -81,14 +90,17 @@ def feasibility_replay(context: dg.AssetExecutionContext, human_trajectory: pd.D
 
 
 @dg.asset(partitions_def=human_demos, group_name="human", code_version=code_version("demo_verdict"),
-          kinds={"pandas", "parquet"})
+          kinds={"pandas", "parquet"},
+          check_specs=[check_spec("human_verdict", TRAINABLE, "enough gap-free frames for one chunk, every object "
+                                  "seen: what the fan-in needs", partitions_def=human_demos)])
 def human_verdict(context: dg.AssetExecutionContext, keypoints_2d: pd.DataFrame, human_trajectory: pd.DataFrame,
-                  feasibility_replay: pd.DataFrame, object_state: pd.DataFrame, raw: RawData,
-                  settings: Settings) -> dg.Output:
+                  feasibility_replay: pd.DataFrame, object_state: pd.DataFrame, raw: RawData, settings: Settings):
     """The demo's verdict row: usable for training or not, why, and the raw content it was made from."""
     meta = _meta(raw, context.partition_key)
     state = object_state if not object_state.empty else None
-    checks = process.human_checks(meta, keypoints_2d, human_trajectory, state, settings.config())
+    with data_errors_as_failures():
+        checks = process.human_checks(raw.path(), meta, keypoints_2d, human_trajectory, state, settings.config())
     row = process.demo_verdict(meta, content_hash(demo_dir(raw.path(), "human", meta.demo_id)), checks,
                                feasibility_replay, state)
-    return dg.Output(row, metadata={"usable": bool(row["usable"].iloc[0]), "reason": str(row["reason"].iloc[0])})
+    yield dg.Output(row, metadata={"usable": bool(row["usable"].iloc[0]), "reason": str(row["reason"].iloc[0])})
+    yield verdict_check_result(checks, meta.demo_id)

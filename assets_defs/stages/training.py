@@ -34,12 +34,13 @@ MANIFEST_DEPS = [dg.AssetDep(k, partition_mapping=dg.AllPartitionMapping()) for 
 
 @dg.asset(deps=MANIFEST_DEPS, partitions_def=tasks, group_name="training", code_version=code_version("task_demos"),
           kinds={"pandas", "parquet"})
-def task_demos(context: dg.AssetExecutionContext, store: Store) -> dg.Output:
-    """The task's demos: verdict, reason and a digest of each one's stored outputs. Its data version is that
-    content's hash, so a new or changed demo marks only its own task's fan-in unsynced."""
+def task_demos(context: dg.AssetExecutionContext, raw: RawData, store: Store) -> dg.Output:
+    """The task's demos: current verdict (registration now included), reason and a digest of each one's stored
+    outputs. Its data version is that content's hash, so a new, changed or refused demo marks only its own task's
+    fan-in unsynced."""
     manifest = task_manifest(store.get(), context.partition_key,
                              context.instance.get_dynamic_partitions(human_demos.name),
-                             context.instance.get_dynamic_partitions(robot_demos.name))
+                             context.instance.get_dynamic_partitions(robot_demos.name), raw.path())
     version = manifest_version(manifest, context.assets_def.code_versions_by_key[context.asset_key] or "")
     counts = manifest.groupby("embodiment")["usable"].agg(["size", "sum"])
     metadata = {f"{e}_demos": int(counts.loc[e, "size"]) if e in counts.index else 0 for e in ("robot", "human")}

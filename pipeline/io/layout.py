@@ -16,6 +16,7 @@ import pandas as pd
 from pipeline.errors import DataError
 from pipeline.io import atomic
 from pipeline.io.names import check_name, child
+from pipeline.sim.tasks import TASK_NAMES
 
 FORMAT_VERSION = 1
 EMBODIMENTS = ("human", "robot")
@@ -145,6 +146,10 @@ def read_meta(raw_root: str | Path, embodiment: str, demo_id: str) -> DemoMeta:
     if num_frames > INT32_MAX:
         raise DataError(f"num_frames {num_frames} exceeds the int32 frame index range", path=path, demo=demo_id,
                         field="num_frames")
+    task = check_name(_require(obj, "task", str, path, demo_id), field="task", path=path, demo=demo_id)
+    if task not in TASK_NAMES:
+        raise DataError(f"unknown task {task!r}; known tasks: {', '.join(TASK_NAMES)}", path=path, demo=demo_id,
+                        field="task")
     scene = obj.get("scene")
     if scene is not None and not isinstance(scene, dict):
         raise DataError(f"scene must be an object when given, got {type(scene).__name__}", path=path,
@@ -152,7 +157,7 @@ def read_meta(raw_root: str | Path, embodiment: str, demo_id: str) -> DemoMeta:
     return DemoMeta(
         demo_id=demo_id,
         embodiment=embodiment,
-        task=check_name(_require(obj, "task", str, path, demo_id), field="task", path=path, demo=demo_id),
+        task=task,
         calibration=check_name(_require(obj, "calibration", str, path, demo_id), field="calibration",
                                path=path, demo=demo_id),
         cameras=tuple(cameras),

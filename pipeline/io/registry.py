@@ -2,10 +2,14 @@
 
 `scan_raw_tree(raw_root)` lists `calibration/<session>`, `human/<demo>` and `robot/<demo>` under the raw
 tree (docs/data-format.md) and returns, per folder, either a valid entry (kind, id, path, task, content
-hash) or a problem (kind, the folder name as `ascii()`, the reason in words, the file and field). It
-never raises because of one folder: unsafe names, symlinked folders, dangling links, links out of the
-raw tree, unreadable or non-UTF-8 metadata and the same id used for a human and a robot demo all become
-problems that name the folder.
+hash) or a problem (kind, the folder name as `ascii()`, the reason in words, the demo, the file and the field,
+written by pipeline.errors.refusal like every other refusal). It never raises because of one folder: unsafe names,
+symlinked folders, dangling links, links out of the raw tree, unreadable or non-UTF-8 metadata, an unknown task,
+a calibration session without a folder (or one that is itself refused), a camera without its files and the same
+id used for a human and a robot demo all become problems that name the folder.
+
+`scan_demos(raw_root, [(kind, id), ...])` registers a few demo folders under the same rules (the fan-in asks it
+whether a demo it is about to train on is still registered).
 
 `content_hash` is the raw folders' data version: SHA-256 over the relative path and bytes of every
 visible file (hidden names, such as atomic-write temp files, are skipped). It follows a symbolic link
@@ -18,11 +22,13 @@ import hashlib
 import os
 import stat
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Mapping
+from typing import Iterable, Iterator, Mapping
 
-from pipeline.errors import DataError
+from pipeline.errors import DataError, refusal
+from pipeline.geometry.calibration import read_session
+from pipeline.io.layout import DemoMeta, read_meta
 from pipeline.io.names import name_problem
 
 RAW_KINDS = ("calibration", "human", "robot")
@@ -57,15 +63,12 @@ class RawProblem:
     file: str | None = None
     field: str | None = None
     pending: bool = False  # the folder may still be being copied in (no marker file yet, or just written)
+    demo: str | None = None  # the demo id, when the folder is a demo whose name passes the name rule
 
     @property
     def message(self) -> str:
-        where = [f"{self.kind} folder {self.name}"]
-        if self.file:
-            where.append(f"file={self.file}")
-        if self.field:
-            where.append(f"field={self.field}")
-        return f"{self.reason} [{', '.join(where)}]"
+        return refusal(self.reason, demo=self.demo, file=self.file, field=self.field,
+                       lead=(f"{self.kind} folder {self.name}",))
 
 
 @dataclass(frozen=True)
@@ -199,58 +202,87 @@ def newest_mtime(files: list[Path]) -> float:
 
 # --- Scanning ------------------------------------------------------------------------------------
 
-@dataclass
-class _Found:
-    entries: list[RawEntry] = field(default_factory=list)
-    problems: list[RawProblem] = field(default_factory=list)
+def _has_video(camera: Path) -> bool:
+    return (camera / "video.mp4").is_file() or (camera / "frames").is_dir()
+
+
+def _check_demo_files(raw_root: Path, kind: str, meta: DemoMeta) -> None:
+    """The files a demo's meta.json promises: its calibration session's folder, a keypoint file per camera (human),
+    episode.parquet (robot), and a video per camera when any camera has one (a demo has video in every camera
+    or in none)."""
+    folder = raw_root / kind / meta.demo_id
+    meta_path = folder / "meta.json"
+    session = raw_root / "calibration" / meta.calibration
+    if not session.is_dir():
+        known = sorted(p.name for p in (raw_root / "calibration").iterdir()) if (raw_root / "calibration").is_dir() \
+            else []
+        raise DataError(f"unknown calibration session {meta.calibration!r}: there is no folder calibration/"
+                        f"{meta.calibration}/ (sessions: {', '.join(map(ascii, known)) or 'none'})",
+                        path=meta_path, demo=meta.demo_id, field="calibration")
+    if kind == "robot" and not (folder / "episode.parquet").is_file():
+        raise DataError("episode.parquet is missing", path=folder / "episode.parquet", demo=meta.demo_id,
+                        field="episode")
+    if kind == "human":
+        for cam in meta.cameras:
+            if not (folder / cam).is_dir():
+                raise DataError(f"camera {cam!r} listed in meta.json has no folder", path=folder / cam,
+                                demo=meta.demo_id, field="cameras")
+            if not any((folder / cam / name).is_file() for name in ("keypoints.jsonl", "keypoints.parquet")):
+                raise DataError(f"camera {cam!r} has neither keypoints.jsonl nor keypoints.parquet",
+                                path=folder / cam / "keypoints.jsonl", demo=meta.demo_id, field="cameras")
+    with_video = [cam for cam in meta.cameras if _has_video(folder / cam)]
+    for cam in meta.cameras:
+        if with_video and cam not in with_video:
+            raise DataError(f"camera {cam!r} has no video.mp4 or frames/ while {', '.join(with_video)} "
+                            f"{'has' if len(with_video) == 1 else 'have'} one: a demo has video in every camera or "
+                            f"in none", path=folder / cam / "video.mp4", demo=meta.demo_id, field="cameras")
 
 
 def _metadata(raw_root: Path, kind: str, name: str) -> tuple[str | None, str | None]:
     """(task, calibration) from the folder's metadata file, fully checked; DataError when it is bad."""
     if kind == "calibration":
-        from pipeline.geometry.calibration import read_session
-
         read_session(raw_root, name)
         return None, None
-    from pipeline.io.layout import read_meta
-
-    meta = read_meta(raw_root, kind, name)
+    meta = read_meta(raw_root, kind, name)  # refuses an unknown task, like every other meta.json field
+    _check_demo_files(raw_root, kind, meta)
     return meta.task, meta.calibration
 
 
 def _problem(kind: str, name: str, exc: Exception, *, pending: bool = False) -> RawProblem:
+    demo = name if kind in ("human", "robot") and name_problem(name) is None else None
     if isinstance(exc, DataError):
-        return RawProblem(kind, ascii(name), exc.message, exc.path, exc.field, pending)
-    return RawProblem(kind, ascii(name), f"unexpected {type(exc).__name__}: {exc}", None, None, pending)
+        return RawProblem(kind, ascii(name), exc.message, exc.path, exc.field, pending, demo)
+    return RawProblem(kind, ascii(name), f"unexpected {type(exc).__name__}: {exc}", None, None, pending, demo)
 
 
 def scan_folder(raw_root: str | Path, kind: str, name: str, *,
                 known: Mapping[str, tuple[str, str] | list[str]] | None = None,
                 settle_seconds: float = 0.0, now: float | None = None) -> RawEntry | RawProblem:
-    """Validate one raw folder `raw_root/kind/name`: an entry, or the problem that refuses it."""
+    """Validate one raw folder `raw_root/kind/name` on its own: an entry, or the problem that refuses it (the
+    rules across folders, an id clash and a refused session, are applied by scan_raw_tree and scan_demos)."""
     raw_root = Path(raw_root)
+    demo = name if kind in ("human", "robot") and name_problem(name) is None else None
     try:
         if kind not in RAW_KINDS:
             raise DataError(f"unknown raw kind {kind!r}", field="kind")
         problem = name_problem(name)
         if problem is not None:
-            raise DataError(f"folder name fails the name rule: {problem}",
+            raise DataError(f"folder name fails the name rule: {problem}", path=f"{raw_root / kind}/{ascii(name)[1:-1]}",
                             field="session" if kind == "calibration" else "demo_id")
         folder = raw_root / kind / name
         if folder.is_symlink():
             raise DataError("the folder is a symbolic link; raw folders must be real folders inside the raw tree "
-                            "(copy the data in instead)", path=folder)
+                            "(copy the data in instead)", path=folder, demo=demo)
         if not folder.is_dir():
-            raise DataError("not a folder", path=folder)
+            raise DataError("not a folder", path=folder, demo=demo)
         marker = folder / MARKER[kind]
         if not marker.is_file() and not marker.is_symlink():
             return RawProblem(kind, ascii(name), f"incomplete: {MARKER[kind]} is missing (it is written last)",
-                              str(marker), None, pending=True)
-        demo = None if kind == "calibration" else name
+                              str(marker), None, pending=True, demo=demo)
         files = folder_files(folder, raw_root, demo=demo)  # refuses unsafe links before anything is read
         if settle_seconds and (now if now is not None else time.time()) - newest_mtime(files) < settle_seconds:
             return RawProblem(kind, ascii(name), f"written to within the last {settle_seconds:g} s; waiting",
-                              str(folder), None, pending=True)
+                              str(folder), None, pending=True, demo=demo)
         task, calibration = _metadata(raw_root, kind, name)
         fingerprint = stat_fingerprint(folder, files=files, demo=demo)
         previous = (known or {}).get(f"{kind}/{name}")
@@ -263,6 +295,32 @@ def scan_folder(raw_root: str | Path, kind: str, name: str, *,
         return _problem(kind, name, exc)
 
 
+Result = RawEntry | RawProblem
+
+
+def _across_folders(results: dict[tuple[str, str], Result]) -> dict[tuple[str, str], Result]:
+    """The rules across folders, on per-folder results keyed (kind, name): a demo id used under both human/ and
+    robot/ refuses both folders; a demo whose calibration session is refused is refused too (pending while the
+    session is). `results` must hold the other embodiment's folder of each demo and each demo's session."""
+    out = dict(results)
+    for (kind, name), result in results.items():
+        if kind not in ("human", "robot") or not isinstance(result, RawEntry):
+            continue
+        other = "robot" if kind == "human" else "human"
+        meta = str(result.path / "meta.json")
+        if isinstance(results.get((other, name)), RawEntry):
+            out[(kind, name)] = RawProblem(
+                kind, ascii(name), f"demo id is also used by a {other} demo ({other}/{name}); demo ids must be unique "
+                f"across embodiments, so both are refused", meta, "demo_id", demo=name)
+            continue
+        session = results.get(("calibration", result.calibration))
+        if isinstance(session, RawProblem):
+            out[(kind, name)] = RawProblem(
+                kind, ascii(name), f"calibration session {result.calibration!r} is refused: {session.message}", meta,
+                "calibration", pending=session.pending, demo=name)
+    return out
+
+
 def scan_raw_tree(raw_root: str | Path, *, known: Mapping[str, tuple[str, str] | list[str]] | None = None,
                   settle_seconds: float = 0.0) -> RawScan:
     """Every folder under `raw_root/{calibration,human,robot}/`, each validated on its own.
@@ -272,7 +330,8 @@ def scan_raw_tree(raw_root: str | Path, *, known: Mapping[str, tuple[str, str] |
     id used both under human/ and robot/ is refused in both places.
     """
     raw_root = Path(raw_root)
-    found = _Found()
+    tree_problems: list[RawProblem] = []
+    results: dict[tuple[str, str], Result] = {}
     now = time.time()
     for kind in RAW_KINDS:
         base = raw_root / kind
@@ -285,25 +344,35 @@ def scan_raw_tree(raw_root: str | Path, *, known: Mapping[str, tuple[str, str] |
                 raise DataError(f"{kind} is not a folder", path=base)
             names = sorted(os.listdir(base))
         except Exception as exc:
-            found.problems.append(_problem(kind, kind, exc))
+            tree_problems.append(_problem(kind, kind, exc))
             continue
         for name in names:
-            result = scan_folder(raw_root, kind, name, known=known, settle_seconds=settle_seconds, now=now)
-            (found.entries if isinstance(result, RawEntry) else found.problems).append(result)
-    human = {e.id for e in found.entries if e.kind == "human"}
-    robot = {e.id for e in found.entries if e.kind == "robot"}
-    clash = human & robot
-    entries = []
-    for entry in found.entries:
-        if entry.kind in ("human", "robot") and entry.id in clash:
-            other = "robot" if entry.kind == "human" else "human"
-            found.problems.append(RawProblem(
-                entry.kind, ascii(entry.id), f"demo id is also used by a {other} demo ({other}/{entry.id}); demo ids "
-                f"must be unique across embodiments, so both are refused", str(entry.path / "meta.json"),
-                "demo_id"))
-        else:
-            entries.append(entry)
-    return RawScan(tuple(entries), tuple(found.problems))
+            results[(kind, name)] = scan_folder(raw_root, kind, name, known=known, settle_seconds=settle_seconds,
+                                                now=now)
+    checked = _across_folders(results)
+    entries = tuple(r for r in checked.values() if isinstance(r, RawEntry))
+    return RawScan(entries, (*tree_problems, *(r for r in checked.values() if isinstance(r, RawProblem))))
+
+
+def scan_demos(raw_root: str | Path, demos: Iterable[tuple[str, str]]) -> dict[tuple[str, str], Result]:
+    """(kind, demo id) -> its registration now (an entry or the problem that refuses it), for a few demo folders:
+    each is scanned with scan_folder, then the rules across folders are applied with the other embodiment's
+    folder of the same id and the demo's calibration session (scanned too). A folder that is gone is a problem."""
+    raw_root = Path(raw_root)
+    wanted = list(dict.fromkeys(demos))
+    results: dict[tuple[str, str], Result] = {}
+    for kind, name in wanted:
+        results[(kind, name)] = scan_folder(raw_root, kind, name)
+        other = "robot" if kind == "human" else "human"
+        if (other, name) not in results and name_problem(name) is None and \
+                ((raw_root / other / name).exists() or (raw_root / other / name).is_symlink()):
+            results[(other, name)] = scan_folder(raw_root, other, name)
+    for result in list(results.values()):
+        if isinstance(result, RawEntry) and result.calibration is not None and \
+                ("calibration", result.calibration) not in results:
+            results[("calibration", result.calibration)] = scan_folder(raw_root, "calibration", result.calibration)
+    checked = _across_folders(results)
+    return {key: checked[key] for key in wanted}
 
 
 def iter_problem_messages(scan: RawScan, *, include_pending: bool = False) -> Iterator[str]:

@@ -1,26 +1,28 @@
 """The fan-in: every per-demo output of a task -> the task's training chunks, plus who was left out and why.
 
-    demos = load_task_demos(store, "push_plate", human_ids, robot_ids)   # per-demo outputs in an OutputStore
-    task = assemble_task_chunks("push_plate", demos, ChunkConfig(), current_hashes=hashes)
+    demos = load_task_demos(store, "push_plate", human_ids, robot_ids, raw_root)   # outputs + current verdicts
+    task = assemble_task_chunks("push_plate", demos, ChunkConfig())
     task.chunks, task.excluded, task.object_columns, task.feasible
 
 The asset graph's `training_chunks` and the bench's task table are this function applied to the same
 per-demo outputs (the same output-store layout), so a bench result is a result of the product's data path.
 
-Rules, in order, for each demo:
-1. its verdict row (pipeline.quality) says usable, and it was made from the demo's *current* raw content
-   (`current_hashes`; a demo whose raw bytes changed since its last successful processing is stale);
-2. where the task has object state (some usable demo has video), the demo has object state too -- a demo
-   without it is left out, never the task's objects; object points hold their last estimate through
-   frames where an object was not triangulated (as the rollout observer does);
-3. chunks come from the demo's longest run of frames whose state and action columns are finite, at least one
-   horizon long (chunks never span a pose gap).
+The fan-in decides nothing of its own: a demo is trained on when its verdict row, as it stands now, says usable
+(pipeline.quality: the verdict's checks, `trainable` among them, then `current_verdict` -- the raw folder still
+registered, with the bytes the verdict was made from -- and `task_verdicts` -- no demo without video in a task
+whose other demos have object state). `excluded` is exactly the demos whose current verdict is not usable, with
+its reason. The trainable rule (`chunkable_run`, `trainable`) is the one the verdict applies: chunks come from the
+demo's longest run of frames whose state and action columns are finite, at least one horizon long (chunks never
+span a pose gap); object points hold their last estimate through frames where an object was not triangulated (as
+the rollout observer does).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
-from typing import Iterable, Iterator, Optional
+from pathlib import Path
+from typing import Iterable, Optional
 
 import numpy as np
 import pandas as pd
@@ -28,7 +30,9 @@ import pandas as pd
 from pipeline.learning.learning_config import ChunkConfig
 from pipeline.learning.data import (ChunkSet, build_chunks, concat_chunks, resolve_action_columns,
                                     resolve_state_columns, with_rot6d)
-from pipeline.quality import longest_finite_run
+from pipeline.errors import refusal
+from pipeline.io import registry
+from pipeline.quality import Check, current_verdict, longest_finite_run, task_verdicts, trainable_check
 from pipeline.schema import Q_COLUMNS
 
 # The output-store layout the per-demo stages write (asset names of the Dagster graph).
@@ -96,50 +100,88 @@ def _object_columns_of(state: Optional[pd.DataFrame]) -> list[str]:
     return cols
 
 
+def _untriangulated(state: Optional[pd.DataFrame]) -> list[str]:
+    """The objects of a demo's object state that no frame triangulated."""
+    if state is None or state.empty:
+        return []
+    return sorted(name[len("obj_"): -len("_valid")] for name in state.columns
+                  if name.startswith("obj_") and name.endswith("_valid") and not state[name].astype(bool).any())
+
+
+def training_frame(trajectory: pd.DataFrame, object_state: Optional[pd.DataFrame],
+                   object_columns: list[str]) -> pd.DataFrame:
+    """A demo's trajectory with the 6D rotation and, for `object_columns`, its held object points."""
+    frame = trajectory
+    if object_columns:
+        frame = frame.drop(columns=[c for c in object_columns if c in frame.columns]).merge(
+            _object_xyz(object_state, object_columns).astype({"frame": frame["frame"].dtype}), on="frame", how="left")
+    return with_rot6d(frame)
+
+
+def chunkable_run(frame: pd.DataFrame, cfg: ChunkConfig) -> pd.DataFrame:
+    """The longest run of frames of a training frame whose state and action columns are all finite."""
+    needed = [*resolve_state_columns(frame.columns, cfg), *resolve_action_columns(cfg),
+              *(Q_COLUMNS if cfg.state_kind == "keypoints" else [])]  # keypoint state: from the axis-angle pose
+    return longest_finite_run(frame, list(dict.fromkeys(needed)))
+
+
+def trainable(stage: str, demo: str, task: str, trajectory: pd.DataFrame, object_state: Optional[pd.DataFrame],
+              cfg: ChunkConfig, *, num_frames: int, meta_file: Optional[str] = None) -> Check:
+    """The verdict's `trainable` check of one demo (pipeline.quality.trainable_check) from its stored outputs: the
+    gap-free run the fan-in would cut chunks from (both state kinds' columns), and the objects it never saw."""
+    columns = _object_columns_of(object_state)
+    frame = training_frame(trajectory, object_state, columns)
+    runs = [len(chunkable_run(frame, dataclasses.replace(cfg, state_kind=kind))) for kind in ("lowdim", "keypoints")]
+    return trainable_check(stage, demo, task, run_frames=min(runs), horizon=cfg.horizon, num_frames=num_frames,
+                           meta_file=meta_file, has_video=object_state is not None and not object_state.empty,
+                           untriangulated=_untriangulated(object_state))
+
+
+def current_task_verdicts(task: str, demos: Iterable[DemoOutputs], *,
+                          current_hashes: Optional[dict[str, str]] = None,
+                          refused: Optional[dict[str, str]] = None) -> list[DemoOutputs]:
+    """The task's demos with their verdicts as they stand now (pipeline.quality.current_verdict with the folders'
+    registration, when `current_hashes` is given, then the task's rule across demos, task_verdicts)."""
+    demos = sorted(demos, key=lambda d: (d.embodiment != "robot", d.demo))
+    rows = [d.verdict if "has_object_state" in d.verdict else  # a hand-made row: from the outputs given
+            {**d.verdict, "has_object_state": d.object_state is not None and not d.object_state.empty} for d in demos]
+    if current_hashes is not None:
+        rows = [current_verdict(row, current_hash=current_hashes.get(d.demo), refused=(refused or {}).get(d.demo))
+                for d, row in zip(demos, rows)]
+    return [dataclasses.replace(d, verdict=row) for d, row in zip(demos, task_verdicts(task, rows))]
+
+
 def assemble_task_chunks(task: str, demos: Iterable[DemoOutputs], cfg: ChunkConfig, *,
-                         current_hashes: Optional[dict[str, str]] = None) -> TaskChunks:
-    """The task's chunks from its demos' stored outputs (rules in the module docstring)."""
+                         current_hashes: Optional[dict[str, str]] = None,
+                         refused: Optional[dict[str, str]] = None) -> TaskChunks:
+    """The task's chunks from its demos' stored outputs: every demo whose current verdict says usable (module
+    docstring). A usable verdict the stored outputs contradict (made by older code or under another chunk config)
+    is left out with a reason that says the verdict is out of date.""" 
     out = TaskChunks(task, None)
     usable: list[DemoOutputs] = []
-    for d in sorted(demos, key=lambda d: (d.embodiment != "robot", d.demo)):
+    for d in current_task_verdicts(task, demos, current_hashes=current_hashes, refused=refused):
         v = d.verdict
         if d.embodiment == "human" and v.get("feasible") is not None and not pd.isna(v.get("feasible")):
             out.feasible[d.demo] = bool(v["feasible"])
         if not bool(v.get("usable")):
             out.excluded[d.demo] = str(v.get("reason") or "verdict: not usable")
-        elif current_hashes is not None and current_hashes.get(d.demo) != v.get("raw_hash"):
-            out.excluded[d.demo] = ("stale: the raw folder changed since the demo was last processed successfully"
-                                    if d.demo in current_hashes else "the raw folder is gone")
         elif d.trajectory is None or d.trajectory.empty:
-            out.excluded[d.demo] = "no stored trajectory"
+            out.excluded[d.demo] = refusal("the verdict says usable but no trajectory is stored", demo=d.demo,
+                                           file=TRAJECTORY_ASSET[d.embodiment], field="trajectory")
         else:
             usable.append(d)
-    with_objects = [d for d in usable if _object_columns_of(d.object_state)]
-    if with_objects:
-        columns = sorted(set().union(*(_object_columns_of(d.object_state) for d in with_objects)))
-        kept = []
-        for d in usable:
-            missing = sorted(set(columns) - set(_object_columns_of(d.object_state)))
-            if missing:
-                why = "no object state (no video)" if d.object_state is None or d.object_state.empty else \
-                    f"objects never triangulated: {sorted({c.rsplit('_', 1)[0] for c in missing})}"
-                out.excluded[d.demo] = why
-            else:
-                kept.append(d)
-        usable, out.object_columns = kept, columns
+    out.object_columns = sorted(set().union(*(_object_columns_of(d.object_state) for d in usable)))
     parts = []
     for d in usable:
-        frame = d.trajectory
-        if out.object_columns:
-            frame = frame.drop(columns=[c for c in out.object_columns if c in frame.columns]).merge(
-                _object_xyz(d.object_state, out.object_columns).astype({"frame": frame["frame"].dtype}),
-                on="frame", how="left")
-        frame = with_rot6d(frame)
-        needed = [*resolve_state_columns(frame.columns, cfg), *resolve_action_columns(cfg),
-                  *(Q_COLUMNS if cfg.state_kind == "keypoints" else [])]  # keypoint state: from the axis-angle pose
-        run = longest_finite_run(frame, list(dict.fromkeys(needed)))
-        if len(run) < cfg.horizon:
-            out.excluded[d.demo] = f"longest gap-free run is {len(run)} frames (< horizon {cfg.horizon})"
+        missing = sorted(set(out.object_columns) - set(_object_columns_of(d.object_state)))
+        run = chunkable_run(training_frame(d.trajectory, d.object_state, out.object_columns), cfg) if not missing \
+            else None
+        if run is None or len(run) < cfg.horizon:  # only a verdict made by older code or another chunk config
+            why = f"object columns {missing} missing" if missing else \
+                f"longest gap-free run is {len(run)} frames (< horizon {cfg.horizon})"
+            out.excluded[d.demo] = refusal(f"the verdict says usable but {why}: the verdict is out of date "
+                                           f"(materialize it again)", demo=d.demo, file=VERDICT_ASSET[d.embodiment],
+                                           field="usable")
             continue
         parts.append(build_chunks(run, cfg, source=d.demo))
     out.chunks = concat_chunks(parts) if parts else None
@@ -154,58 +196,75 @@ def task_verdict_rows(store, task: str, embodiment: str, ids: Iterable[str],
     verdicts = store.dataset(VERDICT_ASSET[embodiment], ids)
     if verdicts is None:
         return []
+    if columns is not None:  # those it has: a verdict written before a column was added reads without it
+        columns = [c for c in columns if c in verdicts.schema.names]
     return verdicts.to_table(filter=pads.field("task") == task, columns=columns).to_pylist()
 
 
-def load_task_demos(store, task: str, human_ids: Iterable[str], robot_ids: Iterable[str]) -> Iterator[DemoOutputs]:
-    """The stored per-demo outputs of `task`'s demos among the given ids (an OutputStore, pipeline.io.store).
+def registrations(raw_root, demos: Iterable[tuple[str, str]]) -> tuple[dict[str, str], dict[str, str]]:
+    """(demo -> content hash of its raw folder, demo -> why registration refuses it now) for (embodiment, demo)
+    pairs: the registry's own rules (pipeline.io.registry.scan_demos), id clashes and refused sessions included."""
+    hashes, refused = {}, {}
+    for (_, demo), result in registry.scan_demos(raw_root, demos).items():
+        if isinstance(result, registry.RawEntry):
+            hashes[demo] = result.content_hash
+        elif (Path(raw_root) / result.kind / demo).is_dir():
+            refused[demo] = result.message
+    return hashes, refused
 
-    Only the small verdict rows are read for every demo; trajectories and object state only for the task's."""
-    for embodiment, ids in (("robot", robot_ids), ("human", human_ids)):
-        for row in task_verdict_rows(store, task, embodiment, ids):
-            demo = row["demo"]
-            traj_asset, obj_asset = TRAJECTORY_ASSET[embodiment], OBJECT_STATE_ASSET[embodiment]
-            trajectory = store.read_frame(traj_asset, demo) if store.exists(traj_asset, demo) else None
-            state = store.read_frame(obj_asset, demo) if store.exists(obj_asset, demo) else None
-            yield DemoOutputs(demo, embodiment, row, trajectory, state)
 
+def load_task_demos(store, task: str, human_ids: Iterable[str], robot_ids: Iterable[str],
+                    raw_root=None) -> list[DemoOutputs]:
+    """The stored per-demo outputs of `task`'s demos among the given ids (an OutputStore, pipeline.io.store), with
+    their current verdicts (`current_task_verdicts`; with `raw_root`, the folders' registration now).
 
-def raw_hashes(raw_root, demos: Iterable[DemoOutputs]) -> dict[str, str]:
-    """Current content hash of each demo's raw folder (absent when the folder is gone)."""
-    from pipeline.io.folder_hash import content_hash
-    from pipeline.io.layout import demo_dir
-
-    out = {}
-    for d in demos:
-        folder = demo_dir(raw_root, d.embodiment, d.demo)
-        if folder.is_dir():
-            out[d.demo] = content_hash(folder)
+    Only the small verdict rows are read for every demo; trajectories and object state only for the usable ones."""
+    demos = [DemoOutputs(row["demo"], embodiment, row, None, None)
+             for embodiment, ids in (("robot", robot_ids), ("human", human_ids))
+             for row in task_verdict_rows(store, task, embodiment, ids)]
+    hashes, refused = (None, None) if raw_root is None else registrations(raw_root, [(d.embodiment, d.demo)
+                                                                                     for d in demos])
+    out = []
+    for d in current_task_verdicts(task, demos, current_hashes=hashes, refused=refused):
+        if bool(d.verdict.get("usable")):
+            traj_asset, obj_asset = TRAJECTORY_ASSET[d.embodiment], OBJECT_STATE_ASSET[d.embodiment]
+            d.trajectory = store.read_frame(traj_asset, d.demo) if store.exists(traj_asset, d.demo) else None
+            d.object_state = store.read_frame(obj_asset, d.demo) if store.exists(obj_asset, d.demo) else None
+        out.append(d)
     return out
 
 
 MANIFEST_COLUMNS = ["demo", "embodiment", "usable", "reason", "outputs_sha256"]
 
 
-def task_manifest(store, task: str, human_ids: Iterable[str], robot_ids: Iterable[str]) -> pd.DataFrame:
-    """One row per demo of `task` among the given ids: its verdict and a sha256 over the stored bytes of every
-    per-demo output the fan-in reads (verdict, trajectory, object state and masked images, feasibility replay).
+def task_manifest(store, task: str, human_ids: Iterable[str], robot_ids: Iterable[str],
+                  raw_root=None) -> pd.DataFrame:
+    """One row per demo of `task` among the given ids: its current verdict (usable and reason, as the fan-in reads
+    them: `load_task_demos`, with the folders' registration when `raw_root` is given) and a sha256 over the stored
+    bytes of every per-demo output the fan-in reads (verdict, trajectory, object state and masked images,
+    feasibility replay).
 
-    Its content changes when, and only when, one of *this task's* demos changes (or joins, or leaves), so the
-    fan-in's lineage can hang off it instead of off every demo of every task."""
+    Its content changes when, and only when, one of *this task's* demos changes (or joins, or leaves, or is refused
+    by registration), so the fan-in's lineage can hang off it instead of off every demo of every task."""
     import hashlib
 
+    columns = ["demo", "usable", "reason", "raw_hash", "has_object_state"]
+    demos = [DemoOutputs(row["demo"], embodiment, row, None, None)
+             for embodiment, ids in (("robot", robot_ids), ("human", human_ids))
+             for row in task_verdict_rows(store, task, embodiment, ids, columns=columns)]
+    hashes, refused = (None, None) if raw_root is None else registrations(raw_root, [(d.embodiment, d.demo)
+                                                                                     for d in demos])
     rows = []
-    for embodiment, ids in (("robot", robot_ids), ("human", human_ids)):
-        outputs = [VERDICT_ASSET[embodiment], TRAJECTORY_ASSET[embodiment], OBJECT_STATE_ASSET[embodiment],
-                   observations_asset(embodiment)] + ([FEASIBILITY_ASSET] if embodiment == "human" else [])
-        for row in task_verdict_rows(store, task, embodiment, ids, columns=["demo", "usable", "reason"]):
-            digest = hashlib.sha256()
-            for asset in outputs:
-                if store.exists(asset, row["demo"]):
-                    digest.update(f"{asset}\0".encode())
-                    digest.update(store.asset_path(asset, row["demo"]).read_bytes())
-            rows.append({"demo": row["demo"], "embodiment": embodiment, "usable": bool(row["usable"]),
-                         "reason": str(row["reason"] or ""), "outputs_sha256": digest.hexdigest()})
+    for d in current_task_verdicts(task, demos, current_hashes=hashes, refused=refused):
+        outputs = [VERDICT_ASSET[d.embodiment], TRAJECTORY_ASSET[d.embodiment], OBJECT_STATE_ASSET[d.embodiment],
+                   observations_asset(d.embodiment)] + ([FEASIBILITY_ASSET] if d.embodiment == "human" else [])
+        digest = hashlib.sha256()
+        for asset in outputs:
+            if store.exists(asset, d.demo):
+                digest.update(f"{asset}\0".encode())
+                digest.update(store.asset_path(asset, d.demo).read_bytes())
+        rows.append({"demo": d.demo, "embodiment": d.embodiment, "usable": bool(d.verdict["usable"]),
+                     "reason": str(d.verdict["reason"] or ""), "outputs_sha256": digest.hexdigest()})
     table = pd.DataFrame(rows, columns=MANIFEST_COLUMNS).sort_values(["embodiment", "demo"], kind="stable")
     return table.reset_index(drop=True)
 
@@ -221,8 +280,7 @@ def manifest_version(manifest: pd.DataFrame, code_version: str = "") -> str:
 def task_chunks_from_store(store, raw_root, task: str, human_ids: Iterable[str], robot_ids: Iterable[str],
                            cfg: ChunkConfig) -> TaskChunks:
     """The fan-in as the asset graph and the bench run it: stored per-demo outputs -> the task's chunks."""
-    demos = list(load_task_demos(store, task, human_ids, robot_ids))
-    return assemble_task_chunks(task, demos, cfg, current_hashes=raw_hashes(raw_root, demos))
+    return assemble_task_chunks(task, load_task_demos(store, task, human_ids, robot_ids, raw_root), cfg)
 
 
 def stored_images(store, chunks: ChunkSet, size: int) -> tuple[dict[str, np.ndarray], dict[str, str]]:
