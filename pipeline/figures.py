@@ -114,12 +114,12 @@ def reliability_curve(reliability: Mapping, title: str = "Classifier reliability
         if not pairs:
             continue
         predicted, observed = zip(*pairs)
-        ax.plot(predicted, observed, marker="o", ms=3, lw=1.2 if name.endswith("all k") else 0.8,
-                ls="--" if name.startswith("uncalibrated") else "-", label=name)
+        ax.plot(predicted, observed, marker="o", ms=3, lw=1.4 if name.endswith("all k") else 0.8,
+                ls="--" if name.startswith(("uncalibrated", "Platt")) else "-", label=name)
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
     ax.set_xlabel("predicted p(robot) (probability, bin mean)")
-    ax.set_ylabel("observed robot share (fraction; robot and human weighed equally)")
+    ax.set_ylabel("observed robot share (fraction, classes balanced)")
     ax.set_title(f"{title} ({reliability.get('robot_chunks', 0)} robot, {reliability.get('human_chunks', 0)} human)")
     ax.legend(fontsize=8, loc="upper left")
     return fig

@@ -67,6 +67,12 @@ def test_whole_graph_materializes_with_metadata(baseline):
     assert config["train"]["optim"]["warmup_steps"] == TINY["policy.optim.warmup_steps"]
     classifier = json.loads((world / "out" / "kstar_classifier" / sample.TASK / "config.json").read_text())
     assert classifier["action_dim"] == len(q_columns("rot6d"))
+    # X-Diffusion with the replay prior is its own policy asset, trained from the same k* (issue 31).
+    replay = json.loads((world / "out" / "policy_xd_replay" / sample.TASK / "config.json").read_text())
+    assert replay["train"]["method"] == "xdiffusion_replay"
+    clf_meta = _latest_metadata(world, "kstar_classifier", sample.TASK)
+    assert 0.0 <= clf_meta["heldout_robot_kstar0_share"].value <= 1.0 and clf_meta["fold_splits"].value
+    assert clf_meta[f"plot/kstar_classifier/{sample.TASK}_reliability"].value.startswith("![")
     policy = DiffusionPolicy.load(policy_dir)
     chunk = policy.predict_chunk(np.zeros((2, len(config["state_columns"]))))
     assert chunk.shape == (16, 10) and np.isfinite(chunk).all()

@@ -146,8 +146,8 @@ def kstar_of(logits: np.ndarray, calibration: Optional[dict]) -> np.ndarray:
 
 def reliability(logits: np.ndarray, is_robot: np.ndarray, calibration: Optional[dict],
                 bins: int = RELIABILITY_BINS) -> dict:
-    """Reliability-curve data of the held-out chunks: per group of k (all k, uncalibrated; all k and each quarter of
-    k, calibrated when there is a calibration), per bin of predicted p (draw-averaged, per chunk and k): the
+    """Reliability-curve data of the held-out chunks: per group of k (all k, uncalibrated; with a calibration also
+    the Platt map alone over all k, and the whole calibration over all k and each quarter of k), per bin of predicted p (draw-averaged, per chunk and k): the
     predicted mean, the observed share of robot chunks and the number of (chunk, k) pairs. Robot and human chunks
     weigh equally, as in the fit, so a calibrated classifier lies on the diagonal. Empty bins hold None."""
     logits, is_robot = _check(logits, is_robot)
@@ -171,6 +171,9 @@ def reliability(logits: np.ndarray, is_robot: np.ndarray, calibration: Optional[
     raw = expit(logits).mean(-1)
     groups = {"uncalibrated, all k": table(raw)}
     if calibration is not None:
+        if "platt_b" in calibration:  # the Platt map alone: how well calibrated, before the coverage offset
+            platt = {"a": calibration["a"], "b": calibration["platt_b"]}
+            groups["Platt only, all k"] = table(expit(apply_calibration(logits, platt)).mean(-1))
         cal = expit(apply_calibration(logits, calibration)).mean(-1)
         groups["calibrated, all k"] = table(cal)
         quarter = max(K // 4, 1)
