@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from typing import Optional, Sequence
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from pipeline.eval.rollout import RolloutConfig, RolloutResult, _Episode, initial_state
 from pipeline.geometry.retarget import rot6d_from_matrix
@@ -38,8 +39,6 @@ N_ACTION_STEPS = 8  # actions executed per chunk, as every bench policy (ChunkCo
 def pose_rows(poses: np.ndarray, closed: Sequence[float], columns: Sequence[str]) -> np.ndarray:
     """(T, len(columns)) rows of TCP poses (T, 4, 4) and gripper values, named by pose + gripper `columns`
     (position, rot6d or rotvec, gripper), as the unified trajectory holds them."""
-    from scipy.spatial.transform import Rotation
-
     poses = np.asarray(poses, dtype=float)
     values = {}
     for k, c in enumerate(EE_POS):
