@@ -120,8 +120,9 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def _quiet_log(line: str) -> None:
-    """The console without --verbose: only what needs a reader (killed-run clean-up); the rest is in the Summary."""
-    if line.startswith("after an earlier kill"):
+    """The console without --verbose: only what needs a reader (killed-run clean-up, what a config change stales,
+    printed before it reruns); the rest is in the Summary."""
+    if line.startswith(("after an earlier kill", "config change stales")):
         print("  " + line)
 
 

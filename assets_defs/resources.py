@@ -3,6 +3,7 @@ managers, which only call pipeline.io.store and the model artifacts' save/load."
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 from typing import Any, Mapping
@@ -15,8 +16,27 @@ from pipeline.config import RunConfig, load_config
 from pipeline.io.store import OutputStore, to_arrow
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
-# The preset the definitions are built for: it fixes every asset's code_version (pipeline.config.stage_version).
+# The config the definitions are built for: every asset's code_version is its stage version under it
+# (pipeline.config.asset_version), so `XDIFF_PRESET=paper make ui` or XDIFF_OVERRIDES='{"policy.num_steps": 500}'
+# shows exactly the stages that read a changed key as unsynced in the UI. Runs default to the same config.
 PRESET = os.environ.get("XDIFF_PRESET", "main_job")
+
+
+def _env_overrides() -> dict[str, Any]:
+    text = os.environ.get("XDIFF_OVERRIDES", "").strip()
+    if not text:
+        return {}
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"XDIFF_OVERRIDES is not JSON ({exc}); expected e.g. '{{\"policy.num_steps\": 500}}'") from None
+    if not isinstance(value, dict):
+        raise ValueError("XDIFF_OVERRIDES must be a JSON object of dotted config keys, e.g. '{\"policy.num_steps\": 500}'")
+    return value
+
+
+OVERRIDES = _env_overrides()
+DEFINITIONS_CONFIG = load_config(PRESET, OVERRIDES)  # fails the definitions' import loudly on an unknown key
 
 
 def default_raw_root() -> str:
@@ -49,7 +69,7 @@ class Settings(dg.ConfigurableResource):
     """The run's pipeline.config.RunConfig: a named preset plus dotted overrides ({"policy.num_steps": 500})."""
 
     preset: str = PRESET
-    overrides: dict[str, Any] = {}
+    overrides: dict[str, Any] = OVERRIDES
 
     def config(self) -> RunConfig:
         return load_config(self.preset, self.overrides)
@@ -126,5 +146,6 @@ def run_config_for(raw_root: str | Path, outputs_root: str | Path, preset: str |
     return {"resources": {
         "raw": {"config": {"root": raw}}, "store": {"config": {"base_path": out}},
         "io_manager": {"config": {"base_path": out}}, "model_io_manager": {"config": {"base_path": out}},
-        "settings": {"config": {"preset": preset or PRESET, "overrides": dict(overrides or {})}},
+        "settings": {"config": {"preset": preset or PRESET,
+                                "overrides": dict(OVERRIDES if overrides is None else overrides)}},
     }}

@@ -19,7 +19,7 @@ import multiprocessing
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Mapping
 
 import dagster as dg
 import yaml
@@ -32,8 +32,10 @@ from dagster._time import get_current_datetime
 
 from assets_defs.automation import MANIFEST_KEY, RAW_HASH_TAG, RETRAIN_LEAVES, RUN_KEY_TAG, per_demo_updates_since
 from assets_defs.executors import CPU_COUNT, per_demo_execution
-from assets_defs.resources import run_config_for
+from assets_defs.resources import OVERRIDES, PRESET, run_config_for
 from assets_defs.raw import KIND_BY_JOB, RawFolder, register_raw, scan_raw
+from pipeline.config import RunConfig, as_dict, asset_version, load_config
+from pipeline.stages import STAGES
 
 # The code location `make ui` loads (workspace.yaml: python_module assets_defs.definitions) and its repository:
 # runs tagged with this label show under their jobs and on the Overview timeline of the UI.
@@ -106,6 +108,7 @@ class Summary:
     problems: list[str] = field(default_factory=list)  # raw folders refused by registration, with the reason
     swept_runs: list[str] = field(default_factory=list)  # run ids of killed runs marked failed at the start
     swept_temp_files: list[str] = field(default_factory=list)
+    config_stale: list[str] = field(default_factory=list)  # what this run's config staled, before it ran (lines)
 
     def stage_seconds(self) -> dict[str, tuple[int, float]]:
         """asset -> (partitions materialized, summed step wall time)."""
@@ -189,19 +192,122 @@ def inputs_unchanged(instance: dg.DagsterInstance, resolver: CachingStaleStatusR
 
 
 def unsynced_plan(instance: dg.DagsterInstance, asset_graph, job_keys: Iterable[dg.AssetKey],
-                  partitions: Iterable[str | None]) -> dict[str | None, list[dg.AssetKey]]:
+                  partitions: Iterable[str | None],
+                  config_stale: Mapping[dg.AssetKey, Mapping[str | None, str]] | None = None,
+                  ) -> dict[str | None, list[dg.AssetKey]]:
     """Partition -> assets of the job to run there: missing or stale ones and their downstream in the job.
-    A partition whose same-partition inputs kept their recorded data versions is in sync (`inputs_unchanged`)."""
+    A partition whose same-partition inputs kept their recorded data versions is in sync (`inputs_unchanged`).
+    `config_stale` (from `config_staleness`) adds what the run's config stales."""
     resolver = stale_resolver(instance, asset_graph)
     job_keys = set(job_keys)
+    config_stale = config_stale or {}
     plan = {}
     for partition in partitions:
         selected = with_downstream(asset_graph, job_keys,
-                                   [k for k in job_keys if resolver.get_status(k, partition) != StaleStatus.FRESH
-                                    and not inputs_unchanged(instance, resolver, k, partition)])
+                                   [k for k in job_keys if partition in config_stale.get(k, {}) or
+                                    (resolver.get_status(k, partition) != StaleStatus.FRESH
+                                     and not inputs_unchanged(instance, resolver, k, partition))])
         if selected:
             plan[partition] = selected
     return plan
+
+
+# --- Config staleness ------------------------------------------------------------------------------------
+
+def recorded_config(run: dg.DagsterRun | None) -> tuple[str, dict]:
+    """(preset, overrides) a run used: its `settings` resource config, the definitions' defaults where unset."""
+    settings = ((run.run_config or {}).get("resources", {}).get("settings", {}).get("config", {})
+                if run is not None else {})
+    return settings.get("preset", PRESET), dict(settings.get("overrides", OVERRIDES))
+
+
+def _flat(value, prefix: str = "") -> dict[str, object]:
+    if isinstance(value, dict):
+        out = {}
+        for key, item in value.items():
+            out.update(_flat(item, f"{prefix}{key}."))
+        return out
+    return {prefix[:-1]: value}
+
+
+def config_difference(before: RunConfig, after: RunConfig, reads: Iterable[str]) -> str:
+    """The changed config keys under the paths a stage reads, in words ("policy.num_steps 150 -> 20")."""
+    old, new = _flat(as_dict(before)), _flat(as_dict(after))
+    prefixes = tuple(f"{path}." for path in reads)
+    changed = [key for key in sorted(set(old) | set(new))
+               if old.get(key) != new.get(key) and (not prefixes or key.startswith(prefixes))]
+    return ", ".join(f"{key} {old.get(key)!r} -> {new.get(key)!r}" for key in changed[:4]) + \
+        (f" (+{len(changed) - 4} more)" if len(changed) > 4 else "") or "the stage's config"
+
+
+def config_staleness(instance: dg.DagsterInstance, asset_graph, requested: RunConfig,
+                     ) -> dict[dg.AssetKey, dict[str | None, str]]:
+    """asset -> {partition: why} for every materialized partition whose stage version under the config of the run
+    that made it (read from that run's own run config) differs from its version under `requested`, plus their
+    downstream over the graph where the partition carries over (same partition set, or the unpartitioned report).
+    Per-demo -> per-task edges are left to the task manifest, whose data version is the demos' stored content.
+
+    Dagster's code versions are those of the definitions' config (assets_defs.resources.DEFINITIONS_CONFIG); this
+    is what makes a `--set`, a preset or a launchpad config stale exactly the stages that read the changed keys."""
+    runs: dict[str, dg.DagsterRun | None] = {}
+    configs: dict[str, RunConfig | None] = {}
+    stale: dict[dg.AssetKey, dict[str | None, str]] = {}
+    for key in asset_graph.materializable_asset_keys:
+        name = key.to_user_string()
+        if name not in STAGES:
+            continue
+        node = asset_graph.get(key)
+        wanted = asset_version(name, requested)
+        partitions = (instance.get_dynamic_partitions(node.partitions_def.name) if node.partitions_def else [None])
+        for partition in partitions:
+            records = instance.fetch_materializations(
+                dg.AssetRecordsFilter(asset_key=key, asset_partitions=None if partition is None else [partition]),
+                limit=1).records
+            if not records:
+                continue
+            run_id = records[0].run_id
+            if run_id not in runs:
+                runs[run_id] = instance.get_run_by_id(run_id)
+                preset, overrides = recorded_config(runs[run_id])
+                try:
+                    configs[run_id] = load_config(preset, overrides)
+                except ValueError:  # a preset or key this code no longer has
+                    configs[run_id] = None
+            before = configs[run_id]
+            if before is None:
+                stale.setdefault(key, {})[partition] = "made under a config this code cannot read"
+            elif asset_version(name, before) != wanted:
+                stale.setdefault(key, {})[partition] = config_difference(before, requested,
+                                                                         STAGES[name].reads + (
+                                                                             ("policy", "chunk") if STAGES[name].method
+                                                                             else ()))
+    todo = [(key, partition, why) for key, parts in stale.items() for partition, why in parts.items()]
+    while todo:
+        key, partition, why = todo.pop()
+        node = asset_graph.get(key)
+        for child in node.child_keys:
+            child_def = asset_graph.get(child).partitions_def
+            if child_def is None:
+                target = None
+            elif node.partitions_def is not None and child_def.name == node.partitions_def.name:
+                target = partition
+            else:
+                continue
+            if target not in stale.setdefault(child, {}):
+                stale[child][target] = f"downstream of {key.to_user_string()}"
+                todo.append((child, target, why))
+    return {key: parts for key, parts in stale.items() if parts}
+
+
+def config_staleness_lines(stale: Mapping[dg.AssetKey, Mapping[str | None, str]]) -> list[str]:
+    """One line per stale asset: how many partitions, and why."""
+    lines = []
+    for key in sorted(stale, key=lambda k: k.to_user_string()):
+        reasons = sorted(set(stale[key].values()))
+        count = len(stale[key])
+        where = "" if list(stale[key]) == [None] else f" ({count} partition{'s' if count != 1 else ''})"
+        lines.append(f"{key.to_user_string()}{where}: {'; '.join(reasons)[:300]}")
+    return lines
 
 
 def _error_text(error) -> str:
@@ -414,6 +520,11 @@ def _materialize(instance, raw_root, outputs_root, *, mode, parallel_runs, prese
     log(f"raw folders new or changed since last registration: {len(changed)}")
     asset_graph = defs.resolve_asset_graph()
     base_config = run_config_for(raw_root, outputs_root, preset, overrides)
+    settings = base_config["resources"]["settings"]["config"]
+    config_stale = config_staleness(instance, asset_graph, load_config(settings["preset"], settings["overrides"]))
+    summary.config_stale = config_staleness_lines(config_stale)
+    for line in summary.config_stale:
+        log(f"config change stales {line}")
     if console_log_level:
         base_config["loggers"] = {"console": {"config": {"log_level": console_log_level.upper()}}}
     workers = max(1, parallel_runs or CPU_COUNT)
@@ -425,7 +536,7 @@ def _materialize(instance, raw_root, outputs_root, *, mode, parallel_runs, prese
     log_fh = open(log_file, "a", encoding="utf-8") if log_file else None
     try:
         _run_phases(instance, defs, asset_graph, base_config, mode != "multiprocess", pool, summary, log, tree,
-                    progress, log_fh, PHASES + (EVALUATION_PHASES if evaluate else ()))
+                    progress, log_fh, PHASES + (EVALUATION_PHASES if evaluate else ()), config_stale)
     finally:
         if pool is not None:
             pool.shutdown()
@@ -455,7 +566,7 @@ def logging_level_name(level: int) -> str:
 
 
 def _run_phases(instance, defs, asset_graph, base_config, steps_in_process, pool, summary, log, tree, progress,
-                log_fh, phases=PHASES) -> None:
+                log_fh, phases=PHASES, config_stale=None) -> None:
     folders = {(f.kind.name, f.key): f for f in tree.folders}
     for phase, job_names in phases:
         phase_start = time.perf_counter()
@@ -467,14 +578,14 @@ def _run_phases(instance, defs, asset_graph, base_config, steps_in_process, pool
                           else [None])
             config = {**base_config, **(per_demo_execution(steps_in_process) if kind else {})}
             if partitions == [None]:  # the unpartitioned report
-                plan = unsynced_plan(instance, asset_graph, job_keys, partitions)
+                plan = unsynced_plan(instance, asset_graph, job_keys, partitions, config_stale)
             elif phase == "manifests":
                 plan = manifest_plan(instance, asset_graph, partitions)
             elif kind is None:  # the rest of the fan-in (and evaluation), per task: Dagster's own staleness
-                plan = unsynced_plan(instance, asset_graph, job_keys, partitions)
+                plan = unsynced_plan(instance, asset_graph, job_keys, partitions, config_stale)
             else:  # only folders that passed registration this time
                 plan = unsynced_plan(instance, asset_graph, job_keys,
-                                     [p for p in partitions if (kind.name, p) in folders])
+                                     [p for p in partitions if (kind.name, p) in folders], config_stale)
             for partition, assets in plan.items():
                 folder = folders.get((kind.name, partition)) if kind else None
                 work.append((job_name, partition, assets, config, _run_tags(job_name, partition, folder)))

@@ -25,8 +25,11 @@ from pipeline.geometry.feasibility import FeasibilityConfig
 from pipeline.geometry.keypoints import IngestConfig
 from pipeline.geometry.retarget import RetargetConfig, RobotConfig
 from pipeline.geometry.triangulation import TriangulationConfig
-from pipeline.learning.learning_config import (ChunkConfig, ClassifierConfig, KStarConfig, OptimConfig,
-                                      TrainConfig, UNetConfig)
+from pipeline import stages
+from pipeline.learning.learning_config import (ChunkConfig, ClassifierConfig, EncoderConfig, KStarConfig,
+                                               OptimConfig, TrainConfig, UNetConfig)
+from pipeline.learning.methods import METHOD_TABLE
+from pipeline.perception.image_chunks import track_proprio_dim
 
 
 @dataclass(frozen=True)
@@ -85,8 +88,6 @@ class RunConfig:
 
     def train_config(self, method: str, seed: int | None = None) -> TrainConfig:
         """The TrainConfig of one method: the policy recipe with this run's chunking and diffusion."""
-        from pipeline.learning.methods import METHOD_TABLE
-
         spec = METHOD_TABLE[method]
         cfg = copy.deepcopy(self.policy)
         cfg.method = method
@@ -94,9 +95,6 @@ class RunConfig:
         if seed is not None:
             cfg.seed = int(seed)
         if spec.state_kind == "image":
-            from pipeline.learning.learning_config import EncoderConfig
-            from pipeline.perception.image_chunks import track_proprio_dim
-
             # Motion Tracks: masked images + the gripper points in 2D per camera (one extra plane).
             cfg.num_steps, cfg.batch_size = self.image_policy.num_steps, self.image_policy.batch_size
             cfg.encoder = EncoderConfig(name="masked_image_proprio_cnn", output_dim=64,
@@ -182,27 +180,13 @@ def as_dict(cfg: Any) -> Any:
 
 # --- versions -------------------------------------------------------------------------------------------------
 
-# Bump a stage's revision when its *code* changes what it outputs (config changes are hashed).
-CODE_REVISIONS = {
-    "camera_rig": 1, "keypoints_2d": 1, "keypoints_3d": 1, "human_trajectory": 2, "feasibility_replay": 1,
-    "robot_trajectory": 1, "object_state": 1, "demo_verdict": 1, "task_demos": 1, "training_chunks": 4, "kstar_classifier": 2,
-    "kstar_annotations": 1, "policy": 5, "evaluation": 1, "report": 1,
-}
-# Stages renamed so their names fit the Dagster lineage graph's nodes; their versions keep the old names, so the
-# bench cache, the ledger and Dagster's code versions keep their keys.
-STAGE_VERSION_NAMES = {"human_trajectory": "retargeted_trajectory", "kstar_classifier": "embodiment_classifier"}
-# The sub-configs each stage reads (policy_<method> assets read the method's TrainConfig too).
-STAGE_CONFIG = {
-    "camera_rig": ("calibration",), "keypoints_2d": ("ingest", "quality"), "keypoints_3d": ("triangulation",),
-    "human_trajectory": ("retarget", "quality"), "feasibility_replay": ("feasibility",),
-    "robot_trajectory": ("robot", "quality"), "object_state": ("perception", "quality"), "demo_verdict": ("quality",), "task_demos": (),
-    "training_chunks": ("chunk", "quality"), "kstar_classifier": ("classifier", "quality"),
-    "kstar_annotations": ("kstar",), "policy": ("image_policy",), "evaluation": ("evaluation",), "report": (),
-}
+# Derived from the stage declarations (pipeline/stages.py): the code revision and the config paths of each version.
+CODE_REVISIONS = {key: st.revision for key, st in stages.versions().items()}
+STAGE_CONFIG = {key: st.reads for key, st in stages.versions().items()}
 
 
-# Options added after results were recorded under the old hashes: at these values they are left out of the hash,
-# so a config that does not use the option keeps its key (bench cache, ledger, Dagster code versions).
+# Options added after the v4 bench results were recorded under the old hashes: at these values they are left out of
+# the hash, so a config that does not use the option keeps its v4 key (ledger, Dagster code versions).
 HASH_NEUTRAL_OPTIONS = {"action_frame": "absolute", "position_smooth_window": 0, "rotation_smooth_window": 0,
                         "kstar_by_feasibility": "", "smooth_window": 0}
 
@@ -221,20 +205,42 @@ def config_hash(*parts: Any) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:10]
 
 
-def stage_version(stage: str, cfg: RunConfig, method: str | None = None) -> str:
-    """`<stage>-r<code revision>-<hash of the sub-configs it reads>`: a Dagster code_version / bench cache key."""
-    parts = [getattr(cfg, name) for name in STAGE_CONFIG[stage]]
-    if method is not None:
-        from pipeline.learning.methods import METHOD_TABLE
+def config_part(cfg: RunConfig, path: str) -> Any:
+    """The value at a dotted config path ("retarget", "policy.diffusion")."""
+    node: Any = cfg
+    for name in path.split("."):
+        node = getattr(node, name)
+    return node
 
+
+def stage_version(stage: str, cfg: RunConfig, method: str | None = None) -> str:
+    """`<stage>-r<code revision>-<hash of the config it reads>`: a Dagster code_version and a bench cache key.
+    `stage` is a version key of pipeline.stages (an asset name, or the version its twins share: "policy" with a
+    method, "demo_verdict", "object_state", "training_chunks")."""
+    if stage not in STAGE_CONFIG:
+        raise KeyError(f"no stage version {stage!r}; declared: {sorted(STAGE_CONFIG)}")
+    parts = [config_part(cfg, path) for path in STAGE_CONFIG[stage]]
+    if method is not None:
         if stage == "policy" and METHOD_TABLE[method].state_kind != "image":
             # Only the image-state method reads image_policy (train_config folds it into its TrainConfig). The
-            # others hash the default in its place, so a preset's image budget does not move their keys (it did
-            # not differ from the default while those keys were made).
-            parts = [ImagePolicyConfig() if name == "image_policy" else part
-                     for name, part in zip(STAGE_CONFIG[stage], parts)]
+            # others hash the default in its place, so a preset's image budget does not move their v4 keys.
+            parts = [ImagePolicyConfig() if path == "image_policy" else part
+                     for path, part in zip(STAGE_CONFIG[stage], parts)]
         train = as_dict(cfg.train_config(method))
         for key in ("progress", "log_every", "checkpoint_every", "num_threads", "seed"):
             train.pop(key)
         parts.append(train)
-    return f"{STAGE_VERSION_NAMES.get(stage, stage)}-r{CODE_REVISIONS[stage]}-{config_hash(*parts)}"
+    label = stages.VERSION_LABELS.get(stage, stage)
+    return f"{label}-r{CODE_REVISIONS[stage]}-{config_hash(*parts)}"
+
+
+def asset_version(asset: str, cfg: RunConfig) -> str:
+    """The stage version of one declared asset (its twins and method resolved): its Dagster code_version."""
+    st = stages.stage(asset)
+    return stage_version(st.version_key, cfg, st.method or None)
+
+
+def changed_stages(before: RunConfig, after: RunConfig) -> list[str]:
+    """The declared assets whose version differs between two configs: what a config change stales (their
+    downstream follows from the graph)."""
+    return [asset for asset in stages.STAGES if asset_version(asset, before) != asset_version(asset, after)]

@@ -13,7 +13,10 @@ from typing import Iterator
 
 import dagster as dg
 
-from pipeline.config import stage_version
+from assets_defs import partitions
+from assets_defs.resources import DEFINITIONS_CONFIG
+from pipeline.config import asset_version
+from pipeline.stages import stage
 from pipeline.errors import DataError
 from pipeline.io.folder_hash import content_hash
 from pipeline.quality import ERROR, Check
@@ -24,12 +27,20 @@ RIG_DEP = dg.AssetDep("camera_rig", partition_mapping=ALL_SESSIONS)
 warnings.filterwarnings("ignore", message=r".*`data_version`.*", category=Warning)
 
 
-def code_version(stage: str, method: str | None = None) -> str:
-    """The asset's code_version: its code revision plus a hash of the sub-config it reads (definitions' preset)."""
-    from assets_defs.resources import PRESET
-    from pipeline.config import load_config
+# The Dagster partitions of each partition kind of pipeline.stages.
+PARTITIONS = {"calibration_session": partitions.calibration_sessions, "human_demo": partitions.human_demos,
+              "robot_demo": partitions.robot_demos, "task": partitions.tasks, "global": None}
 
-    return stage_version(stage, load_config(PRESET), method)
+
+def code_version(asset: str) -> str:
+    """The asset's code_version: its stage version (code revision + hash of the config it reads) under the
+    definitions' config (assets_defs.resources.DEFINITIONS_CONFIG)."""
+    return asset_version(asset, DEFINITIONS_CONFIG)
+
+
+def partitions_of(asset: str) -> dg.PartitionsDefinition | None:
+    """The partition set a stage is declared with (pipeline.stages)."""
+    return PARTITIONS[stage(asset).partition]
 
 
 @contextlib.contextmanager
@@ -42,27 +53,16 @@ def data_errors_as_failures() -> Iterator[None]:
         raise dg.Failure(description=str(exc), metadata=meta, allow_retries=False) from None
 
 
-def _partitions_of(stage: str):
-    """The partition set of a checked asset (the same object its @asset names), so each check result is stored
-    for its partition and the UI's Checks tab shows every demo's latest result."""
-    from assets_defs import partitions as p
-
-    table = {"camera_rig": p.calibration_sessions, "keypoints_2d": p.human_demos,
-             "human_trajectory": p.human_demos, "object_state": p.human_demos, "robot_trajectory": p.robot_demos,
-             "robot_object_state": p.robot_demos, "training_chunks": p.tasks, "kstar_classifier": p.tasks,
-             "kstar_annotations": p.tasks}
-    return table.get(stage)
-
-
-def check_spec(stage: str, name: str, description: str, blocking: bool = False,
+def check_spec(asset: str, name: str, description: str, blocking: bool = False,
                partitions_def: dg.PartitionsDefinition | None = None) -> dg.AssetCheckSpec:
     """Per-demo checks do not block: a failed one is data (the demo's verdict row keeps it out of training) and
     the run stays green. Only a bad camera rig, which would corrupt every demo of its session, blocks.
-    partitions_def: the asset's (default: looked up by stage name); Dagster requires the check's to equal it."""
+    partitions_def: the asset's (default: its declared one), so each check result is stored for its partition and
+    the Checks tab shows every demo's latest result; Dagster requires the check's to equal the asset's."""
     with warnings.catch_warnings():  # partitioned checks are a "preview" in Dagster 1.13
         warnings.simplefilter("ignore")
-        return dg.AssetCheckSpec(name, asset=stage, blocking=blocking, description=description,
-                                 partitions_def=partitions_def or _partitions_of(stage))
+        return dg.AssetCheckSpec(name, asset=asset, blocking=blocking, description=description,
+                                 partitions_def=partitions_def or partitions_of(asset))
 
 
 def check_result(check: Check, partition: str | None = None) -> dg.AssetCheckResult:

@@ -89,7 +89,7 @@ def feasibility_replay(context: dg.AssetExecutionContext, human_trajectory: pd.D
                                     "failure_reason": str(row["failure_reason"].iloc[0])})
 
 
-@dg.asset(partitions_def=human_demos, group_name="human", code_version=code_version("demo_verdict"),
+@dg.asset(partitions_def=human_demos, group_name="human", code_version=code_version("human_verdict"),
           kinds={"pandas", "parquet"},
           check_specs=[check_spec("human_verdict", TRAINABLE, "enough gap-free frames for one chunk, every object "
                                   "seen: what the fan-in needs", partitions_def=human_demos)])

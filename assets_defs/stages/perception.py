@@ -20,7 +20,7 @@ def _object_state_asset(embodiment: str, partitions_def, group: str):
 
     @dg.asset(name=name, partitions_def=partitions_def, deps=[dg.AssetKey(f"raw_{embodiment}_demo"), RIG_DEP],
               ins={"trajectory": dg.AssetIn(TRAJECTORY_ASSET[embodiment])}, group_name=group,
-              code_version=code_version("object_state"), kinds={"opencv", "parquet"},
+              code_version=code_version(name), kinds={"opencv", "parquet"},
               check_specs=[check_spec(name, "object_visibility", "every task object is triangulated often enough")],
               description=f"Task-object points per frame of a {embodiment} demo (segmented in every camera, "
                           "triangulated), and masked images with the gripper drawn in.")

@@ -31,7 +31,7 @@ def robot_trajectory(context: dg.AssetExecutionContext, raw: RawData, store: Sto
     yield check_result(check, demo)
 
 
-@dg.asset(partitions_def=robot_demos, group_name="robot", code_version=code_version("demo_verdict"),
+@dg.asset(partitions_def=robot_demos, group_name="robot", code_version=code_version("robot_verdict"),
           kinds={"pandas", "parquet"},
           check_specs=[check_spec("robot_verdict", TRAINABLE, "enough gap-free frames for one chunk, every object "
                                   "seen: what the fan-in needs", partitions_def=robot_demos)])

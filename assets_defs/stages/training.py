@@ -90,7 +90,7 @@ def training_chunks(context: dg.AssetExecutionContext, raw: RawData, store: Stor
 
 
 @dg.asset(deps=[task_demos], partitions_def=tasks, group_name="training",
-          code_version=code_version("training_chunks"), kinds={"pyarrow", "parquet"})
+          code_version=code_version("keypoint_chunks"), kinds={"pyarrow", "parquet"})
 def keypoint_chunks(context: dg.AssetExecutionContext, raw: RawData, store: Store,
                     settings: Settings) -> dg.Output:
     """The same samples with the keypoint state (end-effector and object points)."""
@@ -210,7 +210,7 @@ def _train(context, store: Store, settings: Settings, method: str, kstar_frame: 
 def _policy_asset(method: str):
     spec = METHOD_TABLE[method]
     kwargs = dict(name=spec.asset, deps=[spec.chunk_table], partitions_def=tasks, group_name="training",
-                  code_version=code_version("policy", method), io_manager_key="model_io_manager", kinds={"pytorch"},
+                  code_version=code_version(spec.asset), io_manager_key="model_io_manager", kinds={"pytorch"},
                   description=f"Diffusion Policy, {method}: {spec.description}.")
     if spec.needs_kstar:
         @dg.asset(**kwargs)

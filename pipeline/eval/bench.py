@@ -119,8 +119,8 @@ class BenchConfig:
         if what == "data":
             return config_hash(data)
         if what == "classifier":
-            return config_hash(data, stage_version("kstar_classifier", run), stage_version("kstar_annotations", run),
-                               run.policy.diffusion)
+            # The classifier's version hashes policy.diffusion too (pipeline.stages): the asset's code version.
+            return config_hash(data, stage_version("kstar_classifier", run), stage_version("kstar_annotations", run))
         classifier = self.fingerprint(what="classifier") if METHOD_TABLE[method].needs_kstar else None
         if what == "training":  # the trained policy alone: no evaluation setting, so every split reuses it
             return config_hash(data, stage_version("policy", run, method), self.image_size, classifier)

@@ -29,17 +29,17 @@ from pipeline.io.folder_hash import content_hash
 from pipeline.io.layout import demo_dir, list_demos, truth_dir
 from pipeline.io.store import OutputStore
 from pipeline.learning.data import ChunkSet
+from pipeline.stages import per_demo_versions
 from pipeline.learning.dataset import (FEASIBILITY_ASSET, OBJECT_STATE_ASSET, TRAJECTORY_ASSET, VERDICT_ASSET,
                                        TaskChunks, observations_asset, stored_images, task_chunks_from_store)
 
 CALIBRATION_SESSION = "calib_000"
 SIM_VERSION = 4  # 4: no MSAA in the rendered videos; 3: pan and mug handles got colours of their own (object orientation); bump when the simulator's demos change (the generated cache is then rebuilt)
-PER_DEMO_STAGES = ("keypoints_2d", "keypoints_3d", "human_trajectory", "feasibility_replay", "robot_trajectory",
-                   "object_state", "demo_verdict")
 
 
 def per_demo_version(cfg: RunConfig) -> str:
-    return config_hash([stage_version(s, cfg) for s in ("camera_rig", *PER_DEMO_STAGES)])
+    """The bench data cache's key: the versions of calibration and every per-demo stage (pipeline.stages)."""
+    return config_hash([stage_version(s, cfg) for s in ("camera_rig", *per_demo_versions())])
 
 
 @dataclass
