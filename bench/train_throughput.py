@@ -1,29 +1,45 @@
-"""Training samples per second of the Diffusion Policy step (forward, backward, AdamW, clip, EMA), as a ratio to a
-plain PyTorch loop in the same run. Defaults: the `paper` preset's policy recipe (its dims, batch, lr).
+"""Training samples per second of the Diffusion Policy step (forward, backward, AdamW, clip, EMA), as ratios in one
+run. Defaults: the `paper` preset's policy recipe (its dims, batch, lr).
 
     PYTHONPATH=$PWD .venv/bin/python bench/train_throughput.py --threads 1            # step mode
+    ... --mode profile    # torch.profiler of the step by op (FLOPs, GF/s, share) for the new and the old kernels
+    ... --mode numerics --steps 200   # per-step losses of the new step vs the old one from the same seed
     ... --batch 256 --threads 2
     ... --mode procs      # 2 processes x 1 thread vs 1 process x 2 threads (aggregate samples/s of train_policy)
     ... --mode flops      # FLOPs per sample; the step's GFLOP/s vs a big matmul's; the convolutions' share
     ... --mode compile    # torch.compile of the forward + loss: compile seconds and samples/s vs eager
     ... --mode curves --steps 500   # loss curves, fp32 vs bf16, same seed (numerics, not speed)
 
-Step mode interleaves, `--reps` times: the plain loop (fp32, stock PyTorch kernels via unet.reference_kernels(),
-unfused AdamW, EMA parameter by parameter in Python, per-step uniform draws) and the library's train_policy in
-each `--precision`. A rate is batch / median step time after `--warmup` steps; printed: the median over reps,
-and the median of the per-rep ratios (the machine is shared, so only same-run ratios mean anything).
+Step mode interleaves, `--reps` times, in ABBA order (`--variants`):
+  gemm       the library's train_step with the U-Net's default training kernels (unet.train_kernels "gemm": the
+             whole net in (B, T, C), every convolution one GEMM, GroupNorm + Mish + FiLM one autograd node);
+  conv       the same step with the kernels before that ("conv": oneDNN convolutions in (B, C, T), composed Mish);
+  reference  the same step on Diffusion Policy's ConditionalUnet1D as real-stanford/diffusion_policy writes it
+             (bench/_reference_unet.py: stock nn.Conv1d / GroupNorm / Mish) at equal dims;
+  plain      a plain PyTorch loop (stock kernels via unet.reference_kernels(), unfused AdamW, EMA parameter by
+             parameter in Python, per-step uniform draws);
+  bf16       train_step under bf16 autocast (the "conv" path).
+and, between the variants of every rep, a 2048^3 fp32 matmul (the same run's peak). A rate is batch / median step
+time after `--warmup` steps, per wall second and per CPU second of this process; printed: the median over reps, the
+median of the per-rep ratios to `conv` (the cores are shared with other processes, so only same-run ratios mean
+anything), and each variant's useful FLOP rate (the stock net's FLOPs per sample, forward + backward) as a share of
+the matmul peak. The host (CPU model, vector extensions, load average) is printed first.
 """
 
 from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import os
+import platform
 import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import torch  # noqa: E402
 
@@ -34,7 +50,10 @@ from pipeline.learning.noise import make_train_scheduler, noise_chunks  # noqa: 
 from pipeline.learning.normalizer import ChunkNormalizer  # noqa: E402
 from pipeline.learning.policy import DenoiserNet  # noqa: E402
 from pipeline.learning.training import build_stages, lr_at, masked_denoising_loss, train_step  # noqa: E402
-from pipeline.learning.unet import reference_kernels  # noqa: E402
+from pipeline.learning.ema import EMA  # noqa: E402
+from pipeline.learning.unet import reference_kernels, train_kernels  # noqa: E402
+
+from _reference_unet import ReferenceConditionalUnet1D  # noqa: E402
 
 
 def make_cfg(args, precision: str = "fp32", steps: int = 0) -> TrainConfig:
@@ -82,34 +101,202 @@ def rate(cfg: TrainConfig, times: list[float], warmup: int) -> float:
     return cfg.batch_size / statistics.median(times[warmup:])
 
 
+def host_line() -> str:
+    """CPU model, the vector extensions that matter here, torch version and threads, load average."""
+    model, flags = platform.processor() or "?", set()
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=False).stdout
+        for line in out.splitlines():
+            if line.startswith("Model name:"):
+                model = line.split(":", 1)[1].strip()
+            if line.startswith("Flags:"):
+                flags = set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    ext = [f for f in ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16") if f in flags] or ["?"]
+    load = " ".join(f"{v:.1f}" for v in os.getloadavg())
+    return (f"host: {model}, {os.cpu_count()} cores, {'+'.join(ext)}; torch {torch.__version__}, "
+            f"{torch.get_num_threads()} thread(s); load average {load} (cores shared with other processes)")
+
+
+def stock_flops_per_sample(chunks, cfg: TrainConfig) -> float:
+    """FLOPs per sample of forward + backward of the stock (B, C, T) net (convolutions and matmuls), the useful work
+    every variant does (the GEMM path's upsampling does 1.5x its share, counted here once)."""
+    from torch.utils.flop_counter import FlopCounterMode  # a profiling tool, imported where it is used
+
+    stages, _, _ = build_stages(chunks, cfg)
+    s = stages[0]
+    k = torch.randint(cfg.diffusion.num_train_timesteps, (cfg.batch_size,))
+    counter = FlopCounterMode(display=False)
+    with counter, train_kernels("conv"):
+        pred = s.net(s.actions[:cfg.batch_size], k, s.obs[:cfg.batch_size])
+        masked_denoising_loss(pred, s.actions[:cfg.batch_size], k, None)[0].backward()
+    return counter.get_total_flops() / cfg.batch_size
+
+
+def reference_stage(stage, cfg: TrainConfig, chunks):
+    """The stage with its U-Net swapped for Diffusion Policy's as written upstream (equal dims), and a fresh fused
+    AdamW and EMA over the new parameters: the same train_step, another network."""
+    torch.manual_seed(cfg.seed)
+    stage.net.unet = ReferenceConditionalUnet1D(chunks.action_dim, stage.net.encoder.output_dim,
+                                                cfg.unet.diffusion_step_embed_dim, list(cfg.unet.down_dims),
+                                                cfg.unet.kernel_size, cfg.unet.n_groups)
+    stage.optimizer = torch.optim.AdamW(stage.net.parameters(), lr=cfg.optim.lr, betas=tuple(cfg.optim.betas),
+                                        weight_decay=cfg.optim.weight_decay, fused=True)
+    stage.ema = EMA(stage.net, power=cfg.optim.ema_power, max_decay=cfg.optim.ema_max_decay)
+    return stage
+
+
+def variant_step_seconds(chunks, cfg: TrainConfig, variant: str) -> tuple[list[float], list[float]]:
+    """(wall, CPU) seconds of each of cfg.num_steps train_step calls of one variant, on a freshly built stage."""
+    if variant == "plain":
+        return plain_loop_step_seconds(chunks, cfg)
+    stages, _, gen = build_stages(chunks, cfg)
+    s, sched = stages[0], make_train_scheduler(cfg.diffusion)
+    if variant == "reference":
+        reference_stage(s, cfg, chunks)
+    kernels = "gemm" if variant == "gemm" else "conv"
+    wall, cpu = [], []
+    with train_kernels(kernels):
+        for step in range(cfg.num_steps):
+            tic, cpu_tic = time.perf_counter(), time.process_time()
+            train_step(s, cfg, sched, lr_at(step, cfg), gen)
+            wall.append(time.perf_counter() - tic)
+            cpu.append(time.process_time() - cpu_tic)
+    return wall, cpu
+
+
+VARIANT_LABELS = {
+    "gemm": "new step: U-Net GEMM kernels, (B, T, C)",
+    "conv": "old step: oneDNN conv1d, (B, C, T)",
+    "reference": "Diffusion Policy ConditionalUnet1D (upstream form), same step",
+    "plain": "plain loop (stock kernels, unfused AdamW, python EMA)",
+    "bf16": "old step under bf16 autocast",
+}
+
+
 def step_mode(args, chunks) -> None:
-    precisions = args.precision.split(",")
-    names = ["plain", *precisions]
+    names = [v for v in args.variants.split(",") if v]
+    unknown = sorted(set(names) - set(VARIANT_LABELS))
+    if unknown:
+        raise SystemExit(f"unknown variants {unknown}; known: {sorted(VARIANT_LABELS)}")
+    print(host_line())
     wall: dict[str, list[float]] = {n: [] for n in names}
     cpu: dict[str, list[float]] = {n: [] for n in names}
+    peak_wall, peak_cpu = [], []
     for rep in range(args.reps):
         for name in (names if rep % 2 == 0 else names[::-1]):  # ABBA order: drifting load hits both sides
-            cfg = make_cfg(args, "fp32" if name == "plain" else name)
-            if name == "plain":
-                w, c = plain_loop_step_seconds(chunks, cfg)
-            else:
-                run = train_policy(chunks, cfg)
-                w, c = run.step_seconds, run.step_cpu_seconds
+            cfg = make_cfg(args, "bf16" if name == "bf16" else "fp32")
+            w, c = variant_step_seconds(chunks, cfg, name)
             wall[name].append(rate(cfg, w, args.warmup))
             cpu[name].append(rate(cfg, c, args.warmup))
+            pw, pc = matmul_gflops_wall_cpu(torch.float32)
+            peak_wall.append(pw)
+            peak_cpu.append(pc)
     cfg = make_cfg(args)
+    flops = stock_flops_per_sample(chunks, cfg)
+    pw, pc = statistics.median(peak_wall), statistics.median(peak_cpu)
     print(f"dims={cfg.unet.down_dims} batch={cfg.batch_size} threads={torch.get_num_threads()} steps={args.steps} "
-          f"(median after {args.warmup}) reps={args.reps}; samples/s per wall second | per CPU second")
+          f"(median after {args.warmup}) reps={args.reps}; {flops / 1e6:.1f} MFLOP per sample (forward + backward)")
+    print(f"  fp32 2048^3 matmul, same run: {pw:.0f} GFLOP/s per wall second | {pc:.0f} per CPU second "
+          f"(median of {len(peak_wall)}, one between every two variants)")
+    print(f"  {'variant':62s} samples/s wall | CPU   vs conv wall | CPU   share of the matmul peak wall | CPU")
+    base = "conv" if "conv" in names else names[0]
     for name in names:
-        label = "plain loop (fp32, stock kernels, unfused AdamW, python EMA)" if name == "plain" \
-            else f"train_policy {name}"
-        line = f"  {label:62s} {statistics.median(wall[name]):6.0f} | {statistics.median(cpu[name]):6.0f}"
-        if name != "plain":
-            rw = [a / b for a, b in zip(wall[name], wall["plain"])]
-            rc = [a / b for a, b in zip(cpu[name], cpu["plain"])]
-            line += (f"   {statistics.median(rw):.2f}x | {statistics.median(rc):.2f}x plain"
-                     f" (per rep {' '.join(f'{r:.2f}' for r in rw)} | {' '.join(f'{r:.2f}' for r in rc)})")
-        print(line)
+        mw, mc = statistics.median(wall[name]), statistics.median(cpu[name])
+        rw = statistics.median([a / b for a, b in zip(wall[name], wall[base])])
+        rc = statistics.median([a / b for a, b in zip(cpu[name], cpu[base])])
+        print(f"  {VARIANT_LABELS[name]:62s} {mw:6.0f} | {mc:6.0f}   {rw:5.2f}x | {rc:5.2f}x   "
+              f"{100 * mw * flops / 1e9 / pw:5.1f}% | {100 * mc * flops / 1e9 / pc:5.1f}%")
+        print(f"  {'':62s} per rep wall {' '.join(f'{v:.0f}' for v in wall[name])}; "
+              f"CPU {' '.join(f'{v:.0f}' for v in cpu[name])}")
+
+
+def matmul_gflops_wall_cpu(dtype: torch.dtype, n: int = 2048, reps: int = 5) -> tuple[float, float]:
+    """A big matmul's rate, best of `reps`, per wall and per CPU second."""
+    a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
+    a @ b
+    wall, cpu = [], []
+    for _ in range(reps):
+        tic, cpu_tic = time.perf_counter(), time.process_time()
+        a @ b
+        wall.append(time.perf_counter() - tic)
+        cpu.append(time.process_time() - cpu_tic)
+    return 2 * n ** 3 / min(wall) / 1e9, 2 * n ** 3 / max(min(cpu), 1e-9) / 1e9
+
+
+def profile_mode(args, chunks) -> None:
+    """torch.profiler of `--steps` train_step calls per kernel set (after `--warmup`): the top ops by self CPU time
+    with their calls and FLOPs per step (the profiler counts the FLOPs of matmuls; the oneDNN convolutions' FLOPs
+    come from the FLOP counter's totals), grouped into kinds, and the same run's matmul peak."""
+    from torch.profiler import ProfilerActivity, profile  # a profiling tool, imported where it is used
+
+    print(host_line())
+    cfg = make_cfg(args)
+    flops = stock_flops_per_sample(chunks, cfg) * cfg.batch_size
+    kinds = {
+        "GEMM / convolution": ("aten::mm", "aten::addmm", "aten::mkldnn_convolution", "aten::convolution_backward",
+                               "aten::bmm", "aten::slow_conv_transpose2d", "aten::_slow_conv2d_forward",
+                               "aten::_slow_conv2d_backward"),
+        "GroupNorm + Mish + FiLM (fused node)": ("_GroupNormMishFiLM", "_GroupNormMishFiLMBackward", "_MishExp",
+                                                 "_MishExpBackward"),
+        "GroupNorm (native)": ("aten::native_group_norm", "aten::native_group_norm_backward"),
+        "Mish parts (tanh, softplus, exp, ...)": ("aten::tanh", "aten::softplus", "aten::tanh_backward",
+                                                   "aten::softplus_backward", "aten::exp", "aten::mish",
+                                                   "aten::mish_backward", "aten::clamp", "aten::reciprocal"),
+        "windows (im2col) and their backward": ("_Im2col", "_Im2colBackward", "_ConvGemm", "_ConvGemmBackward"),
+        "optimizer (fused AdamW, clip, EMA)": ("aten::_fused_adamw_", "aten::linalg_vector_norm", "aten::_foreach_mul_",
+                                               "aten::_foreach_add_", "aten::_foreach_norm", "Optimizer.step#AdamW.step"),
+    }
+    for kernels in [k for k in args.variants.split(",") if k in ("gemm", "conv")] or ["gemm", "conv"]:
+        stages, _, gen = build_stages(chunks, cfg)
+        s, sched = stages[0], make_train_scheduler(cfg.diffusion)
+        with train_kernels(kernels):
+            for step in range(args.warmup):
+                train_step(s, cfg, sched, lr_at(step, cfg), gen)
+            with profile(activities=[ProfilerActivity.CPU], with_flops=True) as prof:
+                for step in range(args.steps):
+                    train_step(s, cfg, sched, lr_at(step, cfg), gen)
+        peak, _ = matmul_gflops_wall_cpu(torch.float32)
+        events = list(prof.key_averages())
+        total = sum(e.self_cpu_time_total for e in events) / args.steps  # us per step
+        print(f"\nkernels={kernels} dims={cfg.unet.down_dims} batch={cfg.batch_size} threads={torch.get_num_threads()} "
+              f"{args.steps} profiled steps: {total / 1e3:.1f} ms of self CPU time per step (profiler on), "
+              f"{flops / 1e9:.2f} GFLOP per step -> {flops / total / 1e3:.1f} GFLOP/s = "
+              f"{100 * flops / total / 1e3 / peak:.0f}% of the same run's fp32 matmul ({peak:.0f} GFLOP/s)")
+        print(f"  {'op':44s} {'ms/step':>8s} {'share':>6s} {'calls/step':>10s} {'MFLOP/step':>10s} {'GFLOP/s':>8s}")
+        for e in sorted(events, key=lambda e: -e.self_cpu_time_total)[:args.top]:
+            t = e.self_cpu_time_total / args.steps
+            f = (e.flops or 0) / args.steps
+            print(f"  {e.key[:44]:44s} {t / 1e3:8.2f} {100 * t / total:5.1f}% {e.count / args.steps:10.0f} "
+                  f"{f / 1e6 if f else float('nan'):10.0f} {f / t / 1e3 if f else float('nan'):8.1f}")
+        print("  by kind (self CPU time, the ops' own kernels; the fused nodes' rows hold their Python and dispatch):")
+        seen = set()
+        for kind, keys in kinds.items():
+            t = sum(e.self_cpu_time_total for e in events if e.key in keys) / args.steps
+            seen.update(keys)
+            print(f"    {kind:44s} {t / 1e3:8.2f} ms {100 * t / total:5.1f}%")
+        rest = sum(e.self_cpu_time_total for e in events if e.key not in seen) / args.steps
+        print(f"    {'everything else (element-wise, copies, autograd)':44s} {rest / 1e3:8.2f} ms {100 * rest / total:5.1f}%")
+
+
+def numerics_mode(args, chunks) -> None:
+    """Per-step training losses from the same seed, new kernels vs old (and the stock reference): their largest
+    relative difference over `--steps` steps."""
+    import numpy as np  # only this mode compares arrays
+
+    cfg = make_cfg(args, steps=args.steps)
+    losses = {}
+    for kernels in ("conv", "gemm", "stock"):
+        with train_kernels(kernels):
+            losses[kernels] = np.asarray(train_policy(chunks, cfg).losses["policy"])
+    print(f"dims={cfg.unet.down_dims} batch={cfg.batch_size} steps={args.steps} seed={cfg.seed} (paper recipe: lr "
+          f"{cfg.optim.lr}, warm-up {cfg.optim.warmup_steps}); per-step training loss")
+    for a, b in (("gemm", "conv"), ("stock", "conv"), ("gemm", "stock")):
+        rel = np.abs(losses[a] - losses[b]) / np.abs(losses[b])
+        print(f"  {a} vs {b}: max relative difference {rel.max():.2e} (step {int(rel.argmax())}), first 20 steps "
+              f"{rel[:20].max():.2e}, steps equal to the last bit {int((rel == 0).sum())}/{len(rel)}")
+    print(f"  loss: first 10 steps {losses['conv'][:10].mean():.4f}, last 10 {losses['conv'][-10:].mean():.4f}")
 
 
 def _proc_worker(args_tuple) -> float:
@@ -254,10 +441,13 @@ def curves_mode(args, chunks) -> None:
 
 def parse(argv):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--mode", choices=("step", "procs", "flops", "compile", "curves"), default="step")
+    parser.add_argument("--mode", choices=("step", "profile", "numerics", "procs", "flops", "compile", "curves"),
+                        default="step")
+    parser.add_argument("--variants", default="conv,gemm,reference,plain",
+                        help=f"step mode: any of {','.join(VARIANT_LABELS)}; profile mode: gemm,conv")
+    parser.add_argument("--top", type=int, default=25, help="profile mode: ops listed")
     parser.add_argument("--dims", default="", help="U-Net down dims, e.g. 32,64,128 (default: the paper preset's)")
     parser.add_argument("--batch", type=int, default=0, help="default: the paper preset's")
-    parser.add_argument("--precision", default="fp32,bf16")
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--reps", type=int, default=3)
@@ -273,7 +463,8 @@ def main() -> None:
         procs_mode(args, argv)
         return
     chunks, _ = make_study_data()
-    {"step": step_mode, "flops": flops_mode, "compile": compile_mode, "curves": curves_mode}[args.mode](args, chunks)
+    {"step": step_mode, "profile": profile_mode, "numerics": numerics_mode, "flops": flops_mode,
+     "compile": compile_mode, "curves": curves_mode}[args.mode](args, chunks)
 
 
 if __name__ == "__main__":
