@@ -10,6 +10,7 @@ them; so a second call with unchanged inputs runs nothing.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import re
@@ -19,7 +20,7 @@ import multiprocessing
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Mapping
+from typing import Callable, Iterable, Iterator, Mapping
 
 import dagster as dg
 import yaml
@@ -28,6 +29,7 @@ from dagster._core.definitions.data_version import (CachingStaleStatusResolver, 
                                                     extract_data_provenance_from_entry,
                                                     extract_data_version_from_entry)
 from dagster._core.events import DagsterEventType
+from dagster._core.storage.defs_state.base import set_defs_state_storage
 from dagster._time import get_current_datetime
 
 from assets_defs.automation import MANIFEST_KEY, RAW_HASH_TAG, RETRAIN_LEAVES, RUN_KEY_TAG, per_demo_updates_since
@@ -369,10 +371,23 @@ def _run_tags(job: str, partition: str | None, folder: RawFolder | None) -> dict
     return tags
 
 
+@contextlib.contextmanager
+def live_state_storage(instance: dg.DagsterInstance) -> Iterator[None]:
+    """Point Dagster's definitions-state storage (a context variable) at `instance`'s for the block.
+
+    Dagster 1.13 sets that variable when an instance is entered and never resets it (DagsterInstance.__exit__ only
+    disposes), so after a run that entered an instance of its own it can hold the storage of an instance that has
+    since been garbage-collected. Loading definitions then fails with "Attempted to resolve undefined
+    DagsterInstance weakref", depending on when the collector ran: a flaky failure (tests/test_unsynced_plan.py
+    under load). Every run this module starts is wrapped in it."""
+    with set_defs_state_storage(instance.defs_state_storage):
+        yield
+
+
 def _execute(instance: dg.DagsterInstance, job: str, partition: str | None, assets: list[dg.AssetKey],
              run_config: dict, tags: dict[str, str]) -> RunOutcome:
     tags = {**tags, PID_TAG: str(os.getpid())}
-    with dg.execute_job(dg.reconstructable(_BUILDERS[job]), instance=instance, run_config=run_config,
+    with live_state_storage(instance), dg.execute_job(dg.reconstructable(_BUILDERS[job]), instance=instance, run_config=run_config,
                         tags=tags, asset_selection=assets, raise_on_error=False) as result:
         return _outcome(instance, job, partition, assets, result)
 

@@ -14,7 +14,7 @@ import pytest  # noqa: E402
 from assets_defs import sample  # noqa: E402
 from assets_defs.definitions import defs  # noqa: E402
 from assets_defs.resources import DEFINITIONS_CONFIG, run_config_for  # noqa: E402
-from assets_defs.run import materialize_all  # noqa: E402
+from assets_defs.run import live_state_storage, materialize_all  # noqa: E402
 from instance_helpers import TINY, last_event_id, materialized_since  # noqa: E402
 from pipeline import stages  # noqa: E402
 from pipeline.config import asset_version, changed_stages, load_config, stage_version  # noqa: E402
@@ -103,8 +103,9 @@ def test_a_launchpad_run_with_overrides_is_stale_for_the_main_job(world):
     config = run_config_for(world / "raw", world / "out", "ci", {**TINY, "policy.num_steps": 4})
     with dg.DagsterInstance.from_config(str(world / "home")) as instance:
         job = defs.resolve_job_def("training_job")
-        result = job.execute_in_process(run_config=config, instance=instance, partition_key=sample.TASK,
-                                        asset_selection=[dg.AssetKey("policy_naive")])
+        with live_state_storage(instance):
+            result = job.execute_in_process(run_config=config, instance=instance, partition_key=sample.TASK,
+                                            asset_selection=[dg.AssetKey("policy_naive")])
         assert result.success
     before = last_event_id(world)
     summary = _run(world, TINY)

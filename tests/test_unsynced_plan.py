@@ -2,13 +2,16 @@
 state concurrent runs left in CI) is in sync when its input kept the data version it recorded; a real new input
 version is still rerun. Built on an ephemeral instance with a two-asset graph."""
 
+import gc
 import hashlib
 
 import dagster as dg
+import pytest
 from dagster._core.definitions.data_version import (CODE_VERSION_TAG, DATA_VERSION_TAG, StaleStatus,
                                                     get_input_data_version_tag, get_input_event_pointer_tag)
+from dagster._core.storage.defs_state.base import _current_storage
 
-from assets_defs.run import inputs_unchanged, stale_resolver, unsynced_plan
+from assets_defs.run import inputs_unchanged, live_state_storage, stale_resolver, unsynced_plan
 
 DEMOS = dg.StaticPartitionsDefinition(["demo-a", "demo-b"])
 VERSIONS = {"demo-a": "raw-a-1", "demo-b": "raw-b-1"}
@@ -29,6 +32,11 @@ KEYS = [dg.AssetKey("trajectory"), dg.AssetKey("verdict")]
 
 
 def _materialize(instance, assets, partition):
+    with live_state_storage(instance):
+        _materialize_plain(instance, assets, partition)
+
+
+def _materialize_plain(instance, assets, partition):
     assert dg.materialize(assets, instance=instance, partition_key=partition,
                           resources={"io_manager": dg.mem_io_manager}).success
 
@@ -75,3 +83,23 @@ def test_missing_partitions_are_planned():
     with dg.instance_for_test() as instance:
         _materialize(instance, [trajectory, verdict], "demo-b")
         assert unsynced_plan(instance, GRAPH, KEYS, ["demo-a", "demo-b"]) == {"demo-a": KEYS}
+
+
+def _gone_instance_storage():
+    with dg.instance_for_test() as gone:
+        storage = gone.defs_state_storage
+    del gone
+    gc.collect()
+    return storage
+
+
+def test_a_run_after_an_instance_was_collected_does_not_fail():
+    """Dagster leaves the definitions-state storage of the last instance entered in a context variable; once that
+    instance is collected, loading definitions fails. live_state_storage (every main-job run) points it at the
+    run's own instance: the flaky failure of this file under load, replayed deterministically."""
+    with dg.instance_for_test() as instance:
+        _current_storage.set(_gone_instance_storage())
+        with pytest.raises(dg.DagsterInvariantViolationError, match="undefined DagsterInstance weakref"):
+            _materialize_plain(instance, [trajectory], "demo-a")
+        _current_storage.set(_gone_instance_storage())
+        _materialize(instance, [trajectory], "demo-a")
