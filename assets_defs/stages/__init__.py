@@ -1,2 +1,2 @@
-"""Stage assets, one module per stage. A module whose `pipeline/` functions do not exist yet
-raises ModuleNotFoundError/ImportError on import and is left out of the graph (see graph.py)."""
+"""Stage assets, one module per group of stages; each asset is declared in pipeline/stages.py (its partitions,
+inputs, config reads and code version), and its body calls one pipeline/ function."""
