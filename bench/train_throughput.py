@@ -281,22 +281,26 @@ def profile_mode(args, chunks) -> None:
 
 
 def numerics_mode(args, chunks) -> None:
-    """Per-step training losses from the same seed, new kernels vs old (and the stock reference): their largest
-    relative difference over `--steps` steps."""
+    """Per-step training losses from the same seed, new kernels vs old (and, with `--variants ...,stock`, the stock
+    reference): their largest relative difference over `--steps` steps."""
     import numpy as np  # only this mode compares arrays
 
     cfg = make_cfg(args, steps=args.steps)
     losses = {}
-    for kernels in ("conv", "gemm", "stock"):
+    chosen = [k for k in args.variants.split(",") if k in ("conv", "gemm", "stock")]
+    for kernels in chosen if len(chosen) >= 2 else ("conv", "gemm"):
         with train_kernels(kernels):
             losses[kernels] = np.asarray(train_policy(chunks, cfg).losses["policy"])
     print(f"dims={cfg.unet.down_dims} batch={cfg.batch_size} steps={args.steps} seed={cfg.seed} (paper recipe: lr "
           f"{cfg.optim.lr}, warm-up {cfg.optim.warmup_steps}); per-step training loss")
     for a, b in (("gemm", "conv"), ("stock", "conv"), ("gemm", "stock")):
+        if a not in losses or b not in losses:
+            continue
         rel = np.abs(losses[a] - losses[b]) / np.abs(losses[b])
         print(f"  {a} vs {b}: max relative difference {rel.max():.2e} (step {int(rel.argmax())}), first 20 steps "
               f"{rel[:20].max():.2e}, steps equal to the last bit {int((rel == 0).sum())}/{len(rel)}")
-    print(f"  loss: first 10 steps {losses['conv'][:10].mean():.4f}, last 10 {losses['conv'][-10:].mean():.4f}")
+    first = next(iter(losses.values()))
+    print(f"  loss: first 10 steps {first[:10].mean():.4f}, last 10 {first[-10:].mean():.4f}")
 
 
 def _proc_worker(args_tuple) -> float:
@@ -444,7 +448,8 @@ def parse(argv):
     parser.add_argument("--mode", choices=("step", "profile", "numerics", "procs", "flops", "compile", "curves"),
                         default="step")
     parser.add_argument("--variants", default="conv,gemm,reference,plain",
-                        help=f"step mode: any of {','.join(VARIANT_LABELS)}; profile mode: gemm,conv")
+                        help=f"step mode: any of {','.join(VARIANT_LABELS)}; profile mode: gemm,conv; "
+                        "numerics mode: two or three of conv,gemm,stock (default conv,gemm)")
     parser.add_argument("--top", type=int, default=25, help="profile mode: ops listed")
     parser.add_argument("--dims", default="", help="U-Net down dims, e.g. 32,64,128 (default: the paper preset's)")
     parser.add_argument("--batch", type=int, default=0, help="default: the paper preset's")
