@@ -22,7 +22,8 @@ from training_helpers import TrainingStopped, stopping_after_checkpoint
 torch.set_num_threads(1)
 
 # Per-step loss of train_policy vs the plain loop, relative (measured: <= 2.2e-7 over 20 steps). They differ in
-# rounding only: composed Mish vs aten::mish (<= 2 ulp), fused vs per-parameter AdamW, foreach gradient norms.
+# rounding only: the U-Net's GEMM training kernels vs stock nn.Conv1d / GroupNorm / aten::mish (tests/test_unet_gemm.py),
+# fused vs per-parameter AdamW, foreach gradient norms.
 LOSS_RTOL = 1e-5
 # bf16 autocast of the forward vs fp32, relative per-step loss over the first steps (measured: <= 3.3e-4).
 BF16_LOSS_RTOL = 5e-3
