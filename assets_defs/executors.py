@@ -173,7 +173,7 @@ def dask_asset_job(name: str) -> dg.UnresolvedAssetJobDefinition:
 DASK_JOBS = tuple(_DASK_GROUPS)
 
 
-def _dask_job(name: str) -> dg.JobDefinition:
+def dask_job(name: str) -> dg.JobDefinition:
     from assets_defs.definitions import ASSETS
     from assets_defs.raw import raw_source_specs
     from assets_defs.resources import resources
@@ -183,14 +183,7 @@ def _dask_job(name: str) -> dg.JobDefinition:
                           resources=resources()).resolve_job_def(job.name)
 
 
-# Module-level builders so dagster.reconstructable can rebuild each job inside the Dask workers.
-def calibration_job_dask() -> dg.JobDefinition:
-    return _dask_job("calibration_job")
-
-
+# A module-level builder so dagster.reconstructable can rebuild the job inside the Dask workers (the one per-demo
+# job deployed on Dask and tested; `dask_job(name)` builds the others the same way).
 def human_demo_job_dask() -> dg.JobDefinition:
-    return _dask_job("human_demo_job")
-
-
-def robot_demo_job_dask() -> dg.JobDefinition:
-    return _dask_job("robot_demo_job")
+    return dask_job("human_demo_job")

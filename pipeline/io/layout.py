@@ -75,11 +75,6 @@ def list_demos(raw_root: str | Path, embodiment: str) -> list[str]:
     return list_complete_folders(Path(raw_root) / embodiment, "meta.json", field="demo_id")
 
 
-def list_sessions(raw_root: str | Path) -> list[str]:
-    """Calibration sessions (safe folder names holding a session.json), sorted."""
-    return list_complete_folders(Path(raw_root) / "calibration", "session.json", field="session")
-
-
 def read_json(path: str | Path, *, demo: str | None = None) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():

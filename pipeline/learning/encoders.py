@@ -67,7 +67,6 @@ ENCODERS: dict[str, EncoderFactory] = {
     "masked_image_proprio_cnn": _masked_image(proprio=True),
 }
 IMAGE_ENCODERS = frozenset({"masked_image_cnn", "masked_image_proprio_cnn"})
-MASKED_IMAGE_ENCODER = "masked_image_cnn"  # the image-state method's encoder
 
 
 def build_encoder(obs_shape: tuple[int, ...], n_obs_steps: int, cfg: EncoderConfig) -> nn.Module:
