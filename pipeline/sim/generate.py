@@ -274,7 +274,10 @@ def generate_human_demo(world: SimWorld, raw: Path, truth: Path, task_name: str,
         if human_version == 4:
             path = human_path(world, state, strategy.name, rng)
         else:
-            planned = human_path_v5(world, state, strategy, rng)
+            try:
+                planned = human_path_v5(world, state, strategy, rng)
+            except ValueError as exc:  # no rest position or no segment to flick: a generator limit, said as such
+                raise GenerationError(f"{demo_id} (strategy {strategy.name}): {exc}") from exc
             path, v5_info = planned.path, planned.info
         trial = run_human(world, state, path, hand_contacts=strategy.hand_contacts)
         if trial.success:
