@@ -20,6 +20,7 @@ from itertools import combinations
 from typing import Sequence
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from pipeline.schema import EE_POS, EE_ROT6D, EE_ROTVEC, GRIPPER
 
@@ -68,14 +69,12 @@ def gripper_points(T: np.ndarray) -> np.ndarray:
 def kabsch(model: np.ndarray, observed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The rotation R and translation t minimising sum |R model_i + t - observed_i|^2 (proper: det R = +1).
 
-    model, observed: (P, 3) with P >= 3 non-collinear points. Cross-covariance of the centred sets, its SVD
-    H = U S V^T, R = V diag(1, 1, sign det(V U^T)) U^T (the sign keeps R a rotation, not a reflection)."""
+    model, observed: (P, 3) with P >= 3 non-collinear points. The rotation is scipy's `Rotation.align_vectors` of
+    the centred sets (the Kabsch solution, always a rotation); t then maps the model's centroid onto the observed."""
     model, observed = np.asarray(model, np.float64), np.asarray(observed, np.float64)
     mc, oc = model.mean(axis=0), observed.mean(axis=0)
-    H = (model - mc).T @ (observed - oc)
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
-    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    rotation, _ = Rotation.align_vectors(observed - oc, model - mc)
+    R = rotation.as_matrix()
     return R, oc - R @ mc
 
 
