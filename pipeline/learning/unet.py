@@ -151,7 +151,7 @@ class _GroupNormMishFiLM(torch.autograd.Function):
     normalized over (T, C // G) as nn.GroupNorm does on (B, C, T); scale, bias (B, C) or None.
 
     Mish through one exp (_mish_forward). Forward: 5 whole-tensor passes of GroupNorm (sum, centre, square, sum,
-    affine), 7 of Mish, 1 of FiLM; backward 17, no transcendental."""
+    affine), 7 of Mish, 1 of FiLM; backward 16, no transcendental."""
 
     @staticmethod
     def forward(ctx, x, gamma, beta, scale, bias, groups: int, eps: float):
