@@ -8,6 +8,11 @@ Variants (ClassifierConfig.variant):
                        on pure noise at k = K-1 ("pure_noise") or a jointly trained state-only
                        classifier ("state_only"). Thresholding sigmoid(difference) at 0.5 asks
                        "does the noised chunk look more robot-like than the state alone suggests?".
+
+Folds (`make_folds`, ClassifierConfig.cross_fit_folds): one classifier per fold, each held-out chunk scored only by
+the fold that held it out (`heldout_logits`); a task's only robot (or human) demo is cut into time blocks. The
+held-out logits give the per-k accuracy, the calibration (ClassifierConfig.calibrate, pipeline.learning.calibration),
+the held-out robot chunks' k* and the reliability curve. docs/learning.md, "Cross-fitted, calibrated k*".
 """
 
 from __future__ import annotations
