@@ -103,11 +103,12 @@ def trajectory_check(trajectory: pd.DataFrame, stage: str, fps: float | None, ma
 
 
 def object_check(object_state: Optional[pd.DataFrame], stage: str, min_visibility: float) -> Check:
-    """Warn when an object is rarely triangulated; a demo without video has no object state (an error only for
-    the tasks that need objects, which the fan-in decides)."""
+    """Warn when an object is rarely triangulated; a demo without video has no object state (it is left out of
+    training where other demos of its task have object state: task_verdicts, where the fan-in reads the verdicts)."""
     if object_state is None or object_state.empty:
-        return Check("object_visibility", stage, False, "demo has no video: no object state", WARN,
-                     figures={"has_video": False})
+        return Check("object_visibility", stage, False, "demo has no video: no object state (left out of training "
+                     "where other demos of its task have object state)", WARN, figures={"has_video": False},
+                     field="video")
     visibility = {c[len("obj_"):-len("_valid")]: float(object_state[c].mean())
                   for c in object_state.columns if c.startswith("obj_") and c.endswith("_valid")}
     worst_obj = min(visibility, key=visibility.get) if visibility else None

@@ -212,7 +212,7 @@ def test_demo_failing_a_quality_check_is_green_data_and_stays_out_of_training(wo
 
 
 def test_fan_in_is_partitioned_by_task(world):
-    other = "stack_blocks"
+    other = "close_drawer"  # a task the project knows (registration refuses an unknown one)
     sample.write_robot(world / "raw", f"{other}-robot-0000", seed=5, task=other)
     summary = run_main_job(world)
     with dg.DagsterInstance.from_config(str(world / "home")) as instance:
