@@ -9,12 +9,14 @@ import numpy as np
 import pytest
 
 from pipeline.sim import hand as hand_model
+from pipeline.sim.cameras import project
 from pipeline.sim.episodes import human_path
 from pipeline.sim.generate import GenerateConfig, GenerationError, generate_human_demo
 from pipeline.sim.human_v5 import (HAND_SCALE, REACH_MIN_SECONDS, KeypointErrorV5, draw_hand_scale, home_tcp_position,
                                    human_path_v5, rotation_angle, v5_strategies)
 from pipeline.sim.motion import top_down
 from pipeline.sim.scene import CONTROL_DT, SimWorld
+from pipeline.sim.sensors import KeypointNoise, detect_keypoints_v5
 from pipeline.sim.tasks import TASK_NAMES, get_task
 
 
@@ -164,3 +166,29 @@ def test_a_v5_demo_is_generated_with_its_draws_and_replay_label(tmp_path, worlds
     state = world.task.sample_state(np.random.default_rng(4), "wide")
     pa, pb = human_path_v5(world, state, strategy, rng_a), human_path_v5(world, state, strategy, rng_b)
     assert np.array_equal(pa.path.poses, pb.path.poses)
+
+
+def test_the_v5_detector_adds_the_error_process_to_visible_joints(worlds):
+    world = _world(worlds, "push_plate")
+    world.reset()
+    world.task.apply_state(world, {"plate_xy": [0.5, -0.05]})
+    ee = np.eye(4)
+    ee[:3, :3] = top_down(0.3)
+    ee[:3, 3] = [0.5, 0.05, 0.15]
+    world.set_hand(hand_model.hand_pose_from_ee(ee))
+    world.step_control(None, None)
+    points = hand_model.keypoints_world_scaled(world.hand_pose(), 0.05, 0.9)
+    noise = KeypointNoise(dropout_probability=0.0)
+    cam = world.cameras[0]
+    truth, _ = project(points, cam.intrinsics(), cam.T_cam_from_base())
+    proc = KeypointErrorV5(np.random.default_rng(2))
+    twin = KeypointErrorV5(np.random.default_rng(2))  # the same stream: the error the detector must have added
+    checked = 0
+    for _ in range(30):
+        det = detect_keypoints_v5(world, cam, points, np.random.default_rng(0), noise, proc)
+        err, _ = twin.step()
+        uv, conf, visible = det
+        inside = visible & np.all((uv > 0) & (uv < np.array([cam.width - 1, cam.height - 1])), axis=1)
+        np.testing.assert_allclose(uv[inside], truth[inside] + err[inside], atol=1e-9)
+        checked += int(inside.sum())
+    assert checked > 100
