@@ -188,7 +188,7 @@ STAGE_CONFIG = {key: st.reads for key, st in stages.versions().items()}
 # Options added after the v4 bench results were recorded under the old hashes: at these values they are left out of
 # the hash, so a config that does not use the option keeps its v4 key (ledger, Dagster code versions).
 HASH_NEUTRAL_OPTIONS = {"action_frame": "absolute", "position_smooth_window": 0, "rotation_smooth_window": 0,
-                        "kstar_by_feasibility": "", "smooth_window": 0}
+                        "kstar_by_feasibility": "", "smooth_window": 0, "measured_width": False}
 
 
 def _without_neutral_options(value: Any) -> Any:

@@ -12,6 +12,12 @@ def _csv(value: str | None) -> list[str] | None:
     return [v.strip() for v in value.split(",") if v.strip()] if value else None
 
 
+BENCH_VERSION_OPTION = click.option(
+    "--bench-version", type=click.Choice(["4", "5"]), default="4", show_default=True, callback=lambda c, p, v: int(v),
+    help="4: the v4 bench (every v4 key); 5: docs/evaluation.md 'Bench v5' (v5 human demos, gripper hysteresis, "
+         "measured finger width, expert-replay calibration, test seed 300506280; data under CACHE/v5)")
+
+
 @click.command("paper")
 @click.option("--tasks", default=None, help="comma-separated tasks (default: every implemented paper task)")
 @click.option("--methods", default=None, help="comma-separated methods (default: all seven)")
@@ -43,9 +49,10 @@ def _csv(value: str | None) -> list[str] | None:
 @click.option("--out", "out_dir", default="docs", show_default=True, help="where results.md/.json/.png go")
 @click.option("--notes", default=None, type=click.Path(exists=True, dir_okay=False),
               help="markdown file appended to results.md as its analysis section")
+@BENCH_VERSION_OPTION
 def paper_command(tasks, methods, seeds, method_seeds, rollouts, robot_demos, human_demos, preset, overrides, split,
                   calibration, track_smooth_window, workers, jobs, threads, cache_dir, ledger_dir, out_dir,
-                  notes) -> None:
+                  notes, bench_version) -> None:
     """Train and evaluate every method on every task; write docs/results.md, .json and figures."""
     from pathlib import Path
 
@@ -55,7 +62,8 @@ def paper_command(tasks, methods, seeds, method_seeds, rollouts, robot_demos, hu
     cfg = BenchConfig(seeds=seeds, method_seeds=parse_method_seeds(method_seeds), rollouts=rollouts,
                       robot_demos=robot_demos, human_demos=human_demos, workers=workers, jobs=jobs,
                       num_threads=threads, cache_dir=cache_dir, ledger_dir=ledger_dir, preset=preset,
-                      overrides=parse_overrides(overrides), split=split, calibration=calibration)
+                      overrides=parse_overrides(overrides), split=split, calibration=calibration,
+                      bench_version=bench_version)
     if track_smooth_window is not None:
         cfg.track_smooth_window = int(track_smooth_window)
     if tasks:
@@ -110,8 +118,9 @@ def parse_overrides(pairs) -> dict:
 @click.option("--cache", "cache_dir", default="data/bench", show_default=True)
 @click.option("--ledger", "ledger_dir", default="docs/bench", show_default=True)
 @click.option("--out", "out_dir", default="docs/dev", show_default=True, help="where curves.md/.json/.png go")
+@BENCH_VERSION_OPTION
 def curve_command(tasks, methods, steps, seeds, rollouts, preset, overrides, workers, jobs, cache_dir, ledger_dir,
-                  out_dir) -> None:
+                  out_dir, bench_version) -> None:
     """Learning curves on the dev starts: one training run per (task, method, seed) with EMA snapshots, each
     snapshot rolled out from the same dev starts as the bench (never the test starts)."""
     from pipeline.eval.bench import BenchConfig
@@ -119,7 +128,7 @@ def curve_command(tasks, methods, steps, seeds, rollouts, preset, overrides, wor
 
     cfg = BenchConfig(tasks=_csv(tasks), methods=_csv(methods), seeds=seeds, rollouts=rollouts, preset=preset,
                       overrides=parse_overrides(overrides), workers=workers, jobs=jobs, cache_dir=cache_dir,
-                      ledger_dir=ledger_dir, split="dev")
+                      ledger_dir=ledger_dir, split="dev", bench_version=bench_version)
     command = "xdiff " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     results = run_learning_curves(cfg, [int(s) for s in _csv(steps)], log=lambda m: click.echo(m, err=True))
     paths = write_curve_report(results, out_dir, command=command)

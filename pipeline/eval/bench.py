@@ -31,15 +31,23 @@ from pipeline.config import RunConfig, config_hash, load_config, stage_version
 from pipeline.learning import ChunkSet, annotate_kstar, train_classifier
 from pipeline.learning.kstar import KStarResult
 from pipeline.learning.methods import DERIVED_METHODS, METHOD_TABLE, METHODS
-from pipeline.learning.policy import record_image_sizes
+from pipeline.learning.policy import record_execution, record_image_sizes
 from pipeline.learning.training import train_method
 from pipeline.eval.bench_data import SIM_VERSION, TaskData, mp_daemon, per_demo_version, prepare_task_data
+from pipeline.eval.expert_replay import expert_replay
 from pipeline.eval.ledger import Ledger
-from pipeline.eval.rollout import IMAGE_ROLLOUT_REVISION, RolloutConfig, initial_state
+from pipeline.eval.rollout import IMAGE_ROLLOUT_REVISION, V5_GRIPPER_HYSTERESIS, RolloutConfig, initial_state
 
 PAPER_TASKS = ("push_plate", "pan_on_plate", "close_drawer", "mug_on_rack", "bottle_upright")
 BENCH_SEED = 7  # dev starts (the seed every earlier result and choice was made on)
-TEST_SEED = 1007  # held-out test starts, drawn once, for the final report only
+TEST_SEED = 1007  # held-out test starts of bench v4, drawn once, for the final report only
+# Bench v5's test starts (docs/evaluation.md, "Bench v5", section 4): zlib.crc32(b"xdiff bench v5 test starts"),
+# fixed before any v5 run; no v4 run used it (tests/test_bench_v5.py: its starts share no value with seed 7 or 1007).
+TEST_SEED_V5 = 300506280
+# 4: the v4 bench (every v4 key and result); 5: docs/evaluation.md "Bench v5": human demos of
+# GenerateConfig.human_version 5, the gripper hysteresis V5_GRIPPER_HYSTERESIS, the measured finger width in q_t
+# (ChunkConfig.measured_width), the expert-replay calibration point and the test starts TEST_SEED_V5.
+BENCH_VERSIONS = (4, 5)
 
 
 def default_tasks() -> list[str]:
@@ -62,7 +70,9 @@ class BenchConfig:
     human_demos: int = 100
     data_seed: int = 0
     bench_seed: int = BENCH_SEED  # the dev starts: every choice of budget, sampler or threshold was made on them
-    test_seed: int = TEST_SEED  # the held-out test starts: only for the final report, never for a choice
+    # The held-out test starts: only for the final report, never for a choice. None: the bench version's own
+    # (v4: TEST_SEED, v5: TEST_SEED_V5); bench v5 refuses the starts v4 has looked at.
+    test_seed: Optional[int] = None
     split: str = "dev"  # which starts the rollouts use: "dev" or "test"
     calibration: bool = True  # also report the expert ceiling, robot-only on its narrow starts, and the oracle
     oracle_demos: int = 25  # wide-distribution robot demos the oracle Diffusion Policy trains on
@@ -83,6 +93,42 @@ class BenchConfig:
     # killed part-way (a session's end, a crash) resumes there with the same result; 0: none. Not in any key.
     checkpoint_every: int = 500
     progress: bool = True
+    # BENCH_VERSIONS: 4 (default) keeps every v4 key, cache path and behaviour; any other version enters the data,
+    # classifier and policy keys and keeps its data under cache_dir/v<version>.
+    bench_version: int = 4
+
+    def __post_init__(self) -> None:
+        if self.bench_version not in BENCH_VERSIONS:
+            raise ValueError(f"bench_version must be one of {BENCH_VERSIONS}, got {self.bench_version!r}")
+        if self.test_seed is None:
+            self.test_seed = TEST_SEED if self.bench_version == 4 else TEST_SEED_V5
+        if self.bench_version != 4 and int(self.test_seed) in (TEST_SEED, int(self.bench_seed)):
+            raise ValueError(f"bench v{self.bench_version}'s test starts must be a seed no earlier run looked at "
+                             f"(default TEST_SEED_V5 = {TEST_SEED_V5}), not {self.test_seed}")
+
+    @property
+    def human_version(self) -> int:
+        """The simulated human of the bench's demos (pipeline.sim.generate.GenerateConfig.human_version)."""
+        return 4 if self.bench_version == 4 else 5
+
+    @property
+    def cache_root(self) -> Path:
+        """Where the bench's data, policies and results live: cache_dir (v4), cache_dir/v<version> (later versions,
+        whose generated demos differ: a shared folder would regenerate one version's demos over the other's)."""
+        root = Path(self.cache_dir)
+        return root if self.bench_version == 4 else root / f"v{self.bench_version}"
+
+    def execution_options(self) -> dict:
+        """RolloutConfig fields of the bench's executor beyond v4's defaults (v5: the gripper hysteresis); a policy
+        the bench trains records them in its artifact (policy.record_execution)."""
+        return {} if self.bench_version == 4 else dict(V5_GRIPPER_HYSTERESIS)
+
+    def rollout_config(self, **fields) -> RolloutConfig:
+        """The executor every rollout of this bench uses (evaluate_policy, the calibration points, SDEdit)."""
+        base = dict(timeout_factor=self.timeout_factor, image_size=int(self.image_size),
+                    stored_image_size=int(self.run_config().perception.stored_image_size),
+                    track_smooth_window=int(self.track_smooth_window), **self.execution_options())
+        return RolloutConfig(**{**base, **fields})
 
     def seeds_of(self, method: str) -> int:
         """Training seeds 0..n-1 that `method` is run with."""
@@ -99,7 +145,8 @@ class BenchConfig:
         return self.bench_seed if self.split == "dev" else self.test_seed
 
     def run_config(self) -> RunConfig:
-        overrides = {"perception.policy_image_size": int(self.image_size), **self.overrides}
+        version = {"chunk.measured_width": True} if self.bench_version != 4 else {}  # v5: q_t carries the width
+        overrides = {"perception.policy_image_size": int(self.image_size), **version, **self.overrides}
         return load_config(self.preset, overrides)
 
     def fingerprint(self, *, what: str, method: Optional[str] = None) -> str:
@@ -116,6 +163,8 @@ class BenchConfig:
                                S_STAR_FRACTION, per_demo_version(run))
         data = [self.robot_demos, self.human_demos, self.data_seed, SIM_VERSION, per_demo_version(run),
                 stage_version("training_chunks", run)]
+        if self.bench_version != 4:  # v4 keys stay as they were; a later version is its own data (its human demos)
+            data.append({"bench_version": self.bench_version, "human_version": self.human_version})
         if what == "data":
             return config_hash(data)
         if what == "classifier":
@@ -127,6 +176,8 @@ class BenchConfig:
         # How the image-state method is shown its images and how its track actions are lifted: its settings alone,
         # so the other methods' keys stay as they were.
         execution = [self.track_smooth_window, IMAGE_ROLLOUT_REVISION] if state_kind(method) == "image" else []
+        if self.bench_version != 4:  # the executor's options beyond v4's (the gripper hysteresis)
+            execution.append(self.execution_options())
         return config_hash(data, stage_version("policy", run, method), self.starts_seed, self.timeout_factor,
                            self.image_size, classifier, *execution)
 
@@ -261,9 +312,7 @@ def evaluate_policy(policy, task_name: str, rig, folder: Path, cfg: BenchConfig,
     from pipeline.sim.tasks import get_task
 
     task = get_task(task_name)
-    rcfg = RolloutConfig(timeout_factor=cfg.timeout_factor, image_size=int(cfg.image_size),
-                         stored_image_size=int(cfg.run_config().perception.stored_image_size),
-                         track_smooth_window=int(cfg.track_smooth_window))
+    rcfg = cfg.rollout_config()
     states = bench_starts(cfg, task_name, distribution, task)
     recorded = lambda r: seed == 0 and r < cfg.videos  # noqa: E731
     results = run_rollouts_batched(policy, task, rig, states, state_kind=state_kind(method), cfg=rcfg,
@@ -327,7 +376,9 @@ def expert_ceiling(task_name: str, cfg: BenchConfig) -> dict:
 
 def calibration_points(cfg: BenchConfig, data: TaskData, log=print) -> dict:
     """Expert on the evaluation starts (ceiling), robot-only (seed 0) on its own narrow starts, and an oracle
-    Diffusion Policy trained on cfg.oracle_demos wide robot demos, evaluated on the evaluation starts; cached."""
+    Diffusion Policy trained on cfg.oracle_demos wide robot demos, evaluated on the evaluation starts; from bench v5
+    on also `expert_replay` (the expert's logged actions through the bench's executor, pipeline.eval.expert_replay);
+    cached. Each point holds its successes, rollouts and every rollout's outcome (`calibration_summary`)."""
     task = data.task
     key = _calibration_key(cfg)
     path = _calibration_path(cfg, task)
@@ -344,8 +395,40 @@ def calibration_points(cfg: BenchConfig, data: TaskData, log=print) -> dict:
     out["oracle"] = oracle_point(cfg, task, log)
     log(f"[{task}] robot-only narrow {out['robot_only_narrow']['successes']}/{cfg.rollouts}, "
         f"oracle {out['oracle']['successes']}/{cfg.rollouts}")
+    if cfg.bench_version != 4:  # v5's zero-training point (v4 calibrations stay as they were computed)
+        out["expert_replay"] = expert_replay_point(cfg, task)
+        log(f"[{task}] expert replay through the executor {out['expert_replay']['successes']}/{cfg.rollouts}")
     atomic.write_json(path, out)
     Ledger(cfg.ledger_dir).put(task, key, _without_videos(out))
+    return out
+
+
+def expert_replay_point(cfg: BenchConfig, task: str) -> dict:
+    """The zero-training calibration point (pipeline.eval.expert_replay): the expert's logged actions from the
+    bench's starts, executed by the bench's own executor (cfg.rollout_config(): v5's hysteresis) in chunks of the
+    policies' n_action_steps; with the executor's gripper thresholds it ran with."""
+    rcfg = cfg.rollout_config()
+    point = expert_replay(task, cfg.starts_seed, cfg.rollouts, cfg=rcfg,
+                          n_action_steps=cfg.run_config().chunk.n_action_steps)
+    return {**point, "gripper_close_above": rcfg.gripper_close_above, "gripper_open_below": rcfg.gripper_open_below}
+
+
+CALIBRATION_POINTS = ("expert", "expert_replay", "robot_only_narrow", "oracle")  # calibration_points' keys, in order
+
+
+def calibration_summary(calibration: dict) -> dict:
+    """A task's calibration points as results.json carries them: per point present (CALIBRATION_POINTS) its
+    successes, rollouts and every rollout's outcome (start, success, failure mode, frames, collision, joint-limit
+    steps; the expert replay's also the expert's own success), nothing else (no videos, no timings)."""
+    keep = ("success", "failure_mode", "frames", "collision", "joint_limit_steps", "expert_success")
+    out = {}
+    for name in CALIBRATION_POINTS:
+        point = (calibration or {}).get(name)
+        if not point:
+            continue
+        outcomes = [{"start": int(o["rollout"]), **{k: o[k] for k in keep if k in o}} for o in point["outcomes"]]
+        out[name] = {"successes": int(sum(bool(o["success"]) for o in outcomes)), "rollouts": len(outcomes),
+                     "outcomes": outcomes}
     return out
 
 
@@ -359,16 +442,17 @@ def oracle_point(cfg: BenchConfig, task: str, log=print) -> dict:
     if path.is_file():
         return json.loads(path.read_text())
     data = _task_data(cfg, task, log)
-    oracle_data = prepare_task_data(task, Path(cfg.cache_dir) / "oracle", cfg.run_config(),
+    oracle_data = prepare_task_data(task, cfg.cache_root / "oracle", cfg.run_config(),
                                     robot_demos=cfg.oracle_demos, human_demos=0, seed=cfg.data_seed,
                                     workers=1 if mp_daemon() else cfg.workers, progress=cfg.progress, log=log,
-                                    robot_distribution="wide")
+                                    robot_distribution="wide", human_version=cfg.human_version)
     folder = oracle_data.folder / "policies" / \
         f"oracle-seed0-{config_hash(cfg.fingerprint(what='training', method='robot_only'), cfg.oracle_demos)}"
 
     def train():
         t0 = time.time()
         run = train_method(oracle_data.chunks("lowdim"), _train_cfg(cfg, "robot_only", 0))
+        record_execution(run.policy, cfg.execution_options())
         return run, time.time() - t0
 
     oracle, info = _load_or_train(folder, train, f"[{task}] oracle", log)
@@ -382,7 +466,7 @@ def oracle_point(cfg: BenchConfig, task: str, log=print) -> dict:
 
 def _calibration_path(cfg: BenchConfig, task: str, prefix: str = "") -> Path:
     """The calibration points' JSON in the local cache (prefix "oracle-": the oracle's part alone)."""
-    return Path(cfg.cache_dir) / task / "calibration" / f"{prefix}{_calibration_key(cfg)}.json"
+    return cfg.cache_root / task / "calibration" / f"{prefix}{_calibration_key(cfg)}.json"
 
 
 def _calibration_key(cfg: BenchConfig) -> str:
@@ -397,14 +481,14 @@ def _without_videos(entry: dict) -> dict:
 
 
 def _task_data(cfg: BenchConfig, task: str, log=print) -> TaskData:
-    return prepare_task_data(task, Path(cfg.cache_dir), cfg.run_config(), robot_demos=cfg.robot_demos,
+    return prepare_task_data(task, cfg.cache_root, cfg.run_config(), robot_demos=cfg.robot_demos,
                              human_demos=cfg.human_demos, seed=cfg.data_seed, workers=cfg.workers,
-                             progress=cfg.progress, log=log)
+                             progress=cfg.progress, log=log, human_version=cfg.human_version)
 
 
 def _result_path(cfg: BenchConfig, task: str, method: str, seed: int) -> Path:
-    """The job's result JSON in the local cache (the task's data folder is cache_dir/<task>)."""
-    return Path(cfg.cache_dir) / task / "results" / f"{_job_key(cfg, method, seed)}.json"
+    """The job's result JSON in the local cache (the task's data folder is cfg.cache_root/<task>)."""
+    return cfg.cache_root / task / "results" / f"{_job_key(cfg, method, seed)}.json"
 
 
 def _job_key(cfg: BenchConfig, method: str, seed: int) -> str:
@@ -457,6 +541,7 @@ def train_job(cfg: BenchConfig, data: TaskData, method: str, seed: int, log=prin
                        checkpoint_path=partial, resume_from=resume)
     if state_kind(method) == "image":
         record_image_sizes(run.policy, cfg.run_config().perception.stored_image_size)
+    record_execution(run.policy, cfg.execution_options())  # the server and the viewer then execute it alike
     return run, time.time() - t0 + run.seconds_before_resume
 
 

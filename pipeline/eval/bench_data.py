@@ -79,23 +79,34 @@ class TaskData:
 
 
 def _generate(task: str, folder: Path, robot_demos: int, human_demos: int, seed: int, workers: int,
-              progress: bool, robot_distribution: str = "narrow") -> None:
-    from pipeline.sim.generate import GenerateConfig, generate
+              progress: bool, robot_distribution: str = "narrow", human_version: int = 4) -> None:
+    from pipeline.sim.generate import generate
 
     marker = folder / "gen" / "DONE.json"
     want = {"task": task, "robot_demos": robot_demos, "human_demos": human_demos, "seed": seed, "sim": SIM_VERSION,
-            **({"robot_distribution": robot_distribution} if robot_distribution != "narrow" else {})}
+            **({"robot_distribution": robot_distribution} if robot_distribution != "narrow" else {}),
+            **({"human_version": int(human_version)} if int(human_version) != 4 else {})}  # v4 markers unchanged
     if marker.is_file() and json.loads(marker.read_text()) == want:
         return
     # Demos are deterministic per (seed, task, index): a cache from the same seed and sim version only
     # needs the missing indices (e.g. going from 20 to 100 human demos).
     old = json.loads(marker.read_text()) if marker.is_file() else {}
-    same_source = all(old.get(k) == want.get(k) for k in ("task", "seed", "sim", "robot_distribution"))
-    generate(GenerateConfig(task=task, robot_demos=robot_demos, human_demos=human_demos, seed=seed,
-                            out=folder / "gen", overwrite=True, workers=workers, render_video=True,
-                            truth_masks=False, skip_existing=same_source, robot_distribution=robot_distribution),
-             progress=progress)
+    same_source = all(old.get(k) == want.get(k) for k in ("task", "seed", "sim", "robot_distribution",
+                                                          "human_version"))
+    generate(generate_config(task, folder, robot_demos, human_demos, seed, workers, robot_distribution,
+                             human_version, skip_existing=same_source), progress=progress)
     atomic.write_json(marker, want)
+
+
+def generate_config(task: str, folder: Path, robot_demos: int, human_demos: int, seed: int, workers: int,
+                    robot_distribution: str = "narrow", human_version: int = 4, *, skip_existing: bool = False):
+    """The simulator's GenerateConfig of a bench task's demos (videos rendered, no truth masks) into folder/gen."""
+    from pipeline.sim.generate import GenerateConfig
+
+    return GenerateConfig(task=task, robot_demos=robot_demos, human_demos=human_demos, seed=seed, out=folder / "gen",
+                          overwrite=True, workers=workers, render_video=True, truth_masks=False,
+                          skip_existing=skip_existing, robot_distribution=robot_distribution,
+                          human_version=int(human_version))
 
 
 def _store_demo(store: OutputStore, result) -> list[str]:
@@ -156,16 +167,17 @@ def _process_demo(job: tuple) -> tuple[str, Optional[str]]:
 
 def prepare_task_data(task: str, cache_dir, cfg: RunConfig, *, robot_demos: int = 5, human_demos: int = 100,
                       seed: int = 0, workers: int = 0, progress: bool = True, log=print,
-                      robot_distribution: str = "narrow") -> TaskData:
+                      robot_distribution: str = "narrow", human_version: int = 4) -> TaskData:
     """Generate (cached) and process one task's demos through pipeline.process into the task's output store.
 
     workers: processes for generation and for the per-demo pass (0: the CPU count, at most 4).
+    human_version: the simulated human (GenerateConfig.human_version; 5: bench v5's).
     """
     from pipeline import process
     from pipeline.sim.generate import demo_name
 
     folder = Path(cache_dir) / task
-    _generate(task, folder, robot_demos, human_demos, seed, workers, progress, robot_distribution)
+    _generate(task, folder, robot_demos, human_demos, seed, workers, progress, robot_distribution, human_version)
     raw, truth = folder / "gen" / "raw", folder / "gen" / "truth"
     store = OutputStore(folder / "outputs")
     if store.exists("camera_rig", CALIBRATION_SESSION, ".json") and \

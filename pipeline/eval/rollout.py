@@ -60,10 +60,11 @@ from pipeline.sim.scene import SimWorld
 from pipeline.sim.tasks import TASK_NAMES
 from pipeline.eval.observe import (Perceiver, keypoint_state_writable, q_to_pose, quat_wxyz, rig_at_resolution,
                                    robot_q)
+from pipeline.errors import DataError
 from pipeline.geometry.retarget import matrix_from_rot6d, rot6d_from_matrix
 from pipeline.learning.points import (action_kind, pose_from_keypoint_action, pose_from_track_action,
                                      poses_from_track_plan)
-from pipeline.learning.policy import STORED_IMAGE_SIZE_KEY
+from pipeline.learning.policy import EXECUTION_KEY, STORED_IMAGE_SIZE_KEY
 from pipeline.schema import EE_POS, EE_ROT6D, EE_ROTVEC, GRIPPER, GRIPPER_WIDTH, Q_COLUMNS
 
 FAILURE_MODES = ("collision", "joint_limit", "dropped_in_transport", "released_off_target", "lifted_without_grasp",
@@ -72,6 +73,8 @@ DROP_MODES = ("dropped_in_transport", "released_off_target", "lifted_without_gra
 
 # Bench v5's gripper command (docs/evaluation.md, "Gripper command"): close above 0.6, open at 0.4 or below.
 V5_GRIPPER_HYSTERESIS = {"gripper_close_above": 0.6, "gripper_open_below": 0.4}
+# The executor options a policy artifact may record (policy.record_execution; rollout_config_for reads them back).
+EXECUTION_OPTIONS = ("gripper_close_above", "gripper_open_below")
 
 
 # Bump when what an image-state policy is shown or how its actions are executed changes (bench result keys of the
@@ -138,7 +141,17 @@ def gripper_values(actions: np.ndarray, columns: Sequence[str]) -> np.ndarray:
 
 def rollout_config_for(policy, state_kind: str, **fields) -> RolloutConfig:
     """A RolloutConfig that shows `policy` its observations as in training: an image policy's masked-image side
-    from its obs_shape, and the stored side from its artifact (the default for artifacts saved without one)."""
+    from its obs_shape, and the stored side from its artifact (the default for artifacts saved without one); and
+    that executes its actions as the bench did: the executor options its artifact records (`policy.EXECUTION_KEY`,
+    bench v5's gripper hysteresis; none recorded: the v4 defaults)."""
+    recorded = {**((getattr(policy, "artifact_config", None) or {}).get(EXECUTION_KEY) or {}),
+                **((getattr(policy, "artifact_extra", None) or {}).get(EXECUTION_KEY) or {})}
+    unknown = sorted(set(recorded) - set(EXECUTION_OPTIONS))
+    if unknown:
+        raise DataError(f"unknown executor option(s) {unknown} (known: {list(EXECUTION_OPTIONS)})",
+                        field=f"{EXECUTION_KEY}.{unknown[0]}")
+    for key, value in recorded.items():
+        fields.setdefault(key, float(value))
     if state_kind == "image":
         fields.setdefault("image_size", int(policy.obs_shape[-1]))
         stored = (getattr(policy, "artifact_config", None) or {}).get(STORED_IMAGE_SIZE_KEY)

@@ -215,7 +215,8 @@ def evaluate_sdedit(robot_policy, task_name: str, rig, states: Sequence[dict], c
     if action_kind(robot_policy.action_columns) != "pose":
         raise ValueError("SDEdit needs a pose-action (robot_only) policy")
     run_cfg = cfg.run_config()
-    rcfg = RolloutConfig(timeout_factor=cfg.timeout_factor, image_size=int(cfg.image_size))
+    rcfg = RolloutConfig(timeout_factor=cfg.timeout_factor, image_size=int(cfg.image_size),
+                         **cfg.execution_options())  # bench v5: the gripper hysteresis, as every method's rollouts
     s_star = s_star_of(robot_policy, s_star_fraction)
     references = {}
     for r, state in zip(rollouts, states):

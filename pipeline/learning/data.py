@@ -25,7 +25,7 @@ import torch
 from pipeline.errors import DataError
 from pipeline.learning.learning_config import ChunkConfig
 from pipeline.learning.points import KEYPOINT_COLUMNS
-from pipeline.schema import EE_POS, EE_ROT6D, EE_ROTVEC, GRIPPER, Q_COLUMNS
+from pipeline.schema import EE_POS, EE_ROT6D, EE_ROTVEC, GRIPPER, GRIPPER_WIDTH, Q_COLUMNS
 
 OBJECT_COLUMN = re.compile(r"^obj_(.+)_(x|y|z)$")
 EMBODIMENT_LABEL = {"robot": 1, "human": 0}
@@ -172,10 +172,20 @@ def resolve_action_columns(cfg: ChunkConfig) -> list[str]:
 
 
 def resolve_state_columns(columns: Iterable[str], cfg: ChunkConfig) -> list[str]:
+    """The low-dim state columns: cfg.state_columns, or the q columns of cfg.rotation plus every object column; with
+    cfg.measured_width (bench v5) the measured finger width right after the binary gripper (`with_measured_width`)."""
     columns = list(columns)
-    if cfg.state_columns is not None:
-        return list(cfg.state_columns)
-    return [*q_columns(cfg.rotation), *object_columns(columns)]
+    cols = list(cfg.state_columns) if cfg.state_columns is not None else [*q_columns(cfg.rotation),
+                                                                            *object_columns(columns)]
+    return with_measured_width(cols) if cfg.measured_width else cols
+
+
+def with_measured_width(state_columns: Iterable[str]) -> list[str]:
+    """State columns with the measured finger width (GRIPPER_WIDTH) right after the binary GRIPPER column (at the
+    end where there is none), added once: the order `eval.observe.measured_width_state_columns` gives a rollout."""
+    cols = [c for c in state_columns if c != GRIPPER_WIDTH]
+    at = cols.index(GRIPPER) + 1 if GRIPPER in cols else len(cols)
+    return [*cols[:at], GRIPPER_WIDTH, *cols[at:]]
 
 
 def keypoint_state(frame: pd.DataFrame) -> tuple[np.ndarray, list[str]]:

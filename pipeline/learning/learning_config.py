@@ -29,6 +29,9 @@ class ChunkConfig:
     action_columns: Optional[list[str]] = None  # None: the q columns for `rotation` (a_t = q_{t+1})
     # "lowdim": state columns as above; "keypoints": end-effector points + object points (pointpolicy).
     state_kind: str = "lowdim"
+    # Bench v5: the low-dim state also carries the measured finger width (`gripper_width`, right after the binary
+    # `gripper`; learning.data.resolve_state_columns). False (v4) is left out of every hash (config.HASH_NEUTRAL_OPTIONS).
+    measured_width: bool = False
 
     def validate(self) -> None:
         if self.horizon < 1 or self.n_obs_steps < 1 or self.n_action_steps < 1:

@@ -191,7 +191,8 @@ class DiffusionPolicy:
         policy = cls(nets, ChunkNormalizer.from_state_dict(subtree(tensors, "normalizer")), cfg, obs_shape,
                      state_columns=config["state_columns"], action_columns=config["action_columns"])
         policy.artifact_config = config
-        policy.artifact_extra = {k: config[k] for k in (STORED_IMAGE_SIZE_KEY,) if k in config}  # kept on a re-save
+        policy.artifact_extra = {k: config[k] for k in (STORED_IMAGE_SIZE_KEY, EXECUTION_KEY)
+                                 if k in config}  # kept on a re-save
         return policy
 
 
@@ -204,6 +205,17 @@ def record_image_sizes(policy, stored_image_size: int) -> None:
     """Note in an image-state policy's artifact (saved with it) the side its training images were stored at, so a
     server or viewer draws what it trained on (`rollout_config_for`)."""
     policy.artifact_extra = {**getattr(policy, "artifact_extra", {}), STORED_IMAGE_SIZE_KEY: int(stored_image_size)}
+
+
+EXECUTION_KEY = "execution"  # a policy's artifact: the executor options it is rolled out with (bench v5's hysteresis)
+
+
+def record_execution(policy, options: dict) -> None:
+    """Note in a policy's artifact (saved with it) the rollout executor options it was trained to be run with (bench
+    v5: the gripper hysteresis thresholds), so the bench, the policy server and the viewer execute its actions alike
+    (`rollout.rollout_config_for`). Nothing is recorded for no options (v4 artifacts stay as they were)."""
+    if options:
+        policy.artifact_extra = {**getattr(policy, "artifact_extra", {}), EXECUTION_KEY: dict(options)}
 
 
 class UntrainedPolicy:

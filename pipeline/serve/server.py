@@ -12,7 +12,8 @@ Protocol (msgpack maps; numpy arrays as msgpack-numpy maps, see `pack` / `unpack
   ``replan`` (the sampling noise seed is `noise_seed(seed, replan)`, as `run_rollout` seeds each
   re-plan; defaults: seed 0, replan = plans made so far in the episode).
 - Reply to a plan: ``actions`` (n_action_steps, action_dim) float32 in the policy's action columns,
-  ``tcp_targets`` (n_action_steps, 4, 4) and ``gripper_closed`` (n_action_steps,) bool, ``noise_seed``,
+  ``tcp_targets`` (n_action_steps, 4, 4) and ``gripper_closed`` (n_action_steps,) bool (from the request's last
+  command, with the gripper hysteresis the policy's artifact records, as the bench executed it), ``noise_seed``,
   ``replan``, and ``timing_ms`` (server-side milliseconds per phase: decode, validate, perception,
   policy, total). Bad input: ``error`` {``field``, ``message``}; the session's state is unchanged.
 
@@ -388,7 +389,7 @@ class PolicySession:
         return reply
 
     def _serve(self, req: Request) -> dict:
-        from pipeline.eval.rollout import noise_seed, plan_targets
+        from pipeline.eval.rollout import gripper_commands, gripper_values, noise_seed, plan_targets
 
         if req.reset or (req.episode is not None and req.episode != self.episode):
             self.reset(req.episode)
@@ -412,11 +413,15 @@ class PolicySession:
             raise RuntimeError("the policy returned non-finite actions for this observation")
         t2 = time.perf_counter()
         self.plans = replan + 1
-        poses = plan_targets(actions, policy.action_columns, self.service.rig,
-                             self.service.cfg.track_smooth_window)
+        cfg = self.service.cfg
+        poses = plan_targets(actions, policy.action_columns, self.service.rig, cfg.track_smooth_window)
+        # The gripper command as the bench's executor gives it (rollout._Episode): from the robot's last command,
+        # with the hysteresis the policy's artifact records (bench v5; v4 artifacts: value > 0.5).
+        closed = gripper_commands(gripper_values(actions, policy.action_columns), req.gripper_closed,
+                                  cfg.gripper_close_above, cfg.gripper_open_below)
         return {"actions": actions, "action_columns": list(policy.action_columns),
                 "tcp_targets": np.stack([T for T, _ in poses]),
-                "gripper_closed": np.array([c for _, c in poses], dtype=bool),
+                "gripper_closed": np.array(closed, dtype=bool),
                 "noise_seed": seed, "replan": replan, "episode": self.episode,
                 "timing_ms": {"perception": (t1 - t0) * 1e3, "policy": (t2 - t1) * 1e3}}
 
