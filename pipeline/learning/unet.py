@@ -17,8 +17,8 @@ SMALL_BATCH_GEMM = 8
 # Kernels of the training path (grad enabled); inference (no grad) always runs the (B, C, T) path below, so rollouts and
 # their batch-invariance do not depend on this choice.
 #   "gemm"  (default): the whole U-Net in (B, T, C) layout, every convolution one GEMM, GroupNorm + Mish (+ FiLM) one
-#           autograd node with a single exp (`_forward_btc`; about 2x the "conv" step here, docs/evaluation.md
-#           "Training step profile").
+#           autograd node with a single exp (`_forward_btc`; 1.3x the "conv" step per CPU second at the paper dims here,
+#           docs/evaluation.md "Training step profile").
 #           Under bf16 autocast (TrainConfig.precision="bf16") the "conv" path runs instead.
 #   "conv": the (B, C, T) modules with oneDNN convolutions and Mish as x * tanh(softplus(x)) (the step before).
 #   "stock": the same modules with F.mish: the plain loop's reference (bench/train_throughput.py, tests).
@@ -99,8 +99,8 @@ class ConvTranspose1d(nn.ConvTranspose1d):
 # --- the time-major training path (`train_kernels="gemm"`) -------------------------------------------------------
 #
 # Activations stay (B, T, C) for the whole U-Net (the layout the action chunk already has), so every convolution is
-# one GEMM of (B*T_out, k*C_in) windows by the (k*C_in, C_out) weight -- the shape MKL's sgemm runs at 60-85 % of
-# its big-matmul rate here, where oneDNN's direct 1D convolution ran at about 25 % -- and GroupNorm + Mish (+ FiLM)
+# one GEMM of (B*T_out, k*C_in) windows by the (k*C_in, C_out) weight -- about twice the FLOP rate oneDNN's direct 1D
+# convolutions reach on these shapes (docs/evaluation.md "Training step profile") -- and GroupNorm + Mish (+ FiLM)
 # is one autograd node whose forward and backward are a handful of whole-tensor passes with a single exp (tanh and
 # softplus cost about 3 ns per float on this AVX2 host, exp 1 ns, a multiply 0.2 ns). Same parameters, same math:
 # only the rounding differs (tests/test_train_step.py, bench/train_throughput.py, docs/evaluation.md
