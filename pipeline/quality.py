@@ -131,11 +131,12 @@ def trainable_check(stage: str, demo: str, task: str, *, run_frames: int, horizo
     where the fan-in reads the verdicts: `task_verdicts`.)"""
     missing = sorted(untriangulated)
     problems: list[tuple[str, Optional[str], str]] = []  # (reason, file, field)
-    if run_frames < horizon:
-        short = (f"{num_frames} frame{'s' if num_frames != 1 else ''} in the demo"
-                 if num_frames < horizon else f"its longest gap-free run is {run_frames} frames")
-        problems.append((f"too few frames for one chunk: {short} (a chunk needs {horizon})",
-                         meta_file if num_frames < horizon else None, "num_frames" if num_frames < horizon else "frames"))
+    if run_frames < horizon and num_frames < horizon:
+        problems.append((f"too few frames for one chunk: {num_frames} frame{'s' if num_frames != 1 else ''} in the "
+                         f"demo (a chunk needs {horizon})", meta_file, "num_frames"))
+    elif run_frames < horizon:
+        problems.append((f"too few frames for one chunk: its longest gap-free run is {run_frames} frames (a chunk "
+                         f"needs {horizon})", None, "frames"))
     if has_video and missing:
         problems.append((f"objects of task {task} never triangulated: {', '.join(missing)}", None, "object_state"))
     figures = {"run_frames": int(run_frames), "horizon": int(horizon), "has_video": bool(has_video),

@@ -107,7 +107,7 @@ def test_scan_reports_every_bad_folder_and_keeps_the_good_ones(raw_tree):
         ("human", ascii("demo 001")): ("name rule", None, "demo_id"),
         ("human", ascii("demo-002\n")): ("name rule", None, "demo_id"),
         ("human", ascii("démo")): ("non-ASCII", None, "demo_id"),
-        ("human", ascii("nonutf8")): ("not UTF-8", "nonutf8/meta.json", None),
+        ("human", ascii("nonutf8")): ("not UTF-8", "nonutf8/meta.json", "hand"),
         ("human", ascii("has-dangling")): ("dangling symbolic link", "cam0/extra.jsonl", None),
         ("human", ascii("reads-outside")): ("outside the raw tree", "cam1/keypoints.jsonl", None),
         ("human", ascii("linked-demo")): ("symbolic link", "human/linked-demo", None),

@@ -136,13 +136,13 @@ def test_meta_not_utf8_and_wrong_types(tmp_path):
     good = json.loads(path.read_text())
     path.write_bytes(json.dumps({**good, "task": "push_plate"}).encode().replace(b"push_plate", b"push_\xe9plate"))
     _expect(lambda: layout.read_meta(tmp_path, "robot", ROBOT_DEMO), path_end="meta.json", demo=ROBOT_DEMO,
-            field=None, match="not UTF-8")
+            field="demo_id", match="not UTF-8")  # the first bad byte: in the demo id
     path.write_text(json.dumps({**good, "num_frames": "12"}))
     _expect(lambda: layout.read_meta(tmp_path, "robot", ROBOT_DEMO), path_end="meta.json", demo=ROBOT_DEMO,
             field="num_frames", match="wrong type str")
     path.write_text(json.dumps({**good, "fps": float("inf")}))
     _expect(lambda: layout.read_meta(tmp_path, "robot", ROBOT_DEMO), path_end="meta.json", demo=ROBOT_DEMO,
-            field=None, match="invalid JSON")
+            field="fps", match="invalid JSON")
     path.write_text(json.dumps({**good, "scene": [0.5, 0.0]}))
     _expect(lambda: layout.read_meta(tmp_path, "robot", ROBOT_DEMO), path_end="meta.json", demo=ROBOT_DEMO,
             field="scene")

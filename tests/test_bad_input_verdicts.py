@@ -81,7 +81,8 @@ def test_unknown_task_and_session_are_refused_at_registration_and_the_rest_is_pr
     assert not any((world / "out").rglob(f"{UNKNOWN_TASK}*")) and not any((world / "out").rglob(f"{UNKNOWN_SESSION}*"))
     with _instance(world) as instance:
         assert "stack_towers" not in instance.get_dynamic_partitions("tasks")
-    trained = set(pd.read_parquet(world / "out" / "training_chunks" / f"{sample.TASK}.parquet", columns=["demo"])["demo"])
+    trained = set(pd.read_parquet(world / "out" / "training_chunks" / f"{sample.TASK}.parquet",
+                                  columns=["demo"])["demo"])
     assert trained == {sample.human_id(0), sample.human_id(1), sample.robot_id(0), sample.robot_id(1)}
 
 

@@ -6,6 +6,7 @@ See docs/data-format.md. Every name taken from data is checked before it becomes
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -87,11 +88,16 @@ def read_json(path: str | Path, *, demo: str | None = None) -> dict[str, Any]:
         text = data.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise DataError(f"not UTF-8 text (byte {exc.start}: {data[exc.start:exc.start + 1]!r}); JSON files "
-                        f"must be UTF-8", path=path, demo=demo) from exc
+                        f"must be UTF-8", path=path, demo=demo,
+                        field=_key_before(data[:exc.start].decode("utf-8", "replace"))) from exc
     try:
         obj = json.loads(text, parse_constant=_reject_constant)
-    except (json.JSONDecodeError, ValueError) as exc:
-        raise DataError(f"invalid JSON: {exc}", path=path, demo=demo) from exc
+    except json.JSONDecodeError as exc:
+        raise DataError(f"invalid JSON: {exc}", path=path, demo=demo, field=_key_before(text[:exc.pos])) from exc
+    except ValueError as exc:  # NaN / Infinity (parse_constant)
+        token = _CONSTANT.search(text)
+        raise DataError(f"invalid JSON: {exc}", path=path, demo=demo,
+                        field=_key_before(text[:token.start(1)] if token else text)) from exc
     if not isinstance(obj, dict):
         raise DataError("expected a JSON object", path=path, demo=demo)
     version = obj.get("format_version")
@@ -99,6 +105,16 @@ def read_json(path: str | Path, *, demo: str | None = None) -> dict[str, Any]:
         raise DataError(f"unsupported format_version {version!r} (expected {FORMAT_VERSION})",
                         path=path, demo=demo, field="format_version")
     return obj
+
+
+_KEY = re.compile(r'"((?:[^"\\]|\\.)*)"\s*:')
+_CONSTANT = re.compile(r'[:,\[]\s*-?(NaN|Infinity)\b')  # a bare constant where a value goes (not inside a string)
+
+
+def _key_before(text: str) -> str | None:
+    """The last object key written before a parse error (the field the bad byte or token belongs to), if any."""
+    keys = _KEY.findall(text)
+    return keys[-1] if keys else None
 
 
 def _reject_constant(name: str) -> Any:

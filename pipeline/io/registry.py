@@ -267,7 +267,8 @@ def scan_folder(raw_root: str | Path, kind: str, name: str, *,
             raise DataError(f"unknown raw kind {kind!r}", field="kind")
         problem = name_problem(name)
         if problem is not None:
-            raise DataError(f"folder name fails the name rule: {problem}", path=f"{raw_root / kind}/{ascii(name)[1:-1]}",
+            raise DataError(f"folder name fails the name rule: {problem}",
+                            path=f"{raw_root / kind}/{ascii(name)[1:-1]}",  # escaped: the name is not printable
                             field="session" if kind == "calibration" else "demo_id")
         folder = raw_root / kind / name
         if folder.is_symlink():
