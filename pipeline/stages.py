@@ -62,7 +62,7 @@ RAW_SOURCES = {"raw_calibration": "calibration_session", "raw_human_demo": "huma
 VERSION_LABELS = {"human_trajectory": "retargeted_trajectory", "kstar_classifier": "embodiment_classifier"}
 
 _PER_DEMO_STAGES = (
-    Stage("camera_rig", "calibration_session", "calibration", ("raw_calibration",), ("calibration",), 1,
+    Stage("camera_rig", "calibration_session", "calibration", ("raw_calibration",), ("calibration",), 2,
           layout="json", description="intrinsics and base-frame extrinsics of every camera of a session"),
     Stage("keypoints_2d", "human_demo", "human", ("raw_human_demo", "camera_rig"), ("ingest", "quality"), 1,
           description="validated, camera-synchronized 2D hand keypoints"),

@@ -1,9 +1,10 @@
 """Camera calibration from checkerboard captures: intrinsics, base-frame extrinsics, joint refinement.
 
 Steps (per session, see docs/geometry.md):
-1. detect the board in every `<camera>/board_*.png` (findChessboardCorners + cornerSubPix) and fix
-   the 180-degree corner-order ambiguity with `board.origin_square`;
-   (the sub-pixel window of each corner is half its observed spacing to its grid neighbours);
+1. detect the board in every `<camera>/board_*.png` (findChessboardCorners + cornerSubPix, the sub-pixel
+   window of each corner half its observed spacing to its grid neighbours; then every corner moved to the
+   intersection of its row's and column's edge lines, each fitted along the whole board: refine_by_grid_lines)
+   and fix the 180-degree corner-order ambiguity with `board.origin_square`;
 2. `cv2.calibrateCamera` per camera (views with outlying error dropped once), then once more with the
    anchor view added, so the intrinsics and the anchor pose are fitted together;
 3. `cv2.solvePnP` + `cv2.solvePnPRefineLM` on `<camera>/anchor.png` -> T_cam_from_base via
@@ -233,8 +234,138 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, board: BoardSpec) -> n
     return out
 
 
-def detect_board(gray: np.ndarray, board: BoardSpec) -> np.ndarray | None:
-    """(cols*rows, 2) sub-pixel corners in the board's object-point order, or None."""
+# Grid-line refinement (after cornerSubPix): every corner is the intersection of its row's and its column's edge
+# line, each fitted to the edge profiles of the whole line (the board's outer squares included), so that a corner
+# is located from some ten squares' edges rather than the pixels of one small window.
+LINE_PROFILE_HALF_FRACTION = 0.25  # edge profile half-length = this x the spacing to the neighbouring lines
+LINE_SEGMENT_RANGE = (0.3, 0.7)  # the part of each square's side that is sampled (clear of the corners' X)
+LINE_STEP_PX = 0.5  # sampling step along and across the edge
+LINE_DEGREE = 2  # each grid line is a polynomial of this degree (2: the bend of mild lens distortion)
+LINE_PASSES = 3  # profiles are re-centred on the refined grid this many times
+LINE_MAX_SHIFT_PX = 1.0  # a corner the lines move further than this from cornerSubPix keeps cornerSubPix's
+
+
+def _edge_points(gx: np.ndarray, gy: np.ndarray, points: np.ndarray, half: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Edge points along L polylines `points` (L, K, 2): on each segment, profiles across it (half-length
+    `half[l, k]`, symmetric about the segment) give the centroid of |gradient . normal|. Returns the points
+    (N, 2), their weights (the profiles' summed gradient, per unit length of the segment) and their line (N,)."""
+    lo, hi = LINE_SEGMENT_RANGE
+    L = points.shape[0]
+    d = np.diff(points, axis=1).reshape(-1, 2)
+    a = points[:, :-1].reshape(-1, 2)
+    line = np.repeat(np.arange(L), points.shape[1] - 1)
+    half = half.reshape(-1)
+    length = np.linalg.norm(d, axis=1)
+    use = (length >= 4 * LINE_STEP_PX) & (half >= LINE_STEP_PX)
+    if not use.any():
+        return np.zeros((0, 2)), np.zeros(0), np.zeros(0, int)
+    a, d, length, half, line = a[use], d[use] / length[use, None], length[use], half[use], line[use]
+    normal = np.stack([-d[:, 1], d[:, 0]], axis=1)
+    n_along = int(np.ceil((hi - lo) * length.max() / LINE_STEP_PX))
+    n_across = 2 * int(np.ceil(half.max() / LINE_STEP_PX)) + 1  # odd: symmetric about the segment
+    along = (lo + (hi - lo) * (np.arange(n_along) + 0.5) / n_along)[None, :] * length[:, None]  # (K, A)
+    across = np.linspace(-1.0, 1.0, n_across)[None, :] * half[:, None]  # (K, M)
+    base = a[:, None, :] + along[..., None] * d[:, None, :]  # (K, A, 2)
+    pts = base[:, :, None, :] + across[:, None, :, None] * normal[:, None, None, :]  # (K, A, M, 2)
+    maps = pts.reshape(-1, 1, 2).astype(np.float32)
+    sx = cv2.remap(gx, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(pts.shape[:3])
+    sy = cv2.remap(gy, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(pts.shape[:3])
+    w = np.abs(sx * normal[:, None, None, 0] + sy * normal[:, None, None, 1])
+    total = w.sum(axis=2)  # (K, A)
+    ok = total > 1e-6
+    centre = np.einsum("kam,km->ka", w, across) / np.where(ok, total, 1.0)
+    edge = base + centre[..., None] * normal[:, None, :]
+    weight = total * (length[:, None] / length.max())  # profiles are denser on shorter segments
+    return edge[ok], weight[ok], np.broadcast_to(line[:, None], ok.shape)[ok]
+
+
+def _fit_line(points: np.ndarray, weights: np.ndarray, start: np.ndarray, end: np.ndarray) -> np.ndarray | None:
+    """Weighted polynomial v(u) of degree LINE_DEGREE in the frame of the chord start -> end, as one row
+    [start (2), d (2), scale, coefficients (highest power first)], or None with too few edge points."""
+    d = (end - start) / max(float(np.linalg.norm(end - start)), 1e-9)
+    n = np.array([-d[1], d[0]])
+    u, v = (points - start) @ d, (points - start) @ n
+    if len(u) <= 2 * (LINE_DEGREE + 1):
+        return None
+    scale = max(float(np.abs(u).max()), 1.0)
+    sw = np.sqrt(weights)
+    coef = np.linalg.lstsq(np.vander(u / scale, LINE_DEGREE + 1) * sw[:, None], v * sw, rcond=None)[0]
+    return np.concatenate([start, d, [scale], coef])
+
+
+def _point_and_tangent(lines: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For rows of `lines` (..., 5 + degree + 1) and points x (..., 2): the curve point at x's abscissa and
+    the unit tangent there."""
+    start, d, scale, coef = lines[..., 0:2], lines[..., 2:4], lines[..., 4], lines[..., 5:]
+    n = np.stack([-d[..., 1], d[..., 0]], axis=-1)
+    u = np.sum((x - start) * d, axis=-1)
+    z = u / scale
+    v, dv = np.zeros_like(z), np.zeros_like(z)
+    for i in range(coef.shape[-1]):  # Horner for v(z) and v'(z)
+        dv = dv * z + v
+        v = v * z + coef[..., i]
+    tangent = d + (dv / scale)[..., None] * n
+    tangent /= np.linalg.norm(tangent, axis=-1, keepdims=True)
+    return start + u[..., None] * d + v[..., None] * n, tangent
+
+
+def _intersections(row_lines: np.ndarray, col_lines: np.ndarray, x: np.ndarray, iterations: int = 4) -> np.ndarray:
+    """(R, C, 2) intersections of row line r and column line c, from x (R, C, 2) (NaN where parallel)."""
+    R, C = x.shape[:2]
+    rows = np.broadcast_to(row_lines[:, None, :], (R, C, row_lines.shape[-1]))
+    cols = np.broadcast_to(col_lines[None, :, :], (R, C, col_lines.shape[-1]))
+    for _ in range(iterations):
+        p1, t1 = _point_and_tangent(rows, x)
+        p2, t2 = _point_and_tangent(cols, x)
+        det = t1[..., 1] * t2[..., 0] - t1[..., 0] * t2[..., 1]  # det [t1, -t2]
+        b = p2 - p1
+        s = (b[..., 1] * t2[..., 0] - b[..., 0] * t2[..., 1]) / np.where(np.abs(det) < 1e-6, np.nan, det)
+        x = p1 + s[..., None] * t1
+    return x
+
+
+def _grid_lines(gx, gy, grid: np.ndarray) -> np.ndarray:
+    """One fitted line per row of `grid` (R, C, 2), extended by one square at both ends (the outer squares);
+    a row of NaN where a line has too few edge points."""
+    R = len(grid)
+    ext = np.concatenate([2 * grid[:, :1] - grid[:, 1:2], grid, 2 * grid[:, -1:] - grid[:, -2:-1]], axis=1)
+    gap = np.full(ext.shape[:2], np.inf)  # distance of each point to the neighbouring lines
+    step = np.linalg.norm(np.diff(ext, axis=0), axis=-1)  # (R-1, C+2)
+    gap[:-1] = np.minimum(gap[:-1], step)
+    gap[1:] = np.minimum(gap[1:], step)
+    half = LINE_PROFILE_HALF_FRACTION * np.minimum(gap[:, :-1], gap[:, 1:])
+    edge, weight, owner = _edge_points(gx, gy, ext, half)
+    lines = np.full((R, 6 + LINE_DEGREE), np.nan)
+    for r in range(R):
+        mine = owner == r
+        line = _fit_line(edge[mine], weight[mine], grid[r, 0], grid[r, -1])
+        if line is not None:
+            lines[r] = line
+    return lines
+
+
+def refine_by_grid_lines(gray: np.ndarray, corners: np.ndarray, board: BoardSpec) -> np.ndarray:
+    """Corners (cols*rows, 2) moved to the intersections of their row and column edge lines (see above); a
+    corner whose lines are missing or would move it over LINE_MAX_SHIFT_PX keeps its input position."""
+    start = np.asarray(corners, dtype=np.float64).reshape(board.rows, board.cols, 2)
+    g = gray.astype(np.float32)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+    grid = start.copy()
+    for _ in range(LINE_PASSES):
+        rows = _grid_lines(gx, gy, grid)
+        cols = _grid_lines(gx, gy, grid.transpose(1, 0, 2))
+        with np.errstate(invalid="ignore"):
+            x = _intersections(rows, cols, grid)
+            ok = np.isfinite(x).all(axis=-1) & (np.linalg.norm(x - start, axis=-1) <= LINE_MAX_SHIFT_PX)
+        grid = np.where(ok[..., None], x, start)
+    return grid.reshape(-1, 2)
+
+
+def detect_board(gray: np.ndarray, board: BoardSpec, *, grid_lines: bool = True) -> np.ndarray | None:
+    """(cols*rows, 2) sub-pixel corners in the board's object-point order, or None. `grid_lines=False` stops
+    after cornerSubPix (without refine_by_grid_lines; for comparisons)."""
     pattern = (board.cols, board.rows)
     flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
     found, corners = cv2.findChessboardCorners(gray, pattern, flags=flags)
@@ -248,6 +379,8 @@ def detect_board(gray: np.ndarray, board: BoardSpec) -> np.ndarray | None:
             if not found:
                 return None
     corners = refine_corners(gray, corners.reshape(-1, 2).astype(np.float32), board)
+    if grid_lines:
+        corners = refine_by_grid_lines(gray, corners, board)
     return orient_corners(gray, corners.astype(np.float64), board)
 
 
