@@ -13,7 +13,7 @@ from assets_defs.stages.export import lerobot_dataset
 from assets_defs.stages.human import feasibility_replay, human_trajectory, human_verdict, keypoints_2d, keypoints_3d
 from assets_defs.stages.perception import object_state, robot_object_state
 from assets_defs.stages.robot import robot_trajectory, robot_verdict
-from assets_defs.stages.task_checks import every_demo_passes
+from assets_defs.stages.task_checks import TASK_CHECKS
 from assets_defs.stages.training import (POLICY_ASSETS, keypoint_chunks, kstar_annotations, kstar_classifier,
                                          task_demos, training_chunks)
 
@@ -21,5 +21,5 @@ ASSETS = [camera_rig, keypoints_2d, keypoints_3d, human_trajectory, feasibility_
           human_verdict, robot_trajectory, robot_object_state, robot_verdict, task_demos,
           training_chunks, keypoint_chunks, kstar_classifier, kstar_annotations, *POLICY_ASSETS, evaluation, report, lerobot_dataset]
 
-defs = dg.Definitions(assets=[*raw_source_specs, *ASSETS], asset_checks=[every_demo_passes], jobs=list(jobs.ALL_JOBS), sensors=[raw_data_sensor],
+defs = dg.Definitions(assets=[*raw_source_specs, *ASSETS], asset_checks=TASK_CHECKS, jobs=list(jobs.ALL_JOBS), sensors=[raw_data_sensor],
                       schedules=[retrain_schedule], resources=resources())

@@ -42,20 +42,35 @@ class TaskChecks:
         return any(f.severity == ERROR for fs in self.failures.values() for f in fs)
 
     def description(self) -> str:
-        """One sentence per task, the failing ones first, naming each failing demo and the reason."""
-        failing = [t for t in sorted(self.failures) if self.failures[t]]
+        """Per task, the failing ones first: the demos an error keeps out of training, each with its failed checks
+        and reasons, then each warning once with the demos it names; then the tasks whose demos all pass."""
         if not self.demos:
             return "no demo has a stored verdict yet"
-        lines = []
+        failing = [t for t in sorted(self.failures) if self.failures[t]]
+        parts = []
         for task in failing:
             fs = self.failures[task]
-            bad = sorted({f.demo for f in fs})
-            lines.append(f"{task}: {len(bad)} of {self.demos[task]} demo(s) fail a per-demo check: "
-                         + "; ".join(f.line for f in fs))
+            errors: dict[str, list[str]] = {}
+            warnings: dict[tuple[str, str], list[str]] = {}
+            for f in fs:
+                if f.severity == ERROR:
+                    errors.setdefault(f.demo, []).append(f"{f.check}: {f.reason}")
+                else:
+                    warnings.setdefault((f.check, f.reason), []).append(f.demo)
+            bad = len({f.demo for f in fs})
+            text = f"{task}: {bad} of {self.demos[task]} demo(s) fail a per-demo check"
+            if errors:
+                text += "; kept out of training: " + "; ".join(
+                    f"{demo} ({'; '.join(reasons)})" for demo, reasons in sorted(errors.items()))
+            if warnings:
+                text += "; warnings: " + "; ".join(
+                    f"{check}: {reason} ({', '.join(sorted(set(demos)))})" for (check, reason), demos in
+                    sorted(warnings.items()))
+            parts.append(text)
         passing = [t for t in sorted(self.demos) if t not in failing]
         if passing:
-            lines.append("every demo passes its checks in " + ", ".join(f"{t} ({self.demos[t]})" for t in passing))
-        return ". ".join(lines) + "."
+            parts.append("every demo passes its checks in " + ", ".join(f"{t} ({self.demos[t]})" for t in passing))
+        return ". ".join(parts) + "."
 
     def as_json(self) -> dict:
         return {task: [{"demo": f.demo, "embodiment": f.embodiment, "check": f.check, "reason": f.reason,

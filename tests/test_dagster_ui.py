@@ -2,8 +2,11 @@
 with evaluation and report), driven by Playwright with the system's Chromium (no browser download).
 
 Checks: the lineage pages show every asset under its full name; an asset page renders a plot image from its
-metadata; the Checks tab shows a per-partition result; the `report` asset shows the results table. Screenshots go
-to $XDIFF_UI_ARTIFACTS or a pytest temp folder (their paths are printed; run with -s to see them).
+metadata, at least 600 px wide; the Checks tab shows a per-partition result; the `report` asset shows the results
+with every image loaded and no "None" / "n/a" cell; the catalog row of `task_demos` shows its failed
+`every_demo_passes` check (a third human demo's cam1 keypoint file is cut short); the retrain schedule's tick
+preview says what each run does. Screenshots go to $XDIFF_UI_ARTIFACTS or a pytest temp folder (their paths are
+printed; run with -s to see them).
 
 Skipped when no Chromium binary or no `playwright` package is installed (`.ci/run` installs Debian's chromium).
 """
@@ -12,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -24,7 +28,11 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
+import dagster as dg  # noqa: E402
 import pytest  # noqa: E402
+
+from assets_defs import sample  # noqa: E402
+from assets_defs.run import materialize_all  # noqa: E402
 
 sync_api = pytest.importorskip("playwright.sync_api")
 
@@ -78,21 +86,30 @@ def _wait_until_loaded(port: int, proc: subprocess.Popen, log: Path) -> None:
     pytest.fail(f"dagster-webserver not ready after {WEB_START_TIMEOUT_S} s:\n{log.read_text()[-3000:]}")
 
 
-@pytest.fixture(scope="module")
-def instance_world(tmp_path_factory):
-    """A CI-sized main job (2 human + 2 robot demos, evaluation and report) into a temp DAGSTER_HOME
-    (`$XDIFF_UI_INSTANCE`: a folder with raw/, out/ and home/ from an earlier build instead)."""
-    from assets_defs import sample
-    from assets_defs.run import materialize_all
+GOOD_HUMAN_DEMOS = 2  # human demos 0 and 1 are whole; demo 2's cam1 keypoints stop after KEPT_LINES frames
+KEPT_LINES = 4
 
-    if os.environ.get("XDIFF_UI_INSTANCE"):  # reuse one built by an earlier run (when iterating on the UI checks)
-        return Path(os.environ["XDIFF_UI_INSTANCE"])
-    world = tmp_path_factory.mktemp("ui_world")
-    sample.write_tiny_raw(world / "raw", human=2, robot=2, seed=1)
+
+def build_world(world: Path) -> Path:
+    """A CI-sized main job (3 human + 2 robot demos, evaluation and report) into world/{raw,out,home}. The third
+    human demo's cam1 keypoint file is cut short, as a truncated copy would be: a green run, a red
+    keypoint_coverage check, and the demo is left out of training."""
+    sample.write_tiny_raw(world / "raw", human=GOOD_HUMAN_DEMOS + 1, robot=2, seed=1)
+    keypoints = world / "raw" / "human" / sample.human_id(GOOD_HUMAN_DEMOS) / "cam1" / "keypoints.jsonl"
+    keypoints.write_text("".join(keypoints.read_text().splitlines(keepends=True)[:KEPT_LINES]))
     summary = materialize_all(world / "raw", world / "out", world / "home", mode="in_process", preset="ci",
                               overrides=TINY, log=lambda _: None, evaluate=True, console_log_level="CRITICAL")
     assert not summary.failures, summary.table()
     return world
+
+
+@pytest.fixture(scope="module")
+def instance_world(tmp_path_factory):
+    """build_world into a temp folder (`$XDIFF_UI_INSTANCE`: a folder with raw/, out/ and home/ from an earlier
+    build_world instead)."""
+    if os.environ.get("XDIFF_UI_INSTANCE"):  # reuse one built by an earlier run (when iterating on the UI checks)
+        return Path(os.environ["XDIFF_UI_INSTANCE"])
+    return build_world(tmp_path_factory.mktemp("ui_world"))
 
 
 @pytest.fixture(scope="module")
@@ -228,6 +245,8 @@ def test_asset_page_renders_a_plot_from_its_metadata(page, artifacts):
     img.wait_for()
     page.wait_for_function("el => el.complete && el.naturalWidth > 0", arg=img.element_handle())
     assert _image_loaded(img)
+    drawn = img.bounding_box()  # as the dialog draws it, not only the PNG's own size
+    assert drawn and drawn["width"] >= 600, drawn
     _shot(page, artifacts, "asset-plot")
     page.keyboard.press("Escape")
     # Curves are plots, not long lists: k*'s usable fraction over the diffusion steps.
@@ -242,8 +261,6 @@ def test_asset_page_renders_a_plot_from_its_metadata(page, artifacts):
 
 
 def test_checks_tab_shows_a_per_partition_result(page, artifacts):
-    from assets_defs import sample
-
     page.goto("/assets/human_trajectory?view=checks")
     page.get_by_text("trajectory_jumps").first.wait_for()
     page.get_by_text("Latest execution").first.wait_for()
@@ -251,9 +268,7 @@ def test_checks_tab_shows_a_per_partition_result(page, artifacts):
     partition = page.get_by_text("Partition", exact=True).first
     partition.wait_for()
     # The latest result names its demo partition (not "—").
-    demos = [sample.human_id(i) for i in range(2)]
-    import re
-
+    demos = [sample.human_id(i) for i in range(GOOD_HUMAN_DEMOS + 1)]
     latest = re.search(r"\nPartition\n([^\n]*)\n", details.inner_text())
     assert latest and latest.group(1).strip() in demos, latest and latest.group(0)
     _shot(page, artifacts, "checks-tab")
@@ -274,3 +289,93 @@ def test_report_asset_shows_the_results_table(page, artifacts):
     assert "xdiffusion" in text.lower() or "x-diffusion" in text.lower(), text[:500]
     assert "push_plate" in dialog.inner_text()
     _shot(page, artifacts, "report-table")
+
+
+def test_the_instance_shows_no_community_dialog(webserver):
+    """The generated dagster.yaml sets `nux: enabled: false`: the UI is told not to open "Join the community"."""
+    port = int(webserver.rsplit(":", 1)[1])
+    assert _graphql(port, "{ shouldShowNux }")["data"]["shouldShowNux"] is False
+
+
+def _report_dialog(page):
+    page.goto("/assets/report")
+    row = page.locator("tr", has=page.get_by_text("report", exact=True)).first
+    row.get_by_text("Show Markdown").click()
+    dialog = page.get_by_role("dialog")
+    dialog.locator("table").first.wait_for()
+    return dialog
+
+
+def test_report_shows_every_image_and_fills_every_cell(page, artifacts):
+    """The report as on disk: figures inline (no broken image), the k* and data tables filled from what the main
+    job ran, and no "None" or "n/a": a section it did not run says so."""
+    dialog = _report_dialog(page)
+    images = dialog.locator("img")
+    assert images.count() >= 3  # table, bars, usable fraction (and the classifier curves)
+    for i in range(images.count()):
+        image = images.nth(i)
+        assert image.get_attribute("src").startswith("data:image/png;base64,")
+        page.wait_for_function("el => el.complete", arg=image.element_handle())
+        assert image.evaluate("el => el.naturalWidth > 0 && el.naturalHeight > 0"), i  # a broken image has 0
+    cells = [c.strip() for c in dialog.locator("td").all_inner_texts()]
+    assert cells and not [c for c in cells if c in ("None", "n/a", "nan", "")], cells
+    text = dialog.inner_text()
+    assert "None" not in text and "n/a" not in text.lower()
+    kstar = re.search(r"\npush_plate\t0\t[^\n]*\t(\d\.\d\d)\t[\d.]+/[\d.]+/[\d.]+\n", text)  # share k*=K, accuracy
+    assert kstar, text[text.find("5. Classifier"):][:800]
+    data = re.search(r"\npush_plate\t2\t3\t2\t\d+\t[^\n]*" + sample.human_id(GOOD_HUMAN_DEMOS), text)
+    assert data, text[text.find("Data and diagnostics"):][:800]
+    assert "Not run here: needs rollouts of Robot only (DP) beside X-Diffusion's" in text
+    _shot(page, artifacts, "report-full", dialog)
+
+
+def test_a_failed_demo_check_turns_the_report_row_of_the_catalog_red(page, artifacts):
+    """Demo 2's cut keypoint file: a red keypoint_coverage in its own partition, and every_demo_passes fails on
+    the non-partitioned report, whose catalog row shows the failed check (a partitioned row shows counts only)."""
+    bad = sample.human_id(GOOD_HUMAN_DEMOS)
+    page.set_viewport_size({"width": 1920, "height": 60 * 40 + 600})  # the catalog draws visible rows only
+    page.goto("/assets")
+    name = page.get_by_text("report", exact=True).first
+    name.wait_for()
+    row = name.locator("xpath=ancestor::div[contains(@class,'rowGrid')][1]")
+    row.locator("[aria-label='check_failed']").wait_for()
+    assert "Materialized" in row.inner_text()
+    _shot(page, artifacts, "catalog-report-row-failed-check", row)
+    page.set_viewport_size({"width": 1920, "height": 1200})
+    for asset in ("report", "task_demos"):
+        page.goto(f"/assets/{asset}?view=checks")
+        page.get_by_text("every_demo_passes").first.wait_for()
+        details = page.locator("body")
+        page.get_by_text("kept out of training").first.wait_for()
+        text = details.inner_text()
+        assert "Failed" in text and f"{bad} (keypoints_2d:keypoint_coverage: camera cam1 sees the hand in" in text, \
+            text[:3000]
+        _shot(page, artifacts, f"checks-{asset}-every-demo-passes")
+
+
+def test_the_retrain_schedule_preview_says_what_each_run_does(page, artifacts, instance_world):
+    """After a new verdict of a push_plate demo, the tick preview lists one run per task; each request's tags say
+    which retrains and which only refreshes its manifest. (Adds a task partition and an event to the instance:
+    run last.)"""
+    with dg.DagsterInstance.from_config(str(instance_world / "home")) as instance:
+        instance.add_dynamic_partitions("tasks", ["pan_on_plate"])
+        instance.report_runless_asset_event(dg.AssetMaterialization("robot_verdict", partition=sample.robot_id(0)))
+    page.goto(f"/locations/{LOCATION}/schedules/retrain_schedule")
+    page.get_by_role("button", name="Preview tick result").click()
+    dialog = page.get_by_role("dialog").first
+    dialog.get_by_role("button", name="Continue").click()
+    dialog.get_by_text("Requested runs").wait_for()
+    buttons = dialog.locator("tbody tr button")
+    assert buttons.count() == 2, dialog.inner_text()
+    _shot(page, artifacts, "tick-preview", dialog)
+    does = []
+    for i in range(buttons.count()):
+        buttons.nth(i).click()
+        tags = page.get_by_role("dialog").filter(has_text="Run configuration")
+        tags.get_by_text("xdiff/does").wait_for()
+        does += [line for line in tags.inner_text().split("\n") if line.startswith("xdiff/does")]
+        _shot(page, artifacts, f"tick-preview-tags-{i}", tags)
+        tags.get_by_role("button", name="OK").click()
+        tags.wait_for(state="hidden")
+    assert sorted(does) == ["xdiff/does: refresh manifest pan_on_plate (no new demos of its own; its training stays "
+                            "as it is)", "xdiff/does: retrain push_plate (1 new demo output(s))"], does

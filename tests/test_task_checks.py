@@ -40,13 +40,17 @@ def test_task_checks_name_each_failing_demo_and_reason_per_task(tmp_path):
     assert not result.passed and result.blocking
     assert result.demos == {"push_plate": 3, "pan_on_plate": 1}
     text = result.description()
-    assert text.startswith(f"push_plate: 1 of 3 demo(s) fail a per-demo check: pp-h-0 (keypoints_2d:"
-                           f"keypoint_coverage: {COVERAGE})")
+    assert text.startswith(f"push_plate: 1 of 3 demo(s) fail a per-demo check; kept out of training: pp-h-0 "
+                           f"(keypoints_2d:keypoint_coverage: {COVERAGE})")
     assert "every demo passes its checks in pan_on_plate (1)" in text
     # Only a warning: still a failure, not a blocking one.
     _verdict(store, "pp-h-0", "human", "push_plate", (WARN, "trajectory_jumps", "12% of frames jump"))
-    warned = task_checks(store, {"human": ["pp-h-0"]})
+    _verdict(store, "pp-h-1", "human", "push_plate", (WARN, "trajectory_jumps", "12% of frames jump"))
+    warned = task_checks(store, {"human": ["pp-h-0", "pp-h-1"]})
     assert not warned.passed and not warned.blocking
+    assert warned.description() == ("push_plate: 2 of 2 demo(s) fail a per-demo check; warnings: human_trajectory:"
+                                    "trajectory_jumps: 12% of frames jump (pp-h-0, pp-h-1).")
+    _verdict(store, "pp-h-1", "human", "push_plate")
     _verdict(store, "pp-h-0", "human", "push_plate")
     assert task_checks(store, {"human": ["pp-h-0", "pp-h-1", "po-h-0"], "robot": ["pp-r-0"]}).passed
 
@@ -84,3 +88,12 @@ def test_the_check_runs_with_a_task_demos_partition_and_fails_then_passes(tmp_pa
         record = instance.event_log_storage.get_latest_asset_check_execution_by_key(
             [dg.AssetCheckKey(dg.AssetKey("task_demos"), "every_demo_passes")])
         assert record  # the latest result is stored for the (non-partitioned) check
+
+
+def test_the_same_check_sits_on_report_whose_catalog_row_shows_a_failed_check():
+    from assets_defs.definitions import defs
+
+    keys = {k for job in ("training_job", "report_job")
+            for k in defs.resolve_job_def(job).asset_layer.asset_graph.asset_check_keys if k.name == "every_demo_passes"}
+    assert keys == {dg.AssetCheckKey(dg.AssetKey("task_demos"), "every_demo_passes"),
+                    dg.AssetCheckKey(dg.AssetKey("report"), "every_demo_passes")}
