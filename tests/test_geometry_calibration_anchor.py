@@ -69,3 +69,17 @@ def test_a_corner_the_lines_cannot_explain_keeps_its_cornersubpix_position():
     corners = bench.true_corners(cam, bench.anchor_pose(0))
     flat = np.full((cam.height, cam.width), 128, np.uint8)
     np.testing.assert_array_equal(cal.refine_by_grid_lines(flat, corners, board), corners)
+
+
+def test_line_samples_of_a_large_board_are_taken_in_blocks():
+    """A board close to the camera gives more profile samples than one cv2.remap map may hold (32767 rows)."""
+    rng = np.random.default_rng(0)
+    image = rng.uniform(0, 255, (480, 640)).astype(np.float32)
+    pts = rng.uniform([0, 0], [638, 478], (70007, 2))
+    x0, y0 = np.floor(pts[:, 0]).astype(int), np.floor(pts[:, 1]).astype(int)
+    fx, fy = pts[:, 0] - x0, pts[:, 1] - y0
+    expected = (image[y0, x0] * (1 - fx) * (1 - fy) + image[y0, x0 + 1] * fx * (1 - fy)
+                + image[y0 + 1, x0] * (1 - fx) * fy + image[y0 + 1, x0 + 1] * fx * fy)
+    got = cal._sample_at(image, pts.reshape(7, 10001, 2))
+    assert got.shape == (7, 10001)
+    np.testing.assert_allclose(got.ravel(), expected, atol=0.05)

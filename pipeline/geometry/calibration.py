@@ -245,6 +245,16 @@ LINE_PASSES = 3  # profiles are re-centred on the refined grid this many times
 LINE_MAX_SHIFT_PX = 1.0  # a corner the lines move further than this from cornerSubPix keeps cornerSubPix's
 
 
+def _sample_at(image: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Bilinear samples of `image` at pts (..., 2), in blocks (cv2.remap takes maps of under 32767 rows)."""
+    flat = pts.reshape(-1, 2).astype(np.float32)
+    width = 256
+    padded = np.concatenate([flat, np.zeros(((-len(flat)) % width, 2), np.float32)]).reshape(-1, width, 2)
+    out = [cv2.remap(image, padded[i:i + 16384], None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+           for i in range(0, len(padded), 16384)]
+    return np.concatenate(out).reshape(-1)[:len(flat)].reshape(pts.shape[:-1])
+
+
 def _edge_points(gx: np.ndarray, gy: np.ndarray, points: np.ndarray, half: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Edge points along L polylines `points` (L, K, 2): on each segment, profiles across it (half-length
@@ -268,9 +278,7 @@ def _edge_points(gx: np.ndarray, gy: np.ndarray, points: np.ndarray, half: np.nd
     across = np.linspace(-1.0, 1.0, n_across)[None, :] * half[:, None]  # (K, M)
     base = a[:, None, :] + along[..., None] * d[:, None, :]  # (K, A, 2)
     pts = base[:, :, None, :] + across[:, None, :, None] * normal[:, None, None, :]  # (K, A, M, 2)
-    maps = pts.reshape(-1, 1, 2).astype(np.float32)
-    sx = cv2.remap(gx, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(pts.shape[:3])
-    sy = cv2.remap(gy, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(pts.shape[:3])
+    sx, sy = _sample_at(gx, pts), _sample_at(gy, pts)
     w = np.abs(sx * normal[:, None, None, 0] + sy * normal[:, None, None, 1])
     total = w.sum(axis=2)  # (K, A)
     ok = total > 1e-6
