@@ -23,7 +23,8 @@ anchor pose on the table, turned and shifted a little per seed for seeds > 0; se
    down, blurred and noised): no code shared with the project's renderer or detector;
  - mujoco: the simulator's own render of the anchor capture (`xdiff sim generate`'s calibration session:
    no anti-aliasing, no noise; the seed only moves the anchor). `--rigs` without it skips MuJoCo.
-The last lines give, per method, the worst camera's RMS over every rig and seed, and the host.
+Then, per rig, camera and method, the means over the seeds; the views where the project's corners are
+the best; and the host.
 """
 
 from __future__ import annotations
@@ -206,14 +207,20 @@ def main() -> None:
     for r in rows:
         print(f"| {r.rig} | {r.seed} | {r.camera} | {r.method} | {r.rms_px:.3f} | {r.max_px:.3f} | "
               f"{r.pnp_mm:.2f} | {r.pnp_deg:.3f} |")
-    for method in METHODS:
-        mine = [r for r in rows if r.method == method]
-        worst = max(mine, key=lambda r: r.rms_px)
-        wins = sum(r.rms_px <= min(o.rms_px for o in rows if (o.rig, o.seed, o.camera) == (r.rig, r.seed, r.camera)
-                                   and o.method.startswith("cv_")) for r in mine) if method == "project" else None
-        print(f"{method}: worst corner RMS {worst.rms_px:.3f} px ({worst.rig} seed {worst.seed} {worst.camera}), "
-              f"mean PnP {np.nanmean([r.pnp_mm for r in mine]):.2f} mm"
-              + (f", best of it and the OpenCV methods on {wins}/{len(mine)} views" if wins is not None else ""))
+    print("| rig | camera | method | corner RMS px mean (max) | anchor PnP mm mean (median) | deg mean |")
+    print("|---|---|---|---|---|---|")
+    for rig in args.rigs:
+        for cam in sorted({r.camera for r in rows}):
+            for method in METHODS:
+                mine = [r for r in rows if (r.rig, r.camera, r.method) == (rig, cam, method)]
+                print(f"| {rig} | {cam} | {method} | {np.mean([r.rms_px for r in mine]):.3f} "
+                      f"({np.max([r.rms_px for r in mine]):.3f}) | {np.mean([r.pnp_mm for r in mine]):.2f} "
+                      f"({np.median([r.pnp_mm for r in mine]):.2f}) | {np.mean([r.pnp_deg for r in mine]):.3f} |")
+    views = sorted({(r.rig, r.seed, r.camera) for r in rows})
+    wins = sum(next(r.rms_px for r in rows if (r.rig, r.seed, r.camera, r.method) == (*v, "project"))
+               <= min(r.rms_px for r in rows if (r.rig, r.seed, r.camera) == v and r.method.startswith("cv_"))
+               for v in views)
+    print(f"project's corner RMS <= every OpenCV method's on {wins}/{len(views)} views")
     print(f"host: {host()}")
 
 
