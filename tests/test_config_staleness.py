@@ -154,3 +154,11 @@ def test_the_bench_key_and_the_asset_code_version_agree():
                        overrides={"torch_threads": 2})
     assert idle.fingerprint(what="classifier") == bench.fingerprint(what="classifier")
     assert stage_version("kstar_classifier", idle.run_config()) == stage_version("kstar_classifier", run)
+
+
+def test_the_docs_stage_table_is_the_declarations():
+    """docs/pipeline.md carries pipeline.stages.stages_markdown() verbatim: regenerate it when a stage changes."""
+    from pathlib import Path
+
+    docs = (Path(__file__).resolve().parent.parent / "docs" / "pipeline.md").read_text()
+    assert stages.stages_markdown() in docs
