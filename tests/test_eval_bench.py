@@ -154,9 +154,17 @@ def test_smoke_only_bench_runs_every_stage_end_to_end(smoke):
     assert "Paired comparisons" in md and "outcomes" in json.loads(paths["json"].read_text())["tasks"]["push_plate"]
     data = json.loads(paths["json"].read_text())
     assert data["tasks"]["push_plate"]["methods"]["xdiffusion"]["0"]["rollouts"] == 2
-    assert set(data["claims"]) == {"xdiffusion_best_by_16_points", "naive_executes_infeasible_motion",
-                                   "filtered_beats_naive", "positive_transfer_every_task", "gain_tracks_usage",
+    assert set(data["claims"]) == {"xdiffusion_best_by_16_points", "xdiffusion_replay_best_by_16_points",
+                                   "naive_executes_infeasible_motion", "filtered_beats_naive",
+                                   "positive_transfer_every_task", "gain_tracks_usage",
                                    "feasible_chunks_get_lower_kstar"}
+    # The replay row is judged against the baselines only, never against the paper's X-Diffusion.
+    assert data["claims"]["xdiffusion_replay_best_by_16_points"]["best_baseline"] not in ("xdiffusion",
+                                                                                           "xdiffusion_replay")
+    # results.json carries the calibration points with every rollout.
+    calibration = data["tasks"]["push_plate"]["calibration"]
+    assert {"expert", "robot_only_narrow", "oracle"} <= set(calibration)
+    assert all(len(p["outcomes"]) == p["rollouts"] == 2 for p in calibration.values())
     for key in ("table", "bars", "usable", "gain", "classifier"):
         assert paths[key].is_file() and paths[key].stat().st_size > 1000
     assert (root / "docs" / "results_rollouts_push_plate.png").is_file()

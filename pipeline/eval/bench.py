@@ -36,6 +36,7 @@ from pipeline.learning.training import train_method
 from pipeline.eval.bench_data import SIM_VERSION, TaskData, mp_daemon, per_demo_version, prepare_task_data
 from pipeline.eval.expert_replay import expert_replay
 from pipeline.eval.ledger import Ledger
+from pipeline.eval.report import calibration_summary
 from pipeline.eval.rollout import IMAGE_ROLLOUT_REVISION, V5_GRIPPER_HYSTERESIS, RolloutConfig, initial_state
 
 PAPER_TASKS = ("push_plate", "pan_on_plate", "close_drawer", "mug_on_rack", "bottle_upright")
@@ -413,25 +414,6 @@ def expert_replay_point(cfg: BenchConfig, task: str) -> dict:
     return {**point, "gripper_close_above": rcfg.gripper_close_above, "gripper_open_below": rcfg.gripper_open_below}
 
 
-CALIBRATION_POINTS = ("expert", "expert_replay", "robot_only_narrow", "oracle")  # calibration_points' keys, in order
-
-
-def calibration_summary(calibration: dict) -> dict:
-    """A task's calibration points as results.json carries them: per point present (CALIBRATION_POINTS) its
-    successes, rollouts and every rollout's outcome (start, success, failure mode, frames, collision, joint-limit
-    steps; the expert replay's also the expert's own success), nothing else (no videos, no timings)."""
-    keep = ("success", "failure_mode", "frames", "collision", "joint_limit_steps", "expert_success")
-    out = {}
-    for name in CALIBRATION_POINTS:
-        point = (calibration or {}).get(name)
-        if not point:
-            continue
-        outcomes = [{"start": int(o["rollout"]), **{k: o[k] for k in keep if k in o}} for o in point["outcomes"]]
-        out[name] = {"successes": int(sum(bool(o["success"]) for o in outcomes)), "rollouts": len(outcomes),
-                     "outcomes": outcomes}
-    return out
-
-
 ORACLE_JOB = "oracle"  # the job pool's name for the oracle's (data, training, rollouts) job
 
 
@@ -726,10 +708,11 @@ def run_paper_bench(cfg: BenchConfig, *, command: str = "", log: Callable[[str],
     # Classifiers first (xdiffusion needs k*; the report needs every seed's summary), in this process.
     summaries: dict = {}
     for task in cfg.tasks:
-        if "xdiffusion" in cfg.methods:
-            for seed in range(cfg.seeds_of("xdiffusion")):
+        kstar_methods = [m for m in cfg.methods if METHOD_TABLE[m].needs_kstar]
+        if kstar_methods:
+            for seed in range(max(cfg.seeds_of(m) for m in kstar_methods)):
                 summary = ledger.get(task, f"classifier-seed{seed}-{clf_fp}")
-                needs_table = any(j[0] == task and j[1] == "xdiffusion" and j[2] == seed for j in todo)
+                needs_table = any(j[0] == task and j[1] in kstar_methods and j[2] == seed for j in todo)
                 if summary is None or needs_table:
                     summary = _classifier(data_of(task), data_of(task).chunks("lowdim"), cfg, seed, log)[1]
                 summaries[(task, seed)] = summary

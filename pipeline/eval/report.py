@@ -2,31 +2,23 @@
 
 from __future__ import annotations
 
-import math
 from collections import Counter
 from pathlib import Path
 from typing import Optional
 
 import numpy as np
 
+from pipeline.eval.rollout import DROP_MODES
+from pipeline.eval.statistics import wilson
 from pipeline.io import atomic
 
 METHOD_LABELS = {"robot_only": "Robot only (DP)", "naive": "Naive", "filtered": "Filtered", "xdiffusion": "X-Diffusion",
                  "demodiffusion": "DemoDiffusion", "pointpolicy": "Point Policy", "motiontracks": "Motion Tracks",
-                 "demodiffusion_sdedit": "DemoDiffusion (SDEdit)"}
-BASELINES = ("robot_only", "naive", "filtered", "demodiffusion", "demodiffusion_sdedit", "pointpolicy", "motiontracks")
+                 "demodiffusion_sdedit": "DemoDiffusion (SDEdit)", "xdiffusion_replay": "X-Diffusion + replay"}
+# The X-Diffusion rows: the paper's, and the one that also reads the pipeline's own feasibility replay. Every other
+# method is a baseline of the target.
+XDIFFUSION_ROWS = ("xdiffusion", "xdiffusion_replay")
 TARGET_MARGIN = 16.0  # points above the best baseline, on average
-
-
-def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float, float]:
-    """Mean and Wilson 95% interval of a success rate (pooled over rollouts and seeds)."""
-    if n == 0:
-        return float("nan"), float("nan"), float("nan")
-    p = successes / n
-    den = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return p, max(0.0, centre - half), min(1.0, centre + half)
 
 
 def summarize(results: dict) -> dict:
@@ -53,7 +45,7 @@ def _methods(results: dict) -> list[str]:
             if m not in seen:
                 seen.append(m)
     order = ["robot_only", "naive", "filtered", "demodiffusion", "demodiffusion_sdedit", "pointpolicy",
-             "motiontracks", "xdiffusion"]
+             "motiontracks", "xdiffusion", "xdiffusion_replay"]
     return [m for m in order if m in seen] + [m for m in seen if m not in order]
 
 
@@ -61,31 +53,32 @@ def averages(summary: dict, methods: list[str]) -> dict[str, float]:
     return {m: float(np.mean([summary[t][m]["rate"] for t in summary if m in summary[t]])) for m in methods}
 
 
-def target_check(summary: dict, methods: list[str], results: Optional[dict] = None) -> dict:
-    """The issue's target: X-Diffusion is the best method on every task that is not at the ceiling (X-Diffusion
-    within CEILING_MARGIN of the expert on the same starts), and its paired average margin over the best baseline
-    is >= TARGET_MARGIN points with a 95 % CI that excludes 0."""
+def target_check(summary: dict, methods: list[str], results: Optional[dict] = None, row: str = "xdiffusion"
+                 ) -> dict:
+    """The issue's target for one X-Diffusion row (`row`): it is the best method on every task that is not at the
+    ceiling (within CEILING_MARGIN of the expert on the same starts), and its paired average margin over the best
+    baseline (every method but the X-Diffusion rows) is >= TARGET_MARGIN points with a 95 % CI that excludes 0."""
     avg = averages(summary, methods)
-    base = [m for m in methods if m != "xdiffusion"]
-    if "xdiffusion" not in methods or not base:
+    base = [m for m in methods if m not in XDIFFUSION_ROWS]
+    if row not in methods or not base:
         return {"evaluated": False}
     best_base = max(base, key=lambda m: avg[m])
     per_task, at_ceiling = {}, {}
-    for t, row in summary.items():
-        others = [row[m]["rate"] for m in base if m in row]
+    for t, cells in summary.items():
+        others = [cells[m]["rate"] for m in base if m in cells]
         calib = ((results or {}).get("tasks", {}).get(t, {}).get("calibration") or {}).get("expert")
         expert = calib["successes"] / max(len(calib["outcomes"]), 1) if calib else None
-        at_ceiling[t] = bool(expert is not None and "xdiffusion" in row
-                             and row["xdiffusion"]["rate"] >= expert - CEILING_MARGIN)
-        per_task[t] = bool("xdiffusion" in row and others and row["xdiffusion"]["rate"] > max(others))
-    margin = 100 * (avg["xdiffusion"] - avg[best_base])
+        at_ceiling[t] = bool(expert is not None and row in cells
+                             and cells[row]["rate"] >= expert - CEILING_MARGIN)
+        per_task[t] = bool(row in cells and others and cells[row]["rate"] > max(others))
+    margin = 100 * (avg[row] - avg[best_base])
     ci = None
     if results is not None:
-        paired = _paired_claim(results, "xdiffusion", best_base)
+        paired = _paired_claim(results, row, best_base)
         ci = paired.get("average_ci_points")
     best_where_it_counts = all(v for t, v in per_task.items() if not at_ceiling[t])
     ci_ok = ci is not None and ci[0] > 0
-    return {"evaluated": True, "best_on_every_task": all(per_task.values()), "best_per_task": per_task,
+    return {"evaluated": True, "row": row, "best_on_every_task": all(per_task.values()), "best_per_task": per_task,
             "at_ceiling": at_ceiling, "best_below_ceiling": best_where_it_counts,
             "best_baseline": best_base, "margin_points": margin, "margin_ci_points": ci,
             "margin_met": margin >= TARGET_MARGIN, "ci_excludes_zero": ci_ok,
@@ -181,6 +174,8 @@ def claims_check(results: dict, summary: dict, methods: list[str]) -> dict:
     5. Feasible human chunks get a lower k* (AUROC of k* against the simulator's replay truth, with its CI).
     """
     out = {"xdiffusion_best_by_16_points": target_check(summary, methods, results)}
+    if "xdiffusion_replay" in methods:  # the project's own row, judged by the same target (issues 30, 31)
+        out["xdiffusion_replay_best_by_16_points"] = target_check(summary, methods, results, row="xdiffusion_replay")
     if "naive" in methods and "xdiffusion" in methods:
         c2 = _paired_claim(results, "naive", "xdiffusion", value=infeasible_motion)
         c2["rates"] = {t: {m: float(np.mean([infeasible_motion(o) for e in results["tasks"][t]["methods"][m].values()
@@ -427,12 +422,33 @@ def _strips(results: dict, out_dir: Path) -> tuple[list[str], list[str]]:
     return written, kept
 
 
+CALIBRATION_POINTS = ("expert", "expert_replay", "robot_only_narrow", "oracle")  # the bench's calibration points
+
+
+def calibration_summary(calibration: dict | None) -> dict:
+    """A task's calibration points as results.json carries them: per point present (CALIBRATION_POINTS) its
+    successes, rollouts and every rollout's outcome (start, success, failure mode, frames, collision, joint-limit
+    steps; the expert replay's also the expert's own success), nothing else (no videos, no timings)."""
+    keep = ("success", "failure_mode", "frames", "collision", "joint_limit_steps", "expert_success")
+    out = {}
+    for name in CALIBRATION_POINTS:
+        point = (calibration or {}).get(name)
+        if not point:
+            continue
+        outcomes = [{"start": int(o.get("rollout", o.get("start", i))), **{k: o[k] for k in keep if k in o}}
+                    for i, o in enumerate(point["outcomes"])]
+        out[name] = {"successes": int(sum(bool(o["success"]) for o in outcomes)), "rollouts": len(outcomes),
+                     "outcomes": outcomes}
+    return out
+
+
 def results_json(results: dict, claims: dict) -> dict:
     out = {"command": results.get("command"), "revision": results.get("revision"),
            "wall_seconds": results.get("wall_seconds"), "started": results.get("started"),
            "config": results.get("config"), "claims": claims, "tasks": {}}
     for task, t in results["tasks"].items():
-        out["tasks"][task] = {"data": t.get("data"), "methods": {}}
+        out["tasks"][task] = {"data": t.get("data"), "methods": {},
+                              "calibration": calibration_summary(t.get("calibration"))}
         for method, seeds in t["methods"].items():
             out["tasks"][task]["methods"][method] = {
                 s: {"rollouts": e["rollouts"], "successes": e["successes"],
@@ -617,7 +633,8 @@ def results_from_json(data: dict) -> dict:
         for seeds in methods.values():
             for e in seeds.values():
                 e["rollouts"], e["successes"] = len(e["outcomes"]), int(sum(o["success"] for o in e["outcomes"]))
-        tasks[task] = {"methods": methods, "classifier": t.get("classifier") or {}, "data": t.get("data") or {}}
+        tasks[task] = {"methods": methods, "classifier": t.get("classifier") or {}, "data": t.get("data") or {},
+                       "calibration": t.get("calibration") or {}}
     return {"command": data.get("command"), "revision": data.get("revision"), "config": data.get("config") or {},
             "tasks": tasks}
 
@@ -744,6 +761,12 @@ def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str,
     check = claims["xdiffusion_best_by_16_points"]
     job_seconds = _job_seconds(results)
     has_classifier = any(_classifier_summaries(results["tasks"][t]) for t in tasks)
+    # Failure-mode columns: v5's drops split by what happened (pipeline.eval.rollout.DROP_MODES); v4 records
+    # keep their one "dropped_object".
+    seen_modes = {k for t in tasks for m in methods if m in summary[t] for k in summary[t][m].get("failures", {})}
+    failure_columns = ["collision", "joint_limit", *[k for k in ("dropped_object", *DROP_MODES) if k in seen_modes],
+                       "timeout", *sorted(seen_modes - {"collision", "joint_limit", "dropped_object", "timeout",
+                                                        *DROP_MODES})]
     no_kstar = ("Not run here: no task has k* annotations (the kstar_annotations of a task, or the bench's "
                 "classifier).")
     L = [f"# {results.get('title', 'Paper bench results')}", "",
@@ -798,15 +821,14 @@ def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str,
             L.append(f"| {t} | " + " | ".join(per_seed(m) if m in summary[t] else MISSING for m in methods) + " |")
     L += ["", "![table](results_table.png)", "", "## 2. Success per task and method", "",
           "![bars](results_success_bars.png)", "", "Failure modes of failed rollouts (all seeds):", "",
-          "| task | method | " + " | ".join(("collision", "joint_limit", "dropped_object", "timeout")) + " |",
-          "|---|---|---|---|---|---|"]
+          "| task | method | " + " | ".join(failure_columns) + " |",
+          "|---|---|" + "---|" * len(failure_columns)]
     for t in tasks:
         for m in methods:
             if m not in summary[t]:
                 continue
             f = summary[t][m].get("failures", {})
-            L.append(f"| {t} | {m} | " + " | ".join(str(f.get(k, 0)) for k in
-                                                   ("collision", "joint_limit", "dropped_object", "timeout")) + " |")
+            L.append(f"| {t} | {m} | " + " | ".join(str(f.get(k, 0)) for k in failure_columns) + " |")
     L += ["", "## 3. Fraction of human chunks used vs diffusion step", ""]
     L += ["![usable](results_usable_fraction.png)"] if "usable" in paths else [no_kstar]
     L += ["", "## 4. X-Diffusion's gain over robot-only vs human data used", ""]
