@@ -35,8 +35,9 @@ from dagster._time import get_current_datetime
 from assets_defs.automation import MANIFEST_KEY, RAW_HASH_TAG, RETRAIN_LEAVES, RUN_KEY_TAG, per_demo_updates_since
 from assets_defs.executors import CPU_COUNT, per_demo_execution
 from assets_defs.resources import OVERRIDES, PRESET, run_config_for
-from assets_defs.raw import KIND_BY_JOB, RawFolder, register_raw, scan_raw
+from assets_defs.raw import KIND_BY_JOB, RawFolder, refused_demo_tasks, register_raw, scan_raw
 from pipeline.config import RunConfig, as_dict, asset_version, load_config
+from pipeline.io.store import OutputStore
 from pipeline.stages import STAGES
 
 # The code location `make ui` loads (workspace.yaml: python_module assets_defs.definitions) and its repository:
@@ -360,6 +361,14 @@ def manifest_plan(instance: dg.DagsterInstance, asset_graph, task_partitions: It
     return plan
 
 
+def manifest_lists_usable(store: OutputStore, task: str, demos: Iterable[str]) -> bool:
+    """Whether the task's stored manifest still lists one of `demos` as usable (so it must be refreshed)."""
+    if not store.exists("task_demos", task, ".parquet"):
+        return False
+    manifest = store.read_frame("task_demos", task)
+    return bool(manifest[manifest["demo"].isin(list(demos))]["usable"].any())
+
+
 def _run_tags(job: str, partition: str | None, folder: RawFolder | None) -> dict[str, str]:
     """Tags that file the run under its job in the UI and give a per-folder run the sensor's run key."""
     tags = {ENTRY_TAG: "materialize_all", PID_TAG: str(os.getpid()), ".dagster/repository": REPOSITORY_LABEL}
@@ -596,6 +605,10 @@ def _run_phases(instance, defs, asset_graph, base_config, steps_in_process, pool
                 plan = unsynced_plan(instance, asset_graph, job_keys, partitions, config_stale)
             elif phase == "manifests":
                 plan = manifest_plan(instance, asset_graph, partitions)
+                store = OutputStore(base_config["resources"]["store"]["config"]["base_path"])
+                for task, demos in refused_demo_tasks(instance, tree).items():
+                    if task not in plan and manifest_lists_usable(store, task, demos):
+                        plan[task] = [MANIFEST_KEY]  # a demo refused since: its task's fan-in drops it
             elif kind is None:  # the rest of the fan-in (and evaluation), per task: Dagster's own staleness
                 plan = unsynced_plan(instance, asset_graph, job_keys, partitions, config_stale)
             else:  # only folders that passed registration this time

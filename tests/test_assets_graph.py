@@ -115,8 +115,13 @@ def _raw_tree(root):
         if kind == "calibration":
             content = SESSION
         (folder / main_file).write_text(json.dumps(content))
-        (folder / "cam0").mkdir()
-        (folder / "cam0" / "data.bin").write_bytes(name.encode())
+        # The files registration checks a demo for (it does not parse them): a keypoint file per camera (human),
+        # the episode (robot).
+        for cam in ("cam0", "cam1"):
+            (folder / cam).mkdir()
+            (folder / cam / ("keypoints.jsonl" if kind == "human" else "data.bin")).write_bytes(name.encode())
+        if kind == "robot":
+            (folder / "episode.parquet").write_bytes(name.encode())
 
 
 def _tick(instance, root, cursor):

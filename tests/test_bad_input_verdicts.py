@@ -140,6 +140,14 @@ def test_a_demo_refused_after_it_was_processed_leaves_training_and_its_verdict_s
     assert "also used by a robot demo" in task.excluded[clash] and clash not in task.demos
     assert sample.human_id(1) in task.demos
     assert set(task.excluded) == set(manifest.index[~manifest["usable"]])
+    # The main job refreshes that task's manifest (the refusal changed no verdict) and its training drops the demo.
+    assert "also used by a robot demo" in _excluded(world)[clash]
+    with _instance(world) as instance:
+        before = instance.event_log_storage.get_maximum_record_id()
+    assert not run_main_job(world).failures  # and then it is in sync: nothing to refresh again
+    with _instance(world) as instance:
+        assert instance.fetch_materializations(dg.AssetRecordsFilter(
+            asset_key=dg.AssetKey("task_demos"), after_storage_id=before), limit=5).records == []
 
 
 def _demo(demo, embodiment, frames, with_video):

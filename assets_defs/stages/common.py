@@ -17,7 +17,8 @@ from assets_defs import partitions
 from assets_defs.resources import DEFINITIONS_CONFIG
 from pipeline.config import asset_version
 from pipeline.stages import stage
-from pipeline.errors import DataError
+from pipeline.errors import DataError, refusal
+from pipeline.geometry.rig import rig_from_json
 from pipeline.io.folder_hash import content_hash
 from pipeline.quality import ERROR, Check
 
@@ -82,14 +83,16 @@ def raw_data_version(context: dg.AssetExecutionContext, folder: Path, *extra: st
     return dg.DataVersion(digest[:32])
 
 
-def session_rig(store, session: str):
-    """(Rig, sha256 of its JSON) of a calibration session's materialized camera_rig."""
-    from pipeline.geometry.rig import rig_from_json
-
+def session_rig(store, session: str, demo: str | None = None):
+    """(Rig, sha256 of its JSON) of a calibration session's materialized camera_rig; `demo`: who asks (named in the
+    failure)."""
     path = store.asset_path("camera_rig", session, ".json")
     if not path.exists():
-        raise dg.Failure(description=f"camera_rig for calibration session {session!r} is not materialized "
-                                     f"[field=calibration]")
+        raise dg.Failure(description=refusal(f"camera_rig of calibration session {session!r} is not materialized "
+                                              f"(materialize calibration_job for it first)", demo=demo,
+                                              file=str(path), field="calibration"),
+                         metadata={k: v for k, v in {"demo": demo, "file": str(path), "field": "calibration"}.items()
+                                   if v})
     with data_errors_as_failures():
         return rig_from_json(store.read_json("camera_rig", session), str(path)), hashlib.sha256(path.read_bytes()).hexdigest()
 

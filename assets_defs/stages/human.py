@@ -34,7 +34,7 @@ def _meta(raw: RawData, demo: str):
 def keypoints_2d(context: dg.AssetExecutionContext, raw: RawData, store: Store, settings: Settings):
     """Ingested, validated and camera-synchronized HaMeR-style 2D keypoints (long table)."""
     meta = _meta(raw, context.partition_key)
-    rig, rig_hash = session_rig(store.get(), meta.calibration)
+    rig, rig_hash = session_rig(store.get(), meta.calibration, meta.demo_id)
     with data_errors_as_failures():
         table, check = process.ingest_keypoints(raw.path(), meta, rig, settings.config())
     version = raw_data_version(context, demo_dir(raw.path(), "human", meta.demo_id), rig_hash)
@@ -49,7 +49,7 @@ def keypoints_3d(context: dg.AssetExecutionContext, keypoints_2d: pd.DataFrame, 
                  settings: Settings) -> dg.Output:
     """Confidence-weighted multi-view triangulation in the robot base frame, gap-filled and smoothed."""
     meta = _meta(raw, context.partition_key)
-    rig, _ = session_rig(store.get(), meta.calibration)
+    rig, _ = session_rig(store.get(), meta.calibration, meta.demo_id)
     with data_errors_as_failures():
         points = process.triangulate_keypoints(keypoints_2d, meta, rig, settings.config())
     status = points["status"].value_counts(normalize=True).round(4).to_dict()

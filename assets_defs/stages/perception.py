@@ -28,7 +28,7 @@ def _object_state_asset(embodiment: str, partitions_def, group: str):
                settings: Settings):
         with data_errors_as_failures():
             meta = read_meta(raw.path(), embodiment, context.partition_key)
-        rig, rig_hash = session_rig(store.get(), meta.calibration)
+        rig, rig_hash = session_rig(store.get(), meta.calibration, meta.demo_id)
         with data_errors_as_failures():
             result, check = process.perceive_objects(raw.path(), meta, rig, trajectory, settings.config())
         version = raw_data_version(context, demo_dir(raw.path(), embodiment, meta.demo_id), rig_hash)
