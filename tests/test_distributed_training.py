@@ -7,8 +7,14 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.learning import TrainConfig, UNetConfig, build_chunks, load_policy, train_policy
+import pandas as pd
+
+from pipeline.io.store import OutputStore
+from pipeline.learning import ChunkSet, TrainConfig, UNetConfig, build_chunks, load_policy, train_policy
 from pipeline.learning.distributed import _shares, torchrun_command, train_policy_ddp
+from pipeline.learning.kstar import KStarResult
+from pipeline.learning.store_training import train_from_store
+from pipeline.learning.training import method_training_inputs, train_method
 from pipeline.learning.policy import DiffusionPolicy
 from pipeline.learning.synthetic_strategies import SyntheticSpec, make_two_strategy_frame
 
@@ -107,3 +113,73 @@ def test_cli_trains_from_the_store_on_two_processes(chunks, tmp_path):
     missing = CliRunner().invoke(main, ["train", "--method", "xdiffusion", "--task", "toy_task", "--outputs",
                                         str(tmp_path / "out"), "--preset", "ci"])
     assert missing.exit_code != 0 and "kstar_annotations" in str(missing.exception)
+
+
+def _kstar_result(chunks, K: int) -> KStarResult:
+    """A spread of k* over the human chunks (the stored kstar_annotations frame's shape)."""
+    human = ~chunks.is_robot.numpy()
+    ks = np.random.default_rng(1).integers(0, K, int(human.sum()))
+    curves = pd.DataFrame(np.zeros((len(ks), K)), columns=[f"p_{k:03d}" for k in range(K)])
+    frame = pd.DataFrame({"demo": np.asarray(chunks.demo, dtype=object)[human].astype(str),
+                          "frame": np.asarray(chunks.frame)[human], "kstar": ks})
+    return KStarResult.from_frame(pd.concat([frame, curves], axis=1))
+
+
+def _assert_same_artifact(single, ddp):
+    assert ddp.losses.keys() == single.losses.keys()
+    for stage in single.losses:
+        assert np.abs(np.asarray(single.losses[stage]) - np.asarray(ddp.losses[stage])).max() < LOSS_TOLERANCE
+        mine = dict(single.policy.nets[stage].named_parameters())
+        theirs = dict(ddp.policy.nets[stage].named_parameters())
+        assert mine.keys() == theirs.keys()
+        assert max(float((mine[k] - theirs[k]).abs().max()) for k in mine) < WEIGHT_TOLERANCE
+    assert ddp.counted_fraction == pytest.approx(single.counted_fraction)
+
+
+@pytest.mark.parametrize("method, by_feasibility", [("xdiffusion_replay", "drop_infeasible"), ("filtered", "")])
+def test_train_method_nproc_two_gives_the_single_process_artifact(chunks, method, by_feasibility, tmp_path):
+    """train_method is the one entry: nproc=2 runs the same method-table selection (k*, the replay prior, feasible
+    demos, kstar_by_feasibility) as nproc=1, then torchrun, and gives the same policy."""
+    cfg = _cfg(method, 8)
+    cfg.kstar_by_feasibility = by_feasibility
+    human = chunks.demos("human")
+    feasible = {d: i % 2 == 0 for i, d in enumerate(human)}  # half the human demos pass the replay
+    kstar = _kstar_result(chunks, cfg.diffusion.num_train_timesteps) if method != "filtered" else None
+    ks, demos = method_training_inputs(chunks, cfg, kstar=kstar, feasible=feasible)
+    assert demos == sorted(d for d, ok in feasible.items() if ok)
+    assert (ks is None) == (method == "filtered")
+
+    single = train_method(chunks, cfg, kstar=kstar, feasible=feasible)
+    ddp = train_method(chunks, cfg, kstar=kstar, feasible=feasible, nproc=2, job_dir=tmp_path / "job", timeout=180)
+    _assert_same_artifact(single, ddp)
+    if method == "xdiffusion_replay":
+        # drop_infeasible and the replay prior moved the counted share: the selection reached the torchrun ranks
+        plain = _cfg(method, 8)
+        assert train_method(chunks, plain, kstar=kstar, feasible=feasible).counted_fraction \
+            != pytest.approx(ddp.counted_fraction)
+    with pytest.raises(ValueError, match="needs k"):
+        train_method(chunks, _cfg("xdiffusion", 2), nproc=2)
+    with pytest.raises(ValueError, match="snapshot_steps"):
+        train_method(chunks, _cfg("naive", 2), nproc=2, snapshot_steps=[1])
+
+
+def test_train_from_store_is_train_method_on_the_stored_fan_in(chunks, tmp_path):
+    """The one store path (assets, bench, `xdiff train`): the stored chunk table, its feasible demos and the stored
+    k* give the policy train_method gives on them; a missing k* table is named."""
+    from pipeline.config import load_config
+
+    store = OutputStore(tmp_path / "out")
+    store.write_table("training_chunks", "toy_task", chunks.to_arrow())
+    run_cfg = load_config("ci", {"policy.num_steps": 4, "policy.batch_size": 8, "policy.unet.down_dims": [16, 32],
+                                 "policy.unet.n_groups": 4, "policy.progress": False})
+    with pytest.raises(Exception, match="kstar_annotations"):
+        train_from_store(store, run_cfg, "xdiffusion", "toy_task")
+    kstar = _kstar_result(chunks, run_cfg.policy.diffusion.num_train_timesteps)
+    store.write_table("kstar_annotations", "toy_task", kstar.to_frame())
+    trained = train_from_store(store, run_cfg, "xdiffusion", "toy_task")
+    stored = ChunkSet.from_arrow(store.read_table("training_chunks", "toy_task"))
+    direct = train_method(stored, run_cfg.train_config("xdiffusion"), kstar=kstar)
+    assert len(trained.chunks) == len(chunks) and trained.demos_without_images is None
+    for name, net in direct.policy.nets.items():
+        theirs = dict(trained.result.policy.nets[name].named_parameters())
+        assert all(torch.equal(p, theirs[k]) for k, p in net.named_parameters())

@@ -16,13 +16,11 @@ from pipeline import figures
 from pipeline.learning.classifier import ClassifierResult, train_classifier
 from pipeline.learning.data import ChunkSet, feasible_demos_of
 from pipeline.learning.dataset import (FEASIBILITY_ASSET, OBJECT_STATE_ASSET, TRAJECTORY_ASSET, VERDICT_ASSET,
-                                       image_state_chunks, manifest_version, store_rig, task_chunks_from_store,
-                                       task_manifest)
-from pipeline.learning.kstar import KStarResult, annotate_kstar
+                                       manifest_version, task_chunks_from_store, task_manifest)
+from pipeline.learning.kstar import annotate_kstar
 from pipeline.learning.methods import METHOD_TABLE
-from pipeline.learning.policy import UntrainedPolicy, record_image_sizes
-from pipeline.learning.distributed import train_method_ddp
-from pipeline.learning.training import train_method
+from pipeline.learning.policy import UntrainedPolicy
+from pipeline.learning.store_training import train_from_store
 from pipeline.quality import Check
 
 # Every demo partition feeds every task's manifest (Dagster 1.13 has no partition mapping from a dynamic demo
@@ -177,31 +175,22 @@ def kstar_annotations(context: dg.AssetExecutionContext, kstar_classifier: Class
 
 def _train(context, store: Store, settings: Settings, method: str, kstar_frame: pd.DataFrame | None):
     spec, cfg = METHOD_TABLE[method], settings.config()
-    chunks, feasible = _chunks(store, spec.chunk_table, context.partition_key)
-    train_cfg = cfg.train_config(method)
-    metadata = {}
-    if spec.state_kind == "image":
-        with data_errors_as_failures():
-            chunks, missing = image_state_chunks(store.get(), chunks, cfg.perception.policy_image_size,
-                                                 rig=store_rig(store.get()))
-        metadata["demos_without_images"] = dg.MetadataValue.json(missing)
-        if chunks is None:
-            reason = f"no robot and human demos with stored masked images ({len(missing)} demo(s) without)"
-            return dg.Output(UntrainedPolicy(method, reason), metadata={"trained": False, "reason": reason, **metadata})
     _threads(settings)
     with data_errors_as_failures():
-        kstar = KStarResult.from_frame(kstar_frame) if spec.needs_kstar else None
-        if cfg.train_nproc > 1:
-            result = train_method_ddp(chunks, train_cfg, cfg.train_nproc, kstar=kstar, feasible=feasible)
-        else:
-            result = train_method(chunks, train_cfg, kstar=kstar, feasible=feasible)
+        trained = train_from_store(store.get(), cfg, method, context.partition_key, kstar=kstar_frame,
+                                   nproc=cfg.train_nproc)
+    metadata = {}
+    if spec.state_kind == "image":
+        metadata["demos_without_images"] = dg.MetadataValue.json(trained.demos_without_images)
+    if trained.result is None:
+        return dg.Output(UntrainedPolicy(method, trained.reason),
+                         metadata={"trained": False, "reason": trained.reason, **metadata})
+    result = trained.result
     final = {stage: float(np.mean(v[-50:])) for stage, v in result.losses.items()}
     result.policy.metrics = {"final_loss": float(np.mean(list(final.values()))), **result.counted_fraction}
-    if spec.state_kind == "image":
-        record_image_sizes(result.policy, cfg.perception.stored_image_size)
     steps = np.arange(len(next(iter(result.losses.values()))))
     return dg.Output(result.policy, metadata={
-        "chunks": len(chunks), "trained": True, **result.policy.metrics, **metadata,
+        "chunks": len(trained.chunks), "trained": True, **result.policy.metrics, **metadata,
         **figure_metadata(figures.curves(steps, result.losses, "training step", "loss (MSE of the denoiser's prediction)",
                                          title=f"Policy training loss, {method}"),
                           f"{METHOD_TABLE[method].asset}/{context.partition_key}_loss", store.get())})

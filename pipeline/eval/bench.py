@@ -31,7 +31,8 @@ from pipeline.config import RunConfig, config_hash, load_config, stage_version
 from pipeline.learning import ChunkSet, annotate_kstar, train_classifier
 from pipeline.learning.kstar import KStarResult
 from pipeline.learning.methods import DERIVED_METHODS, METHOD_TABLE, METHODS
-from pipeline.learning.policy import record_execution, record_image_sizes
+from pipeline.learning.policy import record_execution
+from pipeline.learning.store_training import train_from_store
 from pipeline.learning.training import train_method
 from pipeline.eval.bench_data import SIM_VERSION, TaskData, mp_daemon, per_demo_version, prepare_task_data
 from pipeline.eval.expert_replay import expert_replay
@@ -146,9 +147,16 @@ class BenchConfig:
         return self.bench_seed if self.split == "dev" else self.test_seed
 
     def run_config(self) -> RunConfig:
+        """The pipeline config of this bench (preset + overrides), built once per (preset, overrides, image_size,
+        bench_version) and shared: callers read it, never change it. The memo sits outside the dataclass fields
+        (asdict, BenchConfig(**asdict(cfg)) ignore it) and is rebuilt when one of those fields is changed."""
         version = {"chunk.measured_width": True} if self.bench_version != 4 else {}  # v5: q_t carries the width
         overrides = {"perception.policy_image_size": int(self.image_size), **version, **self.overrides}
-        return load_config(self.preset, overrides)
+        key = json.dumps([self.preset, overrides], sort_keys=True, default=str)
+        memo = self.__dict__.get("_run_config_memo")
+        if memo is None or memo[0] != key:
+            memo = self.__dict__["_run_config_memo"] = (key, load_config(self.preset, overrides))
+        return memo[1]
 
     def fingerprint(self, *, what: str, method: Optional[str] = None) -> str:
         """Cache key of a classifier or a policy result: the data (sizes, seed, per-demo stage versions), the
@@ -508,23 +516,34 @@ def train_job(cfg: BenchConfig, data: TaskData, method: str, seed: int, log=prin
     uninterrupted run). A curve (snapshot_steps) keeps its own partial checkpoint (curve_resume_file), which holds
     the snapshots taken so far; the curve removes it once its entry is written.
     seconds: this run's wall time plus the steps' wall time of the runs it resumed."""
-    chunks = data.chunks(state_kind(method), int(cfg.image_size))
-    kstar = _classifier(data, data.chunks("lowdim"), cfg, seed, log)[0] if METHOD_TABLE[method].needs_kstar else None
+    spec = METHOD_TABLE[method]
+    kstar = _classifier(data, data.chunks("lowdim"), cfg, seed, log)[0] if spec.needs_kstar else None
     tc = _train_cfg(cfg, method, seed)
     partial = resume = None
     if resume_dir is not None and cfg.checkpoint_every > 0:
         name = curve_resume_file(snapshot_steps) if snapshot_steps else RESUME_FILE
         tc.checkpoint_every, partial = int(cfg.checkpoint_every), Path(resume_dir) / name
         resume = _usable_partial_checkpoint(partial, f"[{data.task}] {method} seed {seed}", log)
-    log(f"[{data.task}] train {method} seed {seed} ({tc.num_steps} steps, {len(chunks)} chunks"
-        + (f", snapshots at {list(snapshot_steps)})" if snapshot_steps else ")"))
-    t0 = time.time()
-    run = train_method(chunks, tc, kstar=kstar, feasible=data.feasible, snapshot_steps=snapshot_steps or (),
-                       checkpoint_path=partial, resume_from=resume)
-    if state_kind(method) == "image":
-        record_image_sizes(run.policy, cfg.run_config().perception.stored_image_size)
+
+    started = [time.time()]
+
+    def announce(chunks: ChunkSet) -> None:  # the chunks are ready: training starts (the clock, as before)
+        log(f"[{data.task}] train {method} seed {seed} ({tc.num_steps} steps, {len(chunks)} chunks"
+            + (f", snapshots at {list(snapshot_steps)})" if snapshot_steps else ")"))
+        started[0] = time.time()
+
+    # The store path the policy assets take, on the bench's in-memory fan-in, its per-seed k* and its rig.
+    trained = train_from_store(data.store, cfg.run_config(), method, data.task, train_cfg=tc,
+                               chunks=data.chunks("keypoints" if spec.state_kind == "keypoints" else "lowdim"),
+                               feasible=data.feasible, kstar=kstar, rig=data.rig, image_size=int(cfg.image_size),
+                               on_chunks=announce, snapshot_steps=snapshot_steps or (), checkpoint_path=partial,
+                               resume_from=resume)
+    if trained.result is None:
+        raise DataError(f"{method}: {trained.reason}", path=str(data.store.root), field="observations",
+                        demo=next(iter(trained.demos_without_images or {}), None))
+    run = trained.result
     record_execution(run.policy, cfg.execution_options())  # the server and the viewer then execute it alike
-    return run, time.time() - t0 + run.seconds_before_resume
+    return run, time.time() - started[0] + run.seconds_before_resume
 
 
 def curve_resume_file(snapshot_steps) -> str:

@@ -31,7 +31,7 @@ from pipeline.io.store import OutputStore
 from pipeline.learning.data import ChunkSet
 from pipeline.stages import per_demo_versions
 from pipeline.learning.dataset import (FEASIBILITY_ASSET, OBJECT_STATE_ASSET, TRAJECTORY_ASSET, VERDICT_ASSET,
-                                       TaskChunks, observations_asset, stored_images, task_chunks_from_store)
+                                       TaskChunks, image_state_chunks, observations_asset, task_chunks_from_store)
 
 CALIBRATION_SESSION = "calib_000"
 SIM_VERSION = 4  # 4: no MSAA in the rendered videos; 3: pan and mug handles got colours of their own (object orientation); bump when the simulator's demos change (the generated cache is then rebuilt)
@@ -65,13 +65,16 @@ class TaskData:
         return self._tables[state_kind]
 
     def chunks(self, state_kind: str, image_size: int = 48) -> ChunkSet:
+        """The task's chunks for a state kind; "image": the asset graph's image-state chunks
+        (dataset.image_state_chunks with the bench's rig), DataError when no robot and human demo has images."""
         if state_kind != "image":
             return self.task_chunks(state_kind).chunks
-        from pipeline.perception.image_chunks import image_chunks_like
-
-        low = self.task_chunks("lowdim").chunks
-        images, _ = stored_images(self.store, low, image_size)
-        return image_chunks_like(low.select_demos(images), images, self.rig)
+        chunks, missing = image_state_chunks(self.store, self.task_chunks("lowdim").chunks, image_size, rig=self.rig)
+        if chunks is None:
+            raise DataError(f"task {self.task!r}: no robot and human demos with stored masked images "
+                            f"({len(missing)} demo(s) without)", path=str(self.store.root), field="observations",
+                            demo=next(iter(missing), None))
+        return chunks
 
     @property
     def feasible(self) -> dict[str, bool]:

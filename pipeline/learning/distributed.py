@@ -13,7 +13,9 @@ How a step matches the single-process one (pipeline.learning.training.train_poli
 The only difference is floating-point summation order (measured in tests/test_distributed_training.py).
 Checkpoints (training.save_checkpoint) and the final artifact are written by rank 0 only.
 
-Launch: `train_policy_ddp` writes a job folder (chunks.parquet, config.json, kstar.npy, feasible.json) and runs
+Launch (training.train_method(..., nproc=N) -> training.train_policy_ddp, through
+pipeline.learning.torchrun_job, which imports no training code: no import cycle): `train_policy_ddp` writes a job
+folder (chunks.parquet, config.json, kstar.npy, feasible.json) and runs
 `python -m torch.distributed.run --nproc-per-node N -m pipeline.learning.distributed <job folder>`; rank 0 writes
 <job>/result/{policy/, result.json}. On a cluster the same job folder (on shared storage) is launched with
 `torchrun_command(job, nproc, nnodes=2, node_rank=r, rdzv_endpoint="host:29400")` on every node (docs/deploy.md).
@@ -21,68 +23,27 @@ Launch: `train_policy_ddp` writes a job folder (chunks.parquet, config.json, kst
 
 from __future__ import annotations
 
-import json
 import os
-import socket
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
-from typing import Iterable, Optional, Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 import torch
 
 from pipeline.errors import DataError
 from pipeline.io import atomic
-from pipeline.learning.learning_config import TrainConfig, from_json, to_json
+from pipeline.learning.learning_config import TrainConfig
 from pipeline.learning.data import ChunkSet
+from pipeline.learning.methods import METHOD_TABLE
 from pipeline.learning.noise import make_train_scheduler, noise_chunks
 from pipeline.learning.policy import DiffusionPolicy
+from pipeline.learning.store_training import train_from_store
+from pipeline.learning.torchrun_job import JOB_FORMAT, read_job, torchrun_command, write_job  # noqa: F401
 from pipeline.learning.training import (TrainResult, _checkpoint_payload, _draw_samples, _restore,
                                         _valid_pair_counts, build_stages, lr_at, masked_denoising_loss,
-                                        save_checkpoint)
-
-JOB_FORMAT = "xdiff-ddp-job-1"
-
-
-# --- the job folder ----------------------------------------------------------------------------------------
-
-def write_job(job_dir, chunks: ChunkSet, cfg: TrainConfig, *, kstar=None,
-              feasible_demos: Optional[Iterable[str]] = None, checkpoint_path=None, resume_from=None) -> Path:
-    """Everything a rank needs, as plain files: the chunks (parquet), the config (json), k* (npy, no pickle)."""
-    import pyarrow.parquet as pq
-
-    job = Path(job_dir)
-    job.mkdir(parents=True, exist_ok=True)
-    with atomic.atomic_path(job / "chunks.parquet") as tmp:
-        pq.write_table(chunks.to_arrow(), tmp)
-    if kstar is not None:
-        with atomic.atomic_path(job / "kstar.npy") as tmp:
-            with open(tmp, "wb") as fh:
-                np.save(fh, np.asarray(kstar, dtype=np.int64).ravel(), allow_pickle=False)
-    atomic.write_json(job / "job.json", {
-        "format": JOB_FORMAT, "config_json": to_json(cfg),
-        "feasible_demos": None if feasible_demos is None else sorted(map(str, feasible_demos)),
-        "checkpoint_path": None if checkpoint_path is None else str(Path(checkpoint_path).resolve()),
-        "resume_from": None if resume_from is None else str(Path(resume_from).resolve())})
-    return job
-
-
-def _read_job(job_dir) -> tuple[ChunkSet, TrainConfig, Optional[np.ndarray], Optional[list[str]], dict]:
-    import pyarrow.parquet as pq
-
-    job = Path(job_dir)
-    meta_path = job / "job.json"
-    if not meta_path.is_file():
-        raise DataError("not a training job folder (job.json is missing)", path=job)
-    meta = json.loads(meta_path.read_text())
-    if meta.get("format") != JOB_FORMAT:
-        raise DataError(f"not a {JOB_FORMAT} job", path=meta_path, field="format")
-    chunks = ChunkSet.from_arrow(pq.read_table(job / "chunks.parquet"))
-    kstar = np.load(job / "kstar.npy", allow_pickle=False) if (job / "kstar.npy").is_file() else None
-    return chunks, from_json(TrainConfig, meta["config_json"]), kstar, meta["feasible_demos"], meta
+                                        read_result, save_checkpoint, train_policy_ddp)  # noqa: F401
 
 
 # --- one rank ------------------------------------------------------------------------------------------------
@@ -118,8 +79,8 @@ def train_rank(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_demos
     # Same order of seeding and construction as train_policy: identical initial weights on every rank.
     stages, normalizer, generator = build_stages(chunks, cfg, kstar, feasible_demos)
     prior: dict[str, list[float]] = {s.name: [] for s in stages}
-    start, seconds_before = (_restore(resume_from, cfg, stages, generator, prior) if resume_from is not None
-                             else (0, 0.0))
+    start, seconds_before, _ = (_restore(resume_from, cfg, stages, generator, prior) if resume_from is not None
+                                else (0, 0.0, {}))
     for s in stages:  # optimizer state moves with the parameters
         s.net.to(device)
         s.ema.model.to(device)
@@ -201,7 +162,7 @@ def run_job(job_dir) -> None:
     MASTER_ADDR/PORT). Rank 0 writes <job>/result/policy (DiffusionPolicy.save) and <job>/result/result.json."""
     import torch.distributed as dist
 
-    chunks, cfg, kstar, feasible, meta = _read_job(job_dir)
+    chunks, cfg, kstar, feasible, meta = read_job(job_dir)
     backend = "nccl" if torch.cuda.is_available() and dist.is_nccl_available() else "gloo"
     dist.init_process_group(backend)
     try:
@@ -212,120 +173,23 @@ def run_job(job_dir) -> None:
             result.policy.save(out / "policy")
             atomic.write_json(out / "result.json", {
                 "losses": result.losses, "steps": result.steps, "counted_fraction": result.counted_fraction,
-                "step_seconds": result.step_seconds, "world_size": dist.get_world_size(), "backend": backend,
+                "step_seconds": result.step_seconds, "seconds_before_resume": result.seconds_before_resume,
+                "world_size": dist.get_world_size(), "backend": backend,
                 "checkpoint": None if result.checkpoint is None else str(result.checkpoint)})
         dist.barrier()
     finally:
         dist.destroy_process_group()
 
 
-def _free_loopback_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
-def torchrun_command(job_dir, nproc: int, *, nnodes: int = 1, node_rank: int = 0,
-                     rdzv_endpoint: Optional[str] = None, python: str = sys.executable) -> list[str]:
-    """The torchrun command line for a job folder. One node: a static rendezvous on 127.0.0.1 and a free port.
-    Several nodes: the c10d rendezvous at `rdzv_endpoint` ("host:port", reachable from every node)."""
-    if nproc < 1 or nnodes < 1:
-        raise ValueError(f"nproc and nnodes must be >= 1 (got {nproc}, {nnodes})")
-    cmd = [python, "-m", "torch.distributed.run", f"--nproc-per-node={nproc}", f"--nnodes={nnodes}"]
-    if nnodes == 1 and rdzv_endpoint is None:
-        cmd += ["--node-rank=0", "--master-addr=127.0.0.1", f"--master-port={_free_loopback_port()}"]
-    else:
-        if rdzv_endpoint is None:
-            raise ValueError("several nodes need rdzv_endpoint='host:port'")
-        cmd += ["--rdzv-backend=c10d", f"--rdzv-endpoint={rdzv_endpoint}", "--rdzv-id=xdiff-train",
-                f"--node-rank={node_rank}"]
-    return cmd + ["-m", "pipeline.learning.distributed", str(Path(job_dir).resolve())]
-
-
-def read_result(job_dir) -> TrainResult:
-    out = Path(job_dir) / "result"
-    if not (out / "result.json").is_file():
-        raise DataError("distributed training left no result (see the ranks' output)", path=out)
-    info = json.loads((out / "result.json").read_text())
-    policy = DiffusionPolicy.load(out / "policy")
-    return TrainResult(policy, {k: list(map(float, v)) for k, v in info["losses"].items()}, int(info["steps"]),
-                       None if info["checkpoint"] is None else Path(info["checkpoint"]),
-                       dict(info["counted_fraction"]), list(info["step_seconds"]))
-
-
-def train_policy_ddp(chunks: ChunkSet, cfg: TrainConfig, nproc: int, *, kstar=None,
-                     feasible_demos: Optional[Iterable[str]] = None, checkpoint_path=None, resume_from=None,
-                     job_dir=None, timeout: Optional[float] = None, env: Optional[dict] = None) -> TrainResult:
-    """train_policy on `nproc` local processes (torchrun, gloo on CPU / nccl on GPUs); same arguments and result.
-
-    The global batch is cfg.batch_size, split across the processes, so the result matches train_policy up to
-    floating-point summation order. `job_dir`: where the job and result go (default: a temporary folder,
-    removed afterwards). Raises RuntimeError with the ranks' output tail if torchrun fails."""
-    if nproc < 1:
-        raise ValueError(f"nproc must be >= 1 (got {nproc})")
-    if nproc > cfg.batch_size:
-        raise ValueError(f"{nproc} processes for a global batch of {cfg.batch_size}: at most one per sample")
-    owned = None
-    if job_dir is None:
-        owned = tempfile.TemporaryDirectory(prefix="xdiff-ddp-")
-        job_dir = owned.name
-    try:
-        write_job(job_dir, chunks, cfg, kstar=kstar, feasible_demos=feasible_demos,
-                  checkpoint_path=checkpoint_path, resume_from=resume_from)
-        child_env = {**os.environ, **(env or {})}
-        child_env.setdefault("GLOO_SOCKET_IFNAME", "lo")  # one node: gloo stays on loopback
-        child_env.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // nproc)))
-        proc = subprocess.run(torchrun_command(job_dir, nproc), env=child_env, capture_output=True, text=True,
-                              timeout=timeout)
-        if proc.returncode != 0:
-            raise RuntimeError(f"torchrun exited with {proc.returncode}:\n{(proc.stdout + proc.stderr)[-4000:]}")
-        return read_result(job_dir)
-    finally:
-        if owned is not None:
-            owned.cleanup()
-
-
-def train_method_ddp(chunks: ChunkSet, cfg: TrainConfig, nproc: int, *, kstar=None,
-                     feasible: Optional[dict] = None, **kwargs) -> TrainResult:
-    """training.train_method on `nproc` processes: the same method-table handling (k* and feasible demos)."""
-    from pipeline.learning.methods import METHOD_TABLE
-
-    spec = METHOD_TABLE[cfg.method]
-    if spec.needs_kstar and kstar is None:
-        raise ValueError(f"{cfg.method} needs k* (a KStarResult from annotate_kstar)")
-    human = set(chunks.demos("human"))
-    return train_policy_ddp(chunks, cfg, nproc, kstar=kstar.kstar_for(chunks) if spec.needs_kstar else None,
-                            feasible_demos=sorted(d for d, ok in (feasible or {}).items() if ok and d in human)
-                            if spec.needs_feasible else None, **kwargs)
-
-
 def train_method_from_store(store, run_cfg, method: str, task: str, *, nproc: int = 1, seed: Optional[int] = None,
                             **kwargs) -> TrainResult:
-    """Train one method on one task from the output store's fan-in tables (what its policy asset reads):
-    `training_chunks/<task>.parquet` (`keypoint_chunks` for point states) and, for methods that need k*,
-    `kstar_annotations/<task>`.
-    nproc == 1 trains in this process (training.train_method); more go through torchrun."""
-    from pipeline.learning.data import feasible_demos_of
-    from pipeline.learning.kstar import KStarResult
-    from pipeline.learning.methods import METHOD_TABLE
-    from pipeline.learning.training import train_method
-
-    if method not in METHOD_TABLE:
-        raise ValueError(f"unknown method {method!r}; one of {sorted(METHOD_TABLE)}")
-    spec = METHOD_TABLE[method]
-    if spec.state_kind == "image":
-        raise ValueError(f"{method} trains on stored masked images; train it through the {spec.asset} asset")
-    for asset in (spec.chunk_table, *(["kstar_annotations"] if spec.needs_kstar else [])):
-        if not store.exists(asset, task):
-            raise DataError(f"{asset} of task {task!r} is not in the store (materialize the training group first)",
-                            path=str(store.asset_path(asset, task)), field=asset)
-    table = store.read_table(spec.chunk_table, task)
-    chunks, feasible = ChunkSet.from_arrow(table), {d: True for d in feasible_demos_of(table)}
-    kstar = KStarResult.from_frame(store.read_frame("kstar_annotations", task)) if spec.needs_kstar else None
-    cfg = run_cfg.train_config(method, seed)
-    if nproc == 1:
-        return train_method(chunks, cfg, kstar=kstar, feasible=feasible)
-    return train_method_ddp(chunks, cfg, nproc, kstar=kstar, feasible=feasible, **kwargs)
+    """`xdiff train`: store_training.train_from_store (the asset's and the bench's path), on `nproc` processes;
+    DataError where the image method finds no robot and human demos with stored images."""
+    trained = train_from_store(store, run_cfg, method, task, nproc=nproc, seed=seed, **kwargs)
+    if trained.result is None:
+        raise DataError(trained.reason, path=str(store.asset_path(METHOD_TABLE[method].chunk_table, task)),
+                        field="observations")
+    return trained.result
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import copy
 import math
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,6 +41,7 @@ from pipeline.learning.methods import METHOD_TABLE
 from pipeline.learning.noise import make_train_scheduler, noise_chunks
 from pipeline.learning.normalizer import ChunkNormalizer
 from pipeline.learning.policy import DenoiserNet, DiffusionPolicy
+from pipeline.learning.torchrun_job import read_result_parts, run_local, write_job
 
 CHECKPOINT_FORMAT = "xdiff-policy-1"
 
@@ -346,20 +348,77 @@ def train_step(s: _Stage, cfg: TrainConfig, scheduler, lr: float, generator: tor
     return float(loss.detach()), counted
 
 
-def train_method(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible: Optional[dict] = None,
-                 snapshot_steps: Iterable[int] = (), checkpoint_path=None, resume_from=None) -> TrainResult:
-    """Train one method of the method table from a task's chunks: the one call the `policy_<method>` assets and
-    the bench make. kstar: a KStarResult (needed by methods with needs_kstar); feasible: human demo -> the
-    feasibility replay's verdict (methods that train on feasible human demos only); snapshot_steps,
-    checkpoint_path, resume_from: see train_policy."""
+def method_training_inputs(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible: Optional[dict] = None
+                           ) -> tuple[Optional[np.ndarray], Optional[list[str]]]:
+    """The method table's reading of k* and the feasibility verdicts for `cfg.method`: (k* per chunk or None,
+    the feasible human demo ids or None). k* for methods with needs_kstar (xdiffusion_replay's replay prior
+    included); feasible demos for methods that filter on them or take them as a k* prior, and for k* methods
+    with cfg.kstar_by_feasibility. The one selection of train_method, on one process or many."""
     spec = METHOD_TABLE[cfg.method]
     if spec.needs_kstar and kstar is None:
         raise ValueError(f"{cfg.method} needs k* (a KStarResult from annotate_kstar)")
     human = set(chunks.demos("human"))
-    return train_policy(chunks, cfg, kstar=kstar.kstar_for(chunks) if spec.needs_kstar else None,
-                        feasible_demos=sorted(d for d, ok in (feasible or {}).items() if ok and d in human)
-                        if spec.needs_feasible or (spec.needs_kstar and cfg.kstar_by_feasibility) else None,
-                        snapshot_steps=snapshot_steps, checkpoint_path=checkpoint_path, resume_from=resume_from)
+    ks = kstar.kstar_for(chunks) if spec.needs_kstar else None
+    demos = sorted(d for d, ok in (feasible or {}).items() if ok and d in human) \
+        if spec.needs_feasible or (spec.needs_kstar and cfg.kstar_by_feasibility) else None
+    return ks, demos
+
+
+def train_method(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible: Optional[dict] = None,
+                 snapshot_steps: Iterable[int] = (), checkpoint_path=None, resume_from=None, nproc: int = 1,
+                 job_dir=None, timeout: Optional[float] = None, env: Optional[dict] = None) -> TrainResult:
+    """Train one method of the method table from a task's chunks: the one entry from chunks and k* to a trained
+    artifact (the `policy_<method>` assets, the bench and `xdiff train` reach it through
+    store_training.train_from_store). kstar: a KStarResult (needed by methods with needs_kstar); feasible: human
+    demo -> the feasibility replay's verdict; snapshot_steps, checkpoint_path, resume_from: see train_policy.
+
+    nproc > 1: the same selection (method_training_inputs), then `nproc` local torchrun processes
+    (train_policy_ddp; job_dir, timeout, env: its own); the result matches nproc == 1 up to float summation
+    order. Snapshots are a single-process feature."""
+    ks, demos = method_training_inputs(chunks, cfg, kstar=kstar, feasible=feasible)
+    if nproc == 1:
+        return train_policy(chunks, cfg, kstar=ks, feasible_demos=demos, snapshot_steps=snapshot_steps,
+                            checkpoint_path=checkpoint_path, resume_from=resume_from)
+    if tuple(snapshot_steps):
+        raise ValueError("snapshot_steps needs nproc == 1 (the torchrun path keeps no learning-curve snapshots)")
+    return train_policy_ddp(chunks, cfg, nproc, kstar=ks, feasible_demos=demos, checkpoint_path=checkpoint_path,
+                            resume_from=resume_from, job_dir=job_dir, timeout=timeout, env=env)
+
+
+def train_policy_ddp(chunks: ChunkSet, cfg: TrainConfig, nproc: int, *, kstar=None,
+                     feasible_demos: Optional[Iterable[str]] = None, checkpoint_path=None, resume_from=None,
+                     job_dir=None, timeout: Optional[float] = None, env: Optional[dict] = None) -> TrainResult:
+    """train_policy on `nproc` local processes (torchrun, gloo on CPU / nccl on GPUs); same arguments and result.
+
+    The global batch is cfg.batch_size, split across the processes, so the result matches train_policy up to
+    floating-point summation order (pipeline.learning.distributed: the rank loop). `job_dir`: where the job and
+    result go (default: a temporary folder, removed afterwards). Raises RuntimeError with the ranks' output tail if
+    torchrun fails."""
+    if nproc < 1:
+        raise ValueError(f"nproc must be >= 1 (got {nproc})")
+    if nproc > cfg.batch_size:
+        raise ValueError(f"{nproc} processes for a global batch of {cfg.batch_size}: at most one per sample")
+    owned = None
+    if job_dir is None:
+        owned = tempfile.TemporaryDirectory(prefix="xdiff-ddp-")
+        job_dir = owned.name
+    try:
+        write_job(job_dir, chunks, cfg, kstar=kstar, feasible_demos=feasible_demos,
+                  checkpoint_path=checkpoint_path, resume_from=resume_from)
+        run_local(job_dir, nproc, timeout=timeout, env=env)
+        return read_result(job_dir)
+    finally:
+        if owned is not None:
+            owned.cleanup()
+
+
+def read_result(job_dir) -> TrainResult:
+    """The TrainResult of a finished torchrun job folder (rank 0's policy and result.json)."""
+    policy, info = read_result_parts(job_dir)
+    return TrainResult(policy, {k: list(map(float, v)) for k, v in info["losses"].items()}, int(info["steps"]),
+                       None if info["checkpoint"] is None else Path(info["checkpoint"]),
+                       dict(info["counted_fraction"]), list(info["step_seconds"]),
+                       seconds_before_resume=float(info.get("seconds_before_resume", 0.0)))
 
 
 def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_demos: Optional[Iterable[str]] = None,
