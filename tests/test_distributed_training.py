@@ -183,3 +183,15 @@ def test_train_from_store_is_train_method_on_the_stored_fan_in(chunks, tmp_path)
     for name, net in direct.policy.nets.items():
         theirs = dict(trained.result.policy.nets[name].named_parameters())
         assert all(torch.equal(p, theirs[k]) for k, p in net.named_parameters())
+
+
+def test_torchrun_resumes_a_checkpoint_like_one_process(chunks, tmp_path):
+    """resume_from on the torchrun path: the ranks restore the checkpoint (weights, optimizer, EMA, random state)
+    and continue as the single process does."""
+    start = train_method(chunks, _cfg("naive", 4), checkpoint_path=tmp_path / "part.pt")
+    assert start.checkpoint is not None
+    cfg = _cfg("naive", 8)
+    single = train_method(chunks, cfg, resume_from=tmp_path / "part.pt")
+    ddp = train_method(chunks, cfg, resume_from=tmp_path / "part.pt", nproc=2, timeout=180)
+    assert len(ddp.losses["policy"]) == 8
+    _assert_same_artifact(single, ddp)
