@@ -42,7 +42,8 @@ def test_whole_graph_materializes_with_metadata(baseline):
     expected = {("camera_rig", sample.SESSION)} | {(a, h) for a in HUMAN_CHAIN for h in humans} | \
         {(a, r) for a in ROBOT_CHAIN for r in robots} | {(a, sample.TASK) for a in FAN_IN}
     assert done == expected
-    assert set(summary.stage_seconds()) == {a for a, _ in expected}
+    # Every asset's step, plus the step of the one non-partitioned check that runs with the manifest.
+    assert set(summary.stage_seconds()) == {a for a, _ in expected} | {"task_demos_every_demo_passes"}
     with dg.DagsterInstance.from_config(str(world / "home")) as instance:
         record = instance.fetch_materializations(
             dg.AssetRecordsFilter(asset_key=dg.AssetKey("robot_trajectory"), asset_partitions=[robots[0]]),

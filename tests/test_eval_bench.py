@@ -330,6 +330,18 @@ def test_learning_curve_ends_at_the_bench_job_and_refuses_test_starts(smoke, tmp
         learning_curve(dataclasses.replace(cfg, split="test"), "push_plate", "naive", 0, [1], log=lambda m: None)
 
 
+def _forbid_training(monkeypatch):
+    """Fail on any policy training: the bench's own call (the oracle) and the one training path (store_training)."""
+    from pipeline.eval import bench
+    from pipeline.learning import store_training
+
+    def retrained(*args, **kwargs):
+        raise AssertionError("retrained")
+
+    monkeypatch.setattr(bench, "train_method", retrained)
+    monkeypatch.setattr(store_training, "train_method", retrained)
+
+
 def test_a_learning_curve_leaves_the_bench_its_full_budget_checkpoint(smoke, monkeypatch):
     """The curve's full-budget run is the bench's training (same data, config, seed): the bench then rolls it out
     instead of training the method again (Motion Tracks' encoder costs most of an hour per task)."""
@@ -344,7 +356,7 @@ def test_a_learning_curve_leaves_the_bench_its_full_budget_checkpoint(smoke, mon
     folder = bench.policy_folder(cfg, data, "robot_only", 1)
     assert not (folder / "model.pt").exists()
     entry = learning_curve(cfg, "push_plate", "robot_only", 1, [1], log=lambda m: None)
-    monkeypatch.setattr(bench, "train_method", lambda *a, **k: (_ for _ in ()).throw(AssertionError("retrained")))
+    _forbid_training(monkeypatch)
     policy, metrics = bench.trained_policy(cfg, data, "robot_only", 1, log=lambda m: None)
     assert metrics["reused"] is True and metrics["train_seconds"] == entry["train_seconds"]
     ev = bench.evaluate_policy(policy, "push_plate", data.rig, data.folder, dataclasses.replace(cfg, videos=0),
@@ -365,7 +377,7 @@ def test_the_test_split_evaluates_the_dev_runs_checkpoints_without_retraining(sm
     assert repr(bench.bench_starts(cfg, "push_plate")) != repr(bench.bench_starts(test_cfg, "push_plate"))
     assert test_cfg.fingerprint(what="training", method="naive") == cfg.fingerprint(what="training", method="naive")
     assert test_cfg.fingerprint(what="policy", method="naive") != cfg.fingerprint(what="policy", method="naive")
-    monkeypatch.setattr(bench, "train_method", lambda *a, **k: (_ for _ in ()).throw(AssertionError("retrained")))
+    _forbid_training(monkeypatch)
     again = run_paper_bench(test_cfg, command="pytest smoke test split", log=lambda m: None)
     task, dev = again["tasks"]["push_plate"], results["tasks"]["push_plate"]
     for method, seeds in task["methods"].items():
