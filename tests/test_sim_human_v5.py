@@ -16,7 +16,7 @@ from pipeline.sim.human_v5 import (HAND_SCALE, REACH_MIN_SECONDS, KeypointErrorV
                                    human_path_v5, rotation_angle, v5_strategies)
 from pipeline.sim.motion import top_down
 from pipeline.sim.scene import CONTROL_DT, SimWorld
-from pipeline.sim.sensors import KeypointNoise, detect_keypoints_v5
+from pipeline.sim.sensors import KeypointNoise, detect_keypoints
 from pipeline.sim.tasks import TASK_NAMES, get_task
 
 
@@ -185,7 +185,7 @@ def test_the_v5_detector_adds_the_error_process_to_visible_joints(worlds):
     twin = KeypointErrorV5(np.random.default_rng(2))  # the same stream: the error the detector must have added
     checked = 0
     for _ in range(30):
-        det = detect_keypoints_v5(world, cam, points, np.random.default_rng(0), noise, proc)
+        det = detect_keypoints(world, cam, points, np.random.default_rng(0), noise, proc)
         err, _ = twin.step()
         uv, conf, visible = det
         inside = visible & np.all((uv > 0) & (uv < np.array([cam.width - 1, cam.height - 1])), axis=1)

@@ -33,7 +33,7 @@ from pipeline.sim.human_v5 import HUMAN_VERSIONS, KeypointErrorV5, draw_hand_sca
 from pipeline.sim.render import CameraRenderer
 from pipeline.sim.replay import replay_ee_path
 from pipeline.sim.scene import ROBOT_PARK_Q, SimWorld
-from pipeline.sim.sensors import (KeypointNoise, anchor_pose, board_view_poses, detect_keypoints, detect_keypoints_v5,
+from pipeline.sim.sensors import (KeypointNoise, anchor_pose, board_view_poses, detect_keypoints,
                                   shared_board_poses)
 from pipeline.sim.tasks import TASK_NAMES, get_task
 
@@ -162,10 +162,8 @@ class _Recorder:
                 points = hand_model.keypoints_world_scaled(world.hand_pose(), aperture, self.hand_scale)
             self.keypoints3d.append(points)
             for cam in world.cameras:
-                if self.errors is None:
-                    det = detect_keypoints(world, cam, points, self.rng, self.noise)
-                else:
-                    det = detect_keypoints_v5(world, cam, points, self.rng, self.noise, self.errors[cam.name])
+                det = detect_keypoints(world, cam, points, self.rng, self.noise,
+                                       None if self.errors is None else self.errors[cam.name])
                 self.detections[cam.name].append(det)
                 vis = det[2] if det is not None else np.zeros(len(points), dtype=bool)
                 self.visible[cam.name].append(vis)

@@ -48,40 +48,22 @@ def keypoint_occlusion(world: SimWorld, camera: CameraSpec, points: np.ndarray,
 
 
 def detect_keypoints(world: SimWorld, camera: CameraSpec, points: np.ndarray, rng: np.random.Generator,
-                     noise: KeypointNoise) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """(21,2) pixels, (21,) confidence, (21,) true visibility; None when the detector misses the hand."""
+                     noise: KeypointNoise, error=None) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(21,2) pixels, (21,) confidence, (21,) true visibility; None when the detector misses the hand.
+
+    `error` None: v4's detector, i.i.d. `noise.pixel_sigma` on visible joints. Otherwise human v5's
+    (docs/evaluation.md, "Bench v5"): the visible joints' error comes from `error` (a
+    `pipeline.sim.human_v5.KeypointErrorV5`: per-joint bias, AR(1), outlier frames), contact-only and occluded
+    joints add v4's i.i.d. noise on top; `error` steps on every frame, the missed ones too, so its correlation runs
+    in time. The occlusion, confidences and dropouts are v4's either way (and v4 draws the same random numbers)."""
+    err = error.step()[0] if error is not None else 0.0
     if rng.random() < noise.dropout_probability:
         return None
     uv, z = project(points, camera.intrinsics(), camera.T_cam_from_base())
     visible, contact = keypoint_occlusion(world, camera, points, noise.contact_distance)
     in_image = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= camera.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= camera.height - 1)
-    sigma = np.where(visible, noise.pixel_sigma, np.where(contact, noise.contact_sigma, noise.occluded_sigma))
-    uv_noisy = uv + rng.normal(0.0, 1.0, uv.shape) * sigma[:, None]
-    n = len(points)
-    conf = np.where(visible, rng.uniform(*noise.visible_confidence, n),
-                    np.where(contact, rng.uniform(*noise.contact_confidence, n),
-                             rng.uniform(*noise.occluded_confidence, n)))
-    conf = np.where(in_image, conf, 0.0)
-    uv_noisy[:, 0] = np.clip(uv_noisy[:, 0], 0, camera.width - 1)
-    uv_noisy[:, 1] = np.clip(uv_noisy[:, 1], 0, camera.height - 1)
-    if not in_image.any():
-        return None
-    return uv_noisy, conf, visible & in_image
-
-
-def detect_keypoints_v5(world: SimWorld, camera: CameraSpec, points: np.ndarray, rng: np.random.Generator,
-                        noise: KeypointNoise, error) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """Human v5's detector (docs/evaluation.md, "Bench v5"): the v4 occlusion, confidences and dropouts, with the
-    visible joints' error from `error` (a `pipeline.sim.human_v5.KeypointErrorV5`: per-joint bias, AR(1), outlier
-    frames) in place of v4's i.i.d. 1 px; contact-only and occluded joints add v4's i.i.d. 2 px / 6 px on top.
-    `error` steps on every frame, the missed ones too, so its correlation runs in time."""
-    err, _ = error.step()
-    if rng.random() < noise.dropout_probability:
-        return None
-    uv, z = project(points, camera.intrinsics(), camera.T_cam_from_base())
-    visible, contact = keypoint_occlusion(world, camera, points, noise.contact_distance)
-    in_image = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= camera.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= camera.height - 1)
-    sigma = np.where(visible, 0.0, np.where(contact, noise.contact_sigma, noise.occluded_sigma))
+    visible_sigma = noise.pixel_sigma if error is None else 0.0
+    sigma = np.where(visible, visible_sigma, np.where(contact, noise.contact_sigma, noise.occluded_sigma))
     uv_noisy = uv + err + rng.normal(0.0, 1.0, uv.shape) * sigma[:, None]
     n = len(points)
     conf = np.where(visible, rng.uniform(*noise.visible_confidence, n),
