@@ -2,8 +2,8 @@
 state concurrent runs left in CI) is in sync when its input kept the data version it recorded; a real new input
 version is still rerun. Built on an ephemeral instance with a two-asset graph."""
 
-import gc
 import hashlib
+import weakref
 
 import dagster as dg
 import pytest
@@ -85,11 +85,19 @@ def test_missing_partitions_are_planned():
         assert unsynced_plan(instance, GRAPH, KEYS, ["demo-a", "demo-b"]) == {"demo-a": KEYS}
 
 
+class _Gone:
+    """Stands for a collected instance: its only reference dies at once (CPython frees it on the last del)."""
+
+
 def _gone_instance_storage():
-    with dg.instance_for_test() as gone:
-        storage = gone.defs_state_storage
+    """A definitions-state storage whose instance is gone, as Dagster leaves one in its context variable after the
+    instance is collected. Made deterministic: waiting for the collector made this test itself flaky (an instance
+    can outlive `gc.collect()` while the suite holds a reference elsewhere)."""
+    with dg.instance_for_test() as instance:
+        storage = instance.defs_state_storage
+    gone = _Gone()
+    storage._instance_weakref = weakref.ref(gone)
     del gone
-    gc.collect()
     return storage
 
 
