@@ -9,6 +9,7 @@ import dagster as dg
 import pytest
 from dagster._core.definitions.data_version import (CODE_VERSION_TAG, DATA_VERSION_TAG, StaleStatus,
                                                     get_input_data_version_tag, get_input_event_pointer_tag)
+from dagster._core.definitions.definitions_load_context import DefinitionsLoadContext
 from dagster._core.storage.defs_state.base import _current_storage
 
 from assets_defs.run import inputs_unchanged, live_state_storage, stale_resolver, unsynced_plan
@@ -101,10 +102,13 @@ def _gone_instance_storage():
     return storage
 
 
-def test_a_run_after_an_instance_was_collected_does_not_fail():
+def test_a_run_after_an_instance_was_collected_does_not_fail(monkeypatch):
     """Dagster leaves the definitions-state storage of the last instance entered in a context variable; once that
     instance is collected, loading definitions fails. live_state_storage (every main-job run) points it at the
-    run's own instance: the flaky failure of this file under load, replayed deterministically."""
+    run's own instance: the flaky failure of this file under load, replayed deterministically. (A definitions-load
+    context that an earlier test left set class-wide skips the storage look-up; it is cleared here so both halves
+    see the state the failure needs.)"""
+    monkeypatch.setattr(DefinitionsLoadContext, "_instance", None)
     with dg.instance_for_test() as instance:
         _current_storage.set(_gone_instance_storage())
         with pytest.raises(dg.DagsterInvariantViolationError, match="undefined DagsterInstance weakref"):
