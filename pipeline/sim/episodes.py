@@ -8,7 +8,7 @@ import numpy as np
 
 from pipeline.sim import hand as hand_model
 from pipeline.sim.control import ArmController
-from pipeline.sim.motion import TimedPath, parametrize
+from pipeline.sim.motion import TimedPath, hand_tremor, parametrize
 from pipeline.sim.robot_model import HOME_Q
 from pipeline.sim.scene import CONTROL_DT, ROBOT_PARK_Q, SimWorld
 
@@ -87,15 +87,8 @@ def human_path(world: SimWorld, state: dict, strategy_name: str, rng: np.random.
     start = waypoints[0].pose.copy()
     start[:3, 3] += np.array([0.04, rng.uniform(-0.08, 0.08), 0.1])  # the hand enters from the front, above
     path = parametrize(start, False, [*waypoints], CONTROL_DT)
-    # Tremor: smooth ~3 mm noise, zero at contact-critical holds is not enforced (humans shake there too).
-    n = len(path.times)
-    tremor = rng.normal(0.0, 1.0, size=(n + 40, 3))
-    kernel = np.hanning(21)
-    kernel /= kernel.sum()
-    tremor = np.stack([np.convolve(tremor[:, k], kernel, mode="same") for k in range(3)], axis=1)[20:20 + n]
-    tremor *= 0.0015 / max(tremor.std(), 1e-9)
-    tremor[:, 2] *= 0.4
-    path.poses[:, :3, 3] += tremor
+    # Tremor, not kept at zero at contact-critical holds (humans shake there too).
+    path.poses[:, :3, 3] += hand_tremor(len(path.times), rng)
     return path
 
 

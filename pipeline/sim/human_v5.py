@@ -24,7 +24,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline.sim import hand as hand_model
-from pipeline.sim.motion import TimedPath, Waypoint, parametrize, pose
+from pipeline.sim.motion import TimedPath, Waypoint, hand_tremor, parametrize, pose
 from pipeline.sim.robot_model import HOME_Q
 from pipeline.sim.scene import CONTROL_DT
 
@@ -306,17 +306,6 @@ def flick(waypoints: list[Waypoint], ci: int, rng: np.random.Generator) -> dict:
     return info
 
 
-def _tremor(n: int, rng: np.random.Generator) -> np.ndarray:
-    """The v4 tremor: smooth noise, 1.5 mm RMS, 0.4 of it in z."""
-    tremor = rng.normal(0.0, 1.0, size=(n + 40, 3))
-    kernel = np.hanning(21)
-    kernel /= kernel.sum()
-    tremor = np.stack([np.convolve(tremor[:, k], kernel, mode="same") for k in range(3)], axis=1)[20:20 + n]
-    tremor *= 0.0015 / max(tremor.std(), 1e-9)
-    tremor[:, 2] *= 0.4
-    return tremor
-
-
 @dataclass
 class HumanPathV5:
     path: TimedPath
@@ -350,7 +339,7 @@ def human_path_v5(world, state: dict, strategy: V5Strategy, rng: np.random.Gener
     if strategy.modifier == "flick":
         info.update(flick(waypoints, ci, rng))
     path = parametrize(start, False, waypoints, CONTROL_DT)
-    path.poses[:, :3, 3] += _tremor(len(path.times), rng)
+    path.poses[:, :3, 3] += hand_tremor(len(path.times), rng)
     path.reach_steps = int(round(reach / CONTROL_DT))
     if strategy.base == "wide_grasp":
         path.pinch_aperture = float(task.v5_wide_aperture)

@@ -99,3 +99,14 @@ def interpolate_poses(times: np.ndarray, poses: np.ndarray, query: np.ndarray) -
     else:
         out[:, :3, :3] = Slerp(times, Rotation.from_matrix(poses[:, :3, :3]))(query).as_matrix()
     return out
+
+
+def hand_tremor(n: int, rng: np.random.Generator) -> np.ndarray:
+    """(n, 3) position noise of a human hand: smooth (Hann-filtered, 21 steps), 1.5 mm RMS, 0.4 of it in z."""
+    tremor = rng.normal(0.0, 1.0, size=(n + 40, 3))
+    kernel = np.hanning(21)
+    kernel /= kernel.sum()
+    tremor = np.stack([np.convolve(tremor[:, k], kernel, mode="same") for k in range(3)], axis=1)[20:20 + n]
+    tremor *= 0.0015 / max(tremor.std(), 1e-9)
+    tremor[:, 2] *= 0.4
+    return tremor
