@@ -24,7 +24,7 @@ import stat
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Iterator, Mapping
+from typing import Iterable, Mapping
 
 from pipeline.errors import DataError, refusal
 from pipeline.geometry.calibration import read_session
@@ -375,9 +375,3 @@ def scan_demos(raw_root: str | Path, demos: Iterable[tuple[str, str]]) -> dict[t
     checked = _across_folders(results)
     return {key: checked[key] for key in wanted}
 
-
-def iter_problem_messages(scan: RawScan, *, include_pending: bool = False) -> Iterator[str]:
-    """Log lines for the problems of a scan (pending folders left out unless asked for)."""
-    for p in scan.problems:
-        if include_pending or not p.pending:
-            yield p.message

@@ -84,7 +84,6 @@ class DerivedMethod:
     name: str
     description: str
     policy_of: str  # whose trained policy (same task and seed) it runs
-    evaluate: str  # "module:function" the bench calls per (task, seed) instead of evaluate_policy
 
 
 # DemoDiffusion in the form of its own paper (pipeline.eval.sdedit). It reuses robot_only's policy, so it has no
@@ -94,7 +93,7 @@ DERIVED_METHODS: dict[str, DerivedMethod] = {m.name: m for m in (
                   "the task once, keypoints -> 3D -> retarget, the retargeted chunk is noised to s* = 0.6 K and the "
                   "robot-only policy denoises it (DDIM), re-planned every chunk; differences: the robot policy is "
                   "this bench's low-dim Diffusion Policy, and the human demo is simulated",
-                  policy_of="robot_only", evaluate="pipeline.eval.sdedit:evaluate_sdedit"),
+                  policy_of="robot_only"),
 )}
 REPORT_METHODS = (*METHODS, *DERIVED_METHODS)
 
