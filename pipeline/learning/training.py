@@ -26,7 +26,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Optional
+from typing import Callable, Iterable, Optional
 
 import numpy as np
 import torch
@@ -366,7 +366,8 @@ def method_training_inputs(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, fe
 
 def train_method(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible: Optional[dict] = None,
                  snapshot_steps: Iterable[int] = (), checkpoint_path=None, resume_from=None, nproc: int = 1,
-                 job_dir=None, timeout: Optional[float] = None, env: Optional[dict] = None) -> TrainResult:
+                 job_dir=None, timeout: Optional[float] = None, env: Optional[dict] = None,
+                 progress: Optional[Callable[[int, int], None]] = None) -> TrainResult:
     """Train one method of the method table from a task's chunks: the one entry from chunks and k* to a trained
     artifact (the `policy_<method>` assets, the bench and `xdiff train` reach it through
     store_training.train_from_store). kstar: a KStarResult (needed by methods with needs_kstar); feasible: human
@@ -374,11 +375,11 @@ def train_method(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible: Op
 
     nproc > 1: the same selection (method_training_inputs), then `nproc` local torchrun processes
     (train_policy_ddp; job_dir, timeout, env: its own); the result matches nproc == 1 up to float summation
-    order. Snapshots are a single-process feature."""
+    order. Snapshots and `progress` (train_policy's) are single-process features."""
     ks, demos = method_training_inputs(chunks, cfg, kstar=kstar, feasible=feasible)
     if nproc == 1:
         return train_policy(chunks, cfg, kstar=ks, feasible_demos=demos, snapshot_steps=snapshot_steps,
-                            checkpoint_path=checkpoint_path, resume_from=resume_from)
+                            checkpoint_path=checkpoint_path, resume_from=resume_from, progress=progress)
     if tuple(snapshot_steps):
         raise ValueError("snapshot_steps needs nproc == 1 (the torchrun path keeps no learning-curve snapshots)")
     return train_policy_ddp(chunks, cfg, nproc, kstar=ks, feasible_demos=demos, checkpoint_path=checkpoint_path,
@@ -422,7 +423,8 @@ def read_result(job_dir) -> TrainResult:
 
 
 def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_demos: Optional[Iterable[str]] = None,
-                 checkpoint_path=None, resume_from=None, snapshot_steps: Iterable[int] = ()) -> TrainResult:
+                 checkpoint_path=None, resume_from=None, snapshot_steps: Iterable[int] = (),
+                 progress: Optional[Callable[[int, int], None]] = None) -> TrainResult:
     """Train `cfg.method` on `chunks` (robot and human chunks together).
 
     kstar: xdiffusion only, one k* per chunk of `chunks` (e.g. KStarResult.kstar_for(chunks)).
@@ -435,6 +437,7 @@ def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_dem
         (TrainResult.snapshots): the points of a learning curve along this one schedule. Copying draws no random
         numbers, so the final policy is the same with or without snapshots. Checkpoints hold the snapshots
         taken so far, so a resumed run returns them all (DataError if resume_from lacks one it should hold).
+    progress: called after every step with (steps done, cfg.num_steps), e.g. to report progress outside tqdm.
     """
     cfg.validate()
     snapshot_at = {int(s) for s in snapshot_steps}
@@ -482,6 +485,8 @@ def train_policy(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_dem
         step_cpu_seconds.append(time.process_time() - cpu_tic)
         if step + 1 in snapshot_at:
             snapshots[step + 1] = snapshot_policy()
+        if progress is not None:
+            progress(step + 1, cfg.num_steps)
         if cfg.progress and (step % max(cfg.log_every, 1) == 0):
             bar.set_postfix(loss=f"{np.mean([v[-1] for v in losses.values()]):.4f}", lr=f"{lr:.2e}")
         if checkpoint_path is not None and cfg.checkpoint_every and (step + 1) % cfg.checkpoint_every == 0 \
