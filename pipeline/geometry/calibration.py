@@ -25,16 +25,21 @@ from pathlib import Path
 import cv2
 import numpy as np
 from scipy.optimize import least_squares
+from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from pipeline.errors import DataError
 from pipeline.geometry.rig import CameraModel, Rig, make_T, write_rig
-from pipeline.geometry.synthetic_rig import BoardSpec
-from pipeline.io.layout import calibration_dir, read_json
-from pipeline.io.names import check_name, child
+from pipeline.io.names import child
+# The session's raw description lives in pipeline.io (the raw-tree scan reads it too); its names stay importable here.
+from pipeline.io.session import RIGID_TOLERANCE, BoardSpec, SessionSpec, check_rigid, read_session  # noqa: F401
 
 log = logging.getLogger(__name__)
-RIGID_TOLERANCE = 1e-4  # max |R^T R - I| entry and |det R - 1| for T_base_from_board
+# OpenCV's stereoCalibrate solves through the OpenBLAS bundled with cv2, whose result depends in the last bits on
+# its thread count (OMP_NUM_THREADS / OPENBLAS_NUM_THREADS, or the core count); the LM refinement after it turns
+# that into ~1e-10 of the extrinsics. Calibration runs with every BLAS pool at one thread, so the same images
+# give a bit-identical rig whatever the environment's thread settings (tests/test_geometry_calibration_determinism.py).
+CALIBRATION_BLAS_THREADS = 1
 
 @dataclass(frozen=True)
 class CalibrationConfig:
@@ -49,16 +54,6 @@ class CalibrationConfig:
     # keep the camera on the +x (front) side of the robot base.
     symmetric_board_front_prior: bool = True
     show_progress: bool = False
-
-
-@dataclass(frozen=True)
-class SessionSpec:
-    session: str
-    path: Path
-    cameras: dict[str, tuple[int, int]]  # name -> (width, height)
-    board: BoardSpec
-    anchor_image: str
-    T_base_from_board: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -84,75 +79,6 @@ class CalibrationResult:
         """JSON-friendly summary for asset metadata and checks."""
         return {"stereo_refined": self.stereo_refined, "stereo_reason": self.stereo_reason,
                 "joint_refinement_rms_px": dict(self.joint_refinement), "warnings": list(self.warnings)}
-
-
-def check_rigid(T: object, *, path: str | Path | None = None, field: str = "anchor.T_base_from_board",
-                tolerance: float = RIGID_TOLERANCE) -> np.ndarray:
-    """`T` as a 4x4 float array if it is a finite rigid transform (R orthonormal, det +1, last row 0 0 0 1,
-    each to `tolerance`), else DataError naming the file and field and what is wrong."""
-    if isinstance(T, (list, tuple)):  # from JSON: numbers only (a number written as text is refused)
-        rows = T if all(isinstance(r, (list, tuple)) for r in T) else [T]
-        bad = [v for r in rows for v in r if not isinstance(v, (int, float)) or isinstance(v, bool)]
-        if bad:
-            raise DataError(f"must be a finite 4x4 matrix of numbers, found {bad[0]!r:.40}", path=path, field=field)
-    try:
-        T = np.asarray(T, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise DataError(f"must be a finite 4x4 matrix of numbers: {exc}", path=path, field=field) from exc
-    if T.shape != (4, 4) or not np.isfinite(T).all():
-        raise DataError(f"must be a finite 4x4 matrix, got shape {T.shape}", path=path, field=field)
-    if not np.allclose(T[3], [0, 0, 0, 1], atol=tolerance, rtol=0):
-        raise DataError(f"last row must be [0, 0, 0, 1], got {T[3].tolist()}", path=path, field=field)
-    R = T[:3, :3]
-    ortho = float(np.abs(R.T @ R - np.eye(3)).max())
-    det = float(np.linalg.det(R))
-    if det < 0:
-        raise DataError(f"rotation is a reflection (det {det:.6f}); a board pose must be a proper rotation",
-                        path=path, field=field)
-    if ortho > tolerance or abs(det - 1) > tolerance:
-        raise DataError(f"rotation is not orthonormal (max |R^T R - I| = {ortho:.2e}, det {det:.6f}, tolerance "
-                        f"{tolerance:g}): scaled or sheared", path=path, field=field)
-    return T
-
-
-def read_session(raw_root: str | Path, session: str) -> SessionSpec:
-    folder = calibration_dir(raw_root, session)
-    path = folder / "session.json"
-    obj = read_json(path)
-    if obj.get("session") != session:
-        raise DataError(f"session {obj.get('session')!r} does not match its folder", path=path, field="session")
-    cams = obj.get("cameras")
-    if not isinstance(cams, dict) or not cams:
-        raise DataError("cameras must be a non-empty object", path=path, field="cameras")
-    cameras = {}
-    for name, size in cams.items():
-        check_name(name, field="cameras", path=path)
-        try:
-            cameras[name] = (int(size["width"]), int(size["height"]))
-        except (KeyError, TypeError, ValueError) as exc:
-            raise DataError(f"bad camera size: {exc}", path=path, field=f"cameras.{name}") from exc
-    board = obj.get("board") or {}
-    if board.get("type") != "checkerboard":
-        raise DataError(f"unsupported board type {board.get('type')!r}", path=path, field="board.type")
-    try:
-        cols, rows = (int(x) for x in board["inner_corners"])
-        square = float(board["square_size_m"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise DataError(f"bad board description: {exc}", path=path, field="board") from exc
-    if cols < 3 or rows < 3 or not square > 0:
-        raise DataError("board too small or square size not positive", path=path, field="board.inner_corners")
-    origin = board.get("origin_square", "black")
-    if origin not in ("black", "white"):
-        raise DataError(f"origin_square must be black or white, got {origin!r}", path=path,
-                        field="board.origin_square")
-    anchor = obj.get("anchor") or {}
-    anchor_image = check_name(anchor.get("image", "anchor.png"), field="anchor.image", path=path)
-    if "T_base_from_board" not in anchor:
-        raise DataError("required field is missing", path=path, field="anchor.T_base_from_board")
-    T = check_rigid(anchor["T_base_from_board"], path=path)
-    return SessionSpec(session=session, path=folder, cameras=cameras,
-                       board=BoardSpec(cols, rows, square, origin == "black"),
-                       anchor_image=anchor_image, T_base_from_board=T)
 
 
 # --- Detection ---------------------------------------------------------------------------------
@@ -466,7 +392,13 @@ def _anchor_pose(obj, corners, K, dist, T_base_from_board) -> tuple[np.ndarray, 
 
 def calibrate_session(raw_root: str | Path, session: str, config: CalibrationConfig = CalibrationConfig()
                       ) -> CalibrationResult:
-    """Calibrate every camera of `data/raw/calibration/<session>/` into a base-frame rig."""
+    """Calibrate every camera of `data/raw/calibration/<session>/` into a base-frame rig (BLAS pinned to
+    CALIBRATION_BLAS_THREADS threads: the result does not depend on the thread settings)."""
+    with threadpool_limits(limits=CALIBRATION_BLAS_THREADS):
+        return _calibrate_session(raw_root, session, config)
+
+
+def _calibrate_session(raw_root: str | Path, session: str, config: CalibrationConfig) -> CalibrationResult:
     spec = read_session(raw_root, session)
     obj = spec.board.object_points()
     flags = cv2.CALIB_FIX_K3 if config.fix_k3 else 0

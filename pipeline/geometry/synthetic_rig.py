@@ -6,28 +6,11 @@ noised, so detections carry the same kind of error as a real or MuJoCo-rendered 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import cv2
 import numpy as np
 
 from pipeline.geometry.rig import CameraModel, make_T
-
-
-@dataclass(frozen=True)
-class BoardSpec:
-    cols: int = 8  # inner corners along x
-    rows: int = 5  # inner corners along y
-    square_m: float = 0.03
-    origin_black: bool = True
-
-    def object_points(self) -> np.ndarray:
-        """(cols*rows, 3) corner coordinates in the board frame, i fastest."""
-        j, i = np.mgrid[0:self.rows, 0:self.cols]
-        return np.stack([i.ravel() * self.square_m, j.ravel() * self.square_m, np.zeros(i.size)], axis=1)
-
-    def center(self) -> np.ndarray:
-        return np.array([(self.cols - 1) * self.square_m / 2, (self.rows - 1) * self.square_m / 2, 0.0])
+from pipeline.io.session import BoardSpec
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:

@@ -27,9 +27,9 @@ from pathlib import Path
 from typing import Iterable, Mapping
 
 from pipeline.errors import DataError, refusal
-from pipeline.geometry.calibration import read_session
 from pipeline.io.layout import DemoMeta, read_meta
 from pipeline.io.names import name_problem
+from pipeline.io.session import read_session
 
 RAW_KINDS = ("calibration", "human", "robot")
 MARKER = {"calibration": "session.json", "human": "meta.json", "robot": "meta.json"}  # written last
