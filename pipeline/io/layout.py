@@ -17,7 +17,6 @@ import pandas as pd
 from pipeline.errors import DataError
 from pipeline.io import atomic
 from pipeline.io.names import check_name, child
-from pipeline.sim.tasks import TASK_NAMES
 
 FORMAT_VERSION = 1
 EMBODIMENTS = ("human", "robot")
@@ -26,6 +25,12 @@ ROBOT_EE_COLUMNS = ["ee_pos_x", "ee_pos_y", "ee_pos_z", "ee_quat_w", "ee_quat_x"
 ROBOT_EPISODE_COLUMNS = ["frame", "timestamp", *ROBOT_JOINT_COLUMNS, "gripper_width", "gripper_command"]
 INT32_MAX = 2 ** 31 - 1  # frame indices are int32 (docs/data-format.md)
 JOINT_LIMIT_TOLERANCE_RAD = 0.01  # logged joint positions may exceed the URDF limits by this much
+# The raw format's robot is the Franka Panda: its arm joint limits (rad), those of example-robot-data's URDF that
+# pipeline.sim.robot_model loads with Pinocchio (tests/test_import_layers.py checks they are equal).
+PANDA_JOINT_LOWER = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])
+PANDA_JOINT_UPPER = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])
+# The tasks a demo's meta.json may name; pipeline.sim.tasks implements each (and re-exports this tuple).
+TASK_NAMES = ("close_drawer", "pan_on_plate", "push_plate", "mug_on_rack", "bottle_upright")
 GRIPPER_WIDTH_TOLERANCE_M = 0.002  # and the gripper width its 0..0.08 m range by this much
 
 
@@ -265,17 +270,14 @@ def check_frame_indices(frames: np.ndarray, *, path: Path, demo: str | None, num
 
 def check_joint_limits(values: np.ndarray, *, path: Path, demo: str | None,
                        tolerance: float = JOINT_LIMIT_TOLERANCE_RAD) -> None:
-    """(T, 7) arm joint positions within the Panda URDF limits (Pinocchio) plus `tolerance` rad."""
-    from pipeline.sim.robot_model import arm_limits
-
-    limits = arm_limits()
-    low, high = values < limits.lower - tolerance, values > limits.upper + tolerance
+    """(T, 7) arm joint positions within the Panda URDF limits (PANDA_JOINT_LOWER/UPPER) plus `tolerance` rad."""
+    low, high = values < PANDA_JOINT_LOWER - tolerance, values > PANDA_JOINT_UPPER + tolerance
     bad = low | high
     if bad.any():
         row, j = (int(i) for i in np.argwhere(bad)[0])
         raise DataError(f"row {row}: {values[row, j]:.6g} rad outside the Panda URDF limits "
-                        f"[{limits.lower[j]:.4f}, {limits.upper[j]:.4f}] (+-{tolerance:g} rad)", path=path, demo=demo,
-                        field=ROBOT_JOINT_COLUMNS[j])
+                        f"[{PANDA_JOINT_LOWER[j]:.4f}, {PANDA_JOINT_UPPER[j]:.4f}] (+-{tolerance:g} rad)", path=path,
+                        demo=demo, field=ROBOT_JOINT_COLUMNS[j])
 
 
 def read_robot_episode(raw_root: str | Path, demo_id: str, meta: DemoMeta | None = None) -> pd.DataFrame:

@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import importlib
 
+from pipeline.io.layout import TASK_NAMES  # the data format names the tasks; they are implemented here
 from pipeline.sim.tasks.base import DISTRIBUTIONS, HumanStrategy, Task
-
-TASK_NAMES = ("close_drawer", "pan_on_plate", "push_plate", "mug_on_rack", "bottle_upright")
 
 
 _MODULES = {
