@@ -73,10 +73,26 @@ class TaskChunks:
         return self.chunks.to_arrow(self.feasible)
 
 
+def backfill(values: np.ndarray) -> np.ndarray:
+    """Fill NaN rows per column: leading ones with the first finite value, later ones hold the last."""
+    out = np.array(values, dtype=float, copy=True)
+    for j in range(out.shape[1]):
+        col = out[:, j]
+        ok = np.isfinite(col)
+        if not ok.any():
+            out[:, j] = 0.0
+            continue
+        first = int(np.argmax(ok))
+        col[:first] = col[first]
+        ok[:first] = True
+        idx = np.where(ok, np.arange(len(col)), 0)
+        np.maximum.accumulate(idx, out=idx)
+        out[:, j] = col[idx]
+    return out
+
+
 def _object_xyz(state: pd.DataFrame, columns: list[str]) -> pd.DataFrame:
     """frame + object x/y/z columns, each held at its last estimate (first estimate before it)."""
-    from pipeline.eval.observe import backfill
-
     ordered = state.sort_values("frame")
     values = np.array(ordered[columns].to_numpy(float))  # a writable copy (pandas may hand out a read-only view)
     for j, col in enumerate(columns):
