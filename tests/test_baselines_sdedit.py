@@ -7,8 +7,9 @@ import pytest
 import torch
 
 from pipeline.eval.bench import BenchConfig
-from pipeline.eval.observe import robot_q
-from pipeline.eval.rollout import RolloutResult, initial_state
+from pipeline.runtime.observer import robot_q
+from pipeline.eval.starts import initial_state
+from pipeline.runtime.episode import RolloutResult
 from pipeline.eval import sdedit
 from pipeline.geometry.rig import rig_from_json
 from pipeline.learning import TrainConfig, UNetConfig, build_chunks, train_policy
@@ -127,7 +128,8 @@ def test_evaluate_sdedit_smoke_outcomes_in_the_bench_format(setup):
 def test_batched_sdedit_equals_the_sequential_rollout_per_start(setup):
     """evaluate_sdedit runs every start in lockstep (one batched U-Net call per DDIM step); each episode's
     outcome equals `run_sdedit_rollout` of that start alone, a start without a reference sampling from noise."""
-    from pipeline.eval.rollout import RolloutConfig, make_renderer
+    from pipeline.runtime.config import RolloutConfig
+    from pipeline.runtime.observer import make_renderer
     from pipeline.sim.scene import SimWorld
 
     policy, _, _, rig = setup

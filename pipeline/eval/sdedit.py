@@ -27,9 +27,12 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
-from pipeline.eval.rollout import (PolicyObserver, RolloutConfig, _Episode, plan_actions, run_rollouts_batched,
-                                   sample_actions_batched)
+from pipeline.learning.dataset import backfill
 from pipeline.learning.points import action_kind
+from pipeline.runtime.config import RolloutConfig
+from pipeline.runtime.episode import Episode, run_episode, run_rollouts_batched
+from pipeline.runtime.observer import PolicyObserver
+from pipeline.runtime.sampling import denoise_batched, one_torch_thread, plan_actions, sample_actions_batched
 
 S_STAR_FRACTION = 0.6  # DemoDiffusion's s* / K
 _HUMAN_STREAM = 0x5EDE  # separates the human-demo seed from every other stream derived from the starts seed
@@ -94,7 +97,6 @@ def retargeted_reference(raw_root: Path, demo_id: str, rig, run_cfg, action_colu
     """pipeline.process's per-demo path (ingest 2D keypoints -> triangulate -> retarget) -> (T, D) actions
     a_t = q_{t+1} in `action_columns` (the last frame holds); frames without a hand pose hold the last one."""
     from pipeline import process
-    from pipeline.eval.observe import backfill
     from pipeline.io.layout import read_meta
     from pipeline.learning.data import with_rot6d
 
@@ -147,10 +149,8 @@ def sdedit_chunks_batched(policy, histories, references, s_star: int,
                           generators: Sequence[torch.Generator]) -> np.ndarray:
     """(B, H, D) chunks: row i is `references[i]` (raw units) normalized, noised with generators[i]'s draw by the
     scheduler's add_noise to the first of `sdedit_timesteps`, then denoised by the policy's DDIM update over them
-    for observation history histories[i] (rollout.denoise_batched: one batched U-Net call per step). s* = 0 (or
-    below the grid's last step) returns the references unchanged."""
-    from pipeline.eval.rollout import denoise_batched, one_torch_thread
-
+    for observation history histories[i] (runtime.sampling.denoise_batched: one batched U-Net call per step). s* = 0
+    (or below the grid's last step) returns the references unchanged."""
     refs = np.asarray(references, dtype=np.float64)
     steps = sdedit_timesteps(policy, s_star)
     if not steps:
@@ -176,27 +176,26 @@ def s_star_of(policy, fraction: float = S_STAR_FRACTION) -> int:
 
 def run_sdedit_rollout(policy, world, renderer, rig, state: dict, reference: Optional[np.ndarray], *, rollout: int,
                        seed: int, s_star: int, cfg: RolloutConfig = RolloutConfig(), record: bool = False):
-    """One closed-loop episode (the same `_Episode` steps as pipeline.eval.rollout.run_rollout) whose every plan is
-    `sdedit_chunk` of the reference chunk at the current frame; without a reference the policy samples from
-    noise as usual. Noise seeds as run_rollout's (rollout seed, re-plan)."""
+    """One closed-loop episode (pipeline.runtime.episode's loop, as run_rollout) whose every plan is `sdedit_chunk`
+    of the reference chunk at the current frame; without a reference the policy samples from noise as usual. Noise
+    seeds as run_rollout's (rollout seed, re-plan)."""
     observer = PolicyObserver(policy, world, renderer, rig, cfg, "lowdim")
-    ep = _Episode(policy, world, observer, state, rollout=rollout, seed=seed, cfg=cfg, record=record)
+    ep = Episode(policy, world, observer, state, rollout=rollout, seed=seed, cfg=cfg, record=record)
     start, n_exec = policy.n_obs_steps - 1, policy.cfg.chunk.n_action_steps
-    while not ep.done:
-        ep.add_observation(observer.render())
-        if reference is None:
-            plan = plan_actions(policy, ep.observation_history(), ep.next_noise_seed())
-        else:
-            chunk = sdedit_chunk(policy, ep.observation_history(),
-                                 reference_chunk(reference, ep.frame, policy.n_obs_steps, policy.cfg.chunk.horizon),
-                                 s_star, torch.Generator().manual_seed(ep.next_noise_seed()))
-            plan = chunk[start:start + n_exec]
-        ep.set_plan(plan)
-        while not ep.chunk_over:
-            if ep.step():
-                ep.add_observation(observer.render())
-        ep.end_chunk()
-    return ep.result()
+
+    def plan(episodes) -> list[np.ndarray]:
+        plans = []
+        for e in episodes:
+            if reference is None:
+                plans.append(plan_actions(policy, e.observation_history(), e.next_noise_seed()))
+                continue
+            chunk = sdedit_chunk(policy, e.observation_history(),
+                                 reference_chunk(reference, e.frame, policy.n_obs_steps, policy.cfg.chunk.horizon),
+                                 s_star, torch.Generator().manual_seed(e.next_noise_seed()))
+            plans.append(chunk[start:start + n_exec])
+        return plans
+
+    return run_episode(ep, plan)
 
 
 def evaluate_sdedit(robot_policy, task_name: str, rig, states: Sequence[dict], cfg, *,
@@ -232,7 +231,7 @@ def evaluate_sdedit(robot_policy, task_name: str, rig, states: Sequence[dict], c
 
 
 def sdedit_planner(policy, references: dict, s_star: int):
-    """The batched driver's planner (rollout.run_rollouts_batched): episodes with a reference get
+    """The batched driver's planner (runtime.episode.run_rollouts_batched): episodes with a reference get
     `sdedit_chunks_batched` of the reference chunk at their frame, the others sample from noise; the same noise
     seeds as `run_sdedit_rollout`, so outcomes equal it per episode."""
     start, n_exec = policy.n_obs_steps - 1, policy.cfg.chunk.n_action_steps
