@@ -16,7 +16,7 @@ from pathlib import Path
 
 from pipeline.eval.bench import BENCH_SEED, PAPER_TASKS, TEST_SEED
 from pipeline.eval.expert_replay import expert_replay
-from pipeline.eval.rollout import RolloutConfig
+from pipeline.runtime.config import RolloutConfig
 
 
 def main(argv=None) -> dict:

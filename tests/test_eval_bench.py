@@ -97,7 +97,8 @@ def test_expert_replay_succeeds_and_a_constant_pose_fails():
     the bench's dev starts, close the drawer every time; a policy that holds its start pose never does."""
     from pipeline.eval.bench import BENCH_SEED
     from pipeline.eval.expert_replay import constant_pose_actions, expert_replay, run_open_loop
-    from pipeline.eval.rollout import RolloutConfig, initial_state
+    from pipeline.eval.starts import initial_state
+    from pipeline.runtime.config import RolloutConfig
     from pipeline.sim.scene import SimWorld
     from pipeline.sim.tasks import get_task
 

@@ -1,14 +1,15 @@
 """Zero-training calibration point: the expert's logged actions replayed through the rollout executor.
 
-Per start r of a bench split: the scripted robot expert runs from `rollout.initial_state(task, r, starts_seed)` with
+Per start r of a bench split: the scripted robot expert runs from `starts.initial_state(task, r, starts_seed)` with
 the plan seed the bench's expert ceiling uses (`[starts_seed, r]`, `bench.expert_ceiling`); its 10 Hz log becomes
 the actions a robot demo's training chunks hold (`logged_actions`: a_t = q_{t+1}, the logged TCP pose and gripper
 command of the next frame, in the policy's action columns; the last frame holds), and those actions are executed
-open loop by the rollout executor (`rollout._Episode`: chunks of n_action_steps actions, each interpolated over the
-frame's control steps through ArmController and MuJoCo, the gripper command by `rollout.gripper_commands`, the
-predicate checked after every chunk with the settle, the time-out of RolloutConfig), exactly as a policy's actions
-are. No frame is rendered: the replay measures execution alone (what a perfect policy of the training actions would
-get), not perception. The expert's own success on the start is kept beside it (`expert_success`).
+open loop by the closed-loop runtime (`pipeline.runtime.episode`: its one episode loop with a planner that hands out
+chunks of n_action_steps actions, each interpolated over the frame's control steps through ArmController and MuJoCo,
+the gripper command by `runtime.executor.gripper_commands`, the predicate checked after every chunk with the
+settle, the time-out of RolloutConfig), exactly as a policy's actions are. No frame is rendered: the replay measures
+execution alone (what a perfect policy of the training actions would get), not perception. The expert's own success
+on the start is kept beside it (`expert_success`).
 
 `constant_pose_actions` is the other known outcome: a "policy" that holds the start TCP pose with the gripper open
 never succeeds (tests/test_eval_bench.py).
@@ -24,9 +25,11 @@ from typing import Optional, Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipeline.eval.rollout import RolloutConfig, RolloutResult, _Episode, initial_state
+from pipeline.eval.starts import initial_state
 from pipeline.geometry.retarget import rot6d_from_matrix
 from pipeline.learning.data import q_columns
+from pipeline.runtime.config import RolloutConfig
+from pipeline.runtime.episode import Episode, RolloutResult, run_episode
 from pipeline.schema import EE_POS, EE_ROT6D, EE_ROTVEC, GRIPPER
 from pipeline.sim.episodes import EpisodeLog, run_robot_expert
 from pipeline.sim.robot_model import HOME_Q
@@ -66,7 +69,7 @@ def constant_pose_actions(task_name: str, state: dict, columns: Optional[Sequenc
     """(1, D): the TCP pose the arm starts each rollout in, gripper open: a policy that never moves."""
     task = get_task(task_name)
     world = SimWorld(task)
-    world.reset(HOME_Q, 0.08)  # the executor's own start (rollout._Episode): home, the state, one control step
+    world.reset(HOME_Q, 0.08)  # the episode's own start (runtime.episode.Episode): home, the state, one control step
     task.apply_state(world, state)
     world.step_control(HOME_Q, False)
     return pose_rows(world.tcp_pose()[None], [0.0], list(columns or q_columns("rot6d")))
@@ -74,14 +77,14 @@ def constant_pose_actions(task_name: str, state: dict, columns: Optional[Sequenc
 
 @dataclass
 class _OpenLoopPolicy:
-    """What `_Episode` reads of a policy: its action columns and observation history length (1: nothing observed)."""
+    """What `Episode` reads of a policy: its action columns and observation history length (1: nothing observed)."""
 
     action_columns: list
     n_obs_steps: int = 1
 
 
 class _NoObserver:
-    """An observer that renders nothing: the open-loop driver never asks for an observation."""
+    """An observer that renders nothing: the open-loop replay never asks for an observation."""
 
     rig = None
 
@@ -103,14 +106,12 @@ def run_open_loop(world: SimWorld, state: dict, actions: np.ndarray, *, columns:
     policy = _OpenLoopPolicy(list(columns or q_columns("rot6d")))
     if actions.shape[1] != len(policy.action_columns):
         raise ValueError(f"{actions.shape[1]} action values for {len(policy.action_columns)} columns")
-    ep = _Episode(policy, world, _NoObserver(), state, rollout=rollout, seed=rollout, cfg=cfg, record=False)
-    while not ep.done:
-        idx = np.minimum(np.arange(ep.replan * n, (ep.replan + 1) * n), len(actions) - 1)
-        ep.set_plan(actions[idx])
-        while not ep.chunk_over:
-            ep.step()
-        ep.end_chunk()
-    return ep.result()
+    ep = Episode(policy, world, _NoObserver(), state, rollout=rollout, seed=rollout, cfg=cfg, record=False)
+
+    def plan(episodes) -> list[np.ndarray]:  # chunk k: actions k*n .. k*n + n - 1, the last one held past the end
+        return [actions[np.minimum(np.arange(e.replan * n, (e.replan + 1) * n), len(actions) - 1)] for e in episodes]
+
+    return run_episode(ep, plan, observe_plan_frame=False)
 
 
 def expert_replay(task_name: str, starts_seed: int, rollouts: int, *, cfg: RolloutConfig = RolloutConfig(),
