@@ -70,13 +70,14 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
-    from pipeline.eval.rollout import PolicyObserver, RolloutConfig
+    from pipeline.runtime.config import RolloutConfig
+    from pipeline.runtime.observer import PolicyObserver
     from pipeline.geometry.rig import rig_from_json, write_rig
     from pipeline.learning.policy import DiffusionPolicy
     from pipeline.serve import PolicyClient
     from pipeline.serve.client import robot_state
     from pipeline.sim.generate import rig_truth
-    from pipeline.eval.rollout import initial_state
+    from pipeline.eval.starts import initial_state
     from pipeline.sim.render import CameraRenderer
     from pipeline.sim.robot_model import HOME_Q
     from pipeline.sim.scene import SimWorld

@@ -5,8 +5,10 @@ import pytest
 import torch
 
 from pipeline.errors import DataError
-from pipeline.eval.observe import quat_wxyz
-from pipeline.eval.rollout import RolloutConfig, initial_state, run_rollout
+from pipeline.runtime.observer import quat_wxyz
+from pipeline.eval.starts import initial_state
+from pipeline.runtime.config import RolloutConfig
+from pipeline.runtime.episode import run_rollout
 from pipeline.eval.synthetic_policy import few_step_policy
 from pipeline.geometry.rig import rig_from_json, write_rig
 from pipeline.learning.policy import DiffusionPolicy

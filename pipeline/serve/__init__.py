@@ -2,7 +2,7 @@
 
 `PolicyServer` (server.py) serves a `DiffusionPolicy` artifact: requests carry camera images and the
 robot state; perception and the observation history run on the server with the rollout code
-(`pipeline.eval.rollout.PolicyObserver`); replies carry the action chunk and server-side timing.
+(`pipeline.runtime.observer.PolicyObserver`); replies carry the action chunk and server-side timing.
 `PolicyClient` (client.py) is the robot-side client; `run_rollout_via_server` drives one simulated
 rollout through it.
 """

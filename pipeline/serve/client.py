@@ -6,10 +6,11 @@ connection limit raises it from the constructor, field "connection"). `reset()` 
 on the server.
 
 `run_rollout_via_server`: the simulator renders, the client sends, the server observes and plans.
-It steps the same per-episode state machine as `run_rollout` (`pipeline.eval.rollout._Episode`:
-control, physics, success and failure modes), sends every frame `run_rollout` observes (the frame
-of each re-plan with plan=True, the frame before it with plan=False) and seeds each re-plan
-with (seed, replan index), so it gives the same actions as `run_rollout` with the same seed.
+It runs the closed-loop runtime's one episode loop (`pipeline.runtime.episode.run_episodes`, as
+`run_rollout`: control, physics, success and failure modes) with the server as its planner, sends
+every frame `run_rollout` observes (the frame of each re-plan with plan=True, the frame before it
+with plan=False) and seeds each re-plan with (seed, replan index), so it gives the same actions as
+`run_rollout` with the same seed.
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ from typing import Any, Optional
 import numpy as np
 
 from pipeline.errors import DataError
+from pipeline.runtime.config import RolloutConfig
+from pipeline.runtime.episode import Episode, run_episode
 from pipeline.serve.server import MAX_MESSAGE_BYTES, pack, unpack
 
 
@@ -98,7 +101,7 @@ def robot_state(world, gripper_closed: bool) -> dict:
 
 
 class _PolicySpec:
-    """The two policy attributes the episode state machine reads, from the server's metadata."""
+    """The two policy attributes an `Episode` reads, from the server's metadata."""
 
     def __init__(self, metadata: dict) -> None:
         self.n_obs_steps = int(metadata["n_obs_steps"])
@@ -106,7 +109,7 @@ class _PolicySpec:
 
 
 class _RemoteObserver:
-    """Stands in for PolicyObserver in the episode state machine: frames are observed on the server."""
+    """Stands in for PolicyObserver in an `Episode`: frames are observed on the server."""
 
     def __init__(self, client: PolicyClient, world, renderer, episode: Any) -> None:
         self.client, self.world, self.renderer, self.episode = client, world, renderer, episode
@@ -139,25 +142,25 @@ def run_rollout_via_server(client: PolicyClient, world, renderer, state: dict, *
 
     plans: if a list, each plan reply (actions, tcp_targets, timing_ms, ...) is appended to it.
     """
-    from pipeline.eval.rollout import RolloutConfig, _Episode
-
     cfg = cfg or RolloutConfig()
     if world.task.name != client.metadata["task"]:
         raise DataError(f"the server plans for {client.metadata['task']}, the world is {world.task.name}",
                         field="task")
     observer = _RemoteObserver(client, world, renderer, f"rollout-{rollout}" if episode is None else episode)
-    ep = _Episode(_PolicySpec(client.metadata), world, observer, state, rollout=rollout, seed=seed, cfg=cfg,
-                  record=record)
-    while not ep.done:
-        frames = observer.render()
-        reply = observer.send(frames, ep.gripper_closed, plan=True, seed=ep.seed, replan=ep.replan)
-        if ep.record:
-            ep.video.append(frames[observer.cameras[0]])
-        if plans is not None:
-            plans.append(reply)
-        ep.set_plan(np.asarray(reply["actions"]))
-        while not ep.chunk_over:
-            if ep.step():
-                ep.add_observation(observer.render())
-        ep.end_chunk()
-    return ep.result()
+    ep = Episode(_PolicySpec(client.metadata), world, observer, state, rollout=rollout, seed=seed, cfg=cfg,
+                 record=record)
+
+    def plan(episodes) -> list[np.ndarray]:
+        """The re-plan frame goes to the server with plan=True; its reply carries the actions."""
+        out = []
+        for e in episodes:
+            frames = observer.render()
+            reply = observer.send(frames, e.gripper_closed, plan=True, seed=e.seed, replan=e.replan)
+            if e.record:
+                e.video.append(frames[observer.cameras[0]])
+            if plans is not None:
+                plans.append(reply)
+            out.append(np.asarray(reply["actions"]))
+        return out
+
+    return run_episode(ep, plan, observe_plan_frame=False)

@@ -18,7 +18,7 @@ Protocol (msgpack maps; numpy arrays as msgpack-numpy maps, see `pack` / `unpack
   policy, total). Bad input: ``error`` {``field``, ``message``}; the session's state is unchanged.
 
 Each connection is one session with its own perception state and observation history, built by
-`pipeline.eval.rollout.PolicyObserver` (segmentation, triangulated object state, the state row)
+`pipeline.runtime.observer.PolicyObserver` (segmentation, triangulated object state, the state row)
 exactly as in simulated rollouts. Requests are served one at a time (one lock), so replies do
 not depend on how many clients are connected.
 
@@ -347,7 +347,7 @@ class PolicySession:
     """One client's episode state: perception (hold-last object points) and the observation history."""
 
     def __init__(self, service: "PolicyService") -> None:
-        from pipeline.eval.rollout import PolicyObserver
+        from pipeline.runtime.observer import PolicyObserver
 
         s = self.service = service
         self.robot = _RobotStateView(s.task)
@@ -389,7 +389,8 @@ class PolicySession:
         return reply
 
     def _serve(self, req: Request) -> dict:
-        from pipeline.eval.rollout import gripper_commands, gripper_values, noise_seed, plan_targets
+        from pipeline.runtime.executor import gripper_commands, gripper_values, plan_targets
+        from pipeline.runtime.sampling import noise_seed
 
         if req.reset or (req.episode is not None and req.episode != self.episode):
             self.reset(req.episode)
@@ -406,7 +407,7 @@ class PolicySession:
                     "timing_ms": {"perception": (t1 - t0) * 1e3, "policy": 0.0}}
         replan = self.plans if req.replan is None else req.replan
         seed = noise_seed(req.seed, replan)
-        from pipeline.eval.rollout import plan_actions
+        from pipeline.runtime.sampling import plan_actions
 
         actions = np.asarray(plan_actions(policy, np.stack(self.history), seed), dtype=np.float32)
         if not np.isfinite(actions).all():  # never hand a robot a NaN target
@@ -415,7 +416,7 @@ class PolicySession:
         self.plans = replan + 1
         cfg = self.service.cfg
         poses = plan_targets(actions, policy.action_columns, self.service.rig, cfg.track_smooth_window)
-        # The gripper command as the bench's executor gives it (rollout._Episode): from the robot's last command,
+        # The gripper command as the bench's executor gives it (runtime.executor): from the robot's last command,
         # with the hysteresis the policy's artifact records (bench v5; v4 artifacts: value > 0.5).
         closed = gripper_commands(gripper_values(actions, policy.action_columns), req.gripper_closed,
                                   cfg.gripper_close_above, cfg.gripper_open_below)
@@ -430,7 +431,8 @@ class PolicyService:
     """A loaded policy + rig + task, shared by every session."""
 
     def __init__(self, policy, rig, task: Optional[str] = None, *, image_size: Optional[int] = None) -> None:
-        from pipeline.eval.rollout import make_segmenter_for, rollout_config_for
+        from pipeline.runtime.config import rollout_config_for
+        from pipeline.runtime.observer import make_segmenter_for
         from pipeline.learning.methods import METHOD_TABLE
         from pipeline.sim.tasks import TASK_NAMES, get_task
 
