@@ -104,7 +104,10 @@ def tiny_policy(tmp_path_factory):
 
 def test_recorded_rollout_is_the_rollout(tiny_policy):
     """The viewer's frame-by-frame driver gives run_rollout's outcome, plans and final pose."""
-    from pipeline.eval.rollout import RolloutConfig, action_to_pose, initial_state, run_rollout
+    from pipeline.eval.starts import initial_state
+    from pipeline.runtime.config import RolloutConfig
+    from pipeline.runtime.episode import run_rollout
+    from pipeline.runtime.executor import action_to_pose
     from pipeline.interop.rerun_view import record_rollout
     from pipeline.learning.policy import DiffusionPolicy
     from pipeline.sim.generate import rig_truth

@@ -151,7 +151,7 @@ def view_command(demo: str | None, raw: Path, outputs: Path, out: Path | None, n
 
 def _view_rollouts(policy_dir: Path, out: Path | None, *, task, starts, bench_seed, seed, rig_path, timeout_factor,
                    every_frame, png) -> Path:
-    from pipeline.eval.rollout import FRAME_RATE
+    from pipeline.sim.episodes import FRAME_RATE
     from pipeline.interop.rerun_view import rollout_starts, write_rollouts_recording
 
     try:

@@ -23,7 +23,11 @@ import numpy as np
 import pandas as pd
 
 from pipeline.errors import DataError
+from pipeline.eval.starts import initial_state
 from pipeline.geometry.rig import Rig
+from pipeline.runtime.config import RolloutConfig, rollout_config_for
+from pipeline.runtime.episode import Episode, policy_planner, run_episode
+from pipeline.runtime.observer import PolicyObserver, quat_wxyz
 from pipeline.schema import EE_POS, EE_QUAT, GRIPPER, GRIPPER_WIDTH
 
 HAND_CLASS = 100
@@ -327,7 +331,7 @@ class RolloutStep:
 
 @dataclass
 class RecordedRollout:
-    """A rollout's per-frame record and its outcome (`pipeline.eval.rollout.RolloutResult`)."""
+    """A rollout's per-frame record and its outcome (`pipeline.runtime.episode.RolloutResult`)."""
 
     start: int
     steps: list[RolloutStep]
@@ -344,17 +348,14 @@ def record_rollout(policy, world, renderer, rig, state: dict, *, rollout: int = 
                    state_kind: str = "lowdim", cfg=None, every_frame: bool = True) -> RecordedRollout:
     """`run_rollout`, frame by frame, keeping what the viewer shows.
 
-    It steps the rollout's own per-episode state machine (`pipeline.eval.rollout._Episode`) in the
-    order `run_rollout` does and passes the policy the same frames and noise seeds, so the outcome
-    is the same (tested). every_frame: also render the frames the policy does not observe (images
+    It runs the runtime's one episode loop (`pipeline.runtime.episode.run_episodes`) with run_rollout's planner
+    and records each frame from the loop's hooks, so the policy sees the same frames and noise seeds and the
+    outcome is the same (tested). every_frame: also render the frames the policy does not observe (images
     only; rendering does not touch the physics).
     """
-    from pipeline.eval.observe import quat_wxyz
-    from pipeline.eval.rollout import PolicyObserver, RolloutConfig, _Episode, plan_actions
-
     cfg = cfg or RolloutConfig()
     observer = PolicyObserver(policy, world, renderer, rig, cfg, state_kind)
-    ep = _Episode(policy, world, observer, state, rollout=rollout, seed=seed, cfg=cfg, record=False)
+    ep = Episode(policy, world, observer, state, rollout=rollout, seed=seed, cfg=cfg, record=False)
     task = world.task
     steps: list[RolloutStep] = []
 
@@ -369,27 +370,22 @@ def record_rollout(policy, world, renderer, rig, state: dict, *, rollout: int = 
         steps.append(step)
         return step
 
-    snapshot({}, False)  # frame 0 is a re-plan frame: its images come with the plan
-    while not ep.done:
-        frames = observer.render()
-        ep.add_observation(frames)
-        actions = plan_actions(policy, ep.observation_history(), ep.next_noise_seed())
-        ep.set_plan(actions)
-        poses = ep.targets
+    def on_plan(_, frames: Mapping[str, np.ndarray]) -> None:
         step = steps[-1]  # the frame the plan starts from
         step.images, step.observed = dict(frames), True
         step.objects = {k: v.copy() for k, v in observer.perceiver.last.items()}
-        step.plan = np.array([T[:3, 3] for T, _ in poses], float)
-        step.plan_closed = np.array([c for _, c in poses], bool)
-        while not ep.chunk_over:
-            if ep.step():
-                frames = observer.render()
-                ep.add_observation(frames)
-                snapshot(frames, True)
-            else:
-                snapshot(observer.render() if every_frame else {}, False)
-        ep.end_chunk()
-    return RecordedRollout(start=int(rollout), steps=steps, result=ep.result(), task=task.name,
+        step.plan = np.array([T[:3, 3] for T, _ in ep.targets], float)
+        step.plan_closed = np.array([c for _, c in ep.targets], bool)
+
+    def on_step(_, frames: Optional[Mapping[str, np.ndarray]]) -> None:
+        if frames is not None:
+            snapshot(frames, True)
+        else:
+            snapshot(observer.render() if every_frame else {}, False)
+
+    snapshot({}, False)  # frame 0 is a re-plan frame: its images come with the plan
+    result = run_episode(ep, policy_planner(policy), on_plan=on_plan, on_step=on_step)
+    return RecordedRollout(start=int(rollout), steps=steps, result=result, task=task.name,
                            method=str(getattr(getattr(policy, "cfg", None), "method", "policy")))
 
 
@@ -535,7 +531,6 @@ def rollout_starts(policy_dir: str | Path, *, task: Optional[str] = None, starts
 
     rig: the cameras the policy's perception uses (default: the simulator's true rig). Returns the
     recorded rollouts, the rig and the task's objects."""
-    from pipeline.eval.rollout import initial_state, rollout_config_for
     from pipeline.geometry.rig import rig_from_json
     from pipeline.learning.methods import METHOD_TABLE
     from pipeline.learning.policy import DiffusionPolicy

@@ -37,7 +37,7 @@ def rollout_figure(rollouts: Sequence, rig: Rig, *, frames_per_rollout: int = 3,
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
-    from pipeline.eval.observe import rig_at_resolution
+    from pipeline.runtime.observer import rig_at_resolution
 
     rows = max(len(rollouts), 1)
     cols = frames_per_rollout + 1
