@@ -35,8 +35,9 @@ PHASES = ("render", "segmentation", "object_state", "ik", "physics", "collision_
 @contextmanager
 def phase_timers(task_cls):
     """Patch the leaf functions of each phase with timers; yields the {phase: seconds} dict."""
-    import pipeline.eval.rollout as rollout
-    import pipeline.perception as perception
+    import pipeline.runtime.episode as episode
+    import pipeline.runtime.executor as executor
+    import pipeline.runtime.observer as observer
     from pipeline.learning.policy import DiffusionPolicy
     from pipeline.sim.render import CameraRenderer
     from pipeline.sim.robot_model import PandaKinematics
@@ -59,14 +60,14 @@ def phase_timers(task_cls):
         patched.append((owner, name, original))
 
     wrap(CameraRenderer, "rgb", "render")
-    wrap(perception, "segment", "segmentation")  # Perceiver.step imports these at call time
-    wrap(perception, "object_state", "object_state")
+    wrap(observer, "segment", "segmentation")  # the names Perceiver.step calls
+    wrap(observer, "object_state", "object_state")
     wrap(PandaKinematics, "ik", "ik")
     wrap(SimWorld, "step_control", "physics")
     wrap(SimWorld, "robot_table_contact", "collision_check")
-    wrap(rollout, "_interpolate", "interpolation")
+    wrap(executor, "interpolate_poses", "interpolation")
     wrap(DiffusionPolicy, "predict_action", "policy")
-    wrap(rollout, "sample_actions_batched", "policy")
+    wrap(episode, "sample_actions_batched", "policy")
     wrap(task_cls, "success", "success_predicate")
     try:
         yield totals
@@ -76,7 +77,8 @@ def phase_timers(task_cls):
 
 
 def sequential(policy, task, rig, states, cfg):
-    from pipeline.eval.rollout import PolicyObserver, run_rollout
+    from pipeline.runtime.episode import run_rollout
+    from pipeline.runtime.observer import PolicyObserver
     from pipeline.sim.render import CameraRenderer
     from pipeline.sim.scene import SimWorld
 
@@ -91,7 +93,7 @@ def sequential(policy, task, rig, states, cfg):
 
 
 def batched(policy, task, rig, states, cfg):
-    from pipeline.eval.rollout import run_rollouts_batched
+    from pipeline.runtime.episode import run_rollouts_batched
 
     return run_rollouts_batched(policy, task, rig, states, cfg=cfg)
 
@@ -115,7 +117,7 @@ def print_table(name: str, totals: dict, wall: float, n: int, frames: int) -> No
 
 def setup(args):
     from _small_policy import small_policy
-    from pipeline.eval.rollout import initial_state
+    from pipeline.eval.starts import initial_state
     from pipeline.geometry.rig import rig_from_json
     from pipeline.sim.generate import rig_truth
     from pipeline.sim.robot_model import HOME_Q
@@ -136,7 +138,7 @@ def setup(args):
 
 
 def main() -> None:
-    from pipeline.eval.rollout import RolloutConfig
+    from pipeline.runtime.config import RolloutConfig
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--task", default="push_plate")

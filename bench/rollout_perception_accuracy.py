@@ -27,8 +27,8 @@ import numpy as np  # noqa: E402
 
 
 def main() -> None:
-    from pipeline.eval.observe import rig_at_resolution
-    from pipeline.eval.rollout import initial_state
+    from pipeline.runtime.observer import rig_at_resolution
+    from pipeline.eval.starts import initial_state
     from pipeline.geometry.rig import rig_from_json
     from pipeline.perception import ColorSegmenter, ColorSegmenterConfig, object_state, segment
     from pipeline.perception.palette import task_palette

@@ -29,7 +29,7 @@ import torch  # noqa: E402
 
 def main() -> None:
     from profile_rollout import batched, sequential, setup
-    from pipeline.eval.rollout import RolloutConfig
+    from pipeline.runtime.config import RolloutConfig
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--task", default="push_plate")

@@ -26,7 +26,9 @@ def main() -> None:
     from _small_policy import small_policy
     from pipeline.eval import sdedit
     from pipeline.eval.bench import BenchConfig
-    from pipeline.eval.rollout import RolloutConfig, initial_state, make_renderer
+    from pipeline.eval.starts import initial_state
+    from pipeline.runtime.config import RolloutConfig
+    from pipeline.runtime.observer import make_renderer
     from pipeline.geometry.rig import rig_from_json
     from pipeline.sim.generate import rig_truth
     from pipeline.sim.scene import SimWorld

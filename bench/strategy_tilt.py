@@ -50,7 +50,9 @@ def demo_tilts(cache: Path, task: str) -> pd.DataFrame:
 
 def rollout_tilts(policy_dir: Path, task: str, rig, starts: int) -> pd.DataFrame:
     from pipeline.eval.bench import BENCH_SEED
-    from pipeline.eval.rollout import RolloutConfig, initial_state, make_renderer
+    from pipeline.eval.starts import initial_state
+    from pipeline.runtime.config import RolloutConfig
+    from pipeline.runtime.observer import make_renderer
     from pipeline.interop.rerun_view import record_rollout
     from pipeline.learning.policy import DiffusionPolicy
     from pipeline.sim.scene import SimWorld

@@ -97,7 +97,7 @@ def test_evaluation_rolls_out_a_stored_policy(tmp_path):
 
     from assets_defs import sample
     from assets_defs.stages.evaluation import evaluation
-    from pipeline.eval.observe import robot_q
+    from pipeline.runtime.observer import robot_q
     from pipeline.learning import TrainConfig, UNetConfig, build_chunks, train_policy
     from pipeline.learning.learning_config import OptimConfig, to_dict
     from pipeline.schema import Q_COLUMNS
@@ -211,7 +211,7 @@ def test_image_chunks_like_keeps_rows_and_windows():
     import numpy as np
 
     from pipeline.learning import build_chunks
-    from pipeline.perception.image_chunks import image_chunks_like
+    from pipeline.learning.image_chunks import image_chunks_like
     from pipeline.schema import Q_COLUMNS
 
     rows = [{"demo": "d", "embodiment": "robot", "frame": f, **dict(zip(Q_COLUMNS, [0.01 * f, 0, 0, 0, 0, 0, 0]))}

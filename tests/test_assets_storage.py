@@ -182,7 +182,7 @@ def test_atomic_writes_get_the_mode_a_plain_open_gives(tmp_path):
 def test_an_image_policy_artifact_carries_its_stored_image_size_to_the_rollout_config(tmp_path):
     """record_image_sizes -> save -> load -> rollout_config_for: a server or viewer draws the masked images at the
     side training stored them at (not the default), kept on a re-save; artifacts without it get the default."""
-    from pipeline.eval.rollout import RolloutConfig, rollout_config_for
+    from pipeline.runtime.config import RolloutConfig, rollout_config_for
     from pipeline.learning.policy import DiffusionPolicy, record_image_sizes
 
     policy = _tiny_policy()

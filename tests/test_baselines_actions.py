@@ -12,13 +12,16 @@ import torch
 from pipeline.eval.synthetic_policy import expert_frames
 from scipy.spatial.transform import Rotation
 
-from pipeline.eval.rollout import (RolloutConfig, action_to_pose, initial_state, make_renderer, run_rollout,
-                                   run_rollouts_batched)
+from pipeline.eval.starts import initial_state
 from pipeline.geometry.rig import rig_from_json
 from pipeline.learning import ChunkConfig, TrainConfig, UNetConfig, build_chunks, train_policy
 from pipeline.learning import points as P
+from pipeline.learning.image_chunks import PROPRIO_TRACKS, image_chunks_like, track_proprio_dim
 from pipeline.learning.learning_config import DiffusionConfig, EncoderConfig, OptimConfig
-from pipeline.perception.image_chunks import PROPRIO_TRACKS, image_chunks_like, track_proprio_dim
+from pipeline.runtime.config import RolloutConfig
+from pipeline.runtime.episode import run_rollout, run_rollouts_batched
+from pipeline.runtime.executor import action_to_pose
+from pipeline.runtime.observer import make_renderer
 from pipeline.schema import Q_COLUMNS
 from pipeline.sim.generate import rig_truth
 from pipeline.sim.robot_model import HOME_Q
@@ -230,7 +233,7 @@ def test_a_track_plan_is_lifted_smoothly_without_bending_straight_motion(episode
     alone; a straight constant-velocity plan passes through the smoothing unchanged (ends included); with 2 px of
     pixel noise on an 8-action expert plan the smoothed targets are closer to the truth than the per-action ones,
     in rotation most."""
-    from pipeline.eval.rollout import plan_targets
+    from pipeline.runtime.executor import plan_targets
 
     table, _, rig, _ = episodes
     low = build_chunks(table)

@@ -5,11 +5,14 @@ import pandas as pd
 import pytest
 import torch
 
-from pipeline.eval.observe import rig_at_resolution
-import pipeline.eval.rollout as rollout_module
+from pipeline.runtime.observer import rig_at_resolution
+import pipeline.runtime.episode as rollout_module
 from pipeline.eval.synthetic_policy import expert_frames
-from pipeline.eval.rollout import (RolloutConfig, initial_state, make_renderer, plan_actions, run_rollout,
-                                   run_rollouts_batched, sample_actions_batched)
+from pipeline.eval.starts import initial_state
+from pipeline.runtime.config import RolloutConfig
+from pipeline.runtime.episode import run_rollout, run_rollouts_batched
+from pipeline.runtime.observer import make_renderer
+from pipeline.runtime.sampling import plan_actions, sample_actions_batched
 from pipeline.geometry.rig import rig_from_json
 from pipeline.learning import TrainConfig, UNetConfig, build_chunks, train_policy
 from pipeline.learning.learning_config import DiffusionConfig, OptimConfig
@@ -173,7 +176,7 @@ def test_batched_rollouts_equal_sequential_per_replan_real_dims(setup, real_dims
     world, rig, _, _ = setup
     policy = real_dims_policy
     trace: dict[int, list] = {}
-    set_plan, step = rollout_module._Episode.set_plan, rollout_module._Episode.step
+    set_plan, step = rollout_module.Episode.set_plan, rollout_module.Episode.step
 
     def traced_set_plan(ep, actions):
         trace.setdefault(ep.rollout, []).append(
@@ -185,8 +188,8 @@ def test_batched_rollouts_equal_sequential_per_replan_real_dims(setup, real_dims
         trace[ep.rollout].append(("target", ep.frame, ep.target.copy(), ep.gripper_closed))
         return out
 
-    monkeypatch.setattr(rollout_module._Episode, "set_plan", traced_set_plan)
-    monkeypatch.setattr(rollout_module._Episode, "step", traced_step)
+    monkeypatch.setattr(rollout_module.Episode, "set_plan", traced_set_plan)
+    monkeypatch.setattr(rollout_module.Episode, "step", traced_step)
     task = get_task(TASK)
     cfg = RolloutConfig(timeout_factor=0.35, render_scale=0.5, render_samples=0, restore_chroma=False)  # 4 re-plans
     states = [initial_state(TASK, r, 7) for r in range(3)]

@@ -16,8 +16,10 @@ from pipeline.errors import DataError
 from pipeline.eval import bench, bench_data
 from pipeline.eval.bench import (BENCH_SEED, TEST_SEED, TEST_SEED_V5, BenchConfig, calibration_summary,
                                  evaluate_policy)
-from pipeline.eval.observe import measured_width_state_columns
-from pipeline.eval.rollout import V5_GRIPPER_HYSTERESIS, gripper_commands, initial_state, rollout_config_for
+from pipeline.runtime.observer import measured_width_state_columns
+from pipeline.eval.starts import initial_state
+from pipeline.runtime.config import V5_GRIPPER_HYSTERESIS, rollout_config_for
+from pipeline.runtime.executor import gripper_commands
 from pipeline.learning import METHODS
 from pipeline.learning.data import build_chunks, resolve_state_columns
 from pipeline.learning.learning_config import ChunkConfig
@@ -150,7 +152,7 @@ class _NoPolicy:
 def test_a_tiny_bench_rolls_out_with_the_versions_gripper_command(monkeypatch, version):
     """evaluate_policy (every method's rollouts, the oracle and robot-only narrow) runs the executor with the
     version's thresholds: v5's hysteresis, v4's stateless 0.5."""
-    import pipeline.eval.rollout as rollout_module
+    import pipeline.runtime.episode as rollout_module
 
     monkeypatch.setattr(rollout_module, "run_rollouts_batched", _stop)
     cfg = BenchConfig(tasks=["push_plate"], rollouts=2, preset="ci", bench_version=version)

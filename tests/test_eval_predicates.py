@@ -4,7 +4,7 @@ wide-distribution starts, true after the robot expert's episode."""
 import numpy as np
 import pytest
 
-from pipeline.eval.rollout import initial_state
+from pipeline.eval.starts import initial_state
 from pipeline.eval.bench import BENCH_SEED
 from pipeline.sim.episodes import run_robot_expert
 from pipeline.sim.robot_model import HOME_Q

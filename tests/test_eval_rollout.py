@@ -3,9 +3,11 @@
 import numpy as np
 import pytest
 
-from pipeline.eval.observe import q_to_pose, robot_q
-from pipeline.eval.rollout import (DROP_MODES, FAILURE_MODES, V5_GRIPPER_HYSTERESIS, RolloutConfig, drop_mode,
-                                   gripper_commands, initial_state, run_rollout)
+from pipeline.eval.starts import initial_state
+from pipeline.runtime.config import V5_GRIPPER_HYSTERESIS, RolloutConfig
+from pipeline.runtime.episode import DROP_MODES, FAILURE_MODES, drop_mode, run_rollout
+from pipeline.runtime.executor import gripper_commands
+from pipeline.runtime.observer import q_to_pose, robot_q
 from pipeline.eval.synthetic_policy import few_step_policy
 from pipeline.geometry.rig import rig_from_json
 from pipeline.sim.generate import rig_truth
@@ -30,7 +32,7 @@ def setup():
 
 def test_q_pose_round_trip_rotvec_and_rot6d():
     from pipeline.learning.data import q_columns as action_columns
-    from pipeline.eval.rollout import action_to_pose
+    from pipeline.runtime.executor import action_to_pose
     from pipeline.geometry.retarget import rot6d_from_matrix
 
     world = SimWorld(get_task(TASK))
@@ -151,8 +153,7 @@ def test_drop_mode_and_the_failure_mode_order():
 def test_the_observer_shows_the_measured_finger_width_to_a_policy_trained_with_it(setup):
     from types import SimpleNamespace
 
-    from pipeline.eval.observe import MEASURED_WIDTH_COLUMN, measured_width_state_columns
-    from pipeline.eval.rollout import PolicyObserver
+    from pipeline.runtime.observer import MEASURED_WIDTH_COLUMN, PolicyObserver, measured_width_state_columns
     from pipeline.learning.data import q_columns
 
     world, renderer, rig, policy = setup

@@ -7,7 +7,9 @@
 
 from pipeline.eval.bench import BENCH_SEED, BenchConfig, evaluate_policy, run_paper_bench
 from pipeline.eval.report import summarize, target_check, wilson, write_report
-from pipeline.eval.rollout import RolloutConfig, RolloutResult, initial_state, run_rollout
+from pipeline.eval.starts import initial_state
+from pipeline.runtime.config import RolloutConfig
+from pipeline.runtime.episode import RolloutResult, run_rollout
 
 __all__ = ["BENCH_SEED", "BenchConfig", "evaluate_policy", "run_paper_bench", "summarize", "target_check", "wilson",
            "write_report", "RolloutConfig", "RolloutResult", "initial_state", "run_rollout"]

@@ -38,7 +38,8 @@ from pipeline.eval.bench_data import SIM_VERSION, TaskData, mp_daemon, per_demo_
 from pipeline.eval.expert_replay import expert_replay
 from pipeline.eval.ledger import Ledger
 from pipeline.eval.report import calibration_summary
-from pipeline.eval.rollout import IMAGE_ROLLOUT_REVISION, V5_GRIPPER_HYSTERESIS, RolloutConfig, initial_state
+from pipeline.eval.starts import initial_state
+from pipeline.runtime.config import IMAGE_ROLLOUT_REVISION, V5_GRIPPER_HYSTERESIS, RolloutConfig
 
 PAPER_TASKS = ("push_plate", "pan_on_plate", "close_drawer", "mug_on_rack", "bottle_upright")
 BENCH_SEED = 7  # dev starts (the seed every earlier result and choice was made on)
@@ -317,7 +318,7 @@ def evaluate_policy(policy, task_name: str, rig, folder: Path, cfg: BenchConfig,
     """Rollouts 0..cfg.rollouts-1 from the bench's seeded initial states, all in lockstep with one batched policy
     call per re-plan (outcomes equal the sequential `run_rollout`'s, tests/test_batched_rollouts.py); videos of
     the first cfg.videos rollouts of seed 0 under folder/videos."""
-    from pipeline.eval.rollout import run_rollouts_batched
+    from pipeline.runtime.episode import run_rollouts_batched
     from pipeline.sim.tasks import get_task
 
     task = get_task(task_name)

@@ -8,7 +8,7 @@ from typing import Optional
 
 import numpy as np
 
-from pipeline.eval.rollout import DROP_MODES
+from pipeline.runtime.episode import DROP_MODES
 from pipeline.eval.statistics import wilson
 from pipeline.io import atomic
 
@@ -94,7 +94,8 @@ def infeasible_motion(outcome: dict) -> bool:
     """The executed motion left the robot's collision-free or joint-limit-free set (claim 2's measure): a
     robot-table contact, or the joint-limit clamp active on more than the rollout's joint-limit share of the
     controller steps (success or not)."""
-    from pipeline.eval.rollout import STEPS_PER_FRAME, RolloutConfig
+    from pipeline.runtime.config import RolloutConfig
+    from pipeline.sim.episodes import STEPS_PER_FRAME
 
     steps = max(int(outcome.get("frames", 0)) * STEPS_PER_FRAME, 1)
     return bool(outcome.get("collision")) or \
@@ -761,7 +762,7 @@ def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str,
     check = claims["xdiffusion_best_by_16_points"]
     job_seconds = _job_seconds(results)
     has_classifier = any(_classifier_summaries(results["tasks"][t]) for t in tasks)
-    # Failure-mode columns: v5's drops split by what happened (pipeline.eval.rollout.DROP_MODES); v4 records
+    # Failure-mode columns: v5's drops split by what happened (pipeline.runtime.episode.DROP_MODES); v4 records
     # keep their one "dropped_object".
     seen_modes = {k for t in tasks for m in methods if m in summary[t] for k in summary[t][m].get("failures", {})}
     failure_columns = ["collision", "joint_limit", *[k for k in ("dropped_object", *DROP_MODES) if k in seen_modes],

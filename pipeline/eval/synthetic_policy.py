@@ -15,7 +15,7 @@ def straight_line_frames(task_name: str = "push_plate", *, demos: int = 2, frame
     """Robot frames in the unified schema: the TCP moves in a straight line from its home pose (demo d offset
     2 mm in y per d), every object of the task sits at x = 0.5 m (moving 1 cm per frame when moving_objects), and
     the gripper closes after frame `close_gripper_after` (never when None)."""
-    from pipeline.eval.observe import robot_q
+    from pipeline.runtime.observer import robot_q
     from pipeline.schema import Q_COLUMNS
     from pipeline.sim.robot_model import HOME_Q
     from pipeline.sim.scene import SimWorld
@@ -41,7 +41,7 @@ def expert_frames(task_name: str, demos: int, seed: int = 1000) -> tuple[pd.Data
     """Scripted-expert robot episodes run straight in the simulator (no rendering), as unified robot frames (q_t from
     the true TCP pose, object columns from the true object positions), and every frame's true TCP pose (N, 4, 4).
     Episode d starts from the wide distribution with rng [seed, d]."""
-    from pipeline.eval.observe import robot_q
+    from pipeline.runtime.observer import robot_q
     from pipeline.schema import Q_COLUMNS
     from pipeline.sim.episodes import run_robot_expert
     from pipeline.sim.scene import SimWorld
