@@ -185,23 +185,8 @@ CODE_REVISIONS = {key: st.revision for key, st in stages.versions().items()}
 STAGE_CONFIG = {key: st.reads for key, st in stages.versions().items()}
 
 
-# Options added after the v4 bench results were recorded under the old hashes: at these values they are left out of
-# the hash, so a config that does not use the option keeps its v4 key (ledger, Dagster code versions).
-HASH_NEUTRAL_OPTIONS = {"action_frame": "absolute", "position_smooth_window": 0, "rotation_smooth_window": 0,
-                        "kstar_by_feasibility": "", "smooth_window": 0, "measured_width": False}
-
-
-def _without_neutral_options(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _without_neutral_options(v) for k, v in value.items()
-                if not (k in HASH_NEUTRAL_OPTIONS and v == HASH_NEUTRAL_OPTIONS[k])}
-    if isinstance(value, list):
-        return [_without_neutral_options(v) for v in value]
-    return value
-
-
 def config_hash(*parts: Any) -> str:
-    blob = json.dumps([_without_neutral_options(as_dict(p)) for p in parts], sort_keys=True, default=str)
+    blob = json.dumps([as_dict(p) for p in parts], sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:10]
 
 
@@ -219,19 +204,16 @@ def stage_version(stage: str, cfg: RunConfig, method: str | None = None) -> str:
     method, "demo_verdict", "object_state", "training_chunks")."""
     if stage not in STAGE_CONFIG:
         raise KeyError(f"no stage version {stage!r}; declared: {sorted(STAGE_CONFIG)}")
-    parts = [config_part(cfg, path) for path in STAGE_CONFIG[stage]]
+    # A policy hashes what its own declaration reads (the policies share one version key but not their reads: only
+    # the image-state method reads image_policy) and the method's TrainConfig, less what does not change the weights.
+    paths = STAGE_CONFIG[stage] if method is None else stages.stage(METHOD_TABLE[method].asset).reads
+    parts = [config_part(cfg, path) for path in paths]
     if method is not None:
-        if stage == "policy" and METHOD_TABLE[method].state_kind != "image":
-            # Only the image-state method reads image_policy (train_config folds it into its TrainConfig). The
-            # others hash the default in its place, so a preset's image budget does not move their v4 keys.
-            parts = [ImagePolicyConfig() if path == "image_policy" else part
-                     for path, part in zip(STAGE_CONFIG[stage], parts)]
         train = as_dict(cfg.train_config(method))
         for key in ("progress", "log_every", "checkpoint_every", "num_threads", "seed"):
             train.pop(key)
         parts.append(train)
-    label = stages.VERSION_LABELS.get(stage, stage)
-    return f"{label}-r{CODE_REVISIONS[stage]}-{config_hash(*parts)}"
+    return f"{stage}-r{CODE_REVISIONS[stage]}-{config_hash(*parts)}"
 
 
 def asset_version(asset: str, cfg: RunConfig) -> str:

@@ -58,8 +58,6 @@ class Stage:
 
 RAW_SOURCES = {"raw_calibration": "calibration_session", "raw_human_demo": "human_demo",
                "raw_robot_demo": "robot_demo"}
-# v4 names of two versions (the bench ledger and Dagster's recorded code versions were keyed by them).
-VERSION_LABELS = {"human_trajectory": "retargeted_trajectory", "kstar_classifier": "embodiment_classifier"}
 
 _PER_DEMO_STAGES = (
     Stage("camera_rig", "calibration_session", "calibration", ("raw_calibration",), ("calibration",), 2,
@@ -106,8 +104,8 @@ def _policy_stage(method: str) -> Stage:
     spec = METHOD_TABLE[method]
     inputs = (spec.chunk_table, *(("kstar_annotations",) if spec.needs_kstar else ()))
     # pipeline.config.stage_version hashes the method's whole TrainConfig (RunConfig.train_config: policy, chunk
-    # and, for the image method, image_policy) beside these.
-    reads = ("image_policy",)
+    # and, for the image-state method, image_policy) beside these; only the image-state method reads image_policy.
+    reads = ("image_policy",) if spec.state_kind == "image" else ()
     return Stage(spec.asset, "task", "training", inputs, reads, 5, version="policy", layout="model", method=method,
                  description=spec.description)
 
@@ -172,9 +170,7 @@ def stages_markdown() -> str:
     for s in STAGES.values():
         out = {"table": f"`{s.asset}/<p>.parquet`", "json": f"`{s.asset}/<p>.json`",
                "model": f"`{s.asset}/<p>/` (artifact)", "folder": f"`{s.asset}/<p>/`"}[s.layout]
-        reads = ", ".join(s.reads) or "-"
-        if s.method:
-            reads += f", the `{s.method}` TrainConfig (policy, chunk)"
+        reads = ", ".join((*s.reads, *([f"the `{s.method}` TrainConfig (policy, chunk)"] if s.method else []))) or "-"
         lines.append(f"| `{s.asset}` | {s.partition} | {s.group} | {', '.join(s.inputs) or '-'} | {reads} | "
                      f"{s.revision} | {out} |")
     return "\n".join(lines)

@@ -5,6 +5,7 @@ starts are new; the executor options travel with the policy artifact to the serv
 from __future__ import annotations
 
 import dataclasses
+import json
 import zlib
 
 from pathlib import Path
@@ -136,12 +137,12 @@ def test_a_tiny_bench_generates_the_versions_human_demos(monkeypatch, tmp_path, 
     gen = got.value.args_[0]
     assert gen.human_version == human and gen.robot_distribution == "wide" and gen.human_demos == 0
     assert gen.out == cfg.cache_root / "oracle" / "push_plate" / "gen"
-    # The generated folder's marker names the human version from v5 on (v4's marker is as it was).
+    # The generated folder's marker names the human version and the robot distribution, v4's included.
     monkeypatch.setattr(generate_module, "generate", lambda *a, **k: None)
     folder = tmp_path / "marker"
     bench_data._generate("push_plate", folder, 1, 2, 0, 1, False, human_version=human)
-    marker = (folder / "gen" / "DONE.json").read_text()
-    assert ('"human_version"' in marker) == (human == 5)
+    marker = json.loads((folder / "gen" / "DONE.json").read_text())
+    assert marker["human_version"] == human and marker["robot_distribution"] == "narrow"
 
 
 class _NoPolicy:

@@ -14,8 +14,8 @@ def _csv(value: str | None) -> list[str] | None:
 
 BENCH_VERSION_OPTION = click.option(
     "--bench-version", type=click.Choice(["4", "5"]), default="4", show_default=True, callback=lambda c, p, v: int(v),
-    help="4: the v4 bench (every v4 key); 5: docs/evaluation.md 'Bench v5' (v5 human demos, gripper hysteresis, "
-         "measured finger width, expert-replay calibration, test seed 300506280; data under CACHE/v5)")
+    help="4: the v4 bench (results: docs/history/v4/); 5: docs/evaluation.md 'Bench v5' (v5 human demos, gripper "
+         "hysteresis, measured finger width, expert-replay calibration, test seed 300506280; data under CACHE/v5)")
 
 
 @click.command("paper")

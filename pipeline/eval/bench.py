@@ -47,7 +47,7 @@ TEST_SEED = 1007  # held-out test starts of bench v4, drawn once, for the final 
 # Bench v5's test starts (docs/evaluation.md, "Bench v5", section 4): zlib.crc32(b"xdiff bench v5 test starts"),
 # fixed before any v5 run; no v4 run used it (tests/test_bench_v5.py: its starts share no value with seed 7 or 1007).
 TEST_SEED_V5 = 300506280
-# 4: the v4 bench (every v4 key and result); 5: docs/evaluation.md "Bench v5": human demos of
+# 4: the v4 bench (its demos and executor; its results are history, docs/history/v4/); 5: docs/evaluation.md "Bench v5": human demos of
 # GenerateConfig.human_version 5, the gripper hysteresis V5_GRIPPER_HYSTERESIS, the measured finger width in q_t
 # (ChunkConfig.measured_width), the expert-replay calibration point and the test starts TEST_SEED_V5.
 BENCH_VERSIONS = (4, 5)
@@ -96,8 +96,8 @@ class BenchConfig:
     # killed part-way (a session's end, a crash) resumes there with the same result; 0: none. Not in any key.
     checkpoint_every: int = 500
     progress: bool = True
-    # BENCH_VERSIONS: 4 (default) keeps every v4 key, cache path and behaviour; any other version enters the data,
-    # classifier and policy keys and keeps its data under cache_dir/v<version>.
+    # BENCH_VERSIONS: 4 (default) keeps v4's cache path and behaviour; the version enters the data, classifier and
+    # policy keys, and a version other than 4 keeps its data under cache_dir/v<version>.
     bench_version: int = 4
 
     def __post_init__(self) -> None:
@@ -171,10 +171,10 @@ class BenchConfig:
 
             return config_hash(self.fingerprint(what="policy", method=DERIVED_METHODS[method].policy_of), method,
                                S_STAR_FRACTION, per_demo_version(run))
+        # Each bench version is its own data (its human demos).
         data = [self.robot_demos, self.human_demos, self.data_seed, SIM_VERSION, per_demo_version(run),
-                stage_version("training_chunks", run)]
-        if self.bench_version != 4:  # v4 keys stay as they were; a later version is its own data (its human demos)
-            data.append({"bench_version": self.bench_version, "human_version": self.human_version})
+                stage_version("training_chunks", run),
+                {"bench_version": self.bench_version, "human_version": self.human_version}]
         if what == "data":
             return config_hash(data)
         if what == "classifier":
@@ -183,11 +183,10 @@ class BenchConfig:
         classifier = self.fingerprint(what="classifier") if METHOD_TABLE[method].needs_kstar else None
         if what == "training":  # the trained policy alone: no evaluation setting, so every split reuses it
             return config_hash(data, stage_version("policy", run, method), self.image_size, classifier)
-        # How the image-state method is shown its images and how its track actions are lifted: its settings alone,
-        # so the other methods' keys stay as they were.
+        # How the image-state method is shown its images and how its track actions are lifted (its settings alone),
+        # and the executor's options beyond v4's (the gripper hysteresis).
         execution = [self.track_smooth_window, IMAGE_ROLLOUT_REVISION] if state_kind(method) == "image" else []
-        if self.bench_version != 4:  # the executor's options beyond v4's (the gripper hysteresis)
-            execution.append(self.execution_options())
+        execution.append(self.execution_options())
         return config_hash(data, stage_version("policy", run, method), self.starts_seed, self.timeout_factor,
                            self.image_size, classifier, *execution)
 

@@ -87,8 +87,7 @@ def _generate(task: str, folder: Path, robot_demos: int, human_demos: int, seed:
 
     marker = folder / "gen" / "DONE.json"
     want = {"task": task, "robot_demos": robot_demos, "human_demos": human_demos, "seed": seed, "sim": SIM_VERSION,
-            **({"robot_distribution": robot_distribution} if robot_distribution != "narrow" else {}),
-            **({"human_version": int(human_version)} if int(human_version) != 4 else {})}  # v4 markers unchanged
+            "robot_distribution": robot_distribution, "human_version": int(human_version)}
     if marker.is_file() and json.loads(marker.read_text()) == want:
         return
     # Demos are deterministic per (seed, task, index): a cache from the same seed and sim version only
@@ -135,8 +134,8 @@ def mp_daemon() -> bool:
 
 def _up_to_date(store: OutputStore, raw, kind: str, demo: str, stamp: str) -> tuple[bool, dict]:
     """Whether the demo's stored outputs are from these raw bytes and these per-demo stage versions, and every asset
-    the stamp lists is still where the chunk builder reads it (a renamed or deleted one makes the demo stale).
-    Stamps from before the list was recorded name the trajectory and the verdict."""
+    the stamp lists is still where the chunk builder reads it (a renamed or deleted one makes the demo stale). A
+    stamp without its list of assets is stale."""
     want = {"raw_hash": content_hash(demo_dir(raw, kind, demo)), "version": stamp}
     stamp_path = store.asset_path("bench_stamps", demo, ".json")
     if not stamp_path.exists():
@@ -144,8 +143,8 @@ def _up_to_date(store: OutputStore, raw, kind: str, demo: str, stamp: str) -> tu
     stamped = json.loads(stamp_path.read_text())
     if {key: stamped.get(key) for key in want} != want:
         return False, want
-    assets = stamped.get("assets") or [TRAJECTORY_ASSET[kind], VERDICT_ASSET[kind]]
-    return all(store.exists(asset, demo) for asset in assets), want
+    assets = stamped.get("assets")
+    return bool(assets) and all(store.exists(asset, demo) for asset in assets), want
 
 
 def _process_demo(job: tuple) -> tuple[str, Optional[str]]:

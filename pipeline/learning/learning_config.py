@@ -30,8 +30,7 @@ class ChunkConfig:
     # "lowdim": state columns as above; "keypoints": end-effector points + object points (pointpolicy).
     state_kind: str = "lowdim"
     # Bench v5: the low-dim state also carries the measured finger width (`gripper_width`, right after the binary
-    # `gripper`; learning.data.resolve_state_columns). False (v4) is left out of every hash
-    # (config.HASH_NEUTRAL_OPTIONS), so every v4 key stands.
+    # `gripper`; learning.data.resolve_state_columns). False: v4's state.
     measured_width: bool = False
 
     def validate(self) -> None:
