@@ -24,8 +24,8 @@ import torch  # noqa: E402
 
 from pipeline.config import load_config  # noqa: E402
 from pipeline.learning import ChunkSet, train_policy  # noqa: E402
+from pipeline.learning.image_chunks import track_proprio_dim  # noqa: E402
 from pipeline.learning.learning_config import EncoderConfig  # noqa: E402
-from pipeline.perception.image_chunks import track_proprio_dim  # noqa: E402
 
 
 def synthetic(n: int, obs_shape: tuple, action_dim: int, seed: int = 0) -> ChunkSet:

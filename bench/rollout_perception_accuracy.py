@@ -31,7 +31,7 @@ def main() -> None:
     from pipeline.eval.starts import initial_state
     from pipeline.geometry.rig import rig_from_json
     from pipeline.perception import ColorSegmenter, ColorSegmenterConfig, object_state, segment
-    from pipeline.perception.palette import task_palette
+    from pipeline.sim.palette import task_palette
     from pipeline.sim.episodes import run_robot_expert
     from pipeline.sim.generate import rig_truth
     from pipeline.sim.render import CameraRenderer

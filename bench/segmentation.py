@@ -24,7 +24,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 class HsvBoxBaseline:
     def __init__(self, task: str, hue_tol: int = 10) -> None:
-        from pipeline.perception.palette import task_palette
+        from pipeline.sim.palette import task_palette
 
         self.boxes = []
         for obj in task_palette(task).objects:

@@ -28,8 +28,8 @@ from pipeline.geometry.triangulation import TriangulationConfig
 from pipeline import stages
 from pipeline.learning.learning_config import (ChunkConfig, ClassifierConfig, EncoderConfig, KStarConfig,
                                                OptimConfig, TrainConfig, UNetConfig)
+from pipeline.learning.image_chunks import track_proprio_dim
 from pipeline.learning.methods import METHOD_TABLE
-from pipeline.perception.image_chunks import track_proprio_dim
 
 
 @dataclass(frozen=True)

@@ -7,10 +7,10 @@ import pytest
 
 from pipeline.geometry.rig import Rig
 from pipeline.perception import ColorSegmenter, object_state, segment
-from pipeline.perception.segmentation_eval import direction_error_deg, evaluate_segmentation
 from pipeline.perception.observations import state_columns, state_names
-from pipeline.perception.palette import task_palette
+from pipeline.perception.segmentation_eval import direction_error_deg, evaluate_segmentation
 from pipeline.perception.synthetic_scenes import SceneRenderer, write_mini_dataset
+from pipeline.sim.palette import task_palette
 
 ORIENTED = {"pan_on_plate": ("pan", "handle"), "mug_on_rack": ("mug", "handle"), "bottle_upright": ("bottle", "cap")}
 
@@ -64,7 +64,7 @@ def test_state_columns_name_the_part_after_the_objects():
 
 
 def test_part_colour_must_differ_from_the_rest_of_the_object():
-    import pipeline.perception.palette as palette
+    import pipeline.sim.palette as palette
 
     original = dict(palette.PART_GEOMS)
     palette.task_palette.cache_clear()

@@ -6,10 +6,10 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from pipeline.learning.learning_config import ChunkConfig, EncoderConfig, TrainConfig, UNetConfig
 from pipeline.learning.encoders import IMAGE_ENCODERS, build_encoder
+from pipeline.learning.image_chunks import build_image_chunks
+from pipeline.learning.learning_config import ChunkConfig, EncoderConfig, TrainConfig, UNetConfig
 from pipeline.learning.training import train_policy
-from pipeline.perception.image_chunks import build_image_chunks
 from pipeline.schema import Q_COLUMNS
 
 

@@ -172,7 +172,7 @@ def test_the_rollout_observer_shows_the_image_policy_what_training_showed_it(pus
     drawn at the stored size, then resized) as in training (stored PNGs resized by stack_cameras); drawing the
     overlay straight at the policy's size, as the rollout observer did before, does not."""
     from pipeline.runtime.observer import Perceiver
-    from pipeline.perception.image_chunks import stack_cameras
+    from pipeline.learning.image_chunks import stack_cameras
     from pipeline.perception.observation_store import encode_png
 
     frame = push_plate.render({"plate_xy": [0.47, -0.08]})

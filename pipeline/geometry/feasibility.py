@@ -22,6 +22,10 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.errors import DataError
 from pipeline.schema import EE_POS, EE_QUAT, GRIPPER
+from pipeline.sim.palette import task_palette
+from pipeline.sim.replay import ReplayConfig, replay_ee_path
+from pipeline.sim.scene import SimWorld
+from pipeline.sim.tasks import get_task
 
 FAILURE_REASONS = ("unreachable", "joint_limit", "velocity_limit", "collision", "task_failed", "tracking_lost")
 SCENE_FRAMES = 10  # the scene is recovered from the object keypoints of the demo's first frames ...
@@ -69,8 +73,6 @@ def trajectory_poses(trajectory: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, 
 
 
 def _get_task(task: str, demo: str | None):
-    from pipeline.sim.tasks import get_task
-
     try:
         return get_task(task)
     except (ValueError, KeyError) as exc:
@@ -90,7 +92,6 @@ def scene_from_object_state(task: str, object_state: pd.DataFrame | None, *, dem
         return None, "no object state for this demo (no video, or the perception stage did not run)"
     task_obj = _get_task(task, demo)
     keys = sorted(task_obj.sample_state(np.random.default_rng(0), "wide"))
-    from pipeline.perception.palette import task_palette
 
     reference = {o.name: np.asarray(o.reference_point, dtype=float) for o in task_palette(task).objects}
     first = object_state.sort_values("frame").head(SCENE_FRAMES)
@@ -125,9 +126,6 @@ def replay_trajectory(trajectory: pd.DataFrame, task: str, state: dict | None,
     demo's object keypoints, see scene_from_object_state); when that is not possible either, the result
     is skipped (`feasible=None`, `skipped=True`, `skip_reason` says why) rather than an error.
     """
-    from pipeline.sim.replay import ReplayConfig, replay_ee_path
-    from pipeline.sim.scene import SimWorld
-
     demo = str(trajectory["demo"].iloc[0]) if len(trajectory) else "?"
     valid, ts, poses, closed = trajectory_poses(trajectory)
     missing = 1.0 - float(valid.mean()) if len(valid) else 1.0

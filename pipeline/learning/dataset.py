@@ -302,7 +302,7 @@ def task_chunks_from_store(store, raw_root, task: str, human_ids: Iterable[str],
 def stored_images(store, chunks: ChunkSet, size: int) -> tuple[dict[str, np.ndarray], dict[str, str]]:
     """{demo: (T, 3 * cameras, size, size) uint8} from the masked images the per-demo perception stage stored, for
     the demos of `chunks`; and demo -> why it has none."""
-    from pipeline.perception.image_chunks import stack_cameras
+    from pipeline.learning.image_chunks import stack_cameras
 
     images, missing = {}, {}
     robot = set(chunks.demos("robot"))
@@ -326,8 +326,8 @@ def image_state_chunks(store, chunks: ChunkSet, size: int, *, rig=None) -> tuple
 
     rig (Motion Tracks; e.g. `store_rig(store)`): the actions become the gripper points' pixel tracks in every
     camera of the calibrated rig and the state gets the 2D-point proprioception plane
-    (pipeline.perception.image_chunks); None keeps the pose actions."""
-    from pipeline.perception.image_chunks import image_chunks_like
+    (pipeline.learning.image_chunks); None keeps the pose actions."""
+    from pipeline.learning.image_chunks import image_chunks_like
 
     images, missing = stored_images(store, chunks, size)
     usable = chunks.select_demos(images)

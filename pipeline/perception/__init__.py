@@ -8,9 +8,9 @@
 
 from pipeline.perception.observations import (IMAGE_SIZE, ObjectState, ee_keypoints, mask_centroids, masked_image,
                                               object_state)
-from pipeline.perception.palette import TaskPalette, task_palette
 from pipeline.perception.segmentation import (ColorSegmenter, ColorSegmenterConfig, Segmentation, Segmenter,
                                               make_segmenter, segment)
+from pipeline.sim.palette import TaskPalette, task_palette
 
 __all__ = ["IMAGE_SIZE", "ObjectState", "ee_keypoints", "mask_centroids", "masked_image", "object_state",
            "TaskPalette", "task_palette", "ColorSegmenter", "ColorSegmenterConfig", "Segmentation", "Segmenter",

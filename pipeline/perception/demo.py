@@ -13,12 +13,12 @@ from tqdm import tqdm
 from pipeline.errors import DataError
 from pipeline.geometry.rig import Rig
 from pipeline.io import layout
-from pipeline.perception.observations import IMAGE_SIZE, masked_image, object_state, state_names
-from pipeline.perception.palette import task_palette
-from pipeline.perception.segmentation import Segmenter, make_segmenter
 from pipeline.perception.observation_store import object_state_table, observation_rows, write_observations
+from pipeline.perception.observations import IMAGE_SIZE, masked_image, object_state, state_names
+from pipeline.perception.segmentation import Segmenter, make_segmenter
 from pipeline.perception.video import iter_frames
 from pipeline.schema import EE_POS, EE_QUAT, GRIPPER_WIDTH
+from pipeline.sim.palette import task_palette
 
 
 @dataclass

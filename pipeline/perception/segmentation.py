@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from pipeline.errors import DataError
-from pipeline.perception.palette import TaskPalette, task_palette
+from pipeline.sim.palette import TaskPalette, task_palette
 
 
 AMBIGUOUS = 255  # lookup-table entry: classify the pixel exactly

@@ -29,9 +29,9 @@ from pipeline.errors import DataError
 from pipeline.geometry.rig import Rig, load_rig
 from pipeline.io import layout
 from pipeline.perception.observations import object_state
-from pipeline.perception.palette import task_palette
 from pipeline.perception.segmentation import ColorSegmenter, Segmentation
 from pipeline.perception.video import read_frames
+from pipeline.sim.palette import task_palette
 
 IOU_TARGET = 0.9
 CENTROID_TARGET_CM = 1.0

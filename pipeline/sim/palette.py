@@ -15,6 +15,7 @@ import mujoco
 import numpy as np
 
 from pipeline.sim.scene import SKIN_COLOR, TABLE_COLOR
+from pipeline.sim.tasks import get_task
 
 # Scene surfaces that are never task objects (scene.py: table, robot links, fingers, floor, hand, board).
 BACKGROUND_ALBEDOS = {
@@ -104,8 +105,6 @@ def _geom_volume_and_centre(geom) -> tuple[float, np.ndarray]:
 @lru_cache(maxsize=None)
 def task_palette(task_name: str) -> TaskPalette:
     """Object albedos and reference points of a simulator task (pipeline.sim.tasks)."""
-    from pipeline.sim.tasks import get_task
-
     task = get_task(task_name)
     spec = mujoco.MjSpec()
     task.build(spec)

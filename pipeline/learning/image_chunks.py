@@ -18,6 +18,10 @@ import torch
 from pipeline.errors import DataError
 from pipeline.learning.learning_config import ChunkConfig
 from pipeline.learning.data import ChunkSet, build_chunks
+from pipeline.learning.points import (gripper_points, normalized_pixels, poses_from_columns, project_tracks,
+                                      track_columns, track_rows)
+from pipeline.perception.observation_store import decode_png
+from pipeline.perception.observations import resize_for_policy
 from pipeline.schema import EE_POS as EE_POS_COLS, GRIPPER, Q_COLUMNS
 
 PROPRIO_TRACKS = "proprio_tracks"  # state-column marker: the last obs plane holds track_proprio values
@@ -31,8 +35,6 @@ def track_proprio_dim(n_cameras: int) -> int:
 def track_proprio(T: np.ndarray, gripper: np.ndarray, rig) -> np.ndarray:
     """(N, 4, 4) TCP poses + (N,) gripper -> (N, track_proprio_dim): the gripper points projected into every
     camera (sorted), in [-1, 1] image coordinates, then the gripper."""
-    from pipeline.learning.points import gripper_points, normalized_pixels, project_tracks
-
     uv = normalized_pixels(project_tracks(gripper_points(T), rig), rig)
     return np.concatenate([uv.reshape(len(T), -1), np.asarray(gripper, np.float64).reshape(-1, 1)], axis=1)
 
@@ -101,9 +103,6 @@ def stack_cameras(observations: pd.DataFrame, size: Optional[int] = None) -> np.
     """One demo's stored observations (demo, camera, frame, png; pipeline.perception.observation_store) ->
     (T, 3 * cameras, S, S) uint8: every camera's masked image, cameras in sorted order (the rollout
     observer's layout, pipeline.eval.observe), resized to `size` x `size` when given."""
-    from pipeline.perception.observation_store import decode_png
-    from pipeline.perception.observations import resize_for_policy
-
     for col in ("demo", "camera", "frame", "png"):
         if col not in observations.columns:
             raise DataError("required column is missing", field=col)
@@ -158,7 +157,6 @@ def image_chunks_like(chunks: ChunkSet, images: Mapping[str, np.ndarray], rig=No
     state = chunks.obs.numpy().reshape(-1, chunks.obs.shape[-1])
     poses, grip = _poses(state, chunks.state_columns)
     proprio = track_proprio(poses, grip, rig).reshape(len(chunks), n, -1)
-    from pipeline.learning.points import track_columns
 
     names = [f"proprio_{c}" for c in track_columns(rig.cameras)] + [f"proprio_{GRIPPER}"]
     return ChunkSet(torch.from_numpy(with_proprio_plane(obs, proprio)), actions, chunks.is_robot.clone(),
@@ -167,8 +165,6 @@ def image_chunks_like(chunks: ChunkSet, images: Mapping[str, np.ndarray], rig=No
 
 
 def _poses(rows: np.ndarray, columns) -> tuple[np.ndarray, np.ndarray]:
-    from pipeline.learning.points import poses_from_columns
-
     columns = list(columns)
     for col in (*EE_POS_COLS, GRIPPER):
         if col not in columns:
@@ -178,8 +174,6 @@ def _poses(rows: np.ndarray, columns) -> tuple[np.ndarray, np.ndarray]:
 
 def track_actions(chunks: ChunkSet, rig) -> tuple[torch.Tensor, list[str]]:
     """Pose-action chunks -> (N, H, 6 * cameras + 1) track actions and their columns (module docstring)."""
-    from pipeline.learning.points import track_columns, track_rows
-
     flat = chunks.actions.numpy().reshape(-1, chunks.action_dim).astype(np.float64)
     poses, grip = _poses(flat, chunks.action_columns)
     tracks = track_rows(poses, grip, rig).reshape(len(chunks), chunks.horizon, -1)
