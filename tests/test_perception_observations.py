@@ -9,11 +9,11 @@ import pytest
 
 from pipeline.errors import DataError
 from pipeline.perception import ColorSegmenter, masked_image, object_state, segment
-from pipeline.perception.observations import draw_ee_overlay, ee_keypoints
-from pipeline.perception.palette import task_palette
 from pipeline.perception.observation_store import object_state_table, observation_rows, read_observations, write_observations
+from pipeline.perception.observations import draw_ee_overlay, ee_keypoints
 from pipeline.perception.synthetic_scenes import SceneRenderer
 from pipeline.perception.video import read_frames
+from pipeline.sim.palette import task_palette
 
 
 @pytest.fixture(scope="module")

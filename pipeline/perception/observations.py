@@ -30,6 +30,7 @@ from pipeline.errors import DataError
 from pipeline.geometry.rig import Rig
 from pipeline.geometry.triangulation import TriangulationConfig, triangulate_views
 from pipeline.perception.segmentation import Segmentation
+from pipeline.sim.palette import task_palette
 
 IMAGE_SIZE = 96
 # Fixed colours (RGB) for object slot i (task-object order) and for the end-effector overlay.
@@ -155,8 +156,6 @@ class ObjectState:
 def state_names(task: str) -> tuple[str, ...]:
     """The keypoint names of a task's object state, in column order: every object, then
     `<object>_<part>` for every object with a part (palette.PART_GEOMS)."""
-    from pipeline.perception.palette import task_palette
-
     objects = task_palette(task).objects
     return tuple(o.name for o in objects) + tuple(f"{o.name}_{o.part}" for o in objects if o.part is not None)
 
@@ -300,7 +299,6 @@ def object_state(masks_by_camera: Mapping[str, Segmentation], rig: Rig, *, max_r
         raise DataError(f"need masks from two calibrated cameras, got {sorted(masks_by_camera)}", field="camera")
     objects = masks_by_camera[cams[0]].objects
     task = getattr(masks_by_camera[cams[0]], "task", None)
-    from pipeline.perception.palette import task_palette
 
     if task is not None:
         flat = [o.flat for o in task_palette(task).objects]
