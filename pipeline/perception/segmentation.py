@@ -18,13 +18,15 @@ mug's handle, the bottle's cap) also get the part's pixels inside their mask (`S
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Mapping, Protocol, Sequence, runtime_checkable
+from typing import Mapping, Optional, Protocol, Sequence, runtime_checkable
 
 import cv2
 import numpy as np
+import torch
 
 from pipeline.errors import DataError
 from pipeline.sim.palette import TaskPalette, task_palette
+from pipeline.sim.tasks import get_task
 
 
 AMBIGUOUS = 255  # lookup-table entry: classify the pixel exactly
@@ -203,11 +205,61 @@ def segment(frames_by_camera: Mapping[str, np.ndarray], segmenter: Segmenter) ->
     return {cam: segmenter.segment(frame) for cam, frame in frames_by_camera.items()}
 
 
+# Optional Grounded SAM 2 segmenter, used only when asked for (`make_segmenter(task, "grounded_sam2", ...)`).
+# Install `sam2` (github.com/facebookresearch/sam2) and `transformers`, download a SAM 2 checkpoint and its config
+# and a Grounding DINO model (e.g. IDEA-Research/grounding-dino-tiny) to local paths. Each task object is prompted
+# by a text phrase (default: its name); Grounding DINO proposes a box per phrase, SAM 2 turns the best box into a
+# mask. Objects with no box above `box_threshold` get an empty mask and present=False.
+class GroundedSam2Segmenter:
+    def __init__(self, objects: Sequence[str], *, sam2_checkpoint: str, sam2_config: str, grounding_model: str,
+                 prompts: Optional[dict[str, str]] = None, box_threshold: float = 0.3, device: str = "cpu") -> None:
+        try:  # sam2 and transformers: heavy optional dependencies, not in pyproject.toml
+            from sam2.build_sam import build_sam2
+            from sam2.sam2_image_predictor import SAM2ImagePredictor
+            from transformers import AutoModelForZeroShotObjectDetection, AutoProcessor
+        except ImportError as exc:
+            raise ImportError("the grounded_sam2 segmenter needs the `sam2` and `transformers` packages and "
+                              "local weights; see docs/perception.md") from exc
+        self.objects = tuple(objects)
+        self.prompts = {o: (prompts or {}).get(o, o.replace("_", " ")) for o in self.objects}
+        self.box_threshold, self.device = box_threshold, device
+        self.predictor = SAM2ImagePredictor(build_sam2(sam2_config, sam2_checkpoint, device=device))
+        self.processor = AutoProcessor.from_pretrained(grounding_model, local_files_only=True)
+        self.detector = AutoModelForZeroShotObjectDetection.from_pretrained(grounding_model,
+                                                                           local_files_only=True).to(device)
+
+    @classmethod
+    def for_task(cls, task: str, **kwargs) -> "GroundedSam2Segmenter":
+        return cls(get_task(task).objects, **kwargs)
+
+    def segment(self, rgb: np.ndarray) -> Segmentation:
+        from PIL import Image  # PIL: comes with transformers, an optional dependency (the sam2 segmenter's)
+
+        h, w = rgb.shape[:2]
+        masks = np.zeros((len(self.objects), h, w), dtype=bool)
+        text = ". ".join(self.prompts[o] for o in self.objects) + "."
+        inputs = self.processor(images=Image.fromarray(rgb), text=text, return_tensors="pt").to(self.device)
+        with torch.no_grad():
+            out = self.detector(**inputs)
+        det = self.processor.post_process_grounded_object_detection(
+            out, inputs.input_ids, threshold=self.box_threshold, target_sizes=[(h, w)])[0]
+        self.predictor.set_image(rgb)
+        for i, obj in enumerate(self.objects):
+            hits = [k for k, label in enumerate(det["labels"]) if self.prompts[obj] in str(label)]
+            if not hits:
+                continue
+            best = max(hits, key=lambda k: float(det["scores"][k]))
+            m, _, _ = self.predictor.predict(box=det["boxes"][best].cpu().numpy(), multimask_output=False)
+            masks[i] = m[0] > 0
+        for i in range(len(masks)):  # keep masks disjoint: earlier objects win
+            masks[i] &= ~masks[:i].any(axis=0)
+        return Segmentation(self.objects, masks, masks.reshape(len(masks), -1).any(axis=1))
+
+
 def make_segmenter(task: str, kind: str = "color", **kwargs) -> Segmenter:
     """`color` (default, no weights) or `grounded_sam2` (needs the user's weights, see docs/perception.md)."""
     if kind == "color":
         return ColorSegmenter.for_task(task, **kwargs)
     if kind == "grounded_sam2":
-        from pipeline.perception.sam2_adapter import GroundedSam2Segmenter
         return GroundedSam2Segmenter.for_task(task, **kwargs)
     raise ValueError(f"unknown segmenter {kind!r}; expected 'color' or 'grounded_sam2'")
