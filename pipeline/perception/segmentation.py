@@ -23,6 +23,7 @@ from typing import Mapping, Optional, Protocol, Sequence, runtime_checkable
 import cv2
 import numpy as np
 import torch
+from PIL import Image
 
 from pipeline.errors import DataError
 from pipeline.sim.palette import TaskPalette, task_palette
@@ -233,8 +234,6 @@ class GroundedSam2Segmenter:
         return cls(get_task(task).objects, **kwargs)
 
     def segment(self, rgb: np.ndarray) -> Segmentation:
-        from PIL import Image  # PIL: comes with transformers, an optional dependency (the sam2 segmenter's)
-
         h, w = rgb.shape[:2]
         masks = np.zeros((len(self.objects), h, w), dtype=bool)
         text = ". ".join(self.prompts[o] for o in self.objects) + "."
