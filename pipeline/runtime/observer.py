@@ -34,7 +34,7 @@ from pipeline.geometry.rig import Rig
 from pipeline.learning.data import keypoint_state
 from pipeline.perception import (IMAGE_SIZE, ColorSegmenterConfig, make_segmenter, masked_image, object_state,
                                  segment)
-from pipeline.perception.image_chunks import PROPRIO_TRACKS, track_proprio, with_proprio_plane
+from pipeline.learning.image_chunks import PROPRIO_TRACKS, track_proprio, with_proprio_plane
 from pipeline.perception.observations import resize_for_policy
 from pipeline.runtime.config import RolloutConfig
 from pipeline.schema import EE_ROT6D, EE_ROTVEC, GRIPPER, GRIPPER_WIDTH, Q_COLUMNS
