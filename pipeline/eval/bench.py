@@ -15,15 +15,18 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
+import multiprocessing as mp
 import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable, Optional
 
+import cv2
 import numpy as np
+import pandas as pd
 import torch
+from tqdm import tqdm
 
 from pipeline.errors import DataError
 from pipeline.io import atomic
@@ -31,15 +34,21 @@ from pipeline.config import RunConfig, config_hash, load_config, stage_version
 from pipeline.learning import ChunkSet, annotate_kstar, train_classifier
 from pipeline.learning.kstar import KStarResult
 from pipeline.learning.methods import DERIVED_METHODS, METHOD_TABLE, METHODS
-from pipeline.learning.policy import record_execution
+from pipeline.learning.policy import DiffusionPolicy, policy_trained, record_execution
 from pipeline.learning.store_training import train_from_store
-from pipeline.learning.training import train_method
+from pipeline.learning.training import checkpoint_sidecar, load_checkpoint, train_method
 from pipeline.eval.bench_data import SIM_VERSION, TaskData, mp_daemon, per_demo_version, prepare_task_data
 from pipeline.eval.expert_replay import expert_replay
 from pipeline.eval.ledger import Ledger
-from pipeline.eval.report import calibration_summary
+from pipeline.eval.report import calibration_summary, git_revision
+from pipeline.eval.sdedit import S_STAR_FRACTION, evaluate_sdedit
+from pipeline.eval.statistics import auroc, auroc_interval
 from pipeline.eval.starts import initial_state
 from pipeline.runtime.config import IMAGE_ROLLOUT_REVISION, V5_GRIPPER_HYSTERESIS, RolloutConfig
+from pipeline.runtime.episode import run_rollouts_batched
+from pipeline.sim.episodes import run_robot_expert
+from pipeline.sim.scene import SimWorld
+from pipeline.sim.tasks import get_task, implemented_tasks
 
 PAPER_TASKS = ("push_plate", "pan_on_plate", "close_drawer", "mug_on_rack", "bottle_upright")
 BENCH_SEED = 7  # dev starts (the seed every earlier result and choice was made on)
@@ -54,8 +63,6 @@ BENCH_VERSIONS = (4, 5)
 
 
 def default_tasks() -> list[str]:
-    from pipeline.sim.tasks import implemented_tasks
-
     have = set(implemented_tasks())
     return [t for t in PAPER_TASKS if t in have]
 
@@ -163,12 +170,8 @@ class BenchConfig:
         """Cache key of a classifier or a policy result: the data (sizes, seed, per-demo stage versions), the
         stage's own version (code revision + config, pipeline.config.stage_version) and the bench settings the
         result depends on (not tasks/methods/seeds/rollouts)."""
-        from pipeline.learning.methods import DERIVED_METHODS
-
         run = self.run_config()
         if what == "policy" and method in DERIVED_METHODS:  # evaluation-time methods reuse another row's policy
-            from pipeline.eval.sdedit import S_STAR_FRACTION
-
             return config_hash(self.fingerprint(what="policy", method=DERIVED_METHODS[method].policy_of), method,
                                S_STAR_FRACTION, per_demo_version(run))
         # Each bench version is its own data (its human demos).
@@ -191,43 +194,6 @@ class BenchConfig:
                            self.image_size, classifier, *execution)
 
 
-def git_revision(root: Path | None = None) -> str:
-    try:
-        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root or Path(__file__).resolve().parents[2],
-                             capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=root or Path(__file__).resolve().parents[2],
-                               capture_output=True, text=True).stdout.strip()
-        return rev + ("+dirty" if dirty else "")
-    except Exception:
-        return "unknown"
-
-
-def auroc(scores: np.ndarray, labels: np.ndarray) -> float:
-    """P(score of a positive > score of a negative), ties count half (Mann-Whitney)."""
-    scores, labels = np.asarray(scores, float), np.asarray(labels, bool)
-    pos, neg = scores[labels], scores[~labels]
-    if len(pos) == 0 or len(neg) == 0:
-        return float("nan")
-    diff = pos[:, None] - neg[None, :]
-    return float((diff > 0).mean() + 0.5 * (diff == 0).mean())
-
-
-def auroc_interval(scores: np.ndarray, labels: np.ndarray, *, n_boot: int = 2000, seed: int = 0) -> tuple[float, float]:
-    """Percentile 95 % CI of `auroc` from resampling the items (demos) with replacement."""
-    scores, labels = np.asarray(scores, float), np.asarray(labels, bool)
-    rng = np.random.default_rng(seed)
-    draws = []
-    for _ in range(n_boot):
-        idx = rng.integers(0, len(scores), len(scores))
-        if labels[idx].all() or not labels[idx].any():
-            continue
-        draws.append(auroc(scores[idx], labels[idx]))
-    if not draws:
-        return float("nan"), float("nan")
-    lo, hi = np.percentile(draws, [2.5, 97.5])
-    return float(lo), float(hi)
-
-
 def state_kind(method: str) -> str:
     if method in DERIVED_METHODS:
         return METHOD_TABLE[DERIVED_METHODS[method].policy_of].state_kind
@@ -236,8 +202,6 @@ def state_kind(method: str) -> str:
 
 def _classifier(data: TaskData, chunks: ChunkSet, cfg: BenchConfig, seed: int, log) -> tuple[KStarResult, dict]:
     """k* of the task's human chunks and the report's classifier summary, cached per seed."""
-    import pandas as pd
-
     folder = data.folder / "classifier"
     fp = cfg.fingerprint(what="classifier")
     table, js = folder / f"kstar-seed{seed}-{fp}.parquet", folder / f"summary-seed{seed}-{fp}.json"
@@ -286,16 +250,12 @@ def _train_cfg(cfg: BenchConfig, method: str, seed: int):
 
 
 def _strip(frames: list[np.ndarray], n: int = 6) -> np.ndarray:
-    import cv2
-
     idx = np.linspace(0, len(frames) - 1, n).round().astype(int)
     small = [cv2.resize(frames[i], (frames[i].shape[1] // 2, frames[i].shape[0] // 2)) for i in idx]
     return np.concatenate(small, axis=1)
 
 
 def _save_video(path: Path, frames: list[np.ndarray], fps: float = 5.0) -> None:
-    import cv2
-
     path.parent.mkdir(parents=True, exist_ok=True)
     h, w = frames[0].shape[:2]
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
@@ -306,8 +266,6 @@ def _save_video(path: Path, frames: list[np.ndarray], fps: float = 5.0) -> None:
 
 def bench_starts(cfg: BenchConfig, task_name: str, distribution: str = "wide", task=None) -> list[dict]:
     """Start states 0..cfg.rollouts-1 of the bench's split (cfg.starts_seed): the same for every method."""
-    from pipeline.sim.tasks import get_task
-
     task = task or get_task(task_name)
     return [initial_state(task_name, r, cfg.starts_seed, task, distribution) for r in range(cfg.rollouts)]
 
@@ -317,9 +275,6 @@ def evaluate_policy(policy, task_name: str, rig, folder: Path, cfg: BenchConfig,
     """Rollouts 0..cfg.rollouts-1 from the bench's seeded initial states, all in lockstep with one batched policy
     call per re-plan (outcomes equal the sequential `run_rollout`'s, tests/test_batched_rollouts.py); videos of
     the first cfg.videos rollouts of seed 0 under folder/videos."""
-    from pipeline.runtime.episode import run_rollouts_batched
-    from pipeline.sim.tasks import get_task
-
     task = get_task(task_name)
     rcfg = cfg.rollout_config()
     states = bench_starts(cfg, task_name, distribution, task)
@@ -343,8 +298,6 @@ def evaluate_stored_policies(policy_folder, methods, task_name: str, rig, folder
     """Roll out each method's stored policy artifact (`policy_folder(method)`): (results per method in the report's
     {"0": entry} form, success rate per method, method -> why skipped). A derived method (DemoDiffusion's SDEdit
     form) rolls out its base method's stored policy the way the bench does (pipeline.eval.sdedit)."""
-    from pipeline.learning.policy import DiffusionPolicy, policy_trained
-
     out, rates, skipped = {}, {}, {}
     for method in methods:
         base = DERIVED_METHODS[method].policy_of if method in DERIVED_METHODS else method
@@ -354,8 +307,6 @@ def evaluate_stored_policies(policy_folder, methods, task_name: str, rig, folder
             continue
         policy = DiffusionPolicy.load(policy_folder(base))
         if method in DERIVED_METHODS:
-            from pipeline.eval.sdedit import evaluate_sdedit
-
             ev = {"outcomes": evaluate_sdedit(policy, task_name, rig, bench_starts(cfg, task_name), cfg, log=log),
                   "videos": [],
                   "policy_of": base}
@@ -370,10 +321,6 @@ def evaluate_stored_policies(policy_folder, methods, task_name: str, rig, folder
 
 def expert_ceiling(task_name: str, cfg: BenchConfig) -> dict:
     """The scripted robot expert from the exact evaluation starts: the success ceiling of the bench."""
-    from pipeline.sim.episodes import run_robot_expert
-    from pipeline.sim.scene import SimWorld
-    from pipeline.sim.tasks import get_task
-
     world = SimWorld(get_task(task_name))
     outcomes = []
     for r in range(cfg.rollouts):
@@ -553,8 +500,6 @@ def curve_resume_file(snapshot_steps) -> str:
 
 def _usable_partial_checkpoint(path: Path, label: str, log=print) -> Optional[Path]:
     """The partial checkpoint to resume from, or None (none there, or unreadable: then it is removed)."""
-    from pipeline.learning.training import load_checkpoint
-
     if not path.is_file():
         return None
     try:
@@ -568,8 +513,6 @@ def _usable_partial_checkpoint(path: Path, label: str, log=print) -> Optional[Pa
 
 
 def remove_partial_checkpoint(path: Path) -> None:
-    from pipeline.learning.training import checkpoint_sidecar
-
     for p in (path, checkpoint_sidecar(path)):
         p.unlink(missing_ok=True)
 
@@ -591,8 +534,6 @@ def trained_policy(cfg: BenchConfig, data: TaskData, method: str, seed: int, log
 def _load_or_train(folder: Path, train: Callable, label: str, log=print):
     """(policy, metrics) from the checkpoint folder if it holds one, else from train() -> (TrainResult, seconds),
     saved there with its metrics (train_seconds, final_loss, counted_fraction) for the next reuse."""
-    from pipeline.learning.policy import DiffusionPolicy
-
     if has_saved_policy(folder):
         policy = DiffusionPolicy.load(folder)
         log(f"{label}: trained policy reused from {folder.name}")
@@ -648,8 +589,6 @@ def train_and_evaluate(cfg: BenchConfig, task: str, method: str, seed: int, log=
 def _evaluate_derived(cfg: BenchConfig, data: TaskData, method: str, seed: int, out_path: Path, log) -> dict:
     """DemoDiffusion (SDEdit form): the base row's policy of the same seed (trained here if not cached) denoises
     each start's own retargeted human demo from s* (pipeline.eval.sdedit)."""
-    from pipeline.eval.sdedit import evaluate_sdedit
-
     task = data.task
     base = DERIVED_METHODS[method].policy_of
     policy = trained_policy(cfg, data, base, seed, log)[0]
@@ -698,8 +637,6 @@ def run_paper_bench(cfg: BenchConfig, *, command: str = "", log: Callable[[str],
     cfg.jobs > 1 runs that many (task, method, seed) jobs in parallel processes (each with
     cfg.num_threads torch threads); results are the same as sequentially: every job is seeded.
     """
-    from tqdm import tqdm
-
     t_start = time.time()
     torch.set_num_threads(max(1, int(cfg.num_threads)))
     ledger = Ledger(cfg.ledger_dir)
@@ -747,8 +684,6 @@ def run_paper_bench(cfg: BenchConfig, *, command: str = "", log: Callable[[str],
     todo.sort(key=lambda j: -cost.get(j[1], 1))
     bar = tqdm(total=len(todo), desc="bench jobs", disable=not cfg.progress)
     if int(cfg.jobs) > 1 and len(todo) > 1:
-        import multiprocessing as mp
-
         cfg_dict = asdict(cfg)
         cfg_dict["progress"] = False
         with mp.get_context("spawn").Pool(min(int(cfg.jobs), len(todo))) as pool:

@@ -2,15 +2,30 @@
 
 from __future__ import annotations
 
+import base64
+import io
+import itertools
+import json
+import re
+import subprocess
 from collections import Counter
 from pathlib import Path
 from typing import Optional
 
+import cv2
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
+from scipy import stats
 
+from pipeline.eval import statistics as st
 from pipeline.runtime.episode import DROP_MODES
-from pipeline.eval.statistics import wilson
+from pipeline.eval.statistics import auroc, auroc_interval, wilson
 from pipeline.io import atomic
+from pipeline.learning.kstar import usable_fraction as usable
+from pipeline.learning.methods import method_descriptions
+from pipeline.runtime.config import RolloutConfig
+from pipeline.sim.episodes import STEPS_PER_FRAME
 
 METHOD_LABELS = {"robot_only": "Robot only (DP)", "naive": "Naive", "filtered": "Filtered", "xdiffusion": "X-Diffusion",
                  "demodiffusion": "DemoDiffusion", "pointpolicy": "Point Policy", "motiontracks": "Motion Tracks",
@@ -19,6 +34,17 @@ METHOD_LABELS = {"robot_only": "Robot only (DP)", "naive": "Naive", "filtered": 
 # method is a baseline of the target.
 XDIFFUSION_ROWS = ("xdiffusion", "xdiffusion_replay")
 TARGET_MARGIN = 16.0  # points above the best baseline, on average
+
+
+def git_revision(root: Path | None = None) -> str:
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root or Path(__file__).resolve().parents[2],
+                             capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=root or Path(__file__).resolve().parents[2],
+                               capture_output=True, text=True).stdout.strip()
+        return rev + ("+dirty" if dirty else "")
+    except Exception:
+        return "unknown"
 
 
 def summarize(results: dict) -> dict:
@@ -94,9 +120,6 @@ def infeasible_motion(outcome: dict) -> bool:
     """The executed motion left the robot's collision-free or joint-limit-free set (claim 2's measure): a
     robot-table contact, or the joint-limit clamp active on more than the rollout's joint-limit share of the
     controller steps (success or not)."""
-    from pipeline.runtime.config import RolloutConfig
-    from pipeline.sim.episodes import STEPS_PER_FRAME
-
     steps = max(int(outcome.get("frames", 0)) * STEPS_PER_FRAME, 1)
     return bool(outcome.get("collision")) or \
         int(outcome.get("joint_limit_steps", 0)) > RolloutConfig.joint_limit_fraction * steps
@@ -115,8 +138,6 @@ def _outcome_matrix(seeds: dict, value=lambda o: float(bool(o["success"]))) -> n
 def _paired_claim(results: dict, a_method: str, b_method: str, value=None, need_all: bool = False) -> dict:
     """a - b per task (paired bootstrap CI, McNemar on seed 0) and averaged over tasks with its CI, in points.
     holds: the average CI lies above 0 (or, with need_all, every task's does)."""
-    from pipeline.eval import statistics as st
-
     per_task, pairs = {}, {}
     for t, task in results["tasks"].items():
         if a_method not in task["methods"] or b_method not in task["methods"]:
@@ -140,8 +161,6 @@ def _paired_claim(results: dict, a_method: str, b_method: str, value=None, need_
 
 
 def _spearman(x, y) -> Optional[float]:
-    from scipy import stats
-
     if len(x) < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
         return None
     return float(stats.spearmanr(x, y).statistic)
@@ -150,10 +169,6 @@ def _spearman(x, y) -> Optional[float]:
 def spearman_permutation_p(x, y) -> Optional[float]:
     """One-sided exact p of Spearman's rho: the share of the n! pairings of x with y whose rho is at least the
     observed one (n <= 8; ties keep average ranks). With 5 tasks the smallest possible p is 1/120."""
-    import itertools
-
-    from scipy import stats
-
     if len(x) < 3 or len(x) > 8 or np.ptp(x) == 0 or np.ptp(y) == 0:
         return None
     rx, ry = stats.rankdata(x), stats.rankdata(y)
@@ -221,10 +236,7 @@ def _nanmean(values) -> float:
 
 
 def _plt():
-    import matplotlib
-
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     return plt
 
@@ -238,8 +250,6 @@ def _figsize(width: float, height: float) -> tuple[float, float]:
 
 
 def _save(fig, path: Path) -> None:
-    import io
-
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=FIGURE_DPI, bbox_inches="tight")
     atomic.write_bytes(path, buf.getvalue())
@@ -390,8 +400,6 @@ def _strips(results: dict, out_dir: Path) -> tuple[list[str], list[str]]:
     The frames live in the local cache only (the ledger keeps no videos). A task whose every method has them is
     drawn afresh; one missing some (a report regenerated on a fresh clone from the ledger) keeps the figure an
     earlier run drew in out_dir, if there is one, rather than overwrite it with fewer rows; else draws what it has."""
-    import cv2
-
     written, kept = [], []
     for task, t in results["tasks"].items():
         rows, missing = [], 0
@@ -476,8 +484,6 @@ def paired_comparisons(results: dict, methods: list[str], reference: str = "xdif
     """`reference` against every other method, paired by start (pipeline.eval.statistics): per task McNemar's
     exact test (seed 0) and a paired bootstrap 95 % CI of the difference; over tasks, the average margin over
     the best baseline with its CI."""
-    from pipeline.eval import statistics as st
-
     if reference not in methods:
         return {}
     out: dict = {"reference": reference, "per_method": {}}
@@ -518,8 +524,6 @@ def rollout_power(results: dict, reference: str, baseline: str, tasks_planned: i
     """How many paired rollouts per task the average margin reference - baseline needs for a CI half-width of
     POWER_HALF_WIDTH, from the discordance rates observed here (statistics.rollouts_for_margin); also for
     `tasks_planned` tasks, assuming each has the mean of the observed tasks' discordance."""
-    from pipeline.eval import statistics as st
-
     rates = {}
     for t, task in results["tasks"].items():
         if reference in task["methods"] and baseline in task["methods"]:
@@ -538,15 +542,12 @@ def rollout_power(results: dict, reference: str, baseline: str, tasks_planned: i
 
 
 def git_revision_of_this_checkout() -> str:
-    from pipeline.eval.bench import git_revision
 
     return git_revision()
 
 
 def _method_lines(methods: list[str]) -> list[str]:
     """One line per method: what it is, and what still differs from its paper (pipeline.learning.methods)."""
-    from pipeline.learning.methods import method_descriptions
-
     described = method_descriptions()
     return [f"- **{METHOD_LABELS.get(m, m)}** (`{m}`): {described.get(m, 'no description')}" for m in methods]
 
@@ -604,9 +605,6 @@ def _data_cell(value, kind: str) -> str:
 def inline_images(markdown: str, folder) -> str:
     """The Markdown with every relative `![alt](file.png)` replaced by the file as a base64 data URI (what a
     viewer without the folder, the Dagster UI's metadata, can show); a missing file becomes one sentence."""
-    import base64
-    import re
-
     folder = Path(folder)
 
     def embed(match) -> str:
@@ -643,8 +641,6 @@ def results_from_json(data: dict) -> dict:
 def redraw_figures(results_json, out_dir=None) -> dict[str, Path]:
     """Redraw results_table, _success_bars, _usable_fraction and _gain_vs_usage from a results.json (into its
     folder by default) at the current figure settings; the classifier curves and rollout frames need the bench."""
-    import json
-
     results_json = Path(results_json)
     out_dir = Path(out_dir) if out_dir is not None else results_json.parent
     results = results_from_json(json.loads(results_json.read_text()))
@@ -664,9 +660,6 @@ def classifier_summary(kstar_frame, feasible: dict, val_accuracy: Optional[dict]
     """The report's classifier summary (the keys the bench's classifier summary has) from a stored k* table
     (KStarResult.to_frame: demo, frame, kstar, p_000...) and each human demo's feasible label (True / False; a
     demo without one counts toward k* and the usable fraction but not toward the AUROCs)."""
-    from pipeline.eval.bench import auroc, auroc_interval  # these modules import torch
-    from pipeline.learning.kstar import usable_fraction as usable
-
     curve_cols = sorted(c for c in kstar_frame.columns if c.startswith("p_"))
     K = len(curve_cols)
     kstar = kstar_frame["kstar"].to_numpy(np.int64)
@@ -705,8 +698,6 @@ def stored_task_results(store, task: str) -> dict:
     feasible column of training_chunks, from the replay), the classifier's held-out accuracy per k
     (kstar_classifier's config.json) and the demo counts of its manifest (task_demos) and chunks (training_chunks).
     What is not stored is left out (the report then says the section was not run)."""
-    import json
-
     out: dict = {"classifier": {}, "data": {}}
     feasible: dict = {}
     if store.exists("training_chunks", task):

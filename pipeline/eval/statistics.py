@@ -460,3 +460,29 @@ def seeds_for_margin(target_half_width: float, rollouts: int, components: Sequen
         if seed_margin_half_width(s, rollouts, components, confidence) <= target_half_width:
             return s
     return None
+
+
+def auroc(scores: np.ndarray, labels: np.ndarray) -> float:
+    """P(score of a positive > score of a negative), ties count half (Mann-Whitney)."""
+    scores, labels = np.asarray(scores, float), np.asarray(labels, bool)
+    pos, neg = scores[labels], scores[~labels]
+    if len(pos) == 0 or len(neg) == 0:
+        return float("nan")
+    diff = pos[:, None] - neg[None, :]
+    return float((diff > 0).mean() + 0.5 * (diff == 0).mean())
+
+
+def auroc_interval(scores: np.ndarray, labels: np.ndarray, *, n_boot: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """Percentile 95 % CI of `auroc` from resampling the items (demos) with replacement."""
+    scores, labels = np.asarray(scores, float), np.asarray(labels, bool)
+    rng = np.random.default_rng(seed)
+    draws = []
+    for _ in range(n_boot):
+        idx = rng.integers(0, len(scores), len(scores))
+        if labels[idx].all() or not labels[idx].any():
+            continue
+        draws.append(auroc(scores[idx], labels[idx]))
+    if not draws:
+        return float("nan"), float("nan")
+    lo, hi = np.percentile(draws, [2.5, 97.5])
+    return float(lo), float(hi)
