@@ -182,7 +182,7 @@ def resolve_state_columns(columns: Iterable[str], cfg: ChunkConfig) -> list[str]
 
 def with_measured_width(state_columns: Iterable[str]) -> list[str]:
     """State columns with the measured finger width (GRIPPER_WIDTH) right after the binary GRIPPER column (at the
-    end where there is none), added once: the order `eval.observe.measured_width_state_columns` gives a rollout."""
+    end where there is none), added once: the order `runtime.observer.measured_width_state_columns` gives a rollout."""
     cols = [c for c in state_columns if c != GRIPPER_WIDTH]
     at = cols.index(GRIPPER) + 1 if GRIPPER in cols else len(cols)
     return [*cols[:at], GRIPPER_WIDTH, *cols[at:]]

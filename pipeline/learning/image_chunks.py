@@ -102,7 +102,7 @@ def build_image_chunks(trajectory: pd.DataFrame, images: Mapping[str, np.ndarray
 def stack_cameras(observations: pd.DataFrame, size: Optional[int] = None) -> np.ndarray:
     """One demo's stored observations (demo, camera, frame, png; pipeline.perception.observation_store) ->
     (T, 3 * cameras, S, S) uint8: every camera's masked image, cameras in sorted order (the rollout
-    observer's layout, pipeline.eval.observe), resized to `size` x `size` when given."""
+    observer's layout, pipeline.runtime.observer), resized to `size` x `size` when given."""
     for col in ("demo", "camera", "frame", "png"):
         if col not in observations.columns:
             raise DataError("required column is missing", field=col)

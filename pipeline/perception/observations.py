@@ -86,7 +86,7 @@ def masked_image(masks, ee_pose: tuple[np.ndarray, np.ndarray] | None, gripper_w
 
 def resize_for_policy(image: np.ndarray, size: int) -> np.ndarray:
     """A masked image as stored (S, S, 3) -> the (size, size, 3) one the image-state policy sees (cv2.INTER_AREA).
-    The training fan-in (image_chunks.stack_cameras) and the rollout observer (pipeline.eval.observe) both draw at
+    The training fan-in (image_chunks.stack_cameras) and the rollout observer (pipeline.runtime.observer) both draw at
     the stored size and resize here, so the end-effector overlay's lines look the same to the policy in both."""
     if image.shape[:2] == (size, size):
         return image
