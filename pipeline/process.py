@@ -15,23 +15,23 @@ the same quality rules. Reading top-down follows one demo:
     verdict = demo_verdict(meta, raw_hash, [coverage, jumps, visibility, trainable], feasibility, observations)
 
 Every reason the fan-in (pipeline.learning.dataset) keeps a demo out of training for is a failed error check of the
-verdict; the fan-in only adds what it learns where it reads the verdicts (the folder refused by registration now,
-or the demo without video in a task whose other demos have object state).
+verdict, the demo without video in a task whose other registered demos have video included (`fan_in_check`,
+pipeline.quality.object_state_problem); the fan-in only adds what changed in the raw tree since the verdict was
+made (the folder refused by registration now, a demo with video registered since).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Iterable, Optional
 
 import pandas as pd
 
 from pipeline.config import RunConfig
-from pipeline.errors import DataError
 from pipeline.geometry.rig import Rig
-from pipeline.io.layout import DemoMeta, camera_dir, demo_dir, read_meta, read_robot_episode
-from pipeline.learning.dataset import VERDICT_ASSET, trainable
+from pipeline.io.layout import DemoMeta, demo_dir, read_meta, read_robot_episode
+from pipeline.learning.dataset import VERDICT_ASSET, missing_video, task_video, trainable, with_video
 from pipeline.quality import Check, keypoint_check, object_check, trajectory_check, verdict_row
 
 MAX_CALIBRATION_RMS_PX = 1.0
@@ -105,15 +105,7 @@ def unify_robot(raw: str | Path, meta: DemoMeta, cfg: RunConfig) -> tuple[pd.Dat
 
 
 def has_video(raw: str | Path, meta: DemoMeta) -> bool:
-    from pipeline.perception.video import camera_source
-
-    ddir = demo_dir(raw, meta.embodiment, meta.demo_id)
-    for cam in meta.cameras:
-        try:
-            camera_source(camera_dir(ddir, cam, meta.demo_id), demo=meta.demo_id)
-        except DataError:  # no video.mp4 / frames/ for this camera
-            return False
-    return bool(meta.cameras)
+    return bool(meta.cameras) and not missing_video(raw, meta)
 
 
 def perceive_objects(raw: str | Path, meta: DemoMeta, rig: Rig, trajectory: Optional[pd.DataFrame], cfg: RunConfig):
@@ -130,12 +122,21 @@ def perceive_objects(raw: str | Path, meta: DemoMeta, rig: Rig, trajectory: Opti
 
 
 def fan_in_check(raw: Optional[str | Path], meta: DemoMeta, trajectory: pd.DataFrame,
-                 object_state: Optional[pd.DataFrame], cfg: RunConfig) -> Check:
+                 object_state: Optional[pd.DataFrame], cfg: RunConfig, *,
+                 registered: Optional[Iterable[tuple[str, str]]] = None) -> Check:
     """The verdict's `trainable` check: enough gap-free frames for one chunk, every object seen (in a demo with
-    video), under the fan-in's own rule (pipeline.learning.dataset.trainable)."""
-    meta_file = str(demo_dir(raw, meta.embodiment, meta.demo_id) / "meta.json") if raw is not None else None
+    video), and no demo without object state in a task whose other registered demos have video (`registered`:
+    the (embodiment, id) pairs registration accepted, the asset graph's partitions; None: every demo folder of the
+    raw tree), under the fan-in's own rule (pipeline.learning.dataset.trainable)."""
+    meta_file, video_demos, missing = None, [], []
+    if raw is not None:
+        meta_file = str(demo_dir(raw, meta.embodiment, meta.demo_id) / "meta.json")
+        if object_state is None or object_state.empty:  # the task's video decides only for a demo without state
+            video_demos = with_video(task_video(raw, meta.task, registered))
+            missing = missing_video(raw, meta)
     return trainable(VERDICT_ASSET[meta.embodiment], meta.demo_id, meta.task, trajectory, object_state, cfg.chunk,
-                     num_frames=meta.num_frames, meta_file=meta_file)
+                     num_frames=meta.num_frames, meta_file=meta_file, video_demos=video_demos,
+                     missing_video=missing)
 
 
 def demo_verdict(meta: DemoMeta, raw_hash: str, checks: list[Check], feasibility: Optional[pd.DataFrame],
@@ -150,23 +151,26 @@ def demo_verdict(meta: DemoMeta, raw_hash: str, checks: list[Check], feasibility
 
 
 def human_checks(raw: Optional[str | Path], meta: DemoMeta, keypoints: pd.DataFrame, trajectory: pd.DataFrame,
-                 object_state: Optional[pd.DataFrame], cfg: RunConfig) -> list[Check]:
-    """Every check of a human demo, from its stored stage outputs (what the verdict asset recomputes)."""
+                 object_state: Optional[pd.DataFrame], cfg: RunConfig, *,
+                 registered: Optional[Iterable[tuple[str, str]]] = None) -> list[Check]:
+    """Every check of a human demo, from its stored stage outputs (what the verdict asset recomputes); `registered`
+    as for `fan_in_check`."""
     q = cfg.quality
     return [keypoint_check(keypoints, meta.cameras, meta.num_frames, q.min_keypoint_coverage),
             trajectory_check(trajectory, "human_trajectory", meta.fps, q.max_non_finite, q.max_ee_speed_m_s,
                              what="hand pose"),
             object_check(object_state, "object_state", q.min_object_visibility),
-            fan_in_check(raw, meta, trajectory, object_state, cfg)]
+            fan_in_check(raw, meta, trajectory, object_state, cfg, registered=registered)]
 
 
 def robot_checks(raw: Optional[str | Path], meta: DemoMeta, trajectory: pd.DataFrame,
-                 object_state: Optional[pd.DataFrame], cfg: RunConfig) -> list[Check]:
+                 object_state: Optional[pd.DataFrame], cfg: RunConfig, *,
+                 registered: Optional[Iterable[tuple[str, str]]] = None) -> list[Check]:
     q = cfg.quality
     return [trajectory_check(trajectory, "robot_trajectory", meta.fps, q.max_non_finite, q.max_ee_speed_m_s,
                              what="TCP pose"),
             object_check(object_state, "robot_object_state", q.min_object_visibility),
-            fan_in_check(raw, meta, trajectory, object_state, cfg)]
+            fan_in_check(raw, meta, trajectory, object_state, cfg, registered=registered)]
 
 
 # --- whole demos (the bench; the asset graph runs the same stages one asset at a time) ------------------------

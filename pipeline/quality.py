@@ -6,20 +6,22 @@ verdict rows (pipeline.learning.dataset), never a run's history, and decides not
 demo stays out of training is in its verdict row, as a failed `error` check --
 
 * the per-demo checks of its stages (keypoint coverage, pose gaps and jumps);
-* `trainable` (`trainable_check`): at least one chunk's worth of gap-free frames, and a demo with video has
-  every task object triangulated at least once;
+* `trainable` (`trainable_check`): at least one chunk's worth of gap-free frames, a demo with video has every task
+  object triangulated at least once, and a demo without object state (no video) is not in a task whose other
+  registered demos have video (`object_state_problem`: the task then trains on its objects' state);
 
 -- or is added to the row where the fan-in reads it (`current_verdict`): the demo's raw folder is refused by
-registration now (an id clash, say), changed since the verdict was made, or gone; or the demo has no video while
-other usable demos of its task have object state (`task_verdicts`: a task's objects are never dropped for one
-demo without video). Every reason names demo, file and field through pipeline.errors.refusal.
+registration now (an id clash, say), changed since the verdict was made, or gone; and `current_object_state`
+judges the object-state rule again against the task's raw tree as it stands now (a demo with video registered
+after the verdict was made). Every reason names demo, file and field through pipeline.errors.refusal.
 """
 
 from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass, field
-from typing import Iterable, Optional
+from pathlib import Path
+from typing import Iterable, Optional, Sequence
 
 import numpy as np
 import pandas as pd
@@ -104,10 +106,10 @@ def trajectory_check(trajectory: pd.DataFrame, stage: str, fps: float | None, ma
 
 def object_check(object_state: Optional[pd.DataFrame], stage: str, min_visibility: float) -> Check:
     """Warn when an object is rarely triangulated; a demo without video has no object state (it is left out of
-    training where other demos of its task have object state: task_verdicts, where the fan-in reads the verdicts)."""
+    training where other demos of its task have video: the `trainable` check, object_state_problem)."""
     if object_state is None or object_state.empty:
         return Check("object_visibility", stage, False, "demo has no video: no object state (left out of training "
-                     "where other demos of its task have object state)", WARN, figures={"has_video": False},
+                     "where other demos of its task have video: see trainable)", WARN, figures={"has_video": False},
                      field="video")
     visibility = {c[len("obj_"):-len("_valid")]: float(object_state[c].mean())
                   for c in object_state.columns if c.startswith("obj_") and c.endswith("_valid")}
@@ -123,13 +125,38 @@ def object_check(object_state: Optional[pd.DataFrame], stage: str, min_visibilit
 TRAINABLE = "trainable"  # the check that says whether the fan-in can cut chunks from the demo
 
 
+def object_state_problem(demo: str, task: str, *, has_object_state: bool, video_demos: Iterable[str],
+                         missing_video: Sequence[str] = ()) -> Optional[tuple[str, Optional[str], str]]:
+    """The one object-state rule, (reason, file, field) or None: a demo without object state is not usable where
+    other registered demos of its task have video.
+
+    A demo's object state comes only from its video (pipeline.process.perceive_objects segments every camera's
+    frames and triangulates the task objects with the rig), and registration lets a demo have video in every camera
+    or in none. A task whose demos have video trains on its objects' state, so a demo of it without video (its
+    `video.mp4` missing: `missing_video`, one path per camera) has no state to train on. A task none of whose
+    registered demos has video (a keypoints-only tree: `xdiff sim generate --no-video`, the sample trees) trains
+    without object state, and its demos are usable. `video_demos` are the task's registered demos with video; the
+    verdict's `trainable` check and the fan-in's `current_object_state` both call this with the raw tree's."""
+    others = sorted(set(video_demos) - {demo})
+    if has_object_state or not others:
+        return None
+    named = ", ".join(others[:3]) + (", ..." if len(others) > 3 else "")
+    reason = f"no object state (no video) while other demos of task {task} have video ({len(others)}: {named})"
+    if missing_video:
+        cameras = ", ".join(Path(p).parent.name for p in missing_video)
+        reason += f": no video.mp4 or frames/ in camera {cameras}, so none of the task's objects is seen"
+    return reason, (str(missing_video[0]) if missing_video else None), "video"
+
+
 def trainable_check(stage: str, demo: str, task: str, *, run_frames: int, horizon: int, num_frames: int,
-                    meta_file: Optional[str], has_video: bool, untriangulated: Iterable[str]) -> Check:
+                    meta_file: Optional[str], has_video: bool, untriangulated: Iterable[str],
+                    video_demos: Iterable[str] = (), missing_video: Sequence[str] = ()) -> Check:
     """The fan-in's needs of one demo, as an error check of its verdict: `run_frames` (the longest run of frames
-    whose training columns are all finite) holds at least one chunk (`horizon` frames), and a demo with video
-    triangulates every task object at least once. (A demo without video is judged against its task's other demos
-    where the fan-in reads the verdicts: `task_verdicts`.)"""
+    whose training columns are all finite) holds at least one chunk (`horizon` frames), a demo with video
+    (`has_video`: it has object state) triangulates every task object at least once, and a demo without it is not
+    in a task whose other registered demos have video (`video_demos`; `object_state_problem`)."""
     missing = sorted(untriangulated)
+    video_demos = sorted(set(video_demos) - {demo})
     problems: list[tuple[str, Optional[str], str]] = []  # (reason, file, field)
     if run_frames < horizon and num_frames < horizon:
         problems.append((f"too few frames for one chunk: {num_frames} frame{'s' if num_frames != 1 else ''} in the "
@@ -139,11 +166,17 @@ def trainable_check(stage: str, demo: str, task: str, *, run_frames: int, horizo
                          f"needs {horizon})", None, "frames"))
     if has_video and missing:
         problems.append((f"objects of task {task} never triangulated: {', '.join(missing)}", None, "object_state"))
+    no_state = object_state_problem(demo, task, has_object_state=has_video, video_demos=video_demos,
+                                    missing_video=missing_video)
+    if no_state is not None:
+        problems.append(no_state)
     figures = {"run_frames": int(run_frames), "horizon": int(horizon), "has_video": bool(has_video),
-               "untriangulated_objects": missing}
+               "untriangulated_objects": missing, "task_video_demos": len(video_demos),
+               "object_state_needed": no_state is not None, "problems": len(problems)}
     if not problems:
         return Check(TRAINABLE, stage, True, f"{run_frames} gap-free frames (a chunk needs {horizon})"
-                     + ("" if has_video else "; no video"), figures=figures, demo=demo)
+                     + ("" if has_video else "; no video, and no other demo of the task has video"),
+                     figures=figures, demo=demo)
     first_file, first_field = problems[0][1], problems[0][2]
     return Check(TRAINABLE, stage, False, "; ".join(p[0] for p in problems), figures=figures, demo=demo,
                  file=first_file, field=first_field)
@@ -188,15 +221,35 @@ def current_verdict(row: dict, *, current_hash: Optional[str], refused: Optional
     return row
 
 
-def task_verdicts(task: str, rows: Iterable[dict]) -> list[dict]:
-    """A task's verdict rows with the one rule across its demos: where some usable demo has object state, a usable
-    demo without it (no video) is left out -- never the task's objects."""
-    rows = list(rows)
-    if not any(bool(r.get("usable")) and bool(r.get("has_object_state")) for r in rows):
-        return rows
-    return [_refused(r, refusal(f"no object state (no video) while other demos of task {task} have it",
-                                demo=str(r.get("demo")), field="video"))
-            if bool(r.get("usable")) and not bool(r.get("has_object_state")) else r for r in rows]
+def _stored_checks(row: dict) -> list[dict]:
+    try:
+        checks = json.loads(row.get("checks") or "[]")
+    except (TypeError, json.JSONDecodeError):
+        return []
+    return checks if isinstance(checks, list) else []
+
+
+def current_object_state(row: dict, video_demos: Iterable[str], *, missing_video: Sequence[str] = (),
+                         lift: bool = False) -> dict:
+    """A verdict row under the object-state rule (`object_state_problem`) with the task's registered demos with
+    video as they stand now: a demo without object state becomes usable=False when a demo with video joined its
+    task after the verdict was made. With `lift` (the raw tree was read, not guessed from rows), a verdict that
+    the rule alone refused is usable again once no other demo of its task has video."""
+    demo, task = str(row.get("demo")), str(row.get("task"))
+    problem = object_state_problem(demo, task, has_object_state=bool(row.get("has_object_state")),
+                                   video_demos=video_demos, missing_video=missing_video)
+    checks = _stored_checks(row)
+    trainable = next((c for c in checks if c.get("name") == TRAINABLE), None)
+    figures = (trainable or {}).get("figures") or {}
+    judged = bool(figures.get("object_state_needed"))
+    if problem is not None and not judged:
+        reason, file, field_ = problem
+        return _refused(row, refusal(reason, demo=demo, file=file, field=field_))
+    if problem is None and judged and lift and not bool(row.get("usable")):
+        blocking = [c for c in checks if not c.get("passed", True) and c.get("severity", ERROR) == ERROR]
+        if blocking == [trainable] and figures.get("problems") == 1:
+            return {**row, "usable": True, "reason": ""}
+    return row
 
 
 def longest_finite_run(trajectory: pd.DataFrame, columns) -> pd.DataFrame:

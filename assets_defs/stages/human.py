@@ -7,7 +7,7 @@ import dagster as dg
 import numpy as np
 import pandas as pd
 
-from assets_defs.partitions import human_demos
+from assets_defs.partitions import human_demos, robot_demos
 from assets_defs.resources import RawData, Settings, Store
 from assets_defs.stages.common import (RIG_DEP, check_result, check_spec, code_version, data_errors_as_failures,
                                        figure_metadata, raw_data_version, session_rig)
@@ -21,6 +21,13 @@ def verdict_check_result(checks: list[Check], demo: str) -> dg.AssetCheckResult:
     """The verdict's `trainable` check as an asset check, its description naming demo, file and field."""
     check = next(c for c in checks if c.name == TRAINABLE)
     return check_result(dataclasses.replace(check, reason=check.message), demo)
+
+
+def registered_demos(context) -> list[tuple[str, str]]:
+    """(embodiment, id) of every demo registration accepted (both partition sets): the demos whose video the
+    object-state rule of the verdict reads (pipeline.quality.object_state_problem)."""
+    return [(kind, d) for kind, partitions in (("robot", robot_demos), ("human", human_demos))
+            for d in context.instance.get_dynamic_partitions(partitions.name)]
 
 
 def _meta(raw: RawData, demo: str):
@@ -92,14 +99,16 @@ def feasibility_replay(context: dg.AssetExecutionContext, human_trajectory: pd.D
 @dg.asset(partitions_def=human_demos, group_name="human", code_version=code_version("human_verdict"),
           kinds={"pandas", "parquet"},
           check_specs=[check_spec("human_verdict", TRAINABLE, "enough gap-free frames for one chunk, every object "
-                                  "seen: what the fan-in needs", partitions_def=human_demos)])
+                                  "seen, object state where the task's other demos have video: what the fan-in "
+                                  "needs", partitions_def=human_demos)])
 def human_verdict(context: dg.AssetExecutionContext, keypoints_2d: pd.DataFrame, human_trajectory: pd.DataFrame,
                   feasibility_replay: pd.DataFrame, object_state: pd.DataFrame, raw: RawData, settings: Settings):
     """The demo's verdict row: usable for training or not, why, and the raw content it was made from."""
     meta = _meta(raw, context.partition_key)
     state = object_state if not object_state.empty else None
     with data_errors_as_failures():
-        checks = process.human_checks(raw.path(), meta, keypoints_2d, human_trajectory, state, settings.config())
+        checks = process.human_checks(raw.path(), meta, keypoints_2d, human_trajectory, state, settings.config(),
+                                      registered=registered_demos(context))
     row = process.demo_verdict(meta, content_hash(demo_dir(raw.path(), "human", meta.demo_id)), checks,
                                feasibility_replay, state)
     yield dg.Output(row, metadata={"usable": bool(row["usable"].iloc[0]), "reason": str(row["reason"].iloc[0])})

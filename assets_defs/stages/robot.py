@@ -8,7 +8,7 @@ from assets_defs.partitions import robot_demos
 from assets_defs.resources import RawData, Settings, Store
 from assets_defs.stages.common import (check_result, check_spec, code_version, data_errors_as_failures,
                                        figure_metadata, raw_data_version)
-from assets_defs.stages.human import verdict_check_result
+from assets_defs.stages.human import registered_demos, verdict_check_result
 from pipeline import figures, process
 from pipeline.quality import TRAINABLE
 from pipeline.io.folder_hash import content_hash
@@ -34,14 +34,16 @@ def robot_trajectory(context: dg.AssetExecutionContext, raw: RawData, store: Sto
 @dg.asset(partitions_def=robot_demos, group_name="robot", code_version=code_version("robot_verdict"),
           kinds={"pandas", "parquet"},
           check_specs=[check_spec("robot_verdict", TRAINABLE, "enough gap-free frames for one chunk, every object "
-                                  "seen: what the fan-in needs", partitions_def=robot_demos)])
+                                  "seen, object state where the task's other demos have video: what the fan-in "
+                                  "needs", partitions_def=robot_demos)])
 def robot_verdict(context: dg.AssetExecutionContext, robot_trajectory: pd.DataFrame,
                   robot_object_state: pd.DataFrame, raw: RawData, settings: Settings):
     """The demo's verdict row: usable for training or not, why, and the raw content it was made from."""
     with data_errors_as_failures():
         meta = read_meta(raw.path(), "robot", context.partition_key)
         state = robot_object_state if not robot_object_state.empty else None
-        checks = process.robot_checks(raw.path(), meta, robot_trajectory, state, settings.config())
+        checks = process.robot_checks(raw.path(), meta, robot_trajectory, state, settings.config(),
+                                      registered=registered_demos(context))
     row = process.demo_verdict(meta, content_hash(demo_dir(raw.path(), "robot", meta.demo_id)), checks, None, state)
     yield dg.Output(row, metadata={"usable": bool(row["usable"].iloc[0]), "reason": str(row["reason"].iloc[0])})
     yield verdict_check_result(checks, meta.demo_id)

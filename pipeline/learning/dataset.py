@@ -9,9 +9,10 @@ per-demo outputs (the same output-store layout), so a bench result is a result o
 
 The fan-in decides nothing of its own: a demo is trained on when its verdict row, as it stands now, says usable
 (pipeline.quality: the verdict's checks, `trainable` among them, then `current_verdict` -- the raw folder still
-registered, with the bytes the verdict was made from -- and `task_verdicts` -- no demo without video in a task
-whose other demos have object state). `excluded` is exactly the demos whose current verdict is not usable, with
-its reason. The trainable rule (`chunkable_run`, `trainable`) is the one the verdict applies: chunks come from the
+registered, with the bytes the verdict was made from -- and `current_object_state` -- the one object-state rule,
+no demo without video in a task whose other registered demos have video, judged again on the raw tree as it
+stands now: `task_video`). `excluded` is exactly the demos whose current verdict is not usable, with its
+reason. The trainable rule (`chunkable_run`, `trainable`) is the one the verdict applies: chunks come from the
 demo's longest run of frames whose state and action columns are finite, at least one horizon long (chunks never
 span a pose gap); object points hold their last estimate through frames where an object was not triangulated (as
 the rollout observer does).
@@ -30,9 +31,11 @@ import pandas as pd
 from pipeline.learning.learning_config import ChunkConfig
 from pipeline.learning.data import (ChunkSet, build_chunks, concat_chunks, resolve_action_columns,
                                     resolve_state_columns, with_rot6d)
-from pipeline.errors import refusal
+from pipeline.errors import DataError, refusal
 from pipeline.io import registry
-from pipeline.quality import Check, current_verdict, longest_finite_run, task_verdicts, trainable_check
+from pipeline.io.layout import camera_dir, demo_dir, list_demos, read_meta
+from pipeline.perception.video import camera_source
+from pipeline.quality import Check, current_object_state, current_verdict, longest_finite_run, trainable_check
 from pipeline.schema import Q_COLUMNS
 
 # The output-store layout the per-demo stages write (asset names of the Dagster graph).
@@ -142,40 +145,92 @@ def chunkable_run(frame: pd.DataFrame, cfg: ChunkConfig) -> pd.DataFrame:
 
 
 def trainable(stage: str, demo: str, task: str, trajectory: pd.DataFrame, object_state: Optional[pd.DataFrame],
-              cfg: ChunkConfig, *, num_frames: int, meta_file: Optional[str] = None) -> Check:
+              cfg: ChunkConfig, *, num_frames: int, meta_file: Optional[str] = None,
+              video_demos: Iterable[str] = (), missing_video: Iterable[str] = ()) -> Check:
     """The verdict's `trainable` check of one demo (pipeline.quality.trainable_check) from its stored outputs: the
-    gap-free run the fan-in would cut chunks from (both state kinds' columns), and the objects it never saw."""
+    gap-free run the fan-in would cut chunks from (both state kinds' columns), the objects it never saw, and the
+    object-state rule against the task's registered demos with video (`video_demos`, `task_video`)."""
     columns = _object_columns_of(object_state)
     frame = training_frame(trajectory, object_state, columns)
     runs = [len(chunkable_run(frame, dataclasses.replace(cfg, state_kind=kind))) for kind in ("lowdim", "keypoints")]
     return trainable_check(stage, demo, task, run_frames=min(runs), horizon=cfg.horizon, num_frames=num_frames,
                            meta_file=meta_file, has_video=object_state is not None and not object_state.empty,
-                           untriangulated=_untriangulated(object_state))
+                           untriangulated=_untriangulated(object_state), video_demos=video_demos,
+                           missing_video=list(missing_video))
+
+
+def missing_video(raw_root, meta) -> list[str]:
+    """The video files a demo lacks, one per camera without `video.mp4` or `frames/` (perception's own rule,
+    pipeline.perception.video.camera_source): [] for a demo with video, every camera for one without (registration
+    refuses a demo with video in some cameras only)."""
+    ddir = demo_dir(raw_root, meta.embodiment, meta.demo_id)
+    out = []
+    for cam in meta.cameras:
+        path = camera_dir(ddir, cam, meta.demo_id)
+        try:
+            camera_source(path, demo=meta.demo_id)
+        except DataError:
+            out.append(str(path / "video.mp4"))
+    return out
+
+
+def task_video(raw_root, task: str, demos: Optional[Iterable[tuple[str, str]]] = None) -> dict[str, list[str]]:
+    """{demo: its missing video files ([] with video)} for the demos among `demos` ((embodiment, id) pairs: the
+    registered ones; None: every demo folder of the raw tree) whose meta.json names `task`. A folder whose meta.json
+    does not read is left out (registration refuses it). What the object-state rule reads
+    (pipeline.quality.object_state_problem), at the verdict and where the fan-in reads it."""
+    if demos is None:
+        demos = [(kind, d) for kind in ("robot", "human") for d in list_demos(raw_root, kind)]
+    out = {}
+    for embodiment, demo in demos:
+        try:
+            meta = read_meta(raw_root, embodiment, demo)
+        except DataError:
+            continue
+        if meta.task == task:
+            out[demo] = missing_video(raw_root, meta)
+    return out
+
+
+def with_video(video: dict[str, list[str]]) -> list[str]:
+    """The demos of a `task_video` table that have video."""
+    return sorted(d for d, missing in video.items() if not missing)
 
 
 def current_task_verdicts(task: str, demos: Iterable[DemoOutputs], *,
                           current_hashes: Optional[dict[str, str]] = None,
-                          refused: Optional[dict[str, str]] = None) -> list[DemoOutputs]:
-    """The task's demos with their verdicts as they stand now (pipeline.quality.current_verdict with the folders'
-    registration, when `current_hashes` is given, then the task's rule across demos, task_verdicts)."""
+                          refused: Optional[dict[str, str]] = None,
+                          video: Optional[dict[str, list[str]]] = None) -> list[DemoOutputs]:
+    """The task's demos with their verdicts as they stand now: pipeline.quality.current_verdict with the folders'
+    registration, when `current_hashes` is given, and the object-state rule (quality.current_object_state) against
+    `video` (`task_video` of the task's registered demos; without it, the demos given whose outputs have object
+    state stand for the demos with video, and a refusal is never lifted)."""
     demos = sorted(demos, key=lambda d: (d.embodiment != "robot", d.demo))
     rows = [d.verdict if "has_object_state" in d.verdict else  # a hand-made row: from the outputs given
             {**d.verdict, "has_object_state": d.object_state is not None and not d.object_state.empty} for d in demos]
+    rows = [{"task": task, **row, "demo": d.demo} for d, row in zip(demos, rows)]
+    if video is not None:
+        video_demos = with_video(video)
+    else:
+        video_demos = [d.demo for d, row in zip(demos, rows) if bool(row.get("has_object_state"))]
+    rows = [current_object_state(row, video_demos, missing_video=(video or {}).get(str(row["demo"]), ()),
+                                 lift=video is not None) for row in rows]
     if current_hashes is not None:
         rows = [current_verdict(row, current_hash=current_hashes.get(d.demo), refused=(refused or {}).get(d.demo))
                 for d, row in zip(demos, rows)]
-    return [dataclasses.replace(d, verdict=row) for d, row in zip(demos, task_verdicts(task, rows))]
+    return [dataclasses.replace(d, verdict=row) for d, row in zip(demos, rows)]
 
 
 def assemble_task_chunks(task: str, demos: Iterable[DemoOutputs], cfg: ChunkConfig, *,
                          current_hashes: Optional[dict[str, str]] = None,
-                         refused: Optional[dict[str, str]] = None) -> TaskChunks:
+                         refused: Optional[dict[str, str]] = None,
+                         video: Optional[dict[str, list[str]]] = None) -> TaskChunks:
     """The task's chunks from its demos' stored outputs: every demo whose current verdict says usable (module
     docstring). A usable verdict the stored outputs contradict (made by older code or under another chunk config)
     is left out with a reason that says the verdict is out of date.""" 
     out = TaskChunks(task, None)
     usable: list[DemoOutputs] = []
-    for d in current_task_verdicts(task, demos, current_hashes=current_hashes, refused=refused):
+    for d in current_task_verdicts(task, demos, current_hashes=current_hashes, refused=refused, video=video):
         v = d.verdict
         if d.embodiment == "human" and v.get("feasible") is not None and not pd.isna(v.get("feasible")):
             out.feasible[d.demo] = bool(v["feasible"])
@@ -229,19 +284,34 @@ def registrations(raw_root, demos: Iterable[tuple[str, str]]) -> tuple[dict[str,
     return hashes, refused
 
 
+def _registry_now(raw_root, task: str, demos: list[DemoOutputs], human_ids: list[str], robot_ids: list[str]):
+    """(hashes, refused, video) for `current_task_verdicts`: None each without a raw tree; else the registration of
+    the task's demos with verdicts (`registrations`) and the video of every registered demo of the task
+    (`task_video` over the given ids, less those refused now; only read when some demo lacks object state, the
+    only demos the rule judges)."""
+    if raw_root is None:
+        return None, None, None
+    hashes, refused = registrations(raw_root, [(d.embodiment, d.demo) for d in demos])
+    video = None
+    if any(not bool(d.verdict.get("has_object_state")) for d in demos):
+        video = task_video(raw_root, task, [(e, d) for e, ids in (("robot", robot_ids), ("human", human_ids))
+                                            for d in ids if d not in refused])
+    return hashes, refused, video
+
+
 def load_task_demos(store, task: str, human_ids: Iterable[str], robot_ids: Iterable[str],
                     raw_root=None) -> list[DemoOutputs]:
     """The stored per-demo outputs of `task`'s demos among the given ids (an OutputStore, pipeline.io.store), with
     their current verdicts (`current_task_verdicts`; with `raw_root`, the folders' registration now).
 
     Only the small verdict rows are read for every demo; trajectories and object state only for the usable ones."""
+    human_ids, robot_ids = list(human_ids), list(robot_ids)
     demos = [DemoOutputs(row["demo"], embodiment, row, None, None)
              for embodiment, ids in (("robot", robot_ids), ("human", human_ids))
              for row in task_verdict_rows(store, task, embodiment, ids)]
-    hashes, refused = (None, None) if raw_root is None else registrations(raw_root, [(d.embodiment, d.demo)
-                                                                                     for d in demos])
+    hashes, refused, video = _registry_now(raw_root, task, demos, human_ids, robot_ids)
     out = []
-    for d in current_task_verdicts(task, demos, current_hashes=hashes, refused=refused):
+    for d in current_task_verdicts(task, demos, current_hashes=hashes, refused=refused, video=video):
         if bool(d.verdict.get("usable")):
             traj_asset, obj_asset = TRAJECTORY_ASSET[d.embodiment], OBJECT_STATE_ASSET[d.embodiment]
             d.trajectory = store.read_frame(traj_asset, d.demo) if store.exists(traj_asset, d.demo) else None
@@ -264,14 +334,14 @@ def task_manifest(store, task: str, human_ids: Iterable[str], robot_ids: Iterabl
     by registration), so the fan-in's lineage can hang off it instead of off every demo of every task."""
     import hashlib
 
-    columns = ["demo", "usable", "reason", "raw_hash", "has_object_state"]
+    columns = ["demo", "task", "usable", "reason", "raw_hash", "has_object_state", "checks"]
+    human_ids, robot_ids = list(human_ids), list(robot_ids)
     demos = [DemoOutputs(row["demo"], embodiment, row, None, None)
              for embodiment, ids in (("robot", robot_ids), ("human", human_ids))
              for row in task_verdict_rows(store, task, embodiment, ids, columns=columns)]
-    hashes, refused = (None, None) if raw_root is None else registrations(raw_root, [(d.embodiment, d.demo)
-                                                                                     for d in demos])
+    hashes, refused, video = _registry_now(raw_root, task, demos, human_ids, robot_ids)
     rows = []
-    for d in current_task_verdicts(task, demos, current_hashes=hashes, refused=refused):
+    for d in current_task_verdicts(task, demos, current_hashes=hashes, refused=refused, video=video):
         outputs = [VERDICT_ASSET[d.embodiment], TRAJECTORY_ASSET[d.embodiment], OBJECT_STATE_ASSET[d.embodiment],
                    observations_asset(d.embodiment)] + ([FEASIBILITY_ASSET] if d.embodiment == "human" else [])
         digest = hashlib.sha256()
