@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
 from pipeline.errors import DataError
@@ -178,7 +179,6 @@ def evaluate_geometry(raw: str | Path, truth: str | Path, config: GeometryConfig
         est = trajectory.set_index("frame").reindex(true_traj.index)
         ok = est[EE_POS].notna().all(axis=1).to_numpy()
         pos_errors.append(np.linalg.norm(est[EE_POS].to_numpy()[ok] - true_traj[EE_POS].to_numpy()[ok], axis=1))
-        from scipy.spatial.transform import Rotation
 
         R_true = Rotation.from_quat(true_traj[EE_QUAT].to_numpy()[ok][:, [1, 2, 3, 0]]).as_matrix()
         rot_errors.append(rotation_angle_deg(matrix_from_rot6d(est[EE_ROT6D].to_numpy()[ok]), R_true))

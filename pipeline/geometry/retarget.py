@@ -14,23 +14,22 @@ Robot: Pinocchio FK of `panda_hand_tcp` on the example-robot-data URDF, or the l
 from __future__ import annotations
 
 import functools
-import sysconfig
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pinocchio as pin
+from scipy.signal import savgol_filter
 from scipy.spatial.transform import Rotation
 
 from pipeline.errors import DataError
+from pipeline.geometry.triangulation import STATUS_LOW_CONFIDENCE, points_array, savgol_runs, true_runs
 from pipeline.io.layout import ROBOT_EE_COLUMNS, ROBOT_JOINT_COLUMNS, DemoMeta
 from pipeline.schema import (NUM_HAND_JOINTS, EE_POS, EE_QUAT, EE_ROT6D, EE_ROTVEC, GRIPPER, GRIPPER_WIDTH, INDEX_MCP, INDEX_TIP,
                              MIDDLE_MCP, PINKY_MCP, Q_COLUMNS, RING_MCP, THUMB_TIP, UNIFIED_TRAJECTORY_COLUMNS, WRIST)
+from pipeline.sim.hand import HAND_TO_EE_ROTATION as _SIM_HAND_TO_EE  # the simulator's hand frame offset
+from pipeline.sim.robot_model import panda_urdf_path
 
-try:  # the simulator documents the hand frame and owns the fixed offset it was generated with
-    from pipeline.sim.hand import HAND_TO_EE_ROTATION as _SIM_HAND_TO_EE
-except ImportError:  # pragma: no cover - same values, kept for installs without the simulator
-    _SIM_HAND_TO_EE = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
 
 PANDA_MAX_WIDTH = 0.08
 # Extra trajectory column after the schema's: the expected error (m) of the keypoints the pose is
@@ -205,10 +204,6 @@ def _smooth_rotation_runs(rots: np.ndarray, mask: np.ndarray, window: int, order
     """Savitzky-Golay smoothing of (F, 3, 3) rotations over each run of `mask` frames (on sign-continuous
     quaternions, renormalized): the fitted palm's orientation is noisy frame to frame where it rests on
     low-confidence joints, while a hand turns smoothly."""
-    from scipy.signal import savgol_filter
-
-    from pipeline.geometry.triangulation import true_runs
-
     out = rots.copy()
     for a, b in true_runs(mask):
         n = b - a
@@ -228,8 +223,6 @@ def smooth_pose(pos: np.ndarray, rots: np.ndarray, position_window: int, rotatio
     """Savitzky-Golay smoothing of a (F, 3) position and a (F, 3, 3) rotation track over each run of frames where
     both are finite (rotations as in `_smooth_rotation_runs`); a window <= order + 1 (or a shorter run) leaves
     that part as it is. Even windows are rounded up to odd."""
-    from pipeline.geometry.triangulation import savgol_runs
-
     finite = np.isfinite(pos).all(axis=1) & np.isfinite(rots).all(axis=(1, 2))
     position_window, rotation_window = (w + 1 - w % 2 if w > 1 else w for w in (position_window, rotation_window))
     return (savgol_runs(pos, finite, position_window, order),
@@ -254,7 +247,6 @@ def fill_occluded_fingertips(keypoints: np.ndarray, timestamps: np.ndarray, max_
     ts = np.asarray(timestamps, float)
     dt = np.nanmedian(np.diff(ts)) if np.isfinite(ts).sum() > 1 else np.nan
     max_frames = int(max_gap_s / dt) if np.isfinite(dt) and dt > 0 else 0
-    from pipeline.geometry.triangulation import true_runs
 
     frames = np.arange(len(keypoints), dtype=float)
     for j in joints:
@@ -293,8 +285,6 @@ def gripper_hysteresis(width: np.ndarray, close_below: float, open_above: float,
 def point_quality(points: pd.DataFrame, num_frames: int) -> tuple[np.ndarray, np.ndarray | None]:
     """(trusted (F, 21) bool: measured from confident views or short-gap filled; sigma (F, 21) m or
     None) from a POINT_COLUMNS table; tables without status / sigma_m trust every finite point."""
-    from pipeline.geometry.triangulation import STATUS_LOW_CONFIDENCE
-
     trusted = np.ones((num_frames, NUM_HAND_JOINTS), bool)
     fr, jt = points["frame"].to_numpy(int), points["joint"].to_numpy(int)
     if "status" in points.columns:
@@ -309,8 +299,6 @@ def point_quality(points: pd.DataFrame, num_frames: int) -> tuple[np.ndarray, np
 def retarget_hand(points: pd.DataFrame, *, demo: str, task: str, config: RetargetConfig = RetargetConfig()
                   ) -> pd.DataFrame:
     """Triangulated POINT_COLUMNS table (pipeline.geometry.triangulation) -> unified trajectory."""
-    from pipeline.geometry.triangulation import points_array
-
     kp = points_array(points)
     F = len(kp)
     frame_ts = points.groupby("frame")["timestamp"].first().reindex(np.arange(F)).to_numpy(float)
@@ -341,26 +329,8 @@ def retarget_hand(points: pd.DataFrame, *, demo: str, task: str, config: Retarge
 
 # --- Robot -------------------------------------------------------------------------------------
 
-def panda_urdf_path() -> Path:
-    """example-robot-data's Panda URDF as installed by pip (cmeel prefix) or its Python package."""
-    candidates = [Path(sysconfig.get_paths()["purelib"]) / "cmeel.prefix/share/example-robot-data"]
-    try:
-        import example_robot_data  # type: ignore
-
-        candidates.insert(0, Path(example_robot_data.getModelPath("panda_description/urdf/panda.urdf")))
-    except Exception:
-        pass
-    for root in candidates:
-        path = root / "robots/panda_description/urdf/panda.urdf"
-        if path.is_file():
-            return path
-    raise FileNotFoundError("example-robot-data's Panda URDF not found")
-
-
 @functools.lru_cache(maxsize=4)
 def _panda_model(ee_frame: str):
-    import pinocchio as pin
-
     model = pin.buildModelFromUrdf(str(panda_urdf_path()))
     if not model.existFrame(ee_frame):
         raise DataError(f"frame {ee_frame!r} not in the Panda URDF", field="robot.ee_frame")
@@ -369,8 +339,6 @@ def _panda_model(ee_frame: str):
 
 def panda_fk(joint_pos: np.ndarray, ee_frame: str = EE_FRAME) -> np.ndarray:
     """(T, 7) arm joint positions -> (T, 4, 4) TCP poses in the base frame (fingers at 0)."""
-    import pinocchio as pin
-
     model, fid = _panda_model(ee_frame)
     data = model.createData()
     q = pin.neutral(model)

@@ -6,10 +6,17 @@ noised, so detections carry the same kind of error as a real or MuJoCo-rendered 
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import cv2
 import numpy as np
+import pandas as pd
+from scipy.spatial.transform import Rotation
 
 from pipeline.geometry.rig import CameraModel, make_T
+from pipeline.io import atomic
+from pipeline.io.layout import write_meta
 from pipeline.io.session import BoardSpec
 
 
@@ -131,8 +138,6 @@ def hand_keypoints(R_base_from_hand: np.ndarray, wrist_base: np.ndarray, apertur
 
 def hand_track(num_frames: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A smooth reach-grasp-move track: (R_base_from_hand (F,3,3), wrist (F,3), aperture (F,))."""
-    from scipy.spatial.transform import Rotation
-
     s = np.linspace(0, 1, num_frames)
     start = np.array([0.35, -0.15, 0.25]) + rng.uniform(-0.03, 0.03, 3)
     goal = np.array([0.6, 0.15, 0.12]) + rng.uniform(-0.03, 0.03, 3)
@@ -150,8 +155,6 @@ def hand_track(num_frames: int, rng: np.random.Generator) -> tuple[np.ndarray, n
 def _base_board_pose(cameras: dict[str, CameraModel], board: BoardSpec, rng: np.random.Generator,
                      tries: int = 500) -> np.ndarray:
     """A T_base_from_board seen whole by every camera (for simultaneous captures)."""
-    from scipy.spatial.transform import Rotation
-
     centers = np.array([c.center_base for c in cameras.values()])
     for _ in range(tries):
         pos = np.array([0.5, 0.0, 0.15]) + rng.uniform([-0.12, -0.12, -0.08], [0.12, 0.12, 0.12])
@@ -190,10 +193,6 @@ def write_calibration_session(raw_root, session: str, cameras: dict[str, CameraM
                               num_views: int, seed: int, noise_std: float = 2.0,
                               T_base_from_anchor: np.ndarray | None = None) -> np.ndarray:
     """Write data/raw/calibration/<session>/ with simultaneous views; returns T_base_from_board (anchor)."""
-    from pathlib import Path
-
-    from pipeline.io import atomic
-
     rng = np.random.default_rng(seed)
     folder = Path(raw_root) / "calibration" / session
     if T_base_from_anchor is None:
@@ -246,13 +245,6 @@ def observe_keypoints(cameras: dict[str, CameraModel], keypoints3d: np.ndarray, 
 
 def write_keypoint_records(path, records: list[dict], form: str = "jsonl") -> None:
     """Write one camera's records as keypoints.jsonl or the long keypoints.parquet form."""
-    import json
-    from pathlib import Path
-
-    import pandas as pd
-
-    from pipeline.io import atomic
-
     path = Path(path)
     if form == "jsonl":
         atomic.write_bytes(path / "keypoints.jsonl", "".join(json.dumps(r) + "\n" for r in records).encode())
@@ -270,10 +262,6 @@ def write_keypoint_records(path, records: list[dict], form: str = "jsonl") -> No
 
 def write_human_demo(raw_root, demo_id: str, records: dict[str, list[dict]], *, task: str = "push_plate",
                      calibration: str = "calib_000", fps: float = 10.0, form: str = "jsonl") -> None:
-    from pathlib import Path
-
-    from pipeline.io.layout import write_meta
-
     num_frames = max(r["frame"] for recs in records.values() for r in recs) + 1 if records else 0
     write_meta(raw_root, {"demo_id": demo_id, "embodiment": "human", "task": task, "calibration": calibration,
                           "cameras": list(records), "fps": fps, "num_frames": int(num_frames), "hand": "right"})

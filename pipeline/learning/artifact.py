@@ -14,6 +14,7 @@ import json
 from pathlib import Path
 from typing import Any, Mapping
 
+import numpy as np
 import torch
 from upath import UPath
 
@@ -27,8 +28,6 @@ WEIGHTS_FILE = "model.pt"
 
 def flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, torch.Tensor]:
     """{"a": {"b": t}} -> {"a.b": t}; only tensors (numpy arrays are converted) may sit at the leaves."""
-    import numpy as np
-
     out: dict[str, torch.Tensor] = {}
     for key, value in tree.items():
         name = f"{prefix}{key}"

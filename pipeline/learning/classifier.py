@@ -27,6 +27,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from pipeline.errors import DataError
+from pipeline.learning.artifact import load_artifact, module_state, save_artifact, subtree
 from pipeline.learning.learning_config import ClassifierConfig, DiffusionConfig, from_dict, to_dict
 from pipeline.learning.calibration import cross_checked_coverage, fit_calibration, kstar_of, reliability
 from pipeline.learning.data import ChunkSet, concat_chunks
@@ -219,8 +220,6 @@ class ClassifierResult:
 
     def save(self, folder, *, metrics: Optional[dict] = None, extra: Optional[dict] = None):
         """<folder>/config.json + model.pt (every fold's classifier and the normalizer in one state dict)."""
-        from pipeline.learning.artifact import save_artifact
-
         m = self.model
 
         def plain(value):
@@ -247,8 +246,6 @@ class ClassifierResult:
 
     @classmethod
     def load(cls, folder) -> "ClassifierResult":
-        from pipeline.learning.artifact import load_artifact, module_state, subtree
-
         config, tensors = load_artifact(folder, CLASSIFIER_FORMAT)
         cfg, diffusion = from_dict(ClassifierConfig, config["classifier"]), from_dict(DiffusionConfig, config["diffusion"])
 

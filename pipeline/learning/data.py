@@ -13,6 +13,7 @@ executed through a Kabsch fit back to a TCP pose).
 
 from __future__ import annotations
 
+import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,11 +21,15 @@ from typing import Iterable, Optional, Sequence, Union
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
+import pyarrow.dataset as ds
 import torch
+from scipy.spatial.transform import Rotation
 
 from pipeline.errors import DataError
+from pipeline.geometry.retarget import rot6d_from_matrix
 from pipeline.learning.learning_config import ChunkConfig
-from pipeline.learning.points import KEYPOINT_COLUMNS
+from pipeline.learning.points import KEYPOINT_COLUMNS, keypoint_rows, poses_from_columns
 from pipeline.schema import EE_POS, EE_ROT6D, EE_ROTVEC, GRIPPER, GRIPPER_WIDTH, Q_COLUMNS
 
 OBJECT_COLUMN = re.compile(r"^obj_(.+)_(x|y|z)$")
@@ -88,10 +93,6 @@ class ChunkSet:
     def to_arrow(self, feasible: Optional[dict] = None):
         """Columns demo, embodiment, frame, feasible, obs and actions (flattened float32 lists); the schema
         metadata key b"xdiff" holds the shapes and the state/action column names."""
-        import json
-
-        import pyarrow as pa
-
         n, feasible = len(self), feasible or {}
         obs = self.obs.reshape(n, -1).numpy().astype(np.float32)
         actions = self.actions.reshape(n, -1).numpy().astype(np.float32)
@@ -110,8 +111,6 @@ class ChunkSet:
 
     @classmethod
     def from_arrow(cls, table) -> "ChunkSet":
-        import json
-
         if table.schema.metadata is None or ARROW_META_KEY not in table.schema.metadata:
             raise DataError("not a chunk table (no xdiff schema metadata)", field="schema")
         meta = json.loads(table.schema.metadata[ARROW_META_KEY])
@@ -194,8 +193,6 @@ def keypoint_state(frame: pd.DataFrame) -> tuple[np.ndarray, list[str]]:
     Points (base frame): the two fingertips at +-width/2 along the gripper's y axis and a wrist
     point 10 cm back along its approach axis. Width comes from the binary gripper state.
     """
-    from scipy.spatial.transform import Rotation
-
     # pandas 3 hands out read-only views; scipy's Cython rotation code needs writable buffers.
     pos = np.array(frame[EE_POS].to_numpy(np.float64))
     rot = Rotation.from_rotvec(np.array(frame[EE_ROTVEC].to_numpy(np.float64))).as_matrix()
@@ -214,8 +211,6 @@ def keypoint_state(frame: pd.DataFrame) -> tuple[np.ndarray, list[str]]:
 def keypoint_actions(q: np.ndarray, columns: Sequence[str]) -> np.ndarray:
     """(T, D) pose + gripper rows named by `columns` -> (T, 10) Point Policy actions: the three gripper points of
     each pose (pipeline.learning.points: fixed geometry, so a Kabsch fit recovers the pose) and the gripper."""
-    from pipeline.learning.points import keypoint_rows, poses_from_columns
-
     return keypoint_rows(poses_from_columns(q, columns), q[:, list(columns).index(GRIPPER)])
 
 
@@ -223,9 +218,7 @@ def with_rot6d(frame: pd.DataFrame) -> pd.DataFrame:
     """`frame` with the 6D rotation columns derived from the axis-angle ones where they are missing."""
     if all(c in frame.columns for c in EE_ROT6D) or not all(c in frame.columns for c in EE_ROTVEC):
         return frame
-    from scipy.spatial.transform import Rotation
 
-    from pipeline.geometry.retarget import rot6d_from_matrix
 
     rot = Rotation.from_rotvec(np.array(frame[EE_ROTVEC].to_numpy(np.float64))).as_matrix()
     out = frame.copy()
@@ -322,8 +315,6 @@ def chunks_from_parquet(source, cfg: Optional[ChunkConfig] = None, *,
     demos: keep only these demo ids (e.g. one split). Missing or unreadable files raise DataError
     naming the file.
     """
-    import pyarrow.dataset as ds
-
     if isinstance(source, ds.Dataset):
         dataset, label = source, "<pyarrow dataset>"
     else:

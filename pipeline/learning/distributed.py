@@ -31,6 +31,8 @@ from typing import Optional, Sequence
 
 import numpy as np
 import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel as DDP
 
 from pipeline.errors import DataError
 from pipeline.io import atomic
@@ -64,9 +66,6 @@ def _device(backend: str, local_rank: int) -> torch.device:
 def train_rank(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_demos=None, checkpoint_path=None,
                resume_from=None) -> Optional[TrainResult]:
     """The body every rank runs inside an initialized process group. Returns the TrainResult on rank 0."""
-    import torch.distributed as dist
-    from torch.nn.parallel import DistributedDataParallel as DDP
-
     rank, world = dist.get_rank(), dist.get_world_size()
     cfg.validate()
     if world > cfg.batch_size:
@@ -160,8 +159,6 @@ def train_rank(chunks: ChunkSet, cfg: TrainConfig, *, kstar=None, feasible_demos
 def run_job(job_dir) -> None:
     """What `python -m pipeline.learning.distributed <job>` runs in every rank (torchrun sets RANK, WORLD_SIZE,
     MASTER_ADDR/PORT). Rank 0 writes <job>/result/policy (DiffusionPolicy.save) and <job>/result/result.json."""
-    import torch.distributed as dist
-
     chunks, cfg, kstar, feasible, meta = read_job(job_dir)
     backend = "nccl" if torch.cuda.is_available() and dist.is_nccl_available() else "gloo"
     dist.init_process_group(backend)

@@ -12,6 +12,7 @@ from typing import Callable, Protocol, runtime_checkable
 import torch
 from torch import nn
 
+from pipeline.learning.image_encoder import MaskedImageEncoder
 from pipeline.learning.learning_config import EncoderConfig
 
 
@@ -52,8 +53,6 @@ class LowDimMLPEncoder(nn.Module):
 
 def _masked_image(proprio: bool) -> EncoderFactory:
     def factory(shape, n, cfg: EncoderConfig) -> nn.Module:
-        from pipeline.learning.image_encoder import MaskedImageEncoder
-
         return MaskedImageEncoder(shape, n, cfg.output_dim, int(cfg.kwargs.get("proprio_dim", 7)) if proprio else 0,
                                   tuple(cfg.kwargs.get("widths", (32, 64, 128))))
     return factory

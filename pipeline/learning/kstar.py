@@ -14,6 +14,7 @@ from typing import Iterator, Optional
 import numpy as np
 import pandas as pd
 import torch
+from scipy.signal import lfilter
 
 from pipeline.errors import DataError
 from pipeline.io import atomic
@@ -54,7 +55,6 @@ def ema_along_k(curves: np.ndarray, alpha: float) -> np.ndarray:
     """s[0] = p[0]; s[k] = alpha * s[k-1] + (1 - alpha) * p[k]. Vectorized over chunks."""
     if alpha <= 0.0:
         return curves
-    from scipy.signal import lfilter
 
     zi = (alpha * curves[:, :1]).astype(np.float64)
     out, _ = lfilter([1.0 - alpha], [1.0, -alpha], curves.astype(np.float64), axis=1, zi=zi)

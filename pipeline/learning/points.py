@@ -19,9 +19,13 @@ from __future__ import annotations
 from itertools import combinations
 from typing import Sequence
 
+import cv2
 import numpy as np
+from scipy.signal import savgol_filter
 from scipy.spatial.transform import Rotation
 
+from pipeline.errors import DataError
+from pipeline.geometry.retarget import matrix_from_rot6d
 from pipeline.schema import EE_POS, EE_ROT6D, EE_ROTVEC, GRIPPER
 
 POINT_NAMES = ("tip_a", "tip_b", "wrist")
@@ -88,10 +92,6 @@ def pose_from_points(points: np.ndarray) -> np.ndarray:
 
 def poses_from_columns(values: np.ndarray, columns: Sequence[str]) -> np.ndarray:
     """(N, D) rows named by `columns` holding a TCP pose (position + 6D rotation, or axis-angle) -> (N, 4, 4)."""
-    from scipy.spatial.transform import Rotation
-
-    from pipeline.geometry.retarget import matrix_from_rot6d
-
     values = np.asarray(values, dtype=np.float64)
     idx = {c: i for i, c in enumerate(columns)}
     T = np.tile(np.eye(4), (len(values), 1, 1))
@@ -108,8 +108,6 @@ def poses_from_columns(values: np.ndarray, columns: Sequence[str]) -> np.ndarray
 def project_tracks(points: np.ndarray, rig) -> np.ndarray:
     """(..., P, 3) base-frame points -> (..., cameras, P, 2) distorted pixels in each calibrated camera (sorted
     names), through cv2.projectPoints with the camera's intrinsics, distortion and extrinsics."""
-    import cv2
-
     pts = np.asarray(points, dtype=np.float64)
     out = []
     for name in sorted(rig.cameras):
@@ -125,8 +123,6 @@ def triangulate_tracks(tracks: np.ndarray, rig, cameras: Sequence[str] | None = 
     """(..., cameras, P, 2) pixels -> (..., P, 3) base-frame points: each camera's pixels undistorted to ideal
     normalized coordinates, then cv2.triangulatePoints with the normalized projections [R | t]; with more than
     two cameras the mean over every camera pair."""
-    import cv2
-
     cameras = list(sorted(rig.cameras) if cameras is None else cameras)
     tracks = np.asarray(tracks, dtype=np.float64)
     if tracks.shape[-3] != len(cameras) or len(cameras) < 2:
@@ -182,8 +178,6 @@ def poses_from_track_plan(actions: np.ndarray, columns: Sequence[str], rig,
     fit per action. The smoothing damps the step-to-step jitter that a few pixels of error give the lifted pose,
     its rotation most (bench/diagnose_motiontracks.py)."""
     if rig is None:
-        from pipeline.errors import DataError
-
         raise DataError("track actions need the calibrated rig to be lifted to 3D", field="rig")
     actions = np.asarray(actions, np.float64)
     idx = {c: i for i, c in enumerate(columns)}
@@ -192,7 +186,5 @@ def poses_from_track_plan(actions: np.ndarray, columns: Sequence[str], rig,
     points = triangulate_tracks(uv, rig, sorted(cameras))  # (N, 3 points, xyz)
     window = min(int(smooth_window) | 1, len(actions) if len(actions) % 2 else len(actions) - 1)  # odd, <= plan
     if window >= 3:
-        from scipy.signal import savgol_filter
-
         points = savgol_filter(points, window, polyorder=1, axis=0, mode="interp")
     return [(pose_from_points(p), bool(a[idx[GRIPPER]] > 0.5)) for p, a in zip(points, actions)]

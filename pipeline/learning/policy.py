@@ -9,9 +9,12 @@ from typing import Optional, Union
 import numpy as np
 import torch
 from torch import nn
+from upath import UPath
 
 from pipeline.errors import DataError
-from pipeline.learning.learning_config import TrainConfig, from_dict
+from pipeline.io.store import atomic_write
+from pipeline.learning.artifact import load_artifact, module_state, save_artifact, subtree
+from pipeline.learning.learning_config import TrainConfig, from_dict, to_dict
 from pipeline.learning.encoders import build_encoder
 from pipeline.learning.noise import make_inference_scheduler
 from pipeline.learning.normalizer import ChunkNormalizer
@@ -162,9 +165,6 @@ class DiffusionPolicy:
 
     def save(self, folder, *, metrics: Optional[dict] = None, extra: Optional[dict] = None):
         """<folder>/config.json + model.pt (nets and normalizer in one state dict)."""
-        from pipeline.learning.artifact import save_artifact
-        from pipeline.learning.learning_config import to_dict
-
         config = {"format": POLICY_FORMAT, "train": to_dict(self.cfg), "obs_shape": list(self.obs_shape),
                   "action_dim": self._action_dim, "stages": list(self.nets), "state_columns": self.state_columns,
                   "action_columns": self.action_columns,
@@ -176,8 +176,6 @@ class DiffusionPolicy:
 
     @classmethod
     def load(cls, folder) -> "DiffusionPolicy":
-        from pipeline.learning.artifact import load_artifact, module_state, subtree
-
         config, tensors = load_artifact(folder, POLICY_FORMAT)
         if not config.get("trained", True):
             raise DataError(f"this policy was not trained: {config.get('reason')}", path=str(folder), field="trained")
@@ -226,9 +224,6 @@ class UntrainedPolicy:
         self.method, self.reason = method, reason
 
     def save(self, folder):
-        from pipeline.io.store import atomic_write
-        from upath import UPath
-
         text = json.dumps({"format": POLICY_FORMAT, "trained": False, "method": self.method, "reason": self.reason})
         atomic_write(UPath(folder) / "config.json", lambda fh: fh.write(text.encode()))
         return folder
@@ -236,8 +231,6 @@ class UntrainedPolicy:
 
 def policy_trained(folder) -> tuple[bool, str]:
     """(trained, reason) from a policy artifact's config.json."""
-    from upath import UPath
-
     path = UPath(folder) / "config.json"
     if not path.exists():
         return False, "not materialized"

@@ -34,6 +34,7 @@ from tqdm.auto import tqdm
 
 from pipeline.errors import DataError
 from pipeline.io import atomic
+from pipeline.learning import encoders
 from pipeline.learning.learning_config import TrainConfig, from_json, to_dict, to_json
 from pipeline.learning.data import ChunkSet
 from pipeline.learning.ema import EMA
@@ -185,8 +186,6 @@ def _select_training_chunks(chunks: ChunkSet, cfg: TrainConfig, kstar, feasible_
         raise DataError("pointpolicy needs a keypoint state: build chunks with ChunkConfig(state_kind='keypoints')",
                         field="state_kind")
     if method == "motiontracks":
-        from pipeline.learning import encoders
-
         if cfg.encoder.name not in encoders.IMAGE_ENCODERS:
             raise ValueError(f"motiontracks needs an image encoder ({sorted(encoders.IMAGE_ENCODERS)}); "
                              f"got {cfg.encoder.name!r}")

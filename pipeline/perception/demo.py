@@ -12,7 +12,8 @@ from tqdm import tqdm
 
 from pipeline.errors import DataError
 from pipeline.geometry.rig import Rig
-from pipeline.io import layout
+from pipeline.io import atomic, layout
+from pipeline.io.names import child
 from pipeline.perception.observation_store import object_state_table, observation_rows, write_observations
 from pipeline.perception.observations import IMAGE_SIZE, masked_image, object_state, state_names
 from pipeline.perception.segmentation import Segmenter, make_segmenter
@@ -95,9 +96,6 @@ def build_demo_observations(raw: str | Path, embodiment: str, demo: str, rig: Ri
 
 def write_demo_observations(out_dir: str | Path, demo: str, result: DemoObservations) -> tuple[Path, Path]:
     """<out>/<demo>/observations.parquet and <out>/<demo>/object_state.parquet (atomic)."""
-    from pipeline.io.names import child
-    from pipeline.io import atomic
-
     folder = child(Path(out_dir), demo, field="demo_id", demo=demo)
     obs_path = write_observations(folder / "observations.parquet", result.observations)
     state_path = folder / "object_state.parquet"

@@ -30,6 +30,7 @@ from pipeline.geometry.rig import Rig, load_rig
 from pipeline.io import layout
 from pipeline.perception.observations import object_state
 from pipeline.perception.segmentation import ColorSegmenter, Segmentation
+from pipeline.perception.truth_render import TruthRenderer, robot_joints
 from pipeline.perception.video import read_frames
 from pipeline.sim.palette import task_palette
 
@@ -109,8 +110,6 @@ def direction_error_deg(measured: np.ndarray, true: np.ndarray) -> float:
 
 def evaluate_segmentation(raw: str | Path, truth: str | Path, *, rig: Rig | None = None, stride: int = 2,
                           tasks: list[str] | None = None, progress: bool = True) -> SegmentationReport:
-    from pipeline.perception.truth_render import TruthRenderer, robot_joints
-
     raw, truth = Path(raw), Path(truth)
     report = SegmentationReport()
     demos = [(e, d) for e in layout.EMBODIMENTS for d in layout.list_demos(raw, e)]

@@ -15,9 +15,10 @@ import mujoco
 import numpy as np
 import pandas as pd
 
-from pipeline.geometry.rig import CameraModel, Rig
+from pipeline.geometry.rig import CameraModel, Rig, write_rig
 from pipeline.io import atomic
 from pipeline.perception.truth_render import TruthRenderer
+from pipeline.sim.scene import HAND_PARK, HOME_Q, ROBOT_PARK_Q
 
 
 @dataclass
@@ -68,8 +69,6 @@ class SceneRenderer:
 
     def render(self, state: dict, *, robot_q: Optional[np.ndarray] = None, gripper_width: float = 0.08,
                hand_pose: Optional[np.ndarray] = None, mp4: bool = True, hide: tuple[str, ...] = ()) -> Scene:
-        from pipeline.sim.scene import HAND_PARK, HOME_Q, ROBOT_PARK_Q
-
         w = self.world
         w.reset()
         self.truth.task.apply_state(w, state)
@@ -103,8 +102,6 @@ class SceneRenderer:
 
 def write_mini_dataset(root: Path, task: str, *, num_frames: int = 3, seed: int = 0) -> None:
     """One static robot demo (`<task>-robot-0000`) in the raw + truth layout, for CLI tests."""
-    from pipeline.sim.scene import HOME_Q
-
     scenes = SceneRenderer(task)
     state = scenes.truth.task.sample_state(np.random.default_rng(seed), "narrow")
     scene = scenes.render(state, mp4=False)
@@ -136,7 +133,6 @@ def write_mini_dataset(root: Path, task: str, *, num_frames: int = 3, seed: int 
         for k, a in enumerate(("qw", "qx", "qy", "qz")):
             traj[f"obj_{name}_{a}"] = np.full(num_frames, q[k])
     atomic.write_parquet(truth / "robot" / demo / "trajectory.parquet", pd.DataFrame(traj))
-    from pipeline.geometry.rig import write_rig
     rig = Rig("calib_000", scene.rig.cameras)
     write_rig(truth / "calibration" / "calib_000" / "rig.json", rig)
     scenes.close()

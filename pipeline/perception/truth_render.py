@@ -19,13 +19,12 @@ import numpy as np
 import pandas as pd
 
 from pipeline.errors import DataError
+from pipeline.sim.scene import HAND_PARK, ROBOT_PARK_Q, SimWorld
+from pipeline.sim.tasks import get_task
 
 
 class TruthRenderer:
     def __init__(self, task_name: str) -> None:
-        from pipeline.sim.scene import SimWorld
-        from pipeline.sim.tasks import get_task
-
         self.task = get_task(task_name)
         self.world = SimWorld(self.task)
         m = self.world.model
@@ -38,8 +37,6 @@ class TruthRenderer:
         self._group0 = m.geom_group.copy()
 
     def set_frame(self, row: pd.Series, robot_q: np.ndarray | None, gripper_width: float | None) -> None:
-        from pipeline.sim.scene import HAND_PARK, ROBOT_PARK_Q
-
         w, m, d = self.world, self.world.model, self.world.data
         if robot_q is not None:
             w.set_robot(robot_q, gripper_width)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import mujoco
 import numpy as np
 
 WIDTH, HEIGHT = 640, 480
@@ -55,8 +56,6 @@ def project(points: np.ndarray, K: np.ndarray, T_cam_from_base: np.ndarray) -> t
 
 
 def _mat_to_quat(r: np.ndarray) -> np.ndarray:
-    import mujoco
-
     q = np.zeros(4)
     mujoco.mju_mat2Quat(q, r.reshape(-1))
     return q

@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
+import shutil
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -415,7 +416,6 @@ def generate(config: GenerateConfig, progress: bool = True) -> pd.DataFrame:
         raise GenerationError(f"{raw} already holds {len(existing)} demos of task {config.task!r} "
                               f"(e.g. {existing[0]}); pass --overwrite to replace them")
     if existing:
-        import shutil
         for kind in ("human", "robot"):
             for d in list_demos(raw, kind):
                 if d.startswith(f"{config.task}-"):

@@ -26,7 +26,7 @@ MAX_GRIPPER_WIDTH = 0.08
 def example_robot_data_root() -> Path:
     """Folder holding example-robot-data's `robots/` tree, as installed by the pip package."""
     candidates = [Path(sysconfig.get_paths()["purelib"]) / "cmeel.prefix/share/example-robot-data"]
-    try:  # the package also exposes its data dir when importable
+    try:  # the example_robot_data Python module, optional: conda/robotpkg builds have it, the pip wheel only the data
         import example_robot_data  # type: ignore
 
         candidates.insert(0, Path(example_robot_data.getModelPath("panda_description/urdf/panda.urdf")))
