@@ -9,6 +9,8 @@ from typing import Mapping, Optional
 
 import matplotlib
 
+from pipeline.perception.observation_store import decode_png
+
 matplotlib.use("Agg", force=False)
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
@@ -60,8 +62,6 @@ def trajectory_3d(trajectory: pd.DataFrame):
 
 def masked_image_strip(observations: pd.DataFrame, demo: str):
     """The middle frame's masked image of every camera, contrast-stretched to its content."""
-    from pipeline.perception.observation_store import decode_png
-
     cams = sorted(observations["camera"].unique())
     frames = observations["frame"]
     mid = int(frames.max()) // 2

@@ -29,9 +29,15 @@ from typing import Iterable, Optional
 import pandas as pd
 
 from pipeline.config import RunConfig
+from pipeline.geometry.calibration import calibrate_session
+from pipeline.geometry.feasibility import replay_trajectory
+from pipeline.geometry.keypoints import ingest_demo
+from pipeline.geometry.retarget import retarget_hand, robot_trajectory
 from pipeline.geometry.rig import Rig
+from pipeline.geometry.triangulation import triangulate_demo
 from pipeline.io.layout import DemoMeta, demo_dir, read_meta, read_robot_episode
 from pipeline.learning.dataset import VERDICT_ASSET, missing_video, task_video, trainable, with_video
+from pipeline.perception.demo import build_demo_observations
 from pipeline.quality import Check, keypoint_check, object_check, trajectory_check, verdict_row
 
 MAX_CALIBRATION_RMS_PX = 1.0
@@ -41,8 +47,6 @@ MAX_CALIBRATION_RMS_PX = 1.0
 
 def calibrate(raw: str | Path, session: str, cfg: RunConfig):
     """(CalibrationResult, calibration_error check): every camera of one session in the robot base frame."""
-    from pipeline.geometry.calibration import calibrate_session
-
     result = calibrate_session(raw, session, cfg.calibration)
     rms = {c: float(m.camera.rms_px) for c, m in result.per_camera.items()}
     worst = max(rms.values())
@@ -57,8 +61,6 @@ def calibrate(raw: str | Path, session: str, cfg: RunConfig):
 
 def ingest_keypoints(raw: str | Path, meta: DemoMeta, rig: Rig, cfg: RunConfig) -> tuple[pd.DataFrame, Check]:
     """Validated, camera-synchronized 2D keypoints (long table) and the keypoint_coverage check."""
-    from pipeline.geometry.keypoints import ingest_demo
-
     sizes = {name: (cam.width, cam.height) for name, cam in rig.cameras.items()}
     table = ingest_demo(raw, meta.demo_id, sizes, cfg.ingest, meta=meta)
     return table, keypoint_check(table, meta.cameras, meta.num_frames, cfg.quality.min_keypoint_coverage)
@@ -66,15 +68,11 @@ def ingest_keypoints(raw: str | Path, meta: DemoMeta, rig: Rig, cfg: RunConfig) 
 
 def triangulate_keypoints(keypoints: pd.DataFrame, meta: DemoMeta, rig: Rig, cfg: RunConfig) -> pd.DataFrame:
     """Confidence-weighted multi-view triangulation in the robot base frame, gap-filled and smoothed."""
-    from pipeline.geometry.triangulation import triangulate_demo
-
     return triangulate_demo(keypoints, rig, cfg.triangulation, num_frames=meta.num_frames)
 
 
 def retarget(points: pd.DataFrame, meta: DemoMeta, cfg: RunConfig) -> tuple[pd.DataFrame, Check]:
     """Human hand -> Panda TCP pose + gripper (unified trajectory schema) and the trajectory_jumps check."""
-    from pipeline.geometry.retarget import retarget_hand
-
     trajectory = retarget_hand(points, demo=meta.demo_id, task=meta.task, config=cfg.retarget)
     q = cfg.quality
     return trajectory, trajectory_check(trajectory, "human_trajectory", meta.fps, q.max_non_finite,
@@ -83,8 +81,6 @@ def retarget(points: pd.DataFrame, meta: DemoMeta, cfg: RunConfig) -> tuple[pd.D
 
 def replay_feasibility(trajectory: pd.DataFrame, meta: DemoMeta, cfg: RunConfig) -> pd.DataFrame:
     """One row: can the Panda execute the retargeted path (IK with limits, then MuJoCo physics), and why not."""
-    from pipeline.geometry.feasibility import replay_trajectory
-
     scene = meta.raw.get("scene")
     result = replay_trajectory(trajectory, meta.task, scene if isinstance(scene, dict) else None, cfg.feasibility)
     return pd.DataFrame([{"demo": result.demo, "feasible": None if result.feasible is None else bool(result.feasible),
@@ -96,8 +92,6 @@ def replay_feasibility(trajectory: pd.DataFrame, meta: DemoMeta, cfg: RunConfig)
 
 def unify_robot(raw: str | Path, meta: DemoMeta, cfg: RunConfig) -> tuple[pd.DataFrame, Check]:
     """Logged robot episode -> unified trajectory (logged TCP pose, or Pinocchio FK) and its trajectory check."""
-    from pipeline.geometry.retarget import robot_trajectory
-
     trajectory = robot_trajectory(read_robot_episode(raw, meta.demo_id), meta, cfg.robot)
     q = cfg.quality
     return trajectory, trajectory_check(trajectory, "robot_trajectory", meta.fps, q.max_non_finite,
@@ -111,8 +105,6 @@ def has_video(raw: str | Path, meta: DemoMeta) -> bool:
 def perceive_objects(raw: str | Path, meta: DemoMeta, rig: Rig, trajectory: Optional[pd.DataFrame], cfg: RunConfig):
     """(DemoObservations or None without video, object_visibility check): every camera frame segmented, the task
     objects triangulated with the rig, masked images with the gripper drawn in."""
-    from pipeline.perception.demo import build_demo_observations
-
     stage = "object_state" if meta.embodiment == "human" else "robot_object_state"
     if not has_video(raw, meta):
         return None, object_check(None, stage, cfg.quality.min_object_visibility)

@@ -2,10 +2,16 @@
 
 from __future__ import annotations
 
+import json
 import shlex
 import sys
+from pathlib import Path
 
 import click
+
+from pipeline.eval.bench import BenchConfig, run_paper_bench
+from pipeline.eval.curves import run_learning_curves, write_curve_report
+from pipeline.eval.report import write_report
 
 
 def _csv(value: str | None) -> list[str] | None:
@@ -54,11 +60,6 @@ def paper_command(tasks, methods, seeds, method_seeds, rollouts, robot_demos, hu
                   calibration, track_smooth_window, workers, jobs, threads, cache_dir, ledger_dir, out_dir,
                   notes, bench_version) -> None:
     """Train and evaluate every method on every task; write docs/results.md, .json and figures."""
-    from pathlib import Path
-
-    from pipeline.eval.bench import BenchConfig, run_paper_bench
-    from pipeline.eval.report import write_report
-
     cfg = BenchConfig(seeds=seeds, method_seeds=parse_method_seeds(method_seeds), rollouts=rollouts,
                       robot_demos=robot_demos, human_demos=human_demos, workers=workers, jobs=jobs,
                       num_threads=threads, cache_dir=cache_dir, ledger_dir=ledger_dir, preset=preset,
@@ -90,8 +91,6 @@ def parse_method_seeds(value: str | None) -> dict[str, int]:
 
 def parse_overrides(pairs) -> dict:
     """KEY=VALUE pairs -> {KEY: value}; the value is JSON where it parses (numbers, lists), else a string."""
-    import json
-
     out = {}
     for pair in pairs:
         if "=" not in pair:
@@ -123,9 +122,6 @@ def curve_command(tasks, methods, steps, seeds, rollouts, preset, overrides, wor
                   out_dir, bench_version) -> None:
     """Learning curves on the dev starts: one training run per (task, method, seed) with EMA snapshots, each
     snapshot rolled out from the same dev starts as the bench (never the test starts)."""
-    from pipeline.eval.bench import BenchConfig
-    from pipeline.eval.curves import run_learning_curves, write_curve_report
-
     cfg = BenchConfig(tasks=_csv(tasks), methods=_csv(methods), seeds=seeds, rollouts=rollouts, preset=preset,
                       overrides=parse_overrides(overrides), workers=workers, jobs=jobs, cache_dir=cache_dir,
                       ledger_dir=ledger_dir, split="dev", bench_version=bench_version)

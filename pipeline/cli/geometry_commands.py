@@ -7,6 +7,9 @@ from pathlib import Path
 
 import click
 
+from pipeline.geometry.calibration import CalibrationConfig, calibrate_and_write
+from pipeline.geometry.geometry_eval import GeometryConfig, evaluate_geometry
+
 
 def register(main: click.Group) -> None:
     eval_group = main.commands["eval"]
@@ -19,8 +22,6 @@ def register(main: click.Group) -> None:
     @click.option("--no-feasibility", is_flag=True, help="Skip the MuJoCo feasibility replay.")
     def eval_geometry(raw: Path, truth: Path, out: Path | None, no_feasibility: bool) -> None:
         """Run the geometry front end on generated data and score it against the ground truth."""
-        from pipeline.geometry.geometry_eval import GeometryConfig, evaluate_geometry
-
         config = replace(GeometryConfig(), run_feasibility=not no_feasibility)
         report = evaluate_geometry(raw, truth, config, out=out)
         for line in report.lines():
@@ -37,8 +38,6 @@ def register(main: click.Group) -> None:
     @click.option("--out", "out", type=click.Path(dir_okay=False, path_type=Path), required=True)
     def calibrate(raw: Path, session: str, out: Path) -> None:
         """Calibrate one session and write its rig JSON."""
-        from pipeline.geometry.calibration import CalibrationConfig, calibrate_and_write
-
         result = calibrate_and_write(raw, session, out, CalibrationConfig(show_progress=True))
         for name, cam in result.rig.cameras.items():
             click.echo(f"{name}: rms_px={cam.rms_px:.3f} num_boards={cam.num_boards} "

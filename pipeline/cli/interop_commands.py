@@ -3,11 +3,20 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import click
 
 from pipeline.errors import DataError
+from pipeline.geometry.rig import load_rig
+from pipeline.interop.lerobot_dataset import ExportConfig, ImportSpec, export_lerobot, import_lerobot
+from pipeline.interop.rerun_view import (demo_view_from_raw, rollout_starts, write_demo_recording,
+                                         write_rollouts_recording)
+from pipeline.interop.rollout_picture import write_rollout_picture
+from pipeline.interop.sources import pipeline_episodes
+from pipeline.sim.episodes import FRAME_RATE
 
 
 def _default(env: str, fallback: str) -> Path:
@@ -45,9 +54,6 @@ def import_group() -> None:
 def export_lerobot_command(task: str, out: Path, raw: Path, outputs: Path, vcodec: str, description: str | None,
                            overwrite: bool) -> None:
     """Robot demos and retargeted human demos of TASK as one LeRobot v3.0 dataset."""
-    from pipeline.interop.lerobot_dataset import ExportConfig, export_lerobot
-    from pipeline.interop.sources import pipeline_episodes
-
     try:
         episodes, kstar, errors = pipeline_episodes(task, raw, outputs if outputs.is_dir() else None)
         for demo, message in errors.items():
@@ -78,8 +84,6 @@ def export_lerobot_command(task: str, out: Path, raw: Path, outputs: Path, vcode
 def import_lerobot_command(dataset: Path, out: Path, calibration, task, joints, gripper_width, gripper_closed,
                            png: bool, overwrite: bool) -> None:
     """Panda episodes of a LeRobot v3.0 DATASET as robot demos in the raw format."""
-    from pipeline.interop.lerobot_dataset import ImportSpec, import_lerobot
-
     spec = ImportSpec(joints=joints, gripper_width=gripper_width, gripper_closed=gripper_closed,
                       calibration=calibration, task=task, video_form="png" if png else "mp4", overwrite=overwrite)
     try:
@@ -132,7 +136,6 @@ def view_command(demo: str | None, raw: Path, outputs: Path, out: Path | None, n
     else:
         if png is not None:
             raise click.UsageError("--png is for --rollout")
-        from pipeline.interop.rerun_view import demo_view_from_raw, write_demo_recording
 
         out = out or Path(f"{demo}.rrd")
         try:
@@ -143,22 +146,14 @@ def view_command(demo: str | None, raw: Path, outputs: Path, out: Path | None, n
         click.echo(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB): "
                    + ", ".join(f"{k}={v}" for k, v in counts.items()))
     if spawn:
-        import subprocess
-        import sys
-
         subprocess.Popen([sys.executable, "-m", "rerun", str(out)])
 
 
 def _view_rollouts(policy_dir: Path, out: Path | None, *, task, starts, bench_seed, seed, rig_path, timeout_factor,
                    every_frame, png) -> Path:
-    from pipeline.sim.episodes import FRAME_RATE
-    from pipeline.interop.rerun_view import rollout_starts, write_rollouts_recording
-
     try:
         rig = None
         if rig_path is not None:
-            from pipeline.geometry.rig import load_rig
-
             rig = load_rig(rig_path)
         rollouts, rig, objects = rollout_starts(policy_dir, task=task, starts=list(starts), bench_seed=bench_seed,
                                                 seed=seed, rig=rig, timeout_factor=timeout_factor,
@@ -167,8 +162,6 @@ def _view_rollouts(policy_dir: Path, out: Path | None, *, task, starts, bench_se
         counts = write_rollouts_recording(rollouts, out, fps=FRAME_RATE, rig=rig, objects=objects,
                                           name=f"{rollouts[0].method}-{rollouts[0].task}")
         if png is not None:
-            from pipeline.interop.rollout_picture import write_rollout_picture
-
             write_rollout_picture(rollouts, rig, png)
     except (DataError, FileNotFoundError) as exc:
         raise click.ClickException(str(exc)) from None

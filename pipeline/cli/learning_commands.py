@@ -5,6 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import click
+import torch
+from pipeline.io import atomic
+from pipeline.learning import ClassifierConfig, KStarConfig, plot_accuracy_per_k, plot_usable_fraction
+from pipeline.learning.experiments import kstar_study, make_study_data
+from pipeline.learning.synthetic_strategies import SyntheticSpec
 
 
 def register(main: click.Group) -> None:
@@ -22,13 +27,6 @@ def register(main: click.Group) -> None:
                   show_default=True)
     def compare_variants(steps: int, human_halfwidth: float, seed: int, threads: int, out: Path) -> None:
         """Train each classifier variant, annotate k*, report AUROC(B vs A-like) and plots."""
-        import torch
-
-        from pipeline.io import atomic
-        from pipeline.learning import ClassifierConfig, KStarConfig, plot_accuracy_per_k, plot_usable_fraction
-        from pipeline.learning.experiments import kstar_study, make_study_data
-        from pipeline.learning.synthetic_strategies import SyntheticSpec
-
         torch.set_num_threads(threads)
         chunks, strategy_of = make_study_data(SyntheticSpec(human_start_halfwidth=human_halfwidth), seed=seed)
         rows, accuracy, usable = [], {}, {}

@@ -6,6 +6,12 @@ import math
 from pathlib import Path
 
 import click
+import pandas as pd
+from pipeline.geometry.rig import load_rig
+from pipeline.io import layout
+from pipeline.perception.demo import build_demo_observations, write_demo_observations
+from pipeline.perception.segmentation_eval import (CENTROID_TARGET_CM, IOU_TARGET, ORIENTATION_TARGET_DEG,
+                                                   evaluate_segmentation)
 
 
 def _fmt(value: float, digits: int = 3) -> str:
@@ -25,10 +31,6 @@ def register(main: click.Group) -> None:
     @click.option("--task", "tasks", multiple=True, help="Only these tasks (repeatable).")
     def eval_segmentation(raw: Path, truth: Path, rig_path: Path | None, stride: int, tasks: tuple[str, ...]) -> None:
         """Mean IoU per task object (visible / occluded frames) and object-centroid error in cm."""
-        from pipeline.geometry.rig import load_rig
-        from pipeline.perception.segmentation_eval import (CENTROID_TARGET_CM, IOU_TARGET, ORIENTATION_TARGET_DEG,
-                                                  evaluate_segmentation)
-
         rig = load_rig(rig_path) if rig_path else None
         report = evaluate_segmentation(raw, truth, rig=rig, stride=stride, tasks=list(tasks) or None)
         rows = report.rows()
@@ -69,12 +71,6 @@ def register(main: click.Group) -> None:
     def observe(raw: Path, rig_path: Path, trajectory_path: Path | None, out: Path, size: int,
                 demos: tuple[str, ...]) -> None:
         """Write <out>/<demo>/observations.parquet (masked PNGs) and object_state.parquet per demo."""
-        import pandas as pd
-
-        from pipeline.geometry.rig import load_rig
-        from pipeline.io import layout
-        from pipeline.perception.demo import build_demo_observations, write_demo_observations
-
         rig = load_rig(rig_path)
         trajectory = pd.read_parquet(trajectory_path) if trajectory_path else None
         for embodiment in layout.EMBODIMENTS:

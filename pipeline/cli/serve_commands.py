@@ -6,6 +6,9 @@ from pathlib import Path
 from typing import Optional
 
 import click
+import torch
+from pipeline.errors import DataError
+from pipeline.serve.server import PolicyServer, PolicyService
 
 
 @click.command("serve")
@@ -29,11 +32,6 @@ def serve_command(policy_dir: Path, rig_path: Path, host: str, port: int, task: 
                   inference_steps: Optional[int], max_connections: int, max_rate: float, max_burst: int,
                   max_message_bytes: Optional[int]) -> None:
     """Serve POLICY for the cameras of RIG: images + robot state in, action chunks out (msgpack-numpy)."""
-    import torch
-
-    from pipeline.errors import DataError
-    from pipeline.serve.server import PolicyServer, PolicyService
-
     torch.set_num_threads(int(threads))
     try:
         service = PolicyService.from_paths(policy_dir, rig_path, task)

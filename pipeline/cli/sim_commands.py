@@ -7,6 +7,12 @@ from pathlib import Path
 
 import click
 import numpy as np
+from tqdm import tqdm
+from pipeline.sim.episodes import run_robot_expert
+from pipeline.sim.generate import GenerateConfig, GenerationError, generate
+from pipeline.sim.sample import SAMPLE_HUMAN_DEMOS, SAMPLE_ROBOT_DEMOS, SAMPLE_SEED, SAMPLE_TASKS, generate_sample
+from pipeline.sim.scene import SimWorld
+from pipeline.sim.tasks import get_task
 
 
 def register(main: click.Group) -> None:
@@ -31,8 +37,6 @@ def sim() -> None:
 def generate_command(task: str, robot_demos: int, human_demos: int, seed: int, out: Path, overwrite: bool,
                      workers: int, no_video: bool) -> None:
     """Generate TASK's robot (narrow distribution) and human (wide distribution) demos."""
-    from pipeline.sim.generate import GenerateConfig, GenerationError, generate
-
     try:
         summary = generate(GenerateConfig(task=task, robot_demos=robot_demos, human_demos=human_demos, seed=seed,
                                           out=out, overwrite=overwrite, workers=workers,
@@ -66,8 +70,6 @@ def print_summary(summary) -> None:
 @click.option("--workers", type=int, default=0, help="Worker processes (0 = CPU count).")
 def sample_command(out: Path, workers: int) -> None:
     """Generate the built-in sample data set (fixed seed and size) unless it is already there."""
-    from pipeline.sim.sample import SAMPLE_HUMAN_DEMOS, SAMPLE_ROBOT_DEMOS, SAMPLE_SEED, SAMPLE_TASKS, generate_sample
-
     click.echo(f"sample data: tasks={','.join(SAMPLE_TASKS)} robot_demos={SAMPLE_ROBOT_DEMOS} "
                f"human_demos={SAMPLE_HUMAN_DEMOS} seed={SAMPLE_SEED} -> {out}")
     summary = generate_sample(out, workers=workers)
@@ -85,12 +87,6 @@ def sample_command(out: Path, workers: int) -> None:
 @click.option("--distribution", type=click.Choice(["wide", "narrow"]), default="wide", show_default=True)
 def expert_check(task: str, episodes: int, seed: int, distribution: str) -> None:
     """Run the scripted expert on seeded initial states; the last line is success_rate=X."""
-    from tqdm import tqdm
-
-    from pipeline.sim.episodes import run_robot_expert
-    from pipeline.sim.scene import SimWorld
-    from pipeline.sim.tasks import get_task
-
     if episodes <= 0:
         raise click.ClickException(f"--episodes must be positive (got {episodes})")
     try:

@@ -2,7 +2,14 @@
 
 from __future__ import annotations
 
+import os
+
 import click
+
+from pipeline.cli.bench_commands import parse_overrides
+from pipeline.config import load_config
+from pipeline.io.store import OutputStore
+from pipeline.learning.distributed import train_method_from_store
 
 
 @click.command("train")
@@ -18,13 +25,6 @@ import click
               help="policy folder (default: <outputs>/cli/policy_<method>/<task>, never the asset's own folder)")
 def train_command(method, task, nproc, outputs, preset, overrides, seed, out_dir) -> None:
     """Train a policy from the stored fan-in (training_chunks, kstar_annotations) of one task."""
-    import os
-
-    from pipeline.cli.bench_commands import parse_overrides
-    from pipeline.config import load_config
-    from pipeline.io.store import OutputStore
-    from pipeline.learning.distributed import train_method_from_store
-
     root = outputs or os.environ.get("XDIFF_OUTPUTS_ROOT", "data/outputs")
     cfg = load_config(preset, parse_overrides(overrides))
     store = OutputStore(root)

@@ -16,11 +16,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import multiprocessing as mp
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
+from pipeline import process
 from pipeline.config import RunConfig, config_hash, stage_version
 from pipeline.errors import DataError
 from pipeline.geometry.rig import Rig, rig_from_json
@@ -32,6 +34,7 @@ from pipeline.learning.data import ChunkSet
 from pipeline.stages import per_demo_versions
 from pipeline.learning.dataset import (FEASIBILITY_ASSET, OBJECT_STATE_ASSET, TRAJECTORY_ASSET, VERDICT_ASSET,
                                        TaskChunks, image_state_chunks, observations_asset, task_chunks_from_store)
+from pipeline.sim.generate import GenerateConfig, demo_name, generate
 
 CALIBRATION_SESSION = "calib_000"
 SIM_VERSION = 4  # 4: no MSAA in the rendered videos; 3: pan and mug handles got colours of their own (object orientation); bump when the simulator's demos change (the generated cache is then rebuilt)
@@ -83,8 +86,6 @@ class TaskData:
 
 def _generate(task: str, folder: Path, robot_demos: int, human_demos: int, seed: int, workers: int,
               progress: bool, robot_distribution: str = "narrow", human_version: int = 4) -> None:
-    from pipeline.sim.generate import generate
-
     marker = folder / "gen" / "DONE.json"
     want = {"task": task, "robot_demos": robot_demos, "human_demos": human_demos, "seed": seed, "sim": SIM_VERSION,
             "robot_distribution": robot_distribution, "human_version": int(human_version)}
@@ -103,8 +104,6 @@ def _generate(task: str, folder: Path, robot_demos: int, human_demos: int, seed:
 def generate_config(task: str, folder: Path, robot_demos: int, human_demos: int, seed: int, workers: int,
                     robot_distribution: str = "narrow", human_version: int = 4, *, skip_existing: bool = False):
     """The simulator's GenerateConfig of a bench task's demos (videos rendered, no truth masks) into folder/gen."""
-    from pipeline.sim.generate import GenerateConfig
-
     return GenerateConfig(task=task, robot_demos=robot_demos, human_demos=human_demos, seed=seed, out=folder / "gen",
                           overwrite=True, workers=workers, render_video=True, truth_masks=False,
                           skip_existing=skip_existing, robot_distribution=robot_distribution,
@@ -127,8 +126,6 @@ def _store_demo(store: OutputStore, result) -> list[str]:
 
 def mp_daemon() -> bool:
     """True inside a daemonic pool worker (a bench job), which may not start processes of its own."""
-    import multiprocessing as mp
-
     return bool(mp.current_process().daemon)
 
 
@@ -149,8 +146,6 @@ def _up_to_date(store: OutputStore, raw, kind: str, demo: str, stamp: str) -> tu
 
 def _process_demo(job: tuple) -> tuple[str, Optional[str]]:
     """One demo through pipeline.process into the store (a pool worker): (demo, error or None)."""
-    from pipeline import process
-
     raw, store_root, kind, demo, rig_json, cfg, stamp = job
     store = OutputStore(store_root)
     rig = rig_from_json(rig_json)
@@ -175,9 +170,6 @@ def prepare_task_data(task: str, cache_dir, cfg: RunConfig, *, robot_demos: int 
     workers: processes for generation and for the per-demo pass (0: the CPU count, at most 4).
     human_version: the simulated human (GenerateConfig.human_version; 5: bench v5's).
     """
-    from pipeline import process
-    from pipeline.sim.generate import demo_name
-
     folder = Path(cache_dir) / task
     _generate(task, folder, robot_demos, human_demos, seed, workers, progress, robot_distribution, human_version)
     raw, truth = folder / "gen" / "raw", folder / "gen" / "truth"
@@ -199,8 +191,6 @@ def prepare_task_data(task: str, cache_dir, cfg: RunConfig, *, robot_demos: int 
     if n_workers <= 1 or mp_daemon():
         outputs = [_process_demo(job) for job in jobs]
     else:
-        import multiprocessing as mp
-
         with mp.get_context("spawn").Pool(n_workers) as pool:
             outputs = pool.map(_process_demo, jobs)
     data = TaskData(task, rig, folder, store, raw, cfg.chunk, {})

@@ -13,6 +13,8 @@ session's end) resumes from the partial checkpoint in its policy folder, the sna
 
 from __future__ import annotations
 
+import json
+import multiprocessing as mp
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -20,12 +22,14 @@ from typing import Callable, Optional, Sequence
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from pipeline.config import config_hash
 from pipeline.eval.bench import (BenchConfig, _classifier, _task_data, _train_cfg, curve_resume_file, evaluate_policy,
                                   has_saved_policy, policy_folder, remove_partial_checkpoint, save_trained_policy,
                                   train_job)
 from pipeline.eval.ledger import Ledger
+from pipeline.eval.report import METHOD_LABELS, _plt, _save
 from pipeline.eval.statistics import paired_bootstrap_diff, wilson
 from pipeline.io import atomic
 from pipeline.learning.methods import DERIVED_METHODS, METHOD_TABLE
@@ -57,7 +61,6 @@ def learning_curve(cfg: BenchConfig, task: str, method: str, seed: int, steps: S
     ledger = Ledger(cfg.ledger_dir)
     path = Path(cfg.cache_dir) / task / "curves" / f"{key}.json"
     if path.is_file():  # the local cache first, then the committed ledger (as the bench looks them up)
-        import json
 
         cached = json.loads(path.read_text())
     else:
@@ -100,8 +103,6 @@ def _curve_job(args: tuple) -> dict:
 def run_learning_curves(cfg: BenchConfig, steps: Sequence[int], *, log: Callable[[str], None] = print) -> dict:
     """Every (task, method, seed) curve, cfg.jobs at a time in parallel processes (each is seeded, so the result is
     the same as sequentially). Classifiers are trained first, in this process, so parallel jobs share them."""
-    from tqdm import tqdm
-
     t0 = time.time()
     jobs = [(t, m, s) for t in cfg.tasks for m in cfg.methods for s in range(cfg.seeds)]
     for task in cfg.tasks:
@@ -112,8 +113,6 @@ def run_learning_curves(cfg: BenchConfig, steps: Sequence[int], *, log: Callable
     curves = {}
     bar = tqdm(total=len(jobs), desc="curves", disable=not cfg.progress)
     if int(cfg.jobs) > 1 and len(jobs) > 1:
-        import multiprocessing as mp
-
         cfg_dict = {**asdict(cfg), "progress": False}
         with mp.get_context("spawn").Pool(min(int(cfg.jobs), len(jobs))) as pool:
             for entry in pool.imap_unordered(_curve_job, [(cfg_dict, *j, list(steps)) for j in jobs]):
@@ -144,8 +143,6 @@ def plateau(entry: dict) -> Optional[dict]:
 def write_curve_report(results: dict, out_dir, *, command: str = "") -> dict[str, Path]:
     """curves.md (a table per task: success at each snapshot with Wilson CIs, and the paired last-step gain),
     curves.json (every rollout's outcome) and curves.png."""
-    from pipeline.eval.report import METHOD_LABELS, _plt, _save
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     curves = results["curves"]

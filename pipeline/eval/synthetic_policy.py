@@ -9,18 +9,21 @@ from typing import Optional, Sequence
 import numpy as np
 import pandas as pd
 
+from pipeline.learning import DiffusionConfig, TrainConfig, UNetConfig, build_chunks, train_policy
+from pipeline.learning.learning_config import OptimConfig
+from pipeline.runtime.observer import robot_q
+from pipeline.schema import Q_COLUMNS
+from pipeline.sim.episodes import run_robot_expert
+from pipeline.sim.robot_model import HOME_Q
+from pipeline.sim.scene import SimWorld
+from pipeline.sim.tasks import get_task
+
 
 def straight_line_frames(task_name: str = "push_plate", *, demos: int = 2, frames: int = 20,
                          moving_objects: bool = True, close_gripper_after: Optional[int] = None) -> pd.DataFrame:
     """Robot frames in the unified schema: the TCP moves in a straight line from its home pose (demo d offset
     2 mm in y per d), every object of the task sits at x = 0.5 m (moving 1 cm per frame when moving_objects), and
     the gripper closes after frame `close_gripper_after` (never when None)."""
-    from pipeline.runtime.observer import robot_q
-    from pipeline.schema import Q_COLUMNS
-    from pipeline.sim.robot_model import HOME_Q
-    from pipeline.sim.scene import SimWorld
-    from pipeline.sim.tasks import get_task
-
     world = SimWorld(get_task(task_name))
     world.reset(HOME_Q, 0.08)
     q0 = robot_q(world.tcp_pose(), False)
@@ -41,12 +44,6 @@ def expert_frames(task_name: str, demos: int, seed: int = 1000) -> tuple[pd.Data
     """Scripted-expert robot episodes run straight in the simulator (no rendering), as unified robot frames (q_t from
     the true TCP pose, object columns from the true object positions), and every frame's true TCP pose (N, 4, 4).
     Episode d starts from the wide distribution with rng [seed, d]."""
-    from pipeline.runtime.observer import robot_q
-    from pipeline.schema import Q_COLUMNS
-    from pipeline.sim.episodes import run_robot_expert
-    from pipeline.sim.scene import SimWorld
-    from pipeline.sim.tasks import get_task
-
     task = get_task(task_name)
     world = SimWorld(task)
     rows, poses = [], []
@@ -66,9 +63,6 @@ def expert_frames(task_name: str, demos: int, seed: int = 1000) -> tuple[pd.Data
 def few_step_policy(task_name: str = "push_plate", *, steps: int = 2, down_dims: Sequence[int] = (16, 32),
                     inference_steps: Optional[int] = None, **frames_kwargs):
     """A robot_only DiffusionPolicy trained for `steps` steps (batch 8) on straight_line_frames(**frames_kwargs)."""
-    from pipeline.learning import DiffusionConfig, TrainConfig, UNetConfig, build_chunks, train_policy
-    from pipeline.learning.learning_config import OptimConfig
-
     diffusion = DiffusionConfig() if inference_steps is None else DiffusionConfig(num_inference_steps=int(inference_steps))
     cfg = TrainConfig(method="robot_only", num_steps=int(steps), batch_size=8, progress=False,
                       unet=UNetConfig(down_dims=list(down_dims)), optim=OptimConfig(warmup_steps=1),

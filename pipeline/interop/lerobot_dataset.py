@@ -25,19 +25,24 @@ import os
 import shutil
 import tempfile
 import time
+import warnings
 from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
 from typing import Any, Iterator, Mapping, Optional, Sequence
 
+import av
+import cv2
 import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
+from scipy.spatial.transform import Rotation
 
 from pipeline.errors import DataError
 from pipeline.io import atomic, layout
 from pipeline.io.names import check_name
+from pipeline.perception.video import iter_frames
 from pipeline.schema import EE_POS, EE_ROTVEC, GRIPPER, GRIPPER_WIDTH, Q_COLUMNS
 
 CODEBASE_VERSION = "v3.0"
@@ -119,8 +124,6 @@ def feature_stats(values: np.ndarray) -> dict[str, np.ndarray]:
 
 class _quiet_nan_warnings:
     def __enter__(self):
-        import warnings
-
         self._ctx = warnings.catch_warnings()
         self._ctx.__enter__()
         warnings.simplefilter("ignore", RuntimeWarning)
@@ -146,8 +149,6 @@ def iter_source_frames(source: Path, *, demo: str, num_frames: int) -> Iterator[
     """RGB frames of a camera folder (video.mp4 or frames/) or of a video file."""
     source = Path(source)
     if source.is_dir():
-        from pipeline.perception.video import iter_frames
-
         for _, frame in iter_frames(source, demo=demo, num_frames=num_frames):
             yield frame
         return
@@ -166,8 +167,6 @@ def iter_source_frames(source: Path, *, demo: str, num_frames: int) -> Iterator[
 
 def decode_video(path: Path):
     """PyAV frames of the first video stream (each has .time in seconds)."""
-    import av
-
     try:
         container = av.open(str(path))
     except Exception as exc:  # PyAV raises its own error family (av.error.*)
@@ -182,8 +181,6 @@ class _VideoWriter:
     """One camera's mp4 for all episodes; frame n of the file has pts n (time n / fps)."""
 
     def __init__(self, path: Path, fps: int, config: ExportConfig):
-        import av
-
         os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its banner to stderr unless told errors only
         self.path, self.fps, self.config = path, fps, config
         self.container = av.open(str(path), "w", format="mp4")
@@ -196,8 +193,6 @@ class _VideoWriter:
         self.frames = 0
 
     def add(self, rgb: np.ndarray, *, demo: str, camera: str) -> None:
-        import av
-
         h, w = rgb.shape[:2]
         if self.size is None:
             if h % 2 or w % 2:
@@ -223,8 +218,6 @@ class _VideoWriter:
 
 def video_info(path: Path) -> dict[str, Any]:
     """The `info` block LeRobot stores per video feature, read from the written file."""
-    import av
-
     with av.open(str(path)) as container:
         stream = container.streams.video[0]
         return {"video.height": stream.height, "video.width": stream.width,
@@ -671,8 +664,6 @@ def _import_episode(ds: LeRobotDatasetFiles, index: int, out_raw: Path, cameras:
     closed = ds.values(rows, *_split(spec.gripper_closed))
     episode["gripper_command"] = (closed.reshape(T, -1)[:, 0] > 0.5).astype(np.int8)
     if has_pose:
-        from scipy.spatial.transform import Rotation
-
         state = ds.values(rows, STATE)
         names = list(ds.features[STATE]["names"])
         pos = state[:, [names.index(n) for n in EE_POS]]
@@ -700,8 +691,6 @@ def _import_episode(ds: LeRobotDatasetFiles, index: int, out_raw: Path, cameras:
 
 
 def _write_camera(folder: Path, frames: np.ndarray, fps: int, form: str, demo: str) -> None:
-    import cv2
-
     folder.mkdir(parents=True, exist_ok=True)
     if form == "png":
         for i, rgb in enumerate(frames):

@@ -8,12 +8,17 @@ and the simulator's true object positions (white rings); then the top view (x-y)
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 from typing import Sequence
 
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
 
 from pipeline.geometry.rig import Rig
+from pipeline.io import atomic
+from pipeline.runtime.observer import rig_at_resolution
 
 
 def _project(cam, points: np.ndarray) -> np.ndarray:
@@ -32,12 +37,8 @@ def _key_frames(steps, n: int) -> list:
 
 def rollout_figure(rollouts: Sequence, rig: Rig, *, frames_per_rollout: int = 3, camera: str | None = None):
     """The matplotlib figure (returned, not saved)."""
-    import matplotlib
-
     matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
 
-    from pipeline.runtime.observer import rig_at_resolution
 
     rows = max(len(rollouts), 1)
     cols = frames_per_rollout + 1
@@ -98,12 +99,6 @@ def rollout_figure(rollouts: Sequence, rig: Rig, *, frames_per_rollout: int = 3,
 
 def write_rollout_picture(rollouts: Sequence, rig: Rig, out: str | Path, *, dpi: int = 110, **kwargs) -> Path:
     """Save `rollout_figure` as a PNG (atomically)."""
-    import io
-
-    import matplotlib.pyplot as plt
-
-    from pipeline.io import atomic
-
     fig = rollout_figure(rollouts, rig, **kwargs)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi)

@@ -16,7 +16,12 @@ import numpy as np
 import pandas as pd
 
 from pipeline.errors import DataError
+from pipeline.geometry.calibration import calibrate_session
+from pipeline.geometry.keypoints import IngestConfig, ingest_demo
+from pipeline.geometry.retarget import retarget_hand, robot_trajectory
 from pipeline.geometry.rig import Rig, load_rig
+from pipeline.geometry.triangulation import triangulate_demo
+from pipeline.interop.lerobot_dataset import EpisodeInput
 from pipeline.io import layout
 from pipeline.io.names import check_name, child
 
@@ -51,8 +56,6 @@ def session_rig(raw: str | Path, session: str, outputs: Optional[str | Path] = N
     if stored is not None:
         rig = load_rig(stored)
     else:
-        from pipeline.geometry.calibration import calibrate_session
-
         rig = calibrate_session(raw, session).rig
     _RIG_CACHE[key] = rig
     return rig
@@ -68,10 +71,6 @@ class HumanGeometry:
 def human_geometry(raw: str | Path, demo: str, rig: Rig, outputs: Optional[str | Path] = None,
                    meta: Optional[layout.DemoMeta] = None) -> HumanGeometry:
     """2D keypoints, 3D hand and retargeted trajectory of one human demo (stored or recomputed)."""
-    from pipeline.geometry.keypoints import IngestConfig, ingest_demo
-    from pipeline.geometry.retarget import retarget_hand
-    from pipeline.geometry.triangulation import triangulate_demo
-
     meta = meta or layout.read_meta(raw, "human", demo)
     out = Path(outputs) if outputs else None
     path = _output_file(out, "keypoints_2d", demo)
@@ -96,8 +95,6 @@ def demo_trajectory(raw: str | Path, embodiment: str, demo: str, outputs: Option
     if path is not None:
         return _read_parquet(path, demo)
     if embodiment == "robot":
-        from pipeline.geometry.retarget import robot_trajectory
-
         return robot_trajectory(layout.read_robot_episode(raw, demo), meta)
     rig = session_rig(raw, meta.calibration, outputs)
     return human_geometry(raw, demo, rig, outputs, meta=meta).trajectory
@@ -126,8 +123,6 @@ def pipeline_episodes(task: str, raw: str | Path, outputs: Optional[str | Path] 
 
     Returns (episodes, kstar mapping, errors {demo: message}); a demo that fails is reported, not fatal.
     """
-    from pipeline.interop.lerobot_dataset import EpisodeInput
-
     check_name(task, field="task")
     episodes, errors = [], {}
     for embodiment in ("robot", "human"):

@@ -40,11 +40,20 @@ from typing import Any, Optional
 
 import msgpack
 import numpy as np
+from scipy.spatial.transform import Rotation
 from websockets.exceptions import ConnectionClosed
 from websockets.frames import CloseCode
 from websockets.sync.server import serve
 
 from pipeline.errors import DataError
+from pipeline.geometry.rig import load_rig
+from pipeline.learning.methods import METHOD_TABLE
+from pipeline.learning.policy import DiffusionPolicy
+from pipeline.runtime.config import rollout_config_for
+from pipeline.runtime.executor import gripper_commands, gripper_values, plan_targets
+from pipeline.runtime.observer import PolicyObserver, make_segmenter_for
+from pipeline.runtime.sampling import noise_seed, plan_actions
+from pipeline.sim.tasks import TASK_NAMES, get_task
 
 log = logging.getLogger(__name__)
 
@@ -221,8 +230,6 @@ def _check_position(p: np.ndarray, name: str) -> None:
 
 
 def _tcp_pose(state: dict) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
     if "tcp_pose" in state:
         if "tcp_position" in state or "tcp_quat_wxyz" in state:
             raise DataError("give tcp_pose or tcp_position + tcp_quat_wxyz, not both", field="state.tcp_pose")
@@ -331,8 +338,6 @@ class _ImageSize:
 def infer_task(policy) -> str:
     """The task a policy artifact was trained on: its config's "task", else the one task whose objects
     are exactly the policy's obj_<name>_* state columns."""
-    from pipeline.sim.tasks import TASK_NAMES, get_task
-
     config = getattr(policy, "artifact_config", {}) or {}
     if config.get("task"):
         return str(config["task"])
@@ -347,8 +352,6 @@ class PolicySession:
     """One client's episode state: perception (hold-last object points) and the observation history."""
 
     def __init__(self, service: "PolicyService") -> None:
-        from pipeline.runtime.observer import PolicyObserver
-
         s = self.service = service
         self.robot = _RobotStateView(s.task)
         first = s.rig.cameras[sorted(s.rig.cameras)[0]]
@@ -389,9 +392,6 @@ class PolicySession:
         return reply
 
     def _serve(self, req: Request) -> dict:
-        from pipeline.runtime.executor import gripper_commands, gripper_values, plan_targets
-        from pipeline.runtime.sampling import noise_seed
-
         if req.reset or (req.episode is not None and req.episode != self.episode):
             self.reset(req.episode)
         if req.frames is None:
@@ -407,7 +407,6 @@ class PolicySession:
                     "timing_ms": {"perception": (t1 - t0) * 1e3, "policy": 0.0}}
         replan = self.plans if req.replan is None else req.replan
         seed = noise_seed(req.seed, replan)
-        from pipeline.runtime.sampling import plan_actions
 
         actions = np.asarray(plan_actions(policy, np.stack(self.history), seed), dtype=np.float32)
         if not np.isfinite(actions).all():  # never hand a robot a NaN target
@@ -431,11 +430,6 @@ class PolicyService:
     """A loaded policy + rig + task, shared by every session."""
 
     def __init__(self, policy, rig, task: Optional[str] = None, *, image_size: Optional[int] = None) -> None:
-        from pipeline.runtime.config import rollout_config_for
-        from pipeline.runtime.observer import make_segmenter_for
-        from pipeline.learning.methods import METHOD_TABLE
-        from pipeline.sim.tasks import TASK_NAMES, get_task
-
         self.policy, self.rig = policy, rig
         task = task or infer_task(policy)
         if task not in TASK_NAMES:
@@ -454,9 +448,6 @@ class PolicyService:
 
     @classmethod
     def from_paths(cls, policy_dir, rig_path, task: Optional[str] = None) -> "PolicyService":
-        from pipeline.geometry.rig import load_rig
-        from pipeline.learning.policy import DiffusionPolicy
-
         return cls(DiffusionPolicy.load(policy_dir), load_rig(rig_path), task)
 
     def metadata(self) -> dict:
