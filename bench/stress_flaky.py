@@ -17,12 +17,14 @@ import json
 import multiprocessing
 import os
 import platform
+import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
+TEARDOWN_SECONDS = 120.0  # after a timeout's SIGINT, for the fixtures' teardown
 
 
 def busy_loop(deadline: float) -> None:
@@ -53,20 +55,31 @@ def run_once(test: str, load: int, max_load_seconds: float, timeout: float) -> d
     for p in loaders:
         p.start()
     started = time.perf_counter()
+    # Own process group; on timeout pytest gets SIGINT first, so its fixtures stop the servers they started
+    # (a plain kill leaves PostgreSQL and code servers behind), and its output so far is kept.
+    proc = subprocess.Popen([sys.executable, "-m", "pytest", "-x", "-q", "-ra", "--tb=short", "-p",
+                             "no:cacheprovider", test], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, start_new_session=True,
+                            env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")})
     try:
-        proc = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-ra", "--tb=short", "-p",
-                               "no:cacheprovider", test], cwd=REPO, capture_output=True, text=True,
-                              timeout=timeout, env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")})
-        code, output = proc.returncode, proc.stdout + proc.stderr
-    except subprocess.TimeoutExpired as exc:
-        code, output = "timeout", (exc.stdout or b"").decode(errors="replace") if isinstance(exc.stdout, bytes) \
-            else (exc.stdout or "")
+        output, _ = proc.communicate(timeout=timeout)
+        code = proc.returncode
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGINT)
+        try:
+            output, _ = proc.communicate(timeout=TEARDOWN_SECONDS)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            output, _ = proc.communicate()
+        code = "timeout"
     finally:
         for p in loaders:
             p.terminate()
             p.join()
+    load_average = os.getloadavg()[1]
     lines = output.strip().splitlines()
     return {"test": test, "returncode": code, "passed": code == 0, "seconds": round(time.perf_counter() - started, 1),
+            "load_average_5min": round(load_average, 1),
             "summary": lines[-1] if lines else "", "tail": "\n".join(lines[-60:]) if code != 0 else ""}
 
 
@@ -89,6 +102,7 @@ def main(argv: list[str] | None = None) -> int:
             result = run_once(test, args.load, args.max_load_seconds, args.timeout)
             results.append(result)
             print(f"[{i + 1}/{args.runs}] {'pass' if result['passed'] else 'FAIL'} {result['seconds']:.0f} s "
+                  f"(load avg {result['load_average_5min']}) "
                   f"{test}: {result['summary']}", flush=True)
             if not result["passed"]:
                 print(result["tail"], flush=True)
