@@ -4,8 +4,10 @@ report per task.
 
     python -m assets_defs.main_job --data data [--verbose]
 
-The console shows one progress bar per phase, one line per refused raw folder, per failed run and per demo that a
-quality check kept out of training (with the reason in words), then the summary. Dagster's event stream goes to
+The console shows one progress bar per phase (runs done, what the runs in flight are doing, for training the
+policy and its step, and an estimate of the time left; the sample data: one bar per task), one line per refused
+raw folder, per failed run and per demo that a quality check kept out of training (with the reason in words),
+then the summary. Dagster's event stream goes to
 the instance (the UI) and to <data>/main_job.log; `--verbose` prints it on the console too.
 """
 
@@ -13,9 +15,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+from assets_defs.progress import duration_words
+
+if TYPE_CHECKING:  # the run module imports Dagster and the definitions, after the sample data is written
+    from assets_defs.run import PhaseStatus
 
 # The run's config: the `main_job` preset of pipeline.config (sized so the whole job fits in 15 minutes on
 # 2 cores; `paper` is the bench's validated budget).
@@ -23,22 +32,45 @@ PRESET = "main_job"
 
 
 class PhaseBars:
-    """One text progress bar per phase: redrawn in place on a terminal, one line per phase otherwise."""
+    """One text progress bar per phase, with what the runs in flight are doing (a policy's training step) and the
+    time left: redrawn in place on a terminal (cut to its width); elsewhere (a pipe, a log file) one line whenever
+    what runs changes, at most every `every_s` seconds, and one line at the phase's end."""
 
-    def __init__(self, stream=sys.stdout, width: int = 30):
-        self.stream, self.width = stream, width
+    def __init__(self, stream=sys.stdout, width: int = 30, every_s: float = 10.0):
+        self.stream, self.width, self.every_s = stream, width, every_s
         self.tty = hasattr(stream, "isatty") and stream.isatty()
-        self.started: dict[str, float] = {}
+        self.last_line: dict[str, tuple[float, str]] = {}  # phase -> (when, what ran) of the last line printed
 
-    def __call__(self, phase: str, done: int, total: int) -> None:
-        self.started.setdefault(phase, time.perf_counter())
-        if not self.tty and done < total:
-            return
-        filled = int(self.width * done / max(total, 1))
-        line = (f"  {phase:<12}[{'#' * filled}{'.' * (self.width - filled)}] {done}/{total} runs "
-                f"{time.perf_counter() - self.started[phase]:.0f} s")
-        end = "\n" if done >= total else ""
-        self.stream.write(("\r" if self.tty else "") + line + end)
+    def line(self, status: PhaseStatus) -> str:
+        filled = int(self.width * status.done / max(status.total, 1))
+        parts = [f"  {status.phase:<12}[{'#' * filled}{'.' * (self.width - filled)}] {status.done}/{status.total} "
+                 f"runs {status.elapsed:.0f} s"]
+        if status.steps_total and status.done < status.total:
+            parts.append(f"policy steps {status.steps_done}/{status.steps_total}")
+        if status.done < status.total:
+            if status.seconds_left is not None:
+                parts.append(f"about {duration_words(status.seconds_left)} left")
+            elif status.done or status.steps_done:
+                parts.append("time left: estimating")
+        if status.running and status.done < status.total:
+            parts.append("now: " + ", ".join(status.running))
+        return " · ".join(parts)
+
+    def __call__(self, status: PhaseStatus) -> None:
+        line, finished = self.line(status), status.done >= status.total
+        if self.tty:
+            columns = shutil.get_terminal_size((120, 24)).columns - 1
+            self.stream.write("\r" + line[:columns].ljust(columns) + ("\n" if finished else ""))
+        else:
+            now = time.monotonic()
+            # In training, a new policy (or task) in flight is news; elsewhere only the clock is.
+            what = " ".join(r.rsplit(" step ", 1)[0] for r in status.running) if status.steps_total else ""
+            when, before = self.last_line.get(status.phase, (None, None))
+            news = when is None or now - when >= self.every_s or (what != before and now - when >= 1.0)
+            if not (finished or news):
+                return
+            self.last_line[status.phase] = (now, what)
+            self.stream.write(line + "\n")
         self.stream.flush()
 
 

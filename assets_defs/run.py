@@ -11,9 +11,11 @@ them; so a second call with unchanged inputs runs nothing.
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import os
 import re
+import threading
 import time
 from collections import defaultdict
 import multiprocessing
@@ -28,24 +30,39 @@ from dagster._core.asset_graph_view.asset_graph_view import AssetGraphView, Temp
 from dagster._core.definitions.data_version import (CachingStaleStatusResolver, StaleStatus,
                                                     extract_data_provenance_from_entry,
                                                     extract_data_version_from_entry)
+from dagster._core.definitions.repository_definition.valid_definitions import SINGLETON_REPOSITORY_NAME
 from dagster._core.events import DagsterEventType
+from dagster._core.execution.api import execute_run
+from dagster._core.remote_origin import (CodeLocationOrigin, ManagedGrpcPythonEnvCodeLocationOrigin, RemoteJobOrigin,
+                                         RemoteRepositoryOrigin)
 from dagster._core.storage.defs_state.base import set_defs_state_storage
+from dagster._core.types.loadable_target_origin import LoadableTargetOrigin
+from dagster._core.utils import make_new_run_id
+from dagster._core.workspace.load import location_origins_from_yaml_paths
 from dagster._time import get_current_datetime
 
-from assets_defs.automation import MANIFEST_KEY, RAW_HASH_TAG, RETRAIN_LEAVES, RUN_KEY_TAG, per_demo_updates_since
+from assets_defs.automation import (DOES_TAG, MANIFEST_KEY, RAW_HASH_TAG, RETRAIN_LEAVES, RUN_KEY_TAG, _folder_noun,
+                                    per_demo_updates_since)
+from assets_defs import progress as run_progress
 from assets_defs.executors import CPU_COUNT, per_demo_execution
 from assets_defs.resources import OVERRIDES, PRESET, run_config_for
 from assets_defs.raw import KIND_BY_JOB, RawFolder, refused_demo_tasks, register_raw, scan_raw
 from pipeline.config import RunConfig, as_dict, asset_version, load_config
+from pipeline.learning.methods import METHOD_TABLE
 from pipeline.io.store import OutputStore
 from pipeline.stages import STAGES
 
-# The code location `make ui` loads (workspace.yaml: python_module assets_defs.definitions) and its repository:
-# runs tagged with this label show under their jobs and on the Overview timeline of the UI.
+# The code location `make ui` loads (workspace.yaml: python_module assets_defs.definitions) and its repository.
+# Every run the main job starts carries that location's origin (remote_job_origin, as the runs the UI, the sensor
+# and the schedule launch do), so it shows on the Overview timeline and can be re-executed from the UI; the label
+# tag files it under its job.
 CODE_LOCATION = "assets_defs.definitions"
-REPOSITORY_LABEL = f"__repository__@{CODE_LOCATION}"
+REPOSITORY_LABEL = f"{SINGLETON_REPOSITORY_NAME}@{CODE_LOCATION}"
+WORKSPACE_FILE = Path(__file__).resolve().parent.parent / "workspace.yaml"
 ENTRY_TAG, PID_TAG = "xdiff/entry", "xdiff/pid"
 TEMP_FILE = re.compile(r"^\..+\.tmp$")  # pipeline.io.atomic's temp names: .<name>.<random>.tmp
+POLICY_METHOD = {spec.asset: method for method, spec in METHOD_TABLE.items()}  # policy asset -> its method
+PROGRESS_INTERVAL_S = 1.0  # how often PhaseWatch reads the event logs of a phase's runs in flight
 
 
 def _job(name: str) -> dg.JobDefinition:
@@ -369,9 +386,34 @@ def manifest_lists_usable(store: OutputStore, task: str, demos: Iterable[str]) -
     return bool(manifest[manifest["demo"].isin(list(demos))]["usable"].any())
 
 
-def _run_tags(job: str, partition: str | None, folder: RawFolder | None) -> dict[str, str]:
-    """Tags that file the run under its job in the UI and give a per-folder run the sensor's run key."""
-    tags = {ENTRY_TAG: "materialize_all", PID_TAG: str(os.getpid()), ".dagster/repository": REPOSITORY_LABEL}
+def does_text(job: str, partition: str | None, assets: Iterable[dg.AssetKey]) -> str:
+    """What a main-job run does, in words (its `xdiff/does` tag, as on the sensor's and the schedule's runs):
+    "process human demo push_plate-human-0003", "refresh manifest push_plate", "retrain push_plate:
+    keypoint_chunks, ... and 8 policies", "evaluate push_plate", "write the report"."""
+    names = sorted(a.to_user_string() for a in assets)
+    kind = KIND_BY_JOB.get(job)
+    if kind is not None:
+        return f"process {_folder_noun(kind.name)} {partition}"
+    if job == "training_job":
+        if names == [MANIFEST_KEY.to_user_string()]:
+            return f"refresh manifest {partition}"
+        policies = [n for n in names if n in POLICY_METHOD]
+        others = [n for n in names if n not in POLICY_METHOD]
+        words = others + (policies if len(policies) <= 2 else [f"{len(policies)} policies"])
+        return f"retrain {partition}: " + (", ".join(words[:-1]) + " and " if len(words) > 1 else "") + words[-1]
+    if job == "evaluation_job":
+        return f"evaluate {partition} (simulated rollouts)"
+    if job == "report_job":
+        return "write the report"
+    return f"{job} {partition or ''}".strip()
+
+
+def _run_tags(job: str, partition: str | None, folder: RawFolder | None,
+              assets: Iterable[dg.AssetKey] = ()) -> dict[str, str]:
+    """Tags that file the run under its job in the UI, say what it does (`xdiff/does`) and give a per-folder run
+    the sensor's run key."""
+    tags = {ENTRY_TAG: "materialize_all", PID_TAG: str(os.getpid()), ".dagster/repository": REPOSITORY_LABEL,
+            DOES_TAG: does_text(job, partition, assets)}
     if partition is not None:
         tags["dagster/partition"] = partition
     if folder is not None:
@@ -393,21 +435,51 @@ def live_state_storage(instance: dg.DagsterInstance) -> Iterator[None]:
         yield
 
 
+@functools.lru_cache(maxsize=1)
+def code_location_origin() -> CodeLocationOrigin:
+    """The origin of the code location `make ui` loads, read from the project's workspace.yaml as `dagster dev
+    -w workspace.yaml` reads it (the same origin the UI, the sensor and the schedule record on their runs); the
+    same module-based origin when the file is not there (an installed package)."""
+    if WORKSPACE_FILE.exists():
+        for origin in location_origins_from_yaml_paths([str(WORKSPACE_FILE)]):
+            if origin.location_name == CODE_LOCATION:
+                return origin
+    return ManagedGrpcPythonEnvCodeLocationOrigin(
+        LoadableTargetOrigin(module_name=CODE_LOCATION, working_directory=str(WORKSPACE_FILE.parent)),
+        location_name=CODE_LOCATION)
+
+
+def remote_job_origin(job: str) -> RemoteJobOrigin:
+    """Job `job` of the definitions' repository in the code location (what a run launched from the UI records)."""
+    return RemoteJobOrigin(RemoteRepositoryOrigin(code_location_origin(), SINGLETON_REPOSITORY_NAME), job)
+
+
 def _execute(instance: dg.DagsterInstance, job: str, partition: str | None, assets: list[dg.AssetKey],
-             run_config: dict, tags: dict[str, str]) -> RunOutcome:
+             run_config: dict, tags: dict[str, str], run_id: str | None = None) -> RunOutcome:
+    """One run, in this process: what `dg.execute_job` does (the reconstructable job with its repository load
+    data, a run created for the asset subset, executed synchronously), except that the run is created with the
+    code location's origin (`remote_job_origin`), which `execute_job` cannot pass."""
     tags = {**tags, PID_TAG: str(os.getpid())}
-    with live_state_storage(instance), dg.execute_job(dg.reconstructable(_BUILDERS[job]), instance=instance, run_config=run_config,
-                        tags=tags, asset_selection=assets, raise_on_error=False) as result:
-        return _outcome(instance, job, partition, assets, result)
+    with live_state_storage(instance):
+        recon = dg.reconstructable(_BUILDERS[job])
+        load_data = recon.repository.get_definition().repository_load_data
+        recon = recon.with_repository_load_data(load_data)
+        job_def = recon.get_definition()
+        run = instance.create_run_for_job(job_def=job_def, run_id=run_id, run_config=run_config,
+                                          tags={**job_def.run_tags, **tags}, asset_selection=frozenset(assets),
+                                          job_code_origin=recon.get_python_origin(),
+                                          remote_job_origin=remote_job_origin(job), repository_load_data=load_data)
+        with execute_run(recon, run, instance, raise_on_error=False) as result:
+            return _outcome(instance, job, partition, assets, result)
 
 
 def _execute_in_worker(instance_ref, job: str, partition: str | None, assets: list[str],
-                       run_config: dict, tags: dict[str, str]) -> RunOutcome:
+                       run_config: dict, tags: dict[str, str], run_id: str | None = None) -> RunOutcome:
     """One run in a pool process. Runs are never started from several threads of one process:
     Dagster reconfigures `logging` per run, which deadlocks against another run's log calls."""
     with dg.DagsterInstance.from_ref(instance_ref) as instance:
         return _execute(instance, job, partition, [dg.AssetKey.from_user_string(a) for a in assets], run_config,
-                        tags)
+                        tags, run_id)
 
 
 # --- Clean-up after a killed main job -------------------------------------------------------------
@@ -483,7 +555,161 @@ def write_instance_settings(config_file: Path) -> None:
         config_file.write_text(text + ("" if text.endswith("\n") or not text else "\n") + "".join(missing))
 
 
-Progress = Callable[[str, int, int], None]  # (phase, runs done, runs in the phase)
+# --- Progress inside a phase ----------------------------------------------------------------------------
+
+@dataclass
+class PhaseStatus:
+    """What `progress` receives: a phase's runs done, what each run in flight is doing, and the time left."""
+    phase: str
+    done: int  # runs finished
+    total: int  # runs in the phase
+    elapsed: float  # seconds since the phase began
+    running: list[str] = field(default_factory=list)  # per run in flight: "push_plate policy_naive step 40/150"
+    steps_done: int = 0  # policy training steps done, over every run of the phase
+    steps_total: int = 0  # policy training steps the phase's runs will take (0: a phase without training)
+    seconds_left: float | None = None  # estimate; None until there is something to estimate from
+
+
+Progress = Callable[[PhaseStatus], None]
+
+
+def planned_steps(cfg: RunConfig, assets: Iterable[dg.AssetKey]) -> int:
+    """Training steps of the policy assets among `assets` under `cfg`."""
+    return sum(cfg.train_config(POLICY_METHOD[a.to_user_string()]).num_steps for a in assets
+               if a.to_user_string() in POLICY_METHOD)
+
+
+@dataclass
+class _RunState:
+    label: str  # the run's partition (or job)
+    planned: int  # its policy steps
+    started: float | None = None  # the run's start time (its run record)
+    finished: bool = False
+    cursor: str | None = None  # event-log cursor: records already read
+    step: str = ""  # the step (asset) it is in
+    policies: dict[str, list] = field(default_factory=dict)  # asset -> [first step, its time, step, time, total]
+
+    def steps_done(self) -> int:
+        return self.planned if self.finished else sum(p[2] for p in self.policies.values())
+
+
+class PhaseWatch:
+    """Progress inside a phase, read from the event logs of its runs while they run.
+
+    Every `interval` seconds a thread lists which of the phase's runs have started (the run records), reads the
+    events each logged since the last look (`get_records_for_run` with its cursor: the step it is in, and the
+    policies' step lines, assets_defs.progress), and calls `progress` with a PhaseStatus. The runs may execute in
+    this process or in pool processes; only the instance's storage is shared. The time left: per-run speed in
+    policy steps per second and the mean time a run spends before its first policy step, measured so far,
+    list-scheduled over `slots` parallel runs (progress.seconds_left); in a phase without training, the mean
+    wall time per finished run. A failed read of the event log never stops the phase (the next look retries)."""
+
+    def __init__(self, instance: dg.DagsterInstance, phase: str, runs: Mapping[str, tuple[str, int]], slots: int,
+                 progress: Progress, interval: float = 1.0):
+        self.phase, self.slots, self.progress, self.interval = phase, max(1, slots), progress, interval
+        self.runs = {run_id: _RunState(label, planned) for run_id, (label, planned) in runs.items()}
+        self.order = list(runs)
+        self.begun = time.time()
+        self.lock = threading.Lock()
+        self.stop = threading.Event()
+        self._instance = instance
+        self._reader: dg.DagsterInstance | None = None
+        self._thread = threading.Thread(target=self._loop, name=f"xdiff-progress-{phase}", daemon=True)
+
+    def __enter__(self) -> "PhaseWatch":
+        # The thread reads through an instance of its own (the caller's may be running a run in this process).
+        self._reader = dg.DagsterInstance.from_ref(self._instance.get_ref()) if self._instance.is_persistent \
+            else self._instance
+        self.report()
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop.set()
+        self._thread.join()
+        if self._reader is not None and self._reader is not self._instance:
+            self._reader.dispose()
+
+    def run_finished(self, run_id: str) -> None:
+        with self.lock:
+            self.runs[run_id].finished = True
+        self.report()
+
+    def report(self) -> None:
+        status = self.status()
+        with self.lock:  # one caller at a time (the thread and the caller's thread both report)
+            self.progress(status)
+
+    def _loop(self) -> None:
+        while not self.stop.wait(self.interval):
+            try:
+                self.poll()
+            except Exception:  # noqa: BLE001 - progress is best effort; a locked or busy storage is read next time
+                continue
+            self.report()
+
+    def poll(self) -> None:
+        pending = [run_id for run_id in self.order if not self.runs[run_id].finished]
+        if not pending:
+            return
+        for record in self._reader.get_run_records(dg.RunsFilter(run_ids=pending)):
+            run_id = record.dagster_run.run_id
+            if record.start_time is None:
+                continue
+            connection = self._reader.get_records_for_run(run_id, cursor=self.runs[run_id].cursor)
+            with self.lock:
+                state = self.runs[run_id]
+                state.started = state.started or record.start_time
+                state.cursor = connection.cursor
+                for event_record in connection.records:
+                    self._read(state, event_record.event_log_entry)
+
+    @staticmethod
+    def _read(state: _RunState, entry) -> None:
+        event = entry.dagster_event
+        if event is not None:
+            if event.event_type == DagsterEventType.STEP_START and event.step_key:
+                state.step = event.step_key
+            return
+        parsed = run_progress.parse_step_line(entry.user_message)
+        if parsed is None:
+            return
+        asset, _, step, total = parsed
+        state.step = asset
+        seen = state.policies.setdefault(asset, [step, entry.timestamp, step, entry.timestamp, total])
+        seen[2:] = [step, entry.timestamp, total]
+
+    def status(self) -> PhaseStatus:
+        now = time.time()
+        with self.lock:
+            runs = [self.runs[run_id] for run_id in self.order]
+            done = sum(r.finished for r in runs)
+            running = [r for r in runs if r.started is not None and not r.finished]
+            words = []
+            for r in running:
+                p = r.policies.get(r.step)
+                words.append(f"{r.label} {r.step} step {p[2]}/{p[4]}" if p else f"{r.label} {r.step or 'starting'}")
+            status = PhaseStatus(self.phase, done, len(runs), now - self.begun, words,
+                                 sum(r.steps_done() for r in runs), sum(r.planned for r in runs))
+            status.seconds_left = self._seconds_left(runs, running, now, done)
+        return status
+
+    def _seconds_left(self, runs: list[_RunState], running: list[_RunState], now: float, done: int) -> float | None:
+        if done == len(runs):
+            return 0.0
+        if not any(r.planned for r in runs):  # no training: wall time per finished run so far
+            return (now - self.begun) * (len(runs) - done) / done if done else None
+        policies = [p for r in runs for p in r.policies.values() if p[2] > p[0]]
+        seconds = sum(p[3] - p[1] for p in policies)
+        if not policies or seconds <= 0:
+            return None
+        per_step = seconds / sum(p[2] - p[0] for p in policies)  # one run's seconds per policy step
+        leads = [min(p[1] for p in r.policies.values()) - r.started for r in runs if r.policies and r.started]
+        lead = sum(leads) / len(leads) if leads else 0.0  # a run's time before its first policy step
+        in_flight = [(r.planned - r.steps_done()) * per_step +
+                     (0.0 if r.policies else max(0.0, lead - (now - r.started))) for r in running]
+        queued = [r.planned * per_step + lead for r in runs if r.started is None and not r.finished]
+        return run_progress.seconds_left(in_flight, queued, self.slots)
 
 
 def materialize_all(raw_root: str | Path, outputs_root: str | Path, dagster_home: str | Path | None = None, *,
@@ -502,7 +728,8 @@ def materialize_all(raw_root: str | Path, outputs_root: str | Path, dagster_home
       "in_process"   everything in this process, one run after another (tests).
     Callers of the first two need an `if __name__ == "__main__":` guard (forked workers).
     `preset` / `overrides` pick the run's pipeline.config.RunConfig (default: the definitions' preset).
-    `progress(phase, done, total)` is called as runs finish. `console_log_level` sets Dagster's console logger of
+    `progress(status)` gets a PhaseStatus at each phase's start, about once a second while its runs run (what
+    each run in flight is doing, a policy's training step, the time left: PhaseWatch) and as runs finish. `console_log_level` sets Dagster's console logger of
     every run (None: Dagster's default, DEBUG; "CRITICAL" keeps the console quiet); the events always go to the
     instance, and to `log_file` (appended, one line per event) when given.
     Raw folders refused by registration are listed in the Summary's `problems` and never stop the others.
@@ -560,7 +787,7 @@ def _materialize(instance, raw_root, outputs_root, *, mode, parallel_runs, prese
     log_fh = open(log_file, "a", encoding="utf-8") if log_file else None
     try:
         _run_phases(instance, defs, asset_graph, base_config, mode != "multiprocess", pool, summary, log, tree,
-                    progress, log_fh, PHASES + (EVALUATION_PHASES if evaluate else ()), config_stale)
+                    progress, log_fh, PHASES + (EVALUATION_PHASES if evaluate else ()), config_stale, workers)
     finally:
         if pool is not None:
             pool.shutdown()
@@ -590,8 +817,10 @@ def logging_level_name(level: int) -> str:
 
 
 def _run_phases(instance, defs, asset_graph, base_config, steps_in_process, pool, summary, log, tree, progress,
-                log_fh, phases=PHASES, config_stale=None) -> None:
+                log_fh, phases=PHASES, config_stale=None, slots_in_pool: int = CPU_COUNT) -> None:
     folders = {(f.kind.name, f.key): f for f in tree.folders}
+    settings = base_config["resources"]["settings"]["config"]
+    cfg = load_config(settings["preset"], settings["overrides"])  # the policies' step counts, for progress
     for phase, job_names in phases:
         phase_start = time.perf_counter()
         work = []
@@ -616,32 +845,36 @@ def _run_phases(instance, defs, asset_graph, base_config, steps_in_process, pool
                                      [p for p in partitions if (kind.name, p) in folders], config_stale)
             for partition, assets in plan.items():
                 folder = folders.get((kind.name, partition)) if kind else None
-                work.append((job_name, partition, assets, config, _run_tags(job_name, partition, folder)))
+                work.append((job_name, partition, assets, config, _run_tags(job_name, partition, folder, assets),
+                             make_new_run_id()))
         if not work:
             summary.phase_seconds[phase] = 0.0
             continue
         log(f"phase {phase}: {len(work)} run(s)")
-        if progress is not None:
-            progress(phase, 0, len(work))
         outcomes = []
+        here = pool is None or len(work) == 1
+        slots = 1 if here else slots_in_pool
+        watch = PhaseWatch(instance, phase, {w[5]: (w[1] or w[0], planned_steps(cfg, w[2])) for w in work}, slots,
+                           progress, PROGRESS_INTERVAL_S) if progress is not None else contextlib.nullcontext()
 
         def finished(outcome: RunOutcome) -> None:
             outcomes.append(outcome)
             if log_fh is not None:
                 write_run_log(instance, outcome.run_id, log_fh)
             if progress is not None:
-                progress(phase, len(outcomes), len(work))
+                watch.run_finished(outcome.run_id)
 
         # Single runs go here; several (per-demo runs, or one training / evaluation run per task) share the pool.
-        if pool is None or len(work) == 1:
-            for w in work:
-                finished(_execute(instance, *w))
-        else:
-            ref = instance.get_ref()
-            futures = [pool.submit(_execute_in_worker, ref, job, partition, [a.to_user_string() for a in assets],
-                                   config, tags) for job, partition, assets, config, tags in work]
-            for future in as_completed(futures):
-                finished(future.result())
+        with watch:
+            if here:
+                for w in work:
+                    finished(_execute(instance, *w))
+            else:
+                ref = instance.get_ref()
+                futures = [pool.submit(_execute_in_worker, ref, job, partition, [a.to_user_string() for a in assets],
+                                       config, tags, run_id) for job, partition, assets, config, tags, run_id in work]
+                for future in as_completed(futures):
+                    finished(future.result())
         summary.runs.extend(outcomes)
         summary.phase_seconds[phase] = time.perf_counter() - phase_start
         for o in outcomes:

@@ -4,6 +4,7 @@ console output."""
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -22,6 +23,7 @@ from assets_defs.definitions import defs  # noqa: E402
 from assets_defs.raw import RAW_KINDS  # noqa: E402
 from assets_defs.run import REPOSITORY_LABEL  # noqa: E402
 from pipeline.io import layout  # noqa: E402
+from pipeline.learning.methods import METHOD_TABLE  # noqa: E402
 from instance_helpers import FAN_IN, HUMAN_CHAIN, TINY, last_event_id, materialized_since, run_main_job  # noqa: E402,E501
 
 REPO = Path(__file__).resolve().parent.parent
@@ -257,3 +259,70 @@ def test_main_job_console_names_a_blocked_demo_in_one_line_without_a_stack_trace
     assert f"{sample.TASK}: kept" in console and "policy final loss:" in console and "make ui" in console
     log = (world / "main_job.log").read_text()
     assert "STEP_START" in log and "human_demo_job" in log
+
+
+def test_main_job_runs_carry_the_code_location_origin_and_say_what_they_do(baseline):
+    from dagster._core.storage.tags import CODE_LOCATION_TAG
+
+    from assets_defs.run import CODE_LOCATION, ENTRY_TAG
+
+    with dg.DagsterInstance.from_config(str(baseline[0] / "home")) as instance:
+        runs = [r.dagster_run for r in instance.get_run_records(dg.RunsFilter(tags={ENTRY_TAG: "materialize_all"}))]
+        assert len(runs) >= 12
+        does = {}
+        for run in runs:
+            # What the UI's Overview timeline groups runs by: the code location and repository of `make ui`.
+            origin = run.remote_job_origin
+            assert origin is not None, run.job_name
+            assert origin.location_name == CODE_LOCATION and origin.repository_origin.repository_name == \
+                "__repository__" and origin.job_name == run.job_name
+            assert run.tags[CODE_LOCATION_TAG] == CODE_LOCATION
+            assert run.job_code_origin is not None  # still reconstructable in step processes
+            does[(run.job_name, run.tags.get("dagster/partition"), tuple(sorted(a.to_user_string()
+                                                                              for a in run.asset_selection or ())))] \
+                = run.tags[automation.DOES_TAG]
+    assert does[("human_demo_job", sample.human_id(0), tuple(sorted(HUMAN_CHAIN)))] == \
+        f"process human demo {sample.human_id(0)}"
+    assert does[("training_job", sample.TASK, ("task_demos",))] == f"refresh manifest {sample.TASK}"
+    retrain = does[("training_job", sample.TASK, tuple(sorted(a for a in FAN_IN if a != "task_demos")))]
+    assert retrain.startswith(f"retrain {sample.TASK}: ") and retrain.endswith(" and 8 policies"), retrain
+    assert any(v.startswith("process robot demo ") for v in does.values())
+    assert any(v.startswith("process calibration session ") for v in does.values())
+
+
+def test_training_progress_names_policy_step_and_time_left(world, monkeypatch):
+    import io
+
+    from assets_defs import run as run_module
+    from assets_defs.main_job import PhaseBars
+    from assets_defs.run import materialize_all
+
+    monkeypatch.setattr(run_module, "PROGRESS_INTERVAL_S", 0.2)
+    statuses, console = [], io.StringIO()
+    bars = PhaseBars(stream=console, every_s=0.0)
+
+    def progress(status):
+        statuses.append(status)
+        bars(status)
+
+    # A new policy budget stales every policy of both tasks and nothing else: one training run per task.
+    summary = materialize_all(world / "raw", world / "out", world / "home", mode="in_process", preset="ci",
+                              overrides={**TINY, "policy.num_steps": 6}, log=lambda _: None, progress=progress)
+    assert not summary.failures, summary.table()
+    training = [s for s in statuses if s.phase == "training"]
+    assert training and training[0].done == 0 and training[-1].done == training[-1].total == 2
+    # The low-dim policies at 6 steps, per task (the image policy's budget is a key of its own).
+    lowdim = [spec.asset for spec in METHOD_TABLE.values() if spec.state_kind != "image"]
+    assert sorted((r.partition, tuple(r.assets)) for r in summary.runs) == \
+        [(task, tuple(sorted(lowdim))) for task in sorted((OTHER, sample.TASK))]
+    assert training[0].steps_total == 2 * len(lowdim) * 6
+    mid = [s for s in training if s.done < s.total and any(" step " in r for r in s.running)]
+    assert mid, [s.running for s in training]
+    assert any(re.search(r"^(push_plate|pan_on_plate) policy_\w+ step [1-6]/6$", r) for s in mid for r in s.running)
+    assert any(s.seconds_left is not None and s.seconds_left > 0 for s in mid)
+    assert all(0 <= s.steps_done <= s.steps_total for s in training)
+    assert [s.steps_done for s in training] == sorted(s.steps_done for s in training)  # never goes back
+    lines = [l for l in console.getvalue().splitlines() if l.strip().startswith("training")]
+    assert any(re.search(r"policy steps \d+/\d+ .*about .* left .*now: \S+ policy_\w+ step \d+/6", l) for l in lines), \
+        lines
+    assert "2/2 runs" in lines[-1] and "left" not in lines[-1]

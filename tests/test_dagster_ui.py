@@ -4,8 +4,8 @@ with evaluation and report), driven by Playwright with the system's Chromium (no
 Checks: the lineage pages show every asset under its full name; an asset page renders a plot image from its
 metadata, at least 600 px wide; the Checks tab shows a per-partition result; the `report` asset shows the results
 with every image loaded and no "None" / "n/a" cell; the catalog row of `task_demos` shows its failed
-`every_demo_passes` check (a third human demo's cam1 keypoint file is cut short); the retrain schedule's tick
-preview says what each run does. Screenshots go to $XDIFF_UI_ARTIFACTS or a pytest temp folder (their paths are
+`every_demo_passes` check (a third human demo's cam1 keypoint file is cut short); the Overview timeline draws the
+main job's runs; the retrain schedule's tick preview says what each run does. Screenshots go to $XDIFF_UI_ARTIFACTS or a pytest temp folder (their paths are
 printed; run with -s to see them).
 
 Skipped when no Chromium binary or no `playwright` package is installed (`.ci/run` installs Debian's chromium).
@@ -351,6 +351,28 @@ def test_a_failed_demo_check_turns_the_report_row_of_the_catalog_red(page, artif
         assert "Failed" in text and f"{bad} (keypoints_2d:keypoint_coverage: camera cam1 sees the hand in" in text, \
             text[:3000]
         _shot(page, artifacts, f"checks-{asset}-every-demo-passes")
+
+
+def test_the_overview_timeline_draws_the_main_jobs_runs(page, artifacts, instance_world):
+    """The main job creates its runs with the code location's origin (as the sensor's and the schedule's runs
+    have it), so the Overview timeline, which skips runs without one, draws them: a row per job, and the run
+    chunk's popover links to the main job's own runs."""
+    with dg.DagsterInstance.from_config(str(instance_world / "home")) as instance:
+        main = {r.dagster_run.run_id for r in instance.get_run_records(
+            dg.RunsFilter(job_name="human_demo_job", tags={"xdiff/entry": "materialize_all"}))}
+    assert len(main) == GOOD_HUMAN_DEMOS + 1
+    page.goto("/overview/activity/timeline")
+    row = page.locator("[class*='timelineRowContainer']").filter(
+        has=page.locator("a[href$='/jobs/human_demo_job']"))
+    row.wait_for(timeout=120_000)
+    assert "No runs or scheduled ticks" not in page.locator("body").inner_text()
+    row.locator("[class*='runChunk'] .chunk-popover-target").first.click()
+    popover = page.locator(".bp5-popover").filter(has_text="human_demo_job")
+    popover.locator("a[href*='/runs/']").first.wait_for()
+    hrefs = popover.locator("a[href*='/runs/']").evaluate_all("els => els.map(e => e.getAttribute('href'))")
+    shown = {m.group(0) for h in hrefs for m in [re.search(r"[0-9a-f]{8}-[0-9a-f-]{27}", h)] if m}
+    assert shown and shown <= main, (hrefs, main)
+    _shot(page, artifacts, "overview-timeline")
 
 
 def test_the_retrain_schedule_preview_says_what_each_run_does(page, artifacts, instance_world):

@@ -1,6 +1,7 @@
 """Fan-in assets, one partition per task: task_demos (the task's demo manifest) -> training_chunks (+ the
 keypoint-state table) -> kstar_classifier -> kstar_annotations -> policy_<method>, one asset per row of the
-method table (pipeline.learning.methods)."""
+method table (pipeline.learning.methods). A policy asset logs its training step about once a second
+(assets_defs.progress), which the run's log shows and the main job prints as progress."""
 
 import dataclasses
 
@@ -10,6 +11,7 @@ import pandas as pd
 import torch
 
 from assets_defs.partitions import human_demos, robot_demos, tasks
+from assets_defs.progress import step_reporter
 from assets_defs.resources import RawData, Settings, Store
 from assets_defs.stages.common import check_result, check_spec, code_version, data_errors_as_failures, figure_metadata
 from pipeline import figures
@@ -178,7 +180,8 @@ def _train(context, store: Store, settings: Settings, method: str, kstar_frame: 
     _threads(settings)
     with data_errors_as_failures():
         trained = train_from_store(store.get(), cfg, method, context.partition_key, kstar=kstar_frame,
-                                   nproc=cfg.train_nproc)
+                                   nproc=cfg.train_nproc,
+                                   progress=step_reporter(context.log.info, spec.asset, context.partition_key))
     metadata = {}
     if spec.state_kind == "image":
         metadata["demos_without_images"] = dg.MetadataValue.json(trained.demos_without_images)
