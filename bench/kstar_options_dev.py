@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import re
 import shlex
 import subprocess
@@ -43,7 +44,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from pipeline.eval.bench import BenchConfig, _task_data, auroc, auroc_interval, git_revision  # noqa: E402
+from pipeline.eval.bench import BenchConfig, _task_data  # noqa: E402
+from pipeline.eval.report import git_revision  # noqa: E402
+from pipeline.eval.statistics import auroc, auroc_interval  # noqa: E402
 from pipeline.io import atomic  # noqa: E402
 from pipeline.io.layout import truth_dir  # noqa: E402
 from pipeline.learning import annotate_kstar, train_classifier  # noqa: E402
@@ -242,9 +245,66 @@ def result_path(task: str) -> Path:
     return OUT / f"{task}.json"
 
 
-def run_task(task: str, seeds, candidates, workers: int, data_info: Optional[dict], command: str) -> dict:
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def claim(lock: Path) -> bool:
+    """Take (task, candidate, seed) for this process: False while another live study process holds it, so two
+    study processes can share a task's candidates (a lock of a process that ended is taken over)."""
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                owner = int(lock.read_text().strip() or 0)
+            except (OSError, ValueError):
+                owner = 0
+            if owner == os.getpid():
+                return True
+            if owner and _alive(owner):
+                return False
+            lock.unlink(missing_ok=True)
+            continue
+        with os.fdopen(fd, "w") as fh:
+            fh.write(str(os.getpid()))
+        return True
+    return False
+
+
+def release(lock: Path) -> None:
+    try:
+        if int(lock.read_text().strip() or 0) == os.getpid():
+            lock.unlink()
+    except (OSError, ValueError):
+        pass
+
+
+def _read(path: Path) -> dict:
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def save_entry(path: Path, header: dict, candidate: str, seed: int, entry: dict) -> dict:
+    """Merge one (candidate, seed) entry into the task's JSON as it is on disk now (another study process may have
+    written other entries since this one read it)."""
+    doc = _read(path)
+    doc.update(header)
+    doc.setdefault("candidates", {}).setdefault(candidate, {})[f"seed{seed}"] = entry
+    atomic.write_json(path, doc)
+    return doc
+
+
+def run_task(task: str, seeds, candidates, workers: int, data_info: Optional[dict], command: str,
+             committer=None) -> dict:
     path = result_path(task)
-    doc = json.loads(path.read_text()) if path.is_file() else {}
+    doc = _read(path)
     todo = [(c, s) for s in seeds for c in candidates if f"seed{s}" not in doc.get("candidates", {}).get(c, {})]
     if not todo:
         log(f"[{task}] every (candidate, seed) is done: {path}")
@@ -258,9 +318,8 @@ def run_task(task: str, seeds, candidates, workers: int, data_info: Optional[dic
         f"({int(chunks.is_robot.sum())} robot), {len(data.demos)} demos")
     yaws = neck_yaws(data) if task == "bottle_upright" else None
     can_validate = len(chunks.demos("robot")) >= 2 and len(chunks.demos("human")) >= 2
-    doc.setdefault("task", task)
-    doc.setdefault("candidates", {})
-    doc.update({
+    header = {
+        "task": task,
         "study": "docs/evaluation.md, Bench v5, section 7 (issue 31)",
         "command": command, "git_revision": git_revision(), "host": host(),
         "host_note": "2 CPU cores shared with other agents and a stress loop; one torch thread; timings are loaded",
@@ -268,7 +327,7 @@ def run_task(task: str, seeds, candidates, workers: int, data_info: Optional[dic
                  "classifier_key": cfg.fingerprint(what="classifier"), "bench_seed_data": cfg.data_seed,
                  "robot_demos": cfg.robot_demos, "human_demos": cfg.human_demos, "human_version": cfg.human_version,
                  "chunks": int(len(chunks)), "robot_chunks": int(chunks.is_robot.sum()),
-                 "excluded": data.excluded, "build": data_info},
+                 "excluded": data.excluded, "build": data_info or _read(path).get("data", {}).get("build")},
         "classifier_base": dataclasses.asdict(run.classifier), "kstar_config": dataclasses.asdict(run.kstar),
         "targets": {"fig1": "median k* of feasible human chunks <= 5",
                     "fig2": "chunk k* AUROC infeasible vs feasible >= 0.95",
@@ -278,43 +337,60 @@ def run_task(task: str, seeds, candidates, workers: int, data_info: Optional[dic
         "demos": {d: {k: v.get(k) for k in ("embodiment", "feasible_true", "feasible_pred", "strategy")}
                   | ({"neck_yaw": round(yaws[d], 4)} if yaws and d in yaws else {})
                   for d, v in sorted(data.demos.items())},
-    })
+    }
     tables = data.folder / "kstar_options_dev"
     tables.mkdir(parents=True, exist_ok=True)
-    for candidate, seed in todo:
-        slot = doc["candidates"].setdefault(candidate, {})
-        if candidate == "D" and task not in TASK_SYMMETRIES:
-            if f"seed{seed}" not in doc["candidates"].get("C", {}):
-                log(f"[{task}] D seed {seed}: C seed {seed} missing, skipped")
+    pending = list(todo)
+    while pending:
+        waiting = []
+        for candidate, seed in pending:
+            if f"seed{seed}" in _read(path).get("candidates", {}).get(candidate, {}):
+                continue  # another study process finished it
+            lock = tables / f"{candidate}-seed{seed}.lock"
+            if candidate == "D" and task not in TASK_SYMMETRIES:
+                c_entry = _read(path).get("candidates", {}).get("C", {}).get(f"seed{seed}")
+                if c_entry is None:
+                    waiting.append((candidate, seed))
+                    continue
+                doc = save_entry(path, header, candidate, seed,
+                                 {"same_as": "C", "note": f"no symmetry registered for {task}: D is C",
+                                  **{k: v for k, v in c_entry.items() if k != "config"}})
                 continue
-            slot[f"seed{seed}"] = {"same_as": "C", "note": f"no symmetry registered for {task}: D is C",
-                                   **{k: v for k, v in doc["candidates"]["C"][f"seed{seed}"].items()
-                                      if k != "config"}}
-            atomic.write_json(path, doc)
-            continue
-        ccfg = candidate_config(run.classifier, candidate, seed)
-        log(f"[{task}] {candidate} seed {seed}: train ({ccfg.num_steps} steps, folds {ccfg.cross_fit_folds}, "
-            f"calibrate {ccfg.calibrate!r}, copies {ccfg.symmetric_copies})")
-        t1 = time.time()
-        load0 = load_average()
-        clf = train_classifier(chunks, ccfg, run.policy.diffusion, evaluate=can_validate)
-        train_s = time.time() - t1
-        log(f"[{task}] {candidate} seed {seed}: trained in {train_s:.0f} s; annotate")
-        t2 = time.time()
-        ks = annotate_kstar(clf, chunks, dataclasses.replace(run.kstar, seed=seed))
-        annotate_s = time.time() - t2
-        atomic.write_parquet(tables / f"kstar-{candidate}-seed{seed}.parquet", ks.to_frame())
-        entry = {"config": dataclasses.asdict(ccfg), **figures(data, clf, ks, yaws),
-                 "seconds_train": round(train_s, 1), "seconds_annotate": round(annotate_s, 1),
-                 "load_average_start_end": [load0, load_average()],
-                 "heldout_robot_kstar": clf.heldout_robot_kstar.tolist() if clf.heldout_robot_kstar is not None
-                 else None}
-        entry["meets"] = meets(entry, task)
-        slot[f"seed{seed}"] = entry
-        atomic.write_json(path, doc)
-        log(f"[{task}] {candidate} seed {seed}: fig1 {entry['fig1_median_kstar_feasible']} fig2 "
-            f"{entry['fig2_auroc_kstar_chunk']:.3f} fig3 {entry['fig3_heldout_robot_kstar0_share']} "
-            f"fig4 {entry.get('fig4', {}).get('difference')} ({train_s + annotate_s:.0f} s)")
+            if not claim(lock):
+                waiting.append((candidate, seed))
+                continue
+            try:
+                ccfg = candidate_config(run.classifier, candidate, seed)
+                log(f"[{task}] {candidate} seed {seed}: train ({ccfg.num_steps} steps, folds {ccfg.cross_fit_folds}, "
+                    f"calibrate {ccfg.calibrate!r}, copies {ccfg.symmetric_copies})")
+                t1 = time.time()
+                load0 = load_average()
+                clf = train_classifier(chunks, ccfg, run.policy.diffusion, evaluate=can_validate)
+                train_s = time.time() - t1
+                log(f"[{task}] {candidate} seed {seed}: trained in {train_s:.0f} s; annotate")
+                t2 = time.time()
+                ks = annotate_kstar(clf, chunks, dataclasses.replace(run.kstar, seed=seed))
+                annotate_s = time.time() - t2
+                atomic.write_parquet(tables / f"kstar-{candidate}-seed{seed}.parquet", ks.to_frame())
+                entry = {"config": dataclasses.asdict(ccfg), **figures(data, clf, ks, yaws),
+                         "seconds_train": round(train_s, 1), "seconds_annotate": round(annotate_s, 1),
+                         "load_average_start_end": [load0, load_average()],
+                         "heldout_robot_kstar": (clf.heldout_robot_kstar.tolist()
+                                                 if clf.heldout_robot_kstar is not None else None)}
+                entry["meets"] = meets(entry, task)
+                doc = save_entry(path, header, candidate, seed, entry)
+            finally:
+                release(lock)
+            log(f"[{task}] {candidate} seed {seed}: fig1 {entry['fig1_median_kstar_feasible']} fig2 "
+                f"{entry['fig2_auroc_kstar_chunk']:.3f} fig3 {entry['fig3_heldout_robot_kstar0_share']} "
+                f"fig4 {entry.get('fig4', {}).get('difference')} ({train_s + annotate_s:.0f} s)")
+            if committer:
+                committer(task, f"candidate {candidate} seed {seed}")
+        if waiting == pending:
+            log(f"[{task}] waiting for {waiting} (held by another study process)")
+            time.sleep(30)
+        pending = waiting
+    doc = _read(path)
     plots(task, doc)
     return doc
 
@@ -500,7 +576,7 @@ def readme(seed: int = 0) -> str:
 
 def write_readme(seed: int = 0) -> Path:
     path = OUT / "README.md"
-    atomic.write_text(path, readme(seed)) if hasattr(atomic, "write_text") else path.write_text(readme(seed))
+    atomic.write_bytes(path, readme(seed).encode())
     return path
 
 
@@ -542,15 +618,20 @@ def main() -> None:
     OUT.mkdir(parents=True, exist_ok=True)
     command = "MUJOCO_GL=egl OMP_NUM_THREADS=1 PYTHONPATH=$PWD .venv/bin/python " + " ".join(
         shlex.quote(a) for a in sys.argv)
+
+    def committer(task: str, what: str) -> None:
+        plots(task, _read(result_path(task)))
+        readme_path = write_readme(min(args.seeds))
+        commit([result_path(task), readme_path, *sorted(OUT.glob(f"{task}_*.png"))],
+               f"k* options on bench v5 dev data: {task}, {what} (issue 31, docs/evaluation.md Bench v5 section 7)")
+
     for task in args.tasks:
         info = wait_for_data(task, Path(args.wait_for_log)) if args.wait_for_log else None
-        run_task(task, args.seeds, args.candidates, args.workers, info, command)
+        run_task(task, args.seeds, args.candidates, args.workers, info, command,
+                 committer if args.commit else None)
         readme_path = write_readme(min(args.seeds))
         if args.commit:
-            pngs = sorted(OUT.glob(f"{task}_*.png"))
-            commit([result_path(task), readme_path, *pngs],
-                   f"k* options on bench v5 dev data: {task}'s figures 1-4 for candidates "
-                   f"{', '.join(args.candidates)} (issue 31, docs/evaluation.md Bench v5 section 7)")
+            committer(task, "candidates " + ", ".join(args.candidates))
 
 
 if __name__ == "__main__":
