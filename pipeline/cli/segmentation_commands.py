@@ -7,6 +7,7 @@ from pathlib import Path
 
 import click
 import pandas as pd
+
 from pipeline.geometry.rig import load_rig
 from pipeline.io import layout
 from pipeline.perception.demo import build_demo_observations, write_demo_observations

@@ -7,6 +7,7 @@ from typing import Optional
 
 import click
 import torch
+
 from pipeline.errors import DataError
 from pipeline.serve.server import PolicyServer, PolicyService
 

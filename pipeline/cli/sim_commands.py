@@ -8,6 +8,7 @@ from pathlib import Path
 import click
 import numpy as np
 from tqdm import tqdm
+
 from pipeline.sim.episodes import run_robot_expert
 from pipeline.sim.generate import GenerateConfig, GenerationError, generate
 from pipeline.sim.sample import SAMPLE_HUMAN_DEMOS, SAMPLE_ROBOT_DEMOS, SAMPLE_SEED, SAMPLE_TASKS, generate_sample
