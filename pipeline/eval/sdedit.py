@@ -4,7 +4,9 @@ denoised by the robot policy (SDEdit), re-planned every chunk.
 For each evaluation start (task, rollout r):
 1. the simulated human performs the task once from that start (`simulate_human_demo`): strategy, path and
    keypoint-detector noise from a seed derived from (starts seed, task, r) only -- never from the rollout's
-   own noise stream or outcome;
+   own noise stream or outcome; the bench's human (BenchConfig.human_version), run by the generator's own
+   `record_human`: v4's, or bench v5's (rest pose and reach, human strategy draws, hand scale, HaMeR-scale
+   keypoint errors);
 2. that demo goes through the pipeline's per-demo path (pipeline.process: 2D keypoints -> 3D -> retarget)
    with the bench's calibrated rig (`retargeted_reference`), giving a TCP-pose trajectory in the policy's action
    columns (a_t = q_{t+1}, as training chunks);
@@ -20,6 +22,7 @@ The bench reuses the robot_only policy of the same task and seed (see `evaluate_
 from __future__ import annotations
 
 import tempfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Sequence
@@ -27,12 +30,21 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
+from pipeline import process
+from pipeline.errors import DataError
+from pipeline.io import atomic
+from pipeline.io.layout import FORMAT_VERSION, demo_dir, read_meta
+from pipeline.learning.data import with_rot6d
 from pipeline.learning.dataset import backfill
 from pipeline.learning.points import action_kind
 from pipeline.runtime.config import RolloutConfig
 from pipeline.runtime.episode import Episode, run_episode, run_rollouts_batched
 from pipeline.runtime.observer import PolicyObserver
 from pipeline.runtime.sampling import denoise_batched, one_torch_thread, plan_actions, sample_actions_batched
+from pipeline.sim.generate import GenerationError, _meta, _write_keypoints, record_human
+from pipeline.sim.scene import SimWorld
+from pipeline.sim.sensors import KeypointNoise
+from pipeline.sim.tasks import TASK_NAMES, get_task
 
 S_STAR_FRACTION = 0.6  # DemoDiffusion's s* / K
 _HUMAN_STREAM = 0x5EDE  # separates the human-demo seed from every other stream derived from the starts seed
@@ -40,49 +52,66 @@ _HUMAN_STREAM = 0x5EDE  # separates the human-demo seed from every other stream 
 
 @dataclass
 class HumanReference:
-    """The retargeted human demo of one start: actions (T, D) in the policy's action columns, or why none."""
+    """The retargeted human demo of one start: actions (T, D) in the policy's action columns, or why none.
+    human_version: the simulated human that performed it; human_v5: its v5 draws (rest pose, reach, hand scale,
+    keypoint errors; pipeline.sim.generate.record_human), None for v4."""
     actions: Optional[np.ndarray]
     strategy: Optional[str] = None
     error: Optional[str] = None
     attempts: int = 0
+    human_version: int = 4
+    human_v5: Optional[dict] = None
+
+
+@dataclass
+class HumanDemo:
+    """`simulate_human_demo`'s demo: its id under raw_root, what the human did, and its ground truth (the 3D hand
+    keypoints (T, 21, 3) and each camera's true joint visibility (T, 21)), which the retargeting never reads."""
+    demo_id: str
+    strategy: str
+    attempts: int
+    human_version: int
+    human_v5: Optional[dict]
+    keypoints3d: np.ndarray
+    visible: dict
 
 
 def human_demo_seed(starts_seed: int, task_name: str, rollout: int) -> list[int]:
     """The seed words of start `rollout`'s human demo: (starts seed, task, rollout) and a stream tag only."""
-    from pipeline.sim.tasks import TASK_NAMES
-
     return [int(starts_seed), TASK_NAMES.index(task_name), int(rollout), _HUMAN_STREAM]
 
 
+# The demo's streams after its seed words (word 0: strategy and path; 2, camera index: the keypoint clocks); the
+# generator's named streams (record_human's rng_of) map to these words, a camera name by its crc32 as the generator's.
+_DEMO_STREAMS = {"human-sensors": 1, "human-style": 3, "human-sensors-v5": 4}
+
+
+def _stream_rng(seed_words: Sequence[int], stream: str, *parts) -> np.random.Generator:
+    return np.random.default_rng([*seed_words, _DEMO_STREAMS[stream], *(zlib.crc32(str(p).encode()) for p in parts)])
+
+
 def simulate_human_demo(task_name: str, state: dict, raw_root: Path, seed_words: Sequence[int], *,
-                        demo_id: str = "sdedit-human-0000", max_attempts: int = 6) -> tuple[str, str, int]:
-    """The simulated human performs `task_name` from `state`; its HaMeR-style 2D keypoints and meta.json are written
-    under raw_root/human/<demo_id> in the user format (no video). Returns (demo id, strategy, attempts).
+                        demo_id: str = "sdedit-human-0000", max_attempts: int = 6,
+                        human_version: int = 4) -> HumanDemo:
+    """The simulated human of `human_version` (the bench's: BenchConfig.human_version) performs `task_name` from
+    `state`; its HaMeR-style 2D keypoints and meta.json are written under raw_root/human/<demo_id> in the user
+    format (no video).
 
-    The strategy is drawn with the task's weights; a failed execution is redrawn (the scene is the test start and
-    stays), as the generator does. Raises GenerationError when the human fails max_attempts times."""
-    from pipeline.io import atomic
-    from pipeline.io.layout import FORMAT_VERSION, demo_dir
-    from pipeline.sim.episodes import human_path, run_human
-    from pipeline.sim.generate import GenerationError, _meta, _Recorder, _write_keypoints
-    from pipeline.sim.scene import SimWorld
-    from pipeline.sim.sensors import KeypointNoise
-    from pipeline.sim.tasks import get_task
-
+    The human is the generator's (pipeline.sim.generate.record_human: v4 or v5 strategy draws, path, hand and
+    keypoint errors), with the demo's streams from `seed_words`: the strategy is drawn once, and a failed execution
+    is redrawn up to max_attempts times with the scene kept (it is the test start), as the generator retries; v5
+    keeps that rule (its success is the human's own run, as the generator's). Raises GenerationError when the
+    human fails max_attempts times (or a v5 path cannot be planned from this start)."""
     task = get_task(task_name)
     world = SimWorld(task)
-    rng = np.random.default_rng([*seed_words, 0])
-    weights = np.array([s.weight for s in task.strategies])
-    strategy = task.strategies[rng.choice(len(weights), p=weights / weights.sum())]
-    for attempt in range(max_attempts):
-        path = human_path(world, state, strategy.name, rng)
-        if run_human(world, state, path, hand_contacts=strategy.hand_contacts).success:
-            break
-    else:
-        raise GenerationError(f"{demo_id}: the simulated human failed {max_attempts} times from this start")
-    recorder = _Recorder(world, np.random.default_rng([*seed_words, 1]), True, render_video=False, truth_masks=False)
-    log = run_human(world, state, path, on_frame=recorder, hand_contacts=strategy.hand_contacts)
-    recorder.close()
+    try:
+        run = record_human(world, demo_id, np.random.default_rng([*seed_words, 0]), lambda: state,
+                           lambda stream, *parts: _stream_rng(seed_words, stream, *parts),
+                           human_version=human_version, render_video=False, truth_masks=False,
+                           max_attempts=max_attempts)
+    except GenerationError as exc:
+        raise GenerationError(f"{exc} from this start") from exc
+    recorder, log = run.recorder, run.log
     ddir = demo_dir(raw_root, "human", demo_id)
     noise = KeypointNoise()
     for ci, cam in enumerate(world.cameras):
@@ -90,16 +119,13 @@ def simulate_human_demo(task_name: str, state: dict, raw_root: Path, seed_words:
                          np.random.default_rng([*seed_words, 2, ci]), noise, use_parquet=False)
     atomic.write_json(ddir / "meta.json", {"format_version": FORMAT_VERSION,
                                            **_meta(demo_id, "human", task_name, world, log.num_frames, state)})
-    return demo_id, strategy.name, attempt + 1
+    return HumanDemo(demo_id, run.strategy.name, run.attempts, int(human_version), run.v5_info,
+                     np.stack(recorder.keypoints3d), {c: np.stack(v) for c, v in recorder.visible.items()})
 
 
 def retargeted_reference(raw_root: Path, demo_id: str, rig, run_cfg, action_columns: Sequence[str]) -> np.ndarray:
     """pipeline.process's per-demo path (ingest 2D keypoints -> triangulate -> retarget) -> (T, D) actions
     a_t = q_{t+1} in `action_columns` (the last frame holds); frames without a hand pose hold the last one."""
-    from pipeline import process
-    from pipeline.io.layout import read_meta
-    from pipeline.learning.data import with_rot6d
-
     meta = read_meta(raw_root, "human", demo_id)
     keypoints, _ = process.ingest_keypoints(raw_root, meta, rig, run_cfg)
     points = process.triangulate_keypoints(keypoints, meta, rig, run_cfg)
@@ -110,25 +136,24 @@ def retargeted_reference(raw_root: Path, demo_id: str, rig, run_cfg, action_colu
 
 
 def human_reference(task_name: str, state: dict, rollout: int, starts_seed: int, rig, run_cfg,
-                    action_columns: Sequence[str]) -> HumanReference:
-    """Steps 1-2 of the module docstring for one start; a start whose human demo fails is reported, not raised."""
-    from pipeline.errors import DataError
-    from pipeline.sim.generate import GenerationError
-
+                    action_columns: Sequence[str], human_version: int = 4) -> HumanReference:
+    """Steps 1-2 of the module docstring for one start, by the simulated human of `human_version`; a start whose
+    human demo fails is reported, not raised."""
     with tempfile.TemporaryDirectory(prefix="sdedit-") as tmp:
         try:
-            demo, strategy, attempts = simulate_human_demo(task_name, state, Path(tmp),
-                                                           human_demo_seed(starts_seed, task_name, rollout))
+            demo = simulate_human_demo(task_name, state, Path(tmp), human_demo_seed(starts_seed, task_name, rollout),
+                                       human_version=human_version)
         except GenerationError as exc:
-            return HumanReference(None, error=str(exc))
+            return HumanReference(None, error=str(exc), human_version=human_version)
+        found = dict(strategy=demo.strategy, attempts=demo.attempts, human_version=demo.human_version,
+                     human_v5=demo.human_v5)
         try:
-            actions = retargeted_reference(Path(tmp), demo, rig, run_cfg, action_columns)
+            actions = retargeted_reference(Path(tmp), demo.demo_id, rig, run_cfg, action_columns)
         except DataError as exc:
-            return HumanReference(None, strategy=strategy, error=str(exc), attempts=attempts)
+            return HumanReference(None, error=str(exc), **found)
     if not np.isfinite(actions).all():
-        return HumanReference(None, strategy=strategy, error="the retargeted demo has no finite pose",
-                              attempts=attempts)
-    return HumanReference(actions, strategy=strategy, attempts=attempts)
+        return HumanReference(None, error="the retargeted demo has no finite pose", **found)
+    return HumanReference(actions, **found)
 
 
 def reference_chunk(actions: np.ndarray, t: int, n_obs_steps: int, horizon: int) -> np.ndarray:
@@ -206,7 +231,8 @@ def evaluate_sdedit(robot_policy, task_name: str, rig, states: Sequence[dict], c
     human demo failed is rolled out from noise with the same policy, and says why).
 
     robot_policy: the robot_only policy of the same task and seed (lowdim state, pose actions).
-    cfg: the BenchConfig (starts_seed, timeout_factor, image_size, run_config()); states[i] is start rollouts[i]
+    cfg: the BenchConfig (starts_seed, timeout_factor, image_size, run_config(), human_version: the simulated human
+    of each start's demo, as the bench's generated demos); states[i] is start rollouts[i]
     (default i), seeded as evaluate_policy seeds it. All starts roll out in lockstep (run_rollouts_batched)."""
     rollouts = list(range(len(states))) if rollouts is None else [int(r) for r in rollouts]
     if len(rollouts) != len(states):
@@ -217,10 +243,11 @@ def evaluate_sdedit(robot_policy, task_name: str, rig, states: Sequence[dict], c
     rcfg = RolloutConfig(timeout_factor=cfg.timeout_factor, image_size=int(cfg.image_size),
                          **cfg.execution_options())  # bench v5: the gripper hysteresis, as every method's rollouts
     s_star = s_star_of(robot_policy, s_star_fraction)
+    human_version = cfg.human_version  # the bench's human (v5: rest pose and reach, human strategies, HaMeR errors)
     references = {}
     for r, state in zip(rollouts, states):
         references[r] = human_reference(task_name, state, r, cfg.starts_seed, rig, run_cfg,
-                                        robot_policy.action_columns)
+                                        robot_policy.action_columns, human_version)
         if references[r].error:
             log(f"[{task_name}] sdedit rollout {r}: no human reference ({references[r].error}); sampling from noise")
     results = run_rollouts_batched(robot_policy, task_name, rig, states, rollouts=rollouts, state_kind="lowdim",

@@ -18,6 +18,7 @@ import shutil
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -253,23 +254,39 @@ def _meta(demo_id: str, embodiment: str, task: str, world: SimWorld, num_frames:
     return meta
 
 
-def generate_human_demo(world: SimWorld, raw: Path, truth: Path, task_name: str, index: int, seed: int,
-                        render_video: bool = True, truth_masks: bool = True, human_version: int = 4) -> dict:
-    task = world.task
-    demo_id = demo_name(task_name, "human", index)
+@dataclass
+class HumanRun:
+    """One simulated human demo as `record_human` recorded it."""
+    strategy: object  # the task's Strategy (human v4) or a human_v5.V5Strategy
+    state: dict  # the scene the successful attempt ran in
+    log: EpisodeLog
+    recorder: _Recorder  # its detections, 3D keypoints, visibility (and frames, masks with render_video)
+    attempts: int
+    v5_info: dict | None  # human v5: the path's draws, the hand scale and the keypoint errors; None for v4
+
+
+def record_human(world: SimWorld, demo_id: str, rng: np.random.Generator, next_state: Callable[[], dict],
+                 rng_of: Callable[..., np.random.Generator], *, human_version: int = 4, render_video: bool = True,
+                 truth_masks: bool = True, max_attempts: int = MAX_ATTEMPTS) -> HumanRun:
+    """The simulated human of `human_version` (4: episodes.human_path and the v4 detector; 5: pipeline.sim.human_v5)
+    performs world.task once, recorded.
+
+    The strategy is drawn once from `rng`; then up to max_attempts of (scene `next_state()`, path from `rng`) until
+    the human's own run succeeds, so retries do not bias the strategy mix; then the recorded run. `rng_of(stream,
+    *parts)` gives the demo's other streams: "human-sensors" (the detector), and for v5 "human-style" (the hand
+    scale) and ("human-sensors-v5", camera name) (each camera's keypoint error). The generator and the SDEdit
+    baseline's per-start human (pipeline.eval.sdedit) both run the human through here."""
     if human_version not in HUMAN_VERSIONS:
         raise GenerationError(f"{demo_id}: human_version must be one of {HUMAN_VERSIONS}, got {human_version!r}")
-    rng = _rng(seed, task_name, "human", index)
-    # The strategy is drawn once; only the scene and the execution are redrawn if the human fails,
-    # so retries do not bias the strategy mix.
+    task = world.task
     if human_version == 4:
         weights = np.array([s.weight for s in task.strategies])
         strategy = task.strategies[rng.choice(len(weights), p=weights / weights.sum())]
     else:
         strategy = draw_strategy(task, rng)
     v5_info = None
-    for attempt in range(MAX_ATTEMPTS):
-        state = task.sample_state(rng, "wide")
+    for attempt in range(max_attempts):
+        state = next_state()
         if human_version == 4:
             path = human_path(world, state, strategy.name, rng)
         else:
@@ -282,20 +299,31 @@ def generate_human_demo(world: SimWorld, raw: Path, truth: Path, task_name: str,
         if trial.success:
             break
     else:
-        raise GenerationError(f"{demo_id}: the simulated human failed {MAX_ATTEMPTS} times")
+        raise GenerationError(f"{demo_id}: the simulated human failed {max_attempts} times")
     if human_version == 4:
-        recorder = _Recorder(world, _rng(seed, task_name, "human-sensors", index), True, render_video, truth_masks)
+        recorder = _Recorder(world, rng_of("human-sensors"), True, render_video, truth_masks)
     else:
-        hand_scale = draw_hand_scale(_rng(seed, task_name, "human-style", index))
-        errors = {cam.name: KeypointErrorV5(_rng(seed, task_name, "human-sensors-v5", index, cam.name))
-                  for cam in world.cameras}
-        recorder = _Recorder(world, _rng(seed, task_name, "human-sensors", index), True, render_video, truth_masks,
+        hand_scale = draw_hand_scale(rng_of("human-style"))
+        errors = {cam.name: KeypointErrorV5(rng_of("human-sensors-v5", cam.name)) for cam in world.cameras}
+        recorder = _Recorder(world, rng_of("human-sensors"), True, render_video, truth_masks,
                              hand_scale=hand_scale, errors=errors)
         v5_info = {**v5_info, "hand_scale": hand_scale,
                    "keypoint_rms_px": {c: e.rms for c, e in errors.items()},
                    "outlier_rate": {c: e.outlier_rate for c, e in errors.items()}}
     log = run_human(world, state, path, on_frame=recorder, hand_contacts=strategy.hand_contacts)
     recorder.close()
+    return HumanRun(strategy, state, log, recorder, attempt + 1, v5_info)
+
+
+def generate_human_demo(world: SimWorld, raw: Path, truth: Path, task_name: str, index: int, seed: int,
+                        render_video: bool = True, truth_masks: bool = True, human_version: int = 4) -> dict:
+    task = world.task
+    demo_id = demo_name(task_name, "human", index)
+    rng = _rng(seed, task_name, "human", index)
+    run = record_human(world, demo_id, rng, lambda: task.sample_state(rng, "wide"),
+                       lambda stream, *parts: _rng(seed, task_name, stream, index, *parts),
+                       human_version=human_version, render_video=render_video, truth_masks=truth_masks)
+    strategy, state, log, recorder = run.strategy, run.state, run.log, run.recorder
     replay = replay_ee_path(world, state, np.asarray(log.timestamps), np.stack(log.ee_poses),
                             np.asarray(log.gripper_closed))
     ddir = demo_dir(raw, "human", demo_id)
@@ -322,10 +350,10 @@ def generate_human_demo(world: SimWorld, raw: Path, truth: Path, task_name: str,
     atomic.write_parquet(tdir / "trajectory.parquet", _trajectory_table(log, task, human=True))
     feas = {"format_version": FORMAT_VERSION, "demo_id": demo_id, "strategy": strategy.name,
             "intended_feasible": strategy.intended_feasible, "feasible": replay.success,
-            "failure_reason": replay.failure_reason, "replay": replay.to_dict(), "human_attempts": attempt + 1}
+            "failure_reason": replay.failure_reason, "replay": replay.to_dict(), "human_attempts": run.attempts}
     if human_version != 4:
         feas["human_version"] = human_version
-        feas["human_v5"] = v5_info
+        feas["human_v5"] = run.v5_info
     atomic.write_json(tdir / "feasibility.json", feas)
     atomic.write_json(tdir / "scene.json", {"format_version": FORMAT_VERSION, "state": state})
     # meta.json last: a demo folder without it is incomplete and ignored by readers.
