@@ -4,6 +4,7 @@ schedule and resource, listed statically. A broken stage module fails this impor
 import dagster as dg
 
 from assets_defs import jobs
+from assets_defs.executors import dask_asset_job
 from assets_defs.automation import raw_data_sensor, retrain_schedule
 from assets_defs.raw import raw_source_specs
 from assets_defs.resources import resources
@@ -23,3 +24,16 @@ ASSETS = [camera_rig, keypoints_2d, keypoints_3d, human_trajectory, feasibility_
 
 defs = dg.Definitions(assets=[*raw_source_specs, *ASSETS], asset_checks=TASK_CHECKS, jobs=list(jobs.ALL_JOBS), sensors=[raw_data_sensor],
                       schedules=[retrain_schedule], resources=resources())
+
+
+def dask_job(name: str) -> dg.JobDefinition:
+    job = dask_asset_job(name)
+    return dg.Definitions(assets=[*raw_source_specs, *ASSETS], jobs=[job],
+                          resources=resources()).resolve_job_def(job.name)
+
+
+# A module-level builder so dagster.reconstructable can rebuild the job inside the Dask workers (the one per-demo
+# job deployed on Dask and tested; `dask_job(name)` builds the others the same way;
+# here, not in executors.py, because they need the assets).
+def human_demo_job_dask() -> dg.JobDefinition:
+    return dask_job("human_demo_job")

@@ -4,9 +4,13 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import importlib
 import os
 
 import dagster as dg
+from dagster._core.errors import raise_execution_interrupts
+from dagster._core.execution.retries import RetryMode
+from dagster._utils import iterate_with_context
 
 CPU_COUNT = max(1, os.cpu_count() or 1)
 
@@ -63,7 +67,7 @@ class _Opaque:
 
 def _step_on_worker(step: _Opaque) -> _Opaque:
     """Runs in a Dask worker: one step of the run, its events returned to the run's process."""
-    from dagster_dask.executor import query_on_dask_worker
+    from dagster_dask.executor import query_on_dask_worker  # dagster_dask: the optional `dask` extra
 
     return _Opaque(list(query_on_dask_worker(None, *step.value)))
 
@@ -72,8 +76,6 @@ def _dask_cluster(cluster_type: str, config: dict, job_name: str):
     """A Client target: the scheduler address for "existing", else a cluster object built from the config."""
     if cluster_type == "existing":
         return config["address"]
-    import importlib
-
     module, cls = _CLUSTER_CLASSES[cluster_type]
     kwargs = {"name": job_name, **config} if cluster_type in _JOB_NAMED_CLUSTERS else dict(config)
     return getattr(importlib.import_module(module), cls)(**kwargs)
@@ -85,12 +87,10 @@ class StepDaskExecutor(dg.Executor):
 
     @property
     def retries(self):
-        from dagster._core.execution.retries import RetryMode
-
         return RetryMode.DISABLED  # Dask itself reruns a step whose worker died (scheduler allowed-failures)
 
     def execute(self, plan_context, execution_plan):
-        import distributed
+        import distributed  # distributed: the optional `dask` extra (slow to import)
 
         if not plan_context.instance.is_persistent:
             raise dg.DagsterInvariantViolationError("Dask steps need a persistent Dagster instance")
@@ -107,9 +107,7 @@ class StepDaskExecutor(dg.Executor):
         Dask task dependencies are not used: a dependency's result stays in its worker's memory, and when that
         worker dies Dask recomputes it, i.e. reruns finished Dagster steps. Here a dead worker costs only the
         step it was running (Dask resubmits it; scheduler `allowed-failures`)."""
-        import distributed
-        from dagster._core.errors import raise_execution_interrupts
-        from dagster._utils import iterate_with_context
+        import distributed  # distributed and dagster_dask: the optional `dask` extra
         from dagster_dask.executor import get_dask_resource_requirements
 
         job_name, instance_ref = plan_context.job_name, plan_context.instance.get_ref()
@@ -145,7 +143,7 @@ class StepDaskExecutor(dg.Executor):
 @functools.cache
 def step_dask_executor() -> dg.ExecutorDefinition:
     """The executor definition, built on first use (dagster_dask imports distributed, which is slow to import)."""
-    from dagster_dask import dask_executor
+    from dagster_dask import dask_executor  # dagster_dask: the optional `dask` extra
 
     @dg.executor(name="dask", config_schema=dask_executor.config_schema,
                  requirements=dg.multiple_process_executor_requirements())
@@ -171,19 +169,3 @@ def dask_asset_job(name: str) -> dg.UnresolvedAssetJobDefinition:
 
 
 DASK_JOBS = tuple(_DASK_GROUPS)
-
-
-def dask_job(name: str) -> dg.JobDefinition:
-    from assets_defs.definitions import ASSETS
-    from assets_defs.raw import raw_source_specs
-    from assets_defs.resources import resources
-
-    job = dask_asset_job(name)
-    return dg.Definitions(assets=[*raw_source_specs, *ASSETS], jobs=[job],
-                          resources=resources()).resolve_job_def(job.name)
-
-
-# A module-level builder so dagster.reconstructable can rebuild the job inside the Dask workers (the one per-demo
-# job deployed on Dask and tested; `dask_job(name)` builds the others the same way).
-def human_demo_job_dask() -> dg.JobDefinition:
-    return dask_job("human_demo_job")

@@ -1,6 +1,6 @@
 # Run config for a per-demo job on a SLURM cluster through dask-jobqueue (pip install dask-jobqueue).
 # The dagster-dask executor builds dask_jobqueue.SLURMCluster(**slurm) and submits one Dask task per step.
-# Use: dg.execute_job(dg.reconstructable(executors.human_demo_job_dask), instance, run_config={**run_config_for(...), **this})
+# Use: dg.execute_job(dg.reconstructable(definitions.human_demo_job_dask), instance, run_config={**run_config_for(...), **this})
 # (or the UI/daemon once the Definitions list executors.dask_asset_job(...); docs/deploy.md section 2).
 # NOT exercised by a test (no SLURM here); tests/test_deploy_dask.py uses cluster: existing on loopback.
 execution:

@@ -21,9 +21,9 @@ dg = pytest.importorskip("dagster")
 pytest.importorskip("dagster_dask")
 distributed = pytest.importorskip("distributed")
 
-from assets_defs import executors  # noqa: E402
+from assets_defs import definitions, executors  # noqa: E402
 from assets_defs import run as run_module  # noqa: E402
-from assets_defs import sample  # noqa: E402
+from builders import sample  # noqa: E402
 from assets_defs.resources import run_config_for  # noqa: E402
 from pipeline.io.store import OutputStore  # noqa: E402
 
@@ -151,7 +151,7 @@ def test_per_demo_steps_run_on_dask_workers_with_equal_outputs(dask_cluster, wor
     shutil.copytree(world["calibrated"], remote)
     with dg.DagsterInstance.from_config(str(world["home"])) as instance:
         tic = time.perf_counter()
-        run_id = _run(executors.human_demo_job_dask, instance, world["raw"], remote, world["demo"],
+        run_id = _run(definitions.human_demo_job_dask, instance, world["raw"], remote, world["demo"],
                       executors.dask_execution(address))
         print(f"human_demo_job on dask (2 workers): {time.perf_counter() - tic:.1f} s")
         successes = dict(_step_events(instance, run_id, dg.DagsterEventType.STEP_SUCCESS))
@@ -189,7 +189,7 @@ def test_killed_worker_reruns_only_its_step_and_leaves_no_partial_output(dask_cl
     try:
         with dg.DagsterInstance.from_config(str(world["home"])) as instance:
             tic = time.perf_counter()
-            run_id = _run(executors.human_demo_job_dask, instance, world["raw"], remote, world["demo"],
+            run_id = _run(definitions.human_demo_job_dask, instance, world["raw"], remote, world["demo"],
                           executors.dask_execution(address))
             print(f"human_demo_job on dask with a worker killed in {KILLED_STEP}: "
                   f"{time.perf_counter() - tic:.1f} s")
