@@ -14,6 +14,8 @@ import pyarrow as pa
 
 from pipeline.config import RunConfig, load_config
 from pipeline.io.store import OutputStore, to_arrow
+from pipeline.learning.classifier import ClassifierResult
+from pipeline.learning.policy import DiffusionPolicy
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 # The config the definitions are built for: every asset's code_version is its stage version under it
@@ -125,9 +127,6 @@ class ModelIOManager(dg.ConfigurableIOManager):
         context.add_output_metadata({"dagster/uri": dg.MetadataValue.path(str(folder))})
 
     def load_input(self, context: dg.InputContext) -> Any:
-        from pipeline.learning.classifier import ClassifierResult
-        from pipeline.learning.policy import DiffusionPolicy
-
         folder = self.folder(context.asset_key.to_user_string(), _partition(context))
         cls = ClassifierResult if context.asset_key.to_user_string() == "kstar_classifier" else DiffusionPolicy
         return cls.load(folder)

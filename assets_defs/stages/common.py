@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Iterator
 
 import dagster as dg
+import matplotlib.pyplot as plt
 
 from assets_defs import partitions
 from assets_defs.resources import DEFINITIONS_CONFIG
@@ -102,8 +103,6 @@ def figure_metadata(fig, name: str, store=None) -> dict[str, dg.MetadataValue]:
 
     The figure is titled with what it shows ("<asset> · <partition>", above its own title) and rendered at
     least 640 px wide, whatever its figsize, so it reads in the UI's Markdown view."""
-    import matplotlib.pyplot as plt
-
     min_px, dpi = 640, 100  # min_px: the PNG's width after the tight crop
     asset, _, partition = name.partition("/")
     label = f"{asset} · {partition}" if partition else asset

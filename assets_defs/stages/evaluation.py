@@ -13,14 +13,13 @@ from assets_defs.stages.common import code_version, data_errors_as_failures, ses
 from pipeline.eval import BenchConfig, summarize, write_report
 from pipeline.eval.report import inline_images, stored_task_results
 from pipeline.eval.bench import evaluate_stored_policies
+from pipeline.io.layout import read_meta
 from pipeline.learning.dataset import VERDICT_ASSET
 from pipeline.learning.methods import DERIVED_METHODS, METHOD_TABLE
 
 
 def _task_session(context, raw: RawData, store: Store, task: str) -> str:
     """The calibration session of the task's demos (from their verdict rows' demos' meta)."""
-    from pipeline.io.layout import read_meta
-
     for kind, parts in (("robot", robot_demos), ("human", human_demos)):
         ds = store.get().dataset(VERDICT_ASSET[kind], context.instance.get_dynamic_partitions(parts.name))
         rows = ds.to_table(columns=["demo", "task"]).to_pylist() if ds is not None else []
