@@ -6,13 +6,16 @@ rendering): q_t from the true TCP pose, object columns from the true object posi
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import pandas as pd
 
-from pipeline.eval.synthetic_policy import expert_frames
-from pipeline.learning import TrainConfig, UNetConfig, build_chunks, train_policy
-from pipeline.learning.learning_config import DiffusionConfig, OptimConfig
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the test data builders
+
+from builders.synthetic_policy import expert_frames  # noqa: E402
+from pipeline.learning import TrainConfig, UNetConfig, build_chunks, train_policy  # noqa: E402
+from pipeline.learning.learning_config import DiffusionConfig, OptimConfig  # noqa: E402
 
 
 def expert_table(task_name: str, demos: int, seed: int = 1000) -> pd.DataFrame:

@@ -37,13 +37,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the test data builders
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
 from pipeline.geometry import calibration as cal  # noqa: E402
-from pipeline.geometry import synthetic_rig as syn  # noqa: E402
+from builders import synthetic_rig as syn  # noqa: E402
 from pipeline.geometry.rig import CameraModel, make_T, rotation_angle_deg  # noqa: E402
 from pipeline.sim.cameras import DEFAULT_CAMERAS  # noqa: E402
 

@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the test data builders
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
@@ -39,8 +40,8 @@ def _generate(raw_root: Path, source: str, human: int, robot: int, seed: int) ->
                                 human, seed, render_video=False)
         return add_one
 
-    from assets_defs import sample
-    from pipeline.geometry import synthetic_rig as syn
+    from builders import sample
+    from builders import synthetic_rig as syn
 
     sample.write_tiny_raw(raw_root, human=human, robot=robot, seed=seed)
     return lambda: sample.write_human(raw_root, sample.human_id(human), syn.two_camera_rig(), seed=seed * 1000 + 999)

@@ -13,11 +13,14 @@ from __future__ import annotations
 import argparse
 import colorsys
 import os
+import sys
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the test data builders
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -49,7 +52,7 @@ def _frames(args) -> dict[str, list[np.ndarray]]:
                     ddir = layout.demo_dir(args.raw, emb, demo)
                     return {c: list(read_frames(ddir / c, demo=demo)[:args.frames]) for c in meta.cameras}
         raise SystemExit(f"no {args.task} demo under {args.raw}")
-    from pipeline.perception.synthetic_scenes import SceneRenderer
+    from builders.synthetic_scenes import SceneRenderer
 
     renderer = SceneRenderer(args.task)
     rng = np.random.default_rng(0)

@@ -28,6 +28,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the test data builders
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -40,7 +41,7 @@ def stats(times_s: list[float]) -> tuple[float, float]:
 
 
 def make_policy(folder: Path, dims: list[int], steps: int):
-    from pipeline.eval.synthetic_policy import few_step_policy
+    from builders.synthetic_policy import few_step_policy
 
     few_step_policy(TASK, frames=24, down_dims=dims, inference_steps=steps).save(folder / "policy")
 

@@ -39,13 +39,14 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the test data builders
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import torch  # noqa: E402
 
 from pipeline.config import load_config  # noqa: E402
 from pipeline.learning import TrainConfig, train_policy  # noqa: E402
-from pipeline.learning.experiments import make_study_data  # noqa: E402
+from builders.strategy_studies import make_study_data  # noqa: E402
 from pipeline.learning.noise import make_train_scheduler, noise_chunks  # noqa: E402
 from pipeline.learning.normalizer import ChunkNormalizer  # noqa: E402
 from pipeline.learning.policy import DenoiserNet  # noqa: E402

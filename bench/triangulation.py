@@ -6,13 +6,18 @@
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
 
-from pipeline.geometry import synthetic_rig as syn
-from pipeline.geometry.triangulation import triangulate_dlt
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the test data builders
+
+from builders import synthetic_rig as syn  # noqa: E402
+from pipeline.geometry.triangulation import triangulate_dlt  # noqa: E402
 
 
 def main() -> None:

@@ -11,7 +11,7 @@ import dagster as dg  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 import pytest  # noqa: E402
-from assets_defs import sample  # noqa: E402
+from builders import sample  # noqa: E402
 from assets_defs import jobs  # noqa: E402
 from assets_defs.definitions import ASSETS, defs  # noqa: E402
 from assets_defs.run import unsynced_plan  # noqa: E402
@@ -94,7 +94,7 @@ def test_second_run_without_changes_does_nothing(world):
 
 
 def test_adding_one_demo_reruns_only_its_partitions_and_the_fan_in(world):
-    from pipeline.geometry import synthetic_rig as syn
+    from builders import synthetic_rig as syn
 
     before = last_event_id(world)
     new = sample.human_id(7)
@@ -141,7 +141,7 @@ def test_new_retargeting_code_version_stales_only_retargeting_and_downstream(wor
 
 
 def test_malformed_demo_fails_only_its_partition(world):
-    from pipeline.geometry import synthetic_rig as syn
+    from builders import synthetic_rig as syn
 
     before = last_event_id(world)
     good, bad = sample.human_id(8), sample.human_id(9)
@@ -177,7 +177,7 @@ def test_demo_failing_a_quality_check_is_green_data_and_stays_out_of_training(wo
     """A failed per-demo check is data: the run is green, the check is red with the reason in words, the demo's
     verdict row says why, and the fan-in (which reads verdict rows, not run history) leaves the demo out in this
     and every later run, until its raw data is fixed."""
-    from pipeline.geometry import synthetic_rig as syn
+    from builders import synthetic_rig as syn
 
     bad = sample.human_id(5)
     sample.write_human(world / "raw", bad, syn.two_camera_rig(), seed=55)

@@ -18,7 +18,7 @@ TASK = "push_plate"
 
 
 def test_robot_object_state_from_video_and_join(tmp_path):
-    from pipeline.perception.synthetic_scenes import write_mini_dataset
+    from builders.synthetic_scenes import write_mini_dataset
 
     write_mini_dataset(tmp_path, TASK, num_frames=3)
     demo = f"{TASK}-robot-0000"
@@ -95,7 +95,7 @@ def test_evaluation_rolls_out_a_stored_policy(tmp_path):
 
     import numpy as np
 
-    from assets_defs import sample
+    from builders import sample
     from assets_defs.stages.evaluation import evaluation
     from pipeline.runtime.observer import robot_q
     from pipeline.learning import TrainConfig, UNetConfig, build_chunks, train_policy
@@ -173,7 +173,7 @@ def test_policy_tracks_trains_on_stored_masked_images(tmp_path):
 
     pq.write_table(chunks.to_arrow({}), out / "training_chunks" / f"{TASK}.parquet")
     from pipeline.geometry.rig import Rig
-    from pipeline.geometry.synthetic_rig import two_camera_rig
+    from builders.synthetic_rig import two_camera_rig
 
     (out / "camera_rig").mkdir(parents=True)  # Motion Tracks' actions are pixels of the store's one calibrated rig
     (out / "camera_rig" / "calib_000.json").write_text(json.dumps(Rig("calib_000", two_camera_rig()).to_json()))

@@ -11,7 +11,7 @@ import pytest
 
 from pipeline.errors import DataError
 from pipeline.geometry import calibration as cal
-from pipeline.geometry import synthetic_rig as syn
+from builders import synthetic_rig as syn
 
 BOARD = syn.BoardSpec(8, 5, 0.045, origin_black=True)
 GOOD_R = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # board face up, det +1

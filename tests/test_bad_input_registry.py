@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from pipeline.errors import DataError
-from pipeline.geometry import synthetic_rig as syn
+from builders import synthetic_rig as syn
 from pipeline.io import layout, registry
 from pipeline.io.names import check_name, child, name_problem
 

@@ -11,7 +11,7 @@ import pytest
 
 from pipeline.errors import DataError
 from pipeline.geometry import keypoints as kpm
-from pipeline.geometry import synthetic_rig as syn
+from builders import synthetic_rig as syn
 from pipeline.io import layout
 from pipeline.sim.robot_model import HOME_Q, arm_limits
 

@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from assets_defs import sample
+from builders import sample
 from pipeline import process
 from pipeline.config import load_config
 from pipeline.errors import DataError

@@ -17,9 +17,9 @@ import dagster as dg  # noqa: E402
 import pandas as pd  # noqa: E402
 import pytest  # noqa: E402
 
-from assets_defs import sample  # noqa: E402
+from builders import sample  # noqa: E402
 from instance_helpers import run_main_job  # noqa: E402
-from pipeline.geometry import synthetic_rig as syn  # noqa: E402
+from builders import synthetic_rig as syn  # noqa: E402
 from pipeline.io.store import OutputStore  # noqa: E402
 from pipeline.learning.dataset import (DemoOutputs, assemble_task_chunks, current_task_verdicts,  # noqa: E402
                                        task_chunks_from_store, task_manifest)

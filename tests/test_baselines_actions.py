@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 import torch
 
-from pipeline.eval.synthetic_policy import expert_frames
+from builders.synthetic_policy import expert_frames
 from scipy.spatial.transform import Rotation
 
 from pipeline.eval.starts import initial_state

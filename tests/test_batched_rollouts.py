@@ -7,7 +7,7 @@ import torch
 
 from pipeline.runtime.observer import rig_at_resolution
 import pipeline.runtime.episode as rollout_module
-from pipeline.eval.synthetic_policy import expert_frames
+from builders.synthetic_policy import expert_frames
 from pipeline.eval.starts import initial_state
 from pipeline.runtime.config import RolloutConfig
 from pipeline.runtime.episode import run_rollout, run_rollouts_batched

@@ -171,7 +171,7 @@ def test_a_tiny_bench_rolls_out_with_the_versions_gripper_command(monkeypatch, v
 
 
 def test_version_5_trains_and_observes_the_measured_finger_width():
-    from pipeline.eval.synthetic_policy import straight_line_frames
+    from builders.synthetic_policy import straight_line_frames
 
     run4, run5 = BenchConfig(preset="ci").run_config(), BenchConfig(preset="ci", bench_version=5).run_config()
     assert run5.chunk.measured_width and not run4.chunk.measured_width
@@ -232,7 +232,7 @@ def test_the_v5_calibration_replays_the_expert_through_the_v5_executor():
 def test_the_executor_options_travel_with_the_policy_artifact(tmp_path):
     """A policy the v5 bench trains records its executor options; loaded, rollout_config_for (the server's and the
     viewer's executor) gives the same thresholds; a v4 artifact gives the v4 default; an unknown option is refused."""
-    from pipeline.eval.synthetic_policy import few_step_policy
+    from builders.synthetic_policy import few_step_policy
     from pipeline.learning.policy import EXECUTION_KEY, DiffusionPolicy, record_execution
 
     policy = few_step_policy("push_plate")
@@ -255,7 +255,7 @@ def test_the_executor_options_travel_with_the_policy_artifact(tmp_path):
 def test_the_server_gives_the_gripper_command_the_artifact_records(tmp_path):
     """The policy server's gripper_closed reply follows the recorded hysteresis from the request's last command, as
     the bench's executor does; a v4 artifact's is value > 0.5."""
-    from pipeline.eval.synthetic_policy import few_step_policy
+    from builders.synthetic_policy import few_step_policy
     from pipeline.geometry.retarget import rot6d_from_matrix
     from pipeline.geometry.rig import rig_from_json
     from pipeline.schema import EE_POS, EE_ROT6D

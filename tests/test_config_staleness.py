@@ -11,7 +11,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 import dagster as dg  # noqa: E402
 import pytest  # noqa: E402
 
-from assets_defs import sample  # noqa: E402
+from builders import sample  # noqa: E402
 from assets_defs.definitions import defs  # noqa: E402
 from assets_defs.resources import DEFINITIONS_CONFIG, run_config_for  # noqa: E402
 from assets_defs.run import live_state_storage, materialize_all  # noqa: E402

@@ -33,7 +33,7 @@ JOBS = [k.job_name for k in RAW_KINDS]
 
 
 def _human(raw, demo_id, seed, task=sample.TASK, scene=None):
-    from pipeline.geometry import synthetic_rig as syn
+    from builders import synthetic_rig as syn
 
     sample.write_human(raw, demo_id, syn.two_camera_rig(), seed=seed)
     if task != sample.TASK:

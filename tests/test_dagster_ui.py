@@ -31,7 +31,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 import dagster as dg  # noqa: E402
 import pytest  # noqa: E402
 
-from assets_defs import sample  # noqa: E402
+from builders import sample  # noqa: E402
 from assets_defs.run import materialize_all  # noqa: E402
 
 sync_api = pytest.importorskip("playwright.sync_api")

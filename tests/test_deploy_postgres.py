@@ -25,7 +25,7 @@ pytest.importorskip("dagster_postgres")
 psycopg2 = pytest.importorskip("psycopg2")
 
 from assets_defs import run as run_module  # noqa: E402
-from assets_defs import sample  # noqa: E402
+from builders import sample  # noqa: E402
 from assets_defs.automation import evaluate_raw_sensor  # noqa: E402
 from assets_defs.definitions import defs  # noqa: E402
 from assets_defs.executors import per_demo_execution  # noqa: E402

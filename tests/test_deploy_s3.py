@@ -154,7 +154,7 @@ def test_readers_see_the_old_object_or_the_new_one_never_a_partial_one(s3_endpoi
 def test_a_dagster_run_writes_its_outputs_to_s3_equal_to_a_local_run(s3_endpoint, tmp_path):
     dg = pytest.importorskip("dagster")
     from assets_defs import run as run_module
-    from assets_defs import sample
+    from builders import sample
     from assets_defs.executors import per_demo_execution
     from assets_defs.raw import register_raw, scan_raw
     from assets_defs.resources import run_config_for

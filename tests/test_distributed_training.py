@@ -16,7 +16,7 @@ from pipeline.learning.kstar import KStarResult
 from pipeline.learning.store_training import train_from_store
 from pipeline.learning.training import method_training_inputs, train_method
 from pipeline.learning.policy import DiffusionPolicy
-from pipeline.learning.synthetic_strategies import SyntheticSpec, make_two_strategy_frame
+from builders.synthetic_strategies import SyntheticSpec, make_two_strategy_frame
 
 torch.set_num_threads(1)
 

@@ -8,7 +8,7 @@ from pipeline.runtime.config import V5_GRIPPER_HYSTERESIS, RolloutConfig
 from pipeline.runtime.episode import DROP_MODES, FAILURE_MODES, drop_mode, run_rollout
 from pipeline.runtime.executor import gripper_commands
 from pipeline.runtime.observer import q_to_pose, robot_q
-from pipeline.eval.synthetic_policy import few_step_policy
+from builders.synthetic_policy import few_step_policy
 from pipeline.geometry.rig import rig_from_json
 from pipeline.sim.generate import rig_truth
 from pipeline.sim.render import CameraRenderer

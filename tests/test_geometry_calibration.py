@@ -9,7 +9,7 @@ import pytest
 
 from pipeline.errors import DataError
 from pipeline.geometry import calibration as cal
-from pipeline.geometry import synthetic_rig as syn
+from builders import synthetic_rig as syn
 from pipeline.geometry.rig import CameraModel, load_rig, make_T, rotation_angle_deg
 
 BOARD = syn.BoardSpec(8, 5, 0.045, origin_black=True)  # 9 x 6 squares: not 180-degree symmetric

@@ -17,7 +17,7 @@ import pytest
 import threadpoolctl
 
 from pipeline.geometry import calibration as cal
-from pipeline.geometry import synthetic_rig as syn
+from builders import synthetic_rig as syn
 
 ROOT = Path(__file__).resolve().parents[1]
 BOARD = syn.BoardSpec(8, 5, 0.045, origin_black=True)

@@ -11,7 +11,7 @@ import pytest
 
 from pipeline.errors import DataError
 from pipeline.geometry import keypoints as kpm
-from pipeline.geometry import synthetic_rig as syn
+from builders import synthetic_rig as syn
 from pipeline.schema import KEYPOINT_COLUMNS
 
 CAMS = syn.workspace_rig()

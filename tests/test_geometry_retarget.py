@@ -8,7 +8,7 @@ import pytest
 
 from pipeline.errors import DataError
 from pipeline.geometry import retarget as rt
-from pipeline.geometry import synthetic_rig as syn
+from builders import synthetic_rig as syn
 from pipeline.geometry.rig import rotation_angle_deg
 from pipeline.io.layout import DemoMeta
 from pipeline.schema import EE_POS, EE_QUAT, EE_ROT6D, EE_ROTVEC, Q_COLUMNS, UNIFIED_TRAJECTORY_COLUMNS

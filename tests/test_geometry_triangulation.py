@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 
 from pipeline.errors import DataError
-from pipeline.geometry import synthetic_rig as syn
+from builders import synthetic_rig as syn
 from pipeline.geometry import triangulation as tri
 from pipeline.geometry.rig import Rig
 from pipeline.schema import KEYPOINT_COLUMNS

@@ -8,7 +8,7 @@ import pytest
 
 from pipeline.geometry.retarget import panda_fk, unified_table
 from pipeline.geometry.rig import Rig
-from pipeline.geometry.synthetic_rig import hand_track, hand_keypoints, two_camera_rig
+from builders.synthetic_rig import hand_track, hand_keypoints, two_camera_rig
 from pipeline.interop.rerun_view import DemoView, RolloutStep, entity_paths, write_demo_recording
 from pipeline.interop.rerun_view import write_rollout_recording
 from pipeline.perception.segmentation import Segmentation
@@ -95,7 +95,7 @@ ROLLOUT_TASK = "push_plate"
 @pytest.fixture(scope="module")
 def tiny_policy(tmp_path_factory):
     """A 2-step robot-only policy saved as an artifact (what `DiffusionPolicy.load(dir)` reads)."""
-    from pipeline.eval.synthetic_policy import few_step_policy
+    from builders.synthetic_policy import few_step_policy
 
     folder = tmp_path_factory.mktemp("rollout_view") / "policy"
     few_step_policy(ROLLOUT_TASK, close_gripper_after=10).save(folder)

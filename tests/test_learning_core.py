@@ -14,7 +14,7 @@ from pipeline.learning import (ChunkConfig, ChunkSet, DiffusionConfig, EncoderCo
                                make_inference_scheduler, make_train_scheduler, masked_denoising_loss, noise_chunks,
                                train_policy)
 from pipeline.learning.normalizer import ChunkNormalizer, LimitsNormalizer
-from pipeline.learning.synthetic_strategies import SyntheticSpec, make_two_strategy_frame
+from builders.synthetic_strategies import SyntheticSpec, make_two_strategy_frame
 from pipeline.learning.training import lr_at
 from pipeline.learning.unet import Conv1d, ConvTranspose1d
 from pipeline.schema import Q_COLUMNS

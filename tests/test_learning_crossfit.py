@@ -14,11 +14,11 @@ from pipeline.learning import (ChunkConfig, ChunkSet, ClassifierConfig, KStarCon
 from pipeline.learning.calibration import fit_calibration, kstar_of, platt_fit, reliability
 from pipeline.learning.classifier import ClassifierResult, heldout_logits, make_folds
 from pipeline.learning.data import q_columns
-from pipeline.learning.experiments import kstar_summary, make_study_data
+from builders.strategy_studies import kstar_summary, make_study_data
 from pipeline.learning.kstar import KStarResult, fold_probability_curves
 from pipeline.learning.methods import METHOD_TABLE
 from pipeline.learning.symmetry import TASK_SYMMETRIES, mirror_columns, symmetric_copy, task_of_demos
-from pipeline.learning.synthetic_strategies import SyntheticSpec
+from builders.synthetic_strategies import SyntheticSpec
 from pipeline.learning.training import build_stages, train_method
 
 torch.set_num_threads(1)

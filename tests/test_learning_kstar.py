@@ -17,10 +17,10 @@ from pipeline.learning import (ChunkConfig, ChunkSet, ClassifierConfig, KStarCon
                                annotate_kstar, ema_along_k, kstar_from_curves, plot_accuracy_per_k, plot_loss_curves,
                                plot_usable_fraction, probability_curves, split_demos, train_classifier,
                                usable_fraction)
-from pipeline.learning.experiments import kstar_summary, make_study_data, objective_study
+from builders.strategy_studies import kstar_summary, make_study_data, objective_study
 from pipeline.learning.classifier import grid_logit_blocks as _grid_logits
 from pipeline.learning.noise import make_train_scheduler, noise_chunks
-from pipeline.learning.synthetic_strategies import SyntheticSpec
+from builders.synthetic_strategies import SyntheticSpec
 
 torch.set_num_threads(1)
 SPEC = SyntheticSpec(n_robot=6, n_human=24, frames=32)

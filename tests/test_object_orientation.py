@@ -9,7 +9,7 @@ from pipeline.geometry.rig import Rig
 from pipeline.perception import ColorSegmenter, object_state, segment
 from pipeline.perception.observations import state_columns, state_names
 from pipeline.perception.segmentation_eval import direction_error_deg, evaluate_segmentation
-from pipeline.perception.synthetic_scenes import SceneRenderer, write_mini_dataset
+from builders.synthetic_scenes import SceneRenderer, write_mini_dataset
 from pipeline.sim.palette import task_palette
 
 ORIENTED = {"pan_on_plate": ("pan", "handle"), "mug_on_rack": ("mug", "handle"), "bottle_upright": ("bottle", "cap")}

@@ -14,7 +14,7 @@ from pipeline.eval.bench import BenchConfig
 from pipeline.eval.bench_data import TaskData
 from pipeline.io.store import OutputStore
 from pipeline.learning import build_chunks
-from pipeline.learning.synthetic_strategies import SyntheticSpec, make_two_strategy_frame
+from builders.synthetic_strategies import SyntheticSpec, make_two_strategy_frame
 
 
 def test_run_config_is_built_once_and_follows_its_fields(monkeypatch):

@@ -76,7 +76,7 @@ def test_policy_trains_on_image_chunks(method, encoder, proprio):
 
 def test_eval_segmentation_command_prints_verdict_last(tmp_path):
     from pipeline.cli import main
-    from pipeline.perception.synthetic_scenes import write_mini_dataset
+    from builders.synthetic_scenes import write_mini_dataset
 
     write_mini_dataset(tmp_path, "push_plate", num_frames=2)
     result = CliRunner().invoke(main, ["eval", "segmentation", "--raw", str(tmp_path / "raw"),

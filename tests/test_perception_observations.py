@@ -11,7 +11,7 @@ from pipeline.errors import DataError
 from pipeline.perception import ColorSegmenter, masked_image, object_state, segment
 from pipeline.perception.observation_store import object_state_table, observation_rows, read_observations, write_observations
 from pipeline.perception.observations import draw_ee_overlay, ee_keypoints
-from pipeline.perception.synthetic_scenes import SceneRenderer
+from builders.synthetic_scenes import SceneRenderer
 from pipeline.perception.video import read_frames
 from pipeline.sim.palette import task_palette
 

@@ -5,7 +5,7 @@ import pytest
 
 from pipeline.errors import DataError
 from pipeline.perception import ColorSegmenter, Segmentation, make_segmenter, segment
-from pipeline.perception.synthetic_scenes import SceneRenderer
+from builders.synthetic_scenes import SceneRenderer
 from pipeline.sim.motion import pose, top_down
 
 TASKS = ("push_plate", "pan_on_plate", "close_drawer")

@@ -9,7 +9,7 @@ from pipeline.runtime.observer import quat_wxyz
 from pipeline.eval.starts import initial_state
 from pipeline.runtime.config import RolloutConfig
 from pipeline.runtime.episode import run_rollout
-from pipeline.eval.synthetic_policy import few_step_policy
+from builders.synthetic_policy import few_step_policy
 from pipeline.geometry.rig import rig_from_json, write_rig
 from pipeline.learning.policy import DiffusionPolicy
 from pipeline.serve import PolicyClient, PolicyServer, ServerError, pack, run_rollout_via_server, unpack

@@ -21,7 +21,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from pipeline.errors import DataError
-from pipeline.eval.synthetic_policy import few_step_policy
+from builders.synthetic_policy import few_step_policy
 from pipeline.geometry.rig import rig_from_json
 from pipeline.serve import PolicyClient, PolicyServer, ServerError, pack, unpack
 from pipeline.serve.client import robot_state

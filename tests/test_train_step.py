@@ -14,7 +14,7 @@ from pipeline.learning import (ChunkSet, OptimConfig, TrainConfig, UNetConfig, b
                                noise_chunks, train_policy)
 from pipeline.learning.normalizer import ChunkNormalizer
 from pipeline.learning.policy import DenoiserNet
-from pipeline.learning.synthetic_strategies import SyntheticSpec, make_two_strategy_frame
+from builders.synthetic_strategies import SyntheticSpec, make_two_strategy_frame
 from pipeline.learning.training import _draw_samples, build_stages
 from pipeline.learning.unet import reference_kernels
 from training_helpers import TrainingStopped, stopping_after_checkpoint

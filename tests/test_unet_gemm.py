@@ -10,7 +10,7 @@ import torch
 from pipeline.learning import ChunkSet, OptimConfig, TrainConfig, UNetConfig, build_chunks, train_policy
 from pipeline.learning import unet as unet_module
 from pipeline.learning.policy import DiffusionPolicy
-from pipeline.learning.synthetic_strategies import SyntheticSpec, make_two_strategy_frame
+from builders.synthetic_strategies import SyntheticSpec, make_two_strategy_frame
 from pipeline.learning.unet import ConditionalUnet1D, mish_exp, train_kernels
 
 torch.set_num_threads(1)

@@ -20,9 +20,9 @@ def bench_group() -> None:
     """Benchmarks and the paper comparison."""
 
 
-from pipeline.cli import (bench_commands, geometry_commands, interop_commands, learning_commands,  # noqa: E402
-                          segmentation_commands, serve_commands, sim_commands, train_commands)
+from pipeline.cli import (bench_commands, geometry_commands, interop_commands, segmentation_commands,  # noqa: E402
+                          serve_commands, sim_commands, train_commands)
 
-for _module in (sim_commands, geometry_commands, learning_commands, segmentation_commands, bench_commands,
-                interop_commands, serve_commands, train_commands):
+for _module in (sim_commands, geometry_commands, segmentation_commands, bench_commands, interop_commands,
+                serve_commands, train_commands):
     _module.register(main)

@@ -21,7 +21,7 @@ from pipeline.learning.data import ChunkSet, build_chunks
 from pipeline.learning.kstar import KStarResult, annotate_kstar
 from pipeline.learning.metrics import auroc
 from pipeline.learning.normalizer import LimitsNormalizer
-from pipeline.learning.synthetic_strategies import SyntheticSpec, make_two_strategy_frame, strategy_path
+from builders.synthetic_strategies import SyntheticSpec, make_two_strategy_frame, strategy_path
 from pipeline.learning.training import train_policy
 from pipeline.schema import EE_POS, EE_ROTVEC, GRIPPER
 

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from builders import synthetic_rig as syn
 from pipeline.io import atomic, layout
 from pipeline.io.layout import write_meta
 
@@ -22,8 +23,6 @@ SCENE = {"plate_xy": [0.5, 0.0]}  # initial object layout the feasibility replay
 
 
 def write_calibration(raw_root: Path, session: str = SESSION, num_views: int = 8, seed: int = 0) -> dict:
-    from pipeline.geometry import synthetic_rig as syn
-
     cams = syn.two_camera_rig()
     board = syn.BoardSpec(8, 5, 0.03, origin_black=True)
     syn.write_calibration_session(raw_root, session, cams, board, num_views=num_views, seed=seed, noise_std=1.0)
@@ -32,8 +31,6 @@ def write_calibration(raw_root: Path, session: str = SESSION, num_views: int = 8
 
 def write_human(raw_root: Path, demo_id: str, cams: dict, seed: int, num_frames: int = 40,
                 session: str = SESSION) -> None:
-    from pipeline.geometry import synthetic_rig as syn
-
     rng = np.random.default_rng(seed)
     R, wrist, aperture = syn.hand_track(num_frames, rng)
     records = syn.observe_keypoints(cams, syn.hand_keypoints(R, wrist, aperture), noise_px=0.5, rng=rng)
