@@ -21,19 +21,23 @@ the rollout observer does).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Optional
 
 import numpy as np
 import pandas as pd
+import pyarrow.dataset as pads
 
 from pipeline.learning.learning_config import ChunkConfig
 from pipeline.learning.data import (ChunkSet, build_chunks, concat_chunks, resolve_action_columns,
                                     resolve_state_columns, with_rot6d)
 from pipeline.errors import DataError, refusal
+from pipeline.geometry.rig import rig_from_json
 from pipeline.io import registry
 from pipeline.io.layout import camera_dir, demo_dir, list_demos, read_meta
+from pipeline.learning.image_chunks import image_chunks_like, stack_cameras
 from pipeline.perception.video import camera_source
 from pipeline.quality import Check, current_object_state, current_verdict, longest_finite_run, trainable_check
 from pipeline.schema import Q_COLUMNS
@@ -262,8 +266,6 @@ def assemble_task_chunks(task: str, demos: Iterable[DemoOutputs], cfg: ChunkConf
 def task_verdict_rows(store, task: str, embodiment: str, ids: Iterable[str],
                       columns: Optional[list[str]] = None) -> list[dict]:
     """The stored verdict rows of `task`'s demos among `ids` (one embodiment), read as one filtered dataset."""
-    import pyarrow.dataset as pads
-
     verdicts = store.dataset(VERDICT_ASSET[embodiment], ids)
     if verdicts is None:
         return []
@@ -332,8 +334,6 @@ def task_manifest(store, task: str, human_ids: Iterable[str], robot_ids: Iterabl
 
     Its content changes when, and only when, one of *this task's* demos changes (or joins, or leaves, or is refused
     by registration), so the fan-in's lineage can hang off it instead of off every demo of every task."""
-    import hashlib
-
     columns = ["demo", "task", "usable", "reason", "raw_hash", "has_object_state", "checks"]
     human_ids, robot_ids = list(human_ids), list(robot_ids)
     demos = [DemoOutputs(row["demo"], embodiment, row, None, None)
@@ -357,8 +357,6 @@ def task_manifest(store, task: str, human_ids: Iterable[str], robot_ids: Iterabl
 
 def manifest_version(manifest: pd.DataFrame, code_version: str = "") -> str:
     """A short content hash of a task manifest (its data version in the asset graph)."""
-    import hashlib
-
     text = manifest[MANIFEST_COLUMNS].to_csv(index=False)
     return hashlib.sha256(f"{code_version}\0{text}".encode()).hexdigest()[:32]
 
@@ -372,8 +370,6 @@ def task_chunks_from_store(store, raw_root, task: str, human_ids: Iterable[str],
 def stored_images(store, chunks: ChunkSet, size: int) -> tuple[dict[str, np.ndarray], dict[str, str]]:
     """{demo: (T, 3 * cameras, size, size) uint8} from the masked images the per-demo perception stage stored, for
     the demos of `chunks`; and demo -> why it has none."""
-    from pipeline.learning.image_chunks import stack_cameras
-
     images, missing = {}, {}
     robot = set(chunks.demos("robot"))
     for demo in chunks.demos():
@@ -397,8 +393,6 @@ def image_state_chunks(store, chunks: ChunkSet, size: int, *, rig=None) -> tuple
     rig (Motion Tracks; e.g. `store_rig(store)`): the actions become the gripper points' pixel tracks in every
     camera of the calibrated rig and the state gets the 2D-point proprioception plane
     (pipeline.learning.image_chunks); None keeps the pose actions."""
-    from pipeline.learning.image_chunks import image_chunks_like
-
     images, missing = stored_images(store, chunks, size)
     usable = chunks.select_demos(images)
     if len(usable.robot()) == 0 or len(usable.human()) == 0:
@@ -412,9 +406,6 @@ RIG_ASSET = "camera_rig"
 def store_rig(store):
     """The calibrated rig of the store's one calibration session (camera_rig/<session>.json). Image-space tracks
     are pixels of one fixed rig, so a store with several sessions is refused."""
-    from pipeline.errors import DataError
-    from pipeline.geometry.rig import rig_from_json
-
     folder = store.folder(RIG_ASSET)
     sessions = sorted(p.name[: -len(".json")] for p in folder.iterdir() if p.name.endswith(".json")) \
         if folder.exists() else []
