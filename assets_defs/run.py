@@ -590,7 +590,7 @@ class _RunState:
     policies: dict[str, list] = field(default_factory=dict)  # asset -> [first step, its time, step, time, total]
 
     def steps_done(self) -> int:
-        return self.planned if self.finished else sum(p[2] for p in self.policies.values())
+        return self.planned if self.finished else min(self.planned, sum(p[2] for p in self.policies.values()))
 
 
 class PhaseWatch:
@@ -610,7 +610,7 @@ class PhaseWatch:
         self.runs = {run_id: _RunState(label, planned) for run_id, (label, planned) in runs.items()}
         self.order = list(runs)
         self.begun = time.time()
-        self.lock = threading.Lock()
+        self.lock = threading.RLock()
         self.stop = threading.Event()
         self._instance = instance
         self._reader: dg.DagsterInstance | None = None
@@ -635,18 +635,19 @@ class PhaseWatch:
             self.runs[run_id].finished = True
         self.report()
 
-    def report(self) -> None:
-        status = self.status()
-        with self.lock:  # one caller at a time (the thread and the caller's thread both report)
-            self.progress(status)
+    def report(self, from_thread: bool = False) -> None:
+        with self.lock:  # one report at a time, in order (the thread and the caller's thread both report)
+            if from_thread and all(r.finished for r in self.runs.values()):
+                return  # the caller reported the phase's end
+            self.progress(self.status())
 
     def _loop(self) -> None:
         while not self.stop.wait(self.interval):
             try:
                 self.poll()
+                self.report(from_thread=True)
             except Exception:  # noqa: BLE001 - progress is best effort; a locked or busy storage is read next time
                 continue
-            self.report()
 
     def poll(self) -> None:
         pending = [run_id for run_id in self.order if not self.runs[run_id].finished]
