@@ -19,12 +19,17 @@ import shutil
 import sys
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
+
+import dagster as dg
+import numpy as np
+import pandas as pd
 
 from assets_defs.progress import duration_words
-
-if TYPE_CHECKING:  # the run module imports Dagster and the definitions, after the sample data is written
-    from assets_defs.run import PhaseStatus
+from assets_defs.run import PhaseStatus, materialize_all
+from pipeline.cli.sim_commands import print_summary
+from pipeline.learning.methods import METHOD_TABLE
+from pipeline.sim.sample import SAMPLE_HUMAN_DEMOS, SAMPLE_ROBOT_DEMOS, SAMPLE_SEED, SAMPLE_TASKS, generate_sample
+from pipeline.sim.scene import silence_known_mujoco_warnings
 
 # The run's config: the `main_job` preset of pipeline.config (sized so the whole job fits in 15 minutes on
 # 2 cores; `paper` is the bench's validated budget).
@@ -102,16 +107,10 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     data = args.data.resolve()
 
-    from pipeline.sim.scene import silence_known_mujoco_warnings
-
     silence_known_mujoco_warnings()
     start = time.perf_counter()
     sim_seconds = 0.0
     if not args.no_sample:
-        from pipeline.cli.sim_commands import print_summary
-        from pipeline.sim.sample import SAMPLE_HUMAN_DEMOS, SAMPLE_ROBOT_DEMOS, SAMPLE_SEED, SAMPLE_TASKS, \
-            generate_sample
-
         print(f"[1/3] sample data: tasks={','.join(SAMPLE_TASKS)} robot={SAMPLE_ROBOT_DEMOS} "
               f"human={SAMPLE_HUMAN_DEMOS} seed={SAMPLE_SEED} -> {data}", flush=True)
         summary = generate_sample(data, workers=args.workers)
@@ -121,8 +120,6 @@ def main(argv: list[str] | None = None) -> None:
                 print_summary(part)
         sim_seconds = time.perf_counter() - start
         print(f"sample data ready in {sim_seconds:.1f} s", flush=True)
-
-    from assets_defs.run import materialize_all
 
     log_file = data / "main_job.log"
     data.mkdir(parents=True, exist_ok=True)
@@ -159,8 +156,6 @@ def _quiet_log(line: str) -> None:
 
 
 def _latest(instance, asset: str, partition: str):
-    import dagster as dg
-
     records = instance.fetch_materializations(
         dg.AssetRecordsFilter(asset_key=dg.AssetKey(asset), asset_partitions=[partition]), limit=1).records
     return {k: getattr(v, "value", v) for k, v in records[0].asset_materialization.metadata.items()} if records else None
@@ -168,9 +163,6 @@ def _latest(instance, asset: str, partition: str):
 
 def _kstar_medians(outputs: Path, task: str) -> dict[str, float]:
     """Median k* of the task's human chunks, split by the demo's feasibility verdict (feasible / infeasible)."""
-    import numpy as np
-    import pandas as pd
-
     path = outputs / "kstar_annotations" / f"{task}.parquet"
     if not path.exists():
         return {}
@@ -187,10 +179,6 @@ def _kstar_medians(outputs: Path, task: str) -> dict[str, float]:
 
 def task_report(dagster_home: Path, outputs: Path) -> str:
     """Per task: demos kept and excluded (one line per excluded demo, with the reason), k* medians, policy losses."""
-    import dagster as dg
-
-    from pipeline.learning.methods import METHOD_TABLE
-
     lines = []
     with dg.DagsterInstance.from_config(str(dagster_home)) as instance:
         for task in sorted(instance.get_dynamic_partitions("tasks")):

@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import hashlib
+import logging
 import os
 import re
 import threading
@@ -25,6 +26,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Iterator, Mapping
 
 import dagster as dg
+import psutil
 import yaml
 from dagster._core.asset_graph_view.asset_graph_view import AssetGraphView, TemporalContext
 from dagster._core.definitions.data_version import (CachingStaleStatusResolver, StaleStatus,
@@ -44,6 +46,7 @@ from dagster._time import get_current_datetime
 from assets_defs.automation import (DOES_TAG, MANIFEST_KEY, RAW_HASH_TAG, RETRAIN_LEAVES, RUN_KEY_TAG, _folder_noun,
                                     per_demo_updates_since)
 from assets_defs import progress as run_progress
+from assets_defs.definitions import defs
 from assets_defs.executors import CPU_COUNT, per_demo_execution
 from assets_defs.resources import OVERRIDES, PRESET, run_config_for
 from assets_defs.raw import KIND_BY_JOB, RawFolder, refused_demo_tasks, register_raw, scan_raw
@@ -66,8 +69,6 @@ PROGRESS_INTERVAL_S = 1.0  # how often PhaseWatch reads the event logs of a phas
 
 
 def _job(name: str) -> dg.JobDefinition:
-    from assets_defs.definitions import defs
-
     return defs.resolve_job_def(name)
 
 
@@ -486,8 +487,6 @@ def _execute_in_worker(instance_ref, job: str, partition: str | None, assets: li
 
 def _process_alive_since(pid: int, since: float) -> bool:
     """Whether process `pid` exists and started no later than `since` (else the id was reused)."""
-    import psutil
-
     try:
         return psutil.Process(pid).create_time() <= since + 1.0
     except (psutil.NoSuchProcess, psutil.AccessDenied, ValueError):
@@ -754,8 +753,6 @@ def materialize_all(raw_root: str | Path, outputs_root: str | Path, dagster_home
 
 def _materialize(instance, raw_root, outputs_root, *, mode, parallel_runs, preset, overrides, log, progress,
                  console_log_level, log_file, evaluate) -> Summary:
-    from assets_defs.definitions import defs
-
     started, started_at = time.perf_counter(), time.time()
     raw_root, outputs_root = Path(raw_root).resolve(), Path(outputs_root).resolve()
     summary = Summary()
@@ -812,8 +809,6 @@ def write_run_log(instance: dg.DagsterInstance, run_id: str, fh) -> None:
 
 
 def logging_level_name(level: int) -> str:
-    import logging
-
     return logging.getLevelName(level)
 
 

@@ -22,13 +22,31 @@ from typing import Callable, Iterator, Mapping, Optional, Sequence
 import numpy as np
 import pandas as pd
 
+import rerun as rr
+import rerun.blueprint as rrb
+from rerun.chunk import RrdReader
+
 from pipeline.errors import DataError
 from pipeline.eval.starts import initial_state
-from pipeline.geometry.rig import Rig
+from pipeline.geometry.rig import Rig, rig_from_json
+from pipeline.geometry.triangulation import points_array
+from pipeline.interop import sources
+from pipeline.io import atomic, layout
+from pipeline.learning.methods import METHOD_TABLE
+from pipeline.learning.policy import DiffusionPolicy
+from pipeline.perception.observations import object_state
+from pipeline.perception.segmentation import make_segmenter
+from pipeline.perception.video import camera_source, iter_frames
 from pipeline.runtime.config import RolloutConfig, rollout_config_for
 from pipeline.runtime.episode import Episode, policy_planner, run_episode
 from pipeline.runtime.observer import PolicyObserver, quat_wxyz
 from pipeline.schema import EE_POS, EE_QUAT, GRIPPER, GRIPPER_WIDTH
+from pipeline.serve.server import infer_task
+from pipeline.sim.generate import rig_truth
+from pipeline.sim.render import CameraRenderer
+from pipeline.sim.robot_model import HOME_Q
+from pipeline.sim.scene import SimWorld
+from pipeline.sim.tasks import TASK_NAMES, get_task
 
 HAND_CLASS = 100
 HAND_BONES = [(0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (0, 9), (9, 10), (10, 11),
@@ -61,7 +79,6 @@ class DemoView:
 
 
 def _rr():
-    import rerun as rr
 
     return rr
 
@@ -122,7 +139,6 @@ def _object_points(table: Optional[pd.DataFrame]) -> dict[int, tuple[list[str], 
 def _hand_points(points: Optional[pd.DataFrame]) -> Optional[np.ndarray]:
     if points is None or points.empty:
         return None
-    from pipeline.geometry.triangulation import points_array
 
     return points_array(points)
 
@@ -173,11 +189,11 @@ def log_demo(rec, view: DemoView) -> dict[str, int]:
     hand = _hand_points(view.points_3d)
     kp2d = _keypoints_by_camera_frame(view.keypoints_2d)
     stored_objects = _object_points(view.object_state)
-    sources = {cam: source() for cam, source in view.frames.items()}
+    frame_iters = {cam: source() for cam, source in view.frames.items()}
     for t in range(view.num_frames):
         _set_time(rec, t, view.fps)
         segs = {}
-        for cam, it in sources.items():
+        for cam, it in frame_iters.items():
             rgb = next(it, None)
             if rgb is None:
                 raise DataError(f"camera {cam} ran out of frames at {t}", demo=view.demo_id, field=f"frame {t}")
@@ -216,7 +232,6 @@ def log_demo(rec, view: DemoView) -> dict[str, int]:
             bump("tcp")
         labels, pts = stored_objects.get(t, ([], np.zeros((0, 3))))
         if not stored_objects and segs and view.rig is not None:
-            from pipeline.perception.observations import object_state
 
             state = object_state(segs, view.rig)
             keep = state.valid & np.isfinite(state.position).all(axis=1)
@@ -243,7 +258,6 @@ def new_recording(name: str):
 
 def write_demo_recording(view: DemoView, out: str | Path) -> dict[str, int]:
     """Write `view` as an .rrd file (atomically); returns the logged counts."""
-    from pipeline.io import atomic
 
     rec = new_recording(view.demo_id)
     out = Path(out)
@@ -260,9 +274,6 @@ def write_demo_recording(view: DemoView, out: str | Path) -> dict[str, int]:
 def demo_view_from_raw(raw: str | Path, demo: str, outputs: Optional[str | Path] = None, *,
                        segment: bool = True) -> DemoView:
     """Assemble a DemoView: stored outputs where present, else calibrate -> ingest -> triangulate -> retarget."""
-    from pipeline.interop import sources
-    from pipeline.io import layout
-    from pipeline.perception.video import iter_frames
 
     embodiment = _embodiment_of(raw, demo)
     meta = layout.read_meta(raw, embodiment, demo)
@@ -274,7 +285,6 @@ def demo_view_from_raw(raw: str | Path, demo: str, outputs: Optional[str | Path]
         return lambda: (f for _, f in iter_frames(folder, demo=demo, num_frames=meta.num_frames))
 
     frames = {}
-    from pipeline.perception.video import camera_source
 
     for cam in meta.cameras:
         try:
@@ -292,7 +302,6 @@ def demo_view_from_raw(raw: str | Path, demo: str, outputs: Optional[str | Path]
         kstar = {}
     segmenter = None
     if segment and frames:
-        from pipeline.perception.segmentation import make_segmenter
 
         segmenter = make_segmenter(meta.task)
     return DemoView(demo_id=demo, embodiment=embodiment, task=meta.task, fps=meta.fps, num_frames=meta.num_frames,
@@ -301,7 +310,6 @@ def demo_view_from_raw(raw: str | Path, demo: str, outputs: Optional[str | Path]
 
 
 def _embodiment_of(raw: str | Path, demo: str) -> str:
-    from pipeline.io import layout
 
     found = [e for e in layout.EMBODIMENTS if demo in layout.list_demos(raw, e)]
     if not found:
@@ -459,7 +467,6 @@ def write_rollout_recording(steps: Sequence[RolloutStep], out: str | Path, *, fp
                             objects: Sequence[str] = (), outcome: Optional[str] = None,
                             prefix: str = "rollout") -> dict[str, int]:
     """One rollout's steps as an .rrd file (atomically), under `prefix`."""
-    from pipeline.io import atomic
 
     rec = new_recording(prefix)
     with atomic.atomic_path(Path(out)) as tmp:
@@ -473,7 +480,6 @@ def write_rollout_recording(steps: Sequence[RolloutStep], out: str | Path, *, fp
 
 def _rollout_blueprint(rollouts: Sequence[RecordedRollout], cameras: Sequence[str]):
     """One tab per start: the 3D scene, the cameras, the plots and the outcome."""
-    import rerun.blueprint as rrb
 
     tabs = []
     for r in rollouts:
@@ -500,7 +506,6 @@ def write_rollouts_recording(rollouts: Sequence[RecordedRollout], out: str | Pat
                              rig: Optional[Rig] = None, objects: Sequence[str] = (),
                              name: str = "rollouts") -> dict[str, int]:
     """Write the rollouts (one entity subtree and one blueprint tab per start) as an .rrd file, atomically."""
-    from pipeline.io import atomic
 
     rr = _rr()
     rec = new_recording(name)
@@ -531,15 +536,6 @@ def rollout_starts(policy_dir: str | Path, *, task: Optional[str] = None, starts
 
     rig: the cameras the policy's perception uses (default: the simulator's true rig). Returns the
     recorded rollouts, the rig and the task's objects."""
-    from pipeline.geometry.rig import rig_from_json
-    from pipeline.learning.methods import METHOD_TABLE
-    from pipeline.learning.policy import DiffusionPolicy
-    from pipeline.serve.server import infer_task
-    from pipeline.sim.generate import rig_truth
-    from pipeline.sim.render import CameraRenderer
-    from pipeline.sim.robot_model import HOME_Q
-    from pipeline.sim.scene import SimWorld
-    from pipeline.sim.tasks import TASK_NAMES, get_task
 
     policy = DiffusionPolicy.load(policy_dir)
     task = task or infer_task(policy)
@@ -573,7 +569,6 @@ def rollout_starts(policy_dir: str | Path, *, task: Optional[str] = None, starts
 
 def entity_paths(rrd: str | Path) -> dict[str, set[str]]:
     """Entity path -> timelines, read back with Rerun's own RRD reader."""
-    from rerun.chunk import RrdReader
 
     out: dict[str, set[str]] = {}
     for chunk in RrdReader(str(rrd)).stream():

@@ -16,9 +16,11 @@ with plan=False) and seeds each re-plan with (seed, replan index), so it gives t
 from __future__ import annotations
 
 import time
+from contextlib import ExitStack
 from typing import Any, Optional
 
 import numpy as np
+from websockets.sync.client import connect
 
 from pipeline.errors import DataError
 from pipeline.runtime.config import RolloutConfig
@@ -34,10 +36,6 @@ class PolicyClient:
     """A websocket connection to `xdiff serve`; `metadata` is what the server sent on connect."""
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8000, *, connect_timeout: float = 30.0) -> None:
-        from contextlib import ExitStack
-
-        from websockets.sync.client import connect
-
         self._stack = ExitStack()
         deadline = time.monotonic() + connect_timeout
         while True:  # the server may still be loading its policy
