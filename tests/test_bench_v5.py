@@ -121,9 +121,7 @@ class _Captured(Exception):
 def test_a_tiny_bench_generates_the_versions_human_demos(monkeypatch, tmp_path, version, human):
     """The bench's data path hands the simulator GenerateConfig.human_version of its bench version, into the
     version's own folder (the generator itself is tested in tests/test_sim_human_v5.py)."""
-    import pipeline.sim.generate as generate_module
-
-    monkeypatch.setattr(generate_module, "generate", _stop)
+    monkeypatch.setattr(bench_data, "generate", _stop)  # the name the bench's data path calls
     cfg = BenchConfig(tasks=["push_plate"], robot_demos=1, human_demos=2, workers=1, preset="ci",
                       cache_dir=str(tmp_path), progress=False, bench_version=version)
     with pytest.raises(_Captured) as got:
@@ -138,7 +136,7 @@ def test_a_tiny_bench_generates_the_versions_human_demos(monkeypatch, tmp_path, 
     assert gen.human_version == human and gen.robot_distribution == "wide" and gen.human_demos == 0
     assert gen.out == cfg.cache_root / "oracle" / "push_plate" / "gen"
     # The generated folder's marker names the human version and the robot distribution, v4's included.
-    monkeypatch.setattr(generate_module, "generate", lambda *a, **k: None)
+    monkeypatch.setattr(bench_data, "generate", lambda *a, **k: None)
     folder = tmp_path / "marker"
     bench_data._generate("push_plate", folder, 1, 2, 0, 1, False, human_version=human)
     marker = json.loads((folder / "gen" / "DONE.json").read_text())
@@ -153,9 +151,7 @@ class _NoPolicy:
 def test_a_tiny_bench_rolls_out_with_the_versions_gripper_command(monkeypatch, version):
     """evaluate_policy (every method's rollouts, the oracle and robot-only narrow) runs the executor with the
     version's thresholds: v5's hysteresis, v4's stateless 0.5."""
-    import pipeline.runtime.episode as rollout_module
-
-    monkeypatch.setattr(rollout_module, "run_rollouts_batched", _stop)
+    monkeypatch.setattr(bench, "run_rollouts_batched", _stop)  # the name evaluate_policy calls
     cfg = BenchConfig(tasks=["push_plate"], rollouts=2, preset="ci", bench_version=version)
     with pytest.raises(_Captured) as got:
         evaluate_policy(_NoPolicy(), "push_plate", None, ".", cfg, "naive", 0)
