@@ -76,13 +76,13 @@ _PER_DEMO_STAGES = (
     Stage("object_state", "human_demo", "human", ("raw_human_demo", "camera_rig", "human_trajectory"),
           ("perception", "quality"), 1, description="triangulated object points and masked images"),
     Stage("human_verdict", "human_demo", "human",
-          ("keypoints_2d", "human_trajectory", "feasibility_replay", "object_state"), ("quality", "chunk"), 2,
+          ("keypoints_2d", "human_trajectory", "feasibility_replay", "object_state"), ("quality", "chunk"), 3,
           version="demo_verdict", description="usable for training or not, and why (incl. one chunk's frames)"),
     Stage("robot_object_state", "robot_demo", "robot", ("raw_robot_demo", "camera_rig", "robot_trajectory"),
           ("perception", "quality"), 1, version="object_state",
           description="triangulated object points and masked images"),
     Stage("robot_verdict", "robot_demo", "robot", ("robot_trajectory", "robot_object_state"), ("quality", "chunk"),
-          2, version="demo_verdict", description="usable for training or not, and why (incl. one chunk's frames)"),
+          3, version="demo_verdict", description="usable for training or not, and why (incl. one chunk's frames)"),
 )
 _FAN_IN_STAGES = (
     Stage("task_demos", "task", "training", ("human_verdict", "robot_verdict", "human_trajectory", "robot_trajectory",
