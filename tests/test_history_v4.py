@@ -3,6 +3,7 @@ from the rollouts they keep."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 from pathlib import Path
 
@@ -11,17 +12,11 @@ import pytest
 
 from pipeline.eval import statistics as st
 
-HISTORY = Path(__file__).resolve().parent.parent / "docs" / "history" / "v4"
-
-
-def _matrix(report: dict, task: str, method: str, seeds: list[int]) -> np.ndarray:
-    """(starts, seeds) successes of one method on one task, as bench/paired_reports.py reads a results.json."""
-    rows = [o for o in report["tasks"][task]["outcomes"] if o["method"] == method]
-    cols = []
-    for seed in seeds:
-        by_start = {o["start"]: float(o["success"]) for o in rows if o["seed"] == seed}
-        cols.append([by_start[s] for s in sorted(by_start)])
-    return np.array(cols, dtype=float).T
+ROOT = Path(__file__).resolve().parent.parent
+HISTORY = ROOT / "docs" / "history" / "v4"
+_spec = importlib.util.spec_from_file_location("paired_reports", ROOT / "bench" / "paired_reports.py")
+paired_reports = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(paired_reports)  # the matrix reader the paired comparison of two reports uses
 
 
 def test_the_v4_report_recomputes_its_headline_margin_from_its_rollouts():
@@ -32,7 +27,7 @@ def test_the_v4_report_recomputes_its_headline_margin_from_its_rollouts():
     for task in report["tasks"]:
         seeds = sorted({o["seed"] for o in report["tasks"][task]["outcomes"] if o["method"] == "xdiffusion"})
         assert seeds == [0, 1], task  # two training seeds x 70 test starts per task
-        a, b = _matrix(report, task, "xdiffusion", seeds), _matrix(report, task, "filtered", seeds)
+        a, b = paired_reports.outcome_matrix(report, task, "xdiffusion", seeds), paired_reports.outcome_matrix(report, task, "filtered", seeds)
         assert a.shape == b.shape == (70, 2), task
         pairs[task] = (a, b)
     assert len(pairs) == 5
