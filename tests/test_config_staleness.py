@@ -130,14 +130,42 @@ def test_every_asset_is_declared_and_built_from_its_declaration():
     assets = {k.to_user_string() for k in graph.materializable_asset_keys}
     assert assets == set(stages.STAGES)
     for name, st in stages.STAGES.items():
-        node = graph.get(dg.AssetKey(name))
+        key = dg.AssetKey(name)
+        node = graph.get(key)
         assert node.code_version == asset_version(name, DEFINITIONS_CONFIG), name
         assert (node.partitions_def.name if node.partitions_def else None) == \
             {"calibration_session": "calibration_sessions", "human_demo": "human_demos", "robot_demo": "robot_demos",
              "task": "tasks", "global": None}[st.partition], name
         assert node.group_name == st.group, name
-        upstream = {k.to_user_string() for k in node.parent_keys}
-        assert upstream <= set(st.inputs), (name, upstream - set(st.inputs))
+        assert {k.to_user_string() for k in node.parent_keys} == set(st.inputs), name
+        for upstream in st.inputs:  # partition for partition within a kind, every partition across kinds
+            kind = stages.RAW_SOURCES.get(upstream) or stages.stage(upstream).partition
+            mapping = graph.get_partition_mapping(key, dg.AssetKey(upstream))
+            assert isinstance(mapping, dg.AllPartitionMapping if kind != st.partition else
+                              dg.IdentityPartitionMapping), (name, upstream, mapping)
+        assert node.description, name
+    assert isinstance(graph.get_partition_mapping(dg.AssetKey("keypoints_2d"), dg.AssetKey("camera_rig")),
+                      dg.AllPartitionMapping)
+
+
+def test_no_stage_asset_passes_its_declaration_by_hand():
+    """Every asset of assets_defs/stages is built by common.stage_asset: no other module there calls @dg.asset
+    itself or passes what the declaration gives (partitions, group, code version, deps)."""
+    import ast
+    from pathlib import Path
+
+    from assets_defs.stages.common import DECLARED_KWARGS
+
+    by_hand = []
+    for path in sorted((Path(__file__).resolve().parent.parent / "assets_defs" / "stages").glob("*.py")):
+        if path.name == "common.py":
+            continue
+        for node in (n for n in ast.walk(ast.parse(path.read_text())) if isinstance(n, ast.Call)):
+            if ast.unparse(node.func) in ("dg.asset", "asset", "dg.multi_asset", "multi_asset"):
+                by_hand.append(f"{path.name}:{node.lineno} {ast.unparse(node.func)}(...)")
+            by_hand += [f"{path.name}:{node.lineno} {kw.arg}=" for kw in node.keywords
+                        if kw.arg in DECLARED_KWARGS and kw.arg != "name"]
+    assert by_hand == []
 
 
 def test_the_bench_key_and_the_asset_code_version_agree():

@@ -2,18 +2,16 @@
 
 import dagster as dg
 
-from assets_defs.partitions import calibration_sessions
 from assets_defs.resources import RawData, Settings, Store
-from assets_defs.stages.common import (check_result, check_spec, code_version, data_errors_as_failures,
-                                       figure_metadata, raw_data_version)
+from assets_defs.stages.common import (check_result, check_spec, data_errors_as_failures, figure_metadata,
+                                       raw_data_version, stage_asset)
 from pipeline import figures, process
 from pipeline.io.layout import calibration_dir
 
 
-@dg.asset(partitions_def=calibration_sessions, deps=[dg.AssetKey("raw_calibration")], group_name="calibration",
-          code_version=code_version("camera_rig"), kinds={"opencv", "json"},
-          check_specs=[check_spec("camera_rig", "calibration_error",
-                                  f"every camera's board RMS <= {process.MAX_CALIBRATION_RMS_PX} px", blocking=True)])
+@stage_asset("camera_rig", kinds={"opencv", "json"},
+             check_specs=[check_spec("camera_rig", "calibration_error",
+                                     f"every camera's board RMS <= {process.MAX_CALIBRATION_RMS_PX} px", blocking=True)])
 def camera_rig(context: dg.AssetExecutionContext, raw: RawData, store: Store, settings: Settings):
     """Intrinsics and base-frame extrinsics of every camera of one calibration session."""
     session = context.partition_key

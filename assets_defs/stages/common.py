@@ -1,15 +1,17 @@
-"""What every stage asset shares: pipeline Checks as asset check results, DataErrors as step failures, the rig of
-a demo's session, explicit data versions of the per-demo roots, and figures as metadata."""
+"""What every stage asset shares: the asset built from its declaration (`stage_asset`), pipeline Checks as asset
+check results, DataErrors as step failures, the rig of a demo's session, explicit data versions of the per-demo
+roots, and figures as metadata."""
 
 from __future__ import annotations
 
 import base64
 import contextlib
 import hashlib
+import inspect
 import io
 import warnings
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 import dagster as dg
 import matplotlib.pyplot as plt
@@ -17,14 +19,13 @@ import matplotlib.pyplot as plt
 from assets_defs import partitions
 from assets_defs.resources import DEFINITIONS_CONFIG
 from pipeline.config import asset_version
-from pipeline.stages import stage
+from pipeline.stages import RAW_SOURCES, STAGES, stage
 from pipeline.errors import DataError, refusal
 from pipeline.geometry.rig import rig_from_json
 from pipeline.io.folder_hash import content_hash
 from pipeline.quality import ERROR, Check
 
-ALL_SESSIONS = dg.AllPartitionMapping()
-RIG_DEP = dg.AssetDep("camera_rig", partition_mapping=ALL_SESSIONS)
+ALL_PARTITIONS = dg.AllPartitionMapping()
 # Output(data_version=...) is "beta" in Dagster 1.13; it is the documented way to state a version.
 warnings.filterwarnings("ignore", message=r".*`data_version`.*", category=Warning)
 
@@ -45,6 +46,59 @@ def partitions_of(asset: str) -> dg.PartitionsDefinition | None:
     return PARTITIONS[stage(asset).partition]
 
 
+def partition_mapping(asset: str, upstream: str) -> dg.PartitionMapping | None:
+    """How `asset` reads a declared input: partition for partition within one partition kind (a raw demo folder
+    and its stages, a task's fan-in), every partition of the input across kinds (a demo reads its session's
+    camera_rig among all sessions'; a task's manifest reads every demo, Dagster 1.13 having no mapping from a
+    dynamic demo partition to the task it names; the report reads every task's evaluation)."""
+    own = stage(asset).partition
+    theirs = RAW_SOURCES[upstream] if upstream in RAW_SOURCES else stage(upstream).partition
+    return None if theirs in (own, "global") else ALL_PARTITIONS
+
+
+# What stage_asset fills from the declaration; an asset module never passes them.
+DECLARED_KWARGS = ("name", "partitions_def", "group_name", "code_version", "deps")
+
+
+def stage_asset(name: str, **kwargs) -> Callable[[Callable], dg.AssetsDefinition]:
+    """@dg.asset built from the stage's declaration (pipeline.stages): its name, partitions (PARTITIONS by the
+    stage's partition kind), group, code version (`code_version`) and dependencies. A declared input the function
+    reads as a parameter (or through `ins`) is an input, with the partition mapping its kind implies
+    (`partition_mapping`); every other declared input, raw sources included, is a dep. The description is the
+    function's docstring, else `description=`, else the stage's declared description.
+    kwargs: the Dagster-only rest (check_specs, kinds, ins, io_manager_key, ...)."""
+    st = stage(name)
+    taken = sorted(set(kwargs) & set(DECLARED_KWARGS))
+    if taken:
+        raise TypeError(f"stage_asset({name!r}): {taken} derive from its declaration (pipeline.stages)")
+
+    def decorate(fn: Callable) -> dg.AssetsDefinition:
+        ins = dict(kwargs.get("ins") or {})
+        read = {(spec.key.to_user_string() if spec.key else param): param for param, spec in ins.items()}
+        read.update({p: p for p in inspect.signature(fn).parameters if p in STAGES and p not in ins})
+        undeclared = sorted(set(read) - set(st.inputs))
+        if undeclared:
+            raise ValueError(f"asset {name!r} reads {undeclared}, which pipeline.stages does not declare as its inputs")
+        for upstream, param in read.items():
+            mapping = partition_mapping(name, upstream)
+            if mapping is None:
+                continue
+            if param in ins and ins[param].partition_mapping is None:
+                raise ValueError(f"asset {name!r} reads {upstream!r}, of another partition kind: give "
+                                 f"ins[{param!r}] partition_mapping={type(mapping).__name__}()")
+            ins.setdefault(param, dg.AssetIn(partition_mapping=mapping))
+        if inspect.getdoc(fn) and kwargs.get("description"):
+            raise TypeError(f"stage_asset({name!r}): a docstring and description=; keep one")
+        options = {**kwargs, **({"ins": ins} if ins else {})}
+        if not inspect.getdoc(fn):  # else Dagster's own: the docstring
+            options["description"] = kwargs.get("description") or st.description
+        deps = [dg.AssetDep(i, partition_mapping=partition_mapping(name, i)) for i in st.inputs if i not in read]
+        return dg.asset(name=name, partitions_def=partitions_of(name), group_name=st.group,
+                        code_version=code_version(name), deps=deps, **options)(fn)
+
+    return decorate
+
+
 @contextlib.contextmanager
 def data_errors_as_failures() -> Iterator[None]:
     """Turn a DataError into a step Failure whose message and metadata name the file and field (no traceback)."""
@@ -55,16 +109,15 @@ def data_errors_as_failures() -> Iterator[None]:
         raise dg.Failure(description=str(exc), metadata=meta, allow_retries=False) from None
 
 
-def check_spec(asset: str, name: str, description: str, blocking: bool = False,
-               partitions_def: dg.PartitionsDefinition | None = None) -> dg.AssetCheckSpec:
+def check_spec(asset: str, name: str, description: str, blocking: bool = False) -> dg.AssetCheckSpec:
     """Per-demo checks do not block: a failed one is data (the demo's verdict row keeps it out of training) and
     the run stays green. Only a bad camera rig, which would corrupt every demo of its session, blocks.
-    partitions_def: the asset's (default: its declared one), so each check result is stored for its partition and
-    the Checks tab shows every demo's latest result; Dagster requires the check's to equal the asset's."""
+    The check is partitioned as its asset is declared, so each check result is stored for its partition and the
+    Checks tab shows every demo's latest result; Dagster requires the check's partitions to equal the asset's."""
     with warnings.catch_warnings():  # partitioned checks are a "preview" in Dagster 1.13
         warnings.simplefilter("ignore")
         return dg.AssetCheckSpec(name, asset=asset, blocking=blocking, description=description,
-                                 partitions_def=partitions_def or partitions_of(asset))
+                                 partitions_def=partitions_of(asset))
 
 
 def check_result(check: Check, partition: str | None = None) -> dg.AssetCheckResult:

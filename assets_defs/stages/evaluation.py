@@ -9,7 +9,7 @@ import torch
 
 from assets_defs.partitions import human_demos, robot_demos, tasks
 from assets_defs.resources import ModelIOManager, RawData, Settings, Store
-from assets_defs.stages.common import code_version, data_errors_as_failures, session_rig
+from assets_defs.stages.common import data_errors_as_failures, session_rig, stage_asset
 from pipeline.eval import BenchConfig, summarize, write_report
 from pipeline.eval.report import inline_images, stored_task_results
 from pipeline.eval.bench import evaluate_stored_policies
@@ -29,8 +29,7 @@ def _task_session(context, raw: RawData, store: Store, task: str) -> str:
     raise dg.Failure(description=f"no processed demo of task {task!r} names a calibration session [field=calibration]")
 
 
-@dg.asset(deps=[spec.asset for spec in METHOD_TABLE.values()], partitions_def=tasks, group_name="evaluation",
-          code_version=code_version("evaluation"), kinds={"mujoco", "json"})
+@stage_asset("evaluation", kinds={"mujoco", "json"})
 def evaluation(context: dg.AssetExecutionContext, raw: RawData, store: Store, settings: Settings,
                model_io_manager: dg.ResourceParam[ModelIOManager]) -> dg.Output:
     """Success rate and failure modes of every trained policy over seeded closed-loop rollouts, and of DemoDiffusion's
@@ -68,8 +67,7 @@ def _not_evaluated(evaluated: dict) -> dict[str, str]:
     return out
 
 
-@dg.asset(deps=[dg.AssetDep("evaluation", partition_mapping=dg.AllPartitionMapping())], group_name="evaluation",
-          code_version=code_version("report"), kinds={"markdown"})
+@stage_asset("report", kinds={"markdown"})
 def report(context: dg.AssetExecutionContext, store: Store, settings: Settings) -> dg.Output:
     """results.md + figures over every evaluated task, from what the main job ran: its rollouts (evaluation), k* and
     the classifier's accuracy (kstar_annotations, kstar_classifier) with the pipeline's replay labels, and the demo

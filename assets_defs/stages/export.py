@@ -3,15 +3,13 @@ with X-Diffusion's k* per frame (pipeline.interop, docs/interop.md). In its own 
 
 import dagster as dg
 
-from assets_defs.partitions import tasks
 from assets_defs.resources import RawData, Store
-from assets_defs.stages.common import code_version, data_errors_as_failures
+from assets_defs.stages.common import data_errors_as_failures, stage_asset
 from pipeline.interop.lerobot_dataset import ExportConfig, export_lerobot
 from pipeline.interop.sources import pipeline_episodes
 
 
-@dg.asset(deps=["training_chunks", "kstar_annotations"], partitions_def=tasks, group_name="export", code_version=code_version("lerobot_dataset"),
-          kinds={"parquet", "video"})
+@stage_asset("lerobot_dataset", kinds={"parquet", "video"})
 def lerobot_dataset(context: dg.AssetExecutionContext, raw: RawData, store: Store) -> dg.MaterializeResult:
     """LeRobot v3.0 dataset of the demos training_chunks kept (observation.state = q_t, action, camera videos,
     embodiment, demo id and k* columns; k* = -1 where the task has no stored kstar_annotations), under

@@ -9,8 +9,8 @@ import pandas as pd
 
 from assets_defs.partitions import human_demos, robot_demos
 from assets_defs.resources import RawData, Settings, Store
-from assets_defs.stages.common import (RIG_DEP, check_result, check_spec, code_version, data_errors_as_failures,
-                                       figure_metadata, raw_data_version, session_rig)
+from assets_defs.stages.common import (check_result, check_spec, data_errors_as_failures, figure_metadata,
+                                       raw_data_version, session_rig, stage_asset)
 from pipeline import figures, process
 from pipeline.quality import TRAINABLE, Check
 from pipeline.io.folder_hash import content_hash
@@ -35,9 +35,8 @@ def _meta(raw: RawData, demo: str):
         return read_meta(raw.path(), "human", demo)
 
 
-@dg.asset(partitions_def=human_demos, deps=[dg.AssetKey("raw_human_demo"), RIG_DEP], group_name="human",
-          code_version=code_version("keypoints_2d"), kinds={"pandas", "parquet"},
-          check_specs=[check_spec("keypoints_2d", "keypoint_coverage", "every camera detects the hand often enough")])
+@stage_asset("keypoints_2d", kinds={"pandas", "parquet"},
+             check_specs=[check_spec("keypoints_2d", "keypoint_coverage", "every camera detects the hand often enough")])
 def keypoints_2d(context: dg.AssetExecutionContext, raw: RawData, store: Store, settings: Settings):
     """Ingested, validated and camera-synchronized HaMeR-style 2D keypoints (long table)."""
     meta = _meta(raw, context.partition_key)
@@ -50,8 +49,7 @@ def keypoints_2d(context: dg.AssetExecutionContext, raw: RawData, store: Store, 
     yield check_result(check, meta.demo_id)
 
 
-@dg.asset(partitions_def=human_demos, deps=[RIG_DEP], group_name="human", code_version=code_version("keypoints_3d"),
-          kinds={"numpy", "parquet"})
+@stage_asset("keypoints_3d", kinds={"numpy", "parquet"})
 def keypoints_3d(context: dg.AssetExecutionContext, keypoints_2d: pd.DataFrame, raw: RawData, store: Store,
                  settings: Settings) -> dg.Output:
     """Confidence-weighted multi-view triangulation in the robot base frame, gap-filled and smoothed."""
@@ -67,10 +65,9 @@ def keypoints_3d(context: dg.AssetExecutionContext, keypoints_2d: pd.DataFrame, 
                                                          f"keypoints_3d/{meta.demo_id}", store.get())})
 
 
-@dg.asset(partitions_def=human_demos, group_name="human", code_version=code_version("human_trajectory"),
-          kinds={"pandas", "parquet"},
-          check_specs=[check_spec("human_trajectory", "trajectory_jumps", "few frames without a hand pose, "
-                                  "TCP speed within a Panda's")])
+@stage_asset("human_trajectory", kinds={"pandas", "parquet"},
+             check_specs=[check_spec("human_trajectory", "trajectory_jumps", "few frames without a hand pose, "
+                                     "TCP speed within a Panda's")])
 def human_trajectory(context: dg.AssetExecutionContext, keypoints_3d: pd.DataFrame, raw: RawData, store: Store,
                      settings: Settings):
     """Human hand -> Panda TCP pose + gripper, in the unified trajectory schema."""
@@ -84,8 +81,7 @@ def human_trajectory(context: dg.AssetExecutionContext, keypoints_3d: pd.DataFra
     yield check_result(check, meta.demo_id)
 
 
-@dg.asset(partitions_def=human_demos, group_name="human", code_version=code_version("feasibility_replay"),
-          kinds={"mujoco", "parquet"})
+@stage_asset("feasibility_replay", kinds={"mujoco", "parquet"})
 def feasibility_replay(context: dg.AssetExecutionContext, human_trajectory: pd.DataFrame, raw: RawData,
                        settings: Settings) -> dg.Output:
     """Replay of the retargeted trajectory on the simulated Panda: feasible or not, and why."""
@@ -96,11 +92,10 @@ def feasibility_replay(context: dg.AssetExecutionContext, human_trajectory: pd.D
                                     "failure_reason": str(row["failure_reason"].iloc[0])})
 
 
-@dg.asset(partitions_def=human_demos, group_name="human", code_version=code_version("human_verdict"),
-          kinds={"pandas", "parquet"},
-          check_specs=[check_spec("human_verdict", TRAINABLE, "enough gap-free frames for one chunk, every object "
-                                  "seen, object state where the task's other demos have video: what the fan-in "
-                                  "needs", partitions_def=human_demos)])
+@stage_asset("human_verdict", kinds={"pandas", "parquet"},
+             check_specs=[check_spec("human_verdict", TRAINABLE, "enough gap-free frames for one chunk, every object "
+                                     "seen, object state where the task's other demos have video: what the fan-in "
+                                     "needs")])
 def human_verdict(context: dg.AssetExecutionContext, keypoints_2d: pd.DataFrame, human_trajectory: pd.DataFrame,
                   feasibility_replay: pd.DataFrame, object_state: pd.DataFrame, raw: RawData, settings: Settings):
     """The demo's verdict row: usable for training or not, why, and the raw content it was made from."""

@@ -6,24 +6,21 @@ import dagster as dg
 import numpy as np
 import pandas as pd
 
-from assets_defs.partitions import human_demos, robot_demos
 from assets_defs.resources import RawData, Settings, Store
-from assets_defs.stages.common import (RIG_DEP, check_result, check_spec, code_version, data_errors_as_failures,
-                                       figure_metadata, raw_data_version, session_rig)
+from assets_defs.stages.common import (check_result, check_spec, data_errors_as_failures, figure_metadata,
+                                       raw_data_version, session_rig, stage_asset)
 from pipeline import figures, process
 from pipeline.io.layout import demo_dir, read_meta
 from pipeline.learning.dataset import OBJECT_STATE_ASSET, TRAJECTORY_ASSET, observations_asset
 
 
-def _object_state_asset(embodiment: str, partitions_def, group: str):
+def _object_state_asset(embodiment: str):
     name = OBJECT_STATE_ASSET[embodiment]
 
-    @dg.asset(name=name, partitions_def=partitions_def, deps=[dg.AssetKey(f"raw_{embodiment}_demo"), RIG_DEP],
-              ins={"trajectory": dg.AssetIn(TRAJECTORY_ASSET[embodiment])}, group_name=group,
-              code_version=code_version(name), kinds={"opencv", "parquet"},
-              check_specs=[check_spec(name, "object_visibility", "every task object is triangulated often enough")],
-              description=f"Task-object points per frame of a {embodiment} demo (segmented in every camera, "
-                          "triangulated), and masked images with the gripper drawn in.")
+    @stage_asset(name, ins={"trajectory": dg.AssetIn(TRAJECTORY_ASSET[embodiment])}, kinds={"opencv", "parquet"},
+                 check_specs=[check_spec(name, "object_visibility", "every task object is triangulated often enough")],
+                 description=f"Task-object points per frame of a {embodiment} demo (segmented in every camera, "
+                             "triangulated), and masked images with the gripper drawn in.")
     def _asset(context: dg.AssetExecutionContext, trajectory: pd.DataFrame, raw: RawData, store: Store,
                settings: Settings):
         with data_errors_as_failures():
@@ -47,5 +44,5 @@ def _object_state_asset(embodiment: str, partitions_def, group: str):
     return _asset
 
 
-object_state = _object_state_asset("human", human_demos, "human")
-robot_object_state = _object_state_asset("robot", robot_demos, "robot")
+object_state = _object_state_asset("human")
+robot_object_state = _object_state_asset("robot")

@@ -4,10 +4,9 @@ robot_object_state, in perception.py)."""
 import dagster as dg
 import pandas as pd
 
-from assets_defs.partitions import robot_demos
 from assets_defs.resources import RawData, Settings, Store
-from assets_defs.stages.common import (check_result, check_spec, code_version, data_errors_as_failures,
-                                       figure_metadata, raw_data_version)
+from assets_defs.stages.common import (check_result, check_spec, data_errors_as_failures, figure_metadata,
+                                       raw_data_version, stage_asset)
 from assets_defs.stages.human import registered_demos, verdict_check_result
 from pipeline import figures, process
 from pipeline.quality import TRAINABLE
@@ -15,9 +14,8 @@ from pipeline.io.folder_hash import content_hash
 from pipeline.io.layout import demo_dir, read_meta
 
 
-@dg.asset(partitions_def=robot_demos, deps=[dg.AssetKey("raw_robot_demo")], group_name="robot",
-          code_version=code_version("robot_trajectory"), kinds={"pinocchio", "parquet"},
-          check_specs=[check_spec("robot_trajectory", "trajectory_jumps", "finite poses, TCP speed within a Panda's")])
+@stage_asset("robot_trajectory", kinds={"pinocchio", "parquet"},
+             check_specs=[check_spec("robot_trajectory", "trajectory_jumps", "finite poses, TCP speed within a Panda's")])
 def robot_trajectory(context: dg.AssetExecutionContext, raw: RawData, store: Store, settings: Settings):
     """Logged robot episode -> unified trajectory (logged TCP pose, or Pinocchio FK)."""
     demo = context.partition_key
@@ -31,11 +29,10 @@ def robot_trajectory(context: dg.AssetExecutionContext, raw: RawData, store: Sto
     yield check_result(check, demo)
 
 
-@dg.asset(partitions_def=robot_demos, group_name="robot", code_version=code_version("robot_verdict"),
-          kinds={"pandas", "parquet"},
-          check_specs=[check_spec("robot_verdict", TRAINABLE, "enough gap-free frames for one chunk, every object "
-                                  "seen, object state where the task's other demos have video: what the fan-in "
-                                  "needs", partitions_def=robot_demos)])
+@stage_asset("robot_verdict", kinds={"pandas", "parquet"},
+             check_specs=[check_spec("robot_verdict", TRAINABLE, "enough gap-free frames for one chunk, every object "
+                                     "seen, object state where the task's other demos have video: what the fan-in "
+                                     "needs")])
 def robot_verdict(context: dg.AssetExecutionContext, robot_trajectory: pd.DataFrame,
                   robot_object_state: pd.DataFrame, raw: RawData, settings: Settings):
     """The demo's verdict row: usable for training or not, why, and the raw content it was made from."""

@@ -10,30 +10,25 @@ import numpy as np
 import pandas as pd
 import torch
 
-from assets_defs.partitions import human_demos, robot_demos, tasks
+from assets_defs.partitions import human_demos, robot_demos
 from assets_defs.progress import step_reporter
 from assets_defs.resources import RawData, Settings, Store
-from assets_defs.stages.common import check_result, check_spec, code_version, data_errors_as_failures, figure_metadata
+from assets_defs.stages.common import check_result, check_spec, data_errors_as_failures, figure_metadata, stage_asset
 from pipeline import figures
 from pipeline.learning.classifier import ClassifierResult, train_classifier
 from pipeline.learning.data import ChunkSet, feasible_demos_of
-from pipeline.learning.dataset import (FEASIBILITY_ASSET, OBJECT_STATE_ASSET, TRAJECTORY_ASSET, VERDICT_ASSET,
-                                       manifest_version, task_chunks_from_store, task_manifest)
+from pipeline.learning.dataset import manifest_version, task_chunks_from_store, task_manifest
 from pipeline.learning.kstar import annotate_kstar
 from pipeline.learning.methods import METHOD_TABLE
 from pipeline.learning.policy import UntrainedPolicy
 from pipeline.learning.store_training import train_from_store
 from pipeline.quality import Check
+from pipeline.stages import stage
 
-# Every demo partition feeds every task's manifest (Dagster 1.13 has no partition mapping from a dynamic demo
-# partition to the task it names); the manifest's data version changes only with the task's own demos, and the
-# rest of the fan-in hangs off it, one task partition to one.
-_PER_DEMO = [*VERDICT_ASSET.values(), *TRAJECTORY_ASSET.values(), *OBJECT_STATE_ASSET.values(), FEASIBILITY_ASSET]
-MANIFEST_DEPS = [dg.AssetDep(k, partition_mapping=dg.AllPartitionMapping()) for k in _PER_DEMO]
-
-
-@dg.asset(deps=MANIFEST_DEPS, partitions_def=tasks, group_name="training", code_version=code_version("task_demos"),
-          kinds={"pandas", "parquet"})
+# Every demo partition feeds every task's manifest (its declared per-demo inputs, read with every partition:
+# common.partition_mapping); the manifest's data version changes only with the task's own demos, and the rest of
+# the fan-in hangs off it, one task partition to one.
+@stage_asset("task_demos", kinds={"pandas", "parquet"})
 def task_demos(context: dg.AssetExecutionContext, raw: RawData, store: Store) -> dg.Output:
     """The task's demos: current verdict (registration now included), reason and a digest of each one's stored
     outputs. Its data version is that content's hash, so a new, changed or refused demo marks only its own task's
@@ -75,9 +70,8 @@ def _chunk_table(context: dg.AssetExecutionContext, raw: RawData, store: Store, 
     return task, dg.Output(task.to_arrow(), metadata=metadata)
 
 
-@dg.asset(deps=[task_demos], partitions_def=tasks, group_name="training",
-          code_version=code_version("training_chunks"), kinds={"pyarrow", "parquet"},
-          check_specs=[check_spec("training_chunks", "feasibility_rate", "enough human demos replay feasibly")])
+@stage_asset("training_chunks", kinds={"pyarrow", "parquet"},
+             check_specs=[check_spec("training_chunks", "feasibility_rate", "enough human demos replay feasibly")])
 def training_chunks(context: dg.AssetExecutionContext, raw: RawData, store: Store, settings: Settings):
     """(obs, action-chunk) samples, low-dimensional state, from every usable demo of the task."""
     task, output = _chunk_table(context, raw, store, settings, "lowdim")
@@ -89,8 +83,7 @@ def training_chunks(context: dg.AssetExecutionContext, raw: RawData, store: Stor
                              "warn", {"feasible_rate": rate, "replayed_demos": len(task.feasible)}))
 
 
-@dg.asset(deps=[task_demos], partitions_def=tasks, group_name="training",
-          code_version=code_version("keypoint_chunks"), kinds={"pyarrow", "parquet"})
+@stage_asset("keypoint_chunks", kinds={"pyarrow", "parquet"})
 def keypoint_chunks(context: dg.AssetExecutionContext, raw: RawData, store: Store,
                     settings: Settings) -> dg.Output:
     """The same samples with the keypoint state (end-effector and object points)."""
@@ -102,10 +95,9 @@ def _chunks(store: Store, asset: str, task: str) -> tuple[ChunkSet, dict[str, bo
     return ChunkSet.from_arrow(table), {d: True for d in feasible_demos_of(table)}
 
 
-@dg.asset(deps=["training_chunks"], partitions_def=tasks, group_name="training",
-          code_version=code_version("kstar_classifier"), io_manager_key="model_io_manager", kinds={"pytorch"},
-          check_specs=[check_spec("kstar_classifier", "classifier_heldout_accuracy",
-                                  "held-out balanced accuracy over the low-noise quarter of k", blocking=True)])
+@stage_asset("kstar_classifier", io_manager_key="model_io_manager", kinds={"pytorch"},
+             check_specs=[check_spec("kstar_classifier", "classifier_heldout_accuracy",
+                                     "held-out balanced accuracy over the low-noise quarter of k", blocking=True)])
 def kstar_classifier(context: dg.AssetExecutionContext, store: Store, settings: Settings):
     """Embodiment classifier c(k, A^k, s), trained with whole demos (or time blocks of a task's only demo) held out;
     cross-fitted and calibrated as ClassifierConfig says (docs/learning.md, "Cross-fitted, calibrated k*")."""
@@ -142,10 +134,9 @@ def kstar_classifier(context: dg.AssetExecutionContext, store: Store, settings: 
                              figures={"heldout_low_k_accuracy": low_k, "threshold": limit}))
 
 
-@dg.asset(deps=["training_chunks"], partitions_def=tasks, group_name="training",
-          code_version=code_version("kstar_annotations"), kinds={"pytorch", "parquet"},
-          check_specs=[check_spec("kstar_annotations", "kstar_distribution", "some human chunks are usable at some k",
-                                  blocking=True)])
+@stage_asset("kstar_annotations", kinds={"pytorch", "parquet"},
+             check_specs=[check_spec("kstar_annotations", "kstar_distribution", "some human chunks are usable at some k",
+                                     blocking=True)])
 def kstar_annotations(context: dg.AssetExecutionContext, kstar_classifier: ClassifierResult, store: Store,
                       settings: Settings):
     """k* per human chunk (the lowest noise level where it passes as robot), with the per-k curves."""
@@ -201,16 +192,15 @@ def _train(context, store: Store, settings: Settings, method: str, kstar_frame: 
 
 def _policy_asset(method: str):
     spec = METHOD_TABLE[method]
-    kwargs = dict(name=spec.asset, deps=[spec.chunk_table], partitions_def=tasks, group_name="training",
-                  code_version=code_version(spec.asset), io_manager_key="model_io_manager", kinds={"pytorch"},
-                  description=f"Diffusion Policy, {method}: {spec.description}.")
+    build = stage_asset(spec.asset, io_manager_key="model_io_manager", kinds={"pytorch"},
+                        description=f"Diffusion Policy, {method}: {stage(spec.asset).description}.")
     if spec.needs_kstar:
-        @dg.asset(**kwargs)
+        @build
         def policy(context: dg.AssetExecutionContext, kstar_annotations: pd.DataFrame, store: Store,
                    settings: Settings) -> dg.Output:
             return _train(context, store, settings, method, kstar_annotations)
     else:
-        @dg.asset(**kwargs)
+        @build
         def policy(context: dg.AssetExecutionContext, store: Store, settings: Settings) -> dg.Output:
             return _train(context, store, settings, method, None)
     return policy
