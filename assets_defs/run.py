@@ -45,11 +45,12 @@ from dagster._time import get_current_datetime
 
 from assets_defs.automation import (DOES_TAG, MANIFEST_KEY, RAW_HASH_TAG, RETRAIN_LEAVES, RUN_KEY_TAG, _folder_noun,
                                     per_demo_updates_since)
-from assets_defs import progress as run_progress
+from assets_defs import jobs, progress as run_progress
 from assets_defs.definitions import defs
 from assets_defs.executors import CPU_COUNT, per_demo_execution
 from assets_defs.resources import OVERRIDES, PRESET, run_config_for
 from assets_defs.raw import KIND_BY_JOB, RawFolder, refused_demo_tasks, register_raw, scan_raw
+from assets_defs.stages.common import PARTITIONS
 from pipeline.config import RunConfig, as_dict, asset_version, load_config
 from pipeline.learning.methods import METHOD_TABLE
 from pipeline.io.store import OutputStore
@@ -99,8 +100,24 @@ def report_job() -> dg.JobDefinition:
 
 _BUILDERS = {f.__name__: f for f in (calibration_job, human_demo_job, robot_demo_job, training_job, evaluation_job,
                                      report_job)}
-_JOB_PARTITIONS = {"calibration_job": "calibration_sessions", "human_demo_job": "human_demos",
-                   "robot_demo_job": "robot_demos", "training_job": "tasks", "evaluation_job": "tasks"}
+
+
+def _job_partitions() -> dict[str, str | None]:
+    """Job -> the dynamic partition set its runs go over (None: one unpartitioned run): the partitions its stages
+    are declared with (pipeline.stages), one partition kind per job."""
+    graph = defs.resolve_asset_graph()
+    out = {}
+    for job in jobs.ALL_JOBS:
+        kinds = {STAGES[k.to_user_string()].partition for k in job.selection.resolve(graph)}
+        if len(kinds) != 1:
+            raise ValueError(f"{job.name} selects stages of partition kinds {sorted(kinds)}; a job runs over one")
+        partitions_def = PARTITIONS[kinds.pop()]
+        out[job.name] = partitions_def.name if partitions_def is not None else None
+    return out
+
+
+_JOB_PARTITIONS = _job_partitions()
+
 # Calibration first (human demos need the rig), then every demo, then each task's demo manifest (task_demos,
 # a training_job run of that one asset), then the rest of the fan-in where the manifest changed.
 PHASES = (("calibration", ("calibration_job",)), ("demos", ("robot_demo_job", "human_demo_job")),

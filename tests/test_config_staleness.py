@@ -14,7 +14,7 @@ import pytest  # noqa: E402
 from builders import sample  # noqa: E402
 from assets_defs.definitions import defs  # noqa: E402
 from assets_defs.resources import DEFINITIONS_CONFIG, run_config_for  # noqa: E402
-from assets_defs.run import live_state_storage, materialize_all  # noqa: E402
+from assets_defs.run import EVALUATION_PHASES, PHASES, _JOB_PARTITIONS, live_state_storage, materialize_all  # noqa: E402
 from instance_helpers import TINY, last_event_id, materialized_since  # noqa: E402
 from pipeline import stages  # noqa: E402
 from pipeline.config import asset_version, changed_stages, load_config, stage_version  # noqa: E402
@@ -146,6 +146,11 @@ def test_every_asset_is_declared_and_built_from_its_declaration():
         assert node.description, name
     assert isinstance(graph.get_partition_mapping(dg.AssetKey("keypoints_2d"), dg.AssetKey("camera_rig")),
                       dg.AllPartitionMapping)
+    # The main job runs each job over the partitions of the stages it selects.
+    for job in {j for _, names in (*PHASES, *EVALUATION_PHASES) for j in names}:
+        selected = defs.resolve_job_def(job).asset_layer.selected_asset_keys
+        assert selected and {(graph.get(k).partitions_def.name if graph.get(k).partitions_def else None)
+                             for k in selected} == {_JOB_PARTITIONS[job]}, job
 
 
 def test_no_stage_asset_passes_its_declaration_by_hand():
