@@ -18,10 +18,11 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 import dagster as dg  # noqa: E402
 import pytest  # noqa: E402
 
-from assets_defs import automation, sample  # noqa: E402
+from assets_defs import automation  # noqa: E402
 from assets_defs.definitions import defs  # noqa: E402
 from assets_defs.raw import RAW_KINDS  # noqa: E402
 from assets_defs.run import REPOSITORY_LABEL  # noqa: E402
+from builders import sample  # noqa: E402
 from pipeline.io import layout  # noqa: E402
 from pipeline.learning.methods import METHOD_TABLE  # noqa: E402
 from instance_helpers import FAN_IN, HUMAN_CHAIN, TINY, last_event_id, materialized_since, run_main_job  # noqa: E402,E501
