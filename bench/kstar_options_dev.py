@@ -468,8 +468,9 @@ def plots(task: str, doc: dict) -> list[Path]:
                            [e["demo_mean_kstar"][d] for d in ds], s=12, color=colour, alpha=0.7, label=label)
             f4 = e.get("fig4") or {}
             ax.axvline(0, color="grey", lw=0.8)
-            ax.set_title(f"{c}: feasible median + {f4.get('median_feasible_demo_kstar_positive_yaw')} / "
-                         f"- {f4.get('median_feasible_demo_kstar_negative_yaw')}", fontsize=9)
+            ax.set_title(f"{c}: feasible demos' median, yaw > 0: "
+                         f"{_fmt(f4.get('median_feasible_demo_kstar_positive_yaw'), '.1f')}, yaw < 0: "
+                         f"{_fmt(f4.get('median_feasible_demo_kstar_negative_yaw'), '.1f')}", fontsize=9)
             ax.set_xlabel("neck yaw at the demo's start (deg)")
             ax.set_ylabel("demo's mean k*")
             ax.legend(fontsize=7)
@@ -612,7 +613,10 @@ def main() -> None:
     if args.stage == "data":
         build_data(args.tasks, args.workers)
         return
-    if args.stage == "readme":
+    if args.stage == "readme":  # and the plots again, from the JSON files
+        for task in TASK_ORDER:
+            if result_path(task).is_file():
+                plots(task, _read(result_path(task)))
         log(f"wrote {write_readme()}")
         return
     OUT.mkdir(parents=True, exist_ok=True)

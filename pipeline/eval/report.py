@@ -19,7 +19,7 @@ import numpy as np
 from scipy import stats
 
 from pipeline.eval import statistics as st
-from pipeline.runtime.episode import DROP_MODES
+from pipeline.runtime.episode import DROP_MODES, FAILURE_MODES
 from pipeline.eval.statistics import auroc, auroc_interval, wilson
 from pipeline.io import atomic
 from pipeline.learning.kstar import usable_fraction as usable
@@ -753,12 +753,13 @@ def write_report(results: dict, out_dir="docs", *, notes: str = "") -> dict[str,
     check = claims["xdiffusion_best_by_16_points"]
     job_seconds = _job_seconds(results)
     has_classifier = any(_classifier_summaries(results["tasks"][t]) for t in tasks)
-    # Failure-mode columns: v5's drops split by what happened (pipeline.runtime.episode.DROP_MODES); v4 records
-    # keep their one "dropped_object".
+    # Failure-mode columns in the rollout's order (pipeline.runtime.episode.FAILURE_MODES), a drop mode only where
+    # one happened; v4 records keep their one "dropped_object" before v5's drops, which split it by what happened.
     seen_modes = {k for t in tasks for m in methods if m in summary[t] for k in summary[t][m].get("failures", {})}
-    failure_columns = ["collision", "joint_limit", *[k for k in ("dropped_object", *DROP_MODES) if k in seen_modes],
-                       "timeout", *sorted(seen_modes - {"collision", "joint_limit", "dropped_object", "timeout",
-                                                        *DROP_MODES})]
+    failure_columns = [k for k in FAILURE_MODES if k not in DROP_MODES or k in seen_modes]
+    if "dropped_object" in seen_modes:
+        failure_columns.insert(failure_columns.index("joint_limit") + 1, "dropped_object")
+    failure_columns += sorted(seen_modes - set(failure_columns))
     no_kstar = ("Not run here: no task has k* annotations (the kstar_annotations of a task, or the bench's "
                 "classifier).")
     L = [f"# {results.get('title', 'Paper bench results')}", "",
