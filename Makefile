@@ -1,25 +1,32 @@
 # Two entry points (see README): `make demo` runs the main job, `make test` the tests.
-# Both create .venv and install everything on a fresh clone.
+# Both create .venv on a fresh clone: `make demo` installs what the pipeline needs, `make test` adds the dev
+# extras (pytest, playwright, moto, s3fs, hypothesis, the postgres and dask integrations: about 50 s more).
 VENV ?= .venv
 PY := $(VENV)/bin/python
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: install demo test ui bench clean-data
+.PHONY: install install-dev demo test ui clean-data
 
 $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
 	$(VENV)/bin/pip install -q --upgrade pip
 	$(VENV)/bin/pip install -q torch==2.13.0
+	$(VENV)/bin/pip install -q -e .
+	touch $@
+
+$(VENV)/.installed-dev: $(VENV)/.installed
 	$(VENV)/bin/pip install -q -e '.[dev]'
 	touch $@
 
 install: $(VENV)/.installed
 
+install-dev: $(VENV)/.installed-dev
+
 demo: install
 	$(PY) -m assets_defs.main_job --data data
 
-test: install
+test: install-dev
 	$(PY) -m pytest -q -x tests
 
 ui: install
