@@ -402,6 +402,14 @@ def _entries(doc: dict, seed: int = 0) -> list[tuple[str, dict]]:
             if f"seed{seed}" in doc.get("candidates", {}).get(c, {})]
 
 
+def _save_figure(fig, title: str, path: Path) -> Path:
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def plots(task: str, doc: dict) -> list[Path]:
     """k* histograms (feasible / infeasible human chunks, held-out robot chunks) and reliability curves, seed 0."""
     entries = [(c, e) for c, e in _entries(doc) if "same_as" not in e]
@@ -426,12 +434,8 @@ def plots(task: str, doc: dict) -> list[Path]:
         ax.set_xlabel("k* (K = never)")
         ax.set_ylabel("share of chunks")
         ax.legend(fontsize=7)
-    fig.suptitle(f"{task}, bench v5 dev data: chunk k* per candidate (classifier seed 0)")
-    fig.tight_layout()
-    p = OUT / f"{task}_kstar_hist.png"
-    fig.savefig(p)
-    plt.close(fig)
-    written.append(p)
+    written.append(_save_figure(fig, f"{task}, bench v5 dev data: chunk k* per candidate (classifier seed 0)",
+                                OUT / f"{task}_kstar_hist.png"))
 
     fig, axes = plt.subplots(1, len(entries), figsize=(4.2 * len(entries), 3.8), dpi=110, squeeze=False)
     for ax, (c, e) in zip(axes[0], entries):
@@ -450,12 +454,8 @@ def plots(task: str, doc: dict) -> list[Path]:
         ax.set_xlim(0, 1)
         ax.set_ylim(0, 1)
         ax.legend(fontsize=7)
-    fig.suptitle(f"{task}, bench v5 dev data: reliability per candidate (classifier seed 0)")
-    fig.tight_layout()
-    p = OUT / f"{task}_reliability.png"
-    fig.savefig(p)
-    plt.close(fig)
-    written.append(p)
+    written.append(_save_figure(fig, f"{task}, bench v5 dev data: reliability per candidate (classifier seed 0)",
+                                OUT / f"{task}_reliability.png"))
 
     if task == "bottle_upright":
         fig, axes = plt.subplots(1, len(entries), figsize=(4.2 * len(entries), 3.8), dpi=110, squeeze=False)
@@ -474,12 +474,9 @@ def plots(task: str, doc: dict) -> list[Path]:
             ax.set_xlabel("neck yaw at the demo's start (deg)")
             ax.set_ylabel("demo's mean k*")
             ax.legend(fontsize=7)
-        fig.suptitle("bottle_upright, bench v5 dev data: demo mean k* against the neck yaw (classifier seed 0)")
-        fig.tight_layout()
-        p = OUT / f"{task}_neck_yaw.png"
-        fig.savefig(p)
-        plt.close(fig)
-        written.append(p)
+        written.append(_save_figure(
+            fig, "bottle_upright, bench v5 dev data: demo mean k* against the neck yaw (classifier seed 0)",
+            OUT / f"{task}_neck_yaw.png"))
     return written
 
 
