@@ -174,23 +174,21 @@ class ColorSegmenter:
                             self.palette.task, parts)
 
 
-def _guided_filter(guide: np.ndarray, src: np.ndarray, radius: int, eps: float) -> np.ndarray:
-    """He et al.'s guided filter (grey guide), with box filters."""
-    k = (2 * radius + 1, 2 * radius + 1)
-    mean_i, mean_p = cv2.boxFilter(guide, -1, k), cv2.boxFilter(src, -1, k)
-    cov = cv2.boxFilter(guide * src, -1, k) - mean_i * mean_p
-    var = cv2.boxFilter(guide * guide, -1, k) - mean_i * mean_i
-    a = cov / (var + eps)
-    b = mean_p - a * mean_i
-    return cv2.boxFilter(a, -1, k) * guide + cv2.boxFilter(b, -1, k)
-
-
 def restore_chroma(rgb: np.ndarray, radius: int = 1, eps: float = 50.0) -> np.ndarray:
-    """Re-sharpen chroma along luma edges (undoes 4:2:0 colour bleeding); uint8 RGB in and out."""
+    """Re-sharpen chroma along luma edges (undoes 4:2:0 colour bleeding); uint8 RGB in and out. Each chroma plane
+    goes through He et al.'s guided filter (box filters) with the full-resolution luma as its guide; the guide's
+    box mean and variance are computed once for both planes."""
     ycc = cv2.cvtColor(rgb, cv2.COLOR_RGB2YCrCb).astype(np.float32)
-    luma = ycc[..., 0]
+    luma = np.ascontiguousarray(ycc[..., 0])
+    k = (2 * radius + 1, 2 * radius + 1)
+    mean_i = cv2.boxFilter(luma, -1, k)
+    var = cv2.boxFilter(luma * luma, -1, k) - mean_i * mean_i
     for c in (1, 2):
-        ycc[..., c] = _guided_filter(luma, ycc[..., c], radius, eps)
+        src = np.ascontiguousarray(ycc[..., c])
+        mean_p = cv2.boxFilter(src, -1, k)
+        a = (cv2.boxFilter(luma * src, -1, k) - mean_i * mean_p) / (var + eps)
+        b = mean_p - a * mean_i
+        ycc[..., c] = cv2.boxFilter(a, -1, k) * luma + cv2.boxFilter(b, -1, k)
     return cv2.cvtColor(np.clip(ycc + 0.5, 0, 255).astype(np.uint8), cv2.COLOR_YCrCb2RGB)
 
 
