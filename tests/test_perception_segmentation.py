@@ -1,5 +1,8 @@
 """Segmentation accuracy on rendered (mp4-compressed) simulator frames, occlusion, absence, noise."""
 
+import sys
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -9,6 +12,9 @@ from pipeline.perception import ColorSegmenter, Segmentation, make_segmenter, se
 from pipeline.perception.segmentation import restore_chroma
 from builders.synthetic_scenes import SceneRenderer
 from pipeline.sim.motion import pose, top_down
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+from chroma_restore import restore_chroma_per_plane  # noqa: E402  (bench/, the per-plane reference)
 
 TASKS = ("push_plate", "pan_on_plate", "close_drawer")
 
@@ -98,17 +104,6 @@ def test_segmenter_is_deterministic_and_rejects_bad_frames(scenes):
         make_segmenter("close_drawer", "nope")
 
 
-def _guided_filter_one_plane(guide, src, radius, eps):
-    """He et al.'s guided filter written out for one plane, the reference for restore_chroma."""
-    k = (2 * radius + 1, 2 * radius + 1)
-    mean_i, mean_p = cv2.boxFilter(guide, -1, k), cv2.boxFilter(src, -1, k)
-    cov = cv2.boxFilter(guide * src, -1, k) - mean_i * mean_p
-    var = cv2.boxFilter(guide * guide, -1, k) - mean_i * mean_i
-    a = cov / (var + eps)
-    b = mean_p - a * mean_i
-    return cv2.boxFilter(a, -1, k) * guide + cv2.boxFilter(b, -1, k)
-
-
 @pytest.mark.parametrize("radius, eps", [(1, 50.0), (2, 20.0)])
 def test_restore_chroma_is_the_guided_filter_of_each_chroma_plane(scenes, radius, eps):
     rng = np.random.default_rng(3)
@@ -118,11 +113,7 @@ def test_restore_chroma_is_the_guided_filter_of_each_chroma_plane(scenes, radius
     smooth = cv2.GaussianBlur(smooth, (5, 5), 0)
     frames.append(smooth)
     for rgb in frames:
-        ycc = cv2.cvtColor(rgb, cv2.COLOR_RGB2YCrCb).astype(np.float32)
-        expected = ycc.copy()
-        for c in (1, 2):
-            expected[..., c] = _guided_filter_one_plane(ycc[..., 0], ycc[..., c], radius, eps)
-        expected = cv2.cvtColor(np.clip(expected + 0.5, 0, 255).astype(np.uint8), cv2.COLOR_YCrCb2RGB)
+        expected = restore_chroma_per_plane(rgb, radius, eps)
         out = restore_chroma(rgb, radius, eps)
         assert out.dtype == np.uint8 and out.shape == rgb.shape
         assert np.array_equal(out, expected)
