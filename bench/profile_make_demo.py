@@ -92,15 +92,14 @@ def profile_perceive(raw: Path, demo: str, top: int) -> None:
 
 
 def profile_generate(task: str, index: int, top: int) -> None:
-    from pipeline.sim import generate  # the simulator only for this profile
+    from pipeline.sim.generate import generate_human_demo  # the simulator only for this profile
     from pipeline.sim.scene import SimWorld
     from pipeline.sim.tasks import get_task
 
     out = Path(tempfile.mkdtemp(prefix="profile_generate_"))
-    generate._WORLD_CACHE[task] = SimWorld(get_task(task))
-    job = ("human", task, index, 0, str(out / "raw"), str(out / "truth"), True, True, "narrow", 4)
+    world = SimWorld(get_task(task))
     print(f"one human demo of {task} (index {index}, seed 0, videos and truth masks) into {out}")
-    profiled(lambda: generate._job(job), top)
+    profiled(lambda: generate_human_demo(world, out / "raw", out / "truth", task, index, 0), top)
 
 
 def main(argv=None) -> None:
