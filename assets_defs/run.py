@@ -595,6 +595,37 @@ def planned_steps(cfg: RunConfig, assets: Iterable[dg.AssetKey]) -> int:
                if a.to_user_string() in POLICY_METHOD)
 
 
+def policy_cost(cfg: RunConfig, asset: dg.AssetKey) -> float:
+    """A policy asset's training cost in denoiser steps (DemoDiffusion trains two denoisers); 0 for the rest."""
+    method = POLICY_METHOD.get(asset.to_user_string())
+    return 0.0 if method is None else float(cfg.train_config(method).num_steps * len(METHOD_TABLE[method].stages))
+
+
+def training_waves(plan: Mapping[str, list[dg.AssetKey]], slots: int, cost: Callable[[dg.AssetKey], float]
+                   ) -> list[list[tuple[str, list[dg.AssetKey]]]]:
+    """The training phase's runs, in waves that keep `slots` parallel runs busy.
+
+    One slot: one run per task, fan-in and policies together. More: first each task's fan-in (every asset that
+    is not a policy), then each task's policies in `slots` groups of about equal cost (costliest first, each to
+    the cheapest group so far), every task's groups ordered costliest first. Without the split, three tasks on
+    two cores train the third task alone on one core while the other idles."""
+    if slots <= 1:
+        return [[(task, list(assets)) for task, assets in plan.items()]]
+    fan_in, groups = [], []
+    for task, assets in plan.items():
+        policies = sorted((a for a in assets if a.to_user_string() in POLICY_METHOD),
+                          key=lambda a: (-cost(a), a.to_user_string()))
+        rest = [a for a in assets if a.to_user_string() not in POLICY_METHOD]
+        if rest:
+            fan_in.append((task, rest))
+        buckets: list[list[dg.AssetKey]] = [[] for _ in range(min(slots, len(policies)))]
+        for asset in policies:
+            min(buckets, key=lambda b: sum(map(cost, b))).append(asset)
+        groups += [(task, bucket) for bucket in buckets]
+    groups.sort(key=lambda g: -sum(map(cost, g[1])))
+    return [wave for wave in (fan_in, groups) if wave]
+
+
 @dataclass
 class _RunState:
     label: str  # the run's partition (or job)
@@ -856,10 +887,15 @@ def _run_phases(instance, defs, asset_graph, base_config, steps_in_process, pool
             else:  # only folders that passed registration this time
                 plan = unsynced_plan(instance, asset_graph, job_keys,
                                      [p for p in partitions if (kind.name, p) in folders], config_stale)
-            for partition, assets in plan.items():
-                folder = folders.get((kind.name, partition)) if kind else None
-                work.append((job_name, partition, assets, config, _run_tags(job_name, partition, folder, assets),
-                             make_new_run_id()))
+            # The training phase on a pool: each task's fan-in, then its policies split across the pool's slots.
+            parallel = pool is not None and slots_in_pool > 1
+            waves = (training_waves(plan, slots_in_pool if parallel else 1, functools.partial(policy_cost, cfg))
+                     if phase == "training" else [list(plan.items())])
+            for wave_index, wave in enumerate(waves):
+                for partition, assets in wave:
+                    folder = folders.get((kind.name, partition)) if kind else None
+                    work.append((job_name, partition, assets, config, _run_tags(job_name, partition, folder, assets),
+                                 make_new_run_id(), wave_index))
         if not work:
             summary.phase_seconds[phase] = 0.0
             continue
@@ -879,15 +915,28 @@ def _run_phases(instance, defs, asset_graph, base_config, steps_in_process, pool
 
         # Single runs go here; several (per-demo runs, or one training / evaluation run per task) share the pool.
         with watch:
-            if here:
-                for w in work:
-                    finished(_execute(instance, *w))
-            else:
-                ref = instance.get_ref()
-                futures = [pool.submit(_execute_in_worker, ref, job, partition, [a.to_user_string() for a in assets],
-                                       config, tags, run_id) for job, partition, assets, config, tags, run_id in work]
-                for future in as_completed(futures):
-                    finished(future.result())
+            failed: set[tuple[str, str | None]] = set()  # (job, partition) of a failed run: its later waves skip
+            for wave_index in sorted({w[6] for w in work}):
+                wave = [w[:6] for w in work if w[6] == wave_index]
+                for job, partition, _, _, _, run_id in [w for w in wave if (w[0], w[1]) in failed]:
+                    log(f"  skipped: {job}[{partition}] (an earlier run of this task failed)")
+                    if progress is not None:
+                        watch.run_finished(run_id)
+                wave = [w for w in wave if (w[0], w[1]) not in failed]
+                done = []
+                if here:
+                    for w in wave:
+                        done.append(_execute(instance, *w))
+                        finished(done[-1])
+                else:
+                    ref = instance.get_ref()
+                    futures = [pool.submit(_execute_in_worker, ref, job, partition,
+                                           [a.to_user_string() for a in assets], config, tags, run_id)
+                               for job, partition, assets, config, tags, run_id in wave]
+                    for future in as_completed(futures):
+                        done.append(future.result())
+                        finished(done[-1])
+                failed |= {(o.job, o.partition) for o in done if not o.success}
         summary.runs.extend(outcomes)
         summary.phase_seconds[phase] = time.perf_counter() - phase_start
         for o in outcomes:

@@ -4,6 +4,9 @@ under the config a run actually used, read back from that run's own run config."
 
 import os
 import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
@@ -14,7 +17,8 @@ import pytest  # noqa: E402
 from builders import sample  # noqa: E402
 from assets_defs.definitions import defs  # noqa: E402
 from assets_defs.resources import DEFINITIONS_CONFIG, run_config_for  # noqa: E402
-from assets_defs.run import EVALUATION_PHASES, PHASES, _JOB_PARTITIONS, live_state_storage, materialize_all  # noqa: E402
+from assets_defs.run import (EVALUATION_PHASES, PHASES, POLICY_METHOD, _JOB_PARTITIONS, live_state_storage,  # noqa: E402
+                             materialize_all)
 from instance_helpers import TINY, last_event_id, materialized_since  # noqa: E402
 from pipeline import stages  # noqa: E402
 from pipeline.config import asset_version, changed_stages, load_config, stage_version  # noqa: E402
@@ -22,6 +26,7 @@ from pipeline.eval.bench import BenchConfig  # noqa: E402
 from pipeline.learning.methods import METHOD_TABLE  # noqa: E402
 
 HUMANS = [sample.human_id(i) for i in range(2)]
+REPO = Path(__file__).resolve().parent.parent
 
 
 def _run(world, overrides):
@@ -74,6 +79,36 @@ def test_classifier_budget_reruns_the_classifier_and_what_reads_its_k_star(world
     assert expected >= {"kstar_classifier", "kstar_annotations", "policy_xdiffusion"}
     assert "policy_naive" not in expected and "training_chunks" not in expected
     assert materialized_since(world, before) == {(a, sample.TASK) for a in expected}
+
+
+def _training_runs(world):
+    with dg.DagsterInstance.from_config(str(world / "home")) as instance:
+        return {r.dagster_run.run_id: r for r in instance.get_run_records(dg.RunsFilter(job_name="training_job"))}
+
+
+def test_pool_mode_trains_the_fan_in_first_then_the_policies_split_across_two_runs(world):
+    """`make demo`'s mode: a pool of two runs. A classifier key stales the classifier, its k* and the policies that
+    read it; the training phase runs the task's fan-in first, then its policies in two runs at once, and
+    materializes exactly what one run per task does (the test above)."""
+    before, earlier = last_event_id(world), set(_training_runs(world))
+    overrides = {**TINY, "classifier.num_steps": 41}
+    code = ("import sys, json; from assets_defs.run import materialize_all; "
+            "s = materialize_all(sys.argv[1] + '/raw', sys.argv[1] + '/out', sys.argv[1] + '/home', mode='pool', "
+            f"parallel_runs=2, preset='ci', overrides={overrides!r}, log=lambda _: None, "
+            "console_log_level='CRITICAL'); print(json.dumps([o.job for o in s.failures]))")
+    out = subprocess.run([sys.executable, "-c", code, str(world)], env={**os.environ, "PYTHONPATH": str(REPO)},
+                         cwd=REPO, capture_output=True, text=True, timeout=400)
+    assert out.returncode == 0 and out.stdout.strip().endswith("[]"), out.stdout + out.stderr
+    expected = _downstream_in_task("kstar_classifier")
+    assert materialized_since(world, before) == {(a, sample.TASK) for a in expected}
+    runs = [r for run_id, r in _training_runs(world).items() if run_id not in earlier]
+    chosen = [{a.to_user_string() for a in r.dagster_run.asset_selection} for r in runs]
+    policies = {a for a in expected if a in POLICY_METHOD}
+    fan_in = [r for r, assets in zip(runs, chosen) if not assets & policies]
+    policy_runs = [(r, assets) for r, assets in zip(runs, chosen) if assets & policies]
+    assert len(fan_in) == 1 and set().union(*chosen) == expected
+    assert len(policy_runs) == 2 and all(len(assets) == 1 for _, assets in policy_runs)
+    assert all(r.start_time >= fan_in[0].end_time for r, _ in policy_runs)
 
 
 def test_triangulation_key_reruns_triangulation_and_its_per_demo_downstream_only(world):

@@ -1,4 +1,8 @@
-"""The built-in sample data set: fixed seed, fixed size, three tasks. Regenerated only if missing."""
+"""The built-in sample data set: fixed seed, fixed size, three tasks. Regenerated only if missing.
+
+Its truth tree has no per-frame object masks (`masks_<camera>.npz`): nothing reads them (`xdiff eval
+segmentation` renders the true masks from the truth trajectory), and rendering them was about a third of a
+demo's generation time. `xdiff sim generate` still writes them."""
 
 from __future__ import annotations
 
@@ -28,6 +32,7 @@ def generate_sample(out: str | Path, *, seed: int = SAMPLE_SEED, tasks=SAMPLE_TA
         if sample_counts(out / "raw", task) == (robot_demos, human_demos):
             continue
         summary = generate(GenerateConfig(task=task, robot_demos=robot_demos, human_demos=human_demos, seed=seed,
-                                          out=out, overwrite=True, workers=workers), progress=progress)
+                                          out=out, overwrite=True, workers=workers, truth_masks=False),
+                           progress=progress)
         summaries.append(summary.assign(task=task))
     return pd.concat(summaries, ignore_index=True) if summaries else pd.DataFrame()
