@@ -1,4 +1,5 @@
-"""The built-in sample data set: fixed seed, fixed size, three tasks. Regenerated only if missing.
+"""The built-in sample data set: fixed seed, fixed size, two tasks (push_plate and close_drawer; pan_on_plate left
+the set so that `make demo` fits 15 minutes on a 2-core AVX2 host: README "Time"). Regenerated only if missing.
 
 Its truth tree has no per-frame object masks (`masks_<camera>.npz`): nothing reads them (`xdiff eval
 segmentation` renders the true masks from the truth trajectory), and rendering them was about a third of a
@@ -14,7 +15,7 @@ from pipeline.io.layout import list_demos
 from pipeline.sim.generate import GenerateConfig, generate
 
 SAMPLE_SEED = 0
-SAMPLE_TASKS = ("push_plate", "pan_on_plate", "close_drawer")
+SAMPLE_TASKS = ("push_plate", "close_drawer")
 SAMPLE_ROBOT_DEMOS = 5
 SAMPLE_HUMAN_DEMOS = 12
 
