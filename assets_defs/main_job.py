@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -26,9 +27,8 @@ import pandas as pd
 
 from assets_defs.progress import duration_words
 from assets_defs.run import PhaseStatus, materialize_all
-from pipeline.cli.sim_commands import print_summary
 from pipeline.learning.methods import METHOD_TABLE
-from pipeline.sim.sample import SAMPLE_HUMAN_DEMOS, SAMPLE_ROBOT_DEMOS, SAMPLE_SEED, SAMPLE_TASKS, generate_sample
+from pipeline.sim.sample import SAMPLE_HUMAN_DEMOS, SAMPLE_ROBOT_DEMOS, SAMPLE_SEED, SAMPLE_TASKS
 from pipeline.sim.scene import silence_known_mujoco_warnings
 
 # The run's config: the `main_job` preset of pipeline.config (sized so the whole job fits in 15 minutes on
@@ -113,11 +113,14 @@ def main(argv: list[str] | None = None) -> None:
     if not args.no_sample:
         print(f"[1/3] sample data: tasks={','.join(SAMPLE_TASKS)} robot={SAMPLE_ROBOT_DEMOS} "
               f"human={SAMPLE_HUMAN_DEMOS} seed={SAMPLE_SEED} -> {data}", flush=True)
-        summary = generate_sample(data, workers=args.workers)
-        if args.verbose:
-            for task, part in (summary.groupby("task") if not summary.empty else []):
-                print(f"--- {task}")
-                print_summary(part)
+        # In a process of its own: spawned simulation workers import their parent's main module, and this one
+        # imports Dagster and the asset definitions (about 15 s of CPU per worker). `xdiff sim sample` prints
+        # the set's per-task summary.
+        generated = subprocess.run([sys.executable, "-m", "pipeline.sim.sample", "--out", str(data), "--workers",
+                                    str(args.workers)])
+        if generated.returncode:
+            raise SystemExit(f"sample data generation failed (exit status {generated.returncode}; its output is "
+                             f"above); nothing was materialized")
         sim_seconds = time.perf_counter() - start
         print(f"sample data ready in {sim_seconds:.1f} s", flush=True)
 

@@ -425,8 +425,15 @@ def _job(args: tuple) -> dict:
                                robot_distribution)
 
 
-def generate(config: GenerateConfig, progress: bool = True) -> pd.DataFrame:
-    """Generate one task's demos into config.out/{raw,truth}; returns a per-demo summary table."""
+def worker_pool(workers: int):
+    """A pool of `workers` simulation processes (spawned: MuJoCo's EGL contexts do not survive a fork), to share
+    across several `generate` calls so that its processes start once."""
+    return mp.get_context("spawn").Pool(workers)
+
+
+def generate(config: GenerateConfig, progress: bool = True, pool=None) -> pd.DataFrame:
+    """Generate one task's demos into config.out/{raw,truth}; returns a per-demo summary table. `pool` (from
+    `worker_pool`): run the demos there instead of in a pool of this call's own (config.workers)."""
     if config.task not in TASK_NAMES:
         raise GenerationError(f"unknown task {config.task!r}; known: {', '.join(TASK_NAMES)}")
     get_task(config.task)  # raises for registered-but-unimplemented tasks
@@ -461,13 +468,17 @@ def generate(config: GenerateConfig, progress: bool = True) -> pd.DataFrame:
     workers = config.workers or min(os.cpu_count() or 1, 4)
     results = []
     bar = tqdm(total=len(jobs), desc=f"sim {config.task}", unit="demo", disable=not progress)
-    if workers <= 1 or len(jobs) <= 1:
+    if pool is not None and jobs:
+        for res in pool.imap_unordered(_job, jobs):
+            results.append(res)
+            bar.update()
+    elif workers <= 1 or len(jobs) <= 1:
         for job in jobs:
             results.append(_job(job))
             bar.update()
     else:
-        with mp.get_context("spawn").Pool(workers) as pool:
-            for res in pool.imap_unordered(_job, jobs):
+        with worker_pool(workers) as own:
+            for res in own.imap_unordered(_job, jobs):
                 results.append(res)
                 bar.update()
     bar.close()
