@@ -9,9 +9,9 @@ export PYOPENGL_PLATFORM ?= egl
 .PHONY: install install-dev demo test ui clean-data
 
 # uv installs, about seven times faster than pip here (the pipeline's dependencies: 21 s against 148 s). torch
-# 2.13.0 is the CPU build in pip's find-links folder (PIP_FIND_LINKS, /opt/wheels): uv takes it from there and
-# nowhere else (--no-index: never PyPI's multi-GB CUDA build), then installs the rest pinned to it. Where uv
-# cannot be had or fails, pip installs the same.
+# 2.13.0 is the CPU build in pip's find-links folder (PIP_FIND_LINKS, /opt/wheels): uv takes that wheel alone
+# from there and nowhere else (--no-index --no-deps: never PyPI's multi-GB CUDA build), then installs the rest,
+# torch's own dependencies included, pinned to it. Where uv cannot be had or fails, pip installs the same.
 WHEELS ?= $(or $(PIP_FIND_LINKS),/opt/wheels)
 UV = $(VENV)/bin/uv pip install -q --python $(PY)
 UV_INSTALL = $(UV) torch==2.13.0
@@ -19,7 +19,7 @@ UV_INSTALL = $(UV) torch==2.13.0
 $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
 	$(VENV)/bin/pip install -q uv || true
-	$(UV) --no-index --find-links $(WHEELS) torch==2.13.0 || $(VENV)/bin/pip install -q torch==2.13.0
+	$(UV) --no-index --no-deps --find-links $(WHEELS) torch==2.13.0 || $(VENV)/bin/pip install -q torch==2.13.0
 	$(UV_INSTALL) -e . || $(VENV)/bin/pip install -q -e .
 	touch $@
 
