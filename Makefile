@@ -13,7 +13,7 @@ export PYOPENGL_PLATFORM ?= egl
 # from there and nowhere else (--no-index --no-deps: never PyPI's multi-GB CUDA build), then installs the rest,
 # torch's own dependencies included, pinned to it. Where uv cannot be had or fails, pip installs the same.
 WHEELS ?= $(or $(PIP_FIND_LINKS),/opt/wheels)
-UV = $(VENV)/bin/uv pip install -q --python $(PY)
+UV = $(VENV)/bin/uv pip install -q --compile-bytecode --python $(PY)
 UV_INSTALL = $(UV) torch==2.13.0
 
 $(VENV)/.installed: pyproject.toml
