@@ -14,7 +14,7 @@ def _stress_module():
     return module
 
 
-def test_a_timed_out_run_tears_its_fixtures_down_and_keeps_its_output(tmp_path):
+def test_a_timed_out_run_tears_its_fixtures_down_and_keeps_its_output(tmp_path, monkeypatch):
     marker = tmp_path / "torn_down"
     test_file = tmp_path / "test_hangs.py"
     test_file.write_text(f'''
@@ -30,7 +30,11 @@ def server():
 def test_hangs(server):
     time.sleep(600)
 ''')
-    result = _stress_module().run_once(str(test_file), load=0, max_load_seconds=1, timeout=8)
+    # The run must reach its fixture before the timeout: without plugin autoload pytest starts in about a second
+    # (with this venv's plugins it took over 8 s once, on a loaded host with an uncompiled venv, and the SIGINT
+    # came before the fixture was set up).
+    monkeypatch.setenv("PYTEST_DISABLE_PLUGIN_AUTOLOAD", "1")
+    result = _stress_module().run_once(str(test_file), load=0, max_load_seconds=1, timeout=20)
     assert result["returncode"] == "timeout" and not result["passed"]
     assert marker.read_text() == "stopped"  # the fixture's teardown ran
     assert result["seconds"] < 120 and "load_average_5min" in result
