@@ -2,7 +2,7 @@
 the set so that `make demo` fits 15 minutes on a 2-core AVX2 host: README "Time"). Regenerated only if missing.
 
 Its truth tree has no per-frame object masks (`masks_<camera>.npz`): nothing reads them (`xdiff eval
-segmentation` renders the true masks from the truth trajectory), and rendering them was about a third of a
+segmentation` renders the true masks from the truth trajectory), and rendering them was about half of a
 demo's generation time. `xdiff sim generate` still writes them."""
 
 from __future__ import annotations
